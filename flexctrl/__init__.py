@@ -1,23 +1,71 @@
-"""flexctrl: from a finite-element model of a flexible robot arm to a verified controller."""
+"""flexctrl: from a finite-element model of a flexible robot arm to a verified controller.
+
+The public names are re-exported lazily (PEP 562): ``import flexctrl`` loads
+nothing heavy, and ``flexctrl.plan_move`` imports CasADi only when first used,
+so the command line and light scripts start quickly.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import types
 
 __version__ = "0.1.0"
 
-from .model import Arm, ControlSpec, Damping, ModelFileError, Scenario, Segment, bundled_model, load_arm
-from .torque import TorqueProfile, sample_torque
-from .elements import element_mass, element_stiffness, hermite_shape, hermite_shape_dd
-from .fe import OUTPUTS, OUTPUT_UNITS, FEModel, assemble, deflection_curve
-from .modal import DENSE_LIMIT, ModalResult, modal_analysis
-from .newmark import ModalPropagator, Newmark, modal_amplification, newmark_parameters
-from .simulation import SimulationResult, simulate, time_grid
-from .theory import uniform_arm_frequencies
-from .design import (
-    SENSOR_SETS, Design, LoopAnalysis, Observer, Regulator, design_controller, full_order_poles, kalman, lqg, lqr,
-    lqr_weights, loop_analysis, luenberger, sensor_names, state_feedback,
-)
-from .planner import Plan, bangbang_plan, input_shaped_plan, plan_move, shaper_impulses
-from .closed_loop import ClosedLoopResult, MoveComparison, compare_move, move_metrics, payload_error, replay_moves, replay_runs, simulate_closed_loop
-from .plots import plot_bode, plot_mode_shapes, plot_move_comparison, plot_paper_figures, plot_plan_replays, plot_pzmap, plot_sensitivity
-from .plant import PLANT_OUTPUTS, PLANT_UNITS, full_plant, plant, static_flexibility, transmission_zeros
+#: Where each public name lives: module -> names.
+_EXPORTS = {
+    "model": ("Arm", "ControlSpec", "Damping", "ModelFileError", "Scenario", "Segment", "bundled_model",
+        "load_arm"),
+    "torque": ("TorqueProfile", "sample_torque"),
+    "elements": ("element_mass", "element_stiffness", "hermite_shape", "hermite_shape_dd"),
+    "fe": ("OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve"),
+    "modal": ("DENSE_LIMIT", "ModalResult", "modal_analysis"),
+    "newmark": ("ModalPropagator", "Newmark", "modal_amplification", "newmark_parameters"),
+    "simulation": ("SimulationResult", "simulate", "time_grid"),
+    "theory": ("uniform_arm_frequencies",),
+    "design": ("SENSOR_SETS", "Design", "LoopAnalysis", "Observer", "Regulator", "design_controller",
+        "full_order_poles", "kalman", "lqg", "lqr", "lqr_weights", "loop_analysis", "luenberger",
+        "sensor_names", "state_feedback"),
+    "planner": ("Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses"),
+    "closed_loop": ("ClosedLoopResult", "MoveComparison", "compare_move", "move_metrics", "payload_error",
+        "replay_moves", "replay_runs", "simulate_closed_loop"),
+    "plots": ("plot_bode", "plot_mode_shapes", "plot_move_comparison", "plot_paper_figures",
+        "plot_plan_replays", "plot_pzmap", "plot_sensitivity"),
+    "plant": ("PLANT_OUTPUTS", "PLANT_UNITS", "full_plant", "plant", "plant_matrices",
+        "static_flexibility", "transmission_zeros"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'flexctrl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
+
+
+class _Package(types.ModuleType):
+    """Keeps a re-export whose name is also a submodule's (``plant``) the function, not the module.
+
+    Importing ``flexctrl.plant`` sets the package attribute ``plant`` to the
+    submodule; an eager ``from .plant import plant`` used to overwrite it.
+    """
+
+    def __setattr__(self, name: str, value) -> None:
+        if isinstance(value, types.ModuleType) and value.__name__ == f"{__name__}.{name}" and name in _MODULE_OF:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
+
 
 __all__ = [
     "Arm",
@@ -65,6 +113,7 @@ __all__ = [
     "plant",
     "PLANT_OUTPUTS",
     "PLANT_UNITS",
+    "plant_matrices",
     "plot_bode",
     "plot_mode_shapes",
     "plot_move_comparison",

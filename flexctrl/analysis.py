@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import control
 import numpy as np
+import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -21,7 +21,7 @@ from .fe import FEModel
 from .modal import modal_analysis
 from .plant import PLANT_OUTPUTS, _output_row, plant
 
-__all__ = ["fe_frequency_response", "frequency_grid", "pole_zero_pairs", "reduction_report"]
+__all__ = ["fe_frequency_response", "frequency_grid", "pole_zero_pairs", "reduction_report", "state_space_zeros"]
 
 
 def frequency_grid(
@@ -61,13 +61,38 @@ def frequency_grid(
     return np.unique(grid)
 
 
-def pole_zero_pairs(sys: control.StateSpace) -> dict[str, list[list[float]]]:
+def state_space_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Invariant zeros of a square system: the finite ``s`` at which ``[[A − s I, B], [C, D]]`` is singular.
+
+    The generalised eigenvalues of ``([[A, B], [C, D]], [[I, 0], [0, 0]])`` by
+    QZ (Emami-Naeini & Van Dooren), the method python-control uses without slycot.
+
+    Parameters
+    ----------
+    A, B, C, D : ndarray, shapes (n, n), (n, m), (m, n), (m, m)
+
+    Returns
+    -------
+    zeros : ndarray of complex, shape (n_z,)
+    """
+    n, m = B.shape
+    if C.shape[0] != m:
+        raise ValueError(f"C has {C.shape[0]} outputs for {m} inputs: expected a square system")
+    L = np.block([[A, B], [C, D]])
+    E = np.zeros_like(L)
+    E[:n, :n] = np.eye(n)
+    lam = la.eigvals(L, E)
+    return lam[np.isfinite(lam)].astype(complex)
+
+
+def pole_zero_pairs(sys) -> dict[str, list[list[float]]]:
     """Poles and zeros as ``[real, imag]`` pairs [rad/s], sorted by magnitude.
 
     Parameters
     ----------
-    sys : control.StateSpace
-        A SISO system.
+    sys : control.StateSpace or tuple (A, B, C, D)
+        A SISO system (the tuple as :func:`flexctrl.plant_matrices` gives it,
+        so no python-control is needed).
 
     Returns
     -------
@@ -79,7 +104,9 @@ def pole_zero_pairs(sys: control.StateSpace) -> dict[str, list[list[float]]]:
         values = values[np.lexsort((values.imag, values.real, np.abs(values)))]
         return [[float(v.real), float(v.imag)] for v in values]
 
-    return {"poles": pairs(sys.poles()), "zeros": pairs(sys.zeros())}
+    A, B, C, D = (sys.A, sys.B, sys.C, sys.D) if hasattr(sys, "A") else sys[:4]
+    A, B, C, D = (np.asarray(x, dtype=float) for x in (A, B, C, D))
+    return {"poles": pairs(la.eigvals(A)), "zeros": pairs(state_space_zeros(A, B, C, D))}
 
 
 def fe_frequency_response(fe: FEModel, output: str, omega: np.ndarray) -> np.ndarray:
@@ -143,6 +170,8 @@ def reduction_report(
         (pointwise ratios are meaningless at the undamped notches), and
         ``(∫|G_r − G|² d ln ω / ∫|G|² d ln ω)^½``.
     """
+    import control  # python-control takes ~1 s to import
+
     modes = modal_analysis(fe, max(n_modes))
     if band is None:
         band = (modes.flexible_omega[0] / 4, 2 * modes.flexible_omega[max(n_modes) - 1])

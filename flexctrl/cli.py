@@ -3,8 +3,10 @@
 Errors in the user's input (a bad model file, option or value) print one
 line, ``flexctrl: error: …``, and exit with status 2; no traceback.
 
-The plotting, control and planning stages (matplotlib, CasADi) are imported
-inside the commands that use them, so ``flexctrl modes`` starts quickly.
+The heavy packages (python-control, scipy.signal, CasADi, matplotlib) are
+imported inside the commands that use them, after the arguments and the model
+are checked, so ``--help``, ``modes``, ``simulate``, ``pzmap --json`` and every
+refusal start quickly.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from ._io import write_csv
 from .fe import FEModel, assemble
 from .model import Arm, ControlSpec, ModelFileError, bundled_model, load_arm
 from .modal import ModalResult, modal_analysis
-from .plant import PLANT_OUTPUTS, plant
+from .plant import PLANT_OUTPUTS, plant_matrices
 from .simulation import SimulationResult, simulate
 from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
@@ -180,16 +182,18 @@ def cmd_bode(args: argparse.Namespace) -> int:
 
 
 def cmd_pzmap(args: argparse.Namespace) -> int:
-    from .plots import plot_pzmap
-
     fe = assemble(_load(args))
     k, _ = _plant_orders(fe, args.n_modes)
     modes = modal_analysis(fe, k)
-    sys = plant(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
+    matrices = plant_matrices(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
     files = []
     if args.out:
+        from .plant import plant
+        from .plots import plot_pzmap
+
+        sys = plant(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
         files.append(plot_pzmap(sys, Path(args.out) / f"pzmap_{args.output}.png", modes=modes))
-    summary = pole_zero_pairs(sys)
+    summary = pole_zero_pairs(matrices)
     if args.json:
         print(json.dumps({"output": args.output, "n_modes": k, "static_correction": args.static_correction,
                           **summary, "files": [str(f) for f in files]}))
@@ -224,13 +228,13 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
 
 
 def cmd_control(args: argparse.Namespace) -> int:
+    arm = _load(args)
+    spec = control_spec(arm, args)
+    fe = assemble(arm)
     from .closed_loop import compare_move
     from .design import loop_analysis
     from .plots import plot_move_comparison
 
-    arm = _load(args)
-    spec = control_spec(arm, args)
-    fe = assemble(arm)
     comparison = compare_move(fe, spec, progress=not args.json)
     margins = loop_analysis(comparison.design)
     files = []

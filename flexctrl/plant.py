@@ -19,8 +19,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
@@ -31,11 +31,15 @@ from .modal import ModalResult, modal_analysis
 from .model import Arm
 from .newmark import zoh_amplification
 
+if TYPE_CHECKING:
+    import control
+
 __all__ = [
     "PLANT_OUTPUTS",
     "PLANT_UNITS",
     "full_plant",
     "plant",
+    "plant_matrices",
     "static_flexibility",
     "transmission_zeros",
 ]
@@ -224,7 +228,34 @@ def plant(
         Unknown output, ``n_modes`` out of range, unknown reduction, a sample
         time <= 0, or balanced truncation of an undamped arm.
     """
+    import control  # python-control takes ~1 s to import: only where a StateSpace is built
+
     fe = assemble(model) if isinstance(model, Arm) else model
+    A, B, C, D, states = plant_matrices(fe, n_modes, outputs, static_correction=static_correction,
+                                        reduction=reduction, dt=dt, modes=modes)
+    return control.ss(A, B, C, D, *([dt] if dt is not None else []), inputs=["torque"],
+                      outputs=_check_outputs(outputs), states=states, name=name or fe.arm.name)
+
+
+def plant_matrices(
+    fe: FEModel,
+    n_modes: int | None = None,
+    outputs: Sequence[str] = ("hub_angle", "tip_position"),
+    *,
+    static_correction: bool = False,
+    reduction: str = "modal",
+    dt: float | None = None,
+    modes: ModalResult | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """The matrices and state names of :func:`plant`, without python-control.
+
+    Same parameters and checks as :func:`plant` (``fe`` assembled).
+
+    Returns
+    -------
+    A, B, C, D : ndarray, shapes (n_x, n_x), (n_x, 1), (n_y, n_x), (n_y, 1)
+    states : list of str, length n_x
+    """
     outputs = _check_outputs(outputs)
     n_max = fe.n_dof - 1
     if n_modes is None:
@@ -238,7 +269,6 @@ def plant(
         raise ValueError(f"reduction = {reduction!r}: expected 'modal' or 'balanced'")
     if dt is not None and (not np.isfinite(dt) or dt <= 0):
         raise ValueError(f"dt = {dt!r}: expected a sample time > 0 [s]")
-    sys_name = name or fe.arm.name
 
     if reduction == "balanced":
         if dt is not None:
@@ -258,7 +288,7 @@ def plant(
         B2 = np.vstack([B[rigid], Br])
         C2 = np.hstack([C[:, rigid], Cr])
         states = ["rigid_angle", "rigid_rate", *(f"x_{k}" for k in range(1, 2 * n_modes + 1))]
-        return control.ss(A2, B2, C2, Dr, inputs=["torque"], outputs=outputs, states=states, name=sys_name)
+        return A2, B2, C2, Dr, states
 
     if modes is None or modes.omega.size < n_modes + 1:
         modes = modal_analysis(fe, n_modes)
@@ -267,8 +297,7 @@ def plant(
     A, B, C, D = _modal_matrices(fe, modes, outputs, static_correction)
     if dt is not None:
         A, B = _zoh(A, B, modes.omega.size, float(dt), modes)
-    return control.ss(A, B, C, D, *([dt] if dt is not None else []), inputs=["torque"], outputs=outputs,
-                      states=_state_names(n_modes), name=sys_name)
+    return A, B, C, D, _state_names(n_modes)
 
 
 def _truncate(modes: ModalResult, n_modes: int) -> ModalResult:
@@ -293,6 +322,8 @@ def full_plant(fe: FEModel, outputs: Sequence[str] = OUTPUTS, name: str | None =
     control.StateSpace
         ``A = [[0, I], [−M⁻¹K, −M⁻¹C]]``, input ``torque``.
     """
+    import control
+
     outputs = list(outputs)
     Cy = fe.output_matrix(outputs)
     M = fe.M.toarray()

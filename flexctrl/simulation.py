@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
-import scipy.signal as signal
 import scipy.sparse as sp
 
 from .fe import OUTPUTS, FEModel
@@ -203,7 +202,9 @@ def _causal_convolution(kernels: np.ndarray, u: np.ndarray, max_jumps: int = 64)
     jumps = np.diff(u, prepend=0.0)
     where = np.flatnonzero(jumps)
     if where.size > max_jumps:
-        return signal.fftconvolve(kernels, u[None, :], axes=1)[:, :n_t]
+        from scipy.signal import fftconvolve  # scipy.signal costs ~0.5 s of start-up: only here
+
+        return fftconvolve(kernels, u[None, :], axes=1)[:, :n_t]
     steps = np.cumsum(kernels, axis=1)
     y = np.zeros_like(kernels)
     for k in where:

@@ -17,36 +17,38 @@ high modes.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import brentq
 
 __all__ = ["arm_frequencies", "uniform_arm_frequencies"]
 
 
-def _basis(bl: float, xi: float) -> np.ndarray:
-    """Rows k = 0..3: k-th derivative / β^k of the four basis functions at x = ξ L."""
+def _basis(bl: np.ndarray, xi: float) -> np.ndarray:
+    """Rows k = 0..3: k-th derivative / β^k of the four basis functions at x = ξ L, shape (..., 4, 4)."""
     c, s = np.cos(bl * xi), np.sin(bl * xi)
     e0, e1 = np.exp(-bl * xi), np.exp(-bl * (1 - xi))
-    return np.array([
-        [c, s, e0, e1],
-        [-s, c, -e0, e1],
-        [-c, -s, e0, e1],
-        [s, -c, -e0, e1],
-    ])
+    return np.stack([
+        np.stack([c, s, e0, e1], axis=-1),
+        np.stack([-s, c, -e0, e1], axis=-1),
+        np.stack([-c, -s, e0, e1], axis=-1),
+        np.stack([s, -c, -e0, e1], axis=-1),
+    ], axis=-2)
 
 
-def _determinant(bl: float, mu_h: float, mu_m: float, mu_t: float, clamped: bool) -> float:
+def _determinant(bl: np.ndarray, mu_h: float, mu_m: float, mu_t: float, clamped: bool) -> np.ndarray:
+    """The frequency determinant at each ``β L`` of ``bl``."""
+    bl = np.asarray(bl, dtype=float)
     D0, DL = _basis(bl, 0.0), _basis(bl, 1.0)
+    b1, b3 = bl[..., None], bl[..., None] ** 3
     if clamped:
-        hub = D0[1]
+        hub = D0[..., 1, :]
     else:
-        hub = (D0[2] + mu_h * bl**3 * D0[1]) / (1 + mu_h * bl**3)
+        hub = (D0[..., 2, :] + mu_h * b3 * D0[..., 1, :]) / (1 + mu_h * b3)
     rows = [
-        D0[0],
+        D0[..., 0, :],
         hub,
-        (DL[3] + mu_m * bl * DL[0]) / (1 + mu_m * bl),
-        (DL[2] - mu_t * bl**3 * DL[1]) / (1 + mu_t * bl**3),
+        (DL[..., 3, :] + mu_m * b1 * DL[..., 0, :]) / (1 + mu_m * b1),
+        (DL[..., 2, :] - mu_t * b3 * DL[..., 1, :]) / (1 + mu_t * b3),
     ]
-    return float(np.linalg.det(np.array(rows)))
+    return np.linalg.det(np.stack(rows, axis=-2))
 
 
 def uniform_arm_frequencies(
@@ -85,15 +87,19 @@ def uniform_arm_frequencies(
     mu_h = hub_inertia / (rhoA * length**3)
     mu_m = tip_mass / (rhoA * length)
     mu_t = tip_inertia / (rhoA * length**3)
-    f = lambda bl: _determinant(bl, mu_h, mu_m, mu_t, clamped)  # noqa: E731
     grid = np.arange(1e-2, (n + 2) * np.pi + 1.0, 1e-2)
-    values = np.array([f(b) for b in grid])
-    roots = []
-    for i in np.flatnonzero(np.sign(values[:-1]) * np.sign(values[1:]) < 0):
-        roots.append(brentq(f, grid[i], grid[i + 1], xtol=1e-14))
-        if len(roots) == n:
-            break
-    bl = np.array(roots)
+    values = _determinant(grid, mu_h, mu_m, mu_t, clamped)
+    brackets = np.flatnonzero(np.sign(values[:-1]) * np.sign(values[1:]) < 0)[:n]
+    # bisection on every bracket at once: 60 halvings take the 1e-2 brackets below round-off
+    lo, hi = grid[brackets], grid[brackets + 1]
+    f_lo = values[brackets]
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        f_mid = _determinant(mid, mu_h, mu_m, mu_t, clamped)
+        left = np.sign(f_mid) == np.sign(f_lo)
+        lo, f_lo = np.where(left, mid, lo), np.where(left, f_mid, f_lo)
+        hi = np.where(left, hi, mid)
+    bl = 0.5 * (lo + hi)
     return bl**2 / length**2 * np.sqrt(EI / rhoA)
 
 

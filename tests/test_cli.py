@@ -114,3 +114,23 @@ def test_bode_writes_a_png(capsys, tmp_path):
 def test_plant_commands_refuse_too_many_modes(capsys):
     code, _, err = run(capsys, "pzmap", PAPER, "--output", "hub_angle", "--n-modes", "9")
     assert code == 2 and "--n-modes 9: expected at most 8" in err
+
+
+
+@pytest.mark.parametrize("argv", [
+    ["modes", PAPER, "--json"],
+    ["modes", PAPER],
+    ["simulate", PAPER, "--json"],
+    ["pzmap", PAPER, "--output", "tip_position", "--json"],
+    ["--help"],
+    ["plan", PAPER, "--angle", "0.5"],  # a refusal: neither --time nor --min-time
+    ["control", PAPER, "--design", "lqr", "--spec", "nope"],  # a refusal
+])
+def test_light_commands_import_no_heavy_package(argv):
+    """python-control alone costs 1.25 s of start-up (issue 14): these commands must not load it."""
+    from test_init import loaded_heavy_modules
+
+    code = ("import contextlib, io\nfrom flexctrl.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), "
+            f"contextlib.suppress(SystemExit):\n    main({argv!r})")
+    assert loaded_heavy_modules(code) == []

@@ -228,3 +228,18 @@ def test_bad_input(kwargs, message):
 def test_negative_damping_is_refused():
     with pytest.raises(fc.ModelFileError, match=r"\[damping\] modal_ratio = -0\.01: expected a finite number >= 0"):
         fc.plant(dataclasses.replace(fc.load_arm(fc.bundled_model()), damping=fc.Damping(modal_ratio=(-0.01,))))
+
+
+@pytest.mark.parametrize("output, static_correction", [("hub_angle", False), ("tip_position", True)])
+def test_pole_zero_pairs_without_control_match_python_control(output, static_correction):
+    """plant_matrices + our QZ zeros (no python-control import) against python-control's own poles and zeros."""
+    from flexctrl.analysis import pole_zero_pairs
+
+    fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=8))
+    sys = fc.plant(fe, 5, [output], static_correction=static_correction)
+    ours = pole_zero_pairs(fc.plant_matrices(fe, 5, [output], static_correction=static_correction))
+    for kind, values in (("poles", sys.poles()), ("zeros", sys.zeros())):
+        values = np.asarray(values)
+        values = values[np.lexsort((values.imag, values.real, np.abs(values)))]
+        scale = max(1.0, np.abs(values).max())
+        assert_allclose(np.array(ours[kind]), np.c_[values.real, values.imag], atol=1e-9 * scale)
