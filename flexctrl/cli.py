@@ -253,8 +253,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     else:
         print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
               f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
-              f"{1 / spec.sample_time:g} Hz; full-order closed loop "
-              f"{'stable' if summary['closed_loop_stable'] else 'UNSTABLE'} (max |z| = {summary['max_pole_abs']:.6f})")
+              f"{1 / spec.sample_time:g} Hz, verified on {fe.n_elements} elements; {stability_line(summary)}")
         for key in summary["closed_loop"]:
             print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
         print(f"residual vibration reduced {summary['vibration_reduction']:.3g}x; at the plant input: gain margin "
@@ -262,7 +261,25 @@ def cmd_control(args: argparse.Namespace) -> int:
               f"max |S| {summary['peak_sensitivity']:.3g}")
         for f in files:
             print(f"wrote {f}")
-    return 0 if summary["closed_loop_stable"] else 1
+    return 1 if summary["stability"] == "unstable" else 0
+
+
+def stability_line(summary: dict) -> str:
+    """The full-order verdict and damping margin of a ``control`` summary, in words."""
+    worst = summary["unstable_modes"][0] if summary["unstable_modes"] else None
+    verdict = {
+        "stable": "stable",
+        "marginal": f"marginally stable ({summary['marginal_modes']} undamped modes the loop does not touch)",
+        "unstable": "UNSTABLE" + (f" (worst mode {worst['omega_rad_s']:.5g} rad/s, |z| = {worst['abs_z']:.6f})"
+                                  if worst else ""),
+    }[summary["stability"]]
+    zeta = summary["damping_margin"]
+    if zeta is None:
+        margin = "no modal damping up to 0.5 makes it stable: NOT spillover-robust"
+    else:
+        robust = "spillover-robust" if summary["spillover_robust"] else "NOT spillover-robust"
+        margin = f"damping margin zeta* = {zeta:.3g} ({robust}, threshold 1e-4)"
+    return f"full-order closed loop {verdict}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
 
 
 def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
@@ -313,11 +330,22 @@ def cmd_plan(args: argparse.Namespace) -> int:
         if plan.message:
             print(f"  {plan.message}")
         for name, m in (replay or {}).items():
-            print(f"  {name:>16}: residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e} m,"
-                  f" final hub {m['final_hub_angle_rad']:.6f} rad (move {m['move_time_s']:.3f} s)")
+            if m.get("stability") == "unstable":
+                worst = m["unstable_modes"][0] if m["unstable_modes"] else None
+                print(f"  {name:>16}: tracking loop UNSTABLE on the full model"
+                      + (f" (worst mode {worst['omega_rad_s']:.5g} rad/s, |z| = {worst['abs_z']:.6f})" if worst else "")
+                      + ": not replayed")
+            elif m.get("diverged"):
+                print(f"  {name:>16}: replay DIVERGED (tracking loop {m['stability']} by its eigenvalues)")
+            else:
+                print(f"  {name:>16}: residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e}"
+                      f" m, final hub {m['final_hub_angle_rad']:.6f} rad (move {m['move_time_s']:.3f} s)"
+                      + (f", tracking loop {m['stability']}" if "stability" in m else ""))
         for f in files:
             print(f"wrote {f}")
-    return 0 if plan.status == "optimal" else 1
+    tracking = (replay or {}).get("plan_lqr", {})
+    failed = tracking.get("stability") == "unstable" or tracking.get("diverged", False)
+    return 0 if plan.status == "optimal" and not failed else 1
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -336,8 +364,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"open loop ({sim['scenario']}): {sim['steps']} Newmark steps in {sim['wall_time_s']:.3f} s; "
               f"tip final {sim['tip_position_final']:.4e} m, rigid arm {sim['rigid_angle_final']:.4e} rad")
     for design, c in summary["control"].items():
-        print(f"{design.upper()}: full-order closed loop {'stable' if c['closed_loop_stable'] else 'UNSTABLE'}, "
-              f"residual vibration {c['vibration_reduction']:.3g}x below the rigid bang-bang")
+        print(f"{design.upper()}: {stability_line(c)}; residual vibration {c['vibration_reduction']:.3g}x below "
+              "the rigid bang-bang")
     plan = summary["plan"]
     print(f"plan: {plan['status']}, T = {plan['final_time_s']:.3f} s, solved in {plan['solve_time_s']:.3f} s")
     print(f"report: {Path(args.out) / 'report.html'} ({summary['wall_time_s']:.1f} s)")

@@ -26,7 +26,7 @@ from types import MappingProxyType
 import control
 import numpy as np
 
-from .design import Design, design_controller, full_order_poles, lqr, lqr_weights, state_feedback
+from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .fe import OUTPUTS, FEModel, assemble
 from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
@@ -34,6 +34,7 @@ from .newmark import ModalPropagator
 from .plant import _output_row, plant
 from .planner import Plan, bangbang_plan, input_shaped_plan
 from .simulation import SimulationResult, _zoh_free_mode, simulate
+from .stability import ROBUST_DAMPING, Verdict, closed_loop_verdict, damping_margin
 from .torque import TorqueProfile
 
 __all__ = [
@@ -395,10 +396,15 @@ class MoveComparison:
     full_order_poles : ndarray
         Closed-loop poles of the full FE model with the controller.
     closed_loop_stable : bool
-        All full-order poles inside the unit circle.
+        The full-order verdict is ``"stable"`` (not marginal, not unstable).
     estimates : mapping of str to ndarray, shape (n_t,)
         The LQG observer's ``hub_angle`` and ``tip_position`` estimates, held
         between samples (empty for state feedback).
+    verdict : flexctrl.Verdict
+        Three-way verdict of the full-order loop (:func:`flexctrl.closed_loop_verdict`).
+    damping_margin : float
+        ζ*, the uniform modal damping that makes the full-order loop stable
+        (:func:`flexctrl.damping_margin`; 0 if it is not unstable, ``inf`` if no damping does).
     """
 
     design: Design
@@ -409,6 +415,23 @@ class MoveComparison:
     full_order_poles: np.ndarray
     closed_loop_stable: bool
     estimates: Mapping[str, np.ndarray]
+    verdict: Verdict
+    damping_margin: float
+
+    @property
+    def stability(self) -> str:
+        """``"stable"``, ``"marginal"`` or ``"unstable"`` (full-order loop)."""
+        return self.verdict.stability
+
+    @property
+    def unstable_modes(self) -> tuple[dict, ...]:
+        """The worst full-order eigenvalues outside the circle, ``{"omega_rad_s", "abs_z"}``."""
+        return self.verdict.unstable_modes
+
+    @property
+    def spillover_robust(self) -> bool:
+        """ζ* at most :data:`flexctrl.stability.ROBUST_DAMPING` (1e-4)."""
+        return self.damping_margin <= ROBUST_DAMPING
 
     def summary(self, margins=None) -> dict:
         """JSON-ready results (``inf`` as ``None``): the ``flexctrl control --json`` keys.
@@ -423,7 +446,9 @@ class MoveComparison:
         out = {
             **{run: {k: _json_number(v) for k, v in m.items()} for run, m in self.metrics.items()},
             "closed_loop_stable": self.closed_loop_stable,
-            "max_pole_abs": float(np.abs(self.full_order_poles).max()),
+            **self.verdict.summary(),
+            "damping_margin": _json_number(self.damping_margin),
+            "spillover_robust": self.spillover_robust,
             "design": spec.design,
             "n_modes": self.design.plant.nstates // 2 - 1,
             "sensors": list(self.design.sensors) if spec.design == "lqg" else [],
@@ -478,7 +503,8 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, L, window),
         "closed_loop": move_metrics(closed.t, closed.y, closed.u, spec.target, L, window),
     }
-    poles = full_order_poles(fe, design.controller, modes=modes, delay=spec.delay)
+    verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
+    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay)
     estimates = {}
     if design.observer is not None:
         P = design.plant
@@ -487,8 +513,8 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         for name in ("hub_angle", "tip_position"):
             held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[:n]
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
-    return MoveComparison(design, closed, open_, T, metrics, poles, bool(np.abs(poles).max() < 1.0),
-                          MappingProxyType(estimates))
+    return MoveComparison(design, closed, open_, T, metrics, verdict.poles, verdict.stable,
+                          MappingProxyType(estimates), verdict, zeta)
 
 
 def _residual(t, y, goal_tip, move_end):
@@ -615,7 +641,11 @@ def replay_moves(
     dict
         ``{"plan", "plan_lqr", "plan_model_error", "bangbang", "zv", "zvd"}``, each with
         ``residual_tip_rms_m``, ``residual_tip_peak_m`` (after its move ends),
-        ``final_hub_angle_rad``, ``move_time_s``.
+        ``final_hub_angle_rad``, ``move_time_s``.  ``plan_lqr`` also has the
+        tracking loop's ``stability`` and ``unstable_modes`` on the model it
+        runs on (:func:`flexctrl.closed_loop_verdict`), and ``diverged``; when
+        the loop is ``"unstable"`` it is not replayed, and when the replay
+        diverged, its residual keys are ``None``.
     """
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
@@ -652,7 +682,27 @@ def replay_moves(
     u_ff = profile.cell_means(np.arange(n_s + 1) * sample_time)
     names = [n for n in controller.input_labels if n != "target"]
     order = [Pd.state_labels.index(n) for n in names]
+    # the tracking loop is checked on the model it runs on before it is replayed: an unstable loop has no numbers
+    verdict = closed_loop_verdict(target, controller, modes=target_modes)
+    tracked = {"stability": verdict.stability, "unstable_modes": [dict(m) for m in verdict.unstable_modes],
+               "diverged": False, "move_time_s": T}
+    if verdict.stability == "unstable":
+        out["plan_lqr"] = {**dict.fromkeys(_RESIDUAL_KEYS), **tracked}
+        return out
     cl = simulate_closed_loop(target, controller, n_s * sample_time, sample_time / n_sub, modes=target_modes,
                               feedforward=u_ff, reference=x_ref[order])
-    out["plan_lqr"] = {**_residual(cl.t, cl.y, goal, T), "move_time_s": T}
+    residual = _residual(cl.t, cl.y, goal, T)
+    if not _bounded(cl.y["tip_position"], fe.arm.length):
+        out["plan_lqr"] = {**dict.fromkeys(_RESIDUAL_KEYS), **tracked, "diverged": True}
+    else:
+        out["plan_lqr"] = {**residual, **tracked}
     return out
+
+
+#: The keys of a replay's residual (``None`` when there is no trustworthy number).
+_RESIDUAL_KEYS = ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad")
+
+
+def _bounded(tip: np.ndarray, length: float) -> bool:
+    """A replay that stayed finite and within a hundred arm lengths (a rotating arm's tip cannot go further)."""
+    return bool(np.all(np.isfinite(tip)) and np.abs(tip).max(initial=0.0) <= 100 * length)

@@ -49,6 +49,8 @@ __all__ = [
     "design_controller",
     "loop_analysis",
     "full_order_poles",
+    "full_order_loop",
+    "FullOrderLoop",
     "sensor_names",
     "state_feedback",
 ]
@@ -510,7 +512,8 @@ def full_order_poles(fe: FEModel, controller: control.StateSpace, *, modes: Moda
     controller's sample time if it is discrete); the controller reads its
     inputs by name — plant outputs or modal states — and ``target`` is held
     at zero.  Poles outside the stability region reveal spillover of the
-    truncated modes.
+    truncated modes; :func:`flexctrl.closed_loop_verdict` tells round-off on
+    the boundary from real spillover.
 
     Parameters
     ----------
@@ -526,6 +529,53 @@ def full_order_poles(fe: FEModel, controller: control.StateSpace, *, modes: Moda
     -------
     poles : ndarray of complex
         s-plane poles (continuous) or z-plane poles (discrete).
+    """
+    return np.linalg.eigvals(full_order_loop(fe, controller, modes=modes, delay=delay).A)
+
+
+@dataclass(frozen=True, eq=False)
+class FullOrderLoop:
+    """The full FE model closed by a controller, as one state matrix.
+
+    Attributes
+    ----------
+    A : ndarray, shape (n, n)
+        Closed-loop state matrix; the first ``n_plant`` states are the full
+        modal plant's ``[rigid_angle, eta_1…, rates…]``, then the controller's
+        states, then the measurement delay line.
+    n_plant : int
+        States of the full plant (``2 · modes``).
+    B : ndarray, shape (n_plant, 1)
+        Torque input of the plant (its control path).
+    Cy : ndarray, shape (n_y, n_plant)
+        What the controller reads of the plant (its observation path).
+    omega : ndarray, shape (n_plant // 2,)
+        Natural frequency of each FE mode [rad/s].
+    """
+
+    A: np.ndarray
+    n_plant: int
+    B: np.ndarray
+    Cy: np.ndarray
+    omega: np.ndarray
+
+
+def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
+                    delay: int = 0) -> FullOrderLoop:
+    """The closed-loop state matrix of the full FE model with a controller (see :func:`full_order_poles`).
+
+    Parameters
+    ----------
+    fe : FEModel
+    controller : control.StateSpace
+    modes : ModalResult, optional
+        Complete modal basis of ``fe`` (its ``modal_damping`` is the full model's damping).
+    delay : int
+        Measurement delay in samples (discrete controllers).
+
+    Returns
+    -------
+    FullOrderLoop
     """
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
@@ -555,12 +605,13 @@ def full_order_poles(fe: FEModel, controller: control.StateSpace, *, modes: Moda
         gain = 1.0 / (1.0 - float(Dc @ Dy))
     else:
         gain = 1.0
+    nx = A.shape[0]
     if delay:
         if not discrete:
             raise ValueError("delay: only for discrete controllers")
         # measurement shift register of `delay` samples between plant and controller
         n_y = len(names)
-        nx, nc = A.shape[0], Ac.shape[0]
+        nc = Ac.shape[0]
         n_d = delay * n_y
         Dreg = np.zeros((n_d, n_d))
         Dreg[n_y:, :-n_y] = np.eye(n_d - n_y) if n_d > n_y else Dreg[n_y:, :-n_y]
@@ -568,13 +619,15 @@ def full_order_poles(fe: FEModel, controller: control.StateSpace, *, modes: Moda
         Ereg[:n_y] = Cy
         sel = np.zeros((n_y, n_d))
         sel[:, -n_y:] = np.eye(n_y)
-        top = np.hstack([A + B @ Dc @ sel @ np.zeros((n_d, nx)), B @ Cc, B @ Dc @ sel])
+        top = np.hstack([A, B @ Cc, B @ Dc @ sel])
         mid = np.hstack([np.zeros((nc, nx)), Ac, Bc @ sel])
         bot = np.hstack([Ereg, np.zeros((n_d, nc)), Dreg])
-        return np.linalg.eigvals(np.vstack([top, mid, bot]))
-    top = np.hstack([A + gain * B @ Dc @ Cy, gain * B @ Cc])
-    bottom = np.hstack([Bc @ Cy + gain * Bc @ Dy @ Dc @ Cy, Ac + gain * Bc @ Dy @ Cc])
-    return np.linalg.eigvals(np.vstack([top, bottom]))
+        Acl = np.vstack([top, mid, bot])
+    else:
+        top = np.hstack([A + gain * B @ Dc @ Cy, gain * B @ Cc])
+        bottom = np.hstack([Bc @ Cy + gain * Bc @ Dy @ Dc @ Cy, Ac + gain * Bc @ Dy @ Cc])
+        Acl = np.vstack([top, bottom])
+    return FullOrderLoop(A=Acl, n_plant=nx, B=B, Cy=Cy, omega=np.asarray(modes.omega, dtype=float))
 
 
 @dataclass(frozen=True, eq=False)

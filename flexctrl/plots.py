@@ -272,7 +272,7 @@ def plot_move_comparison(comparison, path: str | Path) -> Path:
     axes[2].set_ylabel("torque [N m]")
     axes[2].set_xlabel("t [s]")
     axes[2].legend(fontsize=8)
-    stable = "stable" if comparison.closed_loop_stable else "UNSTABLE"
+    stable = {"unstable": "UNSTABLE"}.get(comparison.stability, comparison.stability)
     axes[0].set_title(f"move to {goal:g} rad: full-order closed loop {stable}")
     for ax in axes:
         ax.grid(alpha=0.3)

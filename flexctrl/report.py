@@ -192,8 +192,8 @@ def _html(summary: dict, stage: Path) -> str:
     sim = summary.get("simulation", {})
     ctrl = summary.get("control", {})
     plan = summary.get("plan", {})
-    stability = ", ".join(f"{d.upper()}: {'stable' if c['closed_loop_stable'] else 'UNSTABLE'} "
-                          f"(max |z| {c['max_pole_abs']:.6f}), vibration {c['vibration_reduction']:.3g}x smaller, "
+    stability = ", ".join(f"{d.upper()}: {c['stability']} (max |z| {c['max_pole_abs']:.6f}, damping margin "
+                          f"ζ* {_fmt(c['damping_margin'])}{', spillover-robust' if c['spillover_robust'] else ''}), vibration {c['vibration_reduction']:.3g}x smaller, "
                           f"phase margin {c['phase_margin_deg']:.3g} deg, max |S| {c['peak_sensitivity']:.3g}"
                           for d, c in ctrl.items())
     style = ("body{font-family:sans-serif;max-width:980px;margin:2em auto;color:#222}"

@@ -1,0 +1,274 @@
+"""Honest stability verdicts of a reduced controller on the full FE model, and its damping margin.
+
+A reduced digital controller closed around *every* mode of the FE model has
+three possible outcomes, and :func:`closed_loop_verdict` tells them apart:
+
+- ``"stable"``: every closed-loop eigenvalue strictly inside the unit circle;
+- ``"marginal"``: the rest inside, but some on the circle to working
+  precision, and each of those belongs to a mode the loop does not couple to
+  (no control path, or no observation path: e.g. the truncated undamped modes
+  under state feedback of the kept modes);
+- ``"unstable"``: some eigenvalue outside the circle by more than round-off,
+  or on it while the loop couples to it (the loop touches it and cannot be
+  shown to leave it alone).
+
+"On the circle to working precision" uses each eigenvalue's condition number
+``κ_k = 1 / |y_kᴴ x_k|`` (unit left/right eigenvectors) of the balanced
+closed-loop matrix ``Â``: ``| |z_k| − 1 | ≤ 10 · n · eps · ‖Â‖₁ · κ_k``, the
+first-order bound on how far round-off of a backward-stable eigensolver can
+move it.
+
+With a sampled controller and an undamped fine mesh, spillover onto some
+truncated modes is unavoidable (see ``shared/reference/numerics-notes.md``);
+what a design can achieve is spillover so weak that vanishing structural
+damping removes it.  :func:`damping_margin` measures that: ζ*, the smallest
+uniform modal damping ratio added to the full model's flexible modes that
+makes the full-order loop stable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+import scipy.linalg as la
+
+from .design import FullOrderLoop, full_order_loop
+from .fe import FEModel
+from .modal import ModalResult, modal_analysis
+
+__all__ = ["STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
+
+#: The three verdicts, from best to worst.
+STABILITY = ("stable", "marginal", "unstable")
+
+#: A design is called spillover-robust when ζ* is at most this (far below a real structure's 1e-3 … 1e-2).
+ROBUST_DAMPING = 1e-4
+
+#: Relative size below which a control or observation path counts as absent (round-off of exact zeros).
+_PATH_TOL = 1e-9
+
+#: Smallest ζ* resolved: a loop stable with this much damping reports it (an upper bound).
+_ZETA_FLOOR = 1e-10
+
+#: Modes listed in ``unstable_modes`` / ``marginal_modes``.
+_N_LISTED = 5
+
+
+@dataclass(frozen=True, eq=False)
+class Verdict:
+    """Stability of the full-order closed loop, with its evidence.
+
+    Attributes
+    ----------
+    stability : {"stable", "marginal", "unstable"}
+    max_abs_z : float
+        Spectral radius of the closed loop (z-plane).
+    poles : ndarray of complex, shape (n,)
+        Closed-loop eigenvalues (z-plane).
+    unstable_modes : tuple of dict
+        The worst few eigenvalues outside the circle (or on it and coupled),
+        worst first, one per FE mode: ``{"omega_rad_s", "abs_z"}`` with the
+        natural frequency of the FE mode the eigenvector lives on [rad/s].
+    marginal_modes : tuple of dict
+        The same for the uncoupled eigenvalues on the circle (all of them, by frequency).
+    tolerance : ndarray, shape (n,)
+        Round-off bound of each eigenvalue's modulus.
+    """
+
+    stability: str
+    max_abs_z: float
+    poles: np.ndarray
+    unstable_modes: tuple[dict, ...]
+    marginal_modes: tuple[dict, ...] = ()
+    tolerance: np.ndarray | None = None
+
+    @property
+    def stable(self) -> bool:
+        """True only for ``"stable"``."""
+        return self.stability == "stable"
+
+    def summary(self) -> dict:
+        """JSON-ready: ``stability``, ``max_pole_abs``, ``unstable_modes``, ``marginal_modes`` (count)."""
+        return {"stability": self.stability, "max_pole_abs": self.max_abs_z,
+                "unstable_modes": [dict(m) for m in self.unstable_modes],
+                "marginal_modes": len(self.marginal_modes)}
+
+
+def with_modal_damping(modes: ModalResult, zeta: float) -> ModalResult:
+    """The modal basis with a uniform damping ratio ``zeta`` added to every flexible mode.
+
+    Parameters
+    ----------
+    modes : ModalResult
+    zeta : float
+        Added modal damping ratio [-], >= 0.
+
+    Returns
+    -------
+    ModalResult
+        Same shapes and frequencies; ``modal_damping`` increased by ``2 ζ ω``.
+    """
+    if not math.isfinite(zeta) or zeta < 0:
+        raise ValueError(f"zeta = {zeta!r}: expected a damping ratio >= 0")
+    return dataclasses.replace(modes, modal_damping=modes.modal_damping + 2 * zeta * modes.omega)
+
+
+def _check_discrete(controller: control.StateSpace) -> None:
+    if not isinstance(controller, control.StateSpace):
+        raise TypeError(f"controller: expected a control.StateSpace, got {type(controller).__name__}")
+    if not controller.isdtime(strict=True):
+        raise ValueError("controller: expected a discrete-time system (dt = the sample time); "
+                         "the verdict is on the sampled loop")
+
+
+def _mode_of(loop: FullOrderLoop, v: np.ndarray) -> int:
+    """The FE mode that carries most of an eigenvector's plant part (modal energy ω²|η|² + |η̇|²)."""
+    n = loop.n_plant // 2
+    w = loop.omega
+    energy = (w**2) * np.abs(v[:n]) ** 2 + np.abs(v[n:loop.n_plant]) ** 2
+    return int(np.argmax(energy))
+
+
+def _uncoupled(loop: FullOrderLoop, right: np.ndarray, left: np.ndarray) -> bool:
+    """No observation path (``Cy x = 0``, controller part of ``x`` zero) or no control path (``yᴴ B = 0``)."""
+    p = loop.n_plant
+    xp, xr = right[:p], right[p:]
+    yp, yr = left[:p], left[p:]
+    scale_c = np.linalg.norm(loop.Cy, axis=1).max(initial=0.0) * np.linalg.norm(xp)
+    unobserved = (np.abs(loop.Cy @ xp).max(initial=0.0) <= _PATH_TOL * max(scale_c, 1e-300)
+                  and np.linalg.norm(xr) <= _PATH_TOL * np.linalg.norm(right))
+    uncontrolled = (abs(np.vdot(yp, loop.B[:, 0])) <= _PATH_TOL * np.linalg.norm(loop.B) * np.linalg.norm(yp)
+                    and np.linalg.norm(yr) <= _PATH_TOL * np.linalg.norm(left))
+    return bool(unobserved or uncontrolled)
+
+
+def _listed(loop: FullOrderLoop, poles: np.ndarray, vectors: np.ndarray, idx: np.ndarray, by: str) -> tuple[dict, ...]:
+    """One entry per FE mode (conjugate pairs merged), worst |z| first or by frequency."""
+    best: dict[int, float] = {}
+    for k in idx:
+        mode = _mode_of(loop, vectors[:, k])
+        best[mode] = max(best.get(mode, 0.0), float(abs(poles[k])))
+    items = [{"omega_rad_s": float(loop.omega[m]), "abs_z": z} for m, z in best.items()]
+    items.sort(key=(lambda d: -d["abs_z"]) if by == "abs_z" else (lambda d: d["omega_rad_s"]))
+    return tuple(items[:_N_LISTED] if by == "abs_z" else items)
+
+
+def _verdict(loop: FullOrderLoop) -> Verdict:
+    n = loop.A.shape[0]
+    Ab, T = la.matrix_balance(loop.A, permute=False, scale=True)
+    poles, left_b, right_b = la.eig(Ab, left=True, right=True)
+    # condition numbers on the balanced matrix (unit eigenvectors from LAPACK)
+    kappa = 1.0 / np.maximum(np.abs(np.einsum("ij,ij->j", left_b.conj(), right_b)), 1e-300)
+    tol = 10 * n * np.finfo(float).eps * np.linalg.norm(Ab, 1) * kappa
+    gap = np.abs(poles) - 1.0
+    outside = np.flatnonzero(gap > tol)
+    on_circle = np.flatnonzero(np.abs(gap) <= tol)
+    right = T @ right_b                    # back to the loop's own coordinates
+    left = la.solve(T, left_b) if on_circle.size else left_b  # T is diagonal: T⁻ᴴ y
+    coupled = [k for k in on_circle if not _uncoupled(loop, right[:, k], left[:, k])]
+    marginal = [k for k in on_circle if k not in set(coupled)]
+    bad = np.concatenate([outside, np.asarray(coupled, dtype=int)]).astype(int)
+    stability = "unstable" if bad.size else ("marginal" if marginal else "stable")
+    return Verdict(
+        stability=stability,
+        max_abs_z=float(np.abs(poles).max(initial=0.0)),
+        poles=poles,
+        unstable_modes=_listed(loop, poles, right, bad, "abs_z"),
+        marginal_modes=_listed(loop, poles, right, np.asarray(marginal, dtype=int), "omega"),
+        tolerance=tol,
+    )
+
+
+def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
+                        delay: int = 0) -> Verdict:
+    """Three-way stability verdict of a discrete controller on the full FE model.
+
+    Parameters
+    ----------
+    fe : FEModel
+    controller : control.StateSpace
+        Discrete controller, output ``torque``, inputs by name (plant outputs,
+        modal states, ``target``), as for :func:`flexctrl.simulate_closed_loop`.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe`` to reuse (its damping is the model's;
+        see :func:`with_modal_damping`).
+    delay : int
+        Measurement delay [samples].
+
+    Returns
+    -------
+    Verdict
+    """
+    _check_discrete(controller)
+    return _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
+
+
+def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
+                   delay: int = 0, rtol: float = 0.01, zeta_max: float = 0.5) -> float:
+    """ζ*: the smallest uniform modal damping ratio that makes the full-order loop stable.
+
+    The ratio is added to every flexible mode of the full model (on top of
+    its own damping).  0 if the loop is not unstable without it; ``inf`` if
+    it is still unstable with ``zeta_max`` (the instability is not spillover).
+    Found by geometric bisection on the verdict of the damped loop.
+
+    Parameters
+    ----------
+    fe : FEModel
+    controller : control.StateSpace
+        Discrete controller (see :func:`closed_loop_verdict`).
+    modes : ModalResult, optional
+        Complete modal basis of ``fe``.
+    delay : int
+        Measurement delay [samples].
+    rtol : float
+        Relative width of the final bracket, > 0.
+    zeta_max : float
+        Largest damping ratio tried, > 0.
+
+    Returns
+    -------
+    float
+        ζ* [-], within ``rtol`` (relative) of the exact threshold: the upper
+        end of the final bracket, so the loop is stable at the returned value
+        (a loop already stable with 1e-10 reports 1e-10, an upper bound).
+    """
+    _check_discrete(controller)
+    if not math.isfinite(rtol) or rtol <= 0:
+        raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance > 0")
+    if not math.isfinite(zeta_max) or zeta_max <= 0:
+        raise ValueError(f"zeta_max = {zeta_max!r}: expected a damping ratio > 0")
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+
+    def unstable(zeta: float) -> bool:
+        damped = with_modal_damping(modes, zeta) if zeta else modes
+        return _verdict(full_order_loop(fe, controller, modes=damped, delay=delay)).stability == "unstable"
+
+    if not unstable(0.0):
+        return 0.0
+    # bracket by decades from 1e-6 (spillover-robust designs sit below, plain ones above)
+    zeta = 1e-6
+    if unstable(zeta):
+        while unstable(min(10 * zeta, zeta_max)):
+            if 10 * zeta >= zeta_max:
+                return math.inf
+            zeta *= 10
+        lo, hi = zeta, min(10 * zeta, zeta_max)
+    else:
+        while zeta > _ZETA_FLOOR and not unstable(zeta / 10):
+            zeta /= 10
+        if zeta <= _ZETA_FLOOR:
+            return _ZETA_FLOOR
+        lo, hi = zeta / 10, zeta
+    while hi / lo > 1 + rtol:
+        mid = math.sqrt(lo * hi)
+        if unstable(mid):
+            lo = mid
+        else:
+            hi = mid
+    return hi

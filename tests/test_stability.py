@@ -1,0 +1,144 @@
+"""Three-way full-order verdicts and the damping margin ζ*, on the converged (32-element) undamped arm."""
+
+import dataclasses
+import json
+
+import control
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import flexctrl as fc
+from flexctrl.cli import main
+from flexctrl.stability import closed_loop_verdict, damping_margin, with_modal_damping
+
+N_KEPT = 4
+
+
+@pytest.fixture(scope="module")
+def arm32():
+    arm = fc.load_arm(fc.bundled_model(), elements=32)
+    fe = fc.assemble(arm)
+    return arm, fe, fc.modal_analysis(fe, method="dense")
+
+
+@pytest.fixture(scope="module")
+def lqr32(arm32):
+    arm, fe, modes = arm32
+    return fc.design_controller(fe, dataclasses.replace(arm.controls["lqr"], n_modes=N_KEPT), modes)
+
+
+@pytest.fixture(scope="module")
+def old_lqg32(arm32):
+    """The LQG the bundled spec gave before issue 10: rigid + 4 modes, Kalman torque noise 1e-2, no roll-off."""
+    arm, fe, modes = arm32
+    spec = fc.ControlSpec(name="old", design="lqg", n_modes=N_KEPT, process_noise=1e-2, sensor_noise=(1e-6,))
+    return fc.design_controller(fe, spec, modes)
+
+
+@pytest.fixture(scope="module")
+def old_lqg32_margin(arm32, old_lqg32):
+    _, fe, modes = arm32
+    return damping_margin(fe, old_lqg32.controller, modes=modes)
+
+
+def test_modal_state_lqr_is_marginal_and_only_the_untouched_truncated_modes_sit_on_the_circle(arm32, lqr32):
+    # state feedback of rigid + 4 modes reads nothing of modes 5..64, and the undamped FE modes under an
+    # exact ZOH have eigenvalues exp(±j ω T) exactly (|z| = 1): theory says they stay put
+    _, fe, modes = arm32
+    v = closed_loop_verdict(fe, lqr32.controller, modes=modes)
+    assert v.stability == "marginal" and not v.stable and v.unstable_modes == ()
+    truncated = modes.flexible_omega[N_KEPT:]
+    marginal = np.array([m["omega_rad_s"] for m in v.marginal_modes])
+    assert_allclose(np.sort(marginal), truncated, rtol=1e-12)  # every one, and nothing else
+    T = lqr32.controller.dt
+    for w in truncated:
+        nearest = np.abs(v.poles - np.exp(1j * w * T)).min()
+        assert nearest < 1e-9
+    assert v.max_abs_z - 1 < 1e-12
+    # the kept modes and the rigid mode are inside by far more than round-off
+    inside = np.abs(v.poles) < 1 - 1e-6
+    assert inside.sum() == v.poles.size - 2 * truncated.size
+
+
+def test_old_bundled_lqg_is_unstable_at_the_first_truncated_mode_and_damping_above_zeta_star_fixes_it(
+        arm32, old_lqg32, old_lqg32_margin):
+    _, fe, modes = arm32
+    v = closed_loop_verdict(fe, old_lqg32.controller, modes=modes)
+    assert v.stability == "unstable" and not v.stable
+    # observation spillover: the first mode the design plant does not have is the worst
+    assert_allclose(v.unstable_modes[0]["omega_rad_s"], modes.flexible_omega[N_KEPT], rtol=1e-12)
+    assert_allclose(v.unstable_modes[0]["abs_z"], v.max_abs_z, rtol=1e-14)
+    assert v.max_abs_z > 1
+    for zeta in (old_lqg32_margin, 2 * old_lqg32_margin, 1e-2):
+        damped = with_modal_damping(modes, zeta)
+        assert closed_loop_verdict(fe, old_lqg32.controller, modes=damped).stability == "stable"
+
+
+def test_zeta_star_bisection_agrees_with_a_direct_check_and_with_first_order_theory(arm32, old_lqg32, old_lqg32_margin):
+    _, fe, modes = arm32
+    K = old_lqg32.controller
+    zeta = old_lqg32_margin
+    below = closed_loop_verdict(fe, K, modes=with_modal_damping(modes, zeta * (1 - 0.02)))
+    above = closed_loop_verdict(fe, K, modes=with_modal_damping(modes, zeta))
+    assert below.stability == "unstable" and above.stability == "stable"
+    # first order: modal damping ζ moves an undamped mode's z = e^{jωT} to |z| = e^{-ζωT}, so a mode pushed
+    # out to |z_k| needs ζ ≈ ln|z_k| / (ω_k T) (the spillover itself barely changes with so little damping)
+    undamped = closed_loop_verdict(fe, K, modes=modes)
+    estimate = max(np.log(m["abs_z"]) / (m["omega_rad_s"] * K.dt) for m in undamped.unstable_modes)
+    assert_allclose(zeta, estimate, rtol=0.1)
+
+
+def test_a_loop_stable_without_damping_has_zero_margin(arm32):
+    # a rigid-only PD-like LQR on the 4-element paper arm is inside the circle by far: ζ* = 0 exactly
+    arm = fc.load_arm(fc.bundled_model())
+    fe = fc.assemble(arm)
+    modes = fc.modal_analysis(fe)
+    d = fc.design_controller(fe, arm.controls["lqg"], modes)
+    v = closed_loop_verdict(fe, d.controller, modes=modes)
+    assert v.stable and v.stability == "stable" and v.max_abs_z < 1
+    assert damping_margin(fe, d.controller, modes=modes) == 0.0
+
+
+def test_verdict_is_a_frozen_dataclass_with_json_summary(arm32, old_lqg32):
+    _, fe, modes = arm32
+    v = closed_loop_verdict(fe, old_lqg32.controller, modes=modes)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        v.stability = "stable"
+    s = json.loads(json.dumps(v.summary(), allow_nan=False))
+    assert s["stability"] == "unstable" and set(s["unstable_modes"][0]) == {"omega_rad_s", "abs_z"}
+
+
+def test_verdict_rejects_bad_input(arm32, old_lqg32):
+    _, fe, modes = arm32
+    continuous = control.ss([[0.0]], [[1.0]], [[1.0]], [[0.0]], inputs=["hub_angle"], outputs=["torque"])
+    with pytest.raises(ValueError, match="controller: expected a discrete-time system"):
+        closed_loop_verdict(fe, continuous, modes=modes)
+    with pytest.raises(TypeError, match="controller: expected a control.StateSpace, got str"):
+        closed_loop_verdict(fe, "lqg", modes=modes)
+    with pytest.raises(ValueError, match=r"rtol = 0: expected a relative tolerance > 0"):
+        damping_margin(fe, old_lqg32.controller, modes=modes, rtol=0)
+    with pytest.raises(ValueError, match=r"zeta_max = -1: expected a damping ratio > 0"):
+        damping_margin(fe, old_lqg32.controller, modes=modes, zeta_max=-1)
+    with pytest.raises(ValueError, match=r"zeta = -0.1: expected a damping ratio >= 0"):
+        with_modal_damping(modes, -0.1)
+
+
+def test_cli_control_reports_marginal_with_exit_0(capsys):
+    code = main(["control", str(fc.bundled_model()), "--design", "lqr", "--elements", "32", "--n-modes", "4",
+                 "--t-end", "1", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert data["stability"] == "marginal" and data["closed_loop_stable"] is False
+    assert data["damping_margin"] == 0.0 and data["spillover_robust"] is True
+    assert data["unstable_modes"] == [] and data["marginal_modes"] == 60
+
+
+def test_cli_plan_reports_an_unstable_tracking_loop_without_numbers(capsys):
+    # 32 elements, 4 modes: the modal-state tracking LQR is unstable on the payload-error arm it runs on
+    code = main(["plan", str(fc.bundled_model()), "--angle", "0.5", "--time", "2.5", "--elements", "32",
+                 "--n-modes", "4", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    tracked = data["replay"]["plan_lqr"]
+    assert code == 1 and tracked["stability"] == "unstable"
+    assert tracked["residual_tip_rms_m"] is None and tracked["unstable_modes"][0]["abs_z"] > 1
