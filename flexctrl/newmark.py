@@ -24,8 +24,24 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["Newmark", "ModalPropagator", "modal_amplification", "newmark_parameters", "zoh_amplification",
-           "zoh_flow"]
+__all__ = ["MAX_EIGVEC_COND", "ZERO_POLE", "Newmark", "ModalPropagator", "defective_modes", "memoryless",
+           "modal_amplification", "newmark_parameters", "zoh_amplification", "zoh_flow"]
+
+#: Poles of the (stable, ``|λ| <= 1``) per-mode recurrences at or below this modulus carry no memory and
+#: are taken as exactly zero.  Each mode's acceleration is an instantaneous function of its state and load,
+#: which makes one pole zero; eig returns it as round-off (``|λ|`` 3e-20 … 5e-16 at 256 elements), and
+#: keeping those poles doubles the convolution's main product and fills it with subnormals.
+ZERO_POLE = 1e-12
+
+#: Modes whose recurrence has a worse eigenvector condition number are not diagonalised (repeated or nearly
+#: repeated poles: critical damping, or an overdamped mode whose fast pole underflows onto the zero pole);
+#: diagonalising them would lose ``cond · eps`` of accuracy.
+MAX_EIGVEC_COND = 1e6
+
+
+def memoryless(lam: np.ndarray) -> np.ndarray:
+    """Which poles are zero to working precision (see :data:`ZERO_POLE`), shape of ``lam``."""
+    return np.abs(lam) <= ZERO_POLE
 
 
 def newmark_parameters(
@@ -334,6 +350,35 @@ def zoh_amplification(omega: np.ndarray, c: np.ndarray, dt: float) -> tuple[np.n
     return A, l1, l0
 
 
+def _scaled_eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues (complex), eigenvectors, state scaling and eigenvector condition number per mode."""
+    # (d, v, a) differ by powers of ω; eigenvectors of the scaled state (d, v/s, a/s²)
+    # are well conditioned up to ω dt >> 1
+    s = np.sqrt(np.abs(A[:, 2, 0])) + 1.0
+    D = np.stack([np.ones_like(s), 1 / s, 1 / s**2], axis=1)
+    lam, V = np.linalg.eig(D[:, :, None] * A / D[:, None, :])
+    # all-real spectra come back real: an overdamped Newmark pole may be negative, and its log complex
+    lam, V = lam.astype(complex), V.astype(complex)
+    cond = np.linalg.cond(V) if A.shape[0] else np.zeros(0)
+    return lam, V, D, cond
+
+
+def defective_modes(A: np.ndarray) -> np.ndarray:
+    """Modes whose recurrence is too close to defective to diagonalise (see :data:`MAX_EIGVEC_COND`).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, 3, 3)
+        Per-mode recurrences (:func:`modal_amplification`, :func:`zoh_amplification`).
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    cond = _scaled_eig(A)[3]
+    return ~(cond <= MAX_EIGVEC_COND)  # a NaN condition number counts as defective
+
+
 def diagonal_poles(A: np.ndarray, l1: np.ndarray, l0: np.ndarray, x0: np.ndarray) -> dict[str, np.ndarray]:
     """Complex-diagonal form of per-mode recurrences, one pole of each conjugate pair.
 
@@ -356,13 +401,10 @@ def diagonal_poles(A: np.ndarray, l1: np.ndarray, l0: np.ndarray, x0: np.ndarray
         If a recurrence is defective (repeated pole): such modes must be
         stepped directly.
     """
-    # (d, v, a) differ by powers of ω; eigenvectors of the scaled state (d, v/s, a/s²)
-    # are well conditioned up to ω dt >> 1
-    s = np.sqrt(np.abs(A[:, 2, 0])) + 1.0
-    D = np.stack([np.ones_like(s), 1 / s, 1 / s**2], axis=1)
-    lam, V = np.linalg.eig(D[:, :, None] * A / D[:, None, :])
-    if np.any(np.linalg.cond(V) > 1e10):
-        raise ValueError("defective modal recurrence (repeated pole)")
+    lam, V, D, cond = _scaled_eig(A)
+    if np.any(cond > 1e10):
+        raise ValueError("defective modal recurrence (repeated pole): critical damping, or an overdamped "
+                         "mode whose fast pole underflows at this step")
     Vinv = np.linalg.inv(V) * D[:, None, :]
     V = V / D[:, :, None]
     p1 = np.einsum("nij,nj->ni", Vinv, l1)
@@ -443,11 +485,11 @@ class ModalPropagator:
         self._held_weights: dict[int, np.ndarray] = {}
         # poles at exactly zero (the acceleration's instantaneous part) carry no memory: put the
         # others first so the held-input update works on a contiguous slice
-        order = np.argsort(np.abs(self._lam) <= 1e-12, kind="stable")
+        order = np.argsort(memoryless(self._lam), kind="stable")
         self._lam, self._p1, self.z, self._jump = (x[order] for x in (self._lam, self._p1, self.z, self._jump))
         self._p0 = None if self._p0 is None else self._p0[order]
         self._G = np.ascontiguousarray(self._G[:, order])
-        self._n_live = int(np.count_nonzero(np.abs(self._lam) > 1e-12))
+        self._n_live = int(np.count_nonzero(~memoryless(self._lam)))
         self._forcing = self._p1 if self._p0 is None else self._p1 + self._p0
         self._G_live = self._G[:, : self._n_live]
         self._forcing_zero = self._forcing[self._n_live :].copy()

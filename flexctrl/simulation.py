@@ -31,7 +31,8 @@ import scipy.sparse as sp
 
 from .fe import OUTPUTS, FEModel
 from .modal import DENSE_LIMIT, ModalResult, modal_analysis
-from .newmark import Newmark, diagonal_poles, modal_amplification, newmark_parameters, zoh_amplification
+from .newmark import (Newmark, defective_modes, diagonal_poles, memoryless, modal_amplification, newmark_parameters,
+                      zoh_amplification)
 from .torque import TorqueProfile, sample_torque
 
 __all__ = ["SimulationResult", "initial_undershoot", "simulate", "time_grid"]
@@ -174,7 +175,7 @@ def _exp_sums(coef: np.ndarray, lam: np.ndarray, n_t: int, block: int = 256) -> 
     Time is split into blocks, ``lam**(b m + j) = lam**(b m) lam**j``, so the
     whole table is one complex matrix product.
     """
-    zero = lam == 0
+    zero = memoryless(lam)
     out = np.zeros((coef.shape[0], n_t))
     out[:, 0] = coef[:, zero].sum(axis=1).real  # a zero pole only acts at j = 0
     coef, lam = coef[:, ~zero], lam[~zero]
@@ -190,6 +191,34 @@ def _exp_sums(coef: np.ndarray, lam: np.ndarray, n_t: int, block: int = 256) -> 
     real = np.concatenate([S.real, -S.imag], axis=1) @ np.concatenate([powers.real, powers.imag])
     out += real.reshape(coef.shape[0], n_b * m)[:, :n_t]
     return out
+
+
+def _power_sums(W: np.ndarray, A: np.ndarray, vecs: np.ndarray, n_t: int, block: int = 256) -> np.ndarray:
+    """``Σ_i W[:, :, i] A_i^j vecs[k, i]`` for ``j < n_t``, shape (n_k, n_r, n_t), by real matrix powers.
+
+    For recurrences that cannot be diagonalised (repeated poles).  Time is
+    blocked as in :func:`_exp_sums`, ``A^(b m + j) = A^(b m) A^j``, so the table
+    is one real matrix product.
+
+    W : (n_r, 3, n) output weights; A : (n, 3, 3); vecs : (n_k, n, 3).
+    """
+    n = A.shape[0]
+    m = min(block, n_t)
+    n_b = -(-n_t // m)
+    right = np.empty((vecs.shape[0], m, n, 3))  # A^j v
+    cur = vecs
+    for j in range(m):
+        right[:, j] = cur
+        cur = np.einsum("nab,knb->kna", A, cur)
+    A_m = np.linalg.matrix_power(A, m)
+    left = np.empty((W.shape[0], n_b, n, 3))  # W A^(b m)
+    cur = np.transpose(W, (0, 2, 1))
+    for b in range(n_b):
+        left[:, b] = cur
+        cur = np.einsum("rna,nab->rnb", cur, A_m)
+    out = left.reshape(-1, n * 3) @ right.reshape(vecs.shape[0] * m, n * 3).T  # (n_r n_b, n_k m)
+    out = out.reshape(W.shape[0], n_b, vecs.shape[0], m).transpose(2, 0, 1, 3)
+    return out.reshape(vecs.shape[0], W.shape[0], n_b * m)[:, :, :n_t]
 
 
 def _causal_convolution(kernels: np.ndarray, u: np.ndarray, max_jumps: int = 64) -> np.ndarray:
@@ -229,15 +258,24 @@ def _modal_convolution(omega, c, b, W, u, recurrence, free_mode, x0):
     if not flex.any():
         return y
     A, l1, l0 = recurrence(omega[flex], c[flex])
-    poles = diagonal_poles(A, l1 * b[flex, None], l0 * b[flex, None], x0[flex])
-    G = np.einsum("ocp,pc->op", W[:, :, flex][:, :, poles["mode"]], poles["left"])
     # a load that only sets the acceleration, in a scheme where the acceleration never feeds back,
     # reaches no displacement or velocity output (the exact ZOH flow)
     p1_silent = not np.any(A[:, :, 2]) and not np.any(l1[:, :2]) and not np.any(W[:, 2])
     kinds = [("p1", not p1_silent), ("p0", bool(np.any(l0))), ("z0", bool(np.any(x0[flex])))]
     kinds = [k for k, used in kinds if used]
+    vecs = {"p1": l1 * b[flex, None], "p0": l0 * b[flex, None], "z0": x0[flex]}
+    W_flex = W[:, :, flex]
+    # repeated poles (critical damping, fast overdamped poles underflowing onto the zero pole) are
+    # summed by real matrix powers; the others in complex-diagonal form
+    direct = defective_modes(A)
+    diag = ~direct
+    poles = diagonal_poles(A[diag], vecs["p1"][diag], vecs["p0"][diag], vecs["z0"][diag])
+    G = np.einsum("ocp,pc->op", W_flex[:, :, diag][:, :, poles["mode"]], poles["left"])
     coef = np.concatenate([G * poles[k] for k in kinds])
-    kernels = dict(zip(kinds, _exp_sums(coef, poles["lam"], n_t).reshape(len(kinds), W.shape[0], n_t)))
+    table = _exp_sums(coef, poles["lam"], n_t).reshape(len(kinds), W.shape[0], n_t)
+    if direct.any():
+        table += _power_sums(W_flex[:, :, direct], A[direct], np.stack([vecs[k][direct] for k in kinds]), n_t)
+    kernels = dict(zip(kinds, table))
     u_after = u.copy()
     u_after[0] = 0.0  # f_0 enters only through the initial state
     if "p1" in kernels:

@@ -537,3 +537,38 @@ def exact_lti_response(
         t_now = tj
         q_out[:, j] = x[:n]
     return C @ q_out
+
+
+def damped_oscillator_step(omega: float, zeta: float, t: ArrayLike) -> NDArray[np.float64]:
+    """Unit-step response of ``x'' + 2 ζ ω x' + ω² x = 1`` from rest, in closed form.
+
+    Underdamped ``ζ < 1``, critically damped ``ζ = 1``: ``(1 − e^{−ωt}(1 + ωt)) / ω²``,
+    overdamped ``ζ > 1`` with real poles ``s₁,₂ = −ω (ζ ∓ √(ζ² − 1))``:
+    ``(1 − (s₂ e^{s₁ t} − s₁ e^{s₂ t}) / (s₂ − s₁)) / ω²`` (e.g. Meirovitch, *Fundamentals of
+    Vibrations*, §2.4).  ``t < 0`` gives 0.
+
+    Parameters
+    ----------
+    omega : float
+        Natural frequency [rad/s], > 0.
+    zeta : float
+        Damping ratio, >= 0.
+    t : array_like
+        Times [s].
+
+    Returns
+    -------
+    x : ndarray, shape of ``t``
+    """
+    t = np.asarray(t, dtype=float)
+    tp = np.maximum(t, 0.0)
+    if zeta == 1.0:
+        x = 1 - np.exp(-omega * tp) * (1 + omega * tp)
+    elif zeta > 1.0:
+        root = np.sqrt(zeta**2 - 1)
+        s1, s2 = -omega * (zeta - root), -omega * (zeta + root)
+        x = 1 - (s2 * np.exp(s1 * tp) - s1 * np.exp(s2 * tp)) / (s2 - s1)
+    else:
+        wd = omega * np.sqrt(1 - zeta**2)
+        x = 1 - np.exp(-zeta * omega * tp) * (np.cos(wd * tp) + zeta * omega / wd * np.sin(wd * tp))
+    return np.where(t >= 0, x / omega**2, 0.0)

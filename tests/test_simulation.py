@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
@@ -225,3 +226,65 @@ def test_held_input_advance_equals_stepping(scheme):
     assert_allclose(ya / scale, yb / scale, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match=r"advance\(u = 1\.0\): the held input is 0\.05; call set_input first"):
         a.advance(1.0, 3)
+
+
+def _closed_form_modal_response(fe, modes, t, switch_times, levels, names):
+    """Σ over the FE modes of closed-form damped-oscillator step responses (reference.damped_oscillator_step)."""
+    steps = np.diff(np.concatenate([[0.0], levels]))
+    y = np.zeros((len(names), t.size))
+    C = fe.output_matrix(list(names))
+    for k in range(modes.omega.size):
+        g = (C @ modes.shapes[:, k]) * (modes.shapes[:, k] @ fe.B)
+        for t_s, du in zip(switch_times, steps):
+            if modes.omega[k] == 0:  # the rigid rotation: a double integral of the step
+                x = np.where(t >= t_s, (t - t_s) ** 2 / 2, 0.0)
+            else:
+                x = reference.damped_oscillator_step(modes.omega[k], modes.damping_ratio[k - 1], t - t_s)
+            y += g[:, None] * du * x[None, :]
+    return y
+
+
+@pytest.mark.parametrize("damping", [
+    fc.Damping(modal_ratio=(1.0,)),         # every flexible mode critically damped
+    fc.Damping(modal_ratio=(0.5, 1.0, 3.0)),  # under-, critically and overdamped modes together
+    fc.Damping(rayleigh=(0.0, 1e-3)),        # stiffness-proportional: the upper modes overdamped
+])
+def test_overdamped_and_critically_damped_modes_follow_the_closed_form_oscillator(damping):
+    """The exact scheme against the closed-form step responses of each damped mode (no NaN, no refusal)."""
+    fe = paper_fe(elements=6, damping=damping)
+    modes = fc.modal_analysis(fe, method="dense")
+    assert np.any(modes.damping_ratio >= 1.0)
+    names = ("tip_position", "hub_angle")
+    r = fc.simulate(fe, BANGBANG, 0.8, 1e-3, scheme="exact", modes=modes, outputs=names)
+    expected = _closed_form_modal_response(fe, modes, r.t, [0.0, 0.25, 0.5], [0.1, -0.1, 0.0], names)
+    for i, name in enumerate(names):
+        assert np.all(np.isfinite(r.y[name]))
+        assert_allclose(r.y[name], expected[i], rtol=0, atol=1e-10 * np.abs(expected[i]).max())
+
+
+@pytest.mark.parametrize("zeta", [1.0, 2.0])
+def test_newmark_on_critically_and_overdamped_modes_equals_the_physical_stepper(zeta):
+    """Modal Newmark (repeated poles summed by matrix powers) against Newmark on M, C, K directly."""
+    fe = paper_fe(elements=6, damping=fc.Damping(modal_ratio=(zeta,)))
+    modes = fc.modal_analysis(fe, method="dense")
+    MPhi = fe.M @ modes.shapes
+    C = MPhi @ np.diag(modes.modal_damping) @ MPhi.T  # the same modal damping as a physical matrix
+    physical = dataclasses.replace(fe, C=sp.csr_array(C))
+    a = fc.simulate(fe, BANGBANG, 0.6, 1e-3, modes=modes, method="modal")
+    b = fc.simulate(physical, BANGBANG, 0.6, 1e-3, method="physical")
+    for name in fc.OUTPUTS:
+        assert np.all(np.isfinite(a.y[name]))
+        assert_allclose(a.y[name], b.y[name], rtol=0, atol=1e-9 * np.abs(b.y[name]).max())
+
+
+def test_memoryless_poles_are_exactly_the_instantaneous_accelerations():
+    """Average acceleration, undamped: per mode one zero pole (a_{n+1} is a function of d, v, f) and two on |λ| = 1."""
+    from flexctrl.newmark import diagonal_poles, memoryless, modal_amplification
+
+    fe = paper_fe(elements=256)
+    omega = fc.modal_analysis(fe, method="dense").flexible_omega
+    A, l1, l0 = modal_amplification(omega, np.zeros_like(omega), 1e-4, 0.25, 0.5, 0.0)
+    poles = diagonal_poles(A, l1, l0, np.zeros((omega.size, 3)))  # one pole of each conjugate pair
+    zero = memoryless(poles["lam"])
+    assert_allclose(np.bincount(poles["mode"][zero], minlength=omega.size), 1)  # one zero pole per mode
+    assert_allclose(np.abs(poles["lam"][~zero]), 1.0, rtol=0, atol=1e-12)
