@@ -12,9 +12,11 @@ import numpy as np
 
 __all__ = [
     "hermite_shape",
+    "hermite_shape_d",
     "hermite_shape_dd",
     "element_mass",
     "element_stiffness",
+    "element_geometric_stiffness",
 ]
 
 
@@ -120,3 +122,56 @@ def element_stiffness(length: float, ei: float) -> np.ndarray:
             [6 * L, 2 * L**2, -6 * L, 4 * L**2],
         ]
     )
+
+
+def hermite_shape_d(xi: np.ndarray | float, length: float) -> np.ndarray:
+    """First x-derivatives of the shape functions [1/m, 1].
+
+    Parameters
+    ----------
+    xi : array_like, shape (n,)
+        Local coordinate in ``[0, 1]``.
+    length : float
+        Element length ``L_e`` [m].
+
+    Returns
+    -------
+    N_x : ndarray, shape (n, 4)
+        Slope ``w'(ξ) = N_x @ [w_i, w'_i, w_j, w'_j]``.
+    """
+    xi = np.atleast_1d(np.asarray(xi, dtype=float))
+    return np.stack(
+        [
+            (-6 * xi + 6 * xi**2) / length,
+            1 - 4 * xi + 3 * xi**2,
+            (6 * xi - 6 * xi**2) / length,
+            -2 * xi + 3 * xi**2,
+        ],
+        axis=-1,
+    )
+
+
+def element_geometric_stiffness(length: float, tension: tuple[float, float, float] = (1.0, 0.0, 0.0)) -> np.ndarray:
+    """Geometric (axial-force) stiffness ``∫ P(x) N'ᵀ N' dx``, integrated exactly.
+
+    ``½ wᵀ k_g w = ½ ∫ P w'² dx`` is the work of an axial tension ``P`` through
+    the foreshortening of a deflected element.
+
+    Parameters
+    ----------
+    length : float
+        Element length ``L_e`` [m].
+    tension : (float, float, float)
+        ``P(ξ) = t₀ + t₁ ξ + t₂ ξ²`` [N] in the local coordinate ``ξ = x / L_e``
+        (quadratic covers a centrifugal load ``ρA Ω² x``); default unit tension.
+
+    Returns
+    -------
+    k_g : ndarray, shape (4, 4)
+        Element geometric stiffness [N/m, N, N m].
+    """
+    points, weights = np.polynomial.legendre.leggauss(4)  # degree 2 + 2 + 2 = 6 integrand: exact
+    xi, w = (points + 1) / 2, weights / 2
+    t0, t1, t2 = tension
+    N_x = hermite_shape_d(xi, length)
+    return length * (N_x.T * (w * (t0 + t1 * xi + t2 * xi**2))) @ N_x

@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from .elements import element_mass, element_stiffness, hermite_shape, hermite_shape_dd
 from .model import Arm
 
-__all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve"]
+__all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "scatter_elements"]
 
 #: Physical outputs of the FE model, as rows of ``C`` acting on ``q``.
 OUTPUTS = ("hub_angle", "chord_angle", "tip_position", "tip_deflection", "root_moment")
@@ -130,6 +130,26 @@ def _mesh(arm: Arm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return x, lengths_a, np.array(rho_a), np.array(ei)
 
 
+def scatter_elements(element_matrices: np.ndarray) -> sp.csr_array:
+    """Assemble element matrices on the Hermite nodal values W of w.
+
+    Parameters
+    ----------
+    element_matrices : ndarray, shape (n_el, 4, 4)
+        One matrix per element, DOFs ``[w_i, w'_i, w_j, w'_j]``.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (2 (n_el + 1), 2 (n_el + 1))
+    """
+    n_el = element_matrices.shape[0]
+    dofs = 2 * np.arange(n_el)[:, None] + np.arange(4)[None, :]
+    rows = np.repeat(dofs, 4, axis=1).ravel()
+    cols = np.tile(dofs, (1, 4)).ravel()
+    n_w = 2 * (n_el + 1)
+    return sp.coo_array((element_matrices.ravel(), (rows, cols)), shape=(n_w, n_w)).tocsr()
+
+
 def _assemble_w(arm: Arm) -> tuple[sp.csr_array, sp.csr_array, np.ndarray, np.ndarray, np.ndarray]:
     """Mass and stiffness on the Hermite nodal values W of w (no constraints)."""
     x, le, rho_a, ei = _mesh(arm)
@@ -143,12 +163,8 @@ def _assemble_w(arm: Arm) -> tuple[sp.csr_array, sp.csr_array, np.ndarray, np.nd
         sel = inverse.ravel() == j
         m_e[sel] = element_mass(length, rho, arm.mass_quadrature)
         k_e[sel] = element_stiffness(length, stiff)
-    dofs = 2 * np.arange(n_el)[:, None] + np.arange(4)[None, :]
-    rows = np.repeat(dofs, 4, axis=1).ravel()
-    cols = np.tile(dofs, (1, 4)).ravel()
     n_w = 2 * (n_el + 1)
-    M_w = sp.coo_array((m_e.ravel(), (rows, cols)), shape=(n_w, n_w)).tocsr()
-    K_w = sp.coo_array((k_e.ravel(), (rows, cols)), shape=(n_w, n_w)).tocsr()
+    M_w, K_w = scatter_elements(m_e), scatter_elements(k_e)
     lumped = np.zeros(n_w)
     lumped[1] = arm.hub_inertia
     lumped[-2] = arm.tip_mass

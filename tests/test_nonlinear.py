@@ -1,0 +1,253 @@
+"""The geometrically nonlinear referee (flexctrl.nonlinear).
+
+References nobody here tuned: the linear FE model (at rest the nonlinear one must be it), conservation
+of angular momentum and energy, the scheme's order, an independent ODE solver on the continuous
+equations, and published rotating-cantilever frequencies.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.integrate import solve_ivp
+
+from flexctrl import Arm, Segment, TorqueProfile, assemble, bundled_model, load_arm, simulate
+from flexctrl.nonlinear import (
+    LINEARITY_LIMIT,
+    NewtonError,
+    equations_of_motion,
+    linearity_line,
+    nonlinear_model,
+    nonlinear_outputs,
+    simulate_nonlinear,
+    spinning_frequencies,
+)
+
+SPIN_UP = TorqueProfile("pulse", amplitude=5.0, duration=1.0)  # the issue's 5 N m spin-up
+
+
+def paper_arm(elements: int = 8, **changes) -> Arm:
+    return dataclasses.replace(load_arm(bundled_model(), elements=elements), **changes)
+
+
+def stepped_arm(frame: str) -> Arm:
+    """Two segments, hub inertia, tip mass and tip inertia: every term of the linear model."""
+    segments = (Segment(0.8, 7e10, 2e-10, 2700.0, 1.5e-4), Segment(0.7, 2e11, 1e-10, 8000.0, 1e-4))
+    return Arm("stepped", segments, hub_inertia=0.02, tip_mass=0.1, tip_inertia=1e-4, elements=6, frame=frame)
+
+
+def _jacobian(f, x, h=1e-6):
+    return np.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(x.size)], axis=-1)
+
+
+@pytest.mark.parametrize("frame", ["chord", "tangent"])
+def test_at_rest_the_nonlinear_model_is_the_linear_fe_model(frame):
+    """Linearised about rest: M, K, B and every output row equal flexctrl.assemble's, to round-off."""
+    arm = stepped_arm(frame)
+    nl = nonlinear_model(arm)
+    fe = assemble(dataclasses.replace(arm, frame="chord"))  # the referee's coordinates
+    n = fe.n_dof
+    zero = np.zeros(n)
+    M, f0 = equations_of_motion(nl, zero, zero, 0.0)
+    assert_allclose(M, fe.M.toarray(), rtol=0, atol=1e-15)
+    assert_allclose(f0, 0.0, atol=0)
+    K = -_jacobian(lambda q: equations_of_motion(nl, q, zero, 0.0)[1], zero)
+    assert_allclose(K, fe.K.toarray(), rtol=0, atol=1e-8 * abs(fe.K).max())
+    assert_allclose(-_jacobian(lambda v: equations_of_motion(nl, zero, v, 0.0)[1], zero), 0.0, atol=1e-12)
+    assert_allclose(equations_of_motion(nl, zero, zero, 1.0)[1], fe.B, rtol=0, atol=1e-15)
+    for name, row in fe.outputs.items():
+        rows = _jacobian(lambda q: np.array([nonlinear_outputs(nl, q[:1], q[1:, None])[name][0]]), zero)[0]
+        assert_allclose(rows, row, rtol=0, atol=1e-9 * max(1.0, abs(row).max()), err_msg=name)
+    y = nonlinear_outputs(nl, np.zeros(1), np.zeros((n - 1, 1)))
+    assert_allclose([y["tip_x"][0], y["tip_y"][0]], [arm.length, 0.0], atol=0)
+    # and the same physics as the file's own frame: both frames span one Hermite space
+    fe_file = assemble(arm)
+    W_file = fe_file.T.toarray()
+    R = np.linalg.lstsq(fe.T.toarray(), W_file, rcond=None)[0]  # q_chord = R q_file
+    assert_allclose(R.T @ fe.M.toarray() @ R, fe_file.M.toarray(), atol=1e-13)
+    assert_allclose(R.T @ fe.B, fe_file.B, atol=1e-13)
+
+
+def test_small_motion_difference_vanishes_with_the_torque():
+    """At small motion the nonlinear run is the linear one, and the relative difference falls as τ².
+
+    Not τ¹: mirroring the torque mirrors the planar motion (y → −y), so hub angle and tip
+    deflection are odd in τ; the linear model is their first term and the next one is cubic.
+    The slope of the relative difference is therefore 2 (the Lagrangian's added term
+    ½ φ̇² eᵀDe is of fourth order in the amplitude).
+    """
+    arm = paper_arm(8)
+    amps = np.array([0.01, 0.1, 1.0])
+    rel = []
+    for a in amps:
+        r = simulate_nonlinear(arm, TorqueProfile("bangbang", amplitude=a, duration=1.0), 1.5, 5e-4)
+        rel.append([r.linearity["tip_deflection_rel"], r.linearity["hub_angle_rel"]])
+    rel = np.array(rel)
+    slopes = np.diff(np.log(rel), axis=0) / np.diff(np.log(amps))[:, None]
+    assert_allclose(slopes[0], 2.0, atol=0.01)  # measured 2.0001, 2.0001 over 0.01 -> 0.1 N m
+    assert rel[0].max() < 1e-5  # measured 1.7e-6 at 0.01 N m
+
+
+@pytest.mark.parametrize("arm", [paper_arm(32), stepped_arm("chord")], ids=["paper32", "stepped"])
+def test_angular_momentum_equals_torque_impulse_every_step(arm):
+    """φ is cyclic: (I_O + eᵀDe) φ̇ + M_cᵀ ė = ∫ τ dt exactly (to round-off) at every step."""
+    r = simulate_nonlinear(arm, SPIN_UP, 1.5, 1e-4, linearity=False)
+    assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
+    assert r.y["hub_angle"][-1] > 4  # large motion: several radians
+
+
+def test_energy_balance_converges_at_second_order():
+    """Kinetic + strain − work: exact for the linear model, O(h²) for the nonlinear one (trapezoidal rule)."""
+    arm = paper_arm(8)
+    ramped = TorqueProfile("trapezoid", amplitude=5.0, duration=1.0, ramp=0.2)
+    errors = []
+    for dt in (4e-4, 2e-4, 1e-4):
+        E = simulate_nonlinear(arm, ramped, 1.5, dt, energy=True, linearity=False).energy
+        errors.append(np.abs(E["kinetic"] + E["strain"] - E["work"]).max() / E["work"][-1])
+    orders = np.log2(np.array(errors[:-1]) / errors[1:])
+    assert_allclose(orders, 2.0, atol=0.05)  # measured 2.001, 2.001
+    assert errors[-1] < 1e-9
+    E = simulate_nonlinear(arm, ramped, 1.5, 4e-4, energy=True, linear=True).energy
+    assert_allclose(E["kinetic"] + E["strain"], E["work"], rtol=0, atol=1e-12 * E["work"][-1])
+
+
+@pytest.mark.parametrize("frame", ["chord", "tangent"])
+def test_linear_scheme_is_todays_newmark(frame):
+    """With D = 0 the scheme is flexctrl.simulate's average-acceleration Newmark, to round-off.
+
+    Newmark's displacements depend on the loads only through f_n + f_{n+1}, so node samples u_k
+    and held torques (u_k + u_{k+1}) / 2 give the same motion.
+    """
+    arm = stepped_arm(frame)
+    t = np.linspace(0.0, 0.5, 501)
+    u_nodes = 0.3 * np.sin(7 * t) + 0.1 * (t > 0.2)
+    linear = simulate(assemble(arm), u_nodes, 0.5, 1e-3)
+    held = np.append((u_nodes[1:] + u_nodes[:-1]) / 2, 0.0)
+    mine = simulate_nonlinear(arm, held, 0.5, 1e-3, linear=True)
+    for name in ("hub_angle", "tip_position", "tip_deflection", "root_moment", "chord_angle"):
+        scale = np.abs(linear.y[name]).max()
+        assert_allclose(mine.y[name], linear.y[name], rtol=0, atol=1e-10 * scale, err_msg=name)
+
+
+def test_trapezoidal_steps_converge_to_an_independent_ode_solver():
+    """The same continuous equations integrated by DOP853 (rtol 1e-11): the stepper converges to it at order 2."""
+    arm = paper_arm(4, hub_inertia=0.05, tip_mass=0.05)
+    nl = nonlinear_model(arm)
+    n = nl.n_dof
+    tau = 5.0
+
+    def rhs(t, y):
+        M, f = equations_of_motion(nl, y[:n], y[n:], tau)
+        return np.concatenate([y[n:], np.linalg.solve(M, f)])
+
+    T = 0.5
+    ref = solve_ivp(rhs, (0, T), np.zeros(2 * n), method="DOP853", rtol=1e-11, atol=1e-13).y[:, -1]
+    errs = []
+    for dt in (2e-3, 1e-3):
+        r = simulate_nonlinear(nl, TorqueProfile("pulse", amplitude=tau, duration=10.0), T, dt, states=True,
+                               linearity=False)
+        errs.append(np.abs(r.q[:, -1] - ref[:n]).max())
+    assert errs[1] < 1e-3
+    assert_allclose(np.log2(errs[0] / errs[1]), 2.0, atol=0.15)
+    # the continuous equations conserve energy: E(T) = τ (shaft angle at T)
+    fe = nl.fe
+    q, v = ref[:n], ref[n:]
+    M, _ = equations_of_motion(nl, q, v, 0.0)
+    energy = 0.5 * v @ M @ v + 0.5 * q @ fe.K.toarray() @ q
+    assert_allclose(energy, tau * (fe.B @ q), rtol=1e-8)
+
+
+def test_spin_up_converges_in_dt_and_mesh():
+    """5 N m spin-up of the paper's arm with a 0.05 kg m² motor: hub angle second order in dt, faster in h.
+
+    Without hub inertia the torque step rings the mesh's top modes at the shaft and the max-norm
+    orders drop (measured 0.1-1.3 in dt, ~0.5 in h for hub angle and tip deflection).
+    """
+    arm = paper_arm(8, hub_inertia=0.05)
+    runs = [simulate_nonlinear(arm, SPIN_UP, 1.5, dt, linearity=False).y["hub_angle"] for dt in (4e-4, 2e-4, 1e-4)]
+    d1 = np.abs(runs[0] - runs[1][::2]).max()
+    d2 = np.abs(runs[1][::2] - runs[2][::4]).max()
+    assert_allclose(np.log2(d1 / d2), 2.0, atol=0.1)  # measured 1.98
+    meshes = [simulate_nonlinear(dataclasses.replace(arm, elements=n), SPIN_UP, 1.5, 1e-4, linearity=False)
+              .y["hub_angle"] for n in (4, 8, 16)]
+    m1, m2 = np.abs(meshes[0] - meshes[1]).max(), np.abs(meshes[1] - meshes[2]).max()
+    assert np.log2(m1 / m2) > 3.0  # measured 3.6
+
+
+def test_frames_agree_to_the_neglected_order():
+    """Chord- and tangent-frame model files give the same nonlinear run (the referee uses the chord frame)."""
+    runs = [simulate_nonlinear(stepped_arm(frame), SPIN_UP, 1.0, 2e-4, linearity=False) for frame in ("chord", "tangent")]
+    for name in ("tip_x", "tip_y", "hub_angle", "tip_deflection"):
+        assert_allclose(runs[0].y[name], runs[1].y[name], rtol=0, atol=1e-9)
+
+
+# Wright, Smith, Thresher & Wang, "Vibration modes of centrifugally stiffened beams", J. Appl. Mech. 49
+# (1982) 197-202, Table 1 (uniform cantilever, no hub radius, flapwise), as reproduced by Hodges &
+# Rutkowski (1981, AIAA J. 19) and Banerjee (2000, J. Sound Vib. 233, Table 1): ω/√(EI/ρAL⁴) at
+# Ω/√(EI/ρAL⁴).  In-plane (chordwise, inextensible): ω² = ω_flap² − Ω².
+SOUTHWELL_TABLE = {
+    0: (3.5160, 22.0345, 61.6972),
+    1: (3.6816, 22.1810),
+    2: (4.1373, 22.6149),
+    3: (4.7973, 23.3203),
+    4: (5.5850, 24.2734),
+    5: (6.4495, 25.4461),
+    6: (7.3604, 26.8091),
+    7: (8.2996, 28.3341),
+    8: (9.2568, 29.9954),
+    9: (10.2257, 31.7705),
+    10: (11.2023, 33.6404),
+}
+
+
+@pytest.mark.parametrize("spin_nd", sorted(SOUTHWELL_TABLE))
+def test_spinning_frequencies_match_published_rotating_cantilever(spin_nd):
+    arm = paper_arm(24)
+    seg = arm.segments[0]
+    scale = np.sqrt(seg.EI / (seg.rhoA * arm.length**4))
+    spin = spin_nd * scale
+    expected = np.array(SOUTHWELL_TABLE[spin_nd])
+    in_plane = spinning_frequencies(arm, spin, expected.size)
+    flap = np.sqrt(in_plane**2 + spin**2) / scale
+    assert_allclose(flap, expected, rtol=3e-5)  # the table's 5 significant digits
+
+
+def test_linearity_verdict_flips_as_torque_grows():
+    """The paper's arm: a ±0.02 N m bang-bang is linear, the 5 N m spin-up is not (issue 11's measurements)."""
+    arm = paper_arm(16)
+    small = simulate_nonlinear(arm, TorqueProfile("bangbang", amplitude=0.02, duration=1.0), 2.0, 2e-4)
+    big = simulate_nonlinear(arm, SPIN_UP, 2.0, 2e-4)
+    assert small.linearity["valid"] and not big.linearity["valid"]
+    assert small.linearity["tip_deflection_rel"] < LINEARITY_LIMIT < big.linearity["tip_deflection_rel"]
+    assert big.linearity["tip_deflection_rel"] > 1.0  # the linear tip deflection is off by its whole peak
+    assert big.linearity["referee_valid"]
+    assert "NOT valid" in linearity_line(big.linearity) and "NOT" not in linearity_line(small.linearity)
+
+
+def test_newton_failure_names_time_residual_and_remedy():
+    with pytest.raises(NewtonError, match=r"at t = 0\.\d+ s: Newton did not converge .*residual .*smaller --dt"):
+        simulate_nonlinear(paper_arm(4), TorqueProfile("pulse", amplitude=1e4, duration=1.0), 1.0, 1e-2)
+
+
+def test_a_run_outside_the_model_is_refused():
+    with pytest.raises(NewtonError, match=r"left the model's range at t = .* elastic slope"):
+        simulate_nonlinear(paper_arm(4), TorqueProfile("pulse", amplitude=1e5, duration=1.0), 0.1, 1e-2)
+
+
+@pytest.mark.parametrize("spin", [-1.0, float("nan"), float("inf"), True, "5"])
+def test_bad_spin_is_refused(spin):
+    with pytest.raises(ValueError, match=r"spin = .*expected a finite hub rate >= 0"):
+        spinning_frequencies(paper_arm(4), spin)
+
+
+def test_modal_damping_is_refused():
+    arm = load_arm(bundled_model(), elements=4)
+    damped = dataclasses.replace(arm, damping=dataclasses.replace(arm.damping, modal_ratio=(0.01,)))
+    with pytest.raises(ValueError, match="modal damping .*expected rayleigh damping or none"):
+        simulate_nonlinear(damped, SPIN_UP, 0.1, 1e-3)
+
+
+def test_bad_output_name_is_refused():
+    with pytest.raises(ValueError, match="output 'tip_z': expected one of"):
+        simulate_nonlinear(paper_arm(4), SPIN_UP, 0.1, 1e-3, outputs=["tip_z"])
