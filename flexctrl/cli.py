@@ -1,4 +1,4 @@
-"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``.
+"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``.
 
 Errors in the user's input (a bad model file, option or value) print one
 line, ``flexctrl: error: …``, and exit with status 2; no traceback.
@@ -282,22 +282,27 @@ def stability_line(summary: dict) -> str:
     return f"full-order closed loop {verdict}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
 
 
+def plan_options(fe: FEModel, args: argparse.Namespace) -> dict:
+    """Keyword arguments of :func:`flexctrl.plan_move` from the ``plan`` options."""
+    # minimum time: the free-time problem's exact flows oscillate in T, so fewer modes keep IPOPT fast
+    # and out of local minima; fixed time: up to 8 modes, so mesh modes are left at rest too
+    default_modes = 4 if args.min_time else 8
+    n_modes = min(args.n_modes if args.n_modes is not None else default_modes, fe.n_dof - 1)
+    options = {"torque_max": args.torque_max, "torque_rate_max": args.torque_rate_max, "n_modes": n_modes,
+               "intervals": args.intervals}
+    if args.min_time:
+        return {"final_time": None, "objective": {"time": 1.0, "energy": 1e-3}, **options}
+    return {"final_time": args.time, **options}
+
+
 def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
     """Plan, then (if the plan is usable) replay it and the baselines on the full model."""
     from .closed_loop import payload_error, replay_moves, replay_runs
     from .planner import plan_move
 
-    # minimum time: the free-time problem's exact flows oscillate in T, so fewer modes keep IPOPT fast
-    # and out of local minima; fixed time: up to 8 modes, so mesh modes are left at rest too
-    default_modes = 4 if args.min_time else 8
-    n_modes = min(args.n_modes if args.n_modes is not None else default_modes, fe.n_dof - 1)
-    if args.min_time:
-        plan = plan_move(fe, args.angle, final_time=None, objective={"time": 1.0, "energy": 1e-3},
-                         torque_max=args.torque_max, torque_rate_max=args.torque_rate_max, n_modes=n_modes,
-                         intervals=args.intervals, modes=modes)
-    else:
-        plan = plan_move(fe, args.angle, final_time=args.time, torque_max=args.torque_max,
-                         torque_rate_max=args.torque_rate_max, n_modes=n_modes, intervals=args.intervals, modes=modes)
+    options = plan_options(fe, args)
+    n_modes = options["n_modes"]
+    plan = plan_move(fe, args.angle, modes=modes, **options)
     replay = runs = None
     if plan.status == "optimal":
         runs = replay_runs(fe, plan, args.angle, modes=modes)
@@ -346,6 +351,79 @@ def cmd_plan(args: argparse.Namespace) -> int:
     tracking = (replay or {}).get("plan_lqr", {})
     failed = tracking.get("stability") == "unstable" or tracking.get("diverged", False)
     return 0 if plan.status == "optimal" and not failed else 1
+
+
+def _sweep_samples(args: argparse.Namespace):
+    """The ``--vary`` specs and how they sample: parsed before anything starts."""
+    from .sweep import parse_vary
+
+    if not args.vary:
+        raise ValueError("sweep: expected at least one --vary KEY=LO:HI:N (grid) or KEY=normal:MEAN:STD (Monte Carlo)")
+    varies = [parse_vary(text) for text in args.vary]
+    grids = [v for v in varies if v.is_grid]
+    if args.samples is None:
+        if len(grids) < len(varies):
+            other = next(v for v in varies if not v.is_grid)
+            raise ValueError(f"--vary {other.key}={other.kind}:...: a distribution: expected --samples N (Monte Carlo)")
+        kind = "grid"
+    else:
+        if grids:
+            raise ValueError(f"--vary {grids[0].key}=LO:HI:N: a grid: with --samples N (Monte Carlo) expected "
+                             "KEY=normal:MEAN:STD or KEY=uniform:LO:HI")
+        kind = "monte_carlo"
+    if args.design == "plan" and args.time is None and not args.min_time:
+        raise ValueError("sweep --design plan: expected --time S or --min-time")
+    if args.scheduler is not None and args.workers is not None:
+        raise ValueError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+    return varies, kind
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from ._io import write_text
+    from .plots import plot_sweep
+    from .sweep import check_varies, grid_samples, make_setup, monte_carlo_samples, run_sweep
+
+    varies, kind = _sweep_samples(args)
+    arm = _load(args)
+    spec = None if args.design == "plan" else control_spec(arm, args)
+    check_varies(arm, spec, varies)
+    samples = grid_samples(varies) if kind == "grid" else monte_carlo_samples(varies, args.samples, args.seed)
+    if args.design == "plan":
+        if args.torque_max is None:
+            args.torque_max = 0.5
+        setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args),
+                           replay_t_end=args.t_end, redesign=args.redesign)
+    else:
+        setup = make_setup(arm, args.design, spec=spec, redesign=args.redesign)
+    out = Path(args.out)
+    result = run_sweep(setup, samples, out, kind=kind, scheduler=args.scheduler, workers=args.workers,
+                       resume=args.resume, batch_size=args.batch_size)
+    files = [result.csv_path, plot_sweep(result, out / "sweep.png")]
+    summary = result.summary()
+    summary["files"] = [str(f) for f in files] + [str(out / "summary.json")]
+    write_text(out / "summary.json", json.dumps(summary, indent=1))
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    how = "designed per sample" if args.redesign else "designed once on the nominal model"
+    print(f"{args.design.upper()} {how}, checked on {summary['n_samples']} perturbed full models "
+          f"({'grid' if kind == 'grid' else 'Monte Carlo'} over {', '.join(result.keys)}), {summary['computed']} "
+          f"computed on {summary['workers']} workers ({summary['scheduler']}) in {summary['wall_time_s']:.1f} s")
+    if summary["stable_fraction"] is not None:
+        lo, hi = summary["stable_fraction_ci95"]
+        print(f"not unstable: {summary['n_stable']} of {summary['n_samples'] - summary['n_failed']} "
+              f"({100 * summary['stable_fraction']:.1f} %, 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
+    if summary["n_failed"]:
+        print(f"failed: {summary['n_failed']} samples (reasons in the CSV)")
+    worst = summary["worst"]
+    if worst is not None:
+        values = ", ".join(f"{k} = {v:.6g}" for k, v in worst["values"].items())
+        m = worst["metrics"]
+        verdict = f"{m['stability']}, max |z| = {m['max_abs_z']:.6g}, " if m["stability"] else ""
+        print(f"worst: sample {worst['sample']} ({values}): {verdict}residual tip RMS {m['residual_tip_rms_m']:.3e} m")
+    for f in summary["files"]:
+        print(f"wrote {f}")
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -438,6 +516,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for plan.csv and plan_comparison.png")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(run=cmd_plan)
+
+    p = sub.add_parser("sweep", help="robustness sweep: one design checked on many perturbed full FE models (Dask)")
+    p.add_argument("model", type=Path)
+    p.add_argument("--design", required=True, choices=["lqr", "lqg", "plan"])
+    p.add_argument("--vary", action="append", metavar="KEY=SPEC",
+                   help="KEY=LO:HI:N, KEY=LO:HI:N:log (grid) or KEY=normal:MEAN:STD, KEY=uniform:LO:HI "
+                        "(Monte Carlo); KEY e.g. arm.tip_mass, arm.youngs_modulus, damping.modal_ratio, "
+                        "mesh.elements, control.sample_time, control.delay; repeatable")
+    p.add_argument("--samples", type=_positive_int, help="Monte Carlo samples")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--redesign", action="store_true", help="design on each perturbed model instead of once")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
+    p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
+    p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")
+    p.add_argument("--resume", action="store_true", help="keep the rows of DIR/sweep.csv, compute the missing ones")
+    p.add_argument("--spec", help="[control.NAME] table to start from (lqr/lqg)")
+    p.add_argument("--target", type=float, help="lqr/lqg: target hub angle [rad]")
+    p.add_argument("--t-end", type=_positive_float, help="simulated time [s] (plan: replay length)")
+    p.add_argument("--sensors", nargs="+", help="lqg: sensor set or outputs")
+    p.add_argument("--sample-time", type=_positive_float, help="lqr/lqg: controller period [s]")
+    p.add_argument("--torque-max", type=_positive_float, help="actuator limit / plan torque bound [N m]")
+    p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant or plan")
+    p.add_argument("--angle", type=float, default=0.5, help="plan: target hub angle [rad] (default 0.5)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--time", type=_positive_float, help="plan: move duration [s]")
+    group.add_argument("--min-time", action="store_true", help="plan: minimum-time plan")
+    p.add_argument("--torque-rate-max", type=_positive_float, help="plan: torque-rate bound [N m/s]")
+    p.add_argument("--intervals", type=_positive_int, default=200, help="plan: held-torque intervals (default 200)")
+    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements of the nominal model")
+    p.add_argument("--out", default="flexctrl-sweep", help="folder for sweep.csv, sweep.png, summary.json")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(run=cmd_sweep)
 
     p = sub.add_parser("simulate", help="open-loop Newmark simulation of the full FE model")
     p.add_argument("model", type=Path)

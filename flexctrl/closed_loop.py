@@ -46,6 +46,7 @@ __all__ = [
     "replay_moves",
     "replay_runs",
     "simulate_closed_loop",
+    "verify_move",
 ]
 
 
@@ -469,6 +470,47 @@ def _json_number(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _residual_window(spec: ControlSpec) -> float:
+    """Residual vibration is measured over the last quarter of the run."""
+    return 0.75 * spec.t_end
+
+
+def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, modes: ModalResult | None = None,
+                progress: bool = False) -> tuple[ClosedLoopResult, dict[str, float]]:
+    """Run the move of ``spec`` with a given controller on the full model ``fe``, and measure it.
+
+    The controller need not have been designed on ``fe``: this is the
+    verification half of :func:`compare_move`, for a design checked against
+    models it was not made for.
+
+    Parameters
+    ----------
+    fe : FEModel
+        The model the move is run on.
+    controller : control.StateSpace
+        Discrete controller (see :func:`simulate_closed_loop`).
+    spec : ControlSpec
+        Target, run length, integration step, torque limit, simulated sensor
+        noise, delay and seed.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe`` to reuse.
+    progress : bool
+
+    Returns
+    -------
+    closed_loop : ClosedLoopResult
+    metrics : dict
+        :func:`move_metrics`, residual vibration over the last quarter of the run.
+    """
+    noise = np.asarray(spec.noise_std, dtype=float)
+    n_in = len([n for n in controller.input_labels if n != "target"])
+    noise = np.broadcast_to(noise, (n_in,)) if noise.size in (1, n_in) else noise
+    closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
+                                  torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
+                                  modes=modes, progress=progress)
+    return closed, move_metrics(closed.t, closed.y, closed.u, spec.target, fe.arm.length, _residual_window(spec))
+
+
 def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None,
                  progress: bool = False) -> MoveComparison:
     """Design, verify on the full model, and compare with the open-loop move.
@@ -488,20 +530,13 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
-    noise = np.asarray(spec.noise_std, dtype=float)
-    n_in = len([n for n in design.controller.input_labels if n != "target"])
-    noise = np.broadcast_to(noise, (n_in,)) if noise.size in (1, n_in) else noise
-    closed = simulate_closed_loop(fe, design.controller, spec.t_end, spec.dt, target=spec.target,
-                                  torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
-                                  modes=modes, progress=progress)
+    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress)
     T = 2 * math.sqrt(abs(spec.target) * fe.hub_axis_inertia / spec.torque_max)
     bang = TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T)
     open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
-    window = 0.75 * spec.t_end
-    L = fe.arm.length
     metrics = {
-        "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, L, window),
-        "closed_loop": move_metrics(closed.t, closed.y, closed.u, spec.target, L, window),
+        "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
+        "closed_loop": closed_metrics,
     }
     verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
     zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay)

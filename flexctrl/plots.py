@@ -6,6 +6,7 @@ its path; nothing here computes physics.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -31,6 +32,7 @@ __all__ = [
     "plot_plan_replays",
     "plot_pzmap",
     "plot_sensitivity",
+    "plot_sweep",
 ]
 
 
@@ -339,5 +341,127 @@ def plot_sensitivity(analysis, path: str | Path, title: str = "") -> Path:
     ax.set_title(f"{title} gain margin {gm}, phase margin {analysis.phase_margin:.3g}°, "
                  f"max |S| {analysis.peak_sensitivity:.3g}".strip(), fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+_SWEEP_LABELS = {
+    "max_abs_z": "full-order max |z|",
+    "residual_tip_rms_m": "residual tip RMS [m]",
+    "residual_tip_peak_m": "residual tip peak [m]",
+    "settling_time_s": "settling time [s]",
+    "peak_torque_nm": "peak torque [N m]",
+    "final_hub_angle_error_rad": "final hub-angle error [rad]",
+}
+
+
+def _sweep_column(rows, name: str) -> np.ndarray:
+    return np.array([np.nan if r[name] is None else r[name] for r in rows], dtype=float)
+
+
+def _geometric(x: np.ndarray) -> bool:
+    return x.size > 2 and bool(np.all(x > 0)) and np.allclose(np.diff(np.log(x)), np.log(x[1] / x[0]), rtol=1e-6) \
+        and not np.allclose(np.diff(x), x[1] - x[0], rtol=1e-6)
+
+
+def plot_sweep(result, path: str | Path) -> Path:
+    """The picture of a robustness sweep.
+
+    One varied key: each metric against it, the stable region shaded.  Two
+    keys on a grid: a heat map of the residual tip RMS with the stability
+    boundary (max |z| = 1) drawn.  Monte Carlo (or more keys): histograms,
+    the stable fraction with its 95 % interval, the worst sample marked.
+
+    Parameters
+    ----------
+    result : flexctrl.sweep.SweepResult
+    path : str or Path
+
+    Returns
+    -------
+    Path
+    """
+    rows, keys = result.rows, result.keys
+    summary = result.summary()
+    metrics = [m for m in _SWEEP_LABELS if any(r[m] is not None for r in rows)]
+    verdicts = np.array([r["stability"] is not None and r["stability"] != "unstable" for r in rows])
+    judged = any(r["stability"] is not None for r in rows)
+    title = f"{result.design.upper()} designed once, {len(rows)} perturbed full models"
+    if summary["stable_fraction"] is not None:
+        lo, hi = summary["stable_fraction_ci95"]
+        title += f": {100 * summary['stable_fraction']:.1f} % not unstable (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)"
+    if result.kind == "grid" and len(keys) == 1:
+        x = _sweep_column(rows, keys[0])
+        order = np.argsort(x)
+        x = x[order]
+        n_rows = math.ceil(len(metrics) / 2)
+        fig, axes = plt.subplots(n_rows, 2, sharex=True, figsize=(10, 2.4 * n_rows + 0.6), squeeze=False)
+        edges = np.concatenate([[x[0]], (x[1:] + x[:-1]) / 2, [x[-1]]])
+        for ax, m in zip(axes.flat, metrics):
+            ax.plot(x, _sweep_column(rows, m)[order], "o-", ms=3)
+            ax.set_ylabel(_SWEEP_LABELS[m], fontsize=8)
+            if judged:
+                for i in np.flatnonzero(verdicts[order]):
+                    ax.axvspan(edges[i], edges[i + 1], color="C2", alpha=0.15, lw=0)
+            if m == "max_abs_z":
+                ax.axhline(1.0, color="C3", lw=0.8)
+            if m.startswith("residual") and np.nanmin(_sweep_column(rows, m)) > 0:
+                ax.set_yscale("log")
+            if _geometric(x):
+                ax.set_xscale("log")
+            ax.grid(alpha=0.3)
+        for ax in axes.flat[len(metrics):]:
+            ax.set_visible(False)
+        for ax in axes[-1]:
+            ax.set_xlabel(keys[0])
+        fig.suptitle(title + ("; shaded: not unstable" if judged else ""), fontsize=9)
+    elif result.kind == "grid" and len(keys) == 2:
+        x, y = (np.unique(_sweep_column(rows, k)) for k in keys)
+        # grid_samples: the first key varies slowest
+        residual = _sweep_column(rows, "residual_tip_rms_m").reshape(x.size, y.size)
+        fig, ax = plt.subplots(figsize=(7.5, 5.5))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mesh = ax.pcolormesh(x, y, np.log10(residual).T, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label="log10 residual tip RMS [m]")
+        if judged:
+            z = _sweep_column(rows, "max_abs_z").reshape(x.size, y.size)
+            if x.size > 1 and y.size > 1 and np.nanmin(z) < 1 < np.nanmax(z):
+                ax.contour(x, y, z.T, levels=[1.0], colors="C3", linewidths=1.5)
+            bad = ~verdicts.reshape(x.size, y.size)
+            xx, yy = np.meshgrid(x, y, indexing="ij")
+            ax.plot(xx[bad], yy[bad], "x", color="C3", ms=5, label="unstable (or no verdict)")
+            if bad.any():
+                ax.legend(fontsize=8, loc="upper right")
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel(keys[1])
+        if _geometric(x):
+            ax.set_xscale("log")
+        if _geometric(y):
+            ax.set_yscale("log")
+        ax.set_title(title + ("\nred line: stability boundary, max |z| = 1" if judged else ""), fontsize=9)
+    else:
+        panels = metrics + [k for k in keys]
+        n_rows = math.ceil(len(panels) / 3)
+        fig, axes = plt.subplots(n_rows, 3, figsize=(12, 2.8 * n_rows + 0.6), squeeze=False)
+        worst = summary["worst"]
+        for ax, m in zip(axes.flat, panels):
+            v = _sweep_column(rows, m)
+            v = v[np.isfinite(v)]
+            label = _SWEEP_LABELS.get(m, m)
+            if m.startswith("residual") and v.size and v.min() > 0:
+                v, label = np.log10(v), "log10 " + label
+            if v.size:
+                ax.hist(v, bins=min(40, max(5, int(np.sqrt(v.size)))), color="C0", alpha=0.8)
+            if worst is not None:
+                w = worst["values"].get(m, worst["metrics"].get(m))
+                if isinstance(w, float):
+                    ax.axvline(np.log10(w) if label.startswith("log10") and w > 0 else w, color="C3", lw=1)
+            if m == "max_abs_z":
+                ax.axvline(1.0, color="k", lw=0.8, ls="--")
+            ax.set_xlabel(label, fontsize=8)
+            ax.grid(alpha=0.3)
+        for ax in axes.flat[len(panels):]:
+            ax.set_visible(False)
+        fig.suptitle(title + ("; red: the worst sample" if worst else ""), fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

@@ -1,0 +1,408 @@
+"""Robustness sweeps on Dask: one design against many perturbed full models, nothing lost.
+
+One two-worker LocalCluster serves most tests (module fixture); the model is
+the paper's 4-element arm with its own [control.*] tables and short moves, so
+the tests do not depend on the bundled designs.
+"""
+
+import csv
+import dataclasses
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dask
+import numpy as np
+import pytest
+from distributed import Client
+from numpy.testing import assert_allclose, assert_array_equal
+
+import flexctrl.sweep as sw
+from flexctrl.cli import main
+from flexctrl.design import design_controller, full_order_poles
+from flexctrl.fe import assemble
+from flexctrl.modal import modal_analysis
+from flexctrl.model import load_arm
+from conftest import MODELS
+
+ARM_TABLES = (MODELS / "bazezew_pinpin.toml").read_text().split("[scenario.paper]")[0]
+# today's bundled LQG of the paper's arm (hub encoder, all 8 modes), on 1 s moves
+CONTROLS = """
+[control.lqg]
+design = "lqg"
+sensors = "encoder"
+n_modes = 8
+sample_time = 1.0e-3
+target = 0.5
+t_end = 1.0
+torque_max = 1.0
+weights = { tip_position = 100.0, modal_energy = 10.0, torque = 1.0 }
+process_noise = 1.0e-2
+sensor_noise = 1.0e-6
+noise_std = 1.0e-4
+
+[control.lqr]
+design = "lqr"
+n_modes = 8
+sample_time = 1.0e-3
+target = 0.5
+t_end = 1.0
+torque_max = 1.0
+weights = { tip_position = 100.0, modal_energy = 10.0, torque = 1.0 }
+"""
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sweep_model") / "arm.toml"
+    path.write_text(ARM_TABLES + CONTROLS)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two single-threaded worker processes, shared by the tests of this module."""
+    with sw.local_cluster(2) as c:
+        yield c
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def sweep_rows(out):
+    return sw.read_rows(Path(out) / "sweep.csv")[1]
+
+
+# -- the specs ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, match", [
+    ("arm.tip_mas=0:1:3", r"unknown key 'arm.tip_mas': expected one of arm.length"),
+    ("arm.tip_mass=1:0:3", r"LO = 1 > HI = 0: expected LO <= HI"),
+    ("arm.tip_mass=0:1:0", r"N = 0: expected a whole number of points >= 1"),
+    ("arm.tip_mass=0:1:2.5", r"N = '2.5': expected a whole number"),
+    ("arm.tip_mass=normal:0.1:-0.01", r"STD = -0.01: expected a standard deviation >= 0"),
+    ("arm.tip_mass=a:1:3", r"LO = 'a': expected a number"),
+    ("arm.tip_mass=0:nan:3", r"HI = 'nan': expected a finite number"),
+    ("arm.tip_mass=uniform:1:0", r"LO = 1 > HI = 0"),
+    ("arm.tip_mass=normal:0.1", r"expected arm.tip_mass=normal:MEAN:STD"),
+    ("arm.tip_mass=0:1:3:lin", r"expected KEY=LO:HI:N, KEY=LO:HI:N:log"),
+    ("arm.tip_mass", r"expected KEY=LO:HI:N"),
+    ("arm.tip_mass=0:1:3:log", r"LO = 0: a log grid expects LO > 0"),
+    ("mesh.elements=4:8:4", r"mesh.elements takes whole numbers: expected LO, HI and N that give whole-number"),
+    ("control.delay=uniform:0:3", r"control.delay takes whole numbers: expected a grid"),
+])
+def test_parse_vary_refuses(text, match):
+    with pytest.raises(ValueError, match=match):
+        sw.parse_vary(text)
+
+
+def test_grid_points_and_order():
+    # first key slowest; log grid is geometric; whole-number keys give ints
+    a = sw.parse_vary("arm.tip_mass=0.1:10:3:log")
+    b = sw.parse_vary("mesh.elements=4:8:2")
+    samples = sw.grid_samples([a, b])
+    assert_allclose([s["arm.tip_mass"] for s in samples], [0.1, 0.1, 1.0, 1.0, 10.0, 10.0], rtol=1e-14)
+    assert [s["mesh.elements"] for s in samples] == [4, 8] * 3
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--vary", "arm.tip_mass=1:0:3"], r"LO = 1 > HI = 0"),
+    (["--vary", "arm.bogus=0:1:3"], r"unknown key 'arm.bogus'"),
+    (["--vary", "arm.tip_mass=0:1:0"], r"N = 0"),
+    (["--vary", "arm.tip_mass=normal:0:-1", "--samples", "5"], r"STD = -1"),
+    (["--vary", "arm.tip_mass=x:1:3"], r"LO = 'x': expected a number"),
+    (["--vary", "arm.tip_mass=-1:1:3"], r"arm.tip_mass: \[arm\] tip_mass = -1.0: expected a finite number >= 0"),
+    (["--vary", "control.sample_time=1e-3:2:2"], r"\[control.lqg\] sample_time = 2.0: expected <= t_end = 1.0"),
+    (["--vary", "arm.tip_mass=0:1:3", "--vary", "arm.tip_mass=0:2:3"], r"arm.tip_mass: given twice"),
+    (["--vary", "arm.tip_mass=0:1:3", "--samples", "5"], r"a grid: with --samples N \(Monte Carlo\) expected"),
+    (["--vary", "arm.tip_mass=uniform:0:1"], r"a distribution: expected --samples N"),
+    ([], r"expected at least one --vary"),
+    (["--vary", "arm.tip_mass=0:1:3", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"],
+     r"--workers: caps the local cluster only"),
+])
+def test_bad_specs_exit_2_nothing_started(capsys, model, tmp_path, argv, match):
+    out = tmp_path / "never"
+    code, stdout, err = run(capsys, "sweep", model, "--design", "lqg", "--out", out, *argv)
+    assert code == 2 and stdout == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flexctrl: error: ")
+    assert re.search(match, lines[0]), lines[0]
+    assert not out.exists()  # nothing started: no cluster, no file
+
+
+def test_plan_refuses_controller_keys(capsys, model, tmp_path):
+    code, _, err = run(capsys, "sweep", model, "--design", "plan", "--time", "2.5", "--out", tmp_path / "x",
+                       "--vary", "control.delay=0:2:3")
+    assert code == 2 and "control.delay: a controller quantity: expected arm.*, mesh.* or damping.*" in err
+
+
+def test_wilson_interval_against_newcombe():
+    # Newcombe (1998), Stat. Med. 17:857, Table II, method 3 (score, no continuity correction)
+    for (k, n), expected in {(81, 263): (0.2553, 0.3662), (15, 148): (0.0624, 0.1605), (0, 20): (0.0, 0.1611),
+                             (1, 29): (0.0061, 0.1718)}.items():
+        assert_allclose(sw.wilson_interval(k, n), expected, atol=5e-5)
+    assert sw.wilson_interval(0, 0) is None
+
+
+# -- the semantics ----------------------------------------------------------------------
+
+def test_physics_free_grid_gives_identical_rows(model, cluster, tmp_path):
+    # without simulated noise the seed never enters, so the three points are the same run
+    arm = load_arm(model)
+    spec = dataclasses.replace(arm.controls["lqg"], noise_std=(0.0,))
+    setup = sw.make_setup(arm, "lqg", spec=spec)
+    samples = sw.grid_samples([sw.parse_vary("control.noise_std=0:0:3")])
+    result = sw.run_sweep(setup, samples, tmp_path, scheduler=cluster.scheduler_address, progress=False)
+    assert [r["sample"] for r in result.rows] == [0, 1, 2]
+    for m in sw.METRICS:
+        assert result.rows[0][m] == result.rows[1][m] == result.rows[2][m], m
+    assert result.rows[0]["status"] == "ok" and result.rows[0]["residual_tip_rms_m"] > 0
+
+
+@pytest.mark.parametrize("design", ["lqg", "lqr"])
+def test_one_point_sweep_equals_control(capsys, model, cluster, tmp_path, design):
+    code, out, _ = run(capsys, "control", model, "--design", design, "--json")
+    control = json.loads(out)
+    code, out, _ = run(capsys, "sweep", model, "--design", design, "--vary", "arm.tip_mass=0:0:1", "--json",
+                       "--scheduler", cluster.scheduler_address, "--out", tmp_path)
+    assert code == 0
+    summary = json.loads(out)
+    assert summary["n_samples"] == 1 and summary["workers"] == 2
+    (row,) = sweep_rows(tmp_path)
+    cl = control["closed_loop"]
+    # the same computation in another process: equal to round-off
+    for key in ("residual_tip_rms_m", "residual_tip_peak_m", "peak_torque_nm", "peak_tip_deflection_m", "energy_j"):
+        assert_allclose(row[key], cl[key], rtol=1e-9, err_msg=key)
+    assert_allclose(row["final_hub_angle_error_rad"] + 0.5, cl["final_hub_angle_rad"], rtol=1e-9)
+    assert_allclose(row["settling_time_s"], np.inf if cl["settling_time_s"] is None else cl["settling_time_s"])
+    assert_allclose(row["max_abs_z"], control["max_pole_abs"], rtol=1e-12)
+    assert (row["stability"] == "stable") == control["closed_loop_stable"]
+
+
+def test_stability_boundary_in_payload_matches_bisection(model, cluster, tmp_path):
+    arm = load_arm(model)
+    spec = dataclasses.replace(arm.controls["lqg"], t_end=0.05)
+    setup = sw.make_setup(arm, "lqg", spec=spec)
+    vary = sw.parse_vary("arm.tip_mass=0.4:1.2:9")
+    result = sw.run_sweep(setup, sw.grid_samples([vary]), tmp_path, scheduler=cluster.scheduler_address,
+                          progress=False)
+    masses = np.array([r["arm.tip_mass"] for r in result.rows])
+    stable = np.array([r["stability"] == "stable" for r in result.rows])
+    # one boundary: stable below, unstable above
+    k = int(np.argmin(stable))
+    assert stable[:k].all() and not stable[k:].any() and 0 < k < masses.size
+
+    # direct search: bisection on the full-order closed-loop eigenvalues, nominal controller
+    controller = design_controller(assemble(arm), spec).controller
+
+    def radius(m):
+        return np.abs(full_order_poles(assemble(dataclasses.replace(arm, tip_mass=m)), controller)).max()
+
+    lo, hi = 0.4, 1.2
+    assert radius(lo) < 1 < radius(hi)
+    while hi - lo > 1e-6:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if radius(mid) < 1 else (lo, mid)
+    spacing = masses[1] - masses[0]
+    assert masses[k - 1] <= lo <= masses[k]
+    assert_allclose(masses[k] - masses[k - 1], spacing, rtol=1e-12)
+
+
+def test_monte_carlo_bit_for_bit_with_1_and_2_workers(capsys, model, cluster, tmp_path):
+    argv = ["sweep", model, "--design", "lqg", "--samples", "12", "--seed", "7", "--json",
+            "--vary", "arm.tip_mass=uniform:0:0.5", "--vary", "arm.youngs_modulus=normal:2e11:1e10"]
+    code, out, _ = run(capsys, *argv, "--workers", "1", "--out", tmp_path / "one")
+    assert code == 0 and json.loads(out)["workers"] == 1 and json.loads(out)["scheduler"] == "local"
+    code, out, _ = run(capsys, *argv, "--scheduler", cluster.scheduler_address, "--batch-size", "1",
+                       "--out", tmp_path / "two")
+    assert code == 0 and json.loads(out)["workers"] == 2
+    one, two = ((tmp_path / d / "sweep.csv").read_bytes() for d in ("one", "two"))
+    assert one == two
+    # the draws are the seed's, made up front
+    expected = sw.monte_carlo_samples([sw.parse_vary("arm.tip_mass=uniform:0:0.5"),
+                                       sw.parse_vary("arm.youngs_modulus=normal:2e11:1e10")], 12, 7)
+    assert_array_equal([r["arm.tip_mass"] for r in sweep_rows(tmp_path / "one")],
+                       [s["arm.tip_mass"] for s in expected])
+
+
+def test_resume_computes_only_missing_rows(model, cluster, tmp_path):
+    arm = load_arm(model)
+    setup = sw.make_setup(arm, "lqr", spec=arm.controls["lqr"])
+    samples = sw.grid_samples([sw.parse_vary("arm.hub_inertia=0:0.1:6")])
+    full = sw.run_sweep(setup, samples, tmp_path / "full", scheduler=cluster.scheduler_address, progress=False)
+    reference = (tmp_path / "full" / "sweep.csv").read_text()
+    # an interrupted run: two complete rows and a line cut off mid-write
+    lines = reference.splitlines(keepends=True)
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "sweep.csv").write_text("".join([lines[0], lines[3], lines[1], lines[5][:20]]))
+    resumed = sw.run_sweep(setup, samples, tmp_path / "cut", scheduler=cluster.scheduler_address, resume=True,
+                           progress=False)
+    assert resumed.computed == 4 and full.computed == 6
+    assert (tmp_path / "cut" / "sweep.csv").read_text() == reference
+    again = sw.run_sweep(setup, samples, tmp_path / "cut", resume=True, progress=False)
+    assert again.computed == 0 and again.workers == 0  # nothing missing: no cluster started
+
+
+def test_resume_refuses_another_sweeps_file(model, cluster, tmp_path):
+    arm = load_arm(model)
+    setup = sw.make_setup(arm, "lqr", spec=arm.controls["lqr"])
+    sw.run_sweep(setup, sw.grid_samples([sw.parse_vary("arm.hub_inertia=0:0.1:2")]), tmp_path,
+                 scheduler=cluster.scheduler_address, progress=False)
+    with pytest.raises(ValueError, match=r"sample 1: arm.hub_inertia = 0.1, this sweep has 0.2 .*another sweep"):
+        sw.run_sweep(setup, sw.grid_samples([sw.parse_vary("arm.hub_inertia=0:0.2:2")]), tmp_path,
+                     resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"columns .*: expected sample,status,reason,arm.tip_mass"
+                                         r"|columns .*expected sample, status, reason, arm.tip_mass"):
+        sw.run_sweep(setup, [{"arm.tip_mass": 0.0}], tmp_path, resume=True, progress=False)
+
+
+def test_failed_samples_are_rows_with_the_reason(capsys, model, cluster, tmp_path):
+    vary = "damping.modal_ratio=normal:0.001:0.002"
+    code, out, _ = run(capsys, "sweep", model, "--design", "lqr", "--samples", "10", "--seed", "3", "--vary", vary,
+                       "--scheduler", cluster.scheduler_address, "--json", "--out", tmp_path)
+    assert code == 0
+    summary = json.loads(out, parse_constant=lambda c: pytest.fail(f"non-strict JSON: {c}"))
+    draws = np.array([s["damping.modal_ratio"] for s in sw.monte_carlo_samples([sw.parse_vary(vary)], 10, 3)])
+    rows = sweep_rows(tmp_path)
+    assert [r["sample"] for r in rows] == list(range(10))
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert 0 < len(failed) == int(np.sum(draws < 0)) == summary["n_failed"]
+    for r in failed:
+        assert r["reason"].startswith("ModelFileError: [damping] modal_ratio = -")
+        assert r["stability"] is None and r["residual_tip_rms_m"] is None
+    assert summary["n_stable"] <= 10 - len(failed)
+
+
+def test_diverged_sample_is_failed_with_its_verdict(model):
+    # the modal-state LQR on a 0.5 kg payload it was not designed for: |z| = 1.06 per sample; with no
+    # effective saturation 15 s of it overflow (1.06^15000), which is a failed row, never numbers
+    arm = load_arm(model)
+    setup = sw.make_setup(arm, "lqr", spec=dataclasses.replace(arm.controls["lqr"], t_end=15.0))
+    row = sw.evaluate_sample(setup, 4, {"arm.tip_mass": 0.5, "control.torque_max": 1e300})
+    assert row["status"] == "failed" and row["reason"].startswith("FloatingPointError: diverged: non-finite")
+    assert row["stability"] == "unstable" and row["max_abs_z"] > 1.05 and row["residual_tip_rms_m"] is None
+
+
+def test_workers_run_one_blas_thread(cluster):
+    with Client(cluster.scheduler_address) as client:
+        env = client.run(lambda: os.environ.get("OPENBLAS_NUM_THREADS"))
+    assert set(env.values()) == {"1"}
+
+
+def test_killed_worker_loses_no_row(model, cluster, tmp_path):
+    arm = load_arm(model)
+    spec = dataclasses.replace(arm.controls["lqg"], t_end=2.0)
+    setup = sw.make_setup(arm, "lqg", spec=spec)
+    samples = sw.grid_samples([sw.parse_vary("arm.tip_mass=0:0.4:16")])
+    address = cluster.scheduler_address
+    reference = sw.run_sweep(setup, samples, tmp_path / "ref", scheduler=address, batch_size=1, progress=False)
+    with Client(address) as client:
+        pids = client.run(os.getpid)
+    victim = max(pids.values())
+    killed = []
+
+    def kill_once(n_rows):
+        if not killed:
+            os.kill(victim, signal.SIGKILL)
+            killed.append(n_rows)
+
+    result = sw.run_sweep(setup, samples, tmp_path / "kill", scheduler=address, batch_size=1, progress=False,
+                          on_rows=kill_once)
+    assert killed and killed[0] < len(samples)
+    assert [r["sample"] for r in result.rows] == list(range(len(samples)))
+    assert (tmp_path / "kill" / "sweep.csv").read_bytes() == (tmp_path / "ref" / "sweep.csv").read_bytes()
+    assert reference.rows == result.rows
+    with Client(address) as client:  # the nanny restarted it: the cluster is whole again for later tests
+        client.wait_for_workers(2, timeout=30)
+
+
+def test_external_scheduler_and_workers(capsys, model, tmp_path):
+    dask_cli = Path(sys.executable).with_name("dask")
+    # workers without a nanny start twice as fast; then the environment pins BLAS, as a user would
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                       "--scheduler-file", file], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        deadline = time.monotonic() + 30
+        while not file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for _ in range(2):
+            procs.append(subprocess.Popen([dask_cli, "worker", address, "--nthreads", "1", "--host", "127.0.0.1",
+                                           "--no-dashboard", "--no-nanny"], env=env, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL))
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+        code, out, _ = run(capsys, "sweep", model, "--design", "lqr", "--vary", "arm.tip_mass=0:0.3:4", "--json",
+                           "--scheduler", address, "--out", tmp_path / "ext")
+        assert code == 0
+        summary = json.loads(out)
+        assert summary["scheduler"] == address and summary["workers"] == 2 and summary["n_samples"] == 4
+        assert [r["sample"] for r in sweep_rows(tmp_path / "ext")] == [0, 1, 2, 3]
+        assert all(r["status"] == "ok" for r in sweep_rows(tmp_path / "ext"))
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def test_unreachable_scheduler_is_one_line(capsys, model, tmp_path):
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        code, _, err = run(capsys, "sweep", model, "--design", "lqr", "--vary", "arm.tip_mass=0:0.3:2",
+                           "--scheduler", "tcp://127.0.0.1:9", "--out", tmp_path)
+    assert code == 2 and err.startswith("flexctrl: error: --scheduler 'tcp://127.0.0.1:9': cannot connect")
+
+
+def test_outputs_png_summary_and_strict_json(capsys, model, cluster, tmp_path):
+    code, out, _ = run(capsys, "sweep", model, "--design", "lqg", "--vary", "arm.tip_mass=0:1:3",
+                       "--vary", "arm.youngs_modulus=1.8e11:2.2e11:2", "--scheduler", cluster.scheduler_address,
+                       "--out", tmp_path)
+    assert code == 0 and "worst: sample" in out
+    assert (tmp_path / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((tmp_path / "summary.json").read_text(),
+                         parse_constant=lambda c: pytest.fail(f"non-strict JSON: {c}"))
+    for key in ("n_samples", "n_stable", "stable_fraction", "stable_fraction_ci95", "worst", "wall_time_s",
+                "workers", "scheduler"):
+        assert key in summary
+    rows = sweep_rows(tmp_path)
+    z = [r["max_abs_z"] for r in rows]
+    assert summary["worst"]["values"]["arm.tip_mass"] == rows[int(np.argmax(z))]["arm.tip_mass"]
+    assert summary["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no temporary files left
+
+
+def test_plan_sweep_nominal_row_is_the_plan_replay(capsys, model, cluster, tmp_path):
+    code, out, _ = run(capsys, "plan", model, "--angle", "0.5", "--time", "2.5", "--json")
+    replay = json.loads(out)["replay"]["plan"]
+    # flexctrl plan replays every move until the longest (ZVD: T + one period of mode 1) + 2 s
+    omega1 = modal_analysis(assemble(load_arm(model)), method="dense").flexible_omega[0]
+    t_end = float(2.5 + 2 * np.pi / omega1 + 2.0)
+    code, out, _ = run(capsys, "sweep", model, "--design", "plan", "--angle", "0.5", "--time", "2.5",
+                       "--t-end", repr(t_end), "--vary", "arm.tip_mass=0:0:1", "--scheduler",
+                       cluster.scheduler_address, "--json", "--out", tmp_path)
+    assert code == 0 and json.loads(out)["n_stable"] is None  # an open-loop plan has no loop to judge
+    (row,) = sweep_rows(tmp_path)
+    # the same Newmark replay (dt = 1e-5, move + 2 s); the residual window may differ by the one
+    # sample at t = T (round-off in k dt), which moves the RMS by ~1e-4 relative
+    assert_allclose(row["residual_tip_rms_m"], replay["residual_tip_rms_m"], rtol=1e-3)
+    assert_allclose(row["residual_tip_peak_m"], replay["residual_tip_peak_m"], rtol=1e-3)
+    assert_allclose(row["final_hub_angle_error_rad"] + 0.5, replay["final_hub_angle_rad"], rtol=1e-9)
+    assert row["stability"] is None and row["status"] == "ok"
