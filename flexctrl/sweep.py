@@ -46,12 +46,13 @@ import numpy as np
 
 from ._io import atomic_write
 from .closed_loop import move_metrics, verify_move
-from .design import design_controller, full_order_poles
+from .design import design_controller
 from .fe import assemble
 from .modal import modal_analysis
 from .model import Arm, ControlSpec, Damping, ModelFileError
 from .planner import plan_move
 from .simulation import simulate
+from .stability import closed_loop_verdict
 from .torque import TorqueProfile
 
 __all__ = [
@@ -503,12 +504,6 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     return SweepSetup(design, arm, spec=spec, controller=controller, redesign=redesign)
 
 
-def _verdict(fe, controller, modes, delay) -> tuple[str, float]:
-    """Three-way verdict of the full-order loop (until flexctrl.stability lands: |z| < 1)."""
-    z = float(np.abs(full_order_poles(fe, controller, modes=modes, delay=delay)).max())
-    return ("stable" if z < 1.0 else "unstable"), z
-
-
 def _row_metrics(metrics: Mapping[str, float], target: float) -> dict:
     out = {k: metrics[k] for k in ("residual_tip_rms_m", "residual_tip_peak_m", "settling_time_s", "peak_torque_nm",
                                    "peak_tip_deflection_m", "energy_j")}
@@ -542,7 +537,8 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
         controller = design_controller(fe, spec, modes).controller
     else:
         controller = setup.controller.build(spec.sample_time)
-    row["stability"], row["max_abs_z"] = _verdict(fe, controller, modes, spec.delay)
+    verdict = closed_loop_verdict(fe, controller, modes=modes, delay=spec.delay)
+    row["stability"], row["max_abs_z"] = verdict.stability, verdict.max_abs_z
     closed, metrics = verify_move(fe, controller, spec, modes)
     _require_finite(closed.y, metrics, f" (full-order max |z| = {row['max_abs_z']:.6g})")
     row.update(_row_metrics(metrics, spec.target))
