@@ -22,7 +22,7 @@ _EXPORTS = {
     "fe": ("OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve"),
     "modal": ("DENSE_LIMIT", "ModalResult", "modal_analysis"),
     "newmark": ("ModalPropagator", "Newmark", "modal_amplification", "newmark_parameters"),
-    "simulation": ("SimulationResult", "simulate", "time_grid"),
+    "simulation": ("SimulationResult", "auto_method", "simulate", "time_grid"),
     "nonlinear": ("NONLINEAR_OUTPUTS", "NewtonError", "NonlinearModel", "NonlinearResult", "linearity_verdict",
         "nonlinear_model", "simulate_nonlinear", "spinning_frequencies"),
     "theory": ("uniform_arm_frequencies",),
@@ -75,6 +75,7 @@ sys.modules[__name__].__class__ = _Package
 __all__ = [
     "Arm",
     "assemble",
+    "auto_method",
     "bangbang_plan",
     "bundled_model",
     "ClosedLoopResult",

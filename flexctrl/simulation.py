@@ -4,13 +4,19 @@
 model with the Newmark/HHT-α scheme of :mod:`flexctrl.newmark`.  Damping is
 classical, so the scheme decouples exactly in the complete modal basis:
 
-- ``method="modal"`` (default up to :data:`flexctrl.modal.DENSE_LIMIT`
-  elastic DOFs): the scheme's own per-mode recurrences, summed.  A load
+- ``method="modal"``: the scheme's own per-mode recurrences, summed.  A load
   history known in advance is applied by convolution with the recurrences'
   exact impulse responses (time-blocked matrix products and one FFT), which is
-  the same discrete solution as stepping, without a Python loop.
+  the same discrete solution as stepping, without a Python loop.  Its cost is
+  the dense eigen-solve, ~N³, plus ~N per step.
 - ``method="physical"``: the :class:`flexctrl.newmark.Newmark` stepper on the
-  sparse physical matrices, for meshes too large for a full modal basis.
+  sparse physical matrices, ~N per step in a Python loop, for fine meshes
+  and short runs.
+
+``method="auto"`` picks the cheaper of the two for the size and the number of
+steps (:func:`auto_method`, a cost model measured on both), so there is no jump
+in run time at any mesh size; modal damping, ``scheme="exact"`` and a given
+complete modal basis always take the modal path.
 
 The torque is sampled as cell means (:func:`flexctrl.torque.sample_torque`), so
 a bang-bang switch keeps its impulse.  The rigid-arm reference of the paper's
@@ -30,12 +36,50 @@ import numpy as np
 import scipy.sparse as sp
 
 from .fe import OUTPUTS, FEModel
-from .modal import DENSE_LIMIT, ModalResult, modal_analysis
+from .modal import ModalResult, modal_analysis
 from .newmark import (Newmark, defective_modes, diagonal_poles, memoryless, modal_amplification, newmark_parameters,
                       zoh_amplification)
 from .torque import TorqueProfile, sample_torque
 
-__all__ = ["SimulationResult", "initial_undershoot", "simulate", "time_grid"]
+__all__ = ["SimulationResult", "auto_method", "initial_undershoot", "simulate", "time_grid"]
+
+# Cost model of the two methods [s], n = DOFs, n_t = steps, fitted to single-thread OpenBLAS runs
+# (2 s at 1e-4 and 0.5 s at 1e-4, 100-800 elements, this 2-core box): the dense eigen-solve
+# 0.30 s at 801 DOFs and 2.1 s at 1601 (~N³), the modal convolution ~2.4e-8 s per DOF-step, the
+# physical stepper 0.22 ms per step at 801 DOFs and 0.37 ms at 1601.
+_EIGEN_S_PER_DOF3 = 5.5e-10
+_CONVOLUTION_S_PER_DOF_STEP = 2.4e-8
+_STEPPER_S_PER_STEP = 7.0e-5
+_STEPPER_S_PER_DOF_STEP = 1.9e-7
+
+
+def auto_method(fe: FEModel, n_steps: int, *, modes: ModalResult | None = None, scheme: str = "newmark") -> str:
+    """The method :func:`simulate` uses with ``method="auto"``: ``"modal"`` or ``"physical"``.
+
+    Modal when it is the only exact choice (modal damping has no physical
+    ``C``; ``scheme="exact"`` is modal) or when a complete basis is given;
+    otherwise whichever the cost model predicts faster: the dense eigen-solve
+    (~N³) and convolution (~N n_t) against the stepper (~N n_t with a larger
+    constant and a fixed cost per step).
+
+    Parameters
+    ----------
+    fe : FEModel
+    n_steps : int
+        Time steps of the run.
+    modes : ModalResult, optional
+    scheme : str
+
+    Returns
+    -------
+    str
+    """
+    if (modes is not None and modes.complete) or fe.C is None or scheme == "exact":
+        return "modal"
+    n = fe.n_dof
+    modal = _EIGEN_S_PER_DOF3 * n**3 + _CONVOLUTION_S_PER_DOF_STEP * n * n_steps
+    physical = (_STEPPER_S_PER_STEP + _STEPPER_S_PER_DOF_STEP * n) * n_steps
+    return "modal" if modal <= physical else "physical"
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,7 +389,7 @@ def simulate(
         on the grid are exact); no period error at any ``ω dt``, modal method
         only, no ``states`` or ``energy``.
     method : {"auto", "modal", "physical"}
-        See the module docstring.
+        See the module docstring; ``auto`` is :func:`auto_method`.
     outputs : sequence of str
         Names from :data:`flexctrl.OUTPUTS` to record.
     states : bool
@@ -382,7 +426,7 @@ def simulate(
         if v.shape != (n,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} has shape {v.shape}: expected {n} finite values (n_dof)")
     if method == "auto":
-        method = "modal" if (modes is not None and modes.complete) or n - 1 <= DENSE_LIMIT else "physical"
+        method = auto_method(fe, t.size - 1, modes=modes, scheme=scheme)
     if scheme == "exact" and (method == "physical" or states or energy):
         raise ValueError("scheme = 'exact': expected method='modal' without states or energy "
                          "(those come from the Newmark stepper)")

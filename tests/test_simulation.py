@@ -288,3 +288,31 @@ def test_memoryless_poles_are_exactly_the_instantaneous_accelerations():
     zero = memoryless(poles["lam"])
     assert_allclose(np.bincount(poles["mode"][zero], minlength=omega.size), 1)  # one zero pole per mode
     assert_allclose(np.abs(poles["lam"][~zero]), 1.0, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("elements", [400, 401])
+def test_auto_method_has_no_cliff_at_the_old_dense_limit(elements):
+    """Issue 14: 401 elements used to switch to the physical stepper, 9.7x slower; both sides now take one path."""
+    fe = paper_fe(elements=elements, damping=fc.Damping(rayleigh=(0.0, 1e-6)))
+    assert fc.auto_method(fe, 20_000) == "modal"  # the paper's 2 s at 1e-4
+
+
+def test_modal_damping_and_the_exact_scheme_always_take_the_modal_path():
+    fine = paper_fe(elements=600, damping=fc.Damping(modal_ratio=(0.01,)))
+    assert fine.C is None and fc.auto_method(fine, 10) == "modal"  # no physical C exists
+    rayleigh = paper_fe(elements=600, damping=fc.Damping(rayleigh=(0.0, 1e-6)))
+    assert fc.auto_method(rayleigh, 10) == "physical"  # ten steps: not worth an eigen-solve of 1201 DOFs
+    assert fc.auto_method(rayleigh, 10, scheme="exact") == "modal"
+
+
+def test_a_modal_damped_arm_above_the_old_dense_limit_simulates():
+    """Above 800 elastic DOFs simulate used to refuse modal damping (the physical stepper needs C)."""
+    fe = paper_fe(elements=401, damping=fc.Damping(modal_ratio=(0.02,)))
+    modes = fc.modal_analysis(fe, method="dense")
+    assert fc.auto_method(fe, 20) == "modal"
+    r = fc.simulate(fe, BANGBANG, 0.02, 1e-3, modes=modes)
+    MPhi = fe.M @ modes.shapes
+    physical = dataclasses.replace(fe, C=sp.csr_array((MPhi * modes.modal_damping) @ MPhi.T))
+    b = fc.simulate(physical, BANGBANG, 0.02, 1e-3, method="physical")  # the same damping as a matrix
+    for name in ("hub_angle", "tip_position"):
+        assert_allclose(r.y[name], b.y[name], rtol=0, atol=1e-8 * np.abs(b.y[name]).max())
