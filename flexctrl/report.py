@@ -143,8 +143,36 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
                                                  modes=modes)
         plot_plan_replays(fe, p, angle, stage / "plan_comparison.png", runs)
         write_csv(stage / "plan.csv", p.table())
+    summary["sweep"] = _sweep(arm, stage, log)
     log("[6/6] report")
     return summary
+
+
+def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
+    """Robustness: the bundled LQG, designed once, on payload x stiffness (Dask, local workers)."""
+    from .sweep import payload_stiffness_sweep
+
+    specs = [c for c in arm.controls.values() if c.design == "lqg"]
+    spec = specs[0] if specs else ControlSpec(name="lqg", design="lqg")
+    log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
+    return payload_stiffness_sweep(arm, spec, stage).summary()
+
+
+def _sweep_html(summary: dict, stage: Path) -> str:
+    s = summary.get("sweep")
+    if not s:
+        return ""
+    fraction = "—" if s["stable_fraction"] is None else (
+        f"{100 * s['stable_fraction']:.0f} % not unstable (95 % CI {100 * s['stable_fraction_ci95'][0]:.0f}–"
+        f"{100 * s['stable_fraction_ci95'][1]:.0f} %)")
+    worst = s["worst"]
+    worst_text = "" if worst is None else (
+        "; worst: " + ", ".join(f"{k} = {v:.4g}" for k, v in worst["values"].items())
+        + f" ({_fmt(worst['metrics']['stability'])}, max |z| {_fmt(worst['metrics']['max_abs_z'])})")
+    return (f"<h2>Robustness: one design, many arms</h2><p>The LQG designed once on the nominal model, verified on "
+            f"the full FE model of {s['n_samples']} perturbed arms (tip payload 0 to the beam's mass × Young's modulus "
+            f"±10 %), on {s['workers']} Dask workers in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
+            f" Rows in <code>sweep.csv</code>.</p>{_img(stage, 'sweep.png', 'Residual tip RMS over payload and stiffness; red: the stability boundary')}")
 
 
 def _img(stage: Path, name: str, caption: str) -> str:
@@ -238,5 +266,6 @@ def _html(summary: dict, stage: Path) -> str:
 <table><tr><th>move</th><th>duration [s]</th><th>residual tip RMS [m]</th><th>residual tip peak [m]</th>
 <th>final hub angle [rad]</th></tr>{''.join(plan_rows)}</table>
 {_img(stage, 'plan_comparison.png', 'CasADi plan against bang-bang and ZV/ZVD shaping (Newmark replay)')}
+{_sweep_html(summary, stage)}
 </body></html>
 """

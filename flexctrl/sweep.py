@@ -69,6 +69,7 @@ __all__ = [
     "make_setup",
     "monte_carlo_samples",
     "parse_vary",
+    "payload_stiffness_sweep",
     "perturb",
     "read_rows",
     "run_sweep",
@@ -870,8 +871,7 @@ class SweepResult:
         """The ``flexctrl sweep --json`` object (strict JSON: ``None``, never NaN)."""
         return {**summarize(self.rows, self.keys, self.design), "wall_time_s": self.wall_time_s,
                 "workers": self.workers, "scheduler": self.scheduler, "computed": self.computed,
-                "compute_s": self.compute_s, "engine_overhead": _finite(self.engine_overhead),
-                "csv": str(self.csv_path)}
+                "compute_s": self.compute_s, "engine_overhead": _finite(self.engine_overhead)}
 
 
 def _batches(todo: Sequence[int], workers: int, batch_size: int | None) -> list[list[int]]:
@@ -1044,3 +1044,37 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
             "metrics": {m: (worst[m] if m == "stability" else _finite(worst[m])) for m in METRICS},
         },
     }
+
+
+def payload_stiffness_sweep(arm: Arm, spec: ControlSpec, out: str | Path, *, payloads: int = 5, stiffnesses: int = 3,
+                            workers: int | None = None, progress: bool = False) -> SweepResult:
+    """The demo's sweep: a controller designed once, on payloads up to the beam's mass × Young's modulus ±10 %.
+
+    Parameters
+    ----------
+    arm : Arm
+        Nominal arm (uniform Young's modulus: ``arm.youngs_modulus`` sets every segment).
+    spec : ControlSpec
+        The design (LQR/LQG) and its move.
+    out : str or Path
+        Folder for ``sweep.csv`` and ``sweep.png``.
+    payloads, stiffnesses : int
+        Grid points of ``arm.tip_mass`` (0 … the beam's mass) and ``arm.youngs_modulus`` (0.9 … 1.1 × nominal).
+    workers : int, optional
+        Local workers (default: one per core).
+    progress : bool
+
+    Returns
+    -------
+    SweepResult
+    """
+    from .plots import plot_sweep
+
+    E = arm.segments[0].youngs_modulus
+    varies = [Vary("arm.tip_mass", "linear", 0.0, arm.mass, payloads),
+              Vary("arm.youngs_modulus", "linear", 0.9 * E, 1.1 * E, stiffnesses)]
+    check_varies(arm, spec, varies)
+    result = run_sweep(make_setup(arm, spec.design, spec=spec), grid_samples(varies), out, workers=workers,
+                       progress=progress)
+    plot_sweep(result, Path(out) / "sweep.png")
+    return result

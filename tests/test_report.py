@@ -13,7 +13,7 @@ FILES = ("report.html", "summary.json", "mode_shapes.png", "bode_hub_angle.png",
          "pzmap_hub_angle.png", "pzmap_tip_position.png", "response.csv", "fig5_rigid_motion.png",
          "fig6_tip_displacement.png", "fig7_hub_rotation.png", "control_lqr.png", "control_lqg.png",
          "sensitivity_lqr.png", "sensitivity_lqg.png",
-         "plan_comparison.png", "plan.csv")
+         "plan_comparison.png", "plan.csv", "sweep.csv", "sweep.png")
 
 
 @pytest.fixture(scope="module")
@@ -70,3 +70,28 @@ def test_a_failing_demo_leaves_no_report(tmp_path, write_model, capsys):
     assert code == 2 and "n_modes = 9: expected at most 8" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_demo_sweep_rows_and_worst_sample(demo):
+    # the report's robustness summary is the sweep.csv it ships; its worst loop checked directly
+    import dataclasses
+
+    import numpy as np
+
+    from flexctrl.sweep import read_rows
+
+    out, summary = demo
+    s = summary["sweep"]
+    _, rows = read_rows(out / "sweep.csv")
+    assert s["n_samples"] == len(rows) == 15 and s["n_failed"] == 0
+    assert s["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
+    arm = fc.load_arm(PAPER)
+    values = s["worst"]["values"]
+    segments = tuple(dataclasses.replace(g, youngs_modulus=values["arm.youngs_modulus"]) for g in arm.segments)
+    truth = fc.assemble(dataclasses.replace(arm, tip_mass=values["arm.tip_mass"], segments=segments))
+    spec = next(c for c in arm.controls.values() if c.design == "lqg")  # the demo's LQG
+    controller = fc.design_controller(fc.assemble(arm), spec).controller
+    # an eigen-solve of the same loop by another route: equal to round-off
+    assert_allclose(s["worst"]["metrics"]["max_abs_z"], np.abs(fc.full_order_poles(truth, controller)).max(),
+                    rtol=1e-9)
+    assert s["worst"]["metrics"]["max_abs_z"] == max(r["max_abs_z"] for r in rows)
