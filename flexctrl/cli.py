@@ -13,16 +13,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
+import signal
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from ._io import write_csv
+from ._io import StagedOutput, json_dumps, write_csv
+from .limits import check_elements, check_intervals, check_move_time, check_replay, check_steps, rigid_move_time
 from .fe import FEModel, assemble
 from .model import Arm, ControlSpec, ModelFileError, bundled_model, load_arm
 from .modal import ModalResult, modal_analysis
@@ -79,7 +81,20 @@ def modal_table(modes: ModalResult, n_show: int) -> str:
 
 def _load(args: argparse.Namespace) -> Arm:
     path = args.model if args.model is not None else bundled_model()
-    return load_arm(path, elements=getattr(args, "elements", None))
+    elements = getattr(args, "elements", None)
+    if elements is not None:
+        check_elements(elements, name="--elements", warn=False)
+    return load_arm(path, elements=elements)
+
+
+def _num(x: float | None) -> str:
+    """A number for the text output; ``None`` (no such quantity) as "none"."""
+    return "none" if x is None else f"{x:.3g}"
+
+
+def _key(option: str, given: object, where: str) -> str:
+    """How a message names a value: the option if the user gave it, else the model-file key."""
+    return option if given is not None else where
 
 
 def cmd_modes(args: argparse.Namespace) -> int:
@@ -89,10 +104,12 @@ def cmd_modes(args: argparse.Namespace) -> int:
     if args.out:
         from .plots import plot_mode_shapes
 
-        plot_mode_shapes(modes, Path(args.out) / "mode_shapes.png")
+        with StagedOutput(args.out, label="--out") as stage:
+            plot_mode_shapes(modes, stage / "mode_shapes.png")
+            stage.publish()
     if args.json:
         flex = modes.flexible_omega
-        print(json.dumps({
+        print(json_dumps({
             "model": str(arm.source),
             "name": arm.name,
             "elements": fe.n_elements,
@@ -118,6 +135,11 @@ def _scenario_run(arm: Arm, args: argparse.Namespace, progress: bool) -> tuple[F
     sc = arm.scenarios[name]
     t_end = args.t_end if args.t_end is not None else sc.t_end
     dt = args.dt if args.dt is not None else sc.dt
+    where = f"[scenario.{name}] "
+    check_steps(t_end, dt, rows=len(PLANT_OUTPUTS) + 3, dt_name=_key("--dt", args.dt, where + "dt"),
+                t_end_name=_key("--t-end", args.t_end, where + "t_end"))
+    if dt > t_end:
+        raise ValueError(f"{_key('--dt', args.dt, where + 'dt')} {dt:g}: expected dt <= t_end = {t_end:g} s")
     fe = assemble(arm)
     return fe, simulate(fe, sc.torque, t_end, dt, progress=progress), name
 
@@ -127,22 +149,24 @@ def simulation_summary(result: SimulationResult, fe: FEModel, scenario: str) -> 
     return {"scenario": scenario, "elements": fe.n_elements, "n_dof": fe.n_dof, **result.summary()}
 
 
-def _write_simulation(fe: FEModel, result: SimulationResult, out: Path) -> list[Path]:
+def _write_simulation(fe: FEModel, result: SimulationResult, out: str) -> list[Path]:
     from .plots import plot_paper_figures
 
-    files = [write_csv(out / "response.csv", result.table())]
-    files += plot_paper_figures(result, out, fe.arm.length, title=fe.arm.name).values()
-    return files
+    with StagedOutput(out, label="--out") as stage:
+        files = [write_csv(stage / "response.csv", result.table())]
+        files += plot_paper_figures(result, stage.path, fe.arm.length, title=fe.arm.name).values()
+        stage.publish()
+    return [stage.final(f) for f in files]
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     arm = _load(args)
     fe, result, name = _scenario_run(arm, args, progress=not args.json)
-    files = _write_simulation(fe, result, Path(args.out)) if args.out else []
+    files = _write_simulation(fe, result, args.out) if args.out else []
     summary = simulation_summary(result, fe, name)
     if args.json:
         summary["files"] = [str(f) for f in files]
-        print(json.dumps(summary))
+        print(json_dumps(summary))
     else:
         for key, value in summary.items():
             print(f"{key:>20}: {value}")
@@ -151,13 +175,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plant_orders(fe: FEModel, n_modes: int | None) -> tuple[int, int]:
+def _check_n_modes(fe: FEModel, n_modes: int | None) -> None:
     n_max = fe.n_dof - 1
-    k = 4 if n_modes is None else n_modes
-    if k > n_max:
-        raise ValueError(f"--n-modes {k}: expected at most {n_max} (the flexible DOFs of this "
+    if n_modes is not None and n_modes > n_max:
+        raise ValueError(f"--n-modes {n_modes}: expected at most {n_max} (the flexible DOFs of this "
                          f"{fe.n_elements}-element model)")
-    return k, n_max
+
+
+def _plant_orders(fe: FEModel, n_modes: int | None) -> tuple[int, int]:
+    _check_n_modes(fe, n_modes)
+    return 4 if n_modes is None else n_modes, fe.n_dof - 1
 
 
 def cmd_bode(args: argparse.Namespace) -> int:
@@ -166,11 +193,13 @@ def cmd_bode(args: argparse.Namespace) -> int:
     fe = assemble(_load(args))
     k, _ = _plant_orders(fe, args.n_modes)
     orders = sorted({1, max(1, k // 2), k})
-    path = plot_bode(fe, args.output, Path(args.out) / f"bode_{args.output}.png", orders=tuple(orders),
-                     static_correction=args.static_correction)
     from .analysis import reduction_report
 
     report = reduction_report(fe, orders, outputs=[args.output], static_correction=args.static_correction)
+    with StagedOutput(args.out, label="--out") as stage:
+        path = stage.final(plot_bode(fe, args.output, stage / f"bode_{args.output}.png", orders=tuple(orders),
+                                     static_correction=args.static_correction))
+        stage.publish()
     lo, hi = report["band_rad_s"]
     print(f"reduced plants against the full FE model, torque -> {args.output}, {lo:.4g}..{hi:.4g} rad/s:")
     for k, entry in report["orders"].items():
@@ -187,15 +216,17 @@ def cmd_pzmap(args: argparse.Namespace) -> int:
     modes = modal_analysis(fe, k)
     matrices = plant_matrices(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
     files = []
+    summary = pole_zero_pairs(matrices)
     if args.out:
         from .plant import plant
         from .plots import plot_pzmap
 
         sys = plant(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
-        files.append(plot_pzmap(sys, Path(args.out) / f"pzmap_{args.output}.png", modes=modes))
-    summary = pole_zero_pairs(matrices)
+        with StagedOutput(args.out, label="--out") as stage:
+            files.append(stage.final(plot_pzmap(sys, stage / f"pzmap_{args.output}.png", modes=modes)))
+            stage.publish()
     if args.json:
-        print(json.dumps({"output": args.output, "n_modes": k, "static_correction": args.static_correction,
+        print(json_dumps({"output": args.output, "n_modes": k, "static_correction": args.static_correction,
                           **summary, "files": [str(f) for f in files]}))
     else:
         for kind in ("poles", "zeros"):
@@ -230,7 +261,15 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
 def cmd_control(args: argparse.Namespace) -> int:
     arm = _load(args)
     spec = control_spec(arm, args)
+    where = f"[control.{spec.name}] "
+    check_steps(spec.t_end, spec.dt, rows=2 * len(PLANT_OUTPUTS) + 8, dt_name=where + "dt",
+                t_end_name=_key("--t-end", args.t_end, where + "t_end"))
     fe = assemble(arm)
+    check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end,
+                    target_name=_key("--target", args.target, where + "target"),
+                    torque_name=_key("--torque-max", args.torque_max, where + "torque_max"),
+                    t_end_name=_key("--t-end", args.t_end, where + "t_end"))
+    _check_n_modes(fe, spec.n_modes)
     from .closed_loop import compare_move
     from .design import loop_analysis
     from .plots import plot_move_comparison
@@ -239,26 +278,29 @@ def cmd_control(args: argparse.Namespace) -> int:
     margins = loop_analysis(comparison.design)
     files = []
     if args.out:
-        out = Path(args.out)
-        estimates = {f"{k}_estimate": v for k, v in comparison.estimates.items()}
-        files.append(write_csv(out / "response.csv", {**comparison.closed_loop.table(), **estimates}))
-        files.append(plot_move_comparison(comparison, out / "comparison.png"))
         from .plots import plot_sensitivity
 
-        files.append(plot_sensitivity(margins, out / "sensitivity.png", title=spec.design.upper()))
+        with StagedOutput(args.out, label="--out") as stage:
+            estimates = {f"{k}_estimate": v for k, v in comparison.estimates.items()}
+            files.append(write_csv(stage / "response.csv", {**comparison.closed_loop.table(), **estimates}))
+            files.append(plot_move_comparison(comparison, stage / "comparison.png"))
+            files.append(plot_sensitivity(margins, stage / "sensitivity.png", title=spec.design.upper()))
+            stage.publish()
+        files = [stage.final(f) for f in files]
     summary = comparison.summary(margins)
     summary["files"] = [str(f) for f in files]
     if args.json:
-        print(json.dumps(summary))
+        print(json_dumps(summary))
     else:
         print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
               f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
               f"{1 / spec.sample_time:g} Hz, verified on {fe.n_elements} elements; {stability_line(summary)}")
         for key in summary["closed_loop"]:
             print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
-        print(f"residual vibration reduced {summary['vibration_reduction']:.3g}x; at the plant input: gain margin "
-              f"{summary['gain_margin']}, phase margin {summary['phase_margin_deg']:.3g} deg, "
-              f"max |S| {summary['peak_sensitivity']:.3g}")
+        reduction = summary["vibration_reduction"]
+        print(f"residual vibration {'reduced ' + format(reduction, '.3g') + 'x' if reduction is not None else 'none open loop'}"
+              f"; at the plant input: gain margin {_num(summary['gain_margin'])}, phase margin "
+              f"{_num(summary['phase_margin_deg'])} deg, max |S| {_num(summary['peak_sensitivity'])}")
         for f in files:
             print(f"wrote {f}")
     return 1 if summary["stability"] == "unstable" else 0
@@ -287,7 +329,10 @@ def plan_options(fe: FEModel, args: argparse.Namespace) -> dict:
     # minimum time: the free-time problem's exact flows oscillate in T, so fewer modes keep IPOPT fast
     # and out of local minima; fixed time: up to 8 modes, so mesh modes are left at rest too
     default_modes = 4 if args.min_time else 8
-    n_modes = min(args.n_modes if args.n_modes is not None else default_modes, fe.n_dof - 1)
+    _check_n_modes(fe, args.n_modes)
+    n_modes = args.n_modes if args.n_modes is not None else min(default_modes, fe.n_dof - 1)
+    check_intervals(args.intervals, 2 * (n_modes + 1), free_time=args.min_time, name="--intervals",
+                    n_modes_name="--n-modes")
     options = {"torque_max": args.torque_max, "torque_rate_max": args.torque_rate_max, "n_modes": n_modes,
                "intervals": args.intervals}
     if args.min_time:
@@ -302,6 +347,9 @@ def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
 
     options = plan_options(fe, args)
     n_modes = options["n_modes"]
+    duration = args.time if args.time is not None else rigid_move_time(args.angle, fe.hub_axis_inertia, args.torque_max)
+    check_replay(duration, modes.flexible_omega[0], duration_name=f"--time {args.time:g}" if args.time is not None
+                 else f"--angle {args.angle:g} with --torque-max {args.torque_max:g} (at least the rigid bang-bang)")
     plan = plan_move(fe, args.angle, modes=modes, **options)
     replay = runs = None
     if plan.status == "optimal":
@@ -319,15 +367,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
     plan, replay, runs = run_plan(fe, args, modes)
     files = []
     if args.out and plan.status == "optimal":
-        out = Path(args.out)
-        files.append(write_csv(out / "plan.csv", plan.table()))
         from .plots import plot_plan_replays
 
-        files.append(plot_plan_replays(fe, plan, args.angle, out / "plan_comparison.png", runs))
+        with StagedOutput(args.out, label="--out") as stage:
+            files.append(write_csv(stage / "plan.csv", plan.table()))
+            files.append(plot_plan_replays(fe, plan, args.angle, stage / "plan_comparison.png", runs))
+            stage.publish()
+        files = [stage.final(f) for f in files]
     summary = {**plan.summary(), "replay": replay}
     summary["files"] = [str(f) for f in files]
     if args.json:
-        print(json.dumps(summary))
+        print(json_dumps(summary))
     else:
         print(f"plan: {plan.status} ({plan.solver_status}), T = {plan.final_time_s:.4f} s, "
               f"{plan.iterations} IPOPT iterations in {plan.solve_time_s:.3f} s, peak torque "
@@ -401,9 +451,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     files = [result.csv_path, plot_sweep(result, out / "sweep.png")]
     summary = result.summary()
     summary["files"] = [str(f) for f in files] + [str(out / "summary.json")]
-    write_text(out / "summary.json", json.dumps(summary, indent=1))
+    write_text(out / "summary.json", json_dumps(summary, indent=1))
     if args.json:
-        print(json.dumps(summary))
+        print(json_dumps(summary))
         return 0
     how = "designed per sample" if args.redesign else "designed once on the nominal model"
     print(f"{args.design.upper()} {how}, checked on {summary['n_samples']} perturbed full models "
@@ -430,7 +480,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .report import run_demo
 
     model = args.model if args.model is not None else bundled_model()
-    summary = run_demo(model, args.out)
+    summary = run_demo(model, args.out, label="--out")
     m = summary["modes"]
     print(f"{summary['name']}: {summary['elements']} elements, {summary['n_dof']} DOFs")
     print(f"{'mode':>4} {'omega [rad/s]':>15} {'closed form':>15} {'rel. error':>11}")
@@ -442,7 +492,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"open loop ({sim['scenario']}): {sim['steps']} Newmark steps in {sim['wall_time_s']:.3f} s; "
               f"tip final {sim['tip_position_final']:.4e} m, rigid arm {sim['rigid_angle_final']:.4e} rad")
     for design, c in summary["control"].items():
-        print(f"{design.upper()}: {stability_line(c)}; residual vibration {c['vibration_reduction']:.3g}x below "
+        print(f"{design.upper()}: {stability_line(c)}; residual vibration {_num(c['vibration_reduction'])}x below "
               "the rigid bang-bang")
     plan = summary["plan"]
     print(f"plan: {plan['status']}, T = {plan['final_time_s']:.3f} s, solved in {plan['solve_time_s']:.3f} s")
@@ -561,15 +611,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"flexctrl: warning: {message}", file=sys.stderr)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is so that it unwinds like Ctrl-C (staging folders removed)."""
+
+
+def _terminate(signum, frame) -> None:
+    raise _Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``flexctrl`` console script."""
+    """Entry point of the ``flexctrl`` console script.
+
+    Returns 0 on success, 1 for a verdict the command reports as a failure
+    (an unstable loop, an infeasible plan), 2 for a refused request (one line
+    ``flexctrl: error: …`` on stderr), 130 on Ctrl-C and 143 on SIGTERM.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = signal.getsignal(signal.SIGTERM)
+    handler_set = False
     try:
-        return args.run(args)
-    except (ModelFileError, ValueError, OSError) as exc:
-        print(f"flexctrl: error: {exc}", file=sys.stderr)
+        signal.signal(signal.SIGTERM, _terminate)
+        handler_set = True
+    except ValueError:  # not the main thread: leave SIGTERM alone
+        pass
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return args.run(args)
+    except (ModelFileError, ValueError, TypeError, OSError, MemoryError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if isinstance(exc, MemoryError):
+            message = f"out of memory: {message}: ask for a smaller problem"
+        print(f"flexctrl: error: {message}", file=sys.stderr)
         return 2
+    except _Terminated:
+        print("flexctrl: terminated (SIGTERM)", file=sys.stderr)
+        return 143
+    except KeyboardInterrupt:
+        print("flexctrl: interrupted (Ctrl-C)", file=sys.stderr)
+        return 130
+    finally:
+        if handler_set:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

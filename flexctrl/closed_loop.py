@@ -26,8 +26,10 @@ from types import MappingProxyType
 import control
 import numpy as np
 
+from ._validate import expect_type, finite_array
 from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .fe import OUTPUTS, FEModel, assemble
+from .limits import check_move_time, check_steps
 from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
 from .newmark import ModalPropagator
@@ -205,6 +207,8 @@ def simulate_closed_loop(
         A continuous controller, a sample time that ``dt`` does not divide,
         bad limits, noise, delay, or an unknown controller input.
     """
+    expect_type("simulate_closed_loop(fe)", fe, FEModel)
+    expect_type("simulate_closed_loop(controller)", controller, control.StateSpace)
     if not controller.isdtime(strict=True):
         raise ValueError("controller: expected a discrete-time system (dt = the sample time); "
                          "discretise it with control.c2d or design on plant(..., dt=...)")
@@ -221,11 +225,17 @@ def simulate_closed_loop(
         raise ValueError(f"torque_max = {torque_max!r}: expected a torque > 0 [N m]")
     if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
         raise ValueError(f"delay = {delay!r}: expected a whole number of samples >= 0")
+    target = float(finite_array("target", target, shape=()))
+    check_steps(t_end, dt, rows=2 * len(OUTPUTS) + 8, dt_name="dt", t_end_name="t_end")
     names = list(controller.input_labels)
     measured = [n for n in names if n != "target"]
-    noise = np.zeros(len(measured)) if sensor_noise is None else np.broadcast_to(
-        np.asarray(sensor_noise, dtype=float), (len(measured),)).copy()
-    if np.any(~np.isfinite(noise)) or np.any(noise < 0):
+    noise = np.zeros(len(measured)) if sensor_noise is None else np.atleast_1d(
+        finite_array("sensor_noise", sensor_noise))
+    if noise.ndim != 1 or noise.size not in (1, len(measured)):
+        raise ValueError(f"sensor_noise has {noise.size} values for {len(measured)} measured controller inputs "
+                         f"({', '.join(measured)}): expected one, or one per input")
+    noise = np.broadcast_to(noise, (len(measured),)).copy()
+    if np.any(noise < 0):
         raise ValueError(f"sensor_noise = {sensor_noise!r}: expected standard deviations >= 0")
 
     if modes is None or not modes.complete:
@@ -250,12 +260,13 @@ def simulate_closed_loop(
     state_and_input = np.zeros(n_xc + len(names))
     target_idx = names.index("target") if "target" in names else None
     sens_idx = [names.index(n) for n in measured]
-    ff = np.zeros(n_s) if feedforward is None else np.asarray(feedforward, dtype=float)
+    ff = np.zeros(n_s) if feedforward is None else finite_array("feedforward", feedforward)
     if ff.shape != (n_s,):
         raise ValueError(f"feedforward has shape {ff.shape}: expected ({n_s},), one torque per sample")
-    ref = np.zeros((len(measured), n_s)) if reference is None else np.asarray(reference, dtype=float)
+    ref = np.zeros((len(measured), n_s)) if reference is None else finite_array("reference", reference)
     if ref.shape != (len(measured), n_s):
-        raise ValueError(f"reference has shape {ref.shape}: expected ({len(measured)}, {n_s})")
+        raise ValueError(f"reference has shape {ref.shape}: expected ({len(measured)}, {n_s}), one row per "
+                         f"measured input and one column per sample")
     # all the noise up front: the same draws whatever the loop does, so runs are reproducible
     draws = np.random.default_rng(seed).standard_normal((n_s, len(measured))).T * noise[:, None]
     raw = np.empty((len(measured), n_s))
@@ -456,7 +467,9 @@ class MoveComparison:
             "sample_time_s": spec.sample_time,
             "target_rad": spec.target,
             "bangbang_time_s": self.bangbang_time,
-            "vibration_reduction": ol["residual_tip_rms_m"] / max(cl["residual_tip_rms_m"], 1e-300),
+            # no open-loop vibration (a stay-put move): nothing to reduce, no ratio
+            "vibration_reduction": (ol["residual_tip_rms_m"] / max(cl["residual_tip_rms_m"], 1e-300)
+                                    if ol["residual_tip_rms_m"] > 0 else None),
             "wall_time_s": self.closed_loop.wall_time_s,
         }
         if margins is not None:
@@ -503,8 +516,10 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
         :func:`move_metrics`, residual vibration over the last quarter of the run.
     """
     noise = np.asarray(spec.noise_std, dtype=float)
-    n_in = len([n for n in controller.input_labels if n != "target"])
-    noise = np.broadcast_to(noise, (n_in,)) if noise.size in (1, n_in) else noise
+    measured = [n for n in controller.input_labels if n != "target"]
+    if noise.size not in (1, len(measured)):
+        raise ValueError(f"[control.{spec.name}] noise_std has {noise.size} values for {len(measured)} sensors "
+                         f"({', '.join(measured)}): expected one, or one per sensor")
     closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
                                   torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
                                   modes=modes, progress=progress)
@@ -527,12 +542,17 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     -------
     MoveComparison
     """
+    expect_type("compare_move(fe)", fe, FEModel)
+    expect_type("compare_move(spec)", spec, ControlSpec)
+    check_steps(spec.t_end, spec.dt, rows=2 * len(OUTPUTS) + 8)
+    T = check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end)
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
     closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress)
-    T = 2 * math.sqrt(abs(spec.target) * fe.hub_axis_inertia / spec.torque_max)
-    bang = TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T)
+    # staying put (target 0): the open-loop comparison is no torque at all
+    bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
+            else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
     open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
     metrics = {
         "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
@@ -612,6 +632,8 @@ def replay_runs(
         ``{"plan", "bangbang", "zv", "zvd"}``: ``(result, move_end)`` with
         outputs ``tip_position`` and ``hub_angle``, and when the move ends [s].
     """
+    expect_type("replay_runs(fe)", fe, FEModel)
+    expect_type("replay_runs(plan)", plan, Plan)
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     T = plan.final_time_s
@@ -621,6 +643,7 @@ def replay_runs(
     zv, zvd = (input_shaped_plan(bang, w1, zeta1, kind) for kind in ("zv", "zvd"))
     moves = {"plan": (plan.profile(), T), "bangbang": (bang, T), "zv": (zv, zv.duration), "zvd": (zvd, zvd.duration)}
     t_end = t_end if t_end is not None else max(end for _, end in moves.values()) + 2.0
+    check_steps(t_end, dt, rows=4 * 5, dt_name="replay dt", t_end_name="replay t_end")
     return {name: (simulate(fe, profile, t_end, dt, modes=modes, outputs=["tip_position", "hub_angle"]), end)
             for name, (profile, end) in moves.items()}
 

@@ -29,6 +29,7 @@ import numpy as np
 import scipy.linalg as la
 import scipy.signal
 
+from ._validate import expect_type
 from .analysis import frequency_grid
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
@@ -220,6 +221,7 @@ def lqr_weights(
     Q : ndarray, shape (2 (n_modes + 1), 2 (n_modes + 1))
     R : ndarray, shape (1, 1)
     """
+    expect_type("lqr_weights(fe)", fe, FEModel)
     for name, w in (("tip_position", tip_position), ("hub_angle", hub_angle), ("tip_deflection", tip_deflection),
                     ("modal_energy", modal_energy), ("rigid_rate", rigid_rate)):
         if not np.isfinite(w) or w < 0:
@@ -577,6 +579,8 @@ def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: Modal
     -------
     FullOrderLoop
     """
+    expect_type("full_order_loop(fe)", fe, FEModel)
+    expect_type("full_order_loop(controller)", controller, control.StateSpace)
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     names = [n for n in controller.input_labels if n != "target"]
@@ -670,6 +674,8 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
     -------
     Design
     """
+    expect_type("design_controller(fe)", fe, FEModel)
+    expect_type("design_controller(spec)", spec, ControlSpec)
     n_modes = spec.n_modes if spec.n_modes is not None else min(8, fe.n_dof - 1)
     if n_modes > fe.n_dof - 1:
         raise ValueError(f"[control.{spec.name}] n_modes = {n_modes}: expected at most {fe.n_dof - 1} "

@@ -29,6 +29,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .elements import element_mass, element_stiffness, hermite_shape, hermite_shape_dd
+from ._validate import expect_type
+from .limits import check_elements
 from .model import Arm
 
 __all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "scatter_elements"]
@@ -186,7 +188,21 @@ def assemble(arm: Arm) -> FEModel:
     -------
     FEModel
         Sparse ``M, K`` (and Rayleigh ``C``), torque vector ``B`` and output rows.
+
+    Raises
+    ------
+    TypeError
+        ``arm`` is not an :class:`Arm`.
+    ValueError
+        Parameters whose products overflow or vanish (``M`` or ``K`` not finite).
+
+    Warns
+    -----
+    RuntimeWarning
+        Above :data:`flexctrl.limits.ROUNDOFF_ELEMENTS` elements, where round-off dominates.
     """
+    expect_type("assemble(arm)", arm, Arm)
+    check_elements(arm.elements, name=f"{arm.source + ': ' if arm.source else ''}[mesh] elements")
     M_w, K_w, x, le, ei = _assemble_w(arm)
     n_el = le.size
     n_w = 2 * (n_el + 1)

@@ -26,6 +26,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ._validate import expect_type
 from .fe import FEModel
 
 __all__ = ["DENSE_LIMIT", "ModalResult", "modal_analysis"]
@@ -130,6 +131,7 @@ def modal_analysis(
     ValueError
         If ``n_modes`` or ``method`` is out of range, or ``paper_k11 <= 0``.
     """
+    expect_type("modal_analysis(fe)", fe, FEModel)
     n_el_dof = fe.n_dof - 1
     if n_modes is not None and (
         isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= n_el_dof

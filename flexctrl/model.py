@@ -21,7 +21,7 @@ File format (``[arm]`` and ``[mesh]`` are required)::
     [mesh]
     elements = 4
     frame = "chord"         # or "tangent"
-    mass_quadrature = 4     # Gauss points for the element mass
+    mass_quadrature = 4     # Gauss points for the element mass, 4..32
 
     [[segment]]             # optional, instead of [arm] second_moment/area
     length = 0.75           # m; segment lengths add up to [arm] length
@@ -52,6 +52,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from ._validate import expect_type
+from .limits import MAX_QUADRATURE, MIN_QUADRATURE, check_elements
 from .torque import PROFILES, TorqueProfile
 
 __all__ = [
@@ -68,6 +70,12 @@ __all__ = [
 
 FRAMES = ("chord", "tangent")
 
+#: Range of ``sqrt(EI / rhoA) / L^2`` [rad/s] (the paper's arm: 2.2); the first flexible frequency (hinged-free) is ~15x it.
+OMEGA_SCALE = (1e-4, 1e8)
+
+#: Largest payload or hub inertia, as a multiple of the beam's own mass or inertia about the hub.
+MAX_LOAD_RATIO = 1e9
+
 
 class ModelFileError(ValueError):
     """A model file (or a model parameter) that cannot be used, with the reason."""
@@ -82,6 +90,14 @@ def _number(where: str, key: str, value: Any, *, minimum: float = 0.0, strict: b
     value = float(value)
     if not math.isfinite(value) or value < minimum or (strict and value == minimum):
         raise ModelFileError(f"{where}{key} = {value!r}: expected {expected}")
+    return value
+
+
+def _quadrature(where: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not MIN_QUADRATURE <= value <= MAX_QUADRATURE:
+        raise ModelFileError(
+            f"{where}mass_quadrature = {value!r}: expected an integer from {MIN_QUADRATURE} (fewer Gauss points "
+            f"under-integrate the degree-6 Hermite mass) to {MAX_QUADRATURE} (more add nothing)")
     return value
 
 
@@ -331,12 +347,37 @@ class Arm:
         for key in ("hub_inertia", "tip_mass", "tip_inertia"):
             object.__setattr__(self, key, _number("[arm] ", key, getattr(self, key), strict=False))
         _integer("[mesh] ", "elements", self.elements, minimum=len(self.segments))
-        _integer("[mesh] ", "mass_quadrature", self.mass_quadrature, minimum=1)
+        try:
+            check_elements(self.elements, name="[mesh] elements", warn=False)
+        except ValueError as exc:
+            raise ModelFileError(str(exc)) from None
+        _quadrature("[mesh] ", self.mass_quadrature)
         if self.frame not in FRAMES:
             raise ModelFileError(f"[mesh] frame = {self.frame!r}: expected one of {', '.join(FRAMES)}")
         object.__setattr__(self, "segments", tuple(self.segments))
+        self._check_scales()
         object.__setattr__(self, "scenarios", MappingProxyType(dict(self.scenarios)))
         object.__setattr__(self, "controls", MappingProxyType(dict(self.controls)))
+
+    def _check_scales(self) -> None:
+        """Refuse magnitudes the eigensolver cannot resolve in float64, before anything is assembled."""
+        for s in self.segments:
+            scale = math.sqrt(s.EI / s.rhoA) / self.length**2
+            if not (math.isfinite(scale) and OMEGA_SCALE[0] <= scale <= OMEGA_SCALE[1]):
+                raise ModelFileError(
+                    f"[arm] youngs_modulus * second_moment / (density * area) = {s.EI:.3g} / {s.rhoA:.3g}: "
+                    f"sqrt(EI / rhoA) / length^2 = {scale:.3g} rad/s, expected {OMEGA_SCALE[0]:g} to "
+                    f"{OMEGA_SCALE[1]:g} rad/s (the first flexible frequency is ~15 times it; outside that range float64 "
+                    f"cannot resolve the modes against the rigid one)")
+        beam = self.mass
+        own = sum(s.rhoA * s.length for s in self.segments) * self.length**2 / 3
+        for key, value, ref, unit in (("tip_mass", self.tip_mass, beam, "kg"),
+                                      ("hub_inertia", self.hub_inertia, own, "kg m^2"),
+                                      ("tip_inertia", self.tip_inertia, own, "kg m^2")):
+            if value > MAX_LOAD_RATIO * ref:
+                raise ModelFileError(
+                    f"[arm] {key} = {value!r}: expected at most {MAX_LOAD_RATIO:g} times the beam's own "
+                    f"({ref:.3g} {unit}): beyond that the beam's modes are lost to round-off")
 
     @classmethod
     def uniform(
@@ -463,9 +504,12 @@ def _read_torque_table(path: Path, where: str, name: Any) -> tuple[tuple[float, 
         raise ModelFileError(f"{where}torque.file = {name!r}: expected a CSV file name")
     csv_path = (path.parent / name) if not Path(name).is_absolute() else Path(name)
     try:
-        text = csv_path.read_text()
+        text = csv_path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ModelFileError(f"{where}torque.file = {name!r}: cannot read {csv_path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ModelFileError(f"{where}torque.file = {name!r}: {csv_path} is not a text (UTF-8) CSV file: "
+                             f"undecodable byte at offset {exc.start}") from None
     times: list[float] = []
     values: list[float] = []
     for row_no, row in enumerate(csv.reader(text.splitlines()), start=1):
@@ -570,11 +614,14 @@ def load_arm(path: str | Path, *, elements: int | None = None, frame: str | None
         Unreadable file, invalid TOML, unknown table or key, missing key, wrong
         type, out-of-range value, or segments that do not add up to the length.
     """
+    expect_type("load_arm(path)", path, (str, Path))
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ModelFileError(f"{path}: not a text (UTF-8) TOML file: undecodable byte at offset {exc.start}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -652,7 +699,7 @@ def load_arm(path: str | Path, *, elements: int | None = None, frame: str | None
     mesh_frame = mesh_t.get("frame", "chord") if frame is None else frame
     if mesh_frame not in FRAMES:
         raise ModelFileError(f"{where}frame = {mesh_frame!r}: expected one of {', '.join(FRAMES)}")
-    quadrature = _integer(where, "mass_quadrature", mesh_t.get("mass_quadrature", 4), minimum=1)
+    quadrature = _quadrature(where, mesh_t.get("mass_quadrature", 4))
 
     where = f"{path}: [damping] "
     _check_keys(where, damping_t, _DAMPING_KEYS, set())
@@ -668,15 +715,18 @@ def load_arm(path: str | Path, *, elements: int | None = None, frame: str | None
 
     scenarios = {name: _scenario(path, name, table) for name, table in scenario_t.items()}
     controls = {name: _control(path, name, table) for name, table in control_t.items()}
-    return Arm(
-        name=arm_t["name"],
-        segments=tuple(segments),
-        elements=n_el,
-        frame=mesh_frame,
-        mass_quadrature=quadrature,
-        damping=damping,
-        scenarios=scenarios,
-        controls=controls,
-        source=str(path),
-        **loads,
-    )
+    try:
+        return Arm(
+            name=arm_t["name"],
+            segments=tuple(segments),
+            elements=n_el,
+            frame=mesh_frame,
+            mass_quadrature=quadrature,
+            damping=damping,
+            scenarios=scenarios,
+            controls=controls,
+            source=str(path),
+            **loads,
+        )
+    except ModelFileError as exc:
+        raise ModelFileError(f"{path}: {exc}") from None

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ._validate import expect_type
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .newmark import zoh_flow
@@ -193,6 +194,7 @@ def plan_move(
     ValueError
         Bad bounds, times or objective.
     """
+    expect_type("plan_move(fe)", fe, FEModel)
     if not np.isfinite(angle):
         raise ValueError(f"angle = {angle!r}: expected a finite target angle [rad]")
     if not np.isfinite(torque_max) or torque_max <= 0:

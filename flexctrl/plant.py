@@ -26,6 +26,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ._validate import expect_type
 from .fe import OUTPUT_UNITS, OUTPUTS, FEModel, assemble
 from .modal import ModalResult, modal_analysis
 from .model import Arm
@@ -230,6 +231,7 @@ def plant(
     """
     import control  # python-control takes ~1 s to import: only where a StateSpace is built
 
+    expect_type("plant(model)", model, (Arm, FEModel))
     fe = assemble(model) if isinstance(model, Arm) else model
     A, B, C, D, states = plant_matrices(fe, n_modes, outputs, static_correction=static_correction,
                                         reduction=reduction, dt=dt, modes=modes)

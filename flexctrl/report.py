@@ -2,27 +2,24 @@
 
 :func:`run_demo` goes model → FE → modes → plant → designs → full-model
 verification → plan, writing PNG and CSV files and ``report.html`` (figures
-embedded) into a folder.  Everything is produced in a temporary folder beside
-the destination and moved in only when every stage has succeeded, so a failed
-run leaves no half-written report.
+embedded) into a folder.  Everything is produced in a staging folder beside
+the destination and published in one rename only when every stage has
+succeeded (:class:`flexctrl._io.StagedOutput`), so a failed run leaves no
+half-written report.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import json
-import os
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from ._io import write_csv, write_text
+from ._io import StagedOutput, json_dumps, strict_json, write_csv, write_text
 from .closed_loop import compare_move, payload_error, replay_moves, replay_runs
 from .design import loop_analysis
 from .fe import assemble
@@ -46,7 +43,8 @@ from .theory import arm_frequencies
 __all__ = ["run_demo"]
 
 
-def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None) -> dict:
+def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
+             label: str = "out") -> dict:
     """Run the whole pipeline on ``model`` and write the report into ``out``.
 
     Parameters
@@ -57,6 +55,8 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
         Destination folder (created; existing files of the same names are replaced).
     log : callable, optional
         Receives one progress line per stage (default: print to stderr).
+    label : str
+        How an error names ``out`` (``"--out"`` from the command line).
 
     Returns
     -------
@@ -65,19 +65,15 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
     """
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     start = time.perf_counter()
-    try:
+    with StagedOutput(out, label=label) as staged:
+        stage = staged.path
         summary = _run(Path(model), stage, log)
         summary["wall_time_s"] = time.perf_counter() - start
-        write_text(stage / "summary.json", json.dumps(summary, indent=1))
+        summary = strict_json(summary)
+        write_text(stage / "summary.json", json_dumps(summary, indent=1))
         write_text(stage / "report.html", _html(summary, stage))
-        out.mkdir(parents=True, exist_ok=True)
-        for f in sorted(stage.iterdir()):
-            os.replace(f, out / f.name)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        staged.publish()
     log(f"done in {summary['wall_time_s']:.1f} s: {out / 'report.html'}")
     return summary
 
@@ -221,7 +217,7 @@ def _html(summary: dict, stage: Path) -> str:
     ctrl = summary.get("control", {})
     plan = summary.get("plan", {})
     stability = ", ".join(f"{d.upper()}: {c['stability']} (max |z| {c['max_pole_abs']:.6f}, damping margin "
-                          f"ζ* {_fmt(c['damping_margin'])}{', spillover-robust' if c['spillover_robust'] else ''}), vibration {c['vibration_reduction']:.3g}x smaller, "
+                          f"ζ* {_fmt(c['damping_margin'])}{', spillover-robust' if c['spillover_robust'] else ''}), vibration {_fmt(c['vibration_reduction'])}x smaller, "
                           f"phase margin {c['phase_margin_deg']:.3g} deg, max |S| {c['peak_sensitivity']:.3g}"
                           for d, c in ctrl.items())
     style = ("body{font-family:sans-serif;max-width:980px;margin:2em auto;color:#222}"

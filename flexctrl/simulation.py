@@ -35,7 +35,9 @@ from types import MappingProxyType
 import numpy as np
 import scipy.sparse as sp
 
+from ._validate import expect_type
 from .fe import OUTPUTS, FEModel
+from .limits import check_steps
 from .modal import ModalResult, modal_analysis
 from .newmark import (Newmark, defective_modes, diagonal_poles, memoryless, modal_amplification, newmark_parameters,
                       zoh_amplification)
@@ -406,16 +408,20 @@ def simulate(
     Raises
     ------
     ValueError
-        Bad times, scheme parameters, initial conditions, output names or a
-        non-finite torque.
+        Bad times, scheme parameters, initial conditions, output names, a
+        non-finite torque, or a grid above :data:`flexctrl.limits.MAX_STEPS`.
+    TypeError
+        ``fe`` is not an :class:`FEModel`, or the torque is not a number.
     """
+    expect_type("simulate(fe)", fe, FEModel)
     beta, gamma, alpha = newmark_parameters(beta, gamma, alpha)
     if scheme not in ("newmark", "exact"):
         raise ValueError(f"scheme = {scheme!r}: expected 'newmark' or 'exact'")
+    outputs = [outputs] if isinstance(outputs, str) else list(outputs)
+    check_steps(t_end, dt, rows=len(outputs) + 3 + (3 * fe.n_dof if states or energy else 0))
     t = time_grid(t_end, dt)
     h = float(t[1] - t[0])
     u = sample_torque(torque, t, rule="node" if scheme == "newmark" else "interval")
-    outputs = list(outputs)
     C_y = fe.output_matrix(outputs)
     if method not in ("auto", "modal", "physical"):
         raise ValueError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")

@@ -198,6 +198,14 @@ class TorqueProfile:
         return cum[i] + uk[i] * ds + slope * ds**2 / 2
 
 
+def _torque_value(torque: Callable[[float], float], t: float) -> float:
+    value = torque(t)
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"torque({t:.6g}) returned {value!r:.60}: expected a number [N m]") from None
+
+
 def sample_torque(
     torque: TorqueProfile | Callable[[float], float] | Sequence[float] | np.ndarray,
     t: np.ndarray,
@@ -235,6 +243,9 @@ def sample_torque(
     ------
     ValueError
         If any sample is NaN or infinite, or an array has the wrong length.
+    TypeError
+        A callable returning something that is not a number (e.g. ``None``),
+        or a torque that is neither a profile, a callable nor numbers.
     """
     t = np.asarray(t, dtype=float)
     if rule not in ("node", "interval"):
@@ -248,9 +259,13 @@ def sample_torque(
             u = np.append(u, u[-1])
     elif callable(torque):
         times = t if rule == "node" else np.append((t[1:] + t[:-1]) / 2, t[-1])
-        u = np.array([float(torque(float(tk))) for tk in times])
+        u = np.array([_torque_value(torque, float(tk)) for tk in times])
     else:
-        u = np.asarray(torque, dtype=float)
+        try:
+            u = np.asarray(torque, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"torque: expected a TorqueProfile, a callable tau(t) or an array of samples, "
+                            f"got {type(torque).__name__}") from None
         if u.shape != t.shape:
             raise ValueError(
                 f"torque samples have shape {u.shape}: expected {t.shape}, one per time step"

@@ -68,7 +68,7 @@ def test_simulate_unknown_scenario(capsys):
 
 def test_failed_run_leaves_no_files(capsys, tmp_path):
     code, _, err = run(capsys, "simulate", PAPER, "--dt", "5", "--out", str(tmp_path / "out"))
-    assert code == 2 and "dt = 5.0: expected dt <= t_end = 2.0" in err
+    assert code == 2 and "--dt 5: expected dt <= t_end = 2 s" in err
     assert not (tmp_path / "out").exists()
 
 
@@ -134,3 +134,114 @@ def test_light_commands_import_no_heavy_package(argv):
             "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), "
             f"contextlib.suppress(SystemExit):\n    main({argv!r})")
     assert loaded_heavy_modules(code) == []
+
+
+def strict_loads(text):
+    """json.loads refusing NaN/Infinity, as a strict JSON parser does."""
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", PAPER, "--dt", "1e-9"], r"^--dt 1e-09 with \[scenario\.paper\] t_end 2 s is 2e\+09 steps \(\d+ GiB of "
+                                          r"outputs\); the limit is 1e\+07 steps and 4 GiB: use a larger --dt"),
+    (["simulate", PAPER, "--t-end", "1e6"], r"^\[scenario\.paper\] dt 0\.0001 with --t-end 1e\+06 s is 1e\+10 steps"),
+    (["modes", PAPER, "--elements", "1000000"], r"^--elements 1000000 is 2e\+06 DOFs; the limit is 20000 elements"),
+    (["control", PAPER, "--design", "lqr", "--t-end", "1e5"], r"^\[control\.lqr\] dt 0\.0001 with --t-end 1e\+05 s is "
+                                                              r"1e\+09 steps"),
+    (["control", PAPER, "--design", "lqr", "--target", "1e9"], r"^--target 1e\+09 rad with \[control\.lqr\] torque_max "
+                                                               r"1 N m needs 6e\+04 s even for a rigid arm"),
+    (["control", PAPER, "--design", "lqg", "--torque-max", "1e-300"], r"with --torque-max 1e-300 N m needs 1\.342e\+150 s"),
+    (["control", PAPER, "--design", "lqr", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 8"),
+    (["plan", PAPER, "--angle", "0.5", "--time", "1e5"], r"^--time 100000: a move of 1e\+05 s is replayed .*1e\+10 steps"),
+    (["plan", PAPER, "--angle", "1e9", "--min-time"], r"^--angle 1e\+09 with --torque-max 0\.5 \(at least the rigid "
+                                                      r"bang-bang\): a move of 8\.485e\+04 s"),
+    (["plan", PAPER, "--angle", "0.5", "--time", "2.5", "--intervals", "1000000"], r"^--intervals 1000000: the limit is "
+                                                                                   r"5000 intervals"),
+    (["plan", PAPER, "--angle", "0.5", "--time", "2.5", "--intervals", "17"], r"^--intervals 17: a rest-to-rest plan of "
+                                                                              r"8 modes has 18 end conditions"),
+    (["plan", PAPER, "--angle", "0.5", "--min-time", "--intervals", "8"], r"^--intervals 8: a rest-to-rest plan of 4 "
+                                                                          r"modes has 10 end conditions, so it needs at "
+                                                                          r"least 9 intervals"),
+    (["plan", PAPER, "--angle", "0.5", "--time", "2.5", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 8"),
+    (["modes", PAPER, "--out", "/proc/x"], r"^--out /proc/x: cannot write there"),
+])
+def test_requests_that_cannot_be_met_are_refused_before_they_run(capsys, tmp_path, argv, message):
+    import re
+    import time
+
+    start = time.perf_counter()
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flexctrl: error: "), err
+    assert re.search(message, lines[0][len("flexctrl: error: "):]), lines[0]
+    assert "flexctrl-stage" not in err
+    assert time.perf_counter() - start < 2.0  # refused from the request, before the heavy work
+
+
+def test_control_target_zero_stays_put(capsys):
+    code, out, _ = run(capsys, "control", PAPER, "--design", "lqr", "--target", "0", "--t-end", "1", "--json")
+    assert code == 0
+    summary = strict_loads(out)
+    assert summary["target_rad"] == 0.0 and summary["bangbang_time_s"] == 0.0
+    # nothing drives an arm at rest toward 0 rad: torque, angle and tip stay exactly zero (no noise in this spec)
+    assert summary["closed_loop"]["peak_torque_nm"] == 0.0 and summary["closed_loop"]["final_hub_angle_rad"] == 0.0
+    assert summary["vibration_reduction"] is None  # no open-loop vibration to reduce: null, not NaN
+
+
+@pytest.mark.parametrize("argv", [
+    ["modes", PAPER, "--json"],
+    ["simulate", PAPER, "--t-end", "0.2", "--dt", "1e-3", "--json"],
+    ["pzmap", PAPER, "--output", "tip_position", "--json"],
+    ["control", PAPER, "--design", "lqg", "--t-end", "2", "--json"],
+])
+def test_json_output_is_strict(capsys, argv):
+    code, out, _ = run(capsys, *argv)
+    assert code in (0, 1)
+    strict_loads(out)
+
+
+def test_json_files_name_the_published_folder(capsys, tmp_path):
+    code, out, _ = run(capsys, "simulate", PAPER, "--t-end", "0.2", "--dt", "1e-3", "--out", str(tmp_path / "o"), "--json")
+    assert code == 0
+    files = strict_loads(out)["files"]
+    assert files and all(f.startswith(str(tmp_path / "o") + "/") for f in files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+def test_ctrl_c_exits_130_with_one_line_and_no_traceback(tmp_path):
+    import os
+    import signal
+
+    # 900 elements: the physical stepper's loop, which reports progress once heavy work has started
+    proc = subprocess.Popen([sys.executable, "-m", "flexctrl.cli", "simulate", PAPER, "--elements", "900", "--t-end", "4",
+                             "--out", str(tmp_path / "out")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "PYTHONPATH": str(MODELS.parent)})
+    first = proc.stderr.readline()
+    assert first.startswith("simulate:"), first
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=20) == 130
+    lines = [ln for ln in rest.splitlines() if not ln.startswith("simulate:")]
+    assert lines == ["flexctrl: interrupted (Ctrl-C)"] and "Traceback" not in rest
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_while_writing_exits_143_and_leaves_no_staging_folder(capsys, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import flexctrl.plots
+
+    def killed_while_plotting(modes, path):
+        path.write_bytes(b"half a PNG")
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(flexctrl.plots, "plot_mode_shapes", killed_while_plotting)
+    before = signal.getsignal(signal.SIGTERM)
+    code, out, err = run(capsys, "modes", PAPER, "--out", str(tmp_path / "out"))
+    assert code == 143 and err == "flexctrl: terminated (SIGTERM)\n"
+    assert list(tmp_path.iterdir()) == []  # neither out nor .out.flexctrl-stage-*
+    assert signal.getsignal(signal.SIGTERM) is before  # main() restores the caller's handler

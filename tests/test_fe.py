@@ -104,7 +104,9 @@ def test_literature_arm_clamped_frequencies_are_the_books():
 
 
 def test_large_meshes_stay_sparse():
-    fe = paper_fe(elements=10_000)
+    # above 1000 elements round-off dominates the first frequencies (README, Numerics): assemble warns
+    with pytest.warns(RuntimeWarning, match=r"elements = 10000: above 1000 elements round-off"):
+        fe = paper_fe(elements=10_000)
     assert fe.n_dof == 20_001
     assert fe.M.nnz < 12 * fe.n_dof and fe.K.nnz < 8 * fe.n_dof
 

@@ -61,7 +61,16 @@ BAD_FILES = [
     ({"elements = 4": "elements = 0"}, r"\[mesh\] elements = 0: expected an integer >= 1"),
     ({"elements = 4": "elements = 2.5"}, r"\[mesh\] elements = 2\.5: expected an integer >= 1"),
     ({'frame = "chord"': 'frame = "polar"'}, r"\[mesh\] frame = 'polar': expected one of chord, tangent"),
-    ({"mass_quadrature = 4": "mass_quadrature = 0"}, r"mass_quadrature = 0: expected an integer >= 1"),
+    ({"mass_quadrature = 4": "mass_quadrature = 0"}, r"mass_quadrature = 0: expected an integer from 4"),
+    # 3 Gauss points integrate degree 5 only; the Hermite mass integrand is degree 6 (1 point: a singular mass)
+    ({"mass_quadrature = 4": "mass_quadrature = 3"}, r"mass_quadrature = 3: expected an integer from 4 \(fewer Gauss"),
+    ({"mass_quadrature = 4": "mass_quadrature = 100000"}, r"mass_quadrature = 100000: expected .* to 32 \(more add"),
+    ({"elements = 4": "elements = 1000000"}, r"\[mesh\] elements = 1000000 is 2e\+06 DOFs; the limit is 20000 elements"),
+    ({"elements = 4": "elements = 100000000000000000000"}, r"elements = 100000000000000000000 is 2e\+20 DOFs; the limit"),
+    ({"youngs_modulus = 2.0e11": "youngs_modulus = 1e300"}, r"sqrt\(EI / rhoA\) / length\^2 = 4\.97e\+144 rad/s, expected"),
+    ({"density = 8000.0": "density = 1e-300"}, r"sqrt\(EI / rhoA\) / length\^2 = .* rad/s, expected 0\.0001 to 1e\+08"),
+    ({"tip_mass = 0.0": "tip_mass = 1e300"}, r"\[arm\] tip_mass = 1e\+300: expected at most 1e\+09 times the beam's own"),
+    ({"hub_inertia = 0.0": "hub_inertia = 1e300"}, r"\[arm\] hub_inertia = 1e\+300: expected at most 1e\+09 times"),
     ({"[mesh]": "[damping]\nmodal_ratio = -0.1\n[mesh]"}, r"\[damping\] modal_ratio = -0\.1"),
     ({"[mesh]": "[damping]\nmodal_ratio = 0.1\nrayleigh = [0.0, 1e-4]\n[mesh]"}, r"either modal_ratio or rayleigh"),
     ({"[mesh]": "[damping]\nrayleigh = [0.1]\n[mesh]"}, r"rayleigh = \[0\.1\]: expected \[alpha, beta\]"),
@@ -75,6 +84,18 @@ BAD_FILES = [
     ({"t_end = 2.0             # s, \"analyzed for 2 s\"\n": ""}, r"\[scenario\.paper\] missing key 't_end'"),
     ({"[arm]": "[arm\n"}, r"not a valid TOML file"),
 ]
+
+
+def test_binary_model_file_is_a_model_file_error(tmp_path):
+    path = tmp_path / "arm.toml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00binary")
+    with pytest.raises(fc.ModelFileError, match=r"arm\.toml: not a text \(UTF-8\) TOML file: undecodable byte at offset 0"):
+        fc.load_arm(path)
+
+
+def test_load_arm_checks_its_argument_type():
+    with pytest.raises(TypeError, match=r"load_arm\(path\): expected a str or a Path, got int"):
+        fc.load_arm(3)
 
 
 @pytest.mark.parametrize("replace, message", BAD_FILES)

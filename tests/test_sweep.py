@@ -31,7 +31,7 @@ from flexctrl.model import load_arm
 from conftest import MODELS
 
 ARM_TABLES = (MODELS / "bazezew_pinpin.toml").read_text().split("[scenario.paper]")[0]
-# today's bundled LQG of the paper's arm (hub encoder, all 8 modes), on 1 s moves
+# today's bundled LQG of the paper's arm (hub encoder, all 8 modes), on 1.5 s runs (the rigid bang-bang takes 1.34 s)
 CONTROLS = """
 [control.lqg]
 design = "lqg"
@@ -39,7 +39,7 @@ sensors = "encoder"
 n_modes = 8
 sample_time = 1.0e-3
 target = 0.5
-t_end = 1.0
+t_end = 1.5
 torque_max = 1.0
 weights = { tip_position = 100.0, modal_energy = 10.0, torque = 1.0 }
 process_noise = 1.0e-2
@@ -51,7 +51,7 @@ design = "lqr"
 n_modes = 8
 sample_time = 1.0e-3
 target = 0.5
-t_end = 1.0
+t_end = 1.5
 torque_max = 1.0
 weights = { tip_position = 100.0, modal_energy = 10.0, torque = 1.0 }
 """
@@ -120,7 +120,7 @@ def test_grid_points_and_order():
     (["--vary", "arm.tip_mass=normal:0:-1", "--samples", "5"], r"STD = -1"),
     (["--vary", "arm.tip_mass=x:1:3"], r"LO = 'x': expected a number"),
     (["--vary", "arm.tip_mass=-1:1:3"], r"arm.tip_mass: \[arm\] tip_mass = -1.0: expected a finite number >= 0"),
-    (["--vary", "control.sample_time=1e-3:2:2"], r"\[control.lqg\] sample_time = 2.0: expected <= t_end = 1.0"),
+    (["--vary", "control.sample_time=1e-3:2:2"], r"\[control.lqg\] sample_time = 2.0: expected <= t_end = 1.5"),
     (["--vary", "arm.tip_mass=0:1:3", "--vary", "arm.tip_mass=0:2:3"], r"arm.tip_mass: given twice"),
     (["--vary", "arm.tip_mass=0:1:3", "--samples", "5"], r"a grid: with --samples N \(Monte Carlo\) expected"),
     (["--vary", "arm.tip_mass=uniform:0:1"], r"a distribution: expected --samples N"),
