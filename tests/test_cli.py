@@ -215,16 +215,16 @@ def test_ctrl_c_exits_130_with_one_line_and_no_traceback(tmp_path):
     import os
     import signal
 
-    # 900 elements: the physical stepper's loop, which reports progress once heavy work has started
-    proc = subprocess.Popen([sys.executable, "-m", "flexctrl.cli", "simulate", PAPER, "--elements", "900", "--t-end", "4",
-                             "--out", str(tmp_path / "out")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONPATH": str(MODELS.parent)})
+    # a 100 s closed loop reports progress once the heavy work has started
+    proc = subprocess.Popen([sys.executable, "-m", "flexctrl.cli", "control", PAPER, "--design", "lqr", "--elements", "64",
+                             "--t-end", "100", "--out", str(tmp_path / "out")], stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True, env={**os.environ, "PYTHONPATH": str(MODELS.parent)})
     first = proc.stderr.readline()
-    assert first.startswith("simulate:"), first
+    assert first.startswith("closed loop:"), first
     proc.send_signal(signal.SIGINT)
     rest = proc.stderr.read()
     assert proc.wait(timeout=20) == 130
-    lines = [ln for ln in rest.splitlines() if not ln.startswith("simulate:")]
+    lines = [ln for ln in rest.splitlines() if not ln.startswith("closed loop:")]
     assert lines == ["flexctrl: interrupted (Ctrl-C)"] and "Traceback" not in rest
     assert list(tmp_path.iterdir()) == []
 
