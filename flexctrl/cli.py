@@ -97,7 +97,41 @@ def _key(option: str, given: object, where: str) -> str:
     return option if given is not None else where
 
 
+def cmd_spin_modes(args: argparse.Namespace) -> int:
+    """``modes --spin``: in-plane frequencies with the hub driven at a constant rate."""
+    from .nonlinear import spinning_frequencies
+
+    spin = args.spin
+    if not math.isfinite(spin) or spin < 0:
+        raise ValueError(f"--spin {spin!r}: expected a finite hub rate >= 0 [rad/s]")
+    arm = _load(args)
+    n = args.n_modes or 10
+    omega = spinning_frequencies(arm, spin, n)
+    still = spinning_frequencies(arm, 0.0, n)
+    if args.json:
+        print(json.dumps({
+            "model": str(arm.source),
+            "name": arm.name,
+            "elements": arm.elements,
+            "frame": arm.frame,
+            "n_dof": 2 * arm.elements,
+            "rigid_modes": 0,
+            "frequencies_rad_s": omega.tolist(),
+            "frequencies_hz": (omega / (2 * np.pi)).tolist(),
+            "spin_rad_s": spin,
+        }))
+        return 0
+    print(f"{arm.name}: {arm.elements} elements, hub clamped to a shaft turning at {spin:g} rad/s "
+          f"(in-plane, in the rotating frame)")
+    print(f"{'mode':>4} {'omega [rad/s]':>15} {'f [Hz]':>12} {'at rest [rad/s]':>16} {'ratio':>8}")
+    for k, (w, w0) in enumerate(zip(omega, still)):
+        print(f"{k + 1:>4} {w:>15.6f} {w / (2 * np.pi):>12.6f} {w0:>16.6f} {w / w0:>8.4f}")
+    return 0
+
+
 def cmd_modes(args: argparse.Namespace) -> int:
+    if args.spin is not None:
+        return cmd_spin_modes(args)
     arm = _load(args)
     fe = assemble(arm)
     modes = modal_analysis(fe, args.n_modes)
@@ -141,6 +175,10 @@ def _scenario_run(arm: Arm, args: argparse.Namespace, progress: bool) -> tuple[F
     if dt > t_end:
         raise ValueError(f"{_key('--dt', args.dt, where + 'dt')} {dt:g}: expected dt <= t_end = {t_end:g} s")
     fe = assemble(arm)
+    if getattr(args, "nonlinear", False):
+        from .nonlinear import simulate_nonlinear
+
+        return fe, simulate_nonlinear(fe, sc.torque, t_end, dt, progress=progress), name
     return fe, simulate(fe, sc.torque, t_end, dt, progress=progress), name
 
 
@@ -168,8 +206,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         summary["files"] = [str(f) for f in files]
         print(json_dumps(summary))
     else:
+        linearity = summary.pop("linearity", None)
         for key, value in summary.items():
             print(f"{key:>20}: {value}")
+        if linearity is not None:
+            from .nonlinear import linearity_line
+
+            print(linearity_line(linearity))
         for f in files:
             print(f"wrote {f}")
     return 0
@@ -274,7 +317,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     from .design import loop_analysis
     from .plots import plot_move_comparison
 
-    comparison = compare_move(fe, spec, progress=not args.json)
+    comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     files = []
     if args.out:
@@ -301,6 +344,11 @@ def cmd_control(args: argparse.Namespace) -> int:
         print(f"residual vibration {'reduced ' + format(reduction, '.3g') + 'x' if reduction is not None else 'none open loop'}"
               f"; at the plant input: gain margin {_num(summary['gain_margin'])}, phase margin "
               f"{_num(summary['phase_margin_deg'])} deg, max |S| {_num(summary['peak_sensitivity'])}")
+        if "linearity" in summary:
+            from .nonlinear import linearity_line
+
+            print(f"closed loop {linearity_line(summary['linearity'])}")
+            print(f"open loop {linearity_line(summary['open_loop_linearity'])}")
         for f in files:
             print(f"wrote {f}")
     return 1 if summary["stability"] == "unstable" else 0
@@ -353,9 +401,11 @@ def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
     plan = plan_move(fe, args.angle, modes=modes, **options)
     replay = runs = None
     if plan.status == "optimal":
-        runs = replay_runs(fe, plan, args.angle, modes=modes)
+        # nonlinear replays at 1e-4 s: 10x fewer implicit steps; the verdict compares the same scheme
+        dt = 1e-4 if args.nonlinear else 1e-5
+        runs = replay_runs(fe, plan, args.angle, modes=modes, dt=dt, nonlinear=args.nonlinear)
         replay = replay_moves(fe, plan, args.angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes,
-                              modes=modes)
+                              modes=modes, dt=dt, nonlinear=args.nonlinear)
     return plan, replay, runs
 
 
@@ -396,6 +446,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
                 print(f"  {name:>16}: residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e}"
                       f" m, final hub {m['final_hub_angle_rad']:.6f} rad (move {m['move_time_s']:.3f} s)"
                       + (f", tracking loop {m['stability']}" if "stability" in m else ""))
+                if "linearity" in m:
+                    from .nonlinear import linearity_line
+
+                    print(f"  {'':>16}  {linearity_line(m['linearity'])}")
         for f in files:
             print(f"wrote {f}")
     tracking = (replay or {}).get("plan_lqr", {})
@@ -517,6 +571,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-modes", type=_positive_int, help="flexible modes to compute")
     p.add_argument("--out", help="folder for mode_shapes.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--spin", type=float, metavar="OMEGA",
+                   help="in-plane frequencies with the hub driven at OMEGA rad/s (clamped to the shaft)")
     p.set_defaults(run=cmd_modes)
 
     for command, run, help_text in (
@@ -549,6 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
     p.add_argument("--out", help="folder for response.csv and comparison.png")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--nonlinear", action="store_true",
+                   help="close the loop around the geometrically nonlinear arm (and judge the linear model)")
     p.set_defaults(run=cmd_control)
 
     p = sub.add_parser("plan", help="CasADi rest-to-rest plan, replayed on the full FE model against baselines")
@@ -565,6 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
     p.add_argument("--out", help="folder for plan.csv and plan_comparison.png")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.add_argument("--nonlinear", action="store_true",
+                   help="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
     p.set_defaults(run=cmd_plan)
 
     p = sub.add_parser("sweep", help="robustness sweep: one design checked on many perturbed full FE models (Dask)")
@@ -607,6 +667,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
     p.add_argument("--out", help="folder for response.csv and the figures")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.add_argument("--nonlinear", action="store_true",
+                   help="the geometrically nonlinear arm (implicit trapezoidal steps), with a linearity verdict")
     p.set_defaults(run=cmd_simulate)
     return parser
 

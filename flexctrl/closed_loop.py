@@ -33,6 +33,7 @@ from .limits import check_move_time, check_steps
 from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
 from .newmark import ModalPropagator
+from .nonlinear import ClosedLoopPlant, linearity_verdict, simulate_nonlinear
 from .plant import _output_row, plant
 from .planner import Plan, bangbang_plan, input_shaped_plan
 from .simulation import SimulationResult, _zoh_free_mode, simulate
@@ -159,6 +160,7 @@ def simulate_closed_loop(
     scheme: str = "newmark",
     energy: bool = False,
     progress: bool = False,
+    nonlinear: bool = False,
 ) -> ClosedLoopResult:
     """Run a discrete controller in closed loop with the full FE model.
 
@@ -196,6 +198,9 @@ def simulate_closed_loop(
         Also return the energy balance at the controller samples.
     progress : bool
         Print progress to stderr.
+    nonlinear : bool
+        The plant is the geometrically nonlinear arm (:class:`flexctrl.nonlinear.ClosedLoopPlant`,
+        trapezoidal steps of ``dt``) instead of the linear FE model; no ``energy``.
 
     Returns
     -------
@@ -242,7 +247,10 @@ def simulate_closed_loop(
         modes = modal_analysis(fe, method="dense")
     W = np.concatenate([np.zeros((len(OUTPUTS), 3, modes.omega.size)), _input_weights(measured, fe, modes)])
     W[: len(OUTPUTS), 0] = fe.output_matrix() @ modes.shapes
-    prop = ModalPropagator(modes.omega, modes.modal_damping, modes.shapes.T @ fe.B, W, dt, scheme=scheme)
+    if nonlinear:
+        prop = ClosedLoopPlant(fe, modes, [*OUTPUTS, *measured], W, dt)
+    else:
+        prop = ModalPropagator(modes.omega, modes.modal_damping, modes.shapes.T @ fe.B, W, dt, scheme=scheme)
 
     n_s = max(1, math.ceil(t_end / Ts - 1e-9))
     n_t = n_s * n_sub + 1
@@ -315,7 +323,7 @@ def simulate_closed_loop(
         t=t,
         u=u,
         u_command=u_cmd,
-        y=MappingProxyType(dict(zip(OUTPUTS, y[:n_out]))),
+        y=MappingProxyType(dict(zip(OUTPUTS, y[:n_out])) | (prop.tip if nonlinear else {})),
         rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, dt)[0],
         energy=energies,
         t_sample=np.arange(n_s) * Ts,
@@ -417,6 +425,10 @@ class MoveComparison:
     damping_margin : float
         ζ*, the uniform modal damping that makes the full-order loop stable
         (:func:`flexctrl.damping_margin`; 0 if it is not unstable, ``inf`` if no damping does).
+    linearity : mapping or None
+        With ``compare_move(..., nonlinear=True)`` (the runs are then on the nonlinear arm):
+        ``{"closed_loop": ..., "open_loop": ...}`` verdicts of :func:`flexctrl.linearity_verdict`
+        against the same controller / torque on the linear model.
     """
 
     design: Design
@@ -429,6 +441,7 @@ class MoveComparison:
     estimates: Mapping[str, np.ndarray]
     verdict: Verdict
     damping_margin: float
+    linearity: Mapping | None = None
 
     @property
     def stability(self) -> str:
@@ -476,6 +489,9 @@ class MoveComparison:
             out |= {"gain_margin": _json_number(margins.gain_margin),
                     "phase_margin_deg": _json_number(margins.phase_margin),
                     "peak_sensitivity": margins.peak_sensitivity}
+        if self.linearity is not None:
+            out["linearity"] = dict(self.linearity["closed_loop"])
+            out["open_loop_linearity"] = dict(self.linearity["open_loop"])
         return out
 
 
@@ -489,7 +505,7 @@ def _residual_window(spec: ControlSpec) -> float:
 
 
 def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, modes: ModalResult | None = None,
-                progress: bool = False) -> tuple[ClosedLoopResult, dict[str, float]]:
+                progress: bool = False, nonlinear: bool = False) -> tuple[ClosedLoopResult, dict[str, float]]:
     """Run the move of ``spec`` with a given controller on the full model ``fe``, and measure it.
 
     The controller need not have been designed on ``fe``: this is the
@@ -508,6 +524,8 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
     modes : ModalResult, optional
         Complete modal basis of ``fe`` to reuse.
     progress : bool
+    nonlinear : bool
+        Run it on the geometrically nonlinear arm.
 
     Returns
     -------
@@ -522,12 +540,12 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
                          f"({', '.join(measured)}): expected one, or one per sensor")
     closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
                                   torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
-                                  modes=modes, progress=progress)
+                                  modes=modes, progress=progress, nonlinear=nonlinear)
     return closed, move_metrics(closed.t, closed.y, closed.u, spec.target, fe.arm.length, _residual_window(spec))
 
 
 def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None,
-                 progress: bool = False) -> MoveComparison:
+                 progress: bool = False, nonlinear: bool = False) -> MoveComparison:
     """Design, verify on the full model, and compare with the open-loop move.
 
     Parameters
@@ -537,6 +555,9 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     modes : ModalResult, optional
         Complete modal basis of ``fe`` to reuse.
     progress : bool
+    nonlinear : bool
+        Run the closed loop and the open-loop move on the geometrically nonlinear arm, and judge
+        the linear model against it (``MoveComparison.linearity``).
 
     Returns
     -------
@@ -549,11 +570,20 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
-    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress)
+    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress, nonlinear=nonlinear)
     # staying put (target 0): the open-loop comparison is no torque at all
     bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
             else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
-    open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
+    linearity = None
+    if nonlinear:
+        open_ = simulate_nonlinear(fe, bang, spec.t_end, spec.dt, progress=progress)
+        chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
+        linear_loop, _ = verify_move(fe, design.controller, spec, modes)
+        linearity = MappingProxyType({
+            "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
+            "open_loop": open_.linearity})
+    else:
+        open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
     metrics = {
         "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
         "closed_loop": closed_metrics,
@@ -569,7 +599,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
             held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[:n]
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
     return MoveComparison(design, closed, open_, T, metrics, verdict.poles, verdict.stable,
-                          MappingProxyType(estimates), verdict, zeta)
+                          MappingProxyType(estimates), verdict, zeta, linearity)
 
 
 def _residual(t, y, goal_tip, move_end):
@@ -606,6 +636,7 @@ def replay_runs(
     t_end: float | None = None,
     dt: float = 1e-5,
     modes: ModalResult | None = None,
+    nonlinear: bool = False,
 ) -> dict[str, tuple[SimulationResult, float]]:
     """Newmark replays on the full model of a plan and of the baselines of the same duration.
 
@@ -625,6 +656,8 @@ def replay_runs(
         the mesh's highest modes below the plans' own residual.
     modes : ModalResult, optional
         Complete modal basis of ``fe``.
+    nonlinear : bool
+        Replay on the geometrically nonlinear arm (each result then carries its ``linearity``).
 
     Returns
     -------
@@ -644,8 +677,14 @@ def replay_runs(
     moves = {"plan": (plan.profile(), T), "bangbang": (bang, T), "zv": (zv, zv.duration), "zvd": (zvd, zvd.duration)}
     t_end = t_end if t_end is not None else max(end for _, end in moves.values()) + 2.0
     check_steps(t_end, dt, rows=4 * 5, dt_name="replay dt", t_end_name="replay t_end")
-    return {name: (simulate(fe, profile, t_end, dt, modes=modes, outputs=["tip_position", "hub_angle"]), end)
-            for name, (profile, end) in moves.items()}
+    return {name: (_replay(fe, profile, t_end, dt, modes, nonlinear), end) for name, (profile, end) in moves.items()}
+
+
+def _replay(fe: FEModel, profile, t_end: float, dt: float, modes: ModalResult, nonlinear: bool) -> SimulationResult:
+    """One open-loop replay: Newmark on the linear model, or the nonlinear arm (with its linearity verdict)."""
+    if nonlinear:
+        return simulate_nonlinear(fe, profile, t_end, dt, outputs=["tip_position", "hub_angle", "tip_x", "tip_y"])
+    return simulate(fe, profile, t_end, dt, modes=modes, outputs=["tip_position", "hub_angle"])
 
 
 def replay_moves(
@@ -661,6 +700,7 @@ def replay_moves(
     lqr_weights_: Mapping[str, float] | None = None,
     n_modes: int = 4,
     modes: ModalResult | None = None,
+    nonlinear: bool = False,
 ) -> dict:
     """Replay a plan and the practitioner's baselines on the full FE model.
 
@@ -693,6 +733,8 @@ def replay_moves(
         Flexible modes of the tracking LQR's plant (as the plan's).
     modes : ModalResult, optional
         Complete modal basis of ``fe``.
+    nonlinear : bool
+        Replay on the geometrically nonlinear arm (runs, model error and tracking; each open-loop entry gets a ``linearity``).
 
     Returns
     -------
@@ -708,16 +750,17 @@ def replay_moves(
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     if runs is None:
-        runs = replay_runs(fe, plan, angle, t_end=t_end, dt=dt, modes=modes)
+        runs = replay_runs(fe, plan, angle, t_end=t_end, dt=dt, modes=modes, nonlinear=nonlinear)
     T = plan.final_time_s
     t_end = float(runs["plan"][0].t[-1])
     goal = fe.arm.length * angle
-    out = {name: {**_residual(r.t, r.y, goal, end), "move_time_s": end} for name, (r, end) in runs.items()}
+    out = {name: {**_residual(r.t, r.y, goal, end), "move_time_s": end, **_linearity(r)}
+           for name, (r, end) in runs.items()}
 
     target = perturbed if perturbed is not None else fe
     target_modes = modal_analysis(target, method="dense")
-    r = simulate(target, plan.profile(), t_end, dt, modes=target_modes, outputs=["tip_position", "hub_angle"])
-    out["plan_model_error"] = {**_residual(r.t, r.y, goal, T), "move_time_s": T}
+    r = _replay(target, plan.profile(), t_end, dt, target_modes, nonlinear)
+    out["plan_model_error"] = {**_residual(r.t, r.y, goal, T), "move_time_s": T, **_linearity(r)}
 
     # tracking LQR on the nominal reduced plant; references on its sample grid
     n_sub = 10
@@ -748,13 +791,19 @@ def replay_moves(
         out["plan_lqr"] = {**dict.fromkeys(_RESIDUAL_KEYS), **tracked}
         return out
     cl = simulate_closed_loop(target, controller, n_s * sample_time, sample_time / n_sub, modes=target_modes,
-                              feedforward=u_ff, reference=x_ref[order])
+                              feedforward=u_ff, reference=x_ref[order], nonlinear=nonlinear)
     residual = _residual(cl.t, cl.y, goal, T)
     if not _bounded(cl.y["tip_position"], fe.arm.length):
         out["plan_lqr"] = {**dict.fromkeys(_RESIDUAL_KEYS), **tracked, "diverged": True}
     else:
         out["plan_lqr"] = {**residual, **tracked}
     return out
+
+
+def _linearity(run: SimulationResult) -> dict:
+    """``{"linearity": verdict}`` of a nonlinear replay, nothing for a linear one."""
+    verdict = getattr(run, "linearity", None)
+    return {} if verdict is None else {"linearity": dict(verdict)}
 
 
 #: The keys of a replay's residual (``None`` when there is no trustworthy number).

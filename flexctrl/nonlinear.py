@@ -82,6 +82,7 @@ from .simulation import SimulationResult, _Progress, _zoh_free_mode, time_grid
 from .torque import TorqueProfile, sample_torque
 
 __all__ = [
+    "ClosedLoopPlant",
     "LINEARITY_LIMIT",
     "NONLINEAR_OUTPUTS",
     "SLOPE_LIMIT",
@@ -645,6 +646,104 @@ def simulate_nonlinear(
         linearity=verdict,
         linear=linear_y,
     )
+
+
+class ClosedLoopPlant:
+    """The nonlinear arm as the plant of a sampled-data loop (state: its motion).
+
+    The interface :func:`flexctrl.simulate_closed_loop` drives (``output``,
+    ``run_held``, ``held_outputs``, as :class:`flexctrl.ModalPropagator`):
+    at each sample the rows are read, ``decide`` picks the torque and it is
+    held for ``n_sub`` steps.  Rows named like an FE output read the exact
+    nonlinear output; any other row (modal states, rates, the tip acceleration)
+    reads its linear weights ``W`` on the modes of ``fe``, applied to the
+    nonlinear state projected on those modes (rates and accelerations of the
+    outputs are thus linear in the state: exact for the hub angle and, in the
+    chord frame, for the tip position; second-order accurate otherwise).
+
+    Parameters
+    ----------
+    fe : FEModel
+        The model the controller was designed on (its frame and modes).
+    modes : ModalResult
+        Complete modal basis of ``fe`` (mass-normalised).
+    names : sequence of str
+        Row names: :data:`flexctrl.OUTPUTS` first, then the measured inputs.
+    W : ndarray, shape (n_rows, 3, n_modes)
+        Weights of each row on the modal displacement, rate and acceleration.
+    dt : float
+        Integration step [s].
+    """
+
+    def __init__(self, fe: FEModel, modes, names: Sequence[str], W: np.ndarray, dt: float) -> None:
+        self.nl = nonlinear_model(fe)
+        self.stepper = NonlinearStepper(self.nl, dt)
+        self.names = list(names)
+        # nonlinear coordinates (chord frame) -> the design model's coordinates -> its modes
+        R = np.linalg.lstsq(fe.T.toarray(), self.nl.fe.T.toarray(), rcond=None)[0]
+        to_modes = modes.shapes.T @ fe.M.toarray() @ R
+        self.G = [W[:, order] @ to_modes for order in range(3)]
+        self.exact = np.array([n in OUTPUTS for n in self.names])
+        self.needs_acceleration = bool(np.any(W[~self.exact, 2]))
+        self.u = 0.0
+
+    def _state(self) -> tuple[np.ndarray, np.ndarray]:
+        st = self.stepper
+        return (np.concatenate([[st.phi], st.Psi @ st.xi]), np.concatenate([[st.omega], st.Psi @ st.xid]))
+
+    def output(self) -> np.ndarray:
+        """Every row now (accelerations under the torque held before now)."""
+        q, qd = self._state()
+        y = self.G[0] @ q + self.G[1] @ qd
+        if self.needs_acceleration:
+            M, f = equations_of_motion(self.nl, q, qd, self.u)
+            y += self.G[2] @ np.linalg.solve(M, f)
+        exact = nonlinear_outputs(self.nl, q[:1], q[1:, None])
+        y[self.exact] = [exact[n][0] for n in np.array(self.names)[self.exact]]
+        return y
+
+    def run_held(self, n_samples: int, n_steps: int, rows: np.ndarray, decide, keep_states: bool = False) -> tuple:
+        """Read, decide, hold: ``n_samples`` intervals of ``n_steps`` steps.
+
+        Returns
+        -------
+        y : ndarray, shape (n_rows, n_samples n_steps)
+            Every row after each step (measured rows held from their last reading).
+        None
+        u_hist : ndarray, shape (n_samples,)
+            The torque held over each interval.
+        """
+        if keep_states:
+            raise ValueError("energy: the closed-loop energy balance is for the linear model; the nonlinear "
+                             "open-loop run (simulate_nonlinear(..., energy=True)) has its own")
+        rows = np.asarray(rows)
+        n_out = int(self.exact[: len(OUTPUTS)].sum())
+        u_hist = np.empty(n_samples)
+        held = np.empty((rows.size, n_samples))
+        pieces = []
+        for s in range(n_samples):
+            reading = self.output()[rows]
+            held[:, s] = reading
+            self.u = u_hist[s] = float(decide(s, reading))
+            pieces.append(self.stepper.run(np.full(n_steps, self.u)))
+        phi = np.concatenate([p[0] for p in pieces])
+        e = self.stepper.Psi @ np.concatenate([p[2] for p in pieces]).T
+        y = np.empty((len(self.names), phi.size))
+        exact = nonlinear_outputs(self.nl, phi, e)
+        y[:n_out] = [exact[n] for n in self.names[:n_out]]
+        y[rows] = np.repeat(held, n_steps, axis=1)
+        L = self.nl.fe.arm.length
+        #: the inertial tip after each step, with the start: columns the linear loop does not have
+        self.tip = {name: np.concatenate([[start], exact[name]]) for name, start in (("tip_x", L), ("tip_y", 0.0))}
+        slope = float(np.max(np.abs(e[self.nl.slopes]))) if self.nl.slopes.size else 0.0
+        if slope > SLOPE_REFUSED:
+            raise NewtonError(f"nonlinear closed loop left the model's range: elastic slope {slope:.3g} rad "
+                              f"(expected below {SLOPE_REFUSED:g} rad); use a smaller dt or less torque")
+        return y, None, u_hist
+
+    def held_outputs(self, y: np.ndarray, free, u_hist, n_steps: int) -> np.ndarray:
+        """The rows :meth:`run_held` already computed."""
+        return y
 
 
 def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None = None) -> np.ndarray:

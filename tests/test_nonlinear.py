@@ -13,6 +13,7 @@ from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
 from flexctrl import Arm, Segment, TorqueProfile, assemble, bundled_model, load_arm, simulate
+from flexctrl.cli import main
 from flexctrl.nonlinear import (
     LINEARITY_LIMIT,
     NewtonError,
@@ -251,3 +252,87 @@ def test_modal_damping_is_refused():
 def test_bad_output_name_is_refused():
     with pytest.raises(ValueError, match="output 'tip_z': expected one of"):
         simulate_nonlinear(paper_arm(4), SPIN_UP, 0.1, 1e-3, outputs=["tip_z"])
+
+
+# --- the nonlinear referee wherever the linear one is: closed loop and command line ---------------
+
+PAPER = str(bundled_model())
+
+
+def _cli(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_closed_loop_on_the_nonlinear_arm_is_the_linear_loop_at_small_motion():
+    """The bundled LQR, a 0.05 rad move: nonlinear and linear loops agree to the (τ²-small) nonlinearity."""
+    from flexctrl import design_controller, modal_analysis, simulate_closed_loop
+
+    arm = load_arm(bundled_model())
+    fe = assemble(arm)
+    modes = modal_analysis(fe, method="dense")
+    spec = dataclasses.replace(arm.controls["lqr"], target=0.05, t_end=2.0)
+    controller = design_controller(fe, spec, modes).controller
+    runs = [simulate_closed_loop(fe, controller, 2.0, 1e-4, target=0.05, torque_max=1.0, modes=modes, nonlinear=nl)
+            for nl in (False, True)]
+    for name in ("hub_angle", "tip_position", "tip_deflection"):
+        peak = np.abs(runs[0].y[name]).max()
+        assert_allclose(runs[1].y[name], runs[0].y[name], rtol=0, atol=2e-3 * peak, err_msg=name)
+    assert set(runs[1].y) == set(runs[0].y) | {"tip_x", "tip_y"}
+    assert_allclose(np.hypot(runs[1].y["tip_x"], runs[1].y["tip_y"]), arm.length, rtol=1e-4)
+
+
+def test_simulate_nonlinear_cli_has_the_linear_columns_and_keys_plus_the_tip(capsys, tmp_path):
+    import csv
+    import json
+
+    code, out, _ = _cli(capsys, "simulate", PAPER, "--json", "--dt", "1e-3", "--out", str(tmp_path / "lin"))
+    linear = json.loads(out)
+    code_nl, out, _ = _cli(capsys, "simulate", PAPER, "--json", "--dt", "1e-3", "--nonlinear",
+                           "--out", str(tmp_path / "nl"))
+    nl = json.loads(out)
+    assert code == code_nl == 0
+    assert set(nl) >= set(linear) | {"tip_x_final", "tip_y_final", "linearity"}
+    assert set(nl["linearity"]) >= {"tip_deflection_rel", "hub_angle_rel", "peak_rate_rad_s", "valid"}
+    assert nl["linearity"]["valid"] is True  # the paper's 0.1 N m move
+    assert_allclose(nl["tip_position_final"], linear["tip_position_final"], rtol=2e-3)
+    header = lambda name: next(csv.reader(open(tmp_path / name / "response.csv")))  # noqa: E731
+    assert set(header("nl")) == set(header("lin")) | {"tip_x", "tip_y"}
+    code, out, _ = _cli(capsys, "simulate", PAPER, "--dt", "1e-3", "--nonlinear")
+    assert "linearity: linear model valid" in out
+
+
+def test_modes_spin_cli(capsys):
+    import json
+
+    _, out, _ = _cli(capsys, "modes", PAPER, "--json", "--elements", "16")
+    still = json.loads(out)
+    code, out, _ = _cli(capsys, "modes", PAPER, "--json", "--elements", "16", "--spin", "0")
+    spun = json.loads(out)
+    assert code == 0 and set(spun) == set(still) | {"spin_rad_s"}
+    # Ω = 0: the clamped-free cantilever, β₁L = 1.8751, β₂L = 4.6941 (any vibration text, e.g. Blevins)
+    seg = load_arm(bundled_model()).segments[0]
+    scale = np.sqrt(seg.EI / (seg.rhoA * 1.5**4))
+    assert_allclose(spun["frequencies_rad_s"][:2], np.array([1.87510407, 4.69409113]) ** 2 * scale, rtol=1e-5)  # 16 elements: h^4 error 5e-6 on mode 2
+    code, out, _ = _cli(capsys, "modes", PAPER, "--elements", "16", "--spin", "5")
+    assert code == 0 and "shaft turning at 5 rad/s" in out
+
+
+@pytest.mark.parametrize("spin", ["-1", "nan", "inf"])
+def test_modes_bad_spin_is_one_line_exit_2(capsys, spin):
+    code, out, err = _cli(capsys, "modes", PAPER, "--spin", spin)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith(f"flexctrl: error: --spin {float(spin)!r}: expected a finite")
+
+
+def test_newton_failure_cli_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path):
+    model = tmp_path / "violent.toml"
+    text = open(PAPER).read().split("[scenario.paper]")[0]
+    model.write_text(text + '[scenario.violent]\ntorque = { profile = "pulse", amplitude = 1e4, duration = 1.0 }\n'
+                     "t_end = 1.0\ndt = 1e-2\n")
+    code, out, err = _cli(capsys, "simulate", str(model), "--nonlinear", "--json", "--elements", "4",
+                          "--out", str(tmp_path / "out"))
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and "Newton did not converge" in err and "use a smaller --dt" in err
+    assert not (tmp_path / "out").exists()
