@@ -109,7 +109,7 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     omega = spinning_frequencies(arm, spin, n)
     still = spinning_frequencies(arm, 0.0, n)
     if args.json:
-        print(json.dumps({
+        print(json_dumps({
             "model": str(arm.source),
             "name": arm.name,
             "elements": arm.elements,
