@@ -27,8 +27,14 @@ def expect_type(where: str, value: Any, expected: type | tuple[type, ...]) -> No
     if isinstance(value, expected):
         return
     names = [t.__name__ for t in (expected if isinstance(expected, tuple) else (expected,))]
-    wanted = " or ".join(f"{'an' if n[0].lower() in 'aeiou' else 'a'} {n}" for n in names)
+    wanted = " or ".join(f"{_article(n)} {n}" for n in names)
     raise TypeError(f"{where}: expected {wanted}, got {type(value).__name__}")
+
+
+def _article(name: str) -> str:
+    # an Arm, an FEModel (an acronym read letter by letter: "ef-ee"), a StateSpace
+    acronym = len(name) > 1 and name[:2].isupper()
+    return "an" if name[0] in "AEIOUaeiou" or (acronym and name[0] in "FHLMNRSX") else "a"
 
 
 def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -57,9 +63,11 @@ def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) ->
         raise ValueError(f"{name} = {value!r:.60}: expected numbers") from None
     if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"{name} has shape {arr.shape}: expected {tuple(shape)}")
-    bad = np.argwhere(~np.isfinite(arr))
-    if bad.size:
-        where = tuple(int(i) for i in bad[0])
-        at = f" at index {where[0] if len(where) == 1 else where}" if arr.ndim else ""
-        raise ValueError(f"{name} contains {arr[tuple(bad[0])]!r}{at}: expected finite numbers")
+    finite = np.isfinite(arr)
+    if not finite.all():
+        if arr.ndim == 0:
+            raise ValueError(f"{name} contains {float(arr)!r}: expected finite numbers")
+        where = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(f"{name} contains {float(arr[where])!r} at index {where[0] if len(where) == 1 else where}: "
+                         f"expected finite numbers")
     return arr

@@ -298,6 +298,9 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
             changes[key] = value
     if args.sensors:
         changes["sensors"] = tuple(args.sensors)
+    where = f"[control.{spec.name}] "
+    check_steps(changes.get("t_end", spec.t_end), spec.dt, rows=2 * len(PLANT_OUTPUTS) + 8, dt_name=where + "dt",
+                t_end_name=_key("--t-end", args.t_end, where + "t_end"))
     return dataclasses.replace(spec, **changes)
 
 
@@ -305,8 +308,13 @@ def cmd_control(args: argparse.Namespace) -> int:
     arm = _load(args)
     spec = control_spec(arm, args)
     where = f"[control.{spec.name}] "
-    check_steps(spec.t_end, spec.dt, rows=2 * len(PLANT_OUTPUTS) + 8, dt_name=where + "dt",
-                t_end_name=_key("--t-end", args.t_end, where + "t_end"))
+    if spec.design == "lqg":
+        from .design import sensor_names
+
+        try:
+            sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
+        except ValueError as exc:
+            raise ValueError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
     fe = assemble(arm)
     check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end,
                     target_name=_key("--target", args.target, where + "target"),
@@ -390,14 +398,14 @@ def plan_options(fe: FEModel, args: argparse.Namespace) -> dict:
 
 def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
     """Plan, then (if the plan is usable) replay it and the baselines on the full model."""
-    from .closed_loop import payload_error, replay_moves, replay_runs
-    from .planner import plan_move
-
     options = plan_options(fe, args)
     n_modes = options["n_modes"]
     duration = args.time if args.time is not None else rigid_move_time(args.angle, fe.hub_axis_inertia, args.torque_max)
     check_replay(duration, modes.flexible_omega[0], duration_name=f"--time {args.time:g}" if args.time is not None
                  else f"--angle {args.angle:g} with --torque-max {args.torque_max:g} (at least the rigid bang-bang)")
+    from .closed_loop import payload_error, replay_moves, replay_runs  # CasADi, python-control: after the checks
+    from .planner import plan_move
+
     plan = plan_move(fe, args.angle, modes=modes, **options)
     replay = runs = None
     if plan.status == "optimal":
@@ -554,9 +562,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose refusals are one line, ``flexctrl: error: …``, like every other refusal."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("flexctrl").strip()
+        where = f"{command}: " if command else ""
+        self.exit(2, f"flexctrl: error: {where}{message} (see flexctrl {command + ' ' if command else ''}--help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
-    parser = argparse.ArgumentParser(prog="flexctrl", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="flexctrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"flexctrl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -693,7 +710,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``flexctrl: error: …`` on stderr), 130 on Ctrl-C and 143 on SIGTERM.
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a refused option (already printed)
+        return exc.code if isinstance(exc.code, int) else 2
     previous = signal.getsignal(signal.SIGTERM)
     handler_set = False
     try:

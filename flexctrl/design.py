@@ -532,6 +532,8 @@ def full_order_poles(fe: FEModel, controller: control.StateSpace, *, modes: Moda
     poles : ndarray of complex
         s-plane poles (continuous) or z-plane poles (discrete).
     """
+    expect_type("full_order_poles(fe)", fe, FEModel)
+    expect_type("full_order_poles(controller)", controller, control.StateSpace)
     return np.linalg.eigvals(full_order_loop(fe, controller, modes=modes, delay=delay).A)
 
 

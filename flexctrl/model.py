@@ -53,7 +53,7 @@ from types import MappingProxyType
 from typing import Any
 
 from ._validate import expect_type
-from .limits import MAX_QUADRATURE, MIN_QUADRATURE, check_elements
+from .limits import MAX_QUADRATURE, MIN_QUADRATURE, check_elements, check_steps
 from .torque import PROFILES, TorqueProfile
 
 __all__ = [
@@ -278,6 +278,10 @@ class ControlSpec:
             raise ModelFileError(f"{where}dt = {self.dt!r}: expected dt <= sample_time = {self.sample_time!r}")
         if self.sample_time > self.t_end:
             raise ModelFileError(f"{where}sample_time = {self.sample_time!r}: expected <= t_end = {self.t_end!r}")
+        try:
+            check_steps(self.t_end, self.dt)
+        except ValueError as exc:
+            raise ModelFileError(f"{where}{exc}") from None
         if self.integral is not None:
             object.__setattr__(self, "integral", _number(where, "integral", self.integral))
         for key in ("sensor_noise",):
@@ -362,7 +366,10 @@ class Arm:
     def _check_scales(self) -> None:
         """Refuse magnitudes the eigensolver cannot resolve in float64, before anything is assembled."""
         for s in self.segments:
-            scale = math.sqrt(s.EI / s.rhoA) / self.length**2
+            try:
+                scale = math.sqrt(s.EI / s.rhoA) / self.length**2
+            except (OverflowError, ZeroDivisionError):  # a length of 1e300 or 1e-300 m
+                scale = math.inf if self.length < 1 else 0.0
             if not (math.isfinite(scale) and OMEGA_SCALE[0] <= scale <= OMEGA_SCALE[1]):
                 raise ModelFileError(
                     f"[arm] youngs_modulus * second_moment / (density * area) = {s.EI:.3g} / {s.rhoA:.3g}: "
@@ -558,6 +565,10 @@ def _scenario(path: Path, name: str, table: Any) -> Scenario:
     dt = _number(where, "dt", table["dt"])
     if dt > t_end:
         raise ModelFileError(f"{where}dt = {dt!r}: expected dt <= t_end = {t_end!r}")
+    try:
+        check_steps(t_end, dt)
+    except ValueError as exc:
+        raise ModelFileError(f"{where}{exc}") from None
     return Scenario(name=name, torque=profile_obj, t_end=t_end, dt=dt)
 
 

@@ -81,13 +81,21 @@ def test_bad_model_file_exits_2_with_one_line_and_no_traceback(write_model):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["modes", PAPER, "--elements", "0"], "expected a whole number >= 1"),
-    (["simulate", PAPER, "--dt", "nan"], "expected a finite number > 0"),
+    (["modes", PAPER, "--elements", "0"], "flexctrl: error: modes: argument --elements: '0': expected a whole number >= 1 "
+                                          "(see flexctrl modes --help)\n"),
+    (["simulate", PAPER, "--dt", "nan"], "flexctrl: error: simulate: argument --dt: 'nan': expected a finite number > 0 "
+                                         "(see flexctrl simulate --help)\n"),
+    (["frobnicate"], "flexctrl: error: argument command: invalid choice: 'frobnicate'"),
 ])
-def test_bad_options_are_refused_by_argparse(capsys, argv, message):
-    with pytest.raises(SystemExit) as info:
-        main(argv)
-    assert info.value.code == 2 and message in capsys.readouterr().err
+def test_bad_options_are_refused_in_one_line(capsys, argv, message):
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith(message) and err.count("\n") == 1
+
+
+def test_help_and_version_return_0(capsys):
+    assert main(["--version"]) == 0 and capsys.readouterr().out.startswith("flexctrl ")
+    assert main(["modes", "--help"]) == 0 and "--n-modes" in capsys.readouterr().out
 
 
 def test_pzmap_json_and_plot(capsys, tmp_path):

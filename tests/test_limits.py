@@ -51,9 +51,8 @@ def test_states_count_in_the_memory_budget():
 
 
 def test_closed_loop_and_compare_move_refuse_long_runs(fe):
-    spec = fc.ControlSpec(design="lqr", t_end=1e5)
-    with pytest.raises(ValueError, match=r"^dt 0\.0001 with t_end 1e\+05 s is 1e\+09 steps"):
-        fc.compare_move(fe, spec)
+    with pytest.raises(fc.ModelFileError, match=r"^\[control\.default\] dt 0\.0001 with t_end 1e\+05 s is 1e\+09 steps"):
+        fc.ControlSpec(design="lqr", t_end=1e5)
     design = fc.design_controller(fe, fc.ControlSpec(design="lqr"))
     with pytest.raises(ValueError, match=r"^dt 1e-06 with t_end 1e\+04 s is 1e\+10 steps"):
         fc.simulate_closed_loop(fe, design.controller, 1e4, 1e-6)
