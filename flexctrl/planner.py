@@ -1,11 +1,19 @@
 """Rest-to-rest trajectory planning with CasADi (Opti + IPOPT) on the modal plant.
 
 The plan moves the hub to a target angle and leaves every kept mode at rest.
-The transcription is multiple shooting with each mode's *exact* flow under a
-torque held over each interval (zero-order hold), written symbolically in the
-interval length ``h`` — so the minimum-time problem (free ``h = T / N``) is as
-exact as the fixed-time one, and the torque sequence a user gets ends at rest
-when simulated, not only in the optimiser's own discretisation.
+The torque is piecewise linear between ``N + 1`` nodes and zero at both ends
+(``hold="linear"``, the default: no torque step excites the truncated modes)
+or held on each of ``N`` intervals (``hold="zero"``).  The transcription is
+multiple shooting with each mode's *exact* flow under that torque, written
+symbolically in the interval length ``h`` — so the minimum-time problem (free
+``h = T / N``) is as exact as the fixed-time one, and the torque sequence a
+user gets ends at rest when simulated, not only in the optimiser's own
+discretisation.
+
+The fixed-time minimum-energy plan with only torque bounds is a convex QP:
+it is solved as one (:func:`_energy_qp`, a primal–dual active-set method on
+the closed-form KKT system, banded Hessian) instead of by IPOPT, with IPOPT
+as the fallback; every other problem goes to IPOPT.
 
 Objectives: ``"energy"`` (∫τ² dt), ``"vibration"`` (final flexible energy of
 every plant variant, with the nominal rest-to-rest as a hard constraint),
@@ -26,6 +34,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.linalg as la
 
 from ._validate import expect_type
 from .fe import FEModel
@@ -44,9 +53,10 @@ class Plan:
     Attributes
     ----------
     t : ndarray, shape (N + 1,)
-        Interval boundaries [s]; the torque is held on each interval.
-    torque : ndarray, shape (N,)
-        Torque on each interval [N m].
+        Interval boundaries (nodes) [s].
+    torque : ndarray, shape (N + 1,) or (N,)
+        ``hold="linear"``: the torque at each node, linear in between, zero at
+        both ends [N m]; ``hold="zero"``: the torque held on each interval.
     states : ndarray, shape (2 (n_modes + 1), N + 1)
         Planned modal states of the nominal plant, ``[rigid_angle, eta_k…,
         rigid_rate, eta_k_rate…]`` (the :func:`flexctrl.plant` ordering).
@@ -55,14 +65,17 @@ class Plan:
     status : str
         ``"optimal"``, ``"infeasible"`` or IPOPT's own word.
     solver_status : str
-        IPOPT's return status, verbatim.
+        IPOPT's return status, verbatim, or the QP's (``"QP optimal"``).
     iterations : int
+        IPOPT iterations, or active-set changes of the QP.
     solve_time_s : float
-        Wall time of the IPOPT solve [s].
+        Wall time of the solve [s].
     final_time_s : float
     objective : float
     message : str
         Why a plan is infeasible, in words.
+    hold : str
+        ``"linear"`` or ``"zero"`` (see ``torque``).
     """
 
     t: np.ndarray
@@ -76,6 +89,7 @@ class Plan:
     final_time_s: float
     objective: float
     message: str = ""
+    hold: str = "zero"
 
     def summary(self) -> dict:
         """Scalar results (the ``flexctrl plan --json`` keys, without the replays)."""
@@ -87,16 +101,19 @@ class Plan:
             "solve_time_s": self.solve_time_s,
             "iterations": self.iterations,
             "torque_peak_nm": float(np.max(np.abs(self.torque))) if self.torque.size else 0.0,
-            "intervals": int(self.torque.size),
+            "intervals": int(self.t.size - 1),
+            "hold": self.hold,
         }
 
     def table(self) -> dict[str, np.ndarray]:
-        """Columns of ``plan.csv``: node times, the torque held from each node (0 after), outputs."""
-        return {"t": self.t, "torque": np.append(self.torque, 0.0), **self.outputs}
+        """Columns of ``plan.csv``: node times, the torque at (linear) or held from (zero hold) each node, outputs."""
+        torque = self.torque if self.hold == "linear" else np.append(self.torque, 0.0)
+        return {"t": self.t, "torque": torque, **self.outputs}
 
     def profile(self) -> TorqueProfile:
-        """The torque as a held-steps :class:`flexctrl.TorqueProfile` for simulation."""
-        return TorqueProfile("steps", times=tuple(self.t), values=tuple(self.torque))
+        """The torque as a :class:`flexctrl.TorqueProfile` for simulation (``table`` or ``steps``)."""
+        kind = "table" if self.hold == "linear" else "steps"
+        return TorqueProfile(kind, times=tuple(self.t), values=tuple(self.torque))
 
 
 def _zoh_blocks(omega, c, h, lib):
@@ -110,6 +127,23 @@ def _zoh_blocks(omega, c, h, lib):
         for entries, value in zip((E11, E12, E21, E22, G1, G2), zoh_flow(w, ci, h, lib)):
             entries.append(value)
     return E11, E12, E21, E22, G1, G2
+
+
+def _ramp_blocks(omega, c, h, lib):
+    """Per-mode response over ``h`` to a unit ramp ``s / h`` (first-order hold), symbolic in ``h`` like :func:`_zoh_blocks`.
+
+    For ``x' = A x + B u``: ``∫₀ʰ e^{A(h−s)} B s/h ds = A⁻¹ (Γ₀ / h − B)`` with ``Γ₀`` the
+    held-torque response, i.e. ``((1 − (G₂ + c G₁)/h) / ω², G₁ / h)`` per unit ``b``;
+    the rigid mode's is ``(h²/6, h/2)``.
+    """
+    R1, R2 = [], []
+    _, _, _, _, G1, G2 = _zoh_blocks(omega, c, h, lib)
+    for w, ci, g1, g2 in zip(omega, c, G1, G2):
+        if w == 0 and ci == 0:
+            R1.append(h * h / 6), R2.append(h / 2)
+        else:
+            R1.append((1 - (g2 + ci * g1) / h) / w**2), R2.append(g1 / h)
+    return R1, R2
 
 
 class _Variant:
@@ -154,6 +188,9 @@ def plan_move(
     variants: Sequence[FEModel] = (),
     modes: ModalResult | None = None,
     max_iter: int = 500,
+    hold: str = "linear",
+    smoothing: float = 0.08,
+    solver: str = "auto",
 ) -> Plan:
     """Plan a rest-to-rest move of the hub to ``angle``.
 
@@ -166,7 +203,9 @@ def plan_move(
     final_time : float, optional
         Move duration [s]; ``None`` for a free (minimum-time) duration.
     objective : str or mapping
-        ``"energy"``, ``"vibration"``, ``"time"``, or weights of each.
+        ``"energy"``, ``"vibration"``, ``"time"``, or weights of each.  The
+        energy term is ``∫ τ² dt + (smoothing · T)² ∫ τ̇² dt`` [N² m² s]
+        (normalised by ``torque_max²``).
     torque_max : float
         ``|τ| <= torque_max`` on every interval [N m], > 0.
     torque_rate_max : float, optional
@@ -183,6 +222,20 @@ def plan_move(
         Modes of ``fe`` to reuse.
     max_iter : int
         IPOPT iteration limit.
+    hold : {"linear", "zero"}
+        ``linear``: torque piecewise linear between the nodes, zero at both
+        ends (smooth: the truncated modes see no torque step); ``zero``: held
+        on each interval.
+    smoothing : float
+        Time scale of the torque-rate penalty in the energy term, as a
+        fraction of the move time (>= 0; 0: pure ∫ τ² dt).  The default 0.08
+        lets a rigid + 4 mode plan leave the 32-element arm ~2000x calmer
+        than the rigid bang-bang; without it, 215x (the optimum's ramps at the
+        ends and its kinks excite the truncated modes).
+    solver : {"auto", "qp", "ipopt"}
+        ``auto``: the QP for a fixed-time minimum-energy plan with torque
+        bounds only, IPOPT otherwise (and if the QP fails); ``qp`` insists on
+        the QP (``ValueError`` for other problems); ``ipopt`` always IPOPT.
 
     Returns
     -------
@@ -219,14 +272,36 @@ def plan_move(
         raise ValueError("final_time = None (free) needs a 'time' term in the objective")
     if final_time is not None and weights.get("time", 0):
         weights.pop("time")
+    if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or not math.isfinite(smoothing) \
+            or smoothing < 0:
+        raise ValueError(f"smoothing = {smoothing!r}: expected a fraction of the move time >= 0")
+    if hold not in ("linear", "zero"):
+        raise ValueError(f"hold = {hold!r}: expected 'linear' or 'zero'")
+    if solver not in ("auto", "qp", "ipopt"):
+        raise ValueError(f"solver = {solver!r}: expected 'auto', 'qp' or 'ipopt'")
+    is_qp = (final_time is not None and {k for k, w in weights.items() if w} == {"energy"}
+             and torque_rate_max is None and tip_deflection_max is None and root_moment_max is None)
+    if solver == "qp" and not is_qp:
+        raise ValueError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
+                         "(no torque-rate or output bounds)")
 
     N = int(intervals)
     nominal = _Variant(fe, n_modes, modes)
     all_variants = [nominal] + [_Variant(v, n_modes, None) for v in variants]
     rigid_T = 2 * math.sqrt(abs(angle) * fe.hub_axis_inertia / torque_max)
+    if is_qp and solver != "ipopt" and rigid_T <= final_time:
+        plan = _energy_qp(all_variants, angle, final_time, torque_max, N, hold, weights["energy"],
+                          smoothing * final_time)
+        if plan is not None or solver == "qp":
+            return plan if plan is not None else _energy_qp_failed(final_time, N, hold)
+    linear = hold == "linear"
 
     opti = ca.Opti()
-    U = opti.variable(1, N)
+    if linear:  # node values, zero at both ends
+        U_inner = opti.variable(1, N - 1)
+        U = ca.horzcat(0, U_inner, 0)
+    else:
+        U_inner = U = opti.variable(1, N)
     if final_time is None:
         T = opti.variable()
         opti.subject_to(T >= rigid_T * 0.999)  # no move beats the rigid bang-bang time
@@ -235,10 +310,12 @@ def plan_move(
         T = final_time
     h = T / N
     u_scale = torque_max
-    opti.subject_to(opti.bounded(-1, U / u_scale, 1))
+    opti.subject_to(opti.bounded(-1, U_inner / u_scale, 1))
     if torque_rate_max is not None:
-        du = ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
+        du = U[1:] - U[:-1] if linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
         opti.subject_to(opti.bounded(-torque_rate_max * h, du, torque_rate_max * h))
+    # the torque at each interval's start, and its change over the interval (zero for a held torque)
+    U_start, U_change = (U[:-1], U[1:] - U[:-1]) if linear else (U, None)
 
     cost = 0
     X_nominal = None
@@ -246,6 +323,7 @@ def plan_move(
         n = var.omega.size
         E11, E12, E21, E22, G1, G2 = _zoh_blocks(var.omega, var.c, h, ca)
         E11, E12, E21, E22, G1, G2 = (ca.vertcat(*e) for e in (E11, E12, E21, E22, G1, G2))
+        R1, R2 = (ca.vertcat(*r) for r in _ramp_blocks(var.omega, var.c, h, ca)) if linear else (None, None)
         # states scaled so every mode's amplitude is O(1): d ~ b u / omega^2, v ~ b u / omega
         scale_d = np.where(var.omega > 0, np.abs(var.b) * u_scale / np.maximum(var.omega, 1e-12) ** 2, abs(angle) + 1e-3)
         scale_d = np.maximum(scale_d, 1e-12)
@@ -254,11 +332,15 @@ def plan_move(
         Vn = opti.variable(n, N + 1)
         D = ca.diag(scale_d) @ Dn
         V = ca.diag(scale_v) @ Vn
-        Bd = ca.repmat(U, n, 1)
+        Bd = ca.repmat(U_start, n, 1)
+        ramp_d = ramp_v = 0
+        if linear:
+            dB = ca.repmat(U_change, n, 1)
+            ramp_d, ramp_v = ca.repmat(R1 * var.b, 1, N) * dB, ca.repmat(R2 * var.b, 1, N) * dB
         opti.subject_to(D[:, 1:] == ca.repmat(E11, 1, N) * D[:, :-1] + ca.repmat(E12, 1, N) * V[:, :-1]
-                        + ca.repmat(G1 * var.b, 1, N) * Bd)
+                        + ca.repmat(G1 * var.b, 1, N) * Bd + ramp_d)
         opti.subject_to(V[:, 1:] == ca.repmat(E21, 1, N) * D[:, :-1] + ca.repmat(E22, 1, N) * V[:, :-1]
-                        + ca.repmat(G2 * var.b, 1, N) * Bd)
+                        + ca.repmat(G2 * var.b, 1, N) * Bd + ramp_v)
         opti.subject_to(Dn[:, 0] == 0)
         opti.subject_to(Vn[:, 0] == 0)
         if j == 0:
@@ -278,8 +360,12 @@ def plan_move(
                 inner = []
                 for frac in (0.25, 0.5, 0.75):
                     e11, e12, _, _, g1, _ = (ca.vertcat(*e) for e in _zoh_blocks(var.omega, var.c, frac * h, ca))
-                    inner.append(ca.repmat(e11, 1, N) * D[:, :-1] + ca.repmat(e12, 1, N) * V[:, :-1]
-                                 + ca.repmat(g1 * var.b, 1, N) * Bd)
+                    part = (ca.repmat(e11, 1, N) * D[:, :-1] + ca.repmat(e12, 1, N) * V[:, :-1]
+                            + ca.repmat(g1 * var.b, 1, N) * Bd)
+                    if linear:  # the ramp over the part interval reaches frac of the change
+                        r1 = ca.vertcat(*_ramp_blocks(var.omega, var.c, frac * h, ca)[0])
+                        part += frac * ca.repmat(r1 * var.b, 1, N) * dB
+                    inner.append(part)
                 for name, bound in bounds:
                     row = ca.DM(var.rows[name]).T
                     for X in (D, *inner):
@@ -289,7 +375,14 @@ def plan_move(
                 (D[1:, N] * var.omega[1:]) / np.max(scale_v[1:], initial=1.0))
             cost += weights["vibration"] * flex_energy
     if weights.get("energy", 0):
-        cost += weights["energy"] * ca.sumsqr(U / u_scale) * h
+        if linear:  # ∫ τ² dt of the piecewise-linear torque
+            u0, u1 = U[:-1] / u_scale, U[1:] / u_scale
+            cost += weights["energy"] * ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3
+        else:
+            cost += weights["energy"] * ca.sumsqr(U / u_scale) * h
+        if smoothing:  # (s T)² ∫ τ̇² dt: the changes between nodes (and from and to rest)
+            jumps = (U[1:] - U[:-1]) if linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
+            cost += weights["energy"] * (smoothing * T) ** 2 * ca.sumsqr(jumps / u_scale) / h
     if weights.get("time", 0):
         cost += weights["time"] * T
     opti.minimize(cost)
@@ -336,7 +429,150 @@ def plan_move(
         final_time_s=T_val,
         objective=float(value(cost)) if not isinstance(cost, (int, float)) else float(cost),
         message=message,
+        hold=hold,
     )
+
+
+def _interval_maps(var: _Variant, h: float, hold: str, n_powers: int):
+    """Numeric per-mode maps of the intervals: ``x_{k+1} = E x_k + P_a u_k + P_b u_{k+1}``, x = (d, v).
+
+    Returns ``E^m`` for ``m < n_powers`` (n, 2, 2, n_powers) — the exact flow over ``m h`` —
+    and ``P_a``, ``P_b`` (n, 2) (``P_b = 0`` for a held torque).
+    """
+    E11, E12, E21, E22, G1, G2 = (np.asarray(x, dtype=float) for x in _zoh_blocks(var.omega, var.c, h, np))
+    held = np.stack([G1, G2], axis=-1) * var.b[:, None]
+    m_h = h * np.arange(n_powers)
+    powers = np.empty((var.omega.size, 2, 2, n_powers))
+    free = (var.omega == 0) & (var.c == 0)
+    powers[free] = np.array([[np.ones_like(m_h), m_h], [np.zeros_like(m_h), np.ones_like(m_h)]])
+    if (~free).any():
+        e11, e12, e21, e22, _, _ = zoh_flow(var.omega[~free, None], var.c[~free, None], m_h[None, :])
+        powers[~free] = np.stack([np.stack([e11, e12], axis=1), np.stack([e21, e22], axis=1)], axis=1)
+    if hold == "zero":
+        return powers, held, np.zeros_like(held)
+    ramp = np.stack([np.asarray(r, dtype=float) for r in _ramp_blocks(var.omega, var.c, h, np)], axis=-1) * var.b[:, None]
+    return powers, held - ramp, ramp
+
+
+def _box_qp(Hd: np.ndarray, He: np.ndarray, A: np.ndarray, b: np.ndarray, max_iter: int = 60):
+    """``min ½ xᵀ H x`` s.t. ``A x = b``, ``−1 <= x <= 1``, H tridiagonal SPD (diagonal ``Hd``, off-diagonal ``He``).
+
+    Primal–dual active set (Hintermüller, Ito & Kunisch, SIAM J. Optim. 13, 2003): each step
+    solves the equality-constrained QP on the free variables in closed form (banded Cholesky of
+    ``H_FF``, an m × m Schur complement), then frees or fixes each variable by the sign of its
+    bound multiplier.  It stops when the active set repeats: the KKT conditions then hold exactly.
+
+    Returns
+    -------
+    (x, iterations) or None when it does not settle or the free set cannot meet ``A x = b``.
+    """
+    n = Hd.size
+    upper = np.zeros(n, dtype=bool)
+    lower = np.zeros(n, dtype=bool)
+
+    def times_H(x):
+        y = Hd * x
+        y[:-1] += He * x[1:]
+        y[1:] += He * x[:-1]
+        return y
+
+    for it in range(1, max_iter + 1):
+        x = upper.astype(float) - lower
+        free = np.flatnonzero(~(upper | lower))
+        if free.size < A.shape[0]:
+            return None
+        coupled = np.diff(free) == 1  # a principal submatrix of a tridiagonal matrix stays tridiagonal
+        band = np.vstack([np.concatenate([[0.0], np.where(coupled, He[free[:-1]], 0.0)]), Hd[free]])
+        A_free = A[:, free]
+        Hx = times_H(x)
+        solved = la.solveh_banded(band, np.column_stack([A_free.T, Hx[free]]))
+        S, g = solved[:, :-1], solved[:, -1]
+        try:
+            lam = -la.solve(A_free @ S, b - A @ x + A_free @ g, assume_a="pos")
+        except (la.LinAlgError, ValueError):
+            return None
+        x[free] = -g - S @ lam
+        mu = -(times_H(x) + A.T @ lam)  # bound multipliers: >= 0 on an active upper bound, <= 0 on a lower one
+        mu[free] = 0.0
+        new_upper, new_lower = mu + (x - 1) > 0, mu + (x + 1) < 0
+        if np.array_equal(new_upper, upper) and np.array_equal(new_lower, lower):
+            return x, it
+        upper, lower = new_upper, new_lower
+    return None
+
+
+def _energy_qp(variants: list[_Variant], angle: float, T: float, torque_max: float, N: int, hold: str,
+               weight: float, rate_time: float) -> Plan | None:
+    """The fixed-time minimum-energy plan with torque bounds, as the convex QP it is (None if unsolved).
+
+    Only the nominal plant constrains an energy-only plan (variants enter through a vibration term).
+    Unknowns: the torque at the interior nodes (``linear``) or on each interval (``zero``), scaled
+    by ``torque_max``; equality rows: the nominal plant at rest at ``angle`` after ``T``, each row
+    scaled by its state's amplitude as in the NLP.
+    """
+    start = time.perf_counter()
+    var = variants[0]
+    h = T / N
+    powers, Pa, Pb = _interval_maps(var, h, hold, N + 1)
+    n = var.omega.size
+    # the terminal state's column of interval k's torques: E^(N-1-k) P, shape (N, n, 2)
+    reverse = powers[:, :, :, N - 1::-1]
+    cols_a = np.einsum("nijk,nj->kni", reverse, Pa)
+    cols_b = np.einsum("nijk,nj->kni", reverse, Pb)
+    if hold == "linear":  # u_j (j = 1 … N-1) starts interval j and ends interval j - 1
+        columns = cols_a[1:] + cols_b[:-1]
+        Hd = np.full(N - 1, 4 * h / 3)  # ½ xᵀ H x = (h/3) Σ (x_k² + x_k x_{k+1} + x_{k+1}²)
+        He = np.full(N - 2, h / 3)
+    else:
+        columns = cols_a
+        Hd, He = np.full(N, 2 * h), np.zeros(N - 1)
+    # rate_time² Σ (x_{k+1} − x_k)² / h, the ends at rest: ½ xᵀ (c L) x with L = tridiag(−1, 2, −1)
+    c = 2 * rate_time**2 / h
+    Hd, He = Hd + 2 * c, He - c
+    scale_d = np.where(var.omega > 0, np.abs(var.b) * torque_max / np.maximum(var.omega, 1e-12) ** 2, abs(angle) + 1e-3)
+    scale_d = np.maximum(scale_d, 1e-12)
+    scale_v = np.where(var.omega > 0, scale_d * var.omega, abs(angle) / T + 1e-6)
+    A = np.concatenate([columns[:, :, 0].T / scale_d[:, None], columns[:, :, 1].T / scale_v[:, None]]) * torque_max
+    b = np.zeros(2 * n)
+    b[0] = angle / scale_d[0]
+    solved = _box_qp(Hd, He, A, b)
+    if solved is None:
+        return None
+    x, iterations = solved
+    if np.abs(A @ x - b).max() > 1e-9 * max(1.0, np.abs(b).max()):
+        return None
+    u_free = np.clip(x, -1.0, 1.0) * torque_max
+    torque = np.concatenate([[0.0], u_free, [0.0]]) if hold == "linear" else u_free
+    u_start, u_end = (torque[:-1], torque[1:]) if hold == "linear" else (torque, np.zeros(N))
+    # the states at the nodes, x_k = Σ_{i<k} E^(k-1-i) (P_a u_i + P_b u_{i+1}): a causal convolution per mode
+    forcing = Pa[:, :, None] * u_start + Pb[:, :, None] * u_end  # (n, 2, N)
+    size = 2 * N + 2
+    spectrum = np.einsum("nijw,njw->niw", np.fft.rfft(powers[:, :, :, :N], size), np.fft.rfft(forcing, size))
+    states = np.zeros((n, 2, N + 1))
+    states[:, :, 1:] = np.fft.irfft(spectrum, size)[:, :, :N]
+    D, V = states[:, 0], states[:, 1]
+    solve_time = time.perf_counter() - start
+    return Plan(
+        t=np.linspace(0.0, T, N + 1),
+        torque=torque,
+        states=np.vstack([D, V]),
+        outputs={name: var.rows[name] @ D for name in ("hub_angle", "tip_position", "tip_deflection")},
+        status="optimal",
+        solver_status="QP optimal",
+        iterations=iterations,
+        solve_time_s=solve_time,
+        final_time_s=float(T),
+        objective=float(weight * 0.5 * x @ (Hd * x + np.concatenate([He * x[1:], [0.0]]) + np.concatenate([[0.0], He * x[:-1]]))),
+        hold=hold,
+    )
+
+
+def _energy_qp_failed(T: float, N: int, hold: str) -> Plan:
+    """What ``solver="qp"`` returns when the active-set method does not settle: no numbers."""
+    n_u = N + 1 if hold == "linear" else N
+    return Plan(t=np.linspace(0.0, T, N + 1), torque=np.full(n_u, np.nan), states=np.full((2, N + 1), np.nan),
+                outputs={}, status="failed", solver_status="QP active set did not settle", iterations=-1,
+                solve_time_s=0.0, final_time_s=float(T), objective=math.nan, hold=hold)
 
 
 def bangbang_plan(fe: FEModel, angle: float, *, torque_max: float | None = None,

@@ -185,6 +185,10 @@ class TorqueProfile:
             ts = np.asarray(switches[self.profile])
             inside = np.searchsorted(ts, b, side="left") > np.searchsorted(ts, a, side="right")
             means = np.where(inside, means, self((a + b) / 2))
+        if self.profile in ("table", "steps"):
+            # a mean lies between the extremes of what it averages (zero outside the table); the
+            # difference of integrals can overshoot them by round-off (1e-11 at 1e-5 s cells)
+            means = np.clip(means, min(0.0, *self.values), max(0.0, *self.values))
         return means
 
     def _table_integral(self, t: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ def test_fixed_time_plan_leaves_the_full_model_at_rest(paper):
     # of the same duration, replayed by Newmark on the full FE model (measured: ~2000x)
     _, fe, modes = paper
     plan = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes)
-    assert plan.status == "optimal" and plan.solver_status == "Solve_Succeeded"
+    assert plan.status == "optimal" and plan.solver_status == "QP optimal"
     assert np.all(np.abs(plan.torque) <= 0.5)
     assert_allclose(plan.outputs["hub_angle"][-1], 0.5, rtol=1e-9)
     rep = replay_moves(fe, plan, 0.5, modes=modes, n_modes=8)
@@ -174,9 +174,11 @@ def test_cli_plan_infeasible(capsys):
 
 def test_tip_deflection_bound_is_respected_in_the_plan_and_the_replay(paper):
     _, fe, modes = paper
-    free = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes)
+    # unsmoothed: 0.6 of the smoothed plan's own (lower) peak deflection is not reachable
+    free = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes, smoothing=0.0)
     bound = 0.6 * np.abs(free.outputs["tip_deflection"]).max()
-    plan = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes, tip_deflection_max=bound)
+    plan = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes, tip_deflection_max=bound,
+                        smoothing=0.0)
     assert plan.status == "optimal"
     assert np.abs(plan.outputs["tip_deflection"]).max() <= bound * (1 + 1e-6)
     # the bound is imposed at nodes and quarter points; in between, the top mesh modes (2136 rad/s,
@@ -184,3 +186,61 @@ def test_tip_deflection_bound_is_respected_in_the_plan_and_the_replay(paper):
     r = fc.simulate(fe, plan.profile(), 3.0, 1e-5, modes=modes, scheme="exact", outputs=["tip_deflection"])
     assert np.abs(r.y["tip_deflection"]).max() <= 1.1 * bound
     assert np.abs(r.y["tip_deflection"]).max() < 0.7 * np.abs(free.outputs["tip_deflection"]).max()
+
+
+@pytest.mark.parametrize("hold, smoothing", [("zero", 0.0), ("linear", 0.08)])
+def test_the_energy_qp_gives_the_nlp_plans_torque(paper, hold, smoothing):
+    """Issue 14: the convex QP (active set, closed-form KKT) and IPOPT on the NLP transcription, same torque to 1e-8.
+
+    ``("zero", 0.0)`` is the plan before the QP existed (held torque, pure ∫τ² dt).
+    """
+    _, fe, modes = paper
+    kwargs = dict(final_time=2.5, torque_max=0.5, n_modes=8, modes=modes, hold=hold, smoothing=smoothing)
+    qp = fc.plan_move(fe, 0.5, solver="qp", **kwargs)
+    nlp = fc.plan_move(fe, 0.5, solver="ipopt", **kwargs)
+    assert qp.solver_status == "QP optimal" and nlp.solver_status == "Solve_Succeeded"
+    assert_allclose(qp.torque, nlp.torque, rtol=0, atol=1e-8)
+    assert_allclose(qp.objective, nlp.objective, rtol=1e-10)
+
+
+def test_the_energy_qp_with_active_torque_bounds(paper):
+    """0.5 rad in 2.0 s needs the bound (rigid bang-bang needs 0.44 N m of 0.5); IPOPT's relaxed bounds (1e-8) limit the match."""
+    _, fe, modes = paper
+    kwargs = dict(final_time=2.0, torque_max=0.5, n_modes=8, modes=modes)
+    qp = fc.plan_move(fe, 0.5, solver="qp", **kwargs)
+    nlp = fc.plan_move(fe, 0.5, solver="ipopt", **kwargs)
+    assert qp.iterations > 1 and np.abs(qp.torque).max() == 0.5  # the active set moved; the bound holds exactly
+    assert_allclose(qp.torque, nlp.torque, rtol=0, atol=1e-6)
+    # exact for its own plant: the replay on the planning model ends at rest
+    r = fc.simulate(fe, qp.profile(), 3.0, 1e-4, modes=modes, scheme="exact")
+    assert np.abs(r.y["tip_deflection"][r.t >= 2.0]).max() < 1e-9
+
+
+def test_smooth_plan_on_four_modes_survives_truncation_on_the_32_element_arm():
+    """Issue 10, item 5: rigid + 4 modes planned, replayed on the 32-element arm: >= 1000x below bang-bang, |tau| <= tau_max."""
+    from flexctrl.closed_loop import replay_runs
+
+    fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
+    modes = fc.modal_analysis(fe)
+    plan = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=4, modes=modes)
+    runs = replay_runs(fe, plan, 0.5, modes=modes)
+    residual = {}
+    for name in ("plan", "bangbang"):
+        r, end = runs[name]
+        residual[name] = np.sqrt(np.mean((r.y["tip_position"][r.t >= end] - 0.5 * fe.arm.length) ** 2))
+    assert residual["plan"] * 1000 <= residual["bangbang"]  # measured 2100x (held torque: 40x)
+    assert np.abs(runs["plan"][0].u).max() <= 0.5  # every replay sample
+    assert plan.torque[0] == plan.torque[-1] == 0.0
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(hold="cubic"), r"hold = 'cubic': expected 'linear' or 'zero'"),
+    (dict(smoothing=-0.1), r"smoothing = -0.1: expected a fraction of the move time >= 0"),
+    (dict(smoothing=float("nan")), r"smoothing = nan: expected"),
+    (dict(solver="osqp"), r"solver = 'osqp': expected 'auto', 'qp' or 'ipopt'"),
+    (dict(solver="qp", torque_rate_max=1.0), r"solver = 'qp': expected a fixed-time, energy-only plan"),
+])
+def test_bad_plan_options(paper, kwargs, message):
+    _, fe, modes = paper
+    with pytest.raises(ValueError, match=message):
+        fc.plan_move(fe, 0.5, final_time=2.5, modes=modes, **kwargs)
