@@ -406,3 +406,29 @@ def test_plan_sweep_nominal_row_is_the_plan_replay(capsys, model, cluster, tmp_p
     assert_allclose(row["residual_tip_peak_m"], replay["residual_tip_peak_m"], rtol=1e-3)
     assert_allclose(row["final_hub_angle_error_rad"] + 0.5, replay["final_hub_angle_rad"], rtol=1e-9)
     assert row["stability"] is None and row["status"] == "ok"
+
+
+def test_killed_client_then_resume_gives_every_row_once(capsys, model, cluster, tmp_path):
+    # the command itself dies (SIGKILL, no clean-up) half-way; --resume finishes the file
+    argv = [sys.executable, "-m", "flexctrl.cli", "sweep", str(model), "--design", "lqg", "--t-end", "2",
+            "--vary", "arm.tip_mass=0:0.4:12", "--batch-size", "1", "--scheduler", cluster.scheduler_address]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                         os.environ.get("PYTHONPATH", "")])}
+    csv_path = tmp_path / "cut" / "sweep.csv"
+    proc = subprocess.Popen([*argv, "--out", str(tmp_path / "cut")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            if csv_path.exists() and csv_path.read_text().count("\n") >= 4:  # header + 3 rows
+                break
+            time.sleep(0.02)
+        proc.kill()
+    finally:
+        proc.wait(timeout=30)
+    kept = len(sw.read_rows(csv_path)[1])
+    assert 3 <= kept < 12, kept
+    code, out, _ = run(capsys, *argv[3:], "--out", tmp_path / "cut", "--resume", "--json")
+    assert code == 0 and json.loads(out)["computed"] == 12 - kept
+    assert main([*argv[3:], "--out", str(tmp_path / "full"), "--json"]) == 0
+    assert csv_path.read_bytes() == (tmp_path / "full" / "sweep.csv").read_bytes()
