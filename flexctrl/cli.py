@@ -504,9 +504,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.torque_max is None:
             args.torque_max = 0.5
         setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args),
-                           replay_t_end=args.t_end, redesign=args.redesign)
+                           replay_t_end=args.t_end, redesign=args.redesign, nonlinear=args.nonlinear)
     else:
-        setup = make_setup(arm, args.design, spec=spec, redesign=args.redesign)
+        setup = make_setup(arm, args.design, spec=spec, redesign=args.redesign, nonlinear=args.nonlinear)
     out = Path(args.out)
     result = run_sweep(setup, samples, out, kind=kind, scheduler=args.scheduler, workers=args.workers,
                        resume=args.resume, batch_size=args.batch_size)
@@ -518,7 +518,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(json_dumps(summary))
         return 0
     how = "designed per sample" if args.redesign else "designed once on the nominal model"
-    print(f"{args.design.upper()} {how}, checked on {summary['n_samples']} perturbed full models "
+    arms = "perturbed nonlinear arms" if args.nonlinear else "perturbed full models"
+    print(f"{args.design.upper()} {how}, checked on {summary['n_samples']} {arms} "
           f"({'grid' if kind == 'grid' else 'Monte Carlo'} over {', '.join(result.keys)}), {summary['computed']} "
           f"computed on {summary['workers']} workers ({summary['scheduler']}) in {summary['wall_time_s']:.1f} s")
     if summary["stable_fraction"] is not None:
@@ -654,6 +655,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, help="Monte Carlo samples")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--redesign", action="store_true", help="design on each perturbed model instead of once")
+    p.add_argument("--nonlinear", action="store_true",
+                   help="run each move on the geometrically nonlinear arm (the verdict stays the linearised loop's)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
     p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")

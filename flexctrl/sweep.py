@@ -50,6 +50,7 @@ from .design import design_controller
 from .fe import assemble
 from .modal import modal_analysis
 from .model import Arm, ControlSpec, Damping, ModelFileError
+from .nonlinear import simulate_nonlinear
 from .planner import plan_move
 from .simulation import simulate
 from .stability import closed_loop_verdict
@@ -432,6 +433,9 @@ class SweepSetup:
         Plan: replay length and Newmark step [s].
     redesign : bool
         Design (plan) on each perturbed model instead.
+    nonlinear : bool
+        Run each move on the geometrically nonlinear arm (:mod:`flexctrl.nonlinear`);
+        the stability verdict stays that of the loop linearised at rest.
     """
 
     design: str
@@ -445,6 +449,7 @@ class SweepSetup:
     replay_t_end: float = 0.0
     replay_dt: float = 1e-5
     redesign: bool = False
+    nonlinear: bool = False
 
 
 def _plan(arm: Arm, angle: float, options: Mapping):
@@ -458,7 +463,7 @@ def _plan(arm: Arm, angle: float, options: Mapping):
 
 def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle: float = 0.0,
                plan_options: Mapping | None = None, replay_t_end: float | None = None,
-               redesign: bool = False) -> SweepSetup:
+               redesign: bool = False, nonlinear: bool = False) -> SweepSetup:
     """Design (or plan) once on the nominal model.
 
     Parameters
@@ -476,6 +481,8 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         Plan: replay length [s] (default: the nominal move + 2 s).
     redesign : bool
         Leave the design to each sample.
+    nonlinear : bool
+        Moves on the geometrically nonlinear arm (plans replayed at 1e-4 s, as ``flexctrl plan --nonlinear``).
 
     Returns
     -------
@@ -492,9 +499,11 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         options = dict(plan_options or {})
         plan = _plan(arm, angle, options)
         T = plan.final_time_s
+        # nonlinear replays at 1e-4 s: 10x fewer implicit steps (as flexctrl plan --nonlinear)
         return SweepSetup("plan", arm, angle=float(angle), plan_options=options,
                           torque=None if redesign else plan.profile(), move_time=T,
-                          replay_t_end=replay_t_end if replay_t_end is not None else T + 2.0, redesign=redesign)
+                          replay_t_end=replay_t_end if replay_t_end is not None else T + 2.0,
+                          replay_dt=1e-4 if nonlinear else 1e-5, redesign=redesign, nonlinear=nonlinear)
     if spec is None:
         raise ValueError(f"design = {design!r}: expected a ControlSpec")
     spec = dataclasses.replace(spec, design=design)
@@ -502,7 +511,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     if not redesign:
         fe = assemble(arm)
         controller = _Controller.of(design_controller(fe, spec, modal_analysis(fe, method="dense")).controller)
-    return SweepSetup(design, arm, spec=spec, controller=controller, redesign=redesign)
+    return SweepSetup(design, arm, spec=spec, controller=controller, redesign=redesign, nonlinear=nonlinear)
 
 
 def _row_metrics(metrics: Mapping[str, float], target: float) -> dict:
@@ -528,8 +537,11 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
     if setup.design == "plan":
         torque = setup.torque if not setup.redesign else _plan(arm, setup.angle, setup.plan_options).profile()
         T = setup.move_time if not setup.redesign else torque.duration
-        r = simulate(fe, torque, setup.replay_t_end, setup.replay_dt, modes=modes,
-                     outputs=["tip_position", "hub_angle", "tip_deflection"])
+        outputs = ["tip_position", "hub_angle", "tip_deflection"]
+        if setup.nonlinear:
+            r = simulate_nonlinear(fe, torque, setup.replay_t_end, setup.replay_dt, outputs=outputs, linearity=False)
+        else:
+            r = simulate(fe, torque, setup.replay_t_end, setup.replay_dt, modes=modes, outputs=outputs)
         metrics = move_metrics(r.t, r.y, r.u, setup.angle, arm.length, T)
         _require_finite(r.y, metrics, "")
         row.update(_row_metrics(metrics, setup.angle))
@@ -540,7 +552,7 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
         controller = setup.controller.build(spec.sample_time)
     verdict = closed_loop_verdict(fe, controller, modes=modes, delay=spec.delay)
     row["stability"], row["max_abs_z"] = verdict.stability, verdict.max_abs_z
-    closed, metrics = verify_move(fe, controller, spec, modes)
+    closed, metrics = verify_move(fe, controller, spec, modes, nonlinear=setup.nonlinear)
     _require_finite(closed.y, metrics, f" (full-order max |z| = {row['max_abs_z']:.6g})")
     row.update(_row_metrics(metrics, spec.target))
 
@@ -846,6 +858,8 @@ class SweepResult:
         Sum of the batches' compute times on the workers [s].
     engine_wall_s : float
         From the first batch sent to the last row written [s].
+    referee : {"linear", "nonlinear"}
+        The model the moves ran on.
     """
 
     rows: tuple[dict, ...]
@@ -859,6 +873,7 @@ class SweepResult:
     computed: int
     compute_s: float
     engine_wall_s: float
+    referee: str = "linear"
 
     @property
     def engine_overhead(self) -> float | None:
@@ -870,7 +885,7 @@ class SweepResult:
     def summary(self) -> dict:
         """The ``flexctrl sweep --json`` object (strict JSON: ``None``, never NaN)."""
         return {**summarize(self.rows, self.keys, self.design), "wall_time_s": self.wall_time_s,
-                "workers": self.workers, "scheduler": self.scheduler, "computed": self.computed,
+                "workers": self.workers, "scheduler": self.scheduler, "referee": self.referee, "computed": self.computed,
                 "compute_s": self.compute_s, "engine_overhead": _finite(self.engine_overhead)}
 
 
@@ -978,7 +993,8 @@ def run_sweep(
         raise RuntimeError(f"sweep: samples {missing[:5]} have no row in {log.path}: re-run with --resume")
     return SweepResult(rows=tuple(log.rows[i] for i in range(len(samples))), keys=keys, design=setup.design,
                        kind=kind, csv_path=log.path, wall_time_s=time.perf_counter() - start, workers=n_workers,
-                       scheduler=address, computed=len(todo), compute_s=compute, engine_wall_s=engine_wall)
+                       scheduler=address, computed=len(todo), compute_s=compute, engine_wall_s=engine_wall,
+                       referee="nonlinear" if setup.nonlinear else "linear")
 
 
 # -- the summary ---------------------------------------------------------------------

@@ -167,15 +167,16 @@ def test_physics_free_grid_gives_identical_rows(model, cluster, tmp_path):
     assert result.rows[0]["status"] == "ok" and result.rows[0]["residual_tip_rms_m"] > 0
 
 
-@pytest.mark.parametrize("design", ["lqg", "lqr"])
-def test_one_point_sweep_equals_control(capsys, model, cluster, tmp_path, design):
-    code, out, _ = run(capsys, "control", model, "--design", design, "--json")
+@pytest.mark.parametrize("design, referee", [("lqg", []), ("lqr", []), ("lqg", ["--nonlinear"])])
+def test_one_point_sweep_equals_control(capsys, model, cluster, tmp_path, design, referee):
+    code, out, _ = run(capsys, "control", model, "--design", design, "--json", *referee)
     control = json.loads(out)
     code, out, _ = run(capsys, "sweep", model, "--design", design, "--vary", "arm.tip_mass=0:0:1", "--json",
-                       "--scheduler", cluster.scheduler_address, "--out", tmp_path)
+                       "--scheduler", cluster.scheduler_address, "--out", tmp_path, *referee)
     assert code == 0
     summary = json.loads(out)
     assert summary["n_samples"] == 1 and summary["workers"] == 2
+    assert summary["referee"] == ("nonlinear" if referee else "linear")
     (row,) = sweep_rows(tmp_path)
     cl = control["closed_loop"]
     # the same computation in another process: equal to round-off
