@@ -572,6 +572,26 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"flexctrl: error: {where}{message} (see flexctrl {command + ' ' if command else ''}--help)\n")
 
 
+def _add_control_options(p: argparse.ArgumentParser) -> None:
+    """The design and move options of ``control`` (also ``sweep``'s)."""
+    p.add_argument("--spec", help="[control.NAME] table to start from (default: the first with this design)")
+    p.add_argument("--target", type=float, help="target hub angle [rad]")
+    p.add_argument("--t-end", type=_positive_float, help="simulated time [s]")
+    p.add_argument("--sensors", nargs="+", help="sensor set (encoder, encoder+strain, encoder+accelerometer) or outputs")
+    p.add_argument("--sample-time", type=_positive_float, help="controller period [s]")
+    p.add_argument("--torque-max", type=_positive_float, help="actuator limit [N m]")
+    p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant")
+
+
+def _add_plan_options(p: argparse.ArgumentParser) -> None:
+    """The planning options of ``plan`` (also ``sweep --design plan``'s)."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--time", type=_positive_float, help="move duration [s] (minimum-energy plan)")
+    group.add_argument("--min-time", action="store_true", help="minimum-time plan")
+    p.add_argument("--torque-rate-max", type=_positive_float, help="torque-rate bound [N m/s]")
+    p.add_argument("--intervals", type=_positive_int, default=200, help="held-torque intervals (default 200)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
     parser = _Parser(prog="flexctrl", description=__doc__.splitlines()[0])
@@ -613,13 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("control", help="design LQR/LQG, verify it on the full FE model, compare with open loop")
     p.add_argument("model", type=Path)
     p.add_argument("--design", required=True, choices=["lqr", "lqg"])
-    p.add_argument("--spec", help="[control.NAME] table to start from (default: the first with this design)")
-    p.add_argument("--target", type=float, help="target hub angle [rad]")
-    p.add_argument("--t-end", type=_positive_float, help="simulated time [s]")
-    p.add_argument("--sensors", nargs="+", help="sensor set (encoder, encoder+strain, encoder+accelerometer) or outputs")
-    p.add_argument("--sample-time", type=_positive_float, help="controller period [s]")
-    p.add_argument("--torque-max", type=_positive_float, help="actuator limit [N m]")
-    p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant")
+    _add_control_options(p)
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
     p.add_argument("--out", help="folder for response.csv and comparison.png")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -630,14 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan", help="CasADi rest-to-rest plan, replayed on the full FE model against baselines")
     p.add_argument("model", type=Path)
     p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
-    group = p.add_mutually_exclusive_group()
-    group.add_argument("--time", type=_positive_float, help="move duration [s] (minimum-energy plan)")
-    group.add_argument("--min-time", action="store_true", help="minimum-time plan")
     p.add_argument("--torque-max", type=_positive_float, default=0.5, help="torque bound [N m] (default 0.5)")
-    p.add_argument("--torque-rate-max", type=_positive_float, help="torque-rate bound [N m/s]")
     p.add_argument("--n-modes", type=_positive_int,
                    help="flexible modes in the plan (default: up to 8, or 4 with --min-time)")
-    p.add_argument("--intervals", type=_positive_int, default=200, help="held-torque intervals (default 200)")
+    _add_plan_options(p)
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
     p.add_argument("--out", help="folder for plan.csv and plan_comparison.png")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -661,19 +671,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
     p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")
     p.add_argument("--resume", action="store_true", help="keep the rows of DIR/sweep.csv, compute the missing ones")
-    p.add_argument("--spec", help="[control.NAME] table to start from (lqr/lqg)")
-    p.add_argument("--target", type=float, help="lqr/lqg: target hub angle [rad]")
-    p.add_argument("--t-end", type=_positive_float, help="simulated time [s] (plan: replay length)")
-    p.add_argument("--sensors", nargs="+", help="lqg: sensor set or outputs")
-    p.add_argument("--sample-time", type=_positive_float, help="lqr/lqg: controller period [s]")
-    p.add_argument("--torque-max", type=_positive_float, help="actuator limit / plan torque bound [N m]")
-    p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant or plan")
+    _add_control_options(p)  # lqr/lqg; --t-end is the replay length of a plan, --torque-max its bound (0.5)
     p.add_argument("--angle", type=float, default=0.5, help="plan: target hub angle [rad] (default 0.5)")
-    group = p.add_mutually_exclusive_group()
-    group.add_argument("--time", type=_positive_float, help="plan: move duration [s]")
-    group.add_argument("--min-time", action="store_true", help="plan: minimum-time plan")
-    p.add_argument("--torque-rate-max", type=_positive_float, help="plan: torque-rate bound [N m/s]")
-    p.add_argument("--intervals", type=_positive_int, default=200, help="plan: held-torque intervals (default 200)")
+    _add_plan_options(p)
     p.add_argument("--elements", type=_positive_int, help="override [mesh] elements of the nominal model")
     p.add_argument("--out", default="flexctrl-sweep", help="folder for sweep.csv, sweep.png, summary.json")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -57,6 +57,7 @@ from .stability import closed_loop_verdict
 from .torque import TorqueProfile
 
 __all__ = [
+    "MAX_SAMPLES",
     "METRICS",
     "SWEEP_KEYS",
     "SweepKey",
@@ -141,6 +142,14 @@ _SEGMENT_FIELDS = {"youngs_modulus", "density"}
 _UNIFORM_FIELDS = {"length", "second_moment", "area"}
 
 _FORMS = "KEY=LO:HI:N, KEY=LO:HI:N:log, KEY=normal:MEAN:STD or KEY=uniform:LO:HI"
+
+#: Most samples one sweep takes (a row each; ~0.1 core-second each on a 32-element arm).
+MAX_SAMPLES = 10**6
+
+
+def _check_count(n: int, what: str) -> None:
+    if n > MAX_SAMPLES:
+        raise ValueError(f"sweep: {what} = {n:.3g} samples: expected at most {MAX_SAMPLES} (split the sweep)")
 
 
 @dataclass(frozen=True)
@@ -263,6 +272,7 @@ def grid_samples(varies: Sequence[Vary]) -> list[dict[str, float]]:
     list of dict
         One ``{key: value}`` per sample, in sample-id order.
     """
+    _check_count(math.prod(v.n for v in varies), "grid " + " x ".join(str(v.n) for v in varies))
     axes = [v.points().tolist() for v in varies]
     return [dict(zip((v.key for v in varies), combo)) for combo in itertools.product(*axes)]
 
@@ -284,6 +294,9 @@ def monte_carlo_samples(varies: Sequence[Vary], n: int, seed: int) -> list[dict[
     list of dict
         One ``{key: value}`` per sample, in sample-id order.
     """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"samples = {n!r}: expected a whole number >= 1")
+    _check_count(n, "--samples")
     rng = np.random.default_rng(seed)
     columns = {}
     for v in varies:

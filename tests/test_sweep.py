@@ -125,6 +125,9 @@ def test_grid_points_and_order():
     (["--vary", "arm.tip_mass=0:1:3", "--samples", "5"], r"a grid: with --samples N \(Monte Carlo\) expected"),
     (["--vary", "arm.tip_mass=uniform:0:1"], r"a distribution: expected --samples N"),
     ([], r"expected at least one --vary"),
+    (["--vary", "arm.tip_mass=0:1:1000", "--vary", "arm.hub_inertia=0:1:1001"],
+     r"sweep: grid 1000 x 1001 = 1e\+06 samples: expected at most 1000000"),
+    (["--vary", "arm.tip_mass=uniform:0:1", "--samples", "2000000"], r"--samples = 2e\+06 samples: expected at most"),
     (["--vary", "arm.tip_mass=0:1:3", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"],
      r"--workers: caps the local cluster only"),
 ])
