@@ -253,3 +253,19 @@ def test_sigterm_while_writing_exits_143_and_leaves_no_staging_folder(capsys, tm
     assert code == 143 and err == "flexctrl: terminated (SIGTERM)\n"
     assert list(tmp_path.iterdir()) == []  # neither out nor .out.flexctrl-stage-*
     assert signal.getsignal(signal.SIGTERM) is before  # main() restores the caller's handler
+
+
+@pytest.mark.parametrize("damping", ["modal_ratio = 1.5", "modal_ratio = [0.5, 1.0, 3.0]", "rayleigh = [0.0, 1e-3]"])
+def test_overdamped_arms_give_numbers_not_nan(write_model, capsys, damping):
+    # overdamped and critically damped modes are physical (and allowed by docs/model-file.md): every result a
+    # finite number in strict JSON; the rigid move of the paper's bang-bang is theta = 0.1 * 0.25^2 / 0.9 rad
+    path = write_model(replace={"[mesh]": f"[damping]\n{damping}\n[mesh]"})
+    code, out, _ = run(capsys, "simulate", str(path), "--elements", "8", "--json")
+    summary = strict_loads(out)
+    assert code == 0 and all(v is not None for v in summary.values())
+    # (measured 4e-8 off: (dt / duration)^2 of the 1e-4 s grid)
+    assert_allclose(summary["rigid_angle_final"], 0.1 * 0.25**2 / 0.9, rtol=1e-6)
+    code, out, _ = run(capsys, "control", str(path), "--design", "lqr", "--elements", "8", "--json")
+    summary = strict_loads(out)
+    assert code in (0, 1)
+    assert all(v is not None for v in summary["closed_loop"].values() if not isinstance(v, bool))

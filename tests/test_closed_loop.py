@@ -207,3 +207,49 @@ def test_closed_loop_energy_balance(paper, scheme):
     assert total.max() > 1e-3
     assert_allclose(total, e["work"], rtol=0, atol=1e-9 * total.max())
     assert_allclose(e["dissipated"], 0.0, atol=1e-9 * total.max())
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_delay_of_k_samples_is_the_hub_angle_k_samples_earlier(paper, k):
+    # a static gain on the hub encoder, u_s = g * theta(t_{s-k}) + ff_s: with a delay of k samples the command at
+    # sample s must be g times the physical hub angle (the FE output history) k samples earlier, 0 before
+    arm, fe, modes = paper
+    Ts, dt, g = 1e-3, 1e-4, -0.2
+    gain = control.ss([[0.0]], [[0.0]], [[0.0]], [[g]], Ts, inputs=["hub_angle"], outputs=["torque"])
+    n_s = 400
+    ff = np.where(np.arange(n_s) < 100, 0.05, 0.0)
+    r = fc.simulate_closed_loop(fe, gain, n_s * Ts, dt, modes=modes, delay=k, feedforward=ff)
+    n_sub = round(Ts / dt)
+    hub_at_samples = r.y["hub_angle"][::n_sub][:n_s]
+    expected = np.concatenate([np.zeros(k), g * hub_at_samples[:-k]]) + ff
+    assert_allclose(r.u_command[::n_sub][:n_s], expected, rtol=1e-12, atol=1e-15)
+    # and not the k - 1 or k + 1 shift: the move makes consecutive samples differ
+    for wrong in (k - 1, k + 1):
+        shifted = np.concatenate([np.zeros(wrong), g * hub_at_samples[:n_s - wrong]]) + ff
+        assert np.max(np.abs(r.u_command[::n_sub][:n_s] - shifted)) > 1e-7
+
+
+@pytest.mark.parametrize("name", ["lqr", "lqg"])
+def test_integral_action_removes_a_constant_disturbance_torque(paper, name):
+    # a constant disturbance d at the plant input (feedforward the controller does not see). Without integral
+    # action state feedback settles where the rigid-angle gain balances it, K_phi (phi - target) = d (no net
+    # torque at rest, flexible modes undeflected); with it the hub angle goes to the target (internal model
+    # principle)
+    import dataclasses
+
+    arm, fe, modes = paper
+    d, target, t_end = 0.05, 0.5, 8.0
+    n_s = round(t_end / 1e-3)
+    finals = {}
+    for integral in (None, 1e3):
+        spec = dataclasses.replace(arm.controls[name], integral=integral)
+        design = fc.design_controller(fe, spec, modes)
+        r = fc.simulate_closed_loop(fe, design.controller, t_end, 1e-4, target=target, modes=modes,
+                                    feedforward=np.full(n_s, d))
+        finals[integral] = r.y["hub_angle"][-1]
+        if integral is None:
+            K_phi = design.regulator.K[0, design.regulator.plant.state_labels.index("rigid_angle")]
+    if name == "lqr":
+        assert_allclose(finals[None] - target, d / K_phi, rtol=1e-3)  # 4.5e-3 rad; tolerance: the 8 s transient
+    assert abs(finals[None] - target) > 1e-3  # the disturbance is felt without integral action
+    assert abs(finals[1e3] - target) < 1e-6  # measured 2e-8 after 8 s (closed-loop time constant ~0.5 s)

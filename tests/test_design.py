@@ -186,3 +186,39 @@ def test_discrete_margins_obey_the_nyquist_distance_bounds(name):
     assert a.gain_margin >= 1 / (1 - d) * (1 - 1e-3)
     assert a.phase_margin >= np.degrees(2 * np.arcsin(d / 2)) * (1 - 1e-3)
     assert 1 < a.gain_margin < np.inf and 0 < a.phase_margin < 90
+
+
+@pytest.mark.parametrize("term", ["tip_position", "hub_angle", "tip_deflection", "modal_energy", "rigid_rate"])
+def test_every_lqr_weight_is_the_cost_it_names(term):
+    # J's integrand from its definition (lqr_weights' docstring), evaluated on random modal states
+    # x = [rigid_angle, eta_k..., rigid_rate, eta_k_rate...] with outputs from the FE output rows (y = C_fe Phi eta)
+    # and omega_k from an independent dense eigen-solve: x^T Q x must equal it for each weight alone
+    fe = fc.assemble(fc.load_arm(fc.bundled_model()))
+    n = 4
+    Q, R = fc.lqr_weights(fe, n, **{term: 2.5})
+    P = fc.plant(fe, n, ["tip_position"])
+    labels = list(P.state_labels)
+    modes = fc.modal_analysis(fe, method="dense")
+    omega = modes.flexible_omega[:n]
+    # an output term is (c x)^2 with c the plant's output row over the states; c itself checked against physics:
+    # a rigid rotation phi moves the tip by L phi, turns the hub by phi and deflects nothing, and each mode
+    # contributes the FE output row on its mass-normalised shape (up to the mode's sign, which is a convention)
+    rigid = {"tip_position": fe.arm.length, "hub_angle": 1.0, "tip_deflection": 0.0}
+    if term in rigid:
+        c = np.asarray(fc.plant(fe, n, [term]).C)[0]
+        assert_allclose(c[labels.index("rigid_angle")], rigid[term], rtol=1e-12, atol=1e-12)
+        flex = [labels.index(f"eta_{k}") for k in range(1, n + 1)]
+        assert_allclose(np.abs(c[flex]), np.abs(fe.output_matrix([term])[0] @ modes.shapes[:, 1:n + 1]), rtol=1e-9)
+        assert np.all(c[[labels.index("rigid_rate"), *(labels.index(f"eta_{k}_rate") for k in range(1, n + 1))]] == 0)
+    rng = np.random.default_rng(3)
+    for x in rng.standard_normal((5, 2 * (n + 1))):
+        pos = np.array([x[labels.index("rigid_angle")], *(x[labels.index(f"eta_{k}")] for k in range(1, n + 1))])
+        rate = np.array([x[labels.index("rigid_rate")], *(x[labels.index(f"eta_{k}_rate")] for k in range(1, n + 1))])
+        if term in rigid:
+            cost = (c @ x) ** 2
+        elif term == "modal_energy":
+            cost = np.sum(rate[1:] ** 2 + omega**2 * pos[1:] ** 2)
+        else:
+            cost = rate[0] ** 2
+        assert_allclose(x @ Q @ x, 2.5 * cost, rtol=1e-9)
+    assert R.shape == (1, 1) and R[0, 0] == 1.0

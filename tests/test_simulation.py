@@ -37,10 +37,53 @@ def test_undamped_average_acceleration_conserves_discrete_energy(method):
 
 
 def test_damping_dissipates_and_closes_the_energy_balance():
-    fe = paper_fe(elements=8, damping=fc.Damping(modal_ratio=(0.02,)))
-    e = fc.simulate(fe, BANGBANG, 2.0, 1e-4, energy=True).energy
-    assert np.all(np.diff(e["dissipated"]) >= -1e-15)
-    assert e["dissipated"][-1] > 0.5 * e["work"][-1] - (e["kinetic"] + e["strain"])[-1] * 0
+    # average acceleration's exact discrete balance: E_n+1 - E_n = work_n - h/4 (v_n + v_n+1)' C (v_n + v_n+1),
+    # with modal damping C = M Phi diag(2 zeta omega) Phi' M: the dissipated energy the simulation reports
+    # (work - change of energy) must equal this sum, computed here from the rates and zeta = 0.02
+    zeta = 0.02
+    fe = paper_fe(elements=8, damping=fc.Damping(modal_ratio=(zeta,)))
+    r = fc.simulate(fe, BANGBANG, 2.0, 1e-4, energy=True, states=True)
+    e = r.energy
+    modes = fc.modal_analysis(fe, method="dense")
+    eta_rate = modes.shapes.T @ (fe.M @ r.qd)  # modal rates of mass-normalised modes
+    mean = 0.5 * (eta_rate[:, 1:] + eta_rate[:, :-1])
+    power = (2 * zeta * modes.omega)[:, None] * mean**2  # the rigid mode (omega = 0) is undamped
+    dissipated = np.concatenate([[0.0], np.cumsum(r.dt * power.sum(axis=0))])
+    assert_allclose(e["dissipated"], dissipated, rtol=1e-9, atol=1e-12 * e["work"].max())
+    assert e["dissipated"][-1] > 0.5 * (e["work"][-1] - (e["kinetic"] + e["strain"])[-1])  # most of it is gone
+
+
+def _sine_reference(fe, amplitude, Omega, t_end, names):
+    """Matrix exponential of the FE model driven by amplitude sin(Omega t), the sine as two extra states."""
+    import scipy.linalg as la
+
+    M, K, B, n = fe.M.toarray(), fe.K.toarray(), fe.B, fe.n_dof
+    A = np.zeros((2 * n + 2, 2 * n + 2))
+    A[:n, n:2 * n] = np.eye(n)
+    A[n:2 * n, :n] = -np.linalg.solve(M, K)
+    A[n:2 * n, 2 * n] = np.linalg.solve(M, B) * amplitude
+    A[2 * n, 2 * n + 1], A[2 * n + 1, 2 * n] = Omega, -Omega  # (sin, cos)' = Omega (cos, -sin)
+    x0 = np.zeros(2 * n + 2)
+    x0[2 * n + 1] = 1.0
+    return fe.output_matrix(list(names)) @ (la.expm(A * t_end) @ x0)[:n]
+
+
+@pytest.mark.parametrize("method", ["modal", "physical"])
+@pytest.mark.parametrize("alpha", [-0.1, -0.3])
+def test_hht_alpha_under_load_converges_at_second_order(method, alpha):
+    # HHT-alpha is second-order accurate with the load at t_n+1+alpha, i.e. (1 + alpha) f_n+1 - alpha f_n
+    # (Hilber, Hughes & Taylor 1977); any other weighting of the load leaves an O(alpha dt) error: first order.
+    # Reference: the matrix exponential of the same FE model under 0.1 sin(20 t); dt <= 2e-4 keeps the
+    # 2-element mesh's top mode (554 rad/s) in the asymptotic range (omega dt <= 0.11)
+    fe = paper_fe(elements=2)
+    names = ("tip_position", "hub_angle")
+    ref = _sine_reference(fe, 0.1, 20.0, 1.0, names)
+    errors = []
+    for dt in (2e-4, 1e-4, 5e-5):
+        r = fc.simulate(fe, lambda t: 0.1 * np.sin(20.0 * t), 1.0, dt, alpha=alpha, method=method, outputs=names)
+        errors.append(np.abs(r.outputs()[:, -1] - ref).max() / np.abs(ref).max())
+    slopes = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert_allclose(slopes, 2.0, atol=0.15)  # measured 2.03-2.08
 
 
 @pytest.mark.parametrize("steps_per_quarter", [12_500, 12_499])
