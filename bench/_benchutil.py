@@ -1,20 +1,47 @@
-"""Small helpers shared by the benchmark scripts in this folder (not a test module)."""
+"""Small helpers shared by the benchmark scripts in this folder (not a test module).
+
+Every bench pins the BLAS thread pools with :func:`pin_threads` (OpenBLAS's
+two threads on two shared cores swing medium LAPACK calls 2-100x) and times
+each baseline *paired* with a flexctrl run (:func:`paired`): the calls
+alternate within each round, and the reported ratio is the median over
+rounds of ``t_baseline / t_flexctrl``, so load that comes and goes hits both
+sides of a pair alike.
+"""
 
 from __future__ import annotations
 
 import os
 import platform
+import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 import scipy
 
+try:
+    from threadpoolctl import threadpool_info, threadpool_limits
+except ImportError:  # pragma: no cover - the bench extra installs it
+    sys.exit("bench: threadpoolctl is needed to pin BLAS threads: pip install '.[bench]'")
 
-def machine_info() -> str:
-    """Versions, CPU count and BLAS threading, one item per line."""
+
+def pin_threads(n: int = 1) -> str:
+    """Limit every BLAS/OpenMP pool of the process to ``n`` threads; the pools, one line each."""
+    threadpool_limits(n)
+    pools = threadpool_info()
+    lines = [f"threads    {pool.get('internal_api')} {pool.get('version')} num_threads={pool.get('num_threads')}"
+             for pool in pools]
+    if not pools:
+        lines = ["threads    no BLAS pool found by threadpoolctl"]
+    if any(pool.get("num_threads") != n for pool in pools):
+        lines.append(f"threads    WARNING: a pool is not at {n} thread(s)")
+    return "\n".join(lines)
+
+
+def machine_info(threads: int = 1) -> str:
+    """Versions, CPU count, load and the pinned BLAS threading, one item per line."""
     import control
 
     import flexctrl
@@ -29,35 +56,45 @@ def machine_info() -> str:
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     lines.append(f"cpu count  {os.cpu_count()} (usable by this process: {affinity})")
     if hasattr(os, "getloadavg"):
-        lines.append("load avg   " + " ".join(f"{x:.2f}" for x in os.getloadavg()) + " (1, 5, 15 min; other work skews times)")
-    try:
-        config = np.show_config(mode="dicts")
-        blas = config["Build Dependencies"]["blas"]
-        lines.append(f"numpy BLAS {blas.get('name')} {blas.get('version', '')}".rstrip())
-    except Exception:  # pragma: no cover - depends on the numpy build
-        pass
-    try:
-        from threadpoolctl import threadpool_info
-    except ImportError:
-        lines.append("threadpool threadpoolctl not installed (BLAS thread count not shown)")
-    else:
-        for pool in threadpool_info():
-            lines.append(f"threadpool {pool.get('internal_api')} {pool.get('version')} "
-                         f"threads={pool.get('num_threads')} core={pool.get('architecture')}")
-    env = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                      "OPENBLAS_CORETYPE") if k in os.environ}
-    if env:
-        lines.append("env        " + " ".join(f"{k}={v}" for k, v in env.items()))
+        lines.append("load avg   " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+                     + " (1, 5, 15 min; other work on the machine skews times: ratios are paired medians)")
+    lines.append(pin_threads(threads))
     return "\n".join(lines)
 
 
-def best_of(fn: Callable[[], Any], repeats: int, budget_s: float = 5.0) -> tuple[float, Any]:
-    """Best wall time of up to ``repeats`` calls of ``fn`` (time.perf_counter).
+def paired(calls: Mapping[str, Callable[[], Any]], rounds: int, budget_s: float = 20.0,
+           reference: str | None = None) -> dict[str, dict]:
+    """Time the ``calls`` in alternation, ``rounds`` times (fewer once ``budget_s`` is spent, at least 2).
 
-    Runs at least once; stops repeating once the calls so far have used
-    ``budget_s`` seconds, so slow baselines run once.  Returns (best time [s],
-    the last call's result).
+    Returns, per name: ``times`` (s), ``median``, ``result`` (of the last call) and, against the
+    ``reference`` call (default: the first), ``ratio`` = median over rounds of ``t / t_reference``
+    and ``pairs`` (the rounds).
     """
+    names = list(calls)
+    reference = reference or names[0]
+    times = {name: [] for name in names}
+    results = {}
+    spent, done = 0.0, 0
+    for _ in range(max(2, rounds)):
+        for name in names:
+            start = time.perf_counter()
+            results[name] = calls[name]()
+            elapsed = time.perf_counter() - start
+            times[name].append(elapsed)
+            spent += elapsed
+        done += 1
+        if done >= 2 and spent >= budget_s:
+            break
+    out = {}
+    for name in names:
+        ratios = [t / r for t, r in zip(times[name], times[reference])]
+        out[name] = {"times": times[name], "median": statistics.median(times[name]), "result": results[name],
+                     "ratio": statistics.median(ratios), "pairs": done}
+    return out
+
+
+def best_of(fn: Callable[[], Any], repeats: int, budget_s: float = 5.0) -> tuple[float, Any]:
+    """Best wall time of up to ``repeats`` calls of ``fn`` (for set-up costs that are not compared)."""
     best, spent, result = np.inf, 0.0, None
     for _ in range(max(1, repeats)):
         start = time.perf_counter()
@@ -72,3 +109,8 @@ def best_of(fn: Callable[[], Any], repeats: int, budget_s: float = 5.0) -> tuple
 def fmt_time(seconds: float) -> str:
     """Seconds with three significant digits."""
     return f"{seconds:.3g}"
+
+
+def rel_err(y: np.ndarray, y_ref: np.ndarray) -> float:
+    """max |y - y_ref| / max |y_ref|."""
+    return float(np.max(np.abs(np.asarray(y) - np.asarray(y_ref))) / np.max(np.abs(y_ref)))
