@@ -1,9 +1,12 @@
 """Discrete LQR on the reduced plant, verified against the full FE model.
 
 The weights are physical — tip-position error, modal (vibration) energy and
-torque — and the regulator acts on the full model's modal states at 1 kHz
-with a 1 N m torque limit.  Against a rigid-model bang-bang of the same
-torque, the undamped arm is left still instead of ringing forever.
+torque — and the regulator acts on rigid + 6 modal states of the full model at
+1 kHz with a 1 N m torque limit.  The spec verifies it on the converged
+32-element arm (``verify_elements``): the 58 modes the regulator does not read
+are left exactly where they are, on the unit circle of the undamped arm, so
+the honest verdict is "marginal", not "unstable".  Against a rigid-model
+bang-bang of the same torque, the arm is left still instead of ringing forever.
 """
 
 import flexctrl as fc
@@ -14,7 +17,8 @@ def main() -> fc.MoveComparison:
     fe = fc.assemble(arm)
     comparison = fc.compare_move(fe, arm.controls["lqr"])
     ol, cl = comparison.metrics["open_loop"], comparison.metrics["closed_loop"]
-    print(f"full-order closed loop stable: {comparison.closed_loop_stable}")
+    print(f"verified on {comparison.elements} elements: full-order closed loop {comparison.stability} "
+          f"({len(comparison.verdict.marginal_modes)} modes untouched on the unit circle)")
     print(f"residual tip vibration: open loop {ol['residual_tip_rms_m']:.2e} m, LQR {cl['residual_tip_rms_m']:.2e} m")
     return comparison
 

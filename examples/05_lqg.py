@@ -1,23 +1,32 @@
-"""LQG from the hub encoder alone, and the spillover check.
+"""LQG from the hub encoder alone, and the spillover check on the converged arm.
 
-A Kalman filter estimates the kept modes from the encoder; the LQG is one
-LTI compensator (inputs ``hub_angle`` and ``target``, output ``torque``).  Its
-full-order closed-loop poles — every FE mode, not only the kept ones — say
-whether the truncated modes stay stable (spillover).
+A Kalman filter estimates rigid + 6 modes from the encoder; the LQG is one LTI
+compensator (inputs ``hub_angle`` and ``target``, output ``torque``).  It is
+verified on the full 32-element arm, whose 58 other modes it does not know.
+With a sampled controller on an undamped fine mesh some of them are always
+pushed a little outside the unit circle (observation spillover); what a design
+can do is keep that so small that a vanishing structural damping removes it.
+The bundled design puts a 2nd-order low-pass at 100 rad/s into its design
+plant (``roll_off``), so the controller rolls off above it and the truncated
+band sees almost no gain: its damping margin ζ* is about 2e-6, against ~2.5e-3
+for the same LQG without the roll-off on rigid + 4 modes.
 """
-
-import numpy as np
 
 import flexctrl as fc
 
 
 def main():
     arm = fc.load_arm(fc.bundled_model())
-    fe = fc.assemble(arm)
+    spec = arm.controls["lqg"]
+    fe = fc.verification_model(arm, spec)  # the 32-element arm
     modes = fc.modal_analysis(fe)
-    design = fc.design_controller(fe, arm.controls["lqg"], modes)
-    rho = np.abs(fc.full_order_poles(fe, design.controller, modes=modes)).max()
-    print(f"LQG on {design.plant.nstates} states, full-order spectral radius {rho:.6f}")
+    design = fc.design_controller(fe, spec, modes)
+    verdict = fc.closed_loop_verdict(fe, design.controller, modes=modes)
+    zeta = fc.damping_margin(fe, design.controller, modes=modes)
+    damped = fc.closed_loop_verdict(fe, design.controller, modes=fc.with_modal_damping(modes, 1e-3))
+    print(f"LQG with {design.controller.nstates} states on {fe.n_elements} elements: {verdict.stability} "
+          f"(max |z| - 1 = {verdict.max_abs_z - 1:.1e}), damping margin {zeta:.2g}; "
+          f"with 0.1 % modal damping: {damped.stability}")
     result = fc.simulate_closed_loop(fe, design.controller, 4.0, 1e-4, target=0.5, torque_max=1.0, modes=modes,
                                      sensor_noise=1e-4, seed=1)
     print(f"final hub angle {result.y['hub_angle'][-1]:.5f} rad in {result.wall_time_s:.2f} s of computing")

@@ -2,7 +2,8 @@
 
 A plan made for the bare arm rings when the arm carries a payload it did not
 know of.  Planning over several plant variants at once (a robust plan) keeps
-the residual vibration small across the range.
+the residual vibration small across the range.  The plans use rigid + 2 modes
+and are replayed on the full 32-element arm (every mode of a converged mesh).
 """
 
 import dataclasses
@@ -21,7 +22,7 @@ def worst_vibration(plan, variants):
 
 
 def main(payloads=(0.02, 0.04)):
-    arm = fc.load_arm(fc.bundled_model())
+    arm = fc.load_arm(fc.bundled_model(), elements=32)  # a converged mesh for the replays
     fe = fc.assemble(arm)
     variants = [fc.assemble(dataclasses.replace(arm, tip_mass=m)) for m in payloads]
     nominal = fc.plan_move(fe, 0.5, final_time=2.0, torque_max=0.6, n_modes=2)

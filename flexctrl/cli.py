@@ -46,6 +46,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -298,6 +308,20 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
             changes[key] = value
     if args.sensors:
         changes["sensors"] = tuple(args.sensors)
+    if args.design == "lqr" and spec.design == "lqg":
+        # an LQG table's observer and filter options mean nothing to state feedback
+        changes |= {"roll_off": None, "truncation_noise": None, "residual_modes": 0}
+    # the spillover options exist on `control` only (other commands reuse this function)
+    for key in ("process_noise", "truncation_noise", "residual_modes"):
+        if getattr(args, key, None) is not None:
+            changes[key] = getattr(args, key)
+    order = getattr(args, "roll_off_order", None)
+    if getattr(args, "roll_off", None) is not None:
+        changes["roll_off"] = {"frequency": args.roll_off, "order": 2 if order is None else order}
+    elif order is not None:
+        if spec.roll_off is None:
+            raise ValueError("--roll-off-order: expected --roll-off RAD_S too (the spec has no roll_off)")
+        changes["roll_off"] = {**spec.roll_off, "order": order}
     where = f"[control.{spec.name}] "
     check_steps(changes.get("t_end", spec.t_end), spec.dt, rows=2 * len(PLANT_OUTPUTS) + 8, dt_name=where + "dt",
                 t_end_name=_key("--t-end", args.t_end, where + "t_end"))
@@ -307,6 +331,8 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
 def cmd_control(args: argparse.Namespace) -> int:
     arm = _load(args)
     spec = control_spec(arm, args)
+    if args.elements is not None:  # the command line's mesh wins over the spec's verify_elements
+        spec = dataclasses.replace(spec, verify_elements=None)
     where = f"[control.{spec.name}] "
     if spec.design == "lqg":
         from .design import sensor_names
@@ -321,10 +347,13 @@ def cmd_control(args: argparse.Namespace) -> int:
                     torque_name=_key("--torque-max", args.torque_max, where + "torque_max"),
                     t_end_name=_key("--t-end", args.t_end, where + "t_end"))
     _check_n_modes(fe, spec.n_modes)
+    if args.study:
+        return _control_study(arm, spec, args)
     from .closed_loop import compare_move
     from .design import loop_analysis
     from .plots import plot_move_comparison
 
+    # compare_move re-meshes to the spec's verify_elements
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     files = []
@@ -345,7 +374,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     else:
         print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
               f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
-              f"{1 / spec.sample_time:g} Hz, verified on {fe.n_elements} elements; {stability_line(summary)}")
+              f"{1 / spec.sample_time:g} Hz, verified on {comparison.elements} elements; {stability_line(summary)}")
         for key in summary["closed_loop"]:
             print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
         reduction = summary["vibration_reduction"]
@@ -360,6 +389,30 @@ def cmd_control(args: argparse.Namespace) -> int:
         for f in files:
             print(f"wrote {f}")
     return 1 if summary["stability"] == "unstable" else 0
+
+
+def _control_study(arm: Arm, spec: ControlSpec, args: argparse.Namespace) -> int:
+    """``control --study``: the truncation study of the spec, printed, plotted with ``--out``."""
+    from . import truncation
+
+    study = truncation.truncation_study(arm, spec, elements=truncation.STUDY_ELEMENTS, n_modes=truncation.STUDY_MODES,
+                                        progress=not args.json)
+    files = []
+    if args.out:
+        from .plots import plot_truncation_study
+
+        with StagedOutput(args.out, label="--out") as stage:
+            files.append(plot_truncation_study(study, stage / "truncation_study.png"))
+            stage.publish()
+        files = [stage.final(f) for f in files]
+    if args.json:
+        print(json_dumps({**study.summary(), "files": [str(f) for f in files]}))
+    else:
+        print(study.table())
+        print(f"({study.wall_time_s:.1f} s)")
+        for f in files:
+            print(f"wrote {f}")
+    return 0
 
 
 def stability_line(summary: dict) -> str:
@@ -581,6 +634,14 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-time", type=_positive_float, help="controller period [s]")
     p.add_argument("--torque-max", type=_positive_float, help="actuator limit [N m]")
     p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant")
+    p.add_argument("--process-noise", type=_positive_float, help="Kalman disturbance-torque variance [(N m)^2]")
+    p.add_argument("--roll-off", type=_positive_float, metavar="RAD_S",
+                   help="LQG: Butterworth low-pass at the controller output, corner [rad/s], in the design plant")
+    p.add_argument("--roll-off-order", type=_positive_int, metavar="N", help="order of --roll-off (default 2)")
+    p.add_argument("--truncation-noise", type=_positive_float, metavar="ZETA",
+                   help="LQG: treat the truncated modes (damping ratio ZETA) as Kalman sensor noise")
+    p.add_argument("--residual-modes", type=_non_negative_int, metavar="N",
+                   help="LQG: modes the observer tracks but the regulator ignores (residual-mode filter)")
 
 
 def _add_plan_options(p: argparse.ArgumentParser) -> None:
@@ -634,7 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", type=Path)
     p.add_argument("--design", required=True, choices=["lqr", "lqg"])
     _add_control_options(p)
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
+    p.add_argument("--study", action="store_true",
+                   help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
+    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements and the spec's verify_elements")
     p.add_argument("--out", help="folder for response.csv and comparison.png")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--nonlinear", action="store_true",

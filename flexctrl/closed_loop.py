@@ -31,7 +31,7 @@ from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .fe import OUTPUTS, FEModel, assemble
 from .limits import check_move_time, check_steps
 from .modal import ModalResult, modal_analysis
-from .model import ControlSpec
+from .model import Arm, ControlSpec
 from .newmark import ModalPropagator
 from .nonlinear import ClosedLoopPlant, linearity_verdict, simulate_nonlinear
 from .plant import _output_row, plant
@@ -44,6 +44,7 @@ __all__ = [
     "ClosedLoopResult",
     "MoveComparison",
     "compare_move",
+    "verification_model",
     "move_metrics",
     "payload_error",
     "replay_moves",
@@ -425,6 +426,8 @@ class MoveComparison:
     damping_margin : float
         ζ*, the uniform modal damping that makes the full-order loop stable
         (:func:`flexctrl.damping_margin`; 0 if it is not unstable, ``inf`` if no damping does).
+    elements : int
+        Elements of the full FE model the design was verified on.
     linearity : mapping or None
         With ``compare_move(..., nonlinear=True)`` (the runs are then on the nonlinear arm):
         ``{"closed_loop": ..., "open_loop": ...}`` verdicts of :func:`flexctrl.linearity_verdict`
@@ -441,6 +444,7 @@ class MoveComparison:
     estimates: Mapping[str, np.ndarray]
     verdict: Verdict
     damping_margin: float
+    elements: int
     linearity: Mapping | None = None
 
     @property
@@ -474,6 +478,7 @@ class MoveComparison:
             **self.verdict.summary(),
             "damping_margin": _json_number(self.damping_margin),
             "spillover_robust": self.spillover_robust,
+            "elements": self.elements,
             "design": spec.design,
             "n_modes": self.design.plant.nstates // 2 - 1,
             "sensors": list(self.design.sensors) if spec.design == "lqg" else [],
@@ -544,13 +549,32 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
     return closed, move_metrics(closed.t, closed.y, closed.u, spec.target, fe.arm.length, _residual_window(spec))
 
 
+def verification_model(arm: Arm, spec: ControlSpec) -> FEModel:
+    """The full FE model a design is verified on: ``spec.verify_elements`` elements, else the arm's mesh.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+
+    Returns
+    -------
+    FEModel
+    """
+    if spec.verify_elements is None or spec.verify_elements == arm.elements:
+        return assemble(arm)
+    return assemble(dataclasses.replace(arm, elements=spec.verify_elements))
+
+
 def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None,
-                 progress: bool = False, nonlinear: bool = False) -> MoveComparison:
+                 progress: bool = False, nonlinear: bool = False, zeta_rtol: float = 0.01) -> MoveComparison:
     """Design, verify on the full model, and compare with the open-loop move.
 
     Parameters
     ----------
     fe : FEModel
+        The full model; replaced by the same arm on ``spec.verify_elements``
+        elements when the spec names another verification mesh.
     spec : ControlSpec
     modes : ModalResult, optional
         Complete modal basis of ``fe`` to reuse.
@@ -558,6 +582,8 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     nonlinear : bool
         Run the closed loop and the open-loop move on the geometrically nonlinear arm, and judge
         the linear model against it (``MoveComparison.linearity``).
+    zeta_rtol : float
+        Relative precision of the damping margin ζ*.
 
     Returns
     -------
@@ -567,6 +593,8 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     expect_type("compare_move(spec)", spec, ControlSpec)
     check_steps(spec.t_end, spec.dt, rows=2 * len(OUTPUTS) + 8)
     T = check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end)
+    if spec.verify_elements is not None and spec.verify_elements != fe.n_elements:
+        fe, modes = verification_model(fe.arm, spec), None
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
@@ -589,17 +617,19 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         "closed_loop": closed_metrics,
     }
     verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
-    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay)
+    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol)
     estimates = {}
     if design.observer is not None:
         P = design.plant
-        n = P.nstates
+        # the observer's states by name: it may also track residual modes and a roll-off filter
+        labels = list(design.controller.state_labels)
+        idx = [labels.index(f"xhat_{s}") for s in P.state_labels]
         n_sub = round(closed.sample_time / closed.dt)
         for name in ("hub_angle", "tip_position"):
-            held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[:n]
+            held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[idx]
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
     return MoveComparison(design, closed, open_, T, metrics, verdict.poles, verdict.stable,
-                          MappingProxyType(estimates), verdict, zeta, linearity)
+                          MappingProxyType(estimates), verdict, zeta, fe.n_elements, linearity)
 
 
 def _residual(t, y, goal_tip, move_end):
@@ -764,10 +794,10 @@ def replay_moves(
 
     # tracking LQR on the nominal reduced plant; references on its sample grid
     n_sub = 10
-    Pd_fine = plant(fe, n_modes, ["hub_angle"], dt=sample_time / n_sub)
-    Pd = plant(fe, n_modes, ["hub_angle"], dt=sample_time)
+    Pd_fine = plant(fe, n_modes, ["hub_angle"], dt=sample_time / n_sub, modes=modes)
+    Pd = plant(fe, n_modes, ["hub_angle"], dt=sample_time, modes=modes)
     weights = dict(lqr_weights_ or {"tip_position": 100.0, "modal_energy": 10.0})
-    reg = lqr(Pd, *lqr_weights(fe, n_modes, **weights))
+    reg = lqr(Pd, *lqr_weights(fe, n_modes, modes=modes, **weights))
     controller = state_feedback(reg, name="tracking")
     n_s = max(1, math.ceil(t_end / sample_time - 1e-9))
     fine_edges = np.arange(n_s * n_sub + 1) * (sample_time / n_sub)

@@ -21,6 +21,7 @@ on ``x − x_ref``.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -50,6 +51,9 @@ __all__ = [
     "design_controller",
     "loop_analysis",
     "full_order_poles",
+    "roll_off_filter",
+    "truncated_band_variance",
+    "with_input_filter",
     "full_order_loop",
     "FullOrderLoop",
     "sensor_names",
@@ -332,10 +336,13 @@ def kalman(
     sensors: str | Sequence[str],
     process_noise: float | np.ndarray,
     sensor_noise: float | Sequence[float] | np.ndarray,
+    *,
+    noise_input: np.ndarray | None = None,
 ) -> Observer:
     """Steady-state Kalman filter gain (predictor form for a discrete plant).
 
-    The process noise enters with the torque (an unknown disturbance torque).
+    The process noise enters with the torque (an unknown disturbance torque),
+    or through ``noise_input``.
 
     Parameters
     ----------
@@ -347,6 +354,10 @@ def kalman(
         Disturbance-torque intensity [(N m)² s] (variance per sample if discrete), > 0.
     sensor_noise : float or array_like, shape (n_y,) or (n_y, n_y)
         Sensor noise intensities (variances if discrete), > 0.
+    noise_input : array_like, shape (n_states, 1), optional
+        Where the disturbance torque enters (default: the plant's input ``B``;
+        with an input filter in the plant, the plant part only, so the
+        filter's states, which the controller knows, are not estimated).
 
     Returns
     -------
@@ -361,7 +372,7 @@ def kalman(
     Vn = _check_weight("sensor_noise", Vn, len(sensors), definite=True)
     discrete = Ps.isdtime(strict=True)
     _require_detectable(A, C, sensors, discrete)
-    G = B
+    G = B if noise_input is None else np.asarray(noise_input, dtype=float).reshape(B.shape)
     if discrete:
         Pe = la.solve_discrete_are(A.T, C.T, G @ W @ G.T, Vn)
         L = A @ Pe @ C.T @ la.inv(C @ Pe @ C.T + Vn)
@@ -553,6 +564,8 @@ class FullOrderLoop:
         Torque input of the plant (its control path).
     Cy : ndarray, shape (n_y, n_plant)
         What the controller reads of the plant (its observation path).
+    U : ndarray, shape (n,)
+        The torque as a function of the closed-loop state (the loop's control path).
     omega : ndarray, shape (n_plant // 2,)
         Natural frequency of each FE mode [rad/s].
     """
@@ -561,6 +574,7 @@ class FullOrderLoop:
     n_plant: int
     B: np.ndarray
     Cy: np.ndarray
+    U: np.ndarray
     omega: np.ndarray
 
 
@@ -625,15 +639,155 @@ def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: Modal
         Ereg[:n_y] = Cy
         sel = np.zeros((n_y, n_d))
         sel[:, -n_y:] = np.eye(n_y)
+        U = np.hstack([np.zeros(nx), Cc[0], (Dc @ sel)[0]])
         top = np.hstack([A, B @ Cc, B @ Dc @ sel])
         mid = np.hstack([np.zeros((nc, nx)), Ac, Bc @ sel])
         bot = np.hstack([Ereg, np.zeros((n_d, nc)), Dreg])
         Acl = np.vstack([top, mid, bot])
     else:
+        U = gain * np.hstack([(Dc @ Cy)[0], Cc[0]])
         top = np.hstack([A + gain * B @ Dc @ Cy, gain * B @ Cc])
         bottom = np.hstack([Bc @ Cy + gain * Bc @ Dy @ Dc @ Cy, Ac + gain * Bc @ Dy @ Cc])
         Acl = np.vstack([top, bottom])
-    return FullOrderLoop(A=Acl, n_plant=nx, B=B, Cy=Cy, omega=np.asarray(modes.omega, dtype=float))
+    return FullOrderLoop(A=Acl, n_plant=nx, B=B, Cy=Cy, U=U, omega=np.asarray(modes.omega, dtype=float))
+
+
+def roll_off_filter(frequency: float, order: int, dt: float) -> control.StateSpace:
+    """A digital Butterworth low-pass with unit DC gain, for the controller's output.
+
+    Tustin discretisation prewarped at the corner, so ``|F(e^{jωT})|`` is the
+    analogue Butterworth's ``1 / √(1 + (ω_w/ω_c)^{2n})`` at the warped
+    frequency ``ω_w = (2/T) tan(ωT/2)``: above the corner the gain falls at
+    ``order`` × 20 dB per decade of ``ω_w``.
+
+    Parameters
+    ----------
+    frequency : float
+        Corner ω_c [rad/s], below the Nyquist frequency π/dt.
+    order : int
+        Filter order, 1 … 8.
+    dt : float
+        Sample time [s].
+
+    Returns
+    -------
+    control.StateSpace
+        Input ``torque_command``, output ``torque``, states ``roll_off_1`` … ``roll_off_n``.
+    """
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= 8:
+        raise ValueError(f"roll_off order = {order!r}: expected an integer from 1 to 8")
+    if not np.isfinite(frequency) or not 0 < frequency < np.pi / dt:
+        raise ValueError(f"roll_off frequency = {frequency!r}: expected 0 < ω_c < π/sample_time = {np.pi / dt:.6g} rad/s")
+    b, a = scipy.signal.butter(int(order), frequency, analog=True)
+    z, p_, k = scipy.signal.tf2zpk(b, a)
+    A, B, C, D = scipy.signal.zpk2ss(*_prewarped_bilinear(z, p_, k, frequency, dt))
+    return control.ss(A, B, C, D, dt, inputs=["torque_command"], outputs=["torque"],
+                      states=[f"roll_off_{i}" for i in range(1, int(order) + 1)], name="roll_off")
+
+
+def _prewarped_bilinear(z, p, k, frequency: float, dt: float):
+    """Tustin map with the corner ``frequency`` matched exactly."""
+    warp = frequency / np.tan(frequency * dt / 2)  # replaces 2/T, so s = warp (z - 1)/(z + 1)
+    return scipy.signal.bilinear_zpk(z, p, k, fs=warp / 2)
+
+
+def with_input_filter(P: control.StateSpace, F: control.StateSpace) -> control.StateSpace:
+    """The discrete plant driven through a filter: ``P ∘ F``, states ``[plant…, filter…]``.
+
+    Parameters
+    ----------
+    P : control.StateSpace
+        Discrete plant, input ``torque``.
+    F : control.StateSpace
+        Discrete filter (same ``dt``), one input, one output.
+
+    Returns
+    -------
+    control.StateSpace
+        Input ``torque_command`` (the filter's), the plant's outputs.
+    """
+    Ap, Bp, Cp, Dp = (np.asarray(m, dtype=float) for m in (P.A, P.B, P.C, P.D))
+    Af, Bf, Cf, Df = (np.asarray(m, dtype=float) for m in (F.A, F.B, F.C, F.D))
+    n, m = Ap.shape[0], Af.shape[0]
+    A = np.block([[Ap, Bp @ Cf], [np.zeros((m, n)), Af]])
+    B = np.vstack([Bp @ Df, Bf])
+    C = np.hstack([Cp, Dp @ Cf])
+    return control.ss(A, B, C, Dp @ Df, P.dt, inputs=["torque_command"], outputs=P.output_labels,
+                      states=[*P.state_labels, *F.state_labels], name=P.name)
+
+
+def truncated_band_variance(fe: FEModel, sensors: Sequence[str], kept: int, dt: float, damping: float,
+                            modes: ModalResult | None = None) -> np.ndarray:
+    """Sensor variance the truncated modes add under a unit white disturbance torque.
+
+    Each mode the design leaves out, sampled with zero-order hold and given
+    the damping ratio ``damping``, is driven by a torque that is white with
+    unit variance per sample; its steady-state output covariance (a 2 × 2
+    discrete Lyapunov equation) is summed over the modes.  Times the Kalman
+    process noise this is the truncated band treated as sensor noise.
+
+    Parameters
+    ----------
+    fe : FEModel
+    sensors : sequence of str
+        Plant outputs measured.
+    kept : int
+        Flexible modes in the observer's plant; modes ``kept + 1 …`` are the band.
+    dt : float
+        Sample time [s].
+    damping : float
+        Modal damping ratio assumed for the band, > 0.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe``.
+
+    Returns
+    -------
+    ndarray, shape (n_sensors,)
+        Variance per unit disturbance variance [sensor units² / (N m)²].
+    """
+    if not np.isfinite(damping) or damping <= 0:
+        raise ValueError(f"truncated-band damping = {damping!r}: expected a damping ratio > 0")
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    band = dataclasses.replace(modes, modal_damping=np.where(modes.omega > 0, 2 * damping * modes.omega, 0.0))
+    full = plant(fe, fe.n_dof - 1, list(sensors), modes=band, dt=dt)
+    A, B, C = np.asarray(full.A), np.asarray(full.B), np.asarray(full.C)
+    n = A.shape[0] // 2
+    var = np.zeros(len(sensors))
+    for k in range(kept + 1, n):
+        i = [k, n + k]
+        # X = Σ_j A^j b bᵀ A^jᵀ summed in the eigenbasis: a geometric series per entry, no ill-conditioned solve
+        lam, V = np.linalg.eig(A[np.ix_(i, i)])
+        g = np.linalg.solve(V, B[i, 0])
+        X = (V * g) @ (1 / (1 - np.outer(lam, lam.conj()))) @ (V * g).conj().T
+        var += np.einsum("si,ij,sj->s", C[:, i], X.real, C[:, i])
+    return var
+
+
+def _padded_regulator(reg: Regulator, P: control.StateSpace) -> Regulator:
+    """The regulator on a larger plant: zero gain on the states it was not designed with."""
+    n_reg = reg.plant.nstates - (1 if reg.integral else 0)
+    labels = reg.plant.state_labels[:n_reg]
+    K = np.zeros((1, P.nstates + (1 if reg.integral else 0)))
+    for j, name in enumerate(labels):
+        K[0, P.state_labels.index(name)] = reg.K[0, j]
+    K[0, P.nstates:] = reg.K[0, n_reg:]
+    big = _augment_integral(P) if reg.integral else P
+    poles = np.linalg.eigvals(np.asarray(big.A) - np.asarray(big.B) @ K)
+    return dataclasses.replace(reg, plant=big, K=K, poles=poles)
+
+
+def _filter_output(controller: control.StateSpace, F: control.StateSpace) -> control.StateSpace:
+    """Make an LQG designed on ``P ∘ F`` output the filtered torque (its filter states are exact)."""
+    Af, Cf, Df = (np.asarray(m, dtype=float) for m in (F.A, F.C, F.D))
+    m = Af.shape[0]
+    Ac, Bc, Cc, Dc = (np.asarray(x, dtype=float) for x in (controller.A, controller.B, controller.C, controller.D))
+    labels = list(controller.state_labels)
+    H = np.zeros((1, Ac.shape[0]))
+    first = labels.index(f"xhat_{F.state_labels[0]}")
+    H[0, first:first + m] = Cf[0]
+    return control.ss(Ac, Bc, H + Df @ Cc, Df @ Dc, controller.dt, inputs=controller.input_labels,
+                      outputs=["torque"], states=labels, name=controller.name)
 
 
 @dataclass(frozen=True, eq=False)
@@ -646,7 +800,9 @@ class Design:
     controller : control.StateSpace
         Discrete controller (``dt`` = sample time), output ``torque``.
     plant : control.StateSpace
-        The discrete design plant.
+        The discrete design plant, rigid + ``n_modes`` (input the torque at
+        the arm; a roll-off filter and residual modes live in
+        ``observer.plant`` and in the controller).
     regulator : Regulator
     observer : Observer or None
         ``None`` for state feedback.
@@ -679,19 +835,42 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
     expect_type("design_controller(fe)", fe, FEModel)
     expect_type("design_controller(spec)", spec, ControlSpec)
     n_modes = spec.n_modes if spec.n_modes is not None else min(8, fe.n_dof - 1)
-    if n_modes > fe.n_dof - 1:
-        raise ValueError(f"[control.{spec.name}] n_modes = {n_modes}: expected at most {fe.n_dof - 1} "
+    n_observed = n_modes + spec.residual_modes
+    if n_observed > fe.n_dof - 1:
+        what = f"n_modes + residual_modes = {n_observed}" if spec.residual_modes else f"n_modes = {n_modes}"
+        raise ValueError(f"[control.{spec.name}] {what}: expected at most {fe.n_dof - 1} "
                          f"(the flexible modes of this {fe.n_elements}-element model)")
     sensors = sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
     outputs = list(dict.fromkeys(["hub_angle", "tip_position", *sensors]))
     P = plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time)
     Q, R = lqr_weights(fe, n_modes, modes=modes, **spec.weights)
-    reg = lqr(P, Q, R, integral=spec.integral)
     if spec.design == "lqr":
+        reg = lqr(P, Q, R, integral=spec.integral)
         return Design(spec, state_feedback(reg, name=spec.name), P, reg, None, tuple(P.state_labels))
+    F = None
+    if spec.roll_off is not None:
+        F = roll_off_filter(spec.roll_off["frequency"], spec.roll_off["order"], spec.sample_time)
+        P = with_input_filter(P, F)
+        Q = la.block_diag(Q, np.zeros((F.nstates, F.nstates)))
+    reg = lqr(P, Q, R, integral=spec.integral)
+    Po = P
+    if spec.residual_modes:
+        # residual-mode filter: the observer also tracks the next modes, the regulator leaves them alone
+        Po = plant(fe, n_observed, outputs, modes=modes, dt=spec.sample_time)
+        Po = with_input_filter(Po, F) if F is not None else Po
+        reg = _padded_regulator(reg, Po)
     noise = np.broadcast_to(np.asarray(spec.sensor_noise, dtype=float), (len(sensors),))
-    obs = kalman(P, sensors, spec.process_noise, noise)
-    return Design(spec, lqg(reg, obs, name=spec.name), P, reg, obs, sensors)
+    if spec.truncation_noise is not None:
+        noise = noise + spec.process_noise * truncated_band_variance(
+            fe, sensors, n_observed, spec.sample_time, spec.truncation_noise, modes=modes)
+    n_filter = 0 if F is None else F.nstates
+    plant_part = np.vstack([np.asarray(plant(fe, n_observed, ["hub_angle"], modes=modes, dt=spec.sample_time).B),
+                            np.zeros((n_filter, 1))])
+    obs = kalman(Po, sensors, spec.process_noise, noise, noise_input=plant_part)
+    controller = lqg(reg, obs, name=spec.name)
+    if F is not None:
+        controller = _filter_output(controller, F)
+    return Design(spec, controller, plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time), reg, obs, sensors)
 
 
 @dataclass(frozen=True, eq=False)

@@ -192,6 +192,7 @@ def modal_analysis(
     shapes[0, 0] = 1 / np.sqrt(m0)
     shapes[1:, 1:] = v
     shapes[0, 1:] = -(c @ v) / m0
+    shapes[:, 1:] *= _signs(shapes[:, 1:], fe.B)
     return ModalResult(
         fe=fe,
         omega=omega,
@@ -200,6 +201,20 @@ def modal_analysis(
         n_rigid=1,
         complete=k == n_el_dof,
     )
+
+
+def _signs(shapes: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A sign per mode so that ``eta_k`` means the same whichever solver (or perturbed model) found it.
+
+    The torque's modal participation ``φ_kᵀ B`` is made positive (for a mode the torque cannot
+    reach, its largest entry): a modal-state controller designed on one set of modes then reads the
+    same coordinates on another (dense against Lanczos, nominal against a payload error).
+    """
+    b = shapes.T @ B
+    scale = np.abs(shapes).max(axis=0, initial=0.0) * np.abs(B).max(initial=0.0)
+    largest = shapes[np.argmax(np.abs(shapes), axis=0), np.arange(shapes.shape[1])]
+    key = np.where(np.abs(b) > 1e-12 * scale, b, largest)
+    return np.where(key < 0, -1.0, 1.0)
 
 
 def _paper_k11(fe: FEModel, n_modes: int | None, k11: float) -> ModalResult:

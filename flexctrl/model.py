@@ -243,6 +243,17 @@ class ControlSpec:
         Measurement delay [samples].
     seed : int
         Noise seed.
+    roll_off : mapping or None
+        ``{"frequency": ω_c [rad/s], "order": n}``: a digital Butterworth
+        low-pass at the controller's output, part of the LQG's design plant (LQG only).
+    truncation_noise : float or None
+        Damping ratio assumed for the modes the observer leaves out; their
+        response to the process noise is added to the Kalman sensor noise (LQG only).
+    residual_modes : int
+        Modes beyond ``n_modes`` the observer tracks but the regulator does
+        not feed back (a residual-mode filter; LQG only).
+    verify_elements : int or None
+        Mesh of the full FE model the design is verified on (default: the model's ``[mesh] elements``).
     """
 
     name: str = "default"
@@ -262,6 +273,10 @@ class ControlSpec:
     noise_std: tuple[float, ...] = (0.0,)
     delay: int = 0
     seed: int = 0
+    roll_off: Mapping[str, float] | None = None
+    truncation_noise: float | None = None
+    residual_modes: int = 0
+    verify_elements: int | None = None
 
     def __post_init__(self) -> None:
         where = f"[control.{self.name}] "
@@ -296,6 +311,36 @@ class ControlSpec:
             _number(where, f"weights.{key}", value, strict=key == "torque")
         object.__setattr__(self, "weights", MappingProxyType(dict(self.weights)))
         object.__setattr__(self, "sensors", tuple(self.sensors))
+        self._check_spillover_options(where)
+
+    def _check_spillover_options(self, where: str) -> None:
+        """``roll_off``, ``truncation_noise``, ``residual_modes`` (LQG only) and ``verify_elements``."""
+        if self.verify_elements is not None:
+            _integer(where, "verify_elements", self.verify_elements, minimum=1)
+        _integer(where, "residual_modes", self.residual_modes, minimum=0)
+        if self.truncation_noise is not None:
+            object.__setattr__(self, "truncation_noise", _number(where, "truncation_noise", self.truncation_noise))
+        if self.roll_off is not None:
+            if not isinstance(self.roll_off, Mapping):
+                raise ModelFileError(f"{where}roll_off = {self.roll_off!r}: expected an inline table "
+                                     "{ frequency = RAD_S, order = N }")
+            unknown = sorted(set(self.roll_off) - {"frequency", "order"})
+            if unknown:
+                raise ModelFileError(f"{where}roll_off: unknown key {unknown[0]!r}: expected frequency, order")
+            frequency = _number(where, "roll_off.frequency", self.roll_off.get("frequency"))
+            order = self.roll_off.get("order", 2)
+            if isinstance(order, bool) or not isinstance(order, int) or not 1 <= order <= 8:
+                raise ModelFileError(f"{where}roll_off.order = {order!r}: expected an integer from 1 to 8")
+            nyquist = math.pi / self.sample_time
+            if frequency >= nyquist:
+                raise ModelFileError(f"{where}roll_off.frequency = {frequency!r}: expected below the Nyquist "
+                                     f"frequency pi/sample_time = {nyquist:.6g} rad/s")
+            object.__setattr__(self, "roll_off", MappingProxyType({"frequency": frequency, "order": order}))
+        if self.design == "lqr":
+            for key, off in (("roll_off", None), ("truncation_noise", None), ("residual_modes", 0)):
+                if getattr(self, key) != off:
+                    raise ModelFileError(f"{where}{key} = {getattr(self, key)!r}: only for design = 'lqg' "
+                                         "(state feedback has no filter or observer to shape)")
 
 
 @dataclass(frozen=True)
@@ -481,6 +526,7 @@ _TABLES = {"arm", "mesh", "segment", "damping", "scenario", "control"}
 _CONTROL_KEYS = {
     "design", "n_modes", "sample_time", "target", "t_end", "dt", "torque_max", "sensors", "weights",
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
+    "roll_off", "truncation_noise", "residual_modes", "verify_elements",
 }
 
 

@@ -33,6 +33,7 @@ __all__ = [
     "plot_pzmap",
     "plot_sensitivity",
     "plot_sweep",
+    "plot_truncation_study",
 ]
 
 
@@ -463,5 +464,44 @@ def plot_sweep(result, path: str | Path) -> Path:
         for ax in axes.flat[len(panels):]:
             ax.set_visible(False)
         fig.suptitle(title + ("; red: the worst sample" if worst else ""), fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_truncation_study(study, path: str | Path) -> Path:
+    """Heat maps of a truncation study: log10 ζ* and log10 vibration reduction over mesh × design modes.
+
+    Parameters
+    ----------
+    study : flexctrl.truncation.TruncationStudy
+    path : str or Path
+
+    Returns
+    -------
+    Path
+    """
+    from matplotlib.colors import TwoSlopeNorm
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    zeta = np.where(np.isinf(study.damping_margin), 1.0, study.damping_margin)
+    panels = (
+        (np.log10(np.clip(zeta, 1e-10, None)), "log10 ζ* (damping margin); ≤ −4: spillover-robust", "RdYlGn_r",
+         TwoSlopeNorm(vcenter=-4.0, vmin=-10.0, vmax=0.0), lambda z, r: "none" if np.isinf(z) else f"{z:.1e}"),
+        (np.log10(np.clip(study.reduction, 1e-3, None)), "log10 residual vibration reduction vs rigid bang-bang",
+         "viridis", None, lambda z, r: f"{r:.3g}×"),
+    )
+    for ax, (data, title, cmap, norm, label) in zip(axes, panels):
+        im = ax.imshow(np.ma.masked_invalid(data), cmap=cmap, norm=norm, aspect="auto", origin="lower")
+        for i in range(len(study.elements)):
+            for j in range(len(study.n_modes)):
+                z, r = study.damping_margin[i, j], study.reduction[i, j]
+                ax.text(j, i, "n/a" if np.isnan(z) else label(z, r), ha="center", va="center", fontsize=8)
+        ax.set_xticks(range(len(study.n_modes)), [str(k) for k in study.n_modes])
+        ax.set_yticks(range(len(study.elements)), [str(n) for n in study.elements])
+        ax.set_xlabel("flexible modes in the design plant")
+        ax.set_ylabel("elements of the full FE model")
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.85)
+    fig.suptitle(f"truncation study of [control.{study.spec.name}]", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -35,12 +35,17 @@ from .plots import (
     plot_plan_replays,
     plot_pzmap,
     plot_sensitivity,
+    plot_truncation_study,
 )
 from .simulation import simulate
 from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
+from .truncation import truncation_study
 
-__all__ = ["run_demo"]
+__all__ = ["DEMO_STUDY_ELEMENTS", "run_demo"]
+
+#: Meshes of the demo's truncation study (``flexctrl control … --study`` runs up to 128 elements).
+DEMO_STUDY_ELEMENTS = (8, 16, 32, 64)
 
 
 def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
@@ -81,7 +86,7 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
 def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
     arm = load_arm(model)
     fe = assemble(arm)
-    log(f"[1/6] modal analysis: {arm.name}, {fe.n_elements} elements, {fe.n_dof} DOFs")
+    log(f"[1/7] modal analysis: {arm.name}, {fe.n_elements} elements, {fe.n_dof} DOFs")
     modes = modal_analysis(fe, method="dense")
     n_show = min(8, modes.n_modes)
     closed = arm_frequencies(arm, n_show)
@@ -97,7 +102,7 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
                   "rigid_modes": modes.n_rigid},
     }
 
-    log("[2/6] plants: Bode plots and pole-zero maps of hub angle and tip position")
+    log("[2/7] plants: Bode plots and pole-zero maps of hub angle and tip position")
     n_plant = min(4, fe.n_dof - 1)
     summary["plant"] = {"n_modes": n_plant}
     for output in ("hub_angle", "tip_position"):
@@ -106,7 +111,7 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         plot_pzmap(sys_out, stage / f"pzmap_{output}.png", modes=modes)
         summary["plant"][output] = pole_zero_pairs(sys_out)
 
-    log("[3/6] the paper's open-loop example: Newmark on the full FE model")
+    log("[3/7] the paper's open-loop example: Newmark on the full FE model")
     name, sc = next(iter(arm.scenarios.items())) if arm.scenarios else (None, None)
     if sc is not None:
         r = simulate(fe, sc.torque, sc.t_end, sc.dt, modes=modes)
@@ -114,7 +119,7 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         plot_paper_figures(r, stage, fe.arm.length, title=arm.name)
         summary["simulation"] = {"scenario": name, **r.summary()}
 
-    log("[4/6] LQR and LQG, verified in closed loop on the full FE model")
+    log("[4/7] LQR and LQG, verified in closed loop on the full FE model")
     summary["control"] = {}
     for design in ("lqr", "lqg"):
         specs = [c for c in arm.controls.values() if c.design == design]
@@ -125,7 +130,15 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         plot_sensitivity(margins, stage / f"sensitivity_{design}.png", title=design.upper())
         summary["control"][design] = c.summary(margins)
 
-    log("[5/6] CasADi rest-to-rest plan against bang-bang and ZV/ZVD shaping")
+    log("[5/7] truncation study of the LQG: damping margin and vibration over mesh x design modes")
+    lqg_spec = next((c for c in arm.controls.values() if c.design == "lqg"), ControlSpec(name="lqg"))
+    # the demo's grid stops at 64 elements to keep the whole demo within a minute; --study adds 128
+    study = truncation_study(arm, lqg_spec, elements=DEMO_STUDY_ELEMENTS)
+    plot_truncation_study(study, stage / "truncation_study.png")
+    summary["truncation_study"] = study.summary()
+    summary["truncation_study"]["table"] = study.table()
+
+    log("[6/7] CasADi rest-to-rest plan against bang-bang and ZV/ZVD shaping")
     spec = next(iter(arm.controls.values()), ControlSpec())
     angle = spec.target
     torque_max = 0.5
@@ -140,7 +153,7 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         plot_plan_replays(fe, p, angle, stage / "plan_comparison.png", runs)
         write_csv(stage / "plan.csv", p.table())
     summary["sweep"] = _sweep(arm, stage, log)
-    log("[6/6] report")
+    log("[7/7] report")
     return summary
 
 
@@ -190,6 +203,34 @@ def _fmt(x) -> str:
     return html.escape(str(x))
 
 
+def _study_section(summary: dict, stage: Path) -> str:
+    study = summary.get("truncation_study")
+    if not study:
+        return ""
+    head = "".join(f"<th>rigid + {k} modes</th>" for k in study["n_modes"])
+    rows = []
+    for n_el, zs, rs, vs in zip(study["elements"], study["damping_margin"], study["vibration_reduction"],
+                                study["stability"]):
+        cells = []
+        for z, r, v in zip(zs, rs, vs):
+            if v == "n/a":
+                cells.append("<td>n/a</td>")
+                continue
+            robust = z is not None and z <= study["robust_threshold"]
+            style = ' style="background:#dfd"' if robust else ""
+            cells.append(f"<td{style}>ζ* {_fmt(z)}<br>{_fmt(r)}×</td>")
+        rows.append(f"<tr><td>{n_el}</td>{''.join(cells)}</tr>")
+    return f"""<h2>Truncation study: which n_modes holds on the converged arm</h2>
+<p>The LQG spec designed on rigid + k modes and verified on the full undamped FE model of each mesh: the damping
+margin ζ* (the uniform modal damping that makes the full-order loop stable; green: spillover-robust,
+ζ* ≤ {study['robust_threshold']:g}) and the residual tip vibration reduction against the rigid bang-bang
+(encoder noise as in the spec). {study['wall_time_s']:.1f} s; <code>flexctrl control MODEL --design lqg --study</code>
+prints the same over 8–128 elements.</p>
+<table><tr><th>elements</th>{head}</tr>{''.join(rows)}</table>
+{_img(stage, 'truncation_study.png', 'Truncation study heat maps: log10 ζ* and log10 vibration reduction')}
+"""
+
+
 def _html(summary: dict, stage: Path) -> str:
     m = summary["modes"]
     rows = []
@@ -216,8 +257,10 @@ def _html(summary: dict, stage: Path) -> str:
     sim = summary.get("simulation", {})
     ctrl = summary.get("control", {})
     plan = summary.get("plan", {})
-    stability = ", ".join(f"{d.upper()}: {c['stability']} (max |z| {c['max_pole_abs']:.6f}, damping margin "
-                          f"ζ* {_fmt(c['damping_margin'])}{', spillover-robust' if c['spillover_robust'] else ''}), vibration {_fmt(c['vibration_reduction'])}x smaller, "
+    stability = ", ".join(f"{d.upper()} on {c['elements']} elements: {c['stability']} (max |z| "
+                          f"{c['max_pole_abs']:.6f}, damping margin ζ* {_fmt(c['damping_margin'])}"
+                          f"{', spillover-robust' if c['spillover_robust'] else ''}), vibration "
+                          f"{_fmt(c['vibration_reduction'])}x smaller, "
                           f"phase margin {c['phase_margin_deg']:.3g} deg, max |S| {c['peak_sensitivity']:.3g}"
                           for d, c in ctrl.items())
     style = ("body{font-family:sans-serif;max-width:980px;margin:2em auto;color:#222}"
@@ -258,6 +301,7 @@ def _html(summary: dict, stage: Path) -> str:
 {_img(stage, 'control_lqg.png', 'LQG (hub encoder) against the rigid bang-bang')}
 {_img(stage, 'sensitivity_lqr.png', 'LQR: sensitivity at the plant input')}
 {_img(stage, 'sensitivity_lqg.png', 'LQG: sensitivity at the plant input')}
+{_study_section(summary, stage)}
 <h2>Planned rest-to-rest move</h2>
 <table><tr><th>move</th><th>duration [s]</th><th>residual tip RMS [m]</th><th>residual tip peak [m]</th>
 <th>final hub angle [rad]</th></tr>{''.join(plan_rows)}</table>

@@ -5,9 +5,11 @@ three possible outcomes, and :func:`closed_loop_verdict` tells them apart:
 
 - ``"stable"``: every closed-loop eigenvalue strictly inside the unit circle;
 - ``"marginal"``: the rest inside, but some on the circle to working
-  precision, and each of those belongs to a mode the loop does not couple to
-  (no control path, or no observation path: e.g. the truncated undamped modes
-  under state feedback of the kept modes);
+  precision, and each of those belongs to a mode the loop does not couple to:
+  the mode commands no torque (no observation path into the feedback: e.g.
+  the truncated undamped modes under state feedback of the kept modes, or a
+  residual mode an observer tracks but the regulator ignores), or the torque
+  cannot reach it (no control path);
 - ``"unstable"``: some eigenvalue outside the circle by more than round-off,
   or on it while the loop couples to it (the loop touches it and cannot be
   shown to leave it alone).
@@ -28,6 +30,7 @@ makes the full-order loop stable.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -117,6 +120,19 @@ def with_modal_damping(modes: ModalResult, zeta: float) -> ModalResult:
     return dataclasses.replace(modes, modal_damping=modes.modal_damping + 2 * zeta * modes.omega)
 
 
+def _one_blas_thread():
+    """One BLAS thread for the mid-size eigen-solves (threadpoolctl, if installed).
+
+    Measured on a shared 2-core box: OpenBLAS's threads swing ``eig`` of a few
+    hundred states 2–100× in wall time; one thread is as fast unloaded.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it the BLAS default applies
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
 def _check_discrete(controller: control.StateSpace) -> None:
     if not isinstance(controller, control.StateSpace):
         raise TypeError(f"controller: expected a control.StateSpace, got {type(controller).__name__}")
@@ -134,16 +150,20 @@ def _mode_of(loop: FullOrderLoop, v: np.ndarray) -> int:
 
 
 def _uncoupled(loop: FullOrderLoop, right: np.ndarray, left: np.ndarray) -> bool:
-    """No observation path (``Cy x = 0``, controller part of ``x`` zero) or no control path (``yᴴ B = 0``)."""
+    """The loop leaves this eigenvalue where the open-loop plant has it.
+
+    Either the mode commands no torque (``U x = 0`` along the right
+    eigenvector: the plant part then moves as in open loop, e.g. a mode the
+    controller does not read, or reads into states it does not feed back), or
+    the torque cannot reach it (left eigenvector with ``yᴴ B = 0`` on the plant
+    and nothing on the controller).
+    """
     p = loop.n_plant
-    xp, xr = right[:p], right[p:]
+    silent = abs(loop.U @ right) <= _PATH_TOL * np.linalg.norm(loop.U) * np.linalg.norm(right)
     yp, yr = left[:p], left[p:]
-    scale_c = np.linalg.norm(loop.Cy, axis=1).max(initial=0.0) * np.linalg.norm(xp)
-    unobserved = (np.abs(loop.Cy @ xp).max(initial=0.0) <= _PATH_TOL * max(scale_c, 1e-300)
-                  and np.linalg.norm(xr) <= _PATH_TOL * np.linalg.norm(right))
-    uncontrolled = (abs(np.vdot(yp, loop.B[:, 0])) <= _PATH_TOL * np.linalg.norm(loop.B) * np.linalg.norm(yp)
-                    and np.linalg.norm(yr) <= _PATH_TOL * np.linalg.norm(left))
-    return bool(unobserved or uncontrolled)
+    unreachable = (abs(np.vdot(yp, loop.B[:, 0])) <= _PATH_TOL * np.linalg.norm(loop.B) * np.linalg.norm(yp)
+                   and np.linalg.norm(yr) <= _PATH_TOL * np.linalg.norm(left))
+    return bool(silent or unreachable)
 
 
 def _listed(loop: FullOrderLoop, poles: np.ndarray, vectors: np.ndarray, idx: np.ndarray, by: str) -> tuple[dict, ...]:
@@ -204,7 +224,9 @@ def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: M
     Verdict
     """
     _check_discrete(controller)
-    return _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
+    loop = full_order_loop(fe, controller, modes=modes, delay=delay)
+    with _one_blas_thread():
+        return _verdict(loop)
 
 
 def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
@@ -245,26 +267,41 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
 
+    with _one_blas_thread():
+        return _bisect(fe, controller, modes, delay, rtol, zeta_max)
+
+
+def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, rtol: float,
+            zeta_max: float) -> float:
     def unstable(zeta: float) -> bool:
         damped = with_modal_damping(modes, zeta) if zeta else modes
         return _verdict(full_order_loop(fe, controller, modes=damped, delay=delay)).stability == "unstable"
 
-    if not unstable(0.0):
+    undamped = _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
+    if undamped.stability != "unstable":
         return 0.0
-    # bracket by decades from 1e-6 (spillover-robust designs sit below, plain ones above)
-    zeta = 1e-6
-    if unstable(zeta):
-        while unstable(min(10 * zeta, zeta_max)):
-            if 10 * zeta >= zeta_max:
+    # bracket around the first-order estimate: damping ζ moves an undamped z = e^{jωT} to |z| = e^{-ζωT},
+    # so mode k pushed out to |z_k| needs ζ ≈ ln|z_k| / (ω_k T); the bracket then widens by factors of 4
+    T = float(controller.dt)
+    guesses = [math.log(m["abs_z"]) / (m["omega_rad_s"] * T) for m in undamped.unstable_modes if m["omega_rad_s"] > 0]
+    guess = min(max(guesses, default=1e-6), zeta_max)
+    guess = max(guess, _ZETA_FLOOR)
+    lo, hi = guess / 1.5, guess * 1.5
+    if unstable(min(hi, zeta_max)):
+        lo = hi
+        while True:
+            if lo >= zeta_max:
                 return math.inf
-            zeta *= 10
-        lo, hi = zeta, min(10 * zeta, zeta_max)
+            hi = min(4 * lo, zeta_max)
+            if not unstable(hi):
+                break
+            lo = hi
     else:
-        while zeta > _ZETA_FLOOR and not unstable(zeta / 10):
-            zeta /= 10
-        if zeta <= _ZETA_FLOOR:
+        hi = min(hi, zeta_max)
+        while lo > _ZETA_FLOOR and not unstable(lo):
+            hi, lo = lo, lo / 4
+        if lo <= _ZETA_FLOOR:
             return _ZETA_FLOOR
-        lo, hi = zeta / 10, zeta
     while hi / lo > 1 + rtol:
         mid = math.sqrt(lo * hi)
         if unstable(mid):

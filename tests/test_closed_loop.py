@@ -19,14 +19,16 @@ def paper():
     return arm, fe, fc.modal_analysis(fe)
 
 
-@pytest.mark.parametrize("name", ["lqr", "lqg"])
-def test_controllers_move_the_papers_arm_and_kill_the_vibration(paper, name):
-    # [control.lqr] / [control.lqg] of models/bazezew_pinpin.toml: 0.5 rad, |tau| <= 1 N m, 1 kHz,
-    # LQG from the hub encoder alone (noisy). Measured: residual tip vibration 70x (LQG) and
-    # 560x (LQR) below the rigid bang-bang move's, which never decays (no damping).
+@pytest.mark.parametrize("name, verdict", [("lqr", "marginal"), ("lqg", "unstable")])
+def test_controllers_move_the_papers_arm_and_kill_the_vibration(paper, name, verdict):
+    # [control.lqr] / [control.lqg] of models/bazezew_pinpin.toml: 0.5 rad, |tau| <= 1 N m, 1 kHz, rigid + 6
+    # modes, verified on the converged 32-element arm (verify_elements); LQG from the hub encoder alone
+    # (noisy). On the undamped arm the LQR leaves 58 modes untouched (marginal) and the roll-off LQG's
+    # spillover needs a damping of ~2e-6 to vanish. Measured: residual tip vibration 257x (LQG) and
+    # 343x (LQR) below the rigid bang-bang move's, which never decays (no damping).
     arm, fe, modes = paper
     c = compare_move(fe, arm.controls[name], modes)
-    assert c.closed_loop_stable and np.abs(c.full_order_poles).max() < 0.999
+    assert c.elements == 32 and c.stability == verdict and c.spillover_robust
     ol, cl = c.metrics["open_loop"], c.metrics["closed_loop"]
     assert abs(cl["final_hub_angle_rad"] - 0.5) < 1e-3
     assert ol["residual_tip_rms_m"] > 30 * cl["residual_tip_rms_m"]
@@ -149,13 +151,14 @@ def test_control_spec_validation(write_model):
 def test_cli_control_json_and_csv(capsys, tmp_path):
     code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--t-end", "3", "--out", str(tmp_path), "--json"])
     out = capsys.readouterr().out
-    assert code == 0
     data = json.loads(out)
-    assert set(data) >= {"open_loop", "closed_loop", "closed_loop_stable"}
+    # the undamped arm: unstable by a spillover that a modal damping of ~2e-6 removes, exit 1 as promised
+    assert code == 1 and data["stability"] == "unstable" and data["spillover_robust"] is True
+    assert set(data) >= {"open_loop", "closed_loop", "closed_loop_stable", "damping_margin", "unstable_modes"}
     for run in ("open_loop", "closed_loop"):
         assert set(data[run]) == {"settling_time_s", "peak_tip_deflection_m", "residual_tip_rms_m",
                                   "residual_tip_peak_m", "peak_torque_nm", "final_hub_angle_rad", "energy_j"}
-    assert data["closed_loop_stable"] is True
+    assert data["closed_loop_stable"] is False
     lines = (tmp_path / "response.csv").read_text().splitlines()
     assert lines[0] == ("t,torque,hub_angle,chord_angle,tip_position,tip_deflection,root_moment,rigid_angle,"
                         "torque_command,hub_angle_estimate,tip_position_estimate")

@@ -1,6 +1,8 @@
 """Controller design: Riccati solutions, separation principle, observers."""
 
 
+import dataclasses
+
 import control
 import numpy as np
 import pytest
@@ -222,3 +224,103 @@ def test_every_lqr_weight_is_the_cost_it_names(term):
             cost = rate[0] ** 2
         assert_allclose(x @ Q @ x, 2.5 * cost, rtol=1e-9)
     assert R.shape == (1, 1) and R[0, 0] == 1.0
+
+
+# --- spillover remedies (issue 10): each changes the controller as its theory says ----------------------
+
+
+@pytest.fixture(scope="module")
+def arm32_design():
+    arm = fc.load_arm(fc.bundled_model(), elements=32)
+    fe = fc.assemble(arm)
+    return fe, fc.modal_analysis(fe, method="dense")
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_roll_off_filter_is_the_analogue_butterworth_at_the_warped_frequency(order):
+    # Tustin with the corner prewarped maps s = w_w j exactly, w_w = (2/T) tan(wT/2) scaled so w_c is fixed:
+    # |F| = 1 / sqrt(1 + (w_w / w_c)^(2n)) (Butterworth), unit DC gain, -3 dB at the corner
+    T, wc = 1e-3, 100.0
+    F = fc.roll_off_filter(wc, order, T)
+    w = np.array([1.0, 30.0, 100.0, 300.0, 1000.0, 3000.0])
+    warped = wc * np.tan(w * T / 2) / np.tan(wc * T / 2)
+    H = np.asarray(control.frequency_response(F, w).complex).ravel()
+    assert_allclose(np.abs(H), 1 / np.sqrt(1 + (warped / wc) ** (2 * order)), rtol=1e-9)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_roll_off_makes_the_controller_gain_fall_at_the_filters_order(arm32_design, order):
+    # LQG from the encoder on rigid + 2 modes with and without a roll-off at 30 rad/s: well above the
+    # corner the ratio of the two controllers' gains falls as (w_c / w_w)^n, n the filter's order
+    # (measured slope over 1000..2000 rad/s in the warped frequency of the Tustin map)
+    fe, modes = arm32_design
+    base = fc.ControlSpec(name="x", design="lqg", n_modes=2, process_noise=1e-3)
+    T = base.sample_time
+    w = np.array([1000.0, 2000.0])
+    warped = 2 / T * np.tan(w * T / 2)
+
+    def gain(spec):
+        K = fc.design_controller(fe, spec, modes).controller
+        return np.abs(np.asarray(control.frequency_response(K[0, 0], w).complex).ravel())
+
+    ratio = gain(dataclasses.replace(base, roll_off={"frequency": 30.0, "order": order})) / gain(base)
+    slope = np.diff(np.log(ratio)) / np.diff(np.log(warped))
+    assert_allclose(slope, -order, atol=0.05)
+
+
+def test_truncated_band_variance_is_the_lightly_damped_oscillators_white_noise_response(arm32_design):
+    # one mode, held white torque of variance W per sample T, omega T << 1: the continuous result for
+    # eta'' + 2 zeta w eta' + w^2 eta = b u with white u of intensity W T is var = b^2 W T / (4 zeta w^3)
+    # (Crandall & Mark, Random Vibration); the hub angle reads c eta. Mode 5 (604 rad/s) at T = 1e-5.
+    fe, modes = arm32_design
+    T, zeta, k = 1e-5, 0.02, 5
+    one_mode = (fc.truncated_band_variance(fe, ["hub_angle"], k - 1, T, zeta, modes=modes)
+                - fc.truncated_band_variance(fe, ["hub_angle"], k, T, zeta, modes=modes))
+    phi = modes.shapes[:, k]
+    b, c, w = phi @ fe.B, fe.outputs["hub_angle"] @ phi, modes.omega[k]
+    assert_allclose(one_mode, c**2 * b**2 * T / (4 * zeta * w**3), rtol=2e-2)
+
+
+def test_truncation_noise_raises_the_kalman_sensor_noise_and_slows_the_observer(arm32_design):
+    # the truncated band as sensor noise: the filter trusts the encoder less, so its gain on it is smaller
+    fe, modes = arm32_design
+    base = fc.ControlSpec(name="x", design="lqg", n_modes=4, process_noise=1e-2)
+    plain = fc.design_controller(fe, base, modes)
+    noisy = fc.design_controller(fe, dataclasses.replace(base, truncation_noise=1e-3), modes)
+    added = 1e-2 * fc.truncated_band_variance(fe, ["hub_angle"], 4, 1e-3, 1e-3, modes=modes)
+    explicit = fc.design_controller(fe, dataclasses.replace(base, sensor_noise=(1e-6 + added[0],)), modes)
+    assert_allclose(noisy.observer.L, explicit.observer.L, rtol=1e-9)
+    assert np.linalg.norm(noisy.observer.L) < np.linalg.norm(plain.observer.L)
+
+
+def test_residual_mode_filter_leaves_the_residual_modes_exactly_where_they_are():
+    # rigid + 4 modes regulated, modes 5..8 only observed, on the 4-element arm (8 modes: nothing else is
+    # truncated). The regulator gain on the residual states is zero, so A - B K is block triangular and the
+    # residual modes keep their open-loop ZOH eigenvalues exp(±j w T): the loop does not touch them.
+    fe = fc.assemble(fc.load_arm(fc.bundled_model()))
+    modes = fc.modal_analysis(fe)
+    spec = fc.ControlSpec(name="rmf", design="lqg", n_modes=4, residual_modes=4)
+    d = fc.design_controller(fe, spec, modes)
+    assert d.observer.plant.nstates == 2 * 9 and d.plant.nstates == 2 * 5
+    v = fc.closed_loop_verdict(fe, d.controller, modes=modes)
+    assert v.stability == "marginal"
+    assert_allclose(sorted(m["omega_rad_s"] for m in v.marginal_modes), modes.flexible_omega[4:], rtol=1e-12)
+    for w in modes.flexible_omega[4:]:
+        assert np.abs(v.poles - np.exp(1j * w * spec.sample_time)).min() < 1e-9
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"roll_off": {"frequency": 4000.0}}, r"roll_off.frequency = 4000.0: expected below the Nyquist frequency"),
+    ({"roll_off": {"frequency": 100.0, "order": 9}}, r"roll_off.order = 9: expected an integer from 1 to 8"),
+    ({"roll_off": {"frequency": 100.0, "slope": 2}}, r"roll_off: unknown key 'slope'"),
+    ({"roll_off": {"frequency": -1.0}}, r"roll_off.frequency = -1.0: expected a finite number > 0"),
+    ({"roll_off": 100.0}, r"roll_off = 100.0: expected an inline table"),
+    ({"truncation_noise": 0.0}, r"truncation_noise = 0.0: expected a finite number > 0"),
+    ({"residual_modes": -1}, r"residual_modes = -1: expected an integer >= 0"),
+    ({"verify_elements": 0}, r"verify_elements = 0: expected an integer >= 1"),
+    ({"design": "lqr", "roll_off": {"frequency": 100.0}}, r"roll_off = .*: only for design = 'lqg'"),
+    ({"design": "lqr", "residual_modes": 2}, r"residual_modes = 2: only for design = 'lqg'"),
+])
+def test_bad_spillover_options(kwargs, message):
+    with pytest.raises(fc.ModelFileError, match=message):
+        fc.ControlSpec(name="x", **kwargs)

@@ -82,6 +82,21 @@ def test_sparse_and_dense_solvers_agree():
     assert_allclose(sparse.shapes * signs, dense.shapes, atol=1e-6 * np.abs(dense.shapes).max())
 
 
+def test_mode_signs_do_not_depend_on_the_solver_or_on_a_payload():
+    # eta_k must be the same coordinate wherever it is computed (a modal-state controller designed on one
+    # basis reads another): the torque's participation phi_k^T B is positive for every mode, so the dense
+    # and the Lanczos shapes agree without any sign fix, and a 5 % heavier tip keeps each mode's orientation
+    fe = fc.assemble(arm(elements=200))
+    dense = fc.modal_analysis(fe, 10, method="dense")
+    sparse = fc.modal_analysis(fe, 10, method="sparse")
+    assert np.all(dense.shapes[:, 1:].T @ fe.B > 0) and np.all(sparse.shapes[:, 1:].T @ fe.B > 0)
+    assert_allclose(sparse.shapes, dense.shapes, atol=1e-6 * np.abs(dense.shapes).max())
+    heavy = fc.modal_analysis(fc.payload_error(fe, 0.005), 10, method="dense")
+    M = fe.M.toarray()
+    overlap = np.einsum("ik,ij,jk->k", dense.shapes, M, heavy.shapes)
+    assert np.all(overlap[1:] > 0.9)
+
+
 def test_papers_small_k11_trick_is_only_an_option():
     # seed paper: "the first element of K is given a very small magnitude"; it shifts the rigid
     # mode to a spurious frequency sqrt(k11 / I_O_eff) and leaves the flexible ones untouched

@@ -12,7 +12,7 @@ PAPER = str(fc.bundled_model())
 FILES = ("report.html", "summary.json", "mode_shapes.png", "bode_hub_angle.png", "bode_tip_position.png",
          "pzmap_hub_angle.png", "pzmap_tip_position.png", "response.csv", "fig5_rigid_motion.png",
          "fig6_tip_displacement.png", "fig7_hub_rotation.png", "control_lqr.png", "control_lqg.png",
-         "sensitivity_lqr.png", "sensitivity_lqg.png",
+         "sensitivity_lqr.png", "sensitivity_lqg.png", "truncation_study.png",
          "plan_comparison.png", "plan.csv", "sweep.csv", "sweep.png")
 
 
@@ -23,9 +23,8 @@ def demo(tmp_path_factory):
     return out, json.loads((out / "summary.json").read_text())
 
 
-def cli_json(capsys, *argv):
-    code = main(list(argv))
-    assert code == 0
+def cli_json(capsys, *argv, code=0):
+    assert main(list(argv)) == code
     return json.loads(capsys.readouterr().out)
 
 
@@ -47,9 +46,10 @@ def test_report_numbers_equal_the_commands_json(demo, capsys):
     sim = cli_json(capsys, "simulate", PAPER, "--json")
     for key in ("tip_position_final", "tip_position_min", "hub_angle_final", "steps"):
         assert_allclose(summary["simulation"][key], sim[key], rtol=1e-12)
-    for design in ("lqr", "lqg"):
-        ctl = cli_json(capsys, "control", PAPER, "--design", design, "--json")
-        assert summary["control"][design]["closed_loop_stable"] == ctl["closed_loop_stable"]
+    for design, code in (("lqr", 0), ("lqg", 1)):  # the LQG is unstable on the undamped arm by ζ* ≈ 2e-6
+        ctl = cli_json(capsys, "control", PAPER, "--design", design, "--json", code=code)
+        for key in ("closed_loop_stable", "stability", "damping_margin", "elements"):
+            assert summary["control"][design][key] == ctl[key]
         for run in ("open_loop", "closed_loop"):
             for key, value in ctl[run].items():
                 assert_allclose(summary["control"][design][run][key], value, rtol=1e-12)
@@ -64,10 +64,11 @@ def test_report_numbers_equal_the_commands_json(demo, capsys):
 
 def test_a_failing_demo_leaves_no_report(tmp_path, write_model, capsys):
     # a model whose control table cannot be designed: the demo stops with a message, writes nothing
-    path = write_model(replace={"n_modes = 8\nsample_time": "n_modes = 9\nsample_time"})
+    path = write_model(replace={"verify_elements = 32         # full FE model of the closed-loop check":
+                                "verify_elements = 2"})
     out = tmp_path / "out"
     code = main(["demo", str(path), "--out", str(out)])
-    assert code == 2 and "n_modes = 9: expected at most 8" in capsys.readouterr().err
+    assert code == 2 and "n_modes = 6: expected at most 4" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 

@@ -1,6 +1,7 @@
 """Three-way full-order verdicts and the damping margin ζ*, on the converged (32-element) undamped arm."""
 
 import dataclasses
+import re
 import json
 
 import control
@@ -10,6 +11,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl as fc
 from flexctrl.cli import main
+from flexctrl.closed_loop import compare_move
 from flexctrl.stability import closed_loop_verdict, damping_margin, with_modal_damping
 
 N_KEPT = 4
@@ -90,11 +92,13 @@ def test_zeta_star_bisection_agrees_with_a_direct_check_and_with_first_order_the
 
 
 def test_a_loop_stable_without_damping_has_zero_margin(arm32):
-    # a rigid-only PD-like LQR on the 4-element paper arm is inside the circle by far: ζ* = 0 exactly
-    arm = fc.load_arm(fc.bundled_model())
-    fe = fc.assemble(arm)
+    # an LQG on all 8 modes of the 4-element paper arm truncates nothing (separation principle: the loop's
+    # poles are the regulator's and the Kalman filter's, all inside the circle): ζ* = 0 exactly
+    fe = fc.assemble(fc.load_arm(fc.bundled_model()))
     modes = fc.modal_analysis(fe)
-    d = fc.design_controller(fe, arm.controls["lqg"], modes)
+    d = fc.design_controller(fe, fc.ControlSpec(name="all", design="lqg", n_modes=8), modes)
+    assert_allclose(np.sort_complex(closed_loop_verdict(fe, d.controller, modes=modes).poles),
+                    np.sort_complex(np.concatenate([d.regulator.poles, d.observer.poles])), atol=1e-8)
     v = closed_loop_verdict(fe, d.controller, modes=modes)
     assert v.stable and v.stability == "stable" and v.max_abs_z < 1
     assert damping_margin(fe, d.controller, modes=modes) == 0.0
@@ -134,11 +138,92 @@ def test_cli_control_reports_marginal_with_exit_0(capsys):
     assert data["unstable_modes"] == [] and data["marginal_modes"] == 60
 
 
-def test_cli_plan_reports_an_unstable_tracking_loop_without_numbers(capsys):
-    # 32 elements, 4 modes: the modal-state tracking LQR is unstable on the payload-error arm it runs on
-    code = main(["plan", str(fc.bundled_model()), "--angle", "0.5", "--time", "2.5", "--elements", "32",
-                 "--n-modes", "4", "--json"])
+@pytest.fixture(scope="module")
+def plan32(arm32):
+    _, fe, modes = arm32
+    return fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=4, modes=modes)
+
+
+def test_plan_lqr_tracking_is_marginal_undamped_and_stable_with_damping(arm32, plan32):
+    # the tracking LQR reads the kept modal states: on the undamped arm the truncated modes are untouched
+    # (marginal, replayed), with 0.1 % modal damping every mode is inside the circle (stable); the modes'
+    # sign convention makes eta_k the same coordinate on both models
+    arm, fe, modes = arm32
+    undamped = fc.replay_moves(fe, plan32, 0.5, n_modes=4, modes=modes)["plan_lqr"]
+    assert undamped["stability"] == "marginal" and not undamped["diverged"]
+    damped_arm = dataclasses.replace(arm, damping=fc.Damping(modal_ratio=(1e-3,)))
+    fe_d = fc.assemble(damped_arm)
+    tracked = fc.replay_moves(fe_d, plan32, 0.5, n_modes=4)["plan_lqr"]
+    assert tracked["stability"] == "stable" and tracked["unstable_modes"] == []
+    assert abs(tracked["final_hub_angle_rad"] - 0.5) < 1e-4
+
+
+def test_an_unstable_tracking_loop_is_reported_without_numbers_and_plan_exits_1(monkeypatch, capsys):
+    # the branch itself: whatever the verdict says "unstable" is not replayed, JSON has nulls, exit 1
+    import flexctrl.closed_loop as cl
+
+    fake = fc.Verdict("unstable", 1.02, np.array([1.02 + 0j]), ({"omega_rad_s": 396.16, "abs_z": 1.02},))
+    monkeypatch.setattr(cl, "closed_loop_verdict", lambda *a, **k: fake)
+    monkeypatch.setattr(cl, "simulate_closed_loop", lambda *a, **k: pytest.fail("an unstable loop was replayed"))
+    code = main(["plan", str(fc.bundled_model()), "--angle", "0.5", "--time", "2.5", "--n-modes", "4", "--json"])
     data = json.loads(capsys.readouterr().out)
     tracked = data["replay"]["plan_lqr"]
     assert code == 1 and tracked["stability"] == "unstable"
-    assert tracked["residual_tip_rms_m"] is None and tracked["unstable_modes"][0]["abs_z"] > 1
+    assert tracked["residual_tip_rms_m"] is None and tracked["unstable_modes"] == [{"omega_rad_s": 396.16,
+                                                                                    "abs_z": 1.02}]
+
+
+@pytest.mark.parametrize("elements", [16, 32, 64, 128])
+def test_bundled_lqg_is_spillover_robust_on_converged_meshes(elements):
+    # issue 10's acceptance numbers for [control.lqg] of models/bazezew_pinpin.toml (rigid + 6 modes, roll-off
+    # 100 rad/s order 2, Kalman torque noise 1e-3, 1e-4 rad encoder noise in the run) on the undamped arm
+    arm = fc.load_arm(fc.bundled_model(), elements=elements)
+    spec = dataclasses.replace(arm.controls["lqg"], verify_elements=None)
+    fe = fc.assemble(arm)
+    modes = fc.modal_analysis(fe, method="dense")
+    c = compare_move(fe, spec, modes)
+    assert c.elements == elements and spec.noise_std == (1e-4,)
+    assert 0 < c.damping_margin <= 1e-4
+    assert c.summary()["vibration_reduction"] >= (30 if elements == 16 else 100)
+    m = fc.loop_analysis(c.design)
+    assert m.gain_margin >= 2 and m.phase_margin >= 30
+    damped = closed_loop_verdict(fe, c.design.controller, modes=with_modal_damping(modes, 1e-3))
+    assert damped.stability == "stable"
+
+
+
+
+def test_truncation_study_cells_are_the_moves_of_each_mesh_and_mode_count(capsys, tmp_path, monkeypatch):
+    # each cell is compare_move of the spec on that mesh and mode count (an independent call), and the CLI
+    # prints and plots the same grid
+    import flexctrl.truncation as tr
+
+    arm = fc.load_arm(fc.bundled_model())
+    spec = arm.controls["lqg"]
+    study = fc.truncation_study(arm, spec, elements=(8,), n_modes=(2, 6), rtol=0.01)
+    fe = fc.assemble(dataclasses.replace(arm, elements=8))
+    one = compare_move(fe, dataclasses.replace(spec, n_modes=2, verify_elements=None))
+    assert_allclose(study.damping_margin[0, 0], one.damping_margin, rtol=1e-12)
+    assert_allclose(study.reduction[0, 0], one.summary()["vibration_reduction"], rtol=1e-12)
+    assert study.stability[0][0] == one.stability
+    assert study.damping_margin[0, 1] < study.damping_margin[0, 0]  # more modes designed in, less spillover
+    monkeypatch.setattr(tr, "STUDY_ELEMENTS", (8,))
+    monkeypatch.setattr(tr, "STUDY_MODES", (2, 6))
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--study", "--out", str(tmp_path), "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0 and data["elements"] == [8] and data["n_modes"] == [2, 6]
+    assert_allclose(data["damping_margin"][0][0], study.damping_margin[0, 0], rtol=0.06)
+    assert (tmp_path / "truncation_study.png").stat().st_size > 5000
+    with pytest.raises(ValueError, match=r"elements = \(\): expected a non-empty list"):
+        fc.truncation_study(arm, spec, elements=())
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--roll-off-order", "3"], "--roll-off-order: expected --roll-off RAD_S too"),
+    (["--roll-off", "5000"], r"roll_off.frequency = 5000.0: expected below the Nyquist frequency"),
+    (["--residual-modes", "-1"], r"argument --residual-modes: '-1': expected a whole number >= 0"),
+])
+def test_cli_spillover_options_refuse_bad_values(argv, message, capsys):
+    spec = ["--spec", "lqr"] if argv[0] == "--roll-off-order" else []
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", *spec, *argv])
+    assert code == 2 and re.search(message, capsys.readouterr().err)

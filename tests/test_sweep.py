@@ -286,13 +286,15 @@ def test_failed_samples_are_rows_with_the_reason(capsys, model, cluster, tmp_pat
 
 
 def test_diverged_sample_is_failed_with_its_verdict(model):
-    # the modal-state LQR on a 0.5 kg payload it was not designed for: |z| = 1.06 per sample; with no
-    # effective saturation 15 s of it overflow (1.06^15000), which is a failed row, never numbers
+    # the modal-state LQR with a 5-sample measurement delay it was not designed for: |z| = 1.046 per sample;
+    # with no effective saturation 15 s of it overflow (1.046^15000), which is a failed row, never numbers.
+    # (A payload no longer does it: with the modes' sign convention the LQR reads the same eta_k on the
+    # perturbed arm and keeps its margins; before, a flipped mode sign made it |z| = 1.06.)
     arm = load_arm(model)
     setup = sw.make_setup(arm, "lqr", spec=dataclasses.replace(arm.controls["lqr"], t_end=15.0))
-    row = sw.evaluate_sample(setup, 4, {"arm.tip_mass": 0.5, "control.torque_max": 1e300})
+    row = sw.evaluate_sample(setup, 4, {"control.delay": 5, "control.torque_max": 1e300})
     assert row["status"] == "failed" and row["reason"].startswith("FloatingPointError: diverged: non-finite")
-    assert row["stability"] == "unstable" and row["max_abs_z"] > 1.05 and row["residual_tip_rms_m"] is None
+    assert row["stability"] == "unstable" and row["max_abs_z"] > 1.04 and row["residual_tip_rms_m"] is None
 
 
 def test_workers_run_one_blas_thread(cluster):
