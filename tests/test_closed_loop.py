@@ -245,7 +245,10 @@ def test_integral_action_removes_a_constant_disturbance_torque(paper, name):
     n_s = round(t_end / 1e-3)
     finals = {}
     for integral in (None, 1e3):
-        spec = dataclasses.replace(arm.controls[name], integral=integral)
+        # all 8 modes of this 4-element mesh in the design, no roll-off (the bundled specs are made for the
+        # 32-element arm): no truncated mode rings undamped on top of the offset, and the loop settles in 8 s
+        extra = {"roll_off": None, "process_noise": 1e-2} if name == "lqg" else {}
+        spec = dataclasses.replace(arm.controls[name], integral=integral, n_modes=8, verify_elements=None, **extra)
         design = fc.design_controller(fe, spec, modes)
         r = fc.simulate_closed_loop(fe, design.controller, t_end, 1e-4, target=target, modes=modes,
                                     feedforward=np.full(n_s, d))
