@@ -612,6 +612,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
               "the rigid bang-bang")
     plan = summary["plan"]
     print(f"plan: {plan['status']}, T = {plan['final_time_s']:.3f} s, solved in {plan['solve_time_s']:.3f} s")
+    study = summary.get("linearity")
+    if study:
+        where = ("valid at every torque tried" if study["first_invalid_torque_nm"] is None else
+                 f"stops being true from {study['first_invalid_torque_nm']:g} N m "
+                 f"(peak rate {study['first_invalid_rate_rad_s']:.3g} rad/s)")
+        print(f"large motion: the linear model {where} against the nonlinear arm ({study['wall_time_s']:.1f} s)")
     print(f"report: {Path(args.out) / 'report.html'} ({summary['wall_time_s']:.1f} s)")
     return 0
 

@@ -92,6 +92,7 @@ __all__ = [
     "NonlinearStepper",
     "equations_of_motion",
     "linearity_line",
+    "linearity_study",
     "linearity_verdict",
     "nonlinear_model",
     "nonlinear_outputs",
@@ -297,7 +298,8 @@ class NonlinearResult(SimulationResult):
         Total Newton iterations.
     linearity : mapping or None
         :func:`linearity_verdict` against the linear model under the same input and scheme
-        (``peak_rate_rad_s``: the largest chord rate, the arm's rotation rate).
+        (``peak_rate_rad_s``: the largest rotation rate of the arm as a whole, angular momentum
+        over the current inertia ``I_O + eᵀDe``; smooth, unlike the shaft rate).
     linear : mapping of str to ndarray or None
         That linear run's outputs.
     """
@@ -440,7 +442,9 @@ class NonlinearStepper:
         -------
         phi, omega : ndarray, shape (n_steps,)
         xi, xid : ndarray, shape (n_steps, n_e)
-            Diagonalised elastic coordinates and rates (``e = Ψ ξ``), or None.
+            Diagonalised elastic coordinates and rates (``e = Ψ ξ``).
+        p : ndarray, shape (n_steps,)
+            Angular momentum about the hub [N m s]; all None without ``record``.
 
         Raises
         ------
@@ -451,7 +455,7 @@ class NonlinearStepper:
         n = tau.size
         n_e = self.xi.size
         if record:
-            phis, omegas = np.empty(n), np.empty(n)
+            phis, omegas, ps = np.empty(n), np.empty(n), np.empty(n)
             xis, xids = np.empty((n, n_e)), np.empty((n, n_e))
         h, hh, two_h = self.h, self.h / 2, 2 / self.h
         P1, P2, delta, m_plus, m_minus, b_tilde = self.P1, self.P2, self.delta, self.m_plus, self.m_minus, self.b_tilde
@@ -474,7 +478,7 @@ class NonlinearStepper:
                 iterations += 1
             else:
                 z += (omega * omega) * (hd * xi)
-                w = 2 * omega - omega_prev
+                w = 2 * omega - omega_prev  # linear extrapolation: O(h²) from the root
                 for it in range(max_it):
                     den = 1 - (w * w) * hd
                     xn = (z - m_plus * w) / den
@@ -486,9 +490,9 @@ class NonlinearStepper:
                     Fp = J + 2 * w * (dx @ dxi) + two_h * (m_plus @ dxi)
                     step = F / Fp
                     w -= step
-                    # quadratic convergence: after a relative step of 1e-9 the iterate is at round-off;
+                    # quadratic convergence: after a relative step of 1e-8 the iterate is at round-off;
                     # a residual at round-off of its terms is converged whatever the step
-                    if abs(step) <= 1e-9 * (abs(w) + abs(omega)) or abs(F) <= 1e-14 * (
+                    if abs(step) <= 1e-8 * (abs(w) + abs(omega)) or abs(F) <= 1e-14 * (
                             abs(J * w) + abs(elastic) + abs(target)):
                         break
                 else:
@@ -508,14 +512,14 @@ class NonlinearStepper:
             if damped:
                 p -= hh * (C00 * w + c_tilde @ xid)
             if record:
-                phis[k], omegas[k] = phi, w
+                phis[k], omegas[k], ps[k] = phi, w, p
                 xis[k], xids[k] = xi, xid
         if not math.isfinite(phi) or not np.all(np.isfinite(xi)):
             raise self._fail("the state is not finite", math.inf)
         self.t += n * h
         self.phi, self.omega, self.omega_prev, self.xi, self.xid, self.p = phi, omega, omega_prev, xi, xid, p
         self.iterations += iterations
-        return (phis, omegas, xis, xids) if record else None
+        return (phis, omegas, xis, xids, ps) if record else None
 
 
 def _energies(model: NonlinearModel, D: sp.csr_array, phi, omega, e, ed, u_held, shaft):
@@ -591,11 +595,13 @@ def simulate_nonlinear(
     stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0)
     tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
-    pieces = [(np.array([stepper.phi]), np.array([stepper.omega]), stepper.xi[None, :], stepper.xid[None, :])]
+    pieces = [(np.array([stepper.phi]), np.array([stepper.omega]), stepper.xi[None, :], stepper.xid[None, :],
+               np.array([stepper.p]))]
     for s in range(0, u.size - 1, chunk):
         pieces.append(stepper.run(u[s:min(s + chunk, u.size - 1)]))
         tick(min(s + chunk, u.size - 1))
     phi, omega = np.concatenate([p[0] for p in pieces]), np.concatenate([p[1] for p in pieces])
+    p_carried = np.concatenate([p[4] for p in pieces])
     e = stepper.Psi @ np.concatenate([p[2] for p in pieces]).T
     ed = stepper.Psi @ np.concatenate([p[3] for p in pieces]).T
     wall = time.perf_counter() - start
@@ -616,13 +622,14 @@ def simulate_nonlinear(
                           f"{SLOPE_REFUSED:g} rad): the motion is too violent or diverged; use a smaller --dt "
                           f"(now {h:g} s) or less torque")
     hub_rate = omega + nl.root_slope @ ed
-    momentum = (fe.M[0, 0] + _quadratic(stepper.D, e)) * omega + np.asarray(fe.M[[0], 1:] @ ed).ravel()
+    inertia = fe.M[0, 0] + _quadratic(stepper.D, e)
+    momentum = inertia * omega + np.asarray(fe.M[[0], 1:] @ ed).ravel()
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
     verdict = linear_y = None
     if linearity and not linear:
         lin = simulate_nonlinear(nl, u, t[-1], h, q0=q0, qd0=qd0, linear=True, linearity=False)
         linear_y = MappingProxyType(dict(lin.y))
-        verdict = MappingProxyType(linearity_verdict(y_all, lin.y, float(np.max(np.abs(omega))), slope))
+        verdict = MappingProxyType(linearity_verdict(y_all, lin.y, float(np.max(np.abs(p_carried / inertia))), slope))
     energies = None
     if energy:
         energies = MappingProxyType(_energies(nl, stepper.D, phi, omega, e, ed, u, y_all["hub_angle"]))
@@ -646,6 +653,40 @@ def simulate_nonlinear(
         linearity=verdict,
         linear=linear_y,
     )
+
+
+def linearity_study(model: NonlinearModel | FEModel | Arm, torques: Sequence[float], *, duration: float = 1.0,
+                    t_end: float = 2.0, dt: float = 2e-4) -> dict:
+    """Where the linear model stops being true: spin-ups of growing torque, linear against nonlinear.
+
+    Parameters
+    ----------
+    model : NonlinearModel, FEModel or Arm
+    torques : sequence of float
+        Torques [N m], each held for ``duration`` from rest, ascending.
+    duration, t_end, dt : float
+        Torque duration, run length and step [s].
+
+    Returns
+    -------
+    dict
+        ``torque_nm`` and, per torque, the :func:`linearity_verdict` entries as lists
+        (``tip_deflection_rel``, ``hub_angle_rel``, ``peak_rate_rad_s``, ``valid``,
+        ``elastic_slope_max_rad``), plus ``limit`` and ``first_invalid_torque_nm`` /
+        ``first_invalid_rate_rad_s`` (``None`` if every run stayed valid), ``wall_time_s``.
+    """
+    nl = model if isinstance(model, NonlinearModel) else nonlinear_model(model)
+    start = time.perf_counter()
+    verdicts = [simulate_nonlinear(nl, TorqueProfile("pulse", amplitude=float(tau), duration=duration), t_end, dt,
+                                   outputs=["hub_angle"]).linearity for tau in torques]
+    out = {"torque_nm": [float(tau) for tau in torques], "limit": LINEARITY_LIMIT}
+    for key in ("tip_deflection_rel", "hub_angle_rel", "peak_rate_rad_s", "valid", "elastic_slope_max_rad"):
+        out[key] = [v[key] for v in verdicts]
+    invalid = [k for k, v in enumerate(verdicts) if not v["valid"]]
+    out["first_invalid_torque_nm"] = out["torque_nm"][invalid[0]] if invalid else None
+    out["first_invalid_rate_rad_s"] = out["peak_rate_rad_s"][invalid[0]] if invalid else None
+    out["wall_time_s"] = time.perf_counter() - start
+    return out
 
 
 class ClosedLoopPlant:

@@ -34,6 +34,7 @@ __all__ = [
     "plot_sensitivity",
     "plot_sweep",
     "plot_truncation_study",
+    "plot_linearity",
 ]
 
 
@@ -504,4 +505,37 @@ def plot_truncation_study(study, path: str | Path) -> Path:
         fig.colorbar(im, ax=ax, shrink=0.85)
     fig.suptitle(f"truncation study of [control.{study.spec.name}]", fontsize=10)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_linearity(study: dict, path: str | Path, title: str = "") -> Path:
+    """Linear-vs-nonlinear difference against the spin rate, with the validity limit.
+
+    Parameters
+    ----------
+    study : dict
+        :func:`flexctrl.nonlinear.linearity_study`.
+    path : str or Path
+        PNG file.
+    title : str
+
+    Returns
+    -------
+    Path
+    """
+    rate = np.asarray(study["peak_rate_rad_s"])
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for key, label in (("tip_deflection_rel", "tip deflection"), ("hub_angle_rel", "hub angle")):
+        ax.loglog(rate, np.maximum(study[key], 1e-12), "o-", label=label)
+    for tau, r, d in zip(study["torque_nm"], rate, study["tip_deflection_rel"]):
+        ax.annotate(f"{tau:g} N m", (r, max(d, 1e-12)), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    ax.axhline(study["limit"], color="r", lw=1, ls="--", label=f"limit {100 * study['limit']:g} %")
+    if study["first_invalid_rate_rad_s"] is not None:
+        ax.axvspan(study["first_invalid_rate_rad_s"], rate.max() * 1.5, color="r", alpha=0.08,
+                   label="linear model not valid")
+    ax.set_xlabel("peak rotation rate [rad/s]")
+    ax.set_ylabel("max |linear − nonlinear| / peak")
+    ax.set_title(title or "Where the linear model stops being true")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
     return _save(fig, path)

@@ -11,6 +11,7 @@ half-written report.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import sys
 import time
@@ -153,6 +154,7 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         plot_plan_replays(fe, p, angle, stage / "plan_comparison.png", runs)
         write_csv(stage / "plan.csv", p.table())
     summary["sweep"] = _sweep(arm, stage, log)
+    summary["linearity"] = _linearity(arm, stage, log)
     log("[7/7] report")
     return summary
 
@@ -165,6 +167,43 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
     spec = specs[0] if specs else ControlSpec(name="lqg", design="lqg")
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
     return payload_stiffness_sweep(arm, spec, stage).summary()
+
+
+#: Spin-up torques of the demo's linearity study [N m], each held 1 s from rest.
+LINEARITY_TORQUES = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+def _linearity(arm, stage: Path, log: Callable[[str], None]) -> dict:
+    """Where the linear model stops being true: the arm at growing torque, linear against nonlinear."""
+    from .nonlinear import linearity_study
+    from .plots import plot_linearity
+
+    elements = max(arm.elements, 16)
+    log(f"      large motion: {len(LINEARITY_TORQUES)} spin-ups of growing torque, linear against the "
+        f"geometrically nonlinear arm ({elements} elements)")
+    study = linearity_study(dataclasses.replace(arm, elements=elements), LINEARITY_TORQUES)
+    plot_linearity(study, stage / "linearity.png", title=f"{arm.name}: where the linear model stops being true")
+    return {**study, "elements": elements}
+
+
+def _linearity_html(summary: dict, stage: Path) -> str:
+    s = summary.get("linearity")
+    if not s:
+        return ""
+    rows = "".join(f"<tr><td>{_fmt(tau)}</td><td>{_fmt(rate)}</td><td>{_fmt(100 * d)}</td><td>{_fmt(100 * h)}</td>"
+                   f"<td>{'yes' if ok else 'NO'}</td></tr>"
+                   for tau, rate, d, h, ok in zip(s["torque_nm"], s["peak_rate_rad_s"], s["tip_deflection_rel"],
+                                                  s["hub_angle_rel"], s["valid"]))
+    where = ("the linear model stayed within the limit for every torque tried" if s["first_invalid_torque_nm"] is None
+             else f"the linear model stops being true from {_fmt(s['first_invalid_torque_nm'])} N m "
+                  f"(peak rate {_fmt(s['first_invalid_rate_rad_s'])} rad/s)")
+    return (f"<h2>Large motion: where the linear model stops being true</h2><p>The arm ({s['elements']} elements) "
+            f"spun up from rest by a torque held for 1 s, on the linear FE model and on the geometrically nonlinear "
+            f"one (floating frame with foreshortening and centrifugal stiffening, same scheme); the difference of "
+            f"the two, relative to the peak, against a {_fmt(100 * s['limit'])} % limit: {html.escape(where)}. "
+            f"{s['wall_time_s']:.1f} s.</p><table><tr><th>torque [N m]</th><th>peak rate [rad/s]</th>"
+            f"<th>tip deflection off [%]</th><th>hub angle off [%]</th><th>linear valid</th></tr>{rows}</table>"
+            f"{_img(stage, 'linearity.png', 'Linear against nonlinear difference over the spin rate')}")
 
 
 def _sweep_html(summary: dict, stage: Path) -> str:
@@ -307,5 +346,6 @@ def _html(summary: dict, stage: Path) -> str:
 <th>final hub angle [rad]</th></tr>{''.join(plan_rows)}</table>
 {_img(stage, 'plan_comparison.png', 'CasADi plan against bang-bang and ZV/ZVD shaping (Newmark replay)')}
 {_sweep_html(summary, stage)}
+{_linearity_html(summary, stage)}
 </body></html>
 """

@@ -336,3 +336,16 @@ def test_newton_failure_cli_is_one_line_exit_2_and_writes_nothing(capsys, tmp_pa
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and "Newton did not converge" in err and "use a smaller --dt" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_linearity_study_finds_where_the_linear_model_stops(tmp_path):
+    """Growing spin-ups: the difference rises as τ², and the first torque over the limit is named."""
+    from flexctrl.nonlinear import linearity_study
+    from flexctrl.plots import plot_linearity
+
+    study = linearity_study(paper_arm(4), [0.05, 0.5, 5.0], dt=1e-3)
+    assert study["valid"] == [True, True, False]
+    assert study["first_invalid_torque_nm"] == 5.0
+    assert_allclose(study["peak_rate_rad_s"][0], 0.05 / assemble(paper_arm(4)).hub_axis_inertia, rtol=1e-3)
+    assert_allclose(np.log10(study["tip_deflection_rel"][1] / study["tip_deflection_rel"][0]), 2.0, atol=0.05)
+    assert plot_linearity(study, tmp_path / "linearity.png").stat().st_size > 1000

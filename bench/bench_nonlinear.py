@@ -1,0 +1,138 @@
+"""Bench: the nonlinear referee against Exudyn's geometrically exact ANCF cable (issue 11).
+
+The paper's arm on 32 elements, 5 N m held for 1 s from rest, 2 s at dt = 1e-4
+(20 000 steps).  flexctrl: :func:`flexctrl.simulate_nonlinear` (floating chord
+frame with foreshortening, trapezoidal momentum scheme).  Exudyn: 32
+``ObjectANCFCable2D`` elements (absolute nodal coordinates, exact planar
+kinematics, axial stiffness EA) clamped by a ``GenericJoint`` to a hub body on a
+revolute joint, the torque a ``LoadTorqueVector`` on the hub, generalised-α
+(spectral radius 1, no numerical damping), modified Newton, sparse solver, one
+thread.  The hub body has 1e-6 kg and 1e-12 kg m² (the paper's arm has none).
+
+Timings are paired medians (flexctrl and Exudyn run alternately), BLAS pinned to
+one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
+
+Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _benchutil import machine_info  # noqa: E402
+
+from flexctrl import TorqueProfile, bundled_model, load_arm  # noqa: E402
+from flexctrl.nonlinear import nonlinear_model, simulate_nonlinear  # noqa: E402
+
+ELEMENTS, TORQUE, T_ON, T_END, DT = 32, 5.0, 1.0, 2.0, 1e-4
+
+
+def exudyn_run(arm, elements: int, torque: float, t_on: float, t_end: float, dt: float) -> tuple[float, dict]:
+    """The same spin-up in Exudyn; returns (solver wall time [s], histories on the same grid)."""
+    import exudyn as exu
+    from exudyn.beams import GenerateStraightLineANCFCable2D
+    from exudyn.itemInterface import (Cable2D, GenericJoint, LoadTorqueVector, MarkerBodyRigid, MarkerNodeRigid,
+                                      NodeRigidBody2D, ObjectGround, ObjectRigidBody2D, RevoluteJoint2D, SensorNode)
+
+    seg = arm.segments[0]
+    SC = exu.SystemContainer()
+    mbs = SC.AddSystem()
+    ground = mbs.AddObject(ObjectGround(referencePosition=[0, 0, 0]))
+    template = Cable2D(physicsMassPerLength=seg.rhoA, physicsBendingStiffness=seg.EI,
+                       physicsAxialStiffness=seg.youngs_modulus * seg.area, useReducedOrderIntegration=0)
+    nodes = GenerateStraightLineANCFCable2D(mbs, [0, 0, 0], [arm.length, 0, 0], elements, template)[0]
+    root = mbs.AddMarker(MarkerNodeRigid(nodeNumber=nodes[0]))
+    hub_node = mbs.AddNode(NodeRigidBody2D(referenceCoordinates=[0, 0, 0]))
+    hub_body = mbs.AddObject(ObjectRigidBody2D(nodeNumber=hub_node, physicsMass=1e-6,
+                                               physicsInertia=max(arm.hub_inertia, 1e-12)))
+    hub = mbs.AddMarker(MarkerBodyRigid(bodyNumber=hub_body, localPosition=[0, 0, 0]))
+    mbs.AddObject(GenericJoint(markerNumbers=[root, hub], constrainedAxes=[1, 1, 0, 0, 0, 1]))
+    mbs.AddObject(RevoluteJoint2D(markerNumbers=[hub, mbs.AddMarker(MarkerBodyRigid(bodyNumber=ground))]))
+    mbs.AddLoad(LoadTorqueVector(markerNumber=hub, loadVector=[0, 0, torque],
+                                 loadVectorUserFunction=lambda mbs, t, load: [0, 0, torque if t < t_on else 0.0]))
+    tip = mbs.AddSensor(SensorNode(nodeNumber=nodes[-1], storeInternal=True,
+                                   outputVariableType=exu.OutputVariableType.Position))
+    shaft = mbs.AddSensor(SensorNode(nodeNumber=hub_node, storeInternal=True,
+                                     outputVariableType=exu.OutputVariableType.Coordinates))
+    mbs.Assemble()
+    s = exu.SimulationSettings()
+    s.timeIntegration.numberOfSteps = round(t_end / dt)
+    s.timeIntegration.endTime = t_end
+    s.timeIntegration.verboseMode = 0
+    s.timeIntegration.newton.useModifiedNewton = True
+    s.timeIntegration.newton.relativeTolerance = 1e-8
+    s.timeIntegration.generalizedAlpha.spectralRadius = 1.0
+    s.solutionSettings.writeSolutionToFile = False
+    s.solutionSettings.sensorsWritePeriod = dt
+    s.linearSolverType = exu.LinearSolverType.EigenSparse
+    s.parallel.numberOfThreads = 1
+    start = time.perf_counter()
+    mbs.SolveDynamic(s)
+    wall = time.perf_counter() - start
+    p, c = mbs.GetSensorStoredData(tip), mbs.GetSensorStoredData(shaft)
+    x, y, psi = p[:, 1], p[:, 2], c[:, 3]
+    return wall, {"tip_x": x, "tip_y": y, "hub_angle": psi, "chord_angle": np.unwrap(np.arctan2(y, x)),
+                  "tip_deflection": -np.sin(psi) * x + np.cos(psi) * y}
+
+
+def main() -> None:
+    import warnings
+
+    from threadpoolctl import threadpool_limits
+
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    import exudyn
+
+    print(machine_info())
+    print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1)")
+    arm = load_arm(bundled_model(), elements=ELEMENTS)
+    torque = TorqueProfile("pulse", amplitude=TORQUE, duration=T_ON)
+    with threadpool_limits(limits=1):
+        print("BLAS threads pinned to 1 (threadpoolctl)")
+        ours, theirs = [], []
+        for k in range(args.repeats):
+            start = time.perf_counter()
+            model = nonlinear_model(arm)
+            ours_run = simulate_nonlinear(model, torque, T_END, DT, linearity=False)
+            ours.append(time.perf_counter() - start)
+            wall, exu_y = exudyn_run(arm, ELEMENTS, TORQUE, T_ON, T_END, DT)
+            theirs.append(wall)
+            print(f"pair {k + 1}: flexctrl {ours[-1]:.3f} s (model + stepping), exudyn {wall:.3f} s (solver only)",
+                  flush=True)
+        start = time.perf_counter()
+        judged = simulate_nonlinear(arm, torque, T_END, DT)
+        with_verdict = time.perf_counter() - start
+    t_ours, t_theirs = float(np.median(ours)), float(np.median(theirs))
+    print(f"\n{ELEMENTS} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
+          f"({ours_run.steps} steps)")
+    print(f"flexctrl.simulate_nonlinear: median {t_ours:.3f} s ({ours_run.newton_iterations / ours_run.steps:.2f} "
+          f"Newton iterations per step); with the linearity verdict (a second, linear run) {with_verdict:.3f} s")
+    print(f"exudyn ANCF cable 2D:        median {t_theirs:.3f} s")
+    print(f"ratio exudyn / flexctrl:     {t_theirs / t_ours:.1f}x (paired medians of {args.repeats})")
+    y, lin = ours_run.y, judged.linear
+    print("\ndifference to Exudyn (max over the run):")
+    for name, label in (("tip_deflection", "tip deflection"), ("hub_angle", "hub angle")):
+        peak = np.abs(exu_y[name]).max()
+        print(f"  {label:>15}: flexctrl nonlinear {np.abs(y[name] - exu_y[name]).max() / peak:7.2%} of peak, "
+              f"linear model {np.abs(lin[name] - exu_y[name]).max() / peak:7.2%}")
+    print(f"  {'chord angle':>15}: flexctrl nonlinear {np.abs(y['chord_angle'] - exu_y['chord_angle']).max():.3e} rad, "
+          f"linear model {np.abs(lin['chord_angle'] - exu_y['chord_angle']).max():.3e} rad "
+          f"(final angle {exu_y['chord_angle'][-1]:.4f} rad)")
+    print(f"  {'tip position':>15}: flexctrl nonlinear {np.hypot(y['tip_x'] - exu_y['tip_x'], y['tip_y'] - exu_y['tip_y']).max():.3e} m"
+          f" (arm length {arm.length:g} m)")
+    print(f"  peak tip deflection: flexctrl {np.abs(y['tip_deflection']).max():.4f} m, "
+          f"exudyn {np.abs(exu_y['tip_deflection']).max():.4f} m")
+    print(f"  flexctrl's own verdict: {dict(judged.linearity)}")
+
+
+if __name__ == "__main__":
+    main()
