@@ -13,7 +13,7 @@ FILES = ("report.html", "summary.json", "mode_shapes.png", "bode_hub_angle.png",
          "pzmap_hub_angle.png", "pzmap_tip_position.png", "response.csv", "fig5_rigid_motion.png",
          "fig6_tip_displacement.png", "fig7_hub_rotation.png", "control_lqr.png", "control_lqg.png",
          "sensitivity_lqr.png", "sensitivity_lqg.png", "truncation_study.png",
-         "plan_comparison.png", "plan.csv", "sweep.csv", "sweep.png")
+         "plan_comparison.png", "plan.csv", "sweep.csv", "sweep.png", "linearity.png")
 
 
 @pytest.fixture(scope="module")
