@@ -9,8 +9,8 @@ revolute joint, the torque a ``LoadTorqueVector`` on the hub, generalised-α
 (spectral radius 1, no numerical damping), modified Newton, sparse solver, one
 thread.  The hub body has 1e-6 kg and 1e-12 kg m² (the paper's arm has none).
 
-Timings are paired medians (flexctrl and Exudyn run alternately), BLAS pinned to
-one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
+Timings are paired (flexctrl and Exudyn alternate; the ratio is the median of
+the per-round ratios), BLAS pinned to one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
 
 Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3]``
 """
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _benchutil import machine_info  # noqa: E402
+from _benchutil import machine_info, paired  # noqa: E402
 
 from flexctrl import TorqueProfile, bundled_model, load_arm  # noqa: E402
 from flexctrl.nonlinear import nonlinear_model, simulate_nonlinear  # noqa: E402
@@ -84,40 +84,32 @@ def exudyn_run(arm, elements: int, torque: float, t_on: float, t_end: float, dt:
 def main() -> None:
     import warnings
 
-    from threadpoolctl import threadpool_limits
-
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     import exudyn
 
-    print(machine_info())
+    print(machine_info())  # pins BLAS to one thread
     print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1)")
     arm = load_arm(bundled_model(), elements=ELEMENTS)
     torque = TorqueProfile("pulse", amplitude=TORQUE, duration=T_ON)
-    with threadpool_limits(limits=1):
-        print("BLAS threads pinned to 1 (threadpoolctl)")
-        ours, theirs = [], []
-        for k in range(args.repeats):
-            start = time.perf_counter()
-            model = nonlinear_model(arm)
-            ours_run = simulate_nonlinear(model, torque, T_END, DT, linearity=False)
-            ours.append(time.perf_counter() - start)
-            wall, exu_y = exudyn_run(arm, ELEMENTS, TORQUE, T_ON, T_END, DT)
-            theirs.append(wall)
-            print(f"pair {k + 1}: flexctrl {ours[-1]:.3f} s (model + stepping), exudyn {wall:.3f} s (solver only)",
-                  flush=True)
-        start = time.perf_counter()
-        judged = simulate_nonlinear(arm, torque, T_END, DT)
-        with_verdict = time.perf_counter() - start
-    t_ours, t_theirs = float(np.median(ours)), float(np.median(theirs))
+    timed = paired({
+        "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
+        "exudyn": lambda: exudyn_run(arm, ELEMENTS, TORQUE, T_ON, T_END, DT),
+    }, rounds=args.repeats, budget_s=120.0)
+    ours_run, (solver_wall, exu_y) = timed["flexctrl"]["result"], timed["exudyn"]["result"]
+    start = time.perf_counter()
+    judged = simulate_nonlinear(arm, torque, T_END, DT)
+    with_verdict = time.perf_counter() - start
     print(f"\n{ELEMENTS} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
-          f"({ours_run.steps} steps)")
-    print(f"flexctrl.simulate_nonlinear: median {t_ours:.3f} s ({ours_run.newton_iterations / ours_run.steps:.2f} "
-          f"Newton iterations per step); with the linearity verdict (a second, linear run) {with_verdict:.3f} s")
-    print(f"exudyn ANCF cable 2D:        median {t_theirs:.3f} s")
-    print(f"ratio exudyn / flexctrl:     {t_theirs / t_ours:.1f}x (paired medians of {args.repeats})")
+          f"({ours_run.steps} steps); {timed['flexctrl']['pairs']} pairs")
+    print(f"flexctrl.simulate_nonlinear: median {timed['flexctrl']['median']:.3f} s (model + stepping; "
+          f"{ours_run.newton_iterations / ours_run.steps:.2f} Newton iterations per step); with the linearity "
+          f"verdict (a second, linear run) {with_verdict:.3f} s")
+    print(f"exudyn ANCF cable 2D:        median {timed['exudyn']['median']:.3f} s (of which SolveDynamic "
+          f"{solver_wall:.3f} s in the last call)")
+    print(f"ratio exudyn / flexctrl:     {timed['exudyn']['ratio']:.1f}x (median of the paired ratios)")
     y, lin = ours_run.y, judged.linear
     print("\ndifference to Exudyn (max over the run):")
     for name, label in (("tip_deflection", "tip deflection"), ("hub_angle", "hub angle")):
