@@ -438,3 +438,25 @@ def test_killed_client_then_resume_gives_every_row_once(capsys, model, cluster, 
     assert code == 0 and json.loads(out)["computed"] == 12 - kept
     assert main([*argv[3:], "--out", str(tmp_path / "full"), "--json"]) == 0
     assert csv_path.read_bytes() == (tmp_path / "full" / "sweep.csv").read_bytes()
+
+
+def test_controller_side_keys_change_the_loop_not_the_design(model):
+    # the nominal controller's matrices, run at another period / with a measurement delay: checked
+    # against the full-order eigenvalues of that loop built directly
+    import control
+
+    arm = load_arm(model)
+    spec = dataclasses.replace(arm.controls["lqg"], t_end=0.05)
+    setup = sw.make_setup(arm, "lqg", spec=spec)
+    nominal = design_controller(assemble(arm), spec).controller
+    fe = assemble(arm)
+    for values, Ts, delay in (({"control.sample_time": 1.05e-3}, 1.05e-3, 0), ({"control.delay": 2}, 1e-3, 2)):
+        row = sw.evaluate_sample(setup, 0, values)
+        assert row["status"] == "ok", row["reason"]
+        clock = control.ss(nominal.A, nominal.B, nominal.C, nominal.D, Ts, inputs=nominal.input_labels,
+                           outputs=nominal.output_labels)
+        assert_allclose(row["max_abs_z"], np.abs(full_order_poles(fe, clock, delay=delay)).max(), rtol=1e-12)
+    # 1.05 ms is not a multiple of the 0.1 ms step: the step shrinks to divide it (11 steps per sample)
+    _, perturbed = sw.perturb(arm, spec, {"control.sample_time": 1.05e-3})
+    assert_allclose(perturbed.dt, 1.05e-3 / 11, rtol=1e-15)
+    assert sw.perturb(arm, spec, {"control.sample_time": 2e-3})[1].dt == spec.dt
