@@ -48,6 +48,7 @@ from ._io import atomic_write
 from .closed_loop import move_metrics, verify_move
 from .design import design_controller
 from .fe import assemble
+from .limits import check_steps
 from .modal import modal_analysis
 from .model import Arm, ControlSpec, Damping, ModelFileError
 from .nonlinear import simulate_nonlinear
@@ -513,10 +514,12 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         plan = _plan(arm, angle, options)
         T = plan.final_time_s
         # nonlinear replays at 1e-4 s: 10x fewer implicit steps (as flexctrl plan --nonlinear)
+        replay_dt = 1e-4 if nonlinear else 1e-5
+        replay_t_end = replay_t_end if replay_t_end is not None else T + 2.0
+        check_steps(replay_t_end, replay_dt, rows=4, dt_name="replay dt", t_end_name="replay t_end")
         return SweepSetup("plan", arm, angle=float(angle), plan_options=options,
-                          torque=None if redesign else plan.profile(), move_time=T,
-                          replay_t_end=replay_t_end if replay_t_end is not None else T + 2.0,
-                          replay_dt=1e-4 if nonlinear else 1e-5, redesign=redesign, nonlinear=nonlinear)
+                          torque=None if redesign else plan.profile(), move_time=T, replay_t_end=replay_t_end,
+                          replay_dt=replay_dt, redesign=redesign, nonlinear=nonlinear)
     if spec is None:
         raise ValueError(f"design = {design!r}: expected a ControlSpec")
     spec = dataclasses.replace(spec, design=design)
