@@ -57,12 +57,12 @@ import flexctrl.sweep as sw  # noqa: E402
 from flexctrl.model import bundled_model, load_arm  # noqa: E402
 
 
-def plain_loop(setup, samples) -> float:
-    """Per-sample time [s] of the verification in this process."""
-    start = time.perf_counter()
+def plain_loop(setup, samples) -> tuple[float, float]:
+    """Per-sample wall and CPU time [s] of the verification in this process."""
+    start, cpu = time.perf_counter(), time.process_time()
     for i, values in enumerate(samples):
         sw.evaluate_sample(setup, i, values)
-    return (time.perf_counter() - start) / len(samples)
+    return (time.perf_counter() - start) / len(samples), (time.process_time() - cpu) / len(samples)
 
 
 def main() -> None:
@@ -86,7 +86,8 @@ def main() -> None:
 
     base = samples[: args.baseline]
     before = plain_loop(setup, base)
-    print(f"plain loop, one process, 1 BLAS thread: {before:.4f} s per sample ({len(base)} samples)")
+    print(f"plain loop, one process, 1 BLAS thread: {before[0]:.4f} s per sample, {before[1]:.4f} s CPU "
+          f"({len(base)} samples)")
 
     runs = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -97,13 +98,14 @@ def main() -> None:
             total = time.perf_counter() - start
             runs[workers] = (total, result)
             print(f"{workers} worker(s): {total:.2f} s whole call, engine {result.engine_wall_s:.2f} s, compute "
-                  f"{result.compute_s:.2f} s on the workers, scheduler overhead "
+                  f"{result.compute_s:.2f} s on the workers ({result.compute_cpu_s:.2f} s CPU), scheduler overhead "
                   f"{100 * result.engine_overhead:.1f} % of compute "
                   f"(stable fraction {result.summary()['stable_fraction']})")
         same = (Path(tmp) / "w1" / "sweep.csv").read_bytes() == (Path(tmp) / "w2" / "sweep.csv").read_bytes()
     after = plain_loop(setup, base)
-    print(f"plain loop again: {after:.4f} s per sample")
-    per_sample = float(np.median([before, after]))
+    print(f"plain loop again: {after[0]:.4f} s per sample, {after[1]:.4f} s CPU")
+    per_sample = float(np.median([before[0], after[0]]))
+    per_sample_cpu = float(np.median([before[1], after[1]]))
 
     (t1, r1), (t2, r2) = runs[1], runs[2]
     speedup = r1.engine_wall_s / r2.engine_wall_s
@@ -116,6 +118,9 @@ def main() -> None:
           f"  [target <= 60 s]")
     print(f"  speed-up 1 -> 2 workers (engine time): {speedup:.2f}x  [target >= 1.7x]")
     print(f"  engine cost per core-second vs the plain loop: {overhead:.3f}x  [target <= 1.1x]")
+    print(f"  the same in CPU time (workers' CPU / plain loop's CPU): "
+          f"{r2.compute_cpu_s / (args.samples * per_sample_cpu):.3f}x; worker CPU / worker wall "
+          f"{r2.compute_cpu_s / r2.compute_s:.2f} (below 1: the cores were shared)")
     print(f"  scheduler overhead (2 workers): {100 * r2.engine_overhead:.1f} % of compute  [target < 5 %]")
     print(f"  cluster start + teardown (2 workers): {start_cost:.2f} s; BLAS threads per worker: 1")
 

@@ -749,13 +749,13 @@ def _pin_blas() -> None:
     _BLAS_PINNED = True
 
 
-def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]]) -> tuple[list[dict], float]:
-    """A Dask task: evaluate a batch of samples; returns the rows and the compute time [s]."""
+def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]]) -> tuple[list[dict], float, float]:
+    """A Dask task: evaluate a batch of samples; returns the rows, the wall and the CPU time of the work [s]."""
     _pin_blas()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     setup = pickle.loads(payload)
     rows = [evaluate_sample(setup, i, values) for i, values in batch]
-    return rows, time.perf_counter() - start
+    return rows, time.perf_counter() - start, time.process_time() - cpu
 
 
 class _Progress:
@@ -871,7 +871,9 @@ class SweepResult:
     computed : int
         Samples computed in this run (the others were resumed).
     compute_s : float
-        Sum of the batches' compute times on the workers [s].
+        Sum of the batches' compute times on the workers (wall clock) [s].
+    compute_cpu_s : float
+        The same in CPU time of the worker processes [s] (below ``compute_s`` when cores are shared).
     engine_wall_s : float
         From the first batch sent to the last row written [s].
     referee : {"linear", "nonlinear"}
@@ -888,6 +890,7 @@ class SweepResult:
     scheduler: str
     computed: int
     compute_s: float
+    compute_cpu_s: float
     engine_wall_s: float
     referee: str = "linear"
 
@@ -902,7 +905,7 @@ class SweepResult:
         """The ``flexctrl sweep --json`` object (strict JSON: ``None``, never NaN)."""
         return {**summarize(self.rows, self.keys, self.design), "wall_time_s": self.wall_time_s,
                 "workers": self.workers, "scheduler": self.scheduler, "referee": self.referee, "computed": self.computed,
-                "compute_s": self.compute_s, "engine_overhead": _finite(self.engine_overhead)}
+                "compute_s": self.compute_s, "compute_cpu_s": self.compute_cpu_s, "engine_overhead": _finite(self.engine_overhead)}
 
 
 def _batches(todo: Sequence[int], workers: int, batch_size: int | None) -> list[list[int]]:
@@ -970,7 +973,7 @@ def run_sweep(
     keys = tuple(samples[0])
     log = _RowLog(Path(out) / "sweep.csv", _columns(keys), samples, resume)
     todo = [i for i in range(len(samples)) if i not in log.rows]
-    compute = engine_wall = 0.0
+    compute = compute_cpu = engine_wall = 0.0
     n_workers, address = 0, scheduler or "local"
     bar = _Progress(len(samples), len(samples) - len(todo), progress)
     complete = False
@@ -989,11 +992,12 @@ def run_sweep(
                            for b, batch in enumerate(_batches(todo, n_workers, batch_size))]
                 for future in as_completed(futures):
                     try:
-                        rows, seconds = future.result()
+                        rows, seconds, cpu_seconds = future.result()
                     except Exception as exc:
                         raise RuntimeError(f"sweep: a batch failed on every retry ({type(exc).__name__}: {exc}); "
                                            f"{len(log.rows)} rows are in {log.path}: re-run with --resume") from exc
                     compute += seconds
+                    compute_cpu += cpu_seconds
                     log.append(rows)
                     bar.update(len(rows))
                     future.release()
@@ -1009,7 +1013,8 @@ def run_sweep(
         raise RuntimeError(f"sweep: samples {missing[:5]} have no row in {log.path}: re-run with --resume")
     return SweepResult(rows=tuple(log.rows[i] for i in range(len(samples))), keys=keys, design=setup.design,
                        kind=kind, csv_path=log.path, wall_time_s=time.perf_counter() - start, workers=n_workers,
-                       scheduler=address, computed=len(todo), compute_s=compute, engine_wall_s=engine_wall,
+                       scheduler=address, computed=len(todo), compute_s=compute, compute_cpu_s=compute_cpu,
+                       engine_wall_s=engine_wall,
                        referee="nonlinear" if setup.nonlinear else "linear")
 
 
