@@ -551,6 +551,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     varies, kind = _sweep_samples(args)
     arm = _load(args)
     spec = None if args.design == "plan" else control_spec(arm, args)
+    if spec is not None and args.elements is not None:  # as for control: the command line's mesh wins
+        spec = dataclasses.replace(spec, verify_elements=None)
     check_varies(arm, spec, varies)
     samples = grid_samples(varies) if kind == "grid" else monte_carlo_samples(varies, args.samples, args.seed)
     if args.design == "plan":

@@ -219,7 +219,7 @@ def _sweep_html(summary: dict, stage: Path) -> str:
         + f" ({_fmt(worst['metrics']['stability'])}, max |z| {_fmt(worst['metrics']['max_abs_z'])})")
     return (f"<h2>Robustness: one design, many arms</h2><p>The LQG designed once on the nominal model, verified on "
             f"the full FE model of {s['n_samples']} perturbed arms (tip payload 0 to the beam's mass × Young's modulus "
-            f"±10 %), on {s['workers']} Dask workers in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
+            f"±10 %), on an in-process Dask worker in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
             f" Rows in <code>sweep.csv</code>.</p>{_img(stage, 'sweep.png', 'Residual tip RMS over payload and stiffness; red: the stability boundary')}")
 
 

@@ -45,7 +45,7 @@ import control
 import numpy as np
 
 from ._io import atomic_write
-from .closed_loop import move_metrics, verify_move
+from .closed_loop import move_metrics, verification_model, verify_move
 from .design import design_controller
 from .fe import assemble
 from .limits import check_steps
@@ -483,7 +483,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     Parameters
     ----------
     arm : Arm
-        Nominal arm.
+        Nominal arm (for LQR/LQG on the spec's ``verify_elements`` mesh, if it names one).
     design : {"lqr", "lqg", "plan"}
     spec : ControlSpec, optional
         LQR/LQG: the design and its move.
@@ -522,7 +522,9 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
                           replay_dt=replay_dt, redesign=redesign, nonlinear=nonlinear)
     if spec is None:
         raise ValueError(f"design = {design!r}: expected a ControlSpec")
-    spec = dataclasses.replace(spec, design=design)
+    # the nominal model is the spec's verification mesh, as for flexctrl control
+    arm = verification_model(arm, spec).arm
+    spec = dataclasses.replace(spec, design=design, verify_elements=None)
     controller = None
     if not redesign:
         fe = assemble(arm)
@@ -735,10 +737,13 @@ def _dumps(obj) -> bytes:
 _BLAS_PINNED = False
 
 
-def _pin_blas() -> None:
-    """One BLAS thread in this worker (the nanny's environment already asks for it; threadpoolctl enforces it)."""
+def _pin_blas(client_pid: int) -> None:
+    """One BLAS thread in this worker process (the nanny's environment already asks for it; threadpoolctl enforces it).
+
+    Not in the caller's own process (a threaded in-process cluster): its BLAS is its business.
+    """
     global _BLAS_PINNED
-    if _BLAS_PINNED:
+    if _BLAS_PINNED or os.getpid() == client_pid:
         return
     try:
         from threadpoolctl import threadpool_limits
@@ -749,9 +754,10 @@ def _pin_blas() -> None:
     _BLAS_PINNED = True
 
 
-def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]]) -> tuple[list[dict], float, float]:
+def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]],
+               client_pid: int) -> tuple[list[dict], float, float]:
     """A Dask task: evaluate a batch of samples; returns the rows, the wall and the CPU time of the work [s]."""
-    _pin_blas()
+    _pin_blas(client_pid)
     start, cpu = time.perf_counter(), time.process_time()
     setup = pickle.loads(payload)
     rows = [evaluate_sample(setup, i, values) for i, values in batch]
@@ -796,7 +802,7 @@ class _Progress:
             print(file=sys.stderr, flush=True)
 
 
-def local_cluster(workers: int):
+def local_cluster(workers: int, processes: bool = True):
     """A ``distributed.LocalCluster`` on 127.0.0.1: ``workers`` single-threaded worker processes, no dashboard.
 
     Parameters
@@ -804,6 +810,8 @@ def local_cluster(workers: int):
     workers : int
         Worker processes, >= 1 (each with one thread and, through its nanny,
         ``OMP/OPENBLAS/MKL_NUM_THREADS=1`` set before numpy loads).
+    processes : bool
+        ``False``: worker threads in this process instead (no start-up cost; for small sweeps).
 
     Returns
     -------
@@ -815,7 +823,7 @@ def local_cluster(workers: int):
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: expected a whole number >= 1")
     # the scheduler's HTTP endpoint would otherwise try port 8787 (and warn when another cluster has it)
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, host="127.0.0.1", protocol="tcp://",
                         dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                         silence_logs=logging.ERROR)
 
@@ -983,11 +991,11 @@ def run_sweep(
             with _client(scheduler, workers) as (client, n_workers, address):
                 from distributed import as_completed
 
-                client.run(_pin_blas)  # imports flexctrl on every worker before the clock starts
+                client.run(_pin_blas, os.getpid())  # imports flexctrl on every worker before the clock starts
                 token = uuid.uuid4().hex[:12]
                 engine_start = time.perf_counter()
                 bar.restart()
-                futures = [client.submit(_run_batch, payload, [(i, samples[i]) for i in batch], pure=False,
+                futures = [client.submit(_run_batch, payload, [(i, samples[i]) for i in batch], os.getpid(), pure=False,
                                          key=f"flexctrl-sweep-{token}-{b}", retries=2)
                            for b, batch in enumerate(_batches(todo, n_workers, batch_size))]
                 for future in as_completed(futures):
@@ -1084,8 +1092,11 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
 
 
 def payload_stiffness_sweep(arm: Arm, spec: ControlSpec, out: str | Path, *, payloads: int = 5, stiffnesses: int = 3,
-                            workers: int | None = None, progress: bool = False) -> SweepResult:
+                            progress: bool = False) -> SweepResult:
     """The demo's sweep: a controller designed once, on payloads up to the beam's mass × Young's modulus ±10 %.
+
+    It runs on a one-thread Dask worker inside this process: for 15 samples, starting worker
+    processes (each importing flexctrl) would cost more than the sweep.
 
     Parameters
     ----------
@@ -1097,8 +1108,6 @@ def payload_stiffness_sweep(arm: Arm, spec: ControlSpec, out: str | Path, *, pay
         Folder for ``sweep.csv`` and ``sweep.png``.
     payloads, stiffnesses : int
         Grid points of ``arm.tip_mass`` (0 … the beam's mass) and ``arm.youngs_modulus`` (0.9 … 1.1 × nominal).
-    workers : int, optional
-        Local workers (default: one per core).
     progress : bool
 
     Returns
@@ -1111,7 +1120,8 @@ def payload_stiffness_sweep(arm: Arm, spec: ControlSpec, out: str | Path, *, pay
     varies = [Vary("arm.tip_mass", "linear", 0.0, arm.mass, payloads),
               Vary("arm.youngs_modulus", "linear", 0.9 * E, 1.1 * E, stiffnesses)]
     check_varies(arm, spec, varies)
-    result = run_sweep(make_setup(arm, spec.design, spec=spec), grid_samples(varies), out, workers=workers,
-                       progress=progress)
+    with local_cluster(1, processes=False) as cluster:
+        result = run_sweep(make_setup(arm, spec.design, spec=spec), grid_samples(varies), out,
+                           scheduler=cluster.scheduler_address, progress=progress)
     plot_sweep(result, Path(out) / "sweep.png")
     return result

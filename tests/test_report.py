@@ -87,10 +87,11 @@ def test_demo_sweep_rows_and_worst_sample(demo):
     assert s["n_samples"] == len(rows) == 15 and s["n_failed"] == 0
     assert s["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
     arm = fc.load_arm(PAPER)
+    spec = next(c for c in arm.controls.values() if c.design == "lqg")  # the demo's LQG
+    arm = dataclasses.replace(arm, elements=spec.verify_elements or arm.elements)  # its verification mesh
     values = s["worst"]["values"]
     segments = tuple(dataclasses.replace(g, youngs_modulus=values["arm.youngs_modulus"]) for g in arm.segments)
     truth = fc.assemble(dataclasses.replace(arm, tip_mass=values["arm.tip_mass"], segments=segments))
-    spec = next(c for c in arm.controls.values() if c.design == "lqg")  # the demo's LQG
     controller = fc.design_controller(fc.assemble(arm), spec).controller
     # an eigen-solve of the same loop by another route: equal to round-off
     assert_allclose(s["worst"]["metrics"]["max_abs_z"], np.abs(fc.full_order_poles(truth, controller)).max(),
