@@ -273,13 +273,20 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
 
 def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, rtol: float,
             zeta_max: float) -> float:
-    def unstable(zeta: float) -> bool:
-        damped = with_modal_damping(modes, zeta) if zeta else modes
-        return _verdict(full_order_loop(fe, controller, modes=damped, delay=delay)).stability == "unstable"
+    def verdict(zeta: float) -> Verdict:
+        return _verdict(full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay))
 
     undamped = _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
     if undamped.stability != "unstable":
         return 0.0
+    # with damping nothing is left on the circle, so the bracket needs eigenvalues only (no eigenvectors,
+    # ~2x cheaper): outside by more than the undamped loop's largest round-off bound is unstable
+    band = float(np.max(undamped.tolerance))
+
+    def unstable(zeta: float) -> bool:
+        A = full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay).A
+        return bool(np.abs(la.eigvals(la.matrix_balance(A, permute=False, scale=True)[0])).max() > 1 + band)
+
     # bracket around the first-order estimate: damping ζ moves an undamped z = e^{jωT} to |z| = e^{-ζωT},
     # so mode k pushed out to |z_k| needs ζ ≈ ln|z_k| / (ω_k T); the bracket then widens by factors of 4
     T = float(controller.dt)
@@ -308,4 +315,7 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
             lo = mid
         else:
             hi = mid
+    # the returned ζ* must pass the full verdict too (it differs from the band test only within round-off)
+    while verdict(hi).stability == "unstable" and hi < zeta_max:
+        hi = min(hi * (1 + rtol), zeta_max)
     return hi
