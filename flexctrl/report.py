@@ -46,7 +46,7 @@ from .truncation import truncation_study
 __all__ = ["DEMO_STUDY_ELEMENTS", "run_demo"]
 
 #: Meshes of the demo's truncation study (``flexctrl control … --study`` runs up to 128 elements).
-DEMO_STUDY_ELEMENTS = (8, 16, 32, 64)
+DEMO_STUDY_ELEMENTS = (8, 16, 32)
 
 
 def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
@@ -133,7 +133,8 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
 
     log("[5/7] truncation study of the LQG: damping margin and vibration over mesh x design modes")
     lqg_spec = next((c for c in arm.controls.values() if c.design == "lqg"), ControlSpec(name="lqg"))
-    # the demo's grid stops at 64 elements to keep the whole demo within a minute; --study adds 128
+    # the demo's grid stops at the 32-element verification mesh to keep the demo within a minute on a
+    # shared 2-core box; --study adds 64 and 128
     study = truncation_study(arm, lqg_spec, elements=DEMO_STUDY_ELEMENTS)
     plot_truncation_study(study, stage / "truncation_study.png")
     summary["truncation_study"] = study.summary()
