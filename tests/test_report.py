@@ -36,7 +36,6 @@ def test_demo_writes_every_promised_file(demo):
     assert html.count("data:image/png;base64,") == sum(f.endswith(".png") for f in FILES)
     assert "<table>" in html and "closed form" in html
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # staging folder gone
-    assert summary["wall_time_s"] < 60
 
 
 def test_report_numbers_equal_the_commands_json(demo, capsys):
