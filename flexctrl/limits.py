@@ -132,27 +132,32 @@ def check_elements(elements: int, *, name: str = "elements", warn: bool = True) 
             RuntimeWarning, stacklevel=3)
 
 
-def check_intervals(intervals: int, n_states: int, *, free_time: bool, name: str = "intervals",
-                    n_modes_name: str = "n_modes") -> None:
+def check_intervals(intervals: int, n_states: int, *, free_time: bool, hold: str = "linear",
+                    name: str = "intervals", n_modes_name: str = "n_modes") -> None:
     """Refuse a plan with more intervals than :data:`MAX_INTERVALS`, or too few to meet its end conditions.
 
     A rest-to-rest move has ``n_states`` terminal conditions (rigid mode and
-    each kept mode, position and rate) and one torque per interval (plus the
-    duration, if free): with fewer unknowns than conditions IPOPT stops at
-    ``Not_Enough_Degrees_Of_Freedom`` (measured: exactly below this count).
+    each kept mode, position and rate).  Its unknowns are the torques: one
+    per interval (``hold="zero"``) or one per inner node (``hold="linear"``,
+    zero at both ends: ``intervals - 1``), plus the duration if it is free.
+    With fewer unknowns than conditions IPOPT stops at
+    ``Not_Enough_Degrees_Of_Freedom`` and reports an uninitialised iteration
+    count (measured: exactly below this count, for both holds).
 
     Raises
     ------
     ValueError
-        Outside ``[n_states - free_time, MAX_INTERVALS]``.
+        Above :data:`MAX_INTERVALS`, or fewer unknowns than end conditions.
     """
     if intervals > MAX_INTERVALS:
         raise ValueError(f"{_named(name, intervals)}: the limit is {MAX_INTERVALS} intervals: use fewer")
-    needed = n_states - (1 if free_time else 0)
+    linear = hold == "linear"
+    needed = n_states - (1 if free_time else 0) + (1 if linear else 0)
     if intervals < needed:
+        unknowns = "one torque per inner node, zero at both ends" if linear else "one torque each"
         raise ValueError(
             f"{_named(name, intervals)}: a rest-to-rest plan of {n_states // 2 - 1} modes has {n_states} end "
-            f"conditions, so it needs at least {needed} intervals (one torque each"
+            f"conditions, so it needs at least {needed} intervals ({unknowns}"
             f"{', plus the free duration' if free_time else ''}): use more intervals or a smaller {n_modes_name}"
         )
 

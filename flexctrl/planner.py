@@ -37,6 +37,7 @@ import numpy as np
 import scipy.linalg as la
 
 from ._validate import expect_type
+from .limits import check_intervals
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .newmark import zoh_flow
@@ -285,6 +286,7 @@ def plan_move(
         raise ValueError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
                          "(no torque-rate or output bounds)")
 
+    check_intervals(int(intervals), 2 * (n_modes + 1), free_time=final_time is None, hold=hold)
     N = int(intervals)
     nominal = _Variant(fe, n_modes, modes)
     all_variants = [nominal] + [_Variant(v, n_modes, None) for v in variants]

@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import json
+
 import matplotlib
 import pytest
 
@@ -25,3 +27,10 @@ def write_model(tmp_path):
         return path
 
     return write
+
+
+def strict_loads(text: str):
+    """json.loads refusing NaN and Infinity, as a strict JSON parser does."""
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    return json.loads(text, parse_constant=refuse)

@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl as fc
 from flexctrl.cli import main
-from conftest import MODELS
+from conftest import MODELS, strict_loads
 
 PAPER = str(MODELS / "bazezew_pinpin.toml")
 
@@ -144,13 +144,6 @@ def test_light_commands_import_no_heavy_package(argv):
     assert loaded_heavy_modules(code) == []
 
 
-def strict_loads(text):
-    """json.loads refusing NaN/Infinity, as a strict JSON parser does."""
-    def refuse(name):
-        raise ValueError(f"non-standard JSON constant {name}")
-    return json.loads(text, parse_constant=refuse)
-
-
 @pytest.mark.parametrize("argv, message", [
     (["simulate", PAPER, "--dt", "1e-9"], r"^--dt 1e-09 with \[scenario\.paper\] t_end 2 s is 2e\+09 steps \(\d+ GiB of "
                                           r"outputs\); the limit is 1e\+07 steps and 4 GiB: use a larger --dt"),
@@ -171,7 +164,7 @@ def strict_loads(text):
                                                                               r"8 modes has 18 end conditions"),
     (["plan", PAPER, "--angle", "0.5", "--min-time", "--intervals", "8"], r"^--intervals 8: a rest-to-rest plan of 4 "
                                                                           r"modes has 10 end conditions, so it needs at "
-                                                                          r"least 9 intervals"),
+                                                                          r"least 10 intervals"),
     (["plan", PAPER, "--angle", "0.5", "--time", "2.5", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 8"),
     (["modes", PAPER, "--out", "/proc/x"], r"^--out /proc/x: cannot write there"),
 ])

@@ -9,13 +9,7 @@ import numpy as np
 import pytest
 
 from flexctrl._io import StagedOutput, json_dumps, strict_json
-
-
-def strict_loads(text):
-    """json.loads that refuses NaN/Infinity, as a strict JSON parser does."""
-    def refuse(name):
-        raise ValueError(f"non-standard JSON constant {name}")
-    return json.loads(text, parse_constant=refuse)
+from conftest import strict_loads
 
 
 def test_strict_json_has_null_for_every_non_finite_number():

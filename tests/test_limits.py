@@ -82,20 +82,31 @@ def test_elements_refused_above_the_limit_and_warned_above_roundoff():
         dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=10**20)
 
 
-@pytest.mark.parametrize("intervals, n_states, free, message", [
-    (6000, 10, False, r"^intervals = 6000: the limit is 5000 intervals"),
-    (9, 10, False, r"^intervals = 9: a rest-to-rest plan of 4 modes has 10 end conditions, so it needs at least 10 "
-                   r"intervals \(one torque each\)"),
-    (8, 10, True, r"needs at least 9 intervals \(one torque each, plus the free duration\)"),
+@pytest.mark.parametrize("intervals, n_states, free, hold, message", [
+    (6000, 10, False, "linear", r"^intervals = 6000: the limit is 5000 intervals"),
+    (9, 10, False, "zero", r"^intervals = 9: a rest-to-rest plan of 4 modes has 10 end conditions, so it needs at "
+                           r"least 10 intervals \(one torque each\)"),
+    (8, 10, True, "zero", r"needs at least 9 intervals \(one torque each, plus the free duration\)"),
+    (10, 10, False, "linear", r"needs at least 11 intervals \(one torque per inner node, zero at both ends\)"),
 ])
-def test_intervals_outside_the_plan_s_degrees_of_freedom(intervals, n_states, free, message):
+def test_intervals_outside_the_plan_s_degrees_of_freedom(intervals, n_states, free, hold, message):
     with pytest.raises(ValueError, match=message):
-        limits.check_intervals(intervals, n_states, free_time=free)
+        limits.check_intervals(intervals, n_states, free_time=free, hold=hold)
 
 
 def test_intervals_at_the_degrees_of_freedom_are_accepted():
-    limits.check_intervals(10, 10, free_time=False)
-    limits.check_intervals(9, 10, free_time=True)
+    limits.check_intervals(10, 10, free_time=False, hold="zero")
+    limits.check_intervals(9, 10, free_time=True, hold="zero")
+    limits.check_intervals(11, 10, free_time=False, hold="linear")
+
+
+def test_plan_move_refuses_below_its_degrees_of_freedom_and_solves_at_them(fe):
+    # 8 modes: 18 end conditions; the default linear hold has intervals - 1 unknown torques. Measured on
+    # IPOPT: 18 intervals -> Not_Enough_Degrees_Of_Freedom (with an uninitialised iteration count), 19 -> solved
+    with pytest.raises(ValueError, match=r"^intervals = 18: .* 8 modes has 18 end conditions, so it needs at least 19"):
+        fc.plan_move(fe, 0.5, final_time=2.5, n_modes=8, intervals=18)
+    plan = fc.plan_move(fe, 0.5, final_time=2.5, n_modes=8, intervals=19)
+    assert plan.solver_status != "Not_Enough_Degrees_Of_Freedom" and plan.iterations >= 0
 
 
 def test_replay_budget_names_the_move():
