@@ -179,10 +179,11 @@ def _linearity(arm, stage: Path, log: Callable[[str], None]) -> dict:
     from .nonlinear import linearity_study
     from .plots import plot_linearity
 
-    elements = max(arm.elements, 16)
+    elements = max(arm.elements, 8)
     log(f"      large motion: {len(LINEARITY_TORQUES)} spin-ups of growing torque, linear against the "
         f"geometrically nonlinear arm ({elements} elements)")
-    study = linearity_study(dataclasses.replace(arm, elements=elements), LINEARITY_TORQUES)
+    # the verdict compares linear and nonlinear under one scheme, so a coarse step is enough (a few seconds)
+    study = linearity_study(dataclasses.replace(arm, elements=elements), LINEARITY_TORQUES, dt=5e-4)
     plot_linearity(study, stage / "linearity.png", title=f"{arm.name}: where the linear model stops being true")
     return {**study, "elements": elements}
 
