@@ -11,7 +11,6 @@ half-written report.
 from __future__ import annotations
 
 import base64
-import dataclasses
 import html
 import sys
 import time
@@ -171,7 +170,7 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
 
 
 #: Spin-up torques of the demo's linearity study [N m], each held 1 s from rest.
-LINEARITY_TORQUES = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+LINEARITY_TORQUES = (0.05, 0.2, 0.5, 1.0, 2.0, 5.0)
 
 
 def _linearity(arm, stage: Path, log: Callable[[str], None]) -> dict:
@@ -179,11 +178,11 @@ def _linearity(arm, stage: Path, log: Callable[[str], None]) -> dict:
     from .nonlinear import linearity_study
     from .plots import plot_linearity
 
-    elements = max(arm.elements, 8)
+    elements = arm.elements  # the demo's own mesh: the 4-element arm gives the same crossing as 8 or 16
     log(f"      large motion: {len(LINEARITY_TORQUES)} spin-ups of growing torque, linear against the "
         f"geometrically nonlinear arm ({elements} elements)")
     # the verdict compares linear and nonlinear under one scheme, so a coarse step is enough (a few seconds)
-    study = linearity_study(dataclasses.replace(arm, elements=elements), LINEARITY_TORQUES, dt=5e-4)
+    study = linearity_study(arm, LINEARITY_TORQUES, dt=5e-4)
     plot_linearity(study, stage / "linearity.png", title=f"{arm.name}: where the linear model stops being true")
     return {**study, "elements": elements}
 
