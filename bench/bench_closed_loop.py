@@ -8,7 +8,8 @@ The loop
     outputs (hub angle, tip position) at every integration step dt = 1e-4.
 
 Rows (same run, BLAS threads pinned, each baseline paired with a flexctrl run)
-    flexctrl exact      ``fc.simulate_closed_loop(..., scheme="exact")`` (modes given).
+    flexctrl exact      ``fc.simulate_closed_loop(..., scheme="exact", outputs=(hub_angle, tip_position))``
+                        (modes given; the two outputs the baselines compute).
     flexctrl newmark    the default scheme (the paper's integrator, dt² period error).
     hand-lifted numpy   the strongest thing a user would write: the complete modal
                         plant discretised exactly (``fc.plant(..., dt=1e-3)``), a
@@ -131,7 +132,7 @@ def main() -> None:
 
     def flex(scheme):
         r = fc.simulate_closed_loop(fe, K, T_END, DT, target=TARGET, torque_max=TORQUE_MAX, modes=modes,
-                                    scheme=scheme)
+                                    scheme=scheme, outputs=OUTPUTS)  # the two outputs the baselines give
         return np.array([r.y[o][1:] for o in OUTPUTS])
 
     calls = {"flexctrl exact": lambda: flex("exact"), "flexctrl newmark": lambda: flex("newmark"),

@@ -25,6 +25,7 @@ from types import MappingProxyType
 
 import control
 import numpy as np
+import scipy.linalg as la
 
 from ._validate import expect_type, finite_array
 from .design import Design, design_controller, lqr, lqr_weights, state_feedback
@@ -162,6 +163,7 @@ def simulate_closed_loop(
     energy: bool = False,
     progress: bool = False,
     nonlinear: bool = False,
+    outputs: Sequence[str] = OUTPUTS,
 ) -> ClosedLoopResult:
     """Run a discrete controller in closed loop with the full FE model.
 
@@ -202,6 +204,9 @@ def simulate_closed_loop(
     nonlinear : bool
         The plant is the geometrically nonlinear arm (:class:`flexctrl.nonlinear.ClosedLoopPlant`,
         trapezoidal steps of ``dt``) instead of the linear FE model; no ``energy``.
+    outputs : sequence of str
+        Names from :data:`flexctrl.OUTPUTS` to record in ``y`` (each costs a
+        matrix product over every step and mode).
 
     Returns
     -------
@@ -246,8 +251,11 @@ def simulate_closed_loop(
 
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
-    W = np.concatenate([np.zeros((len(OUTPUTS), 3, modes.omega.size)), _input_weights(measured, fe, modes)])
-    W[: len(OUTPUTS), 0] = fe.output_matrix() @ modes.shapes
+    wanted = list(outputs)
+    # the sample-by-sample paths (energy, nonlinear) record every output; the block path only the wanted ones
+    recorded = list(OUTPUTS) if (energy or nonlinear) else wanted
+    W = np.concatenate([np.zeros((len(recorded), 3, modes.omega.size)), _input_weights(measured, fe, modes)])
+    W[: len(recorded), 0] = fe.output_matrix(recorded) @ modes.shapes
     if nonlinear:
         prop = ClosedLoopPlant(fe, modes, [*OUTPUTS, *measured], W, dt)
     else:
@@ -284,7 +292,7 @@ def simulate_closed_loop(
     inp = state_and_input[n_xc:]
     if target_idx is not None:
         inp[target_idx] = target
-    n_out = len(OUTPUTS)
+    n_out = len(recorded)
     y[:, 0] = prop.output()
     commands = np.empty(n_s)
     start = time.perf_counter()
@@ -306,11 +314,23 @@ def simulate_closed_loop(
             print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
         return command if torque_max is None else min(max(command, -torque_max), torque_max)
 
-    ran = prop.run_held(n_s, n_sub, np.arange(n_out, W.shape[0]), decide, keep_states=energy)
-    z_hist, free_hist, applied_hist = ran[:3]
+    if energy or not isinstance(prop, ModalPropagator):  # sample by sample: the states at every sample
+        ran = prop.run_held(n_s, n_sub, np.arange(n_out, W.shape[0]), decide, keep_states=energy)
+        z_hist, free_hist, applied_hist = ran[:3]
+        y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, n_sub)
+    else:  # a block of samples at a time: one vector operation per sample
+        ctrl = tuple(np.atleast_2d(step_matrix[a, b]) for a, b in (
+            (slice(0, n_xc), slice(0, n_xc)), (slice(0, n_xc), slice(n_xc, None)),
+            (slice(n_xc, None), slice(0, n_xc)), (slice(n_xc, None), slice(n_xc, None))))
+        exogenous = np.zeros((n_s, n_in))
+        if target_idx is not None:
+            exogenous[:, target_idx] = target
+        exogenous[:, sens_idx] = -ref.T
+        applied_hist, y_fine = _run_blocks(prop, n_s, n_sub, n_out, ctrl, sens_idx, exogenous, draws, ff, delay,
+                                           torque_max, raw, meas, xcs, commands, progress)
+        y[:n_out, 1:] = y_fine  # the measured-input rows are only read by the loop
     u[:-1] = np.repeat(applied_hist, n_sub)
     u_cmd[:-1] = np.repeat(commands, n_sub)
-    y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, n_sub)
     u[-1], u_cmd[-1] = u[-2], u_cmd[-2]
     energies = None
     if energy:
@@ -324,7 +344,7 @@ def simulate_closed_loop(
         t=t,
         u=u,
         u_command=u_cmd,
-        y=MappingProxyType(dict(zip(OUTPUTS, y[:n_out])) | (prop.tip if nonlinear else {})),
+        y=MappingProxyType({k: v for k, v in zip(recorded, y[:n_out]) if k in wanted} | (prop.tip if nonlinear else {})),
         rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, dt)[0],
         energy=energies,
         t_sample=np.arange(n_s) * Ts,
@@ -336,6 +356,149 @@ def simulate_closed_loop(
         dt=float(dt),
         wall_time_s=time.perf_counter() - start,
     )
+
+
+#: Controller samples per block of the block-wise closed loop (:func:`_run_blocks`).
+_BLOCK = 64
+
+
+def _toeplitz_blocks(seq: np.ndarray, n: int) -> np.ndarray:
+    """``T[j, i] = seq[j − i]`` for ``i <= j < n`` (zero above the diagonal), blocks of ``seq[k]`` (shape (n, ...))."""
+    idx = np.arange(n)[:, None] - np.arange(n)[None, :]
+    T = seq[np.clip(idx, 0, None)]
+    T[idx < 0] = 0.0
+    return T
+
+
+def _run_blocks(prop: ModalPropagator, n_s: int, n_sub: int, n_out: int, ctrl: tuple, sens_idx: list[int],
+                exogenous: np.ndarray, draws: np.ndarray, ff: np.ndarray, delay: int, torque_max: float | None,
+                raw: np.ndarray, meas: np.ndarray, xcs: np.ndarray, commands: np.ndarray, progress: bool):
+    """The sampled loop of :func:`simulate_closed_loop`, ``_BLOCK`` samples at a time.
+
+    Within a block everything but the saturation is linear: the command of
+    sample ``j`` is a known part (the block's start state, the noise, the
+    reference, the target, the feedforward) plus ``Σ_{i<j} t_{j−i} u_i``, the
+    plant-and-controller response to the block's earlier torques (``t_k``
+    Markov parameters of plant → delay → controller, from
+    :meth:`ModalPropagator.block_tables`).  So each sample costs one clip and
+    one vector update, and the block's readings, controller states, the next
+    block's start and, after the loop, the outputs at every step are matrix
+    products.  The same arithmetic as :meth:`ModalPropagator.run_held` with the
+    controller, regrouped (tested equal to 1e-10).
+
+    Fills ``raw, meas, xcs, commands`` (per sample); returns the applied
+    torques (n_s,) and the outputs at every step after the start,
+    (n_out, n_s n_sub).
+    """
+    Ac, Bc, Cc, Dc = ctrl
+    n_xc, n_in = Bc.shape
+    n_m = len(sens_idx)
+    B = min(_BLOCK, n_s)
+    tab = prop.block_tables(n_sub, B)
+    reads = np.arange(B) * n_sub  # the step just before each sample's switch
+    rows = np.arange(n_out, n_out + n_m)
+    Rz = tab["z_out"][rows][:, reads].transpose(1, 0, 2).reshape(B * n_m, -1)
+    Rz = np.concatenate([Rz.real, -Rz.imag], axis=1)  # Re(R z) = [Re R, −Im R] [Re z; Im z]
+    Rd, Rv, Rprev, Rpulse = (tab[k][rows][:, reads].T for k in ("d_out", "v_out", "prev_out", "pulse_out"))
+    # controller Markov parameters K_0 = D, K_k = C A^(k-1) B, and its free response C A^j, A^j
+    A_pow = np.empty((B + 1, n_xc, n_xc))
+    A_pow[0] = np.eye(n_xc)
+    for k in range(B):
+        A_pow[k + 1] = Ac @ A_pow[k]
+    K = np.concatenate([Dc[None], np.einsum("ij,kjl,lm->kim", Cc, A_pow[: B - 1], Bc)])  # (B, 1, n_in)
+    Oc = np.einsum("ij,kjl->kl", Cc, A_pow[:B])  # (B, n_xc)
+    KT = _toeplitz_blocks(K[:, 0, :], B).reshape(B, B * n_in)  # command from the block's inputs
+    # xc_j = A^j xc_0 + Σ_{i<j} A^(j-1-i) B inp_i, j = 0 … B
+    AB = np.concatenate([np.zeros((1, n_xc, n_in)), np.einsum("kij,jl->kil", A_pow[:B], Bc)])  # (B+1, n_xc, n_in)
+    idx = np.arange(B + 1)[:, None] - np.arange(B)[None, :]
+    XT = AB[np.clip(idx, 0, None)]  # (B+1, B, n_xc, n_in)
+    XT[idx <= 0] = 0.0
+    XT = XT.transpose(0, 2, 1, 3).reshape((B + 1) * n_xc, B * n_in)
+    # command response to u at lag k: plant pulse -> readings -> delay -> controller (sensor inputs)
+    R_del = np.zeros((B, n_m))
+    R_del[delay:] = Rpulse[: max(0, B - delay)]
+    Ks = K[:, 0, sens_idx]  # (B, n_m)
+    t_cmd = np.array([np.sum(Ks[: k + 1] * R_del[k::-1]) for k in range(B)])
+    # without saturation a block's torques solve (I − T) u = cmd, T strictly lower triangular Toeplitz
+    loop_matrix = np.eye(B) - _toeplitz_blocks(t_cmd, B)
+    RT = _toeplitz_blocks(Rpulse, B).transpose(0, 2, 1).reshape(B * n_m, B)  # readings from the block's torques
+    P, alpha, beta, b_free, T = (tab[k] for k in ("P", "alpha", "beta", "b_free", "T"))
+    n_live = P.size
+    n_blocks = -(-n_s // B)
+    padded = n_blocks * B
+    # what does not depend on the loop, for all blocks at once: the exogenous inputs' share of the
+    # commands and of the controller states
+    exo = np.zeros((padded, n_in))
+    exo[:n_s] = exogenous
+    exo_blocks = exo.reshape(n_blocks, B * n_in).T
+    ff_pad = np.zeros(padded)
+    ff_pad[:n_s] = ff
+    cmd_exo = KT @ exo_blocks + ff_pad.reshape(n_blocks, B).T  # (B, n_blocks)
+    xc_exo = XT @ exo_blocks  # ((B+1) n_xc, n_blocks)
+    sens_cols = (np.arange(B)[:, None] * n_in + np.asarray(sens_idx)[None, :]).ravel()
+    KT_s, XT_s = KT[:, sens_cols], XT[:, sens_cols]
+    w_full = P[:, None] ** (B - 1 - np.arange(B))[None, :]
+    lag_full = B - np.arange(B) - 0.5
+    z = prop.z[:n_live].copy()
+    d, v = (prop.x_free[0], prop.x_free[1]) if prop._free is not None else (0.0, 0.0)
+    u_prev = prop.u
+    xc = np.zeros(n_xc)
+    starts = np.zeros((2 * n_live + 3, n_blocks))  # [Re z; Im z; d; v; u_prev] at each block start
+    U = np.zeros((B, n_blocks))
+    lo, hi = (-np.inf, np.inf) if torque_max is None else (-torque_max, torque_max)
+    report = max(1, n_blocks // 10)
+    for b in range(n_blocks):
+        s0 = b * B
+        L = min(B, n_s - s0)
+        starts[:, b] = np.concatenate([z.real, z.imag, [d, v, u_prev]])
+        free = (Rz[: L * n_m] @ starts[: 2 * n_live, b]).reshape(L, n_m) + d * Rd[:L] + v * Rv[:L] + u_prev * Rprev[:L]
+        # raw readings: final before this block, the torque-free part within it (completed below)
+        raw[:, s0:s0 + L] = free.T + draws[:, s0:s0 + L]
+        src = np.arange(s0, s0 + L) - delay  # the sample each measurement was taken at
+        taken = src >= 0
+        sensed = np.zeros((L, n_m))
+        sensed[taken] = raw[:, src[taken]].T
+        cmd = Oc[:L] @ xc + cmd_exo[:L, b] + KT_s[:L, : L * n_m] @ sensed.ravel()
+        u = U[:, b]
+        u[:L] = la.solve_triangular(loop_matrix[:L, :L], cmd, lower=True, unit_diagonal=True, check_finite=False)
+        if u[:L].min() < lo or u[:L].max() > hi:  # the saturation acts in this block: sample by sample
+            for j in range(L):
+                c = float(cmd[j])
+                u[j] = c = lo if c < lo else hi if c > hi else c
+                cmd[j + 1:L] += c * t_cmd[1:L - j]
+        else:
+            cmd = u[:L].copy()  # unsaturated: each command is the torque applied
+        commands[s0:s0 + L] = cmd
+        raw[:, s0:s0 + L] += (RT[: L * n_m, :L] @ u[:L]).reshape(L, n_m).T
+        meas[:, s0:s0 + L] = 0.0
+        meas[:, s0:s0 + L][:, taken] = raw[:, src[taken]]
+        x_all = (A_pow[: L + 1] @ xc).ravel() + xc_exo[: (L + 1) * n_xc, b] \
+            + XT_s[: (L + 1) * n_xc, : L * n_m] @ meas[:, s0:s0 + L].T.ravel()
+        x_all = x_all.reshape(L + 1, n_xc)
+        xcs[:, s0:s0 + L] = x_all[:L].T
+        xc = x_all[L]
+        # next block's start: z_L = P^L z + Σ P^(L-1-i) (α u_i − β u_(i-1)), the rigid mode in closed form
+        w = w_full if L == B else P[:, None] ** (L - 1 - np.arange(L))[None, :]
+        lag = lag_full if L == B else L - np.arange(L) - 0.5
+        shifted = np.concatenate([[u_prev], u[: L - 1]])
+        z = w[:, 0] * P * z + alpha * (w @ u[:L]) - beta * (w @ shifted)
+        d, v = d + v * L * T + b_free * T * T * (lag @ u[:L]), v + b_free * T * u[:L].sum()
+        u_prev = float(u[L - 1])
+        if progress and (b + 1) % report == 0:
+            print(f"closed loop: {100 * (b + 1) // n_blocks:3d} %", file=sys.stderr, flush=True)
+    # the outputs at every step, all blocks at once
+    steps = slice(1, None)
+    Fz = tab["z_out"][:n_out, steps]  # (n_out, B n_sub, n_live)
+    Fz = np.concatenate([Fz.real, -Fz.imag], axis=2).reshape(n_out * B * n_sub, 2 * n_live)
+    Y = Fz @ starts[: 2 * n_live]
+    for k, row in (("d_out", 2 * n_live), ("v_out", 2 * n_live + 1), ("prev_out", 2 * n_live + 2)):
+        Y += tab[k][:n_out, steps].reshape(-1, 1) * starts[row][None, :]
+    m = np.arange(1, B * n_sub + 1)[:, None] - n_sub * np.arange(B)[None, :]  # step index after each switch
+    pulse = tab["pulse_out"][:n_out][:, np.clip(m, 0, None)]
+    pulse[:, m < 0] = 0.0
+    Y += pulse.reshape(n_out * B * n_sub, B) @ U
+    Y = Y.reshape(n_out, B * n_sub, n_blocks).transpose(0, 2, 1).reshape(n_out, -1)[:, : n_s * n_sub]
+    return U.T.ravel()[:n_s], Y
 
 
 def move_metrics(

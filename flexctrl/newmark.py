@@ -712,6 +712,80 @@ class ModalPropagator:
             return z_hist, free_hist, u_hist, z_before, free_before
         return z_hist, free_hist, u_hist
 
+    def block_tables(self, n_steps: int, n_block: int) -> dict:
+        """The held-input loop over ``n_block`` samples as linear maps, for loops run a block at a time.
+
+        Over a block of samples the outputs are linear in the block's start
+        state and inputs: at the ``m``-th integration step (``m = 0`` the start,
+        before the first switch; ``m = j n_steps`` just before the switch of
+        sample ``j``)
+
+        ``y_m = Re(G λ^m z₀) + d₀ y_d[m] + v₀ y_v[m] + u_prev y_prev[m] + Σ_{i} u_i y_pulse[m − i n_steps]``
+
+        with the tables measured by running :meth:`run_held` and
+        :meth:`held_outputs` themselves on unit states and inputs (so the
+        arithmetic is theirs, zero poles and the rigid mode included), and the
+        next block's start ``z_B = P^B z₀ + Σ P^(B-1-i) (α u_i − β u_(i-1))``,
+        ``P = λ^n_steps``, with the rigid mode's ``d, v`` in closed form.
+
+        Parameters
+        ----------
+        n_steps : int
+            Integration steps per sample.
+        n_block : int
+            Samples per block.
+
+        Returns
+        -------
+        dict
+            ``z_out`` (n_out, m, n_live) complex for ``m = 0 … n_block n_steps``; ``d_out``,
+            ``v_out``, ``prev_out``, ``pulse_out`` (n_out, m); ``P``, ``alpha``, ``beta``
+            (n_live,) complex; ``b_free``, ``T`` (float; 0 without a rigid mode).
+        """
+        n = self._n_live
+        m = np.arange(n_block * n_steps + 1)
+        lam = self._lam[:n]
+        # λ^m = (λ^n_steps)^(m // n_steps) λ^(m % n_steps), by running products (complex ** is 10x dearer)
+        within = np.cumprod(np.vstack([np.ones(n, dtype=complex), np.broadcast_to(lam, (n_steps - 1, n))]), axis=0)
+        across = np.cumprod(np.vstack([np.ones(n, dtype=complex),
+                                       np.broadcast_to(within[-1] * lam, (n_block, n))]), axis=0)
+        z_out = self._G_live[:, None, :] * (across[m // n_steps] * within[m % n_steps])[None, :, :]
+        saved = (self.z.copy(), None if self._free is None else list(self.x_free), self.u)
+        free = self._free is not None
+
+        def probe(d0: float, v0: float, u_prev: float, u: np.ndarray) -> np.ndarray:
+            self.z = np.zeros_like(saved[0])
+            self.z[n:] = u_prev * self._forcing_zero
+            self.u = u_prev
+            if free:
+                self.x_free = [d0, v0, self._b_free * u_prev]
+            y0 = self.output()
+            z_hist, free_hist, u_hist = self.run_held(u.size, n_steps, np.arange(0), lambda s, r: u[s])
+            return np.column_stack([y0, self.held_outputs(z_hist, free_hist, u_hist, n_steps)])
+
+        try:
+            zero_u = np.zeros(n_block)
+            pulse = np.zeros(n_block)
+            pulse[0] = 1.0
+            tables = {
+                "z_out": z_out,
+                "d_out": probe(1.0, 0.0, 0.0, zero_u) if free else np.zeros((self._G.shape[0], m.size)),
+                "v_out": probe(0.0, 1.0, 0.0, zero_u) if free else np.zeros((self._G.shape[0], m.size)),
+                "prev_out": probe(0.0, 0.0, 1.0, zero_u),
+                "pulse_out": probe(0.0, 0.0, 0.0, pulse),
+            }
+        finally:
+            self.z, self.u = saved[0], saved[2]
+            if free:
+                self.x_free = saved[1]
+        P = lam**n_steps
+        tables["P"] = P
+        tables["alpha"] = P * self._jump[:n] + self._advance_tables(n_steps)[3]
+        tables["beta"] = P * self._jump[:n]
+        tables["b_free"] = self._b_free if free else 0.0
+        tables["T"] = n_steps * self.dt
+        return tables
+
     def _advance_tables(self, n_steps: int):
         """What a held-input update needs, per unit state or input, for ``n_steps`` steps."""
         n = self._n_live

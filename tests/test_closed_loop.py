@@ -1,5 +1,6 @@
 """Closed loop on the full FE model: moves, spillover, the sampled-data loop itself."""
 
+import dataclasses
 import json
 
 import control
@@ -259,3 +260,34 @@ def test_integral_action_removes_a_constant_disturbance_torque(paper, name):
         assert_allclose(finals[None] - target, d / K_phi, rtol=1e-3)  # 4.5e-3 rad; tolerance: the 8 s transient
     assert abs(finals[None] - target) > 1e-3  # the disturbance is felt without integral action
     assert abs(finals[1e3] - target) < 1e-6  # measured 2e-8 after 8 s (closed-loop time constant ~0.5 s)
+
+
+@pytest.mark.parametrize("options", [
+    dict(torque_max=1.0),                                          # saturation active at the start
+    dict(torque_max=1.0, sensor_noise=1e-4, delay=2),             # delayed noisy measurements
+    dict(torque_max=None, scheme="exact", feedforward="sine", reference="noise", delay=1),
+])
+def test_block_loop_equals_the_sample_by_sample_loop(options):
+    """Issue 14: the loop run 64 samples at a time (linear algebra per block, one clip per sample) against
+    ModalPropagator.run_held stepping every sample (energy=True takes that path): same run to round-off."""
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model(), elements=12), damping=fc.Damping(modal_ratio=(0.005,)))
+    fe = fc.assemble(arm)
+    modes = fc.modal_analysis(fe)
+    K = fc.design_controller(fe, dataclasses.replace(arm.controls["lqg"], t_end=0.45), modes).controller
+    n_s = 450  # 7 blocks and a partial one
+    options = dict(options)
+    if options.get("feedforward") == "sine":
+        options["feedforward"] = 0.1 * np.sin(np.arange(n_s) * 0.02)
+    if options.get("reference") == "noise":
+        options["reference"] = 1e-3 * np.random.default_rng(3).normal(size=(1, n_s))
+    kwargs = dict(target=0.5, modes=modes, **options)
+    blocks = fc.simulate_closed_loop(fe, K, 0.45, 1e-4, **kwargs)
+    steps = fc.simulate_closed_loop(fe, K, 0.45, 1e-4, energy=True, **kwargs)
+    for name in fc.OUTPUTS:
+        assert_allclose(blocks.y[name], steps.y[name], rtol=0, atol=1e-10 * np.abs(steps.y[name]).max())
+    for a, b in ((blocks.u, steps.u), (blocks.u_command, steps.u_command), (blocks.measurements, steps.measurements),
+                 (blocks.controller_states, steps.controller_states)):
+        assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, np.abs(b).max()))
+    two = fc.simulate_closed_loop(fe, K, 0.45, 1e-4, outputs=["tip_position"], **kwargs)
+    assert list(two.y) == ["tip_position"]
+    assert_allclose(two.y["tip_position"], blocks.y["tip_position"], rtol=0, atol=1e-12)
