@@ -314,7 +314,8 @@ def simulate_closed_loop(
             print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
         return command if torque_max is None else min(max(command, -torque_max), torque_max)
 
-    if energy or not isinstance(prop, ModalPropagator):  # sample by sample: the states at every sample
+    block = _block_length(n_s, n_sub, W.shape[0], modes.omega.size)
+    if energy or not isinstance(prop, ModalPropagator) or not block:  # sample by sample
         ran = prop.run_held(n_s, n_sub, np.arange(n_out, W.shape[0]), decide, keep_states=energy)
         z_hist, free_hist, applied_hist = ran[:3]
         y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, n_sub)
@@ -326,8 +327,8 @@ def simulate_closed_loop(
         if target_idx is not None:
             exogenous[:, target_idx] = target
         exogenous[:, sens_idx] = -ref.T
-        applied_hist, y_fine = _run_blocks(prop, n_s, n_sub, n_out, ctrl, sens_idx, exogenous, draws, ff, delay,
-                                           torque_max, raw, meas, xcs, commands, progress)
+        applied_hist, y_fine = _run_blocks(prop, block, n_s, n_sub, n_out, ctrl, sens_idx, exogenous, draws, ff,
+                                           delay, torque_max, raw, meas, xcs, commands, progress)
         y[:n_out, 1:] = y_fine  # the measured-input rows are only read by the loop
     u[:-1] = np.repeat(applied_hist, n_sub)
     u_cmd[:-1] = np.repeat(commands, n_sub)
@@ -358,8 +359,25 @@ def simulate_closed_loop(
     )
 
 
-#: Controller samples per block of the block-wise closed loop (:func:`_run_blocks`).
+#: Controller samples per block of the block-wise closed loop (:func:`_run_blocks`), and the largest
+#: table of output maps it may build (complex entries: outputs x steps per block x modes, 24 MB).
 _BLOCK = 64
+_TABLE_ENTRIES = 1.5e6
+
+
+def _flush(x: np.ndarray) -> np.ndarray:
+    """Zero the entries below 1e-200 in modulus: high powers of fast-decaying poles would otherwise be
+    subnormal numbers, which make every product they enter ~100x slower (and are nothing next to 1)."""
+    x = np.array(x)
+    x[np.abs(x) < 1e-200] = 0.0
+    return x
+
+
+def _block_length(n_s: int, n_sub: int, n_rows: int, n_modes: int) -> int:
+    """Samples per block (0: step sample by sample, when the steps per sample leave blocks too short to pay)."""
+    fits = int((_TABLE_ENTRIES / (n_rows * n_modes) - 1) // n_sub)
+    block = min(_BLOCK, n_s, fits)
+    return block if block >= min(16, n_s) else 0
 
 
 def _toeplitz_blocks(seq: np.ndarray, n: int) -> np.ndarray:
@@ -370,10 +388,10 @@ def _toeplitz_blocks(seq: np.ndarray, n: int) -> np.ndarray:
     return T
 
 
-def _run_blocks(prop: ModalPropagator, n_s: int, n_sub: int, n_out: int, ctrl: tuple, sens_idx: list[int],
+def _run_blocks(prop: ModalPropagator, B: int, n_s: int, n_sub: int, n_out: int, ctrl: tuple, sens_idx: list[int],
                 exogenous: np.ndarray, draws: np.ndarray, ff: np.ndarray, delay: int, torque_max: float | None,
                 raw: np.ndarray, meas: np.ndarray, xcs: np.ndarray, commands: np.ndarray, progress: bool):
-    """The sampled loop of :func:`simulate_closed_loop`, ``_BLOCK`` samples at a time.
+    """The sampled loop of :func:`simulate_closed_loop`, ``B`` samples at a time.
 
     Within a block everything but the saturation is linear: the command of
     sample ``j`` is a known part (the block's start state, the noise, the
@@ -393,8 +411,8 @@ def _run_blocks(prop: ModalPropagator, n_s: int, n_sub: int, n_out: int, ctrl: t
     Ac, Bc, Cc, Dc = ctrl
     n_xc, n_in = Bc.shape
     n_m = len(sens_idx)
-    B = min(_BLOCK, n_s)
     tab = prop.block_tables(n_sub, B)
+    tab["z_out"] = _flush(tab["z_out"])
     reads = np.arange(B) * n_sub  # the step just before each sample's switch
     rows = np.arange(n_out, n_out + n_m)
     Rz = tab["z_out"][rows][:, reads].transpose(1, 0, 2).reshape(B * n_m, -1)
@@ -437,7 +455,8 @@ def _run_blocks(prop: ModalPropagator, n_s: int, n_sub: int, n_out: int, ctrl: t
     xc_exo = XT @ exo_blocks  # ((B+1) n_xc, n_blocks)
     sens_cols = (np.arange(B)[:, None] * n_in + np.asarray(sens_idx)[None, :]).ravel()
     KT_s, XT_s = KT[:, sens_cols], XT[:, sens_cols]
-    w_full = P[:, None] ** (B - 1 - np.arange(B))[None, :]
+    w_full = _flush(P[:, None] ** (B - 1 - np.arange(B))[None, :])
+    P_B = _flush(w_full[:, 0] * P)
     lag_full = B - np.arange(B) - 0.5
     z = prop.z[:n_live].copy()
     d, v = (prop.x_free[0], prop.x_free[1]) if prop._free is not None else (0.0, 0.0)
@@ -481,7 +500,7 @@ def _run_blocks(prop: ModalPropagator, n_s: int, n_sub: int, n_out: int, ctrl: t
         w = w_full if L == B else P[:, None] ** (L - 1 - np.arange(L))[None, :]
         lag = lag_full if L == B else L - np.arange(L) - 0.5
         shifted = np.concatenate([[u_prev], u[: L - 1]])
-        z = w[:, 0] * P * z + alpha * (w @ u[:L]) - beta * (w @ shifted)
+        z = (P_B if L == B else w[:, 0] * P) * z + alpha * (w @ u[:L]) - beta * (w @ shifted)
         d, v = d + v * L * T + b_free * T * T * (lag @ u[:L]), v + b_free * T * u[:L].sum()
         u_prev = float(u[L - 1])
         if progress and (b + 1) % report == 0:
