@@ -11,6 +11,7 @@ half-written report.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import sys
 import time
@@ -24,7 +25,7 @@ from .closed_loop import compare_move, payload_error, replay_moves, replay_runs
 from .design import loop_analysis
 from .fe import assemble
 from .modal import modal_analysis
-from .model import ControlSpec, load_arm
+from .model import ControlSpec, Damping, load_arm
 from .plant import plant
 from .planner import plan_move
 from .plots import (
@@ -42,10 +43,7 @@ from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
 from .truncation import truncation_study
 
-__all__ = ["DEMO_STUDY_ELEMENTS", "run_demo"]
-
-#: Meshes of the demo's truncation study (``flexctrl control … --study`` runs up to 128 elements).
-DEMO_STUDY_ELEMENTS = (8, 16, 32)
+__all__ = ["run_demo"]
 
 
 def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
@@ -132,9 +130,8 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
 
     log("[5/7] truncation study of the LQG: damping margin and vibration over mesh x design modes")
     lqg_spec = next((c for c in arm.controls.values() if c.design == "lqg"), ControlSpec(name="lqg"))
-    # the demo's grid stops at the 32-element verification mesh to keep the demo within a minute on a
-    # shared 2-core box; --study adds 64 and 128
-    study = truncation_study(arm, lqg_spec, elements=DEMO_STUDY_ELEMENTS)
+    # the whole grid of `control --study` (8..128 elements): ~12 s of the demo on a quiet 2-core box
+    study = truncation_study(arm, lqg_spec)
     plot_truncation_study(study, stage / "truncation_study.png")
     summary["truncation_study"] = study.summary()
     summary["truncation_study"]["table"] = study.table()
@@ -159,14 +156,25 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
     return summary
 
 
+#: Modal damping ratio of the arms in the demo's robustness sweep [-]: a light metal structure's.
+SWEEP_DAMPING = 1e-3
+
+
 def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
-    """Robustness: the bundled LQG, designed once, on payload x stiffness (Dask, local workers)."""
+    """Robustness: the bundled LQG, designed once, on payload x stiffness (Dask, local workers).
+
+    The arms carry 0.1 % modal damping when the model has none: undamped, every sampled reduced design
+    is formally unstable by a damping margin far below any real structure's (the truncation study's ζ*),
+    and a sweep of the undamped arm would only repeat that one fact for every sample.
+    """
     from .sweep import payload_stiffness_sweep
 
     specs = [c for c in arm.controls.values() if c.design == "lqg"]
     spec = specs[0] if specs else ControlSpec(name="lqg", design="lqg")
+    if arm.damping.is_undamped:
+        arm = dataclasses.replace(arm, damping=Damping(modal_ratio=(SWEEP_DAMPING,)))
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
-    return payload_stiffness_sweep(arm, spec, stage).summary()
+    return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio)}
 
 
 #: Spin-up torques of the demo's linearity study [N m], each held 1 s from rest.
@@ -220,7 +228,7 @@ def _sweep_html(summary: dict, stage: Path) -> str:
         + f" ({_fmt(worst['metrics']['stability'])}, max |z| {_fmt(worst['metrics']['max_abs_z'])})")
     return (f"<h2>Robustness: one design, many arms</h2><p>The LQG designed once on the nominal model, verified on "
             f"the full FE model of {s['n_samples']} perturbed arms (tip payload 0 to the beam's mass × Young's modulus "
-            f"±10 %), on an in-process Dask worker in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
+            f"±10 %, modal damping ratio {', '.join(_fmt(z) for z in s.get('modal_ratio') or [0])}), on an in-process Dask worker in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
             f" Rows in <code>sweep.csv</code>.</p>{_img(stage, 'sweep.png', 'Residual tip RMS over payload and stiffness; red: the stability boundary')}")
 
 
@@ -265,7 +273,7 @@ def _study_section(summary: dict, stage: Path) -> str:
 margin ζ* (the uniform modal damping that makes the full-order loop stable; green: spillover-robust,
 ζ* ≤ {study['robust_threshold']:g}) and the residual tip vibration reduction against the rigid bang-bang
 (encoder noise as in the spec). {study['wall_time_s']:.1f} s; <code>flexctrl control MODEL --design lqg --study</code>
-prints the same over 8–128 elements.</p>
+prints the same table.</p>
 <table><tr><th>elements</th>{head}</tr>{''.join(rows)}</table>
 {_img(stage, 'truncation_study.png', 'Truncation study heat maps: log10 ζ* and log10 vibration reduction')}
 """

@@ -78,6 +78,7 @@ def test_demo_sweep_rows_and_worst_sample(demo):
 
     import numpy as np
 
+    from flexctrl.report import SWEEP_DAMPING
     from flexctrl.sweep import read_rows
 
     out, summary = demo
@@ -87,7 +88,10 @@ def test_demo_sweep_rows_and_worst_sample(demo):
     assert s["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
     arm = fc.load_arm(PAPER)
     spec = next(c for c in arm.controls.values() if c.design == "lqg")  # the demo's LQG
-    arm = dataclasses.replace(arm, elements=spec.verify_elements or arm.elements)  # its verification mesh
+    # its verification mesh, with the light structural damping the demo's sweep gives the undamped paper arm
+    arm = dataclasses.replace(arm, elements=spec.verify_elements or arm.elements,
+                              damping=fc.Damping(modal_ratio=(SWEEP_DAMPING,)))
+    assert s["modal_ratio"] == [SWEEP_DAMPING]
     values = s["worst"]["values"]
     segments = tuple(dataclasses.replace(g, youngs_modulus=values["arm.youngs_modulus"]) for g in arm.segments)
     truth = fc.assemble(dataclasses.replace(arm, tip_mass=values["arm.tip_mass"], segments=segments))
