@@ -818,14 +818,19 @@ def local_cluster(workers: int, processes: bool = True):
     distributed.LocalCluster
         Close it (or use it as a context manager).
     """
+    import dask
     from distributed import LocalCluster
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: expected a whole number >= 1")
-    # the scheduler's HTTP endpoint would otherwise try port 8787 (and warn when another cluster has it)
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, host="127.0.0.1", protocol="tcp://",
-                        dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                        silence_logs=logging.ERROR)
+    # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed
+    # array back to the OS: each sample's many mid-sized numpy temporaries then cost 20 % more (measured:
+    # 45.8 against 37.8 ms per 32-element sample in one process). A sweep's memory is small and steady.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        # the scheduler's HTTP endpoint would otherwise try port 8787 (and warn when another cluster has it)
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, host="127.0.0.1",
+                            protocol="tcp://", dashboard_address=None,
+                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, silence_logs=logging.ERROR)
 
 
 @contextmanager
