@@ -596,10 +596,6 @@ class MoveComparison:
     metrics : dict
         ``{"open_loop": {...}, "closed_loop": {...}}`` from :func:`move_metrics`,
         residual vibration over the last quarter of the run.
-    full_order_poles : ndarray
-        Closed-loop poles of the full FE model with the controller.
-    closed_loop_stable : bool
-        The full-order verdict is ``"stable"`` (not marginal, not unstable).
     estimates : mapping of str to ndarray, shape (n_t,)
         The LQG observer's ``hub_angle`` and ``tip_position`` estimates, held
         between samples (empty for state feedback).
@@ -621,13 +617,21 @@ class MoveComparison:
     open_loop: SimulationResult
     bangbang_time: float
     metrics: dict
-    full_order_poles: np.ndarray
-    closed_loop_stable: bool
     estimates: Mapping[str, np.ndarray]
     verdict: Verdict
     damping_margin: float
     elements: int
     linearity: Mapping | None = None
+
+    @property
+    def full_order_poles(self) -> np.ndarray:
+        """Closed-loop poles of the full FE model with the controller (z-plane)."""
+        return self.verdict.poles
+
+    @property
+    def closed_loop_stable(self) -> bool:
+        """The full-order verdict is ``"stable"`` (not marginal, not unstable)."""
+        return self.verdict.stable
 
     @property
     def stability(self) -> str:
@@ -810,8 +814,8 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         for name in ("hub_angle", "tip_position"):
             held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[idx]
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
-    return MoveComparison(design, closed, open_, T, metrics, verdict.poles, verdict.stable,
-                          MappingProxyType(estimates), verdict, zeta, fe.n_elements, linearity)
+    return MoveComparison(design, closed, open_, T, metrics, MappingProxyType(estimates), verdict, zeta,
+                          fe.n_elements, linearity)
 
 
 def _residual(t, y, goal_tip, move_end):
