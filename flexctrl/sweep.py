@@ -47,9 +47,9 @@ import numpy as np
 from ._io import atomic_write
 from .closed_loop import move_metrics, verification_model, verify_move
 from .design import design_controller
-from .fe import assemble
+from .fe import FEModel, assemble
 from .limits import check_steps
-from .modal import modal_analysis
+from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec, Damping, ModelFileError
 from .nonlinear import simulate_nonlinear
 from .planner import plan_move
@@ -466,9 +466,7 @@ class SweepSetup:
     nonlinear: bool = False
 
 
-def _plan(arm: Arm, angle: float, options: Mapping):
-    fe = assemble(arm)
-    modes = modal_analysis(fe, method="dense")
+def _plan(fe: FEModel, modes: ModalResult, angle: float, options: Mapping):
     plan = plan_move(fe, angle, modes=modes, **options)
     if plan.status != "optimal":
         raise ValueError(f"plan: {plan.status} ({plan.solver_status}){': ' + plan.message if plan.message else ''}")
@@ -511,7 +509,8 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         raise ValueError(f"design = {design!r}: expected 'lqr', 'lqg' or 'plan'")
     if design == "plan":
         options = dict(plan_options or {})
-        plan = _plan(arm, angle, options)
+        fe = assemble(arm)
+        plan = _plan(fe, modal_analysis(fe, method="dense"), angle, options)
         T = plan.final_time_s
         # nonlinear replays at 1e-4 s: 10x fewer implicit steps (as flexctrl plan --nonlinear)
         replay_dt = 1e-4 if nonlinear else 1e-5
@@ -551,9 +550,10 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
     """Fill ``row`` with the metrics, the verdict first (it stays in the row if the simulation then fails)."""
     arm, spec = perturb(setup.arm, setup.spec, values)
     fe = assemble(arm)
-    modes = modal_analysis(fe, method="dense")
     if setup.design == "plan":
-        torque = setup.torque if not setup.redesign else _plan(arm, setup.angle, setup.plan_options).profile()
+        # a nonlinear replay of a fixed plan needs no modes of the perturbed arm
+        modes = modal_analysis(fe, method="dense") if setup.redesign or not setup.nonlinear else None
+        torque = setup.torque if not setup.redesign else _plan(fe, modes, setup.angle, setup.plan_options).profile()
         T = setup.move_time if not setup.redesign else torque.duration
         outputs = ["tip_position", "hub_angle", "tip_deflection"]
         if setup.nonlinear:
@@ -564,6 +564,7 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
         _require_finite(r.y, metrics, "")
         row.update(_row_metrics(metrics, setup.angle))
         return
+    modes = modal_analysis(fe, method="dense")
     if setup.redesign:
         controller = design_controller(fe, spec, modes).controller
     else:
