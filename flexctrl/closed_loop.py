@@ -803,7 +803,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         "closed_loop": closed_metrics,
     }
     verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
-    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol)
+    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol, verdict=verdict)
     estimates = {}
     if design.observer is not None:
         P = design.plant

@@ -187,8 +187,9 @@ def _verdict(loop: FullOrderLoop) -> Verdict:
     gap = np.abs(poles) - 1.0
     outside = np.flatnonzero(gap > tol)
     on_circle = np.flatnonzero(np.abs(gap) <= tol)
-    right = T @ right_b                    # back to the loop's own coordinates
-    left = la.solve(T, left_b) if on_circle.size else left_b  # T is diagonal: T⁻ᴴ y
+    t = np.diag(T)[:, None]                # the balancing is a diagonal scaling
+    right = t * right_b                    # back to the loop's own coordinates
+    left = left_b / t if on_circle.size else left_b  # T⁻ᴴ y
     coupled = [k for k in on_circle if not _uncoupled(loop, right[:, k], left[:, k])]
     marginal = [k for k in on_circle if k not in set(coupled)]
     bad = np.concatenate([outside, np.asarray(coupled, dtype=int)]).astype(int)
@@ -230,7 +231,8 @@ def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: M
 
 
 def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
-                   delay: int = 0, rtol: float = 0.01, zeta_max: float = 0.5) -> float:
+                   delay: int = 0, rtol: float = 0.01, zeta_max: float = 0.5,
+                   verdict: Verdict | None = None) -> float:
     """ζ*: the smallest uniform modal damping ratio that makes the full-order loop stable.
 
     The ratio is added to every flexible mode of the full model (on top of
@@ -251,6 +253,9 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
         Relative width of the final bracket, > 0.
     zeta_max : float
         Largest damping ratio tried, > 0.
+    verdict : Verdict, optional
+        :func:`closed_loop_verdict` of the same loop (same ``fe``, ``controller``,
+        ``modes``, ``delay``), to reuse instead of solving it again.
 
     Returns
     -------
@@ -268,15 +273,16 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
         modes = modal_analysis(fe, method="dense")
 
     with _one_blas_thread():
-        return _bisect(fe, controller, modes, delay, rtol, zeta_max)
+        return _bisect(fe, controller, modes, delay, rtol, zeta_max, verdict)
 
 
 def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, rtol: float,
-            zeta_max: float) -> float:
+            zeta_max: float, undamped: Verdict | None) -> float:
     def verdict(zeta: float) -> Verdict:
         return _verdict(full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay))
 
-    undamped = _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
+    if undamped is None:
+        undamped = _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
     if undamped.stability != "unstable":
         return 0.0
     # with damping nothing is left on the circle, so the bracket needs eigenvalues only (no eigenvectors,
