@@ -115,7 +115,6 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     arm = _load(args)
     n = args.n_modes or 10
     omega = spinning_frequencies(arm, spin, n)
-    still = spinning_frequencies(arm, 0.0, n)
     if args.json:
         print(json_dumps({
             "model": str(arm.source),
@@ -132,6 +131,7 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     print(f"{arm.name}: {arm.elements} elements, hub clamped to a shaft turning at {spin:g} rad/s "
           f"(in-plane, in the rotating frame)")
     print(f"{'mode':>4} {'omega [rad/s]':>15} {'f [Hz]':>12} {'at rest [rad/s]':>16} {'ratio':>8}")
+    still = spinning_frequencies(arm, 0.0, n)  # the text table compares with the arm at rest; JSON does not
     for k, (w, w0) in enumerate(zip(omega, still)):
         print(f"{k + 1:>4} {w:>15.6f} {w / (2 * np.pi):>12.6f} {w0:>16.6f} {w / w0:>8.4f}")
     return 0
