@@ -842,7 +842,7 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
                          f"(the flexible modes of this {fe.n_elements}-element model)")
     sensors = sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
     outputs = list(dict.fromkeys(["hub_angle", "tip_position", *sensors]))
-    P = plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time)
+    P_design = P = plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time)
     Q, R = lqr_weights(fe, n_modes, modes=modes, **spec.weights)
     if spec.design == "lqr":
         reg = lqr(P, Q, R, integral=spec.integral)
@@ -853,10 +853,10 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
         P = with_input_filter(P, F)
         Q = la.block_diag(Q, np.zeros((F.nstates, F.nstates)))
     reg = lqr(P, Q, R, integral=spec.integral)
-    Po = P
+    Po, Po_unfiltered = P, P_design
     if spec.residual_modes:
         # residual-mode filter: the observer also tracks the next modes, the regulator leaves them alone
-        Po = plant(fe, n_observed, outputs, modes=modes, dt=spec.sample_time)
+        Po = Po_unfiltered = plant(fe, n_observed, outputs, modes=modes, dt=spec.sample_time)
         Po = with_input_filter(Po, F) if F is not None else Po
         reg = _padded_regulator(reg, Po)
     noise = np.broadcast_to(np.asarray(spec.sensor_noise, dtype=float), (len(sensors),))
@@ -864,13 +864,13 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
         noise = noise + spec.process_noise * truncated_band_variance(
             fe, sensors, n_observed, spec.sample_time, spec.truncation_noise, modes=modes)
     n_filter = 0 if F is None else F.nstates
-    plant_part = np.vstack([np.asarray(plant(fe, n_observed, ["hub_angle"], modes=modes, dt=spec.sample_time).B),
-                            np.zeros((n_filter, 1))])
+    # the disturbance torque enters the arm's states, not the filter's (the input matrix before filtering)
+    plant_part = np.vstack([np.asarray(Po_unfiltered.B), np.zeros((n_filter, 1))])
     obs = kalman(Po, sensors, spec.process_noise, noise, noise_input=plant_part)
     controller = lqg(reg, obs, name=spec.name)
     if F is not None:
         controller = _filter_output(controller, F)
-    return Design(spec, controller, plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time), reg, obs, sensors)
+    return Design(spec, controller, P_design, reg, obs, sensors)
 
 
 @dataclass(frozen=True, eq=False)
