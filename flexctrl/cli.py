@@ -265,17 +265,19 @@ def cmd_pzmap(args: argparse.Namespace) -> int:
     fe = assemble(_load(args))
     k, _ = _plant_orders(fe, args.n_modes)
     modes = modal_analysis(fe, k)
-    matrices = plant_matrices(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
     files = []
-    summary = pole_zero_pairs(matrices)
     if args.out:
         from .plant import plant
         from .plots import plot_pzmap
 
         sys = plant(fe, k, [args.output], modes=modes, static_correction=args.static_correction)
+        summary = pole_zero_pairs(sys)
         with StagedOutput(args.out, label="--out") as stage:
             files.append(stage.final(plot_pzmap(sys, stage / f"pzmap_{args.output}.png", modes=modes)))
             stage.publish()
+    else:  # the matrices alone: no python-control import without a figure
+        summary = pole_zero_pairs(plant_matrices(fe, k, [args.output], modes=modes,
+                                                 static_correction=args.static_correction))
     if args.json:
         print(json_dumps({"output": args.output, "n_modes": k, "static_correction": args.static_correction,
                           **summary, "files": [str(f) for f in files]}))
