@@ -65,6 +65,7 @@ Cost per step is ``O(n_e²)`` (fine to a few hundred elements).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -142,7 +143,7 @@ class NonlinearModel:
     tip_offset: np.ndarray
     slopes: np.ndarray
 
-    @property
+    @functools.cached_property  # constant for the model, and read at every closed-loop sample
     def D(self) -> sp.csr_array:
         """``M_v − K_G``: ``½ φ̇² eᵀ D e`` is the kinetic energy of the rotation-deflection coupling."""
         return (self.translational_mass - self.centrifugal_stiffness).tocsr()
