@@ -130,15 +130,16 @@ def _zoh_blocks(omega, c, h, lib):
     return E11, E12, E21, E22, G1, G2
 
 
-def _ramp_blocks(omega, c, h, lib):
+def _ramp_blocks(omega, c, h, G1, G2):
     """Per-mode response over ``h`` to a unit ramp ``s / h`` (first-order hold), symbolic in ``h`` like :func:`_zoh_blocks`.
+
+    ``G1, G2`` are the held-torque responses of :func:`_zoh_blocks` for the same ``h``.
 
     For ``x' = A x + B u``: ``∫₀ʰ e^{A(h−s)} B s/h ds = A⁻¹ (Γ₀ / h − B)`` with ``Γ₀`` the
     held-torque response, i.e. ``((1 − (G₂ + c G₁)/h) / ω², G₁ / h)`` per unit ``b``;
     the rigid mode's is ``(h²/6, h/2)``.
     """
     R1, R2 = [], []
-    _, _, _, _, G1, G2 = _zoh_blocks(omega, c, h, lib)
     for w, ci, g1, g2 in zip(omega, c, G1, G2):
         if w == 0 and ci == 0:
             R1.append(h * h / 6), R2.append(h / 2)
@@ -323,9 +324,9 @@ def plan_move(
     X_nominal = None
     for j, var in enumerate(all_variants):
         n = var.omega.size
-        E11, E12, E21, E22, G1, G2 = _zoh_blocks(var.omega, var.c, h, ca)
-        E11, E12, E21, E22, G1, G2 = (ca.vertcat(*e) for e in (E11, E12, E21, E22, G1, G2))
-        R1, R2 = (ca.vertcat(*r) for r in _ramp_blocks(var.omega, var.c, h, ca)) if linear else (None, None)
+        blocks = _zoh_blocks(var.omega, var.c, h, ca)
+        E11, E12, E21, E22, G1, G2 = (ca.vertcat(*e) for e in blocks)
+        R1, R2 = (ca.vertcat(*r) for r in _ramp_blocks(var.omega, var.c, h, *blocks[4:])) if linear else (None, None)
         # states scaled so every mode's amplitude is O(1): d ~ b u / omega^2, v ~ b u / omega
         scale_d = np.where(var.omega > 0, np.abs(var.b) * u_scale / np.maximum(var.omega, 1e-12) ** 2, abs(angle) + 1e-3)
         scale_d = np.maximum(scale_d, 1e-12)
@@ -361,11 +362,12 @@ def plan_move(
                 # interval): a bound checked at the nodes alone is broken between them
                 inner = []
                 for frac in (0.25, 0.5, 0.75):
-                    e11, e12, _, _, g1, _ = (ca.vertcat(*e) for e in _zoh_blocks(var.omega, var.c, frac * h, ca))
+                    part_blocks = _zoh_blocks(var.omega, var.c, frac * h, ca)
+                    e11, e12, _, _, g1, _ = (ca.vertcat(*e) for e in part_blocks)
                     part = (ca.repmat(e11, 1, N) * D[:, :-1] + ca.repmat(e12, 1, N) * V[:, :-1]
                             + ca.repmat(g1 * var.b, 1, N) * Bd)
                     if linear:  # the ramp over the part interval reaches frac of the change
-                        r1 = ca.vertcat(*_ramp_blocks(var.omega, var.c, frac * h, ca)[0])
+                        r1 = ca.vertcat(*_ramp_blocks(var.omega, var.c, frac * h, *part_blocks[4:])[0])
                         part += frac * ca.repmat(r1 * var.b, 1, N) * dB
                     inner.append(part)
                 for name, bound in bounds:
@@ -452,7 +454,8 @@ def _interval_maps(var: _Variant, h: float, hold: str, n_powers: int):
         powers[~free] = np.stack([np.stack([e11, e12], axis=1), np.stack([e21, e22], axis=1)], axis=1)
     if hold == "zero":
         return powers, held, np.zeros_like(held)
-    ramp = np.stack([np.asarray(r, dtype=float) for r in _ramp_blocks(var.omega, var.c, h, np)], axis=-1) * var.b[:, None]
+    ramp = np.stack([np.asarray(r, dtype=float) for r in _ramp_blocks(var.omega, var.c, h, G1, G2)],
+                    axis=-1) * var.b[:, None]
     return powers, held - ramp, ramp
 
 
