@@ -126,6 +126,10 @@ def _alive(pid: int) -> bool:
     return True
 
 
+class _OutputError(OSError):
+    """An output-folder error already phrased for the user (not to be wrapped again)."""
+
+
 class StagedOutput:
     """A folder of results published whole or not at all.
 
@@ -154,7 +158,7 @@ class StagedOutput:
         self._created: list[Path] = []
 
     def _error(self, reason: str) -> OSError:
-        return OSError(f"{self.label} {self.out}: {reason}")
+        return _OutputError(f"{self.label} {self.out}: {reason}")
 
     def __enter__(self) -> StagedOutput:
         target = self._target
@@ -199,9 +203,9 @@ class StagedOutput:
                     raise self._error("cannot write there: permission denied")
                 for f in files:
                     os.replace(f, target / f.name)
+        except _OutputError:
+            raise
         except OSError as exc:
-            if str(exc).startswith(self.label):
-                raise
             raise self._error(f"cannot write there: {exc.strerror or exc}") from None
         shutil.rmtree(stage, ignore_errors=True)  # emptied, or already renamed away
         self.stage = None
