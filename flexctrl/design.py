@@ -56,6 +56,9 @@ __all__ = [
     "with_input_filter",
     "full_order_loop",
     "FullOrderLoop",
+    "close_loop",
+    "controller_parts",
+    "read_rows",
     "sensor_names",
     "state_feedback",
 ]
@@ -599,39 +602,76 @@ def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: Modal
     expect_type("full_order_loop(controller)", controller, control.StateSpace)
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
-    names = [n for n in controller.input_labels if n != "target"]
+    names, Ac, Bc, Cc, Dc = controller_parts(controller)
     outputs = [n for n in names if n in PLANT_OUTPUTS] or ["hub_angle"]
     discrete = controller.isdtime(strict=True)
+    if delay and not discrete:
+        raise ValueError("delay: only for discrete controllers")
     full = plant(fe, fe.n_dof - 1, outputs, modes=modes, dt=controller.dt if discrete else None)
     A, B = np.asarray(full.A), np.asarray(full.B)
-    rows = []
-    for n in names:
-        if n in PLANT_OUTPUTS:
-            i = full.output_labels.index(n)
-            rows.append((np.asarray(full.C)[i], np.asarray(full.D)[i, 0]))
-        elif n in full.state_labels:
-            e = np.zeros(full.nstates)
-            e[full.state_labels.index(n)] = 1.0
-            rows.append((e, 0.0))
-        else:
-            raise ValueError(f"controller input {n!r}: not an output or modal state of the full model")
-    Cy = np.array([r[0] for r in rows])
-    Dy = np.array([[r[1]] for r in rows])
+    Cy, Dy = read_rows(names, np.asarray(full.C), np.asarray(full.D), full.output_labels, full.state_labels)
+    Acl, U, _, _ = close_loop(A, B, Cy, Dy, Ac, Bc, Cc, Dc, delay)
+    return FullOrderLoop(A=Acl, n_plant=A.shape[0], B=B, Cy=Cy, U=U, omega=np.asarray(modes.omega, dtype=float))
+
+
+def controller_parts(controller: control.StateSpace) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The feedback part of a controller: the names it reads (``target`` dropped) and ``Ac, Bc, Cc, Dc`` on them."""
+    names = [n for n in controller.input_labels if n != "target"]
     keep = [controller.input_labels.index(n) for n in names]
     Ac, Bc, Cc, Dc = (np.asarray(m, dtype=float) for m in (controller.A, controller.B, controller.C, controller.D))
-    Bc, Dc = Bc[:, keep], Dc[:, keep]
-    if np.any(Dy) and np.any(Dc):
-        # y = Cy x + Dy u, u = Cc xc + Dc y  ->  u = (1 - Dc Dy)^-1 (Cc xc + Dc Cy x)
-        gain = 1.0 / (1.0 - float(Dc @ Dy))
-    else:
-        gain = 1.0
-    nx = A.shape[0]
+    return names, Ac, Bc[:, keep], Cc, Dc[:, keep]
+
+
+def read_rows(names: Sequence[str], C: np.ndarray, D: np.ndarray, output_labels: Sequence[str],
+              state_labels: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """What a controller reads of a plant: ``y = Cy x + Dy τ``, one row per name (an output or a state).
+
+    Parameters
+    ----------
+    names : sequence of str
+    C, D : ndarray, shapes (n_out, n_x), (n_out, 1)
+        The plant's outputs ``output_labels``.
+    output_labels, state_labels : sequence of str
+
+    Returns
+    -------
+    Cy : ndarray, shape (len(names), n_x)
+    Dy : ndarray, shape (len(names), 1)
+    """
+    Cy = np.zeros((len(names), C.shape[1]))
+    Dy = np.zeros((len(names), 1))
+    states = {s: i for i, s in enumerate(state_labels)}
+    for r, n in enumerate(names):
+        if n in PLANT_OUTPUTS:
+            i = list(output_labels).index(n)
+            Cy[r], Dy[r, 0] = C[i], D[i, 0]
+        elif n in states:
+            Cy[r, states[n]] = 1.0
+        else:
+            raise ValueError(f"controller input {n!r}: not an output or modal state of the full model")
+    return Cy, Dy
+
+
+def close_loop(A: np.ndarray, B: np.ndarray, Cy: np.ndarray, Dy: np.ndarray, Ac: np.ndarray, Bc: np.ndarray,
+               Cc: np.ndarray, Dc: np.ndarray, delay: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A plant ``(A, B, Cy, Dy)`` closed by a controller ``(Ac, Bc, Cc, Dc)``, with an extra measurement ``w``.
+
+    ``w`` is added to what the controller reads (at the input of the delay
+    line, if any): the closed loop is ``X⁺ = Acl X + E w``, ``τ = U X + DT w``.
+    With ``delay`` samples the controller reads ``Cy x`` through a shift
+    register (the plant's feedthrough ``Dy`` does not enter it).
+
+    Returns
+    -------
+    Acl : ndarray, shape (n, n)
+        States ``[plant…, controller…, delay line…]``.
+    U : ndarray, shape (n,)
+    E : ndarray, shape (n, n_y)
+    DT : ndarray, shape (n_y,)
+    """
+    nx, nc, n_y = A.shape[0], Ac.shape[0], Cy.shape[0]
     if delay:
-        if not discrete:
-            raise ValueError("delay: only for discrete controllers")
         # measurement shift register of `delay` samples between plant and controller
-        n_y = len(names)
-        nc = Ac.shape[0]
         n_d = delay * n_y
         Dreg = np.zeros((n_d, n_d))
         Dreg[n_y:, :-n_y] = np.eye(n_d - n_y) if n_d > n_y else Dreg[n_y:, :-n_y]
@@ -643,13 +683,20 @@ def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: Modal
         top = np.hstack([A, B @ Cc, B @ Dc @ sel])
         mid = np.hstack([np.zeros((nc, nx)), Ac, Bc @ sel])
         bot = np.hstack([Ereg, np.zeros((n_d, nc)), Dreg])
-        Acl = np.vstack([top, mid, bot])
+        E = np.zeros((nx + nc + n_d, n_y))
+        E[nx + nc:nx + nc + n_y] = np.eye(n_y)
+        return np.vstack([top, mid, bot]), U, E, np.zeros(n_y)
+    if np.any(Dy) and np.any(Dc):
+        # y = Cy x + Dy u, u = Cc xc + Dc y  ->  u = (1 - Dc Dy)^-1 (Cc xc + Dc Cy x)
+        gain = 1.0 / (1.0 - float(Dc @ Dy))
     else:
-        U = gain * np.hstack([(Dc @ Cy)[0], Cc[0]])
-        top = np.hstack([A + gain * B @ Dc @ Cy, gain * B @ Cc])
-        bottom = np.hstack([Bc @ Cy + gain * Bc @ Dy @ Dc @ Cy, Ac + gain * Bc @ Dy @ Cc])
-        Acl = np.vstack([top, bottom])
-    return FullOrderLoop(A=Acl, n_plant=nx, B=B, Cy=Cy, U=U, omega=np.asarray(modes.omega, dtype=float))
+        gain = 1.0
+    U = gain * np.hstack([(Dc @ Cy)[0], Cc[0]])
+    top = np.hstack([A + gain * B @ Dc @ Cy, gain * B @ Cc])
+    bottom = np.hstack([Bc @ Cy + gain * Bc @ Dy @ Dc @ Cy, Ac + gain * Bc @ Dy @ Cc])
+    DT = gain * Dc[0]
+    E = np.vstack([B @ DT[None, :], Bc + Bc @ Dy @ DT[None, :]])
+    return np.vstack([top, bottom]), U, E, DT
 
 
 def roll_off_filter(frequency: float, order: int, dt: float) -> control.StateSpace:

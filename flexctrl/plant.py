@@ -41,6 +41,8 @@ __all__ = [
     "full_plant",
     "plant",
     "plant_matrices",
+    "modal_io",
+    "zoh_blocks",
     "static_flexibility",
     "transmission_zeros",
 ]
@@ -102,6 +104,38 @@ def static_flexibility(fe: FEModel) -> np.ndarray:
 def _modal_matrices(fe: FEModel, modes: ModalResult, outputs: list[str], static_correction: bool):
     """A, B, C, D of the modal plant with states [rigid_angle, eta..., rates]."""
     n = modes.omega.size
+    b, C, D = modal_io(fe, modes, outputs, static_correction=static_correction)
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = -np.diag(modes.omega**2)
+    A[n:, n:] = -np.diag(modes.modal_damping)
+    B = np.concatenate([np.zeros(n), b])[:, None]
+    return A, B, C, D
+
+
+def modal_io(fe: FEModel, modes: ModalResult, outputs: Sequence[str], *, static_correction: bool = False):
+    """Input and output maps of the modal plant, without its (diagonal) dynamics.
+
+    Parameters
+    ----------
+    fe : FEModel
+    modes : ModalResult
+        The modes kept (rigid first).
+    outputs : sequence of str
+        Names from :data:`PLANT_OUTPUTS`.
+    static_correction : bool
+        As for :func:`plant`.
+
+    Returns
+    -------
+    b : ndarray, shape (n,)
+        Torque into each mode's acceleration, ``η̈_k = … + b_k τ`` (the rigid one in rad/s² per N m).
+    C : ndarray, shape (n_y, 2 n)
+        Outputs from the states ``[rigid_angle, eta_1…, rates…]``.
+    D : ndarray, shape (n_y, 1)
+    """
+    outputs = list(outputs)
+    n = modes.omega.size
     Phi = modes.shapes.copy()
     # rigid state in radians, phi = eta_0 / sqrt(I_O): its shape is e_phi and phi'' = B_phi tau / I_O
     Phi[:, 0] *= np.sqrt(fe.hub_axis_inertia)
@@ -109,11 +143,6 @@ def _modal_matrices(fe: FEModel, modes: ModalResult, outputs: list[str], static_
     b[0] /= fe.hub_axis_inertia
     w2 = modes.omega**2
     c_modal = modes.modal_damping
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, n:] = np.eye(n)
-    A[n:, :n] = -np.diag(w2)
-    A[n:, n:] = -np.diag(c_modal)
-    B = np.concatenate([np.zeros(n), b])[:, None]
     C = np.zeros((len(outputs), 2 * n))
     D = np.zeros((len(outputs), 1))
     residual = None
@@ -133,7 +162,7 @@ def _modal_matrices(fe: FEModel, modes: ModalResult, outputs: list[str], static_
             C[i, :n] = -g * w2
             C[i, n:] = -g * c_modal
             D[i, 0] = g @ b
-    return A, B, C, D
+    return b, C, D
 
 
 def _state_names(n_flex: int) -> list[str]:
@@ -144,22 +173,47 @@ def _state_names(n_flex: int) -> list[str]:
 
 def _zoh(A: np.ndarray, B: np.ndarray, n: int, dt: float, modes: ModalResult) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH discretisation, mode by mode (the modal A is block-structured)."""
+    Az, Bz = zoh_blocks(modes.omega, modes.modal_damping, B[n:, 0], dt)
     Ad = np.zeros_like(A)
     Bd = np.zeros_like(B)
-    w, c = modes.omega, modes.modal_damping
+    i = np.arange(n)
+    for r in range(2):
+        for c in range(2):
+            Ad[i + r * n, i + c * n] = Az[:, r, c]
+        Bd[i + r * n, 0] = Bz[:, r]
+    return Ad, Bd
+
+
+def zoh_blocks(omega: np.ndarray, c: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each mode's exact zero-order-hold step, ``[η, η̇]_{k+1} = A_k [η, η̇]_k + B_k τ_k``.
+
+    Parameters
+    ----------
+    omega, c : ndarray, shape (n,)
+        Natural frequencies [rad/s] and modal damping ``2 ζ ω`` [1/s].
+    b : ndarray, shape (n,)
+        Torque into each mode's acceleration.
+    dt : float
+        Sample time [s].
+
+    Returns
+    -------
+    A : ndarray, shape (n, 2, 2)
+    B : ndarray, shape (n, 2)
+    """
+    w, c, b = (np.asarray(x, dtype=float) for x in (omega, c, b))
+    A = np.zeros((w.size, 2, 2))
+    B = np.zeros((w.size, 2))
     free = (w == 0) & (c == 0)
-    for i in np.flatnonzero(free):
-        Ad[i, i] = Ad[n + i, n + i] = 1.0
-        Ad[i, n + i] = dt
-        Bd[i, 0] = dt**2 / 2 * B[n + i, 0]
-        Bd[n + i, 0] = dt * B[n + i, 0]
+    # a free mode (the rigid one) is a double integrator: not diagonalisable, so apart
+    A[free] = [[1.0, dt], [0.0, 1.0]]
+    B[free] = np.stack([dt**2 / 2 * b[free], dt * b[free]], axis=1)
     idx = np.flatnonzero(~free)
     if idx.size:
         Az, _, l0 = zoh_amplification(w[idx], c[idx], dt)
-        for j, i in enumerate(idx):
-            Ad[np.ix_([i, n + i], [i, n + i])] = Az[j, :2, :2]
-            Bd[[i, n + i], 0] = l0[j, :2] * B[n + i, 0]
-    return Ad, Bd
+        A[idx] = Az[:, :2, :2]
+        B[idx] = l0[:, :2] * b[idx, None]
+    return A, B
 
 
 def _balanced(A, B, C, D, n_keep: int):

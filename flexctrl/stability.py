@@ -42,11 +42,15 @@ import scipy.linalg as la
 from .design import FullOrderLoop, full_order_loop
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
+from .modal_loop import loop_spectrum, modal_loop
 
-__all__ = ["STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
+__all__ = ["METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
 
 #: The three verdicts, from best to worst.
 STABILITY = ("stable", "marginal", "unstable")
+
+#: Ways to find the closed-loop eigenvalues (``method=``).
+METHODS = ("auto", "structured", "dense")
 
 #: A design is called spillover-robust when ζ* is at most this (far below a real structure's 1e-3 … 1e-2).
 ROBUST_DAMPING = 1e-4
@@ -80,6 +84,8 @@ class Verdict:
         The same for the uncoupled eigenvalues on the circle (all of them, by frequency).
     tolerance : ndarray, shape (n,)
         Round-off bound of each eigenvalue's modulus.
+    method : {"dense", "structured"}
+        How the eigenvalues were found (see :func:`closed_loop_verdict`).
     """
 
     stability: str
@@ -88,6 +94,7 @@ class Verdict:
     unstable_modes: tuple[dict, ...]
     marginal_modes: tuple[dict, ...] = ()
     tolerance: np.ndarray | None = None
+    method: str = "dense"
 
     @property
     def stable(self) -> bool:
@@ -166,46 +173,90 @@ def _uncoupled(loop: FullOrderLoop, right: np.ndarray, left: np.ndarray) -> bool
     return bool(silent or unreachable)
 
 
-def _listed(loop: FullOrderLoop, poles: np.ndarray, vectors: np.ndarray, idx: np.ndarray, by: str) -> tuple[dict, ...]:
-    """One entry per FE mode (conjugate pairs merged), worst |z| first or by frequency."""
-    best: dict[int, float] = {}
-    for k in idx:
-        mode = _mode_of(loop, vectors[:, k])
-        best[mode] = max(best.get(mode, 0.0), float(abs(poles[k])))
-    items = [{"omega_rad_s": float(loop.omega[m]), "abs_z": z} for m, z in best.items()]
-    items.sort(key=(lambda d: -d["abs_z"]) if by == "abs_z" else (lambda d: d["omega_rad_s"]))
-    return tuple(items[:_N_LISTED] if by == "abs_z" else items)
+def _judge(poles: np.ndarray, gap: np.ndarray, tol: np.ndarray, omega: np.ndarray, uncoupled, mode_of,
+           method: str) -> Verdict:
+    """The three-way verdict from each eigenvalue's ``|z| − 1``, its round-off bound and its coupling.
+
+    ``uncoupled(k)`` and ``mode_of(k)`` are asked only about the eigenvalues that need them
+    (on the circle; listed).
+    """
+    outside = np.flatnonzero(gap > tol)
+    on_circle = np.flatnonzero(np.abs(gap) <= tol)
+    flags = {int(k): bool(uncoupled(k)) for k in on_circle}
+    coupled = [k for k in on_circle if not flags[int(k)]]
+    marginal = np.asarray([k for k in on_circle if flags[int(k)]], dtype=int)
+    bad = np.concatenate([outside, np.asarray(coupled, dtype=int)]).astype(int)
+    stability = "unstable" if bad.size else ("marginal" if marginal.size else "stable")
+
+    def listed(idx: np.ndarray, by: str) -> tuple[dict, ...]:
+        """One entry per FE mode (conjugate pairs merged), worst |z| first or by frequency."""
+        best: dict[int, float] = {}
+        for k in idx:
+            m = int(mode_of(k))
+            best[m] = max(best.get(m, 0.0), float(1.0 + gap[k]))
+        items = [{"omega_rad_s": float(omega[m]), "abs_z": z} for m, z in best.items()]
+        items.sort(key=(lambda d: -d["abs_z"]) if by == "abs_z" else (lambda d: d["omega_rad_s"]))
+        return tuple(items[:_N_LISTED] if by == "abs_z" else items)
+
+    return Verdict(
+        stability=stability,
+        max_abs_z=float(1.0 + gap.max(initial=-1.0)),
+        poles=poles,
+        unstable_modes=listed(bad, "abs_z"),
+        marginal_modes=listed(marginal, "omega"),
+        tolerance=tol,
+        method=method,
+    )
 
 
 def _verdict(loop: FullOrderLoop) -> Verdict:
+    """The dense verdict: one balanced eigen-solve of the whole loop matrix, with left and right vectors."""
     n = loop.A.shape[0]
     Ab, T = la.matrix_balance(loop.A, permute=False, scale=True)
     poles, left_b, right_b = la.eig(Ab, left=True, right=True)
     # condition numbers on the balanced matrix (unit eigenvectors from LAPACK)
     kappa = 1.0 / np.maximum(np.abs(np.einsum("ij,ij->j", left_b.conj(), right_b)), 1e-300)
     tol = 10 * n * np.finfo(float).eps * np.linalg.norm(Ab, 1) * kappa
-    gap = np.abs(poles) - 1.0
-    outside = np.flatnonzero(gap > tol)
-    on_circle = np.flatnonzero(np.abs(gap) <= tol)
     t = np.diag(T)[:, None]                # the balancing is a diagonal scaling
     right = t * right_b                    # back to the loop's own coordinates
-    left = left_b / t if on_circle.size else left_b  # T⁻ᴴ y
-    coupled = [k for k in on_circle if not _uncoupled(loop, right[:, k], left[:, k])]
-    marginal = [k for k in on_circle if k not in set(coupled)]
-    bad = np.concatenate([outside, np.asarray(coupled, dtype=int)]).astype(int)
-    stability = "unstable" if bad.size else ("marginal" if marginal else "stable")
-    return Verdict(
-        stability=stability,
-        max_abs_z=float(np.abs(poles).max(initial=0.0)),
-        poles=poles,
-        unstable_modes=_listed(loop, poles, right, bad, "abs_z"),
-        marginal_modes=_listed(loop, poles, right, np.asarray(marginal, dtype=int), "omega"),
-        tolerance=tol,
-    )
+    left = left_b / t                      # T⁻ᴴ y
+    return _judge(poles, np.abs(poles) - 1.0, tol, loop.omega,
+                  lambda k: _uncoupled(loop, right[:, k], left[:, k]), lambda k: _mode_of(loop, right[:, k]), "dense")
+
+
+def _structured(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int,
+                hint: dict | None = None) -> Verdict | None:
+    """The verdict from the loop's structure (:mod:`flexctrl.modal_loop`), or None where it does not apply.
+
+    ``hint`` carries the core of the previous solve to the next (a bisection's loops differ only in damping).
+    """
+    spectrum = loop_spectrum(modal_loop(fe, controller, modes, delay), core=None if hint is None else hint.get("core"))
+    if spectrum is None:
+        return None
+    if hint is not None:
+        hint["core"] = spectrum.core
+    return _judge(spectrum.poles, spectrum.gap, spectrum.tolerance, np.asarray(modes.omega, dtype=float),
+                  lambda k: spectrum.uncoupled[k], lambda k: spectrum.mode[k], "structured")
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: expected one of {', '.join(map(repr, METHODS))}")
+
+
+def _any_verdict(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, method: str) -> Verdict:
+    if method != "dense":
+        v = _structured(fe, controller, modes, delay)
+        if v is not None:
+            return v
+        if method == "structured":
+            raise ValueError("method = 'structured': a mode's coupling is not small enough for the structured "
+                             "eigen-solve (its core would exceed CORE_LIMIT states); expected method='dense' or 'auto'")
+    return _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
 
 
 def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
-                        delay: int = 0) -> Verdict:
+                        delay: int = 0, method: str = "auto") -> Verdict:
     """Three-way stability verdict of a discrete controller on the full FE model.
 
     Parameters
@@ -219,20 +270,30 @@ def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: M
         see :func:`with_modal_damping`).
     delay : int
         Measurement delay [samples].
+    method : {"auto", "structured", "dense"}
+        ``"dense"``: one balanced eigen-solve of the whole loop matrix with
+        left and right eigenvectors (``O(n³)``; the oracle).  ``"structured"``:
+        the controller and the low or strongly coupled modes solved densely,
+        every other mode's pole pair from its own scalar characteristic
+        equation (:func:`flexctrl.modal_loop.loop_spectrum`; ``O(n²)``), the
+        same round-off bound and coupling test; an error where the structure
+        does not apply.  ``"auto"``: structured, dense where it does not apply.
 
     Returns
     -------
     Verdict
     """
     _check_discrete(controller)
-    loop = full_order_loop(fe, controller, modes=modes, delay=delay)
+    _check_method(method)
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
     with _one_blas_thread():
-        return _verdict(loop)
+        return _any_verdict(fe, controller, modes, delay, method)
 
 
 def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalResult | None = None,
                    delay: int = 0, rtol: float = 0.01, zeta_max: float = 0.5,
-                   verdict: Verdict | None = None) -> float:
+                   verdict: Verdict | None = None, method: str = "auto") -> float:
     """ζ*: the smallest uniform modal damping ratio that makes the full-order loop stable.
 
     The ratio is added to every flexible mode of the full model (on top of
@@ -256,6 +317,9 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
     verdict : Verdict, optional
         :func:`closed_loop_verdict` of the same loop (same ``fe``, ``controller``,
         ``modes``, ``delay``), to reuse instead of solving it again.
+    method : {"auto", "structured", "dense"}
+        As for :func:`closed_loop_verdict`; damping enters each mode's own 2×2
+        block, so a structured bisection step costs one structured solve.
 
     Returns
     -------
@@ -265,6 +329,7 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
         (a loop already stable with 1e-10 reports 1e-10, an upper bound).
     """
     _check_discrete(controller)
+    _check_method(method)
     if not math.isfinite(rtol) or rtol <= 0:
         raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance > 0")
     if not math.isfinite(zeta_max) or zeta_max <= 0:
@@ -273,23 +338,30 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
         modes = modal_analysis(fe, method="dense")
 
     with _one_blas_thread():
-        return _bisect(fe, controller, modes, delay, rtol, zeta_max, verdict)
+        return _bisect(fe, controller, modes, delay, rtol, zeta_max, verdict, method)
 
 
 def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, rtol: float,
-            zeta_max: float, undamped: Verdict | None) -> float:
+            zeta_max: float, undamped: Verdict | None, method: str) -> float:
     def verdict(zeta: float) -> Verdict:
-        return _verdict(full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay))
+        return _any_verdict(fe, controller, with_modal_damping(modes, zeta), delay, method)
 
     if undamped is None:
-        undamped = _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
+        undamped = _any_verdict(fe, controller, modes, delay, method)
     if undamped.stability != "unstable":
         return 0.0
     # with damping nothing is left on the circle, so the bracket needs eigenvalues only (no eigenvectors,
     # ~2x cheaper): outside by more than the undamped loop's largest round-off bound is unstable
     band = float(np.max(undamped.tolerance))
+    hint: dict = {}
 
     def unstable(zeta: float) -> bool:
+        if method != "dense":  # a structured step needs no eigenvectors of the big matrix anyway
+            v = _structured(fe, controller, with_modal_damping(modes, zeta), delay, hint)
+            if v is not None:
+                return bool(v.max_abs_z > 1 + band)
+            if method == "structured":
+                return verdict(zeta).stability == "unstable"  # raises the structured path's error
         A = full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay).A
         return bool(np.abs(la.eigvals(la.matrix_balance(A, permute=False, scale=True)[0])).max() > 1 + band)
 
