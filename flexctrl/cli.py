@@ -341,7 +341,10 @@ def cmd_control(args: argparse.Namespace) -> int:
             sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
         except ValueError as exc:
             raise ValueError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
-    fe = assemble(arm)
+    # the mesh the design is made and verified on (compare_move's verification_model, assembled once here:
+    # closed_loop is not imported before the checks, so a refusal stays quick); the study has its own meshes
+    verify = spec.verify_elements if spec.verify_elements is not None and not args.study else arm.elements
+    fe = assemble(arm if verify == arm.elements else dataclasses.replace(arm, elements=verify))
     check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end,
                     target_name=_key("--target", args.target, where + "target"),
                     torque_name=_key("--torque-max", args.torque_max, where + "torque_max"),
@@ -353,7 +356,6 @@ def cmd_control(args: argparse.Namespace) -> int:
     from .design import loop_analysis
     from .plots import plot_move_comparison
 
-    # compare_move re-meshes to the spec's verify_elements
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     files = []

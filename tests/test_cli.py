@@ -154,7 +154,10 @@ def test_light_commands_import_no_heavy_package(argv):
     (["control", PAPER, "--design", "lqr", "--target", "1e9"], r"^--target 1e\+09 rad with \[control\.lqr\] torque_max "
                                                                r"1 N m needs 6e\+04 s even for a rigid arm"),
     (["control", PAPER, "--design", "lqg", "--torque-max", "1e-300"], r"with --torque-max 1e-300 N m needs 1\.342e\+150 s"),
-    (["control", PAPER, "--design", "lqr", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 8"),
+    # the design is made and verified on [control.lqr] verify_elements = 32, not on the [mesh] of 4 elements
+    (["control", PAPER, "--design", "lqr", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 64 \(the "
+                                                                  r"flexible DOFs of this 32-element model\)"),
+    (["control", PAPER, "--design", "lqr", "--elements", "4", "--n-modes", "9"], r"^--n-modes 9: expected at most 8"),
     (["plan", PAPER, "--angle", "0.5", "--time", "1e5"], r"^--time 100000: a move of 1e\+05 s is replayed .*1e\+10 steps"),
     (["plan", PAPER, "--angle", "1e9", "--min-time"], r"^--angle 1e\+09 with --torque-max 0\.5 \(at least the rigid "
                                                       r"bang-bang\): a move of 8\.485e\+04 s"),
@@ -180,6 +183,30 @@ def test_requests_that_cannot_be_met_are_refused_before_they_run(capsys, tmp_pat
     assert re.search(message, lines[0][len("flexctrl: error: "):]), lines[0]
     assert "flexctrl-stage" not in err
     assert time.perf_counter() - start < 2.0  # refused from the request, before the heavy work
+
+
+def test_control_checks_n_modes_on_the_mesh_it_designs_on_and_assembles_it_once(capsys, monkeypatch):
+    # models/bazezew_pinpin.toml: [mesh] elements = 4 (8 flexible modes), [control.lqg] verify_elements = 32
+    # (64): 10 modes is a valid design there, and compare_move gets that 32-element model (so it does not
+    # re-mesh), assembled once
+    import flexctrl.cli as cli
+    import flexctrl.closed_loop as cl
+
+    assembled, seen = [], []
+    real = cli.assemble
+    monkeypatch.setattr(cli, "assemble", lambda arm: assembled.append(arm.elements) or real(arm))
+
+    class Stop(Exception):
+        pass
+
+    def fake_compare_move(fe, spec, **kwargs):
+        seen.append((fe.n_elements, spec.n_modes))
+        raise Stop
+
+    monkeypatch.setattr(cl, "compare_move", fake_compare_move)
+    with pytest.raises(Stop):
+        main(["control", PAPER, "--design", "lqg", "--n-modes", "10"])
+    assert assembled == [32] and seen == [(32, 10)]
 
 
 def test_control_target_zero_stays_put(capsys):

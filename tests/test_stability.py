@@ -49,6 +49,7 @@ def test_modal_state_lqr_is_marginal_and_only_the_untouched_truncated_modes_sit_
     # exact ZOH have eigenvalues exp(±j ω T) exactly (|z| = 1): theory says they stay put
     _, fe, modes = arm32
     v = closed_loop_verdict(fe, lqr32.controller, modes=modes)
+    assert v.method == "structured"  # the default; tests/test_modal_loop.py holds it to the dense oracle
     assert v.stability == "marginal" and not v.stable and v.unstable_modes == ()
     truncated = modes.flexible_omega[N_KEPT:]
     marginal = np.array([m["omega_rad_s"] for m in v.marginal_modes])
@@ -67,7 +68,9 @@ def test_old_bundled_lqg_is_unstable_at_the_first_truncated_mode_and_damping_abo
         arm32, old_lqg32, old_lqg32_margin):
     _, fe, modes = arm32
     v = closed_loop_verdict(fe, old_lqg32.controller, modes=modes)
-    assert v.stability == "unstable" and not v.stable
+    assert v.stability == "unstable" and not v.stable and v.method == "structured"
+    assert_allclose(v.max_abs_z, 1.00144, atol=5e-6)  # issue 10's measurement (dense), at 604.5 rad/s
+    assert_allclose(v.unstable_modes[0]["omega_rad_s"], 604.5, rtol=1e-4)
     # observation spillover: the first mode the design plant does not have is the worst
     assert_allclose(v.unstable_modes[0]["omega_rad_s"], modes.flexible_omega[N_KEPT], rtol=1e-12)
     assert_allclose(v.unstable_modes[0]["abs_z"], v.max_abs_z, rtol=1e-14)
@@ -126,6 +129,10 @@ def test_verdict_rejects_bad_input(arm32, old_lqg32):
         damping_margin(fe, old_lqg32.controller, modes=modes, zeta_max=-1)
     with pytest.raises(ValueError, match=r"zeta = -0.1: expected a damping ratio >= 0"):
         with_modal_damping(modes, -0.1)
+    with pytest.raises(ValueError, match=r"method = 'eig': expected one of 'auto', 'structured', 'dense'"):
+        closed_loop_verdict(fe, old_lqg32.controller, modes=modes, method="eig")
+    with pytest.raises(ValueError, match=r"method = 'fast': expected one of 'auto', 'structured', 'dense'"):
+        damping_margin(fe, old_lqg32.controller, modes=modes, method="fast")
 
 
 def test_cli_control_reports_marginal_with_exit_0(capsys):
