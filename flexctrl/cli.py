@@ -354,13 +354,12 @@ def cmd_control(args: argparse.Namespace) -> int:
         return _control_study(arm, spec, args)
     from .closed_loop import compare_move
     from .design import loop_analysis
-    from .plots import plot_move_comparison
 
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     files = []
     if args.out:
-        from .plots import plot_sensitivity
+        from .plots import plot_move_comparison, plot_sensitivity  # matplotlib only when figures are written
 
         with StagedOutput(args.out, label="--out") as stage:
             estimates = {f"{k}_estimate": v for k, v in comparison.estimates.items()}

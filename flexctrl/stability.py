@@ -20,6 +20,19 @@ closed-loop matrix ``Â``: ``| |z_k| − 1 | ≤ 10 · n · eps · ‖Â‖₁ �
 first-order bound on how far round-off of a backward-stable eigensolver can
 move it.
 
+The eigenvalues come from the loop's structure by default (``method="auto"``,
+:mod:`flexctrl.modal_loop`): the controller with the low and strongly coupled
+modes is solved densely, every other FE mode's pole pair from its own scalar
+characteristic equation, so a 1024-element loop costs a fraction of a second
+instead of a 4114-state nonsymmetric eigen-solve.  The verdict's rules are the
+same: the same bound ``10 · n · eps · ‖Â‖₁ · κ_k`` (``κ_k`` and ``‖Â‖₁`` from
+the loop balanced block by block — a property of the loop matrix, so a shift
+the structured solve resolves below it still counts as round-off, as it would
+for any backward-stable solver on that matrix) and the same control and
+observation path test on the eigenvectors.  ``method="dense"`` keeps the one
+dense eigen-solve; it is the tests' oracle (same verdicts, poles to 1e-9 on
+32–256 elements) and the fallback where a mode's coupling is not small.
+
 With a sampled controller and an undamped fine mesh, spillover onto some
 truncated modes is unavoidable (see ``shared/reference/numerics-notes.md``);
 what a design can achieve is spillover so weak that vanishing structural
@@ -354,12 +367,14 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
     # ~2x cheaper): outside by more than the undamped loop's largest round-off bound is unstable
     band = float(np.max(undamped.tolerance))
     hint: dict = {}
+    confirmed: dict[float, str] = {}
 
     def unstable(zeta: float) -> bool:
         if method != "dense":  # a structured step needs no eigenvectors of the big matrix anyway
             v = _structured(fe, controller, with_modal_damping(modes, zeta), delay, hint)
-            if v is not None:
-                return bool(v.max_abs_z > 1 + band)
+            if v is not None:  # the full verdict at once (cheap here), so no confirmation is needed below
+                confirmed[zeta] = v.stability
+                return v.stability == "unstable"
             if method == "structured":
                 return verdict(zeta).stability == "unstable"  # raises the structured path's error
         A = full_order_loop(fe, controller, modes=with_modal_damping(modes, zeta), delay=delay).A
@@ -394,6 +409,6 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
         else:
             hi = mid
     # the returned ζ* must pass the full verdict too (it differs from the band test only within round-off)
-    while verdict(hi).stability == "unstable" and hi < zeta_max:
+    while (confirmed[hi] if hi in confirmed else verdict(hi).stability) == "unstable" and hi < zeta_max:
         hi = min(hi * (1 + rtol), zeta_max)
     return hi
