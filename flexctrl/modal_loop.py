@@ -28,7 +28,8 @@ functions (``p_k(z) = (z − λ_k)(z − μ_k)`` their open-loop poles,
   same fixed point (one small dense eigen-solve per pole and step).
 
 Accepted only when every fixed point converged and every root stayed far
-(≤ 5 % of the distance) from every other open-loop pole; otherwise the
+from every other pole (a mode's root within 5 % of its distance to the
+nearest, a core pole's within 25 %); otherwise the
 offending modes join the core and the solve is repeated, and a core that
 grows beyond :data:`CORE_LIMIT` states returns ``None`` (the caller then
 uses the dense eigen-solve).  Cost: one ``(roots × modes)`` complex sum per
@@ -166,7 +167,9 @@ def modal_loop(fe: FEModel, controller, modes: ModalResult, delay: int = 0) -> M
     dt = float(controller.dt)
     A, B = zoh_blocks(modes.omega, modes.modal_damping, b, dt)
     read_states = {states.index(m) % n for m in names if m in states}
-    free = set(np.flatnonzero((modes.omega == 0) | (modes.modal_damping >= 2 * modes.omega)).tolist())
+    # a rigid mode, and critically damped ones (a double pole: no pair of distinct roots to start from)
+    critical = np.abs(modes.modal_damping - 2 * modes.omega) <= 1e-8 * 2 * modes.omega
+    free = set(np.flatnonzero((modes.omega == 0) | critical).tolist())
     forced = np.array(sorted(read_states | free | {0}), dtype=int)
     Cm = np.stack([Cy[:, :n], Cy[:, n:]], axis=2)
     return ModalLoop(omega=np.asarray(modes.omega, dtype=float), damping=np.asarray(modes.modal_damping, dtype=float),
@@ -241,9 +244,9 @@ def _mode_sums(z: np.ndarray, owner: np.ndarray, lam, mu, alpha, beta) -> np.nda
         den = (zz - lam[None, :]) * (zz - mu[None, :])
         own = owner[s:s + _CHUNK]
         rows = np.flatnonzero(own >= 0)
-        den[rows, own[rows]] = 1.0  # a root's own mode is not in its sum
-        P = 1.0 / den
-        P[rows, own[rows]] = 0.0
+        den[rows, own[rows]] = 0.0  # a root's own mode is not in its sum
+        # nor a pole it sits on (coincident poles: such a root fails the room check, and its mode joins the core)
+        P = np.divide(1.0, den, out=np.zeros_like(den), where=den != 0)
         out[s:s + _CHUNK] = P @ beta.T + (zz * P) @ alpha.T
     return out
 
@@ -298,7 +301,10 @@ def loop_spectrum(loop: ModalLoop, *, core: np.ndarray | None = None, max_rounds
     for _ in range(max_rounds):
         if 2 * in_core.sum() + loop.Ac.shape[0] + loop.delay * n_y > CORE_LIMIT:
             return None
-        result = _solve(loop, in_core, lam, mu, slam, smu, alpha, beta)
+        # coincident poles (e.g. heavily overdamped modes' fast poles, all e^{sT} = 0) divide by zero: such
+        # roots fail the checks below and their modes join the core
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            result = _solve(loop, in_core, lam, mu, slam, smu, alpha, beta)
         if isinstance(result, LoopSpectrum):
             return result
         if result is None or not result.any():
@@ -349,7 +355,7 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
     # first order at the open-loop poles: modes whose shift is not small join the core
     S = _mode_sums(start, rest_idx, lr, mr, ar, br)
     z, _, _, _ = fixed_point(S, start, 1)
-    strong = np.abs(z - start) > _COUPLED * room
+    strong = ~(np.abs(z - start) <= _COUPLED * room)  # NaN (a pole shared with another mode) too
     if strong.any():
         grow = np.zeros(n, dtype=bool)
         grow[rest[rest_idx[strong]]] = True
@@ -375,7 +381,7 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
     if core_z is None:
         return None
     if rest.size and core_z.size:
-        if np.abs(core_z[:, None] - allp[None, :]).min() < 1e-8:
+        if not np.abs(core_z[:, None] - allp[None, :]).min() >= 1e-8:
             return None
 
     # --- evidence for the verdict ---
@@ -425,9 +431,12 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
     # core poles: mode of the eigenvector's energy (core part and the other modes' response), coupling test
     c_mode, c_unc = _core_evidence(loop, core, core_z, core_right, core_left, rest, U_norm, B_norm)
     poles = np.concatenate([core_z, t_poles])
+    gaps = np.concatenate([np.abs(core_z) - 1.0, t_gap])
+    if not (np.all(np.isfinite(poles)) and np.all(np.isfinite(gaps))):
+        return None
     return LoopSpectrum(
         poles=poles,
-        gap=np.concatenate([np.abs(core_z) - 1.0, t_gap]),
+        gap=gaps,
         tolerance=scale * np.concatenate([core_kappa, t_kappa]),
         mode=np.concatenate([c_mode, t_mode]).astype(int),
         uncoupled=np.concatenate([c_unc, t_unc]).astype(bool),
@@ -560,7 +569,7 @@ def _clusters(core: _Core, G_at, R, p, first, todo, z, right, left, kappa, done,
                 break
         gap_out = min(np.abs(p[C][:, None] - p[out][None, :]).min(initial=np.inf),
                       np.abs(p[C][:, None] - other[None, :]).min(initial=np.inf))
-        if dz > 1e-13 or np.abs(zc - p[C]).max() > _APART * gap_out:
+        if not (dz <= 1e-13 and np.abs(zc - p[C]).max() <= _APART * gap_out):  # NaN fails too
             continue
         for j, M in enumerate(mats):
             e, yl, xr = la.eig(M, left=True, right=True)
@@ -598,7 +607,7 @@ def _core_roots_dense(core: _Core, G_at, z0: np.ndarray, todo: np.ndarray, steps
         if dz <= 1e-12 or (dz <= 1e-10 and dz > 0.5 * last):  # converged, or stagnant at round-off
             break
         last = dz
-    if dz > 1e-10:  # clustered core poles stagnate at the eigen-solver's round-off (~1e-12); more is divergence
+    if not dz <= 1e-10:  # clustered core poles stagnate at the eigen-solver's round-off (~1e-12); more is divergence
         return None, None, None, None
     m = core.poles.size
     right = np.empty((m, todo.size), complex)

@@ -119,3 +119,30 @@ def test_structured_damping_margin_agrees_with_the_dense_bisection(arms, design)
     assert closed_loop_verdict(fe, K, modes=with_modal_damping(modes, structured), method="dense").stable
     assert closed_loop_verdict(fe, K, modes=with_modal_damping(modes, 0.95 * structured),
                                method="dense").stability == "unstable"
+
+
+@pytest.mark.parametrize("damping, design", [
+    (fc.Damping(modal_ratio=(0.01, 2.0)), "lqg"),   # 63 overdamped modes: two real roots each, both solved
+    (fc.Damping(modal_ratio=(0.01, 2.0)), "lqr"),
+])
+def test_overdamped_modes_solve_both_real_roots(damping, design):
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model(), elements=32), damping=damping)
+    fe = fc.assemble(arm)
+    modes = fc.modal_analysis(fe, method="dense")
+    assert np.sum(modes.modal_damping > 2 * modes.omega) == 63
+    K = fc.design_controller(fe, _spec(arm, design), modes).controller
+    assert_same_verdict(closed_loop_verdict(fe, K, modes=modes, method="dense"),
+                        closed_loop_verdict(fe, K, modes=modes, method="structured"))
+
+
+def test_coincident_fast_poles_fall_back_to_the_dense_solve():
+    # stiffness-proportional damping 1e-3 s: the fastest overdamped modes' fast poles e^{sT} underflow to
+    # exactly 0, shared by many modes; the structured solve must not return NaN or guess: auto is the dense one
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model(), elements=32), damping=fc.Damping(rayleigh=(0.0, 1e-3)))
+    fe = fc.assemble(arm)
+    modes = fc.modal_analysis(fe, method="dense")
+    K = fc.design_controller(fe, _spec(arm, "lqr"), modes).controller
+    auto = closed_loop_verdict(fe, K, modes=modes)
+    dense = closed_loop_verdict(fe, K, modes=modes, method="dense")
+    assert auto.method == "dense" and auto.stability == dense.stability == "stable"
+    assert np.isfinite(auto.max_abs_z)
