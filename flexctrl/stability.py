@@ -57,13 +57,18 @@ from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .modal_loop import loop_spectrum, modal_loop
 
-__all__ = ["METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
+__all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
 
 #: The three verdicts, from best to worst.
 STABILITY = ("stable", "marginal", "unstable")
 
 #: Ways to find the closed-loop eigenvalues (``method=``).
 METHODS = ("auto", "structured", "dense")
+
+#: Loops up to this many states are solved densely by ``method="auto"``: measured (bench/bench_verdict.py,
+#: one BLAS thread) the dense verdict takes 0.01 s at 146 states (32 elements), the structured one 0.02-0.04 s;
+#: they are level near 274 (64 elements), and from 530 states (128) the structured one is 6.5x faster.
+AUTO_DENSE_STATES = 300
 
 #: A design is called spillover-robust when ζ* is at most this (far below a real structure's 1e-3 … 1e-2).
 ROBUST_DAMPING = 1e-4
@@ -252,12 +257,19 @@ def _structured(fe: FEModel, controller: control.StateSpace, modes: ModalResult,
                   lambda k: spectrum.uncoupled[k], lambda k: spectrum.mode[k], "structured")
 
 
+def _small(modes: ModalResult, controller: control.StateSpace, delay: int) -> bool:
+    """A loop the dense eigen-solve finishes faster than the structured one (``method="auto"``)."""
+    return 2 * modes.omega.size + controller.nstates + delay * controller.ninputs <= AUTO_DENSE_STATES
+
+
 def _check_method(method: str) -> None:
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: expected one of {', '.join(map(repr, METHODS))}")
 
 
 def _any_verdict(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, method: str) -> Verdict:
+    if method == "auto" and _small(modes, controller, delay):
+        method = "dense"
     if method != "dense":
         v = _structured(fe, controller, modes, delay)
         if v is not None:
@@ -290,7 +302,8 @@ def closed_loop_verdict(fe: FEModel, controller: control.StateSpace, *, modes: M
         every other mode's pole pair from its own scalar characteristic
         equation (:func:`flexctrl.modal_loop.loop_spectrum`; ``O(n²)``), the
         same round-off bound and coupling test; an error where the structure
-        does not apply.  ``"auto"``: structured, dense where it does not apply.
+        does not apply.  ``"auto"``: dense up to :data:`AUTO_DENSE_STATES` loop
+        states (where it is faster), else structured, and dense where that does not apply.
 
     Returns
     -------
@@ -368,6 +381,9 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
     band = float(np.max(undamped.tolerance))
     hint: dict = {}
     confirmed: dict[float, str] = {}
+
+    if method == "auto" and _small(modes, controller, delay):
+        method = "dense"
 
     def unstable(zeta: float) -> bool:
         if method != "dense":  # a structured step needs no eigenvectors of the big matrix anyway

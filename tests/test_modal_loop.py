@@ -10,6 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 import flexctrl as fc
 import flexctrl.modal_loop as ml
+import flexctrl.stability as stability
 from flexctrl.design import full_order_loop
 from flexctrl.stability import closed_loop_verdict, damping_margin, with_modal_damping
 
@@ -98,6 +99,7 @@ def test_structured_spectrum_has_every_eigenvalue_of_the_loop_matrix(arms):
 def test_auto_falls_back_to_the_dense_solve_where_the_structure_does_not_apply(arms, monkeypatch):
     arm, fe, modes = arms(32)
     K = fc.design_controller(fe, OLD_LQG, modes).controller
+    monkeypatch.setattr(stability, "AUTO_DENSE_STATES", 0)  # auto tries the structure at any size
     monkeypatch.setattr(ml, "CORE_LIMIT", 10)   # no core fits: the structured path must give up, not guess
     assert ml.loop_spectrum(ml.modal_loop(fe, K, modes)) is None
     auto = closed_loop_verdict(fe, K, modes=modes)
@@ -135,14 +137,24 @@ def test_overdamped_modes_solve_both_real_roots(damping, design):
                         closed_loop_verdict(fe, K, modes=modes, method="structured"))
 
 
-def test_coincident_fast_poles_fall_back_to_the_dense_solve():
+def test_coincident_fast_poles_fall_back_to_the_dense_solve(monkeypatch):
     # stiffness-proportional damping 1e-3 s: the fastest overdamped modes' fast poles e^{sT} underflow to
     # exactly 0, shared by many modes; the structured solve must not return NaN or guess: auto is the dense one
     arm = dataclasses.replace(fc.load_arm(fc.bundled_model(), elements=32), damping=fc.Damping(rayleigh=(0.0, 1e-3)))
     fe = fc.assemble(arm)
     modes = fc.modal_analysis(fe, method="dense")
     K = fc.design_controller(fe, _spec(arm, "lqr"), modes).controller
+    monkeypatch.setattr(stability, "AUTO_DENSE_STATES", 0)
+    assert ml.loop_spectrum(ml.modal_loop(fe, K, modes)) is None
     auto = closed_loop_verdict(fe, K, modes=modes)
     dense = closed_loop_verdict(fe, K, modes=modes, method="dense")
     assert auto.method == "dense" and auto.stability == dense.stability == "stable"
     assert np.isfinite(auto.max_abs_z)
+
+
+@pytest.mark.parametrize("elements, method", [(32, "dense"), (128, "structured")])
+def test_auto_takes_the_dense_solve_for_small_loops_only(arms, elements, method):
+    # AUTO_DENSE_STATES = 300: 146 loop states at 32 elements, 530 at 128 (bench/bench_verdict.py's crossover)
+    arm, fe, modes = arms(elements)
+    K = fc.design_controller(fe, _spec(arm, "lqr"), modes).controller
+    assert closed_loop_verdict(fe, K, modes=modes).method == method

@@ -48,8 +48,8 @@ def test_modal_state_lqr_is_marginal_and_only_the_untouched_truncated_modes_sit_
     # state feedback of rigid + 4 modes reads nothing of modes 5..64, and the undamped FE modes under an
     # exact ZOH have eigenvalues exp(±j ω T) exactly (|z| = 1): theory says they stay put
     _, fe, modes = arm32
-    v = closed_loop_verdict(fe, lqr32.controller, modes=modes)
-    assert v.method == "structured"  # the default; tests/test_modal_loop.py holds it to the dense oracle
+    v = closed_loop_verdict(fe, lqr32.controller, modes=modes, method="structured")
+    assert v.method == "structured"  # tests/test_modal_loop.py holds it to the dense oracle too
     assert v.stability == "marginal" and not v.stable and v.unstable_modes == ()
     truncated = modes.flexible_omega[N_KEPT:]
     marginal = np.array([m["omega_rad_s"] for m in v.marginal_modes])
@@ -67,7 +67,7 @@ def test_modal_state_lqr_is_marginal_and_only_the_untouched_truncated_modes_sit_
 def test_old_bundled_lqg_is_unstable_at_the_first_truncated_mode_and_damping_above_zeta_star_fixes_it(
         arm32, old_lqg32, old_lqg32_margin):
     _, fe, modes = arm32
-    v = closed_loop_verdict(fe, old_lqg32.controller, modes=modes)
+    v = closed_loop_verdict(fe, old_lqg32.controller, modes=modes, method="structured")
     assert v.stability == "unstable" and not v.stable and v.method == "structured"
     assert_allclose(v.max_abs_z, 1.00144, atol=5e-6)  # issue 10's measurement (dense), at 604.5 rad/s
     assert_allclose(v.unstable_modes[0]["omega_rad_s"], 604.5, rtol=1e-4)
