@@ -268,10 +268,17 @@ def loop_spectrum(loop: ModalLoop, *, core: np.ndarray | None = None, max_rounds
     rotation, the core by LAPACK): ``‖Â‖₁`` is the largest of the balanced
     core's and the blocks' 1-norms, ``κ_k`` the condition number of the
     eigenvalue in its own block (the coupled 2×2 of a mode, the balanced core
-    matrix of a core pole).  It is a property of the loop matrix, not of the
-    solver: the structured shifts are accurate far below it, but a shift
-    smaller than what a perturbation of the loop's entries by ``eps`` could
-    cause is not evidence, exactly as in the dense verdict.
+    matrix of a core pole).  It bounds what a perturbation of the balanced
+    loop matrix's entries by ``eps`` could do, so it belongs to the loop, not
+    to the solver: the structured shifts are accurate far below it, but a
+    shift under it is not evidence, exactly as in the dense verdict.  Any
+    diagonal balancing gives a valid bound; the blockwise one makes an
+    undamped block a rotation (``κ = 1``), where LAPACK's balancing of the
+    whole matrix can leave a weakly coupled high mode's ``κ`` ~10³ larger
+    (measured: a 2.2e6 rad/s mode of a hub angle + tip rate LQG on 128
+    elements, ``|z| − 1 = 1.479e-10`` by both solves, within the dense bound
+    3.9e-9, outside this one, 6.8e-12).  On the bundled designs both bounds
+    classify every eigenvalue alike (tests/test_modal_loop.py).
 
     Parameters
     ----------
