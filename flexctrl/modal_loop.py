@@ -368,15 +368,23 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
         grow[rest[rest_idx[strong]]] = True
         return grow
     z, _, _, _ = fixed_point(S, start, 50)
-    # the other modes' sum once more at the roots that moved: where |δ| < 1e-7 × room the sum's terms
-    # change by less than that fraction, and the root by less than 1e-7 |δ|
-    far = np.flatnonzero(np.abs(z - start) > 1e-7 * room)
-    if far.size:
-        S[far] = _mode_sums(z[far], rest_idx[far], lr, mr, ar, br)
-    z2, dz, Tz, r = fixed_point(S, z, 50)
+    # the other modes' sum again at the roots that moved: where |δ| < 1e-7 × room the sum's terms
+    # change by less than that fraction, and the root by less than 1e-7 |δ|; then at the roots that still
+    # move (a few outer steps: the sum varies on the scale of the room, the root by a fraction of it)
+    redo = np.flatnonzero(np.abs(z - start) > 1e-7 * room)
+    for _ in range(8):
+        if not redo.size:
+            break
+        S[redo] = _mode_sums(z[redo], rest_idx[redo], lr, mr, ar, br)
+        z2, dz, Tz, r = fixed_point(S, z, 50)
+        moved = np.abs(z2 - z)
+        z = z2
+        redo = np.flatnonzero(~(moved <= 1e-6 * np.abs(z - start) + 16 * _EPS))
+    z2, dz, Tz, r = fixed_point(S, z, 1)
     moved = np.abs(z2 - z)
     delta = z2 - start
-    ok = (moved <= 1e-6 * np.abs(delta) + 16 * _EPS) & (np.abs(delta) <= _COUPLED * room)
+    ok = (moved <= 1e-6 * np.abs(delta) + 16 * _EPS) & (np.abs(delta) <= _COUPLED * room) & ~np.isin(
+        np.arange(z.size), redo)
     if not ok.all():
         grow = np.zeros(n, dtype=bool)
         grow[rest[rest_idx[~ok]]] = True

@@ -37,13 +37,18 @@ def arms():
 
 
 def assert_same_verdict(dense, structured):
-    """Same verdict string, poles to 1e-9 after matching, same max |z|, the same modes listed."""
+    """Same verdict string, poles to 1e-9 after matching, same max |z|, the same modes listed.
+
+    A pole of a defective cluster (a delay line of modal states is a Jordan chain at z = 0) is only known
+    to its dense round-off bound (~1e-4 there, the poles differ by ~1e-8): for those, that bound.
+    """
     assert structured.method == "structured" and dense.method == "dense"
     assert structured.stability == dense.stability
     assert structured.poles.size == dense.poles.size
     dist = np.abs(dense.poles[:, None] - structured.poles[None, :])
     rows, cols = linear_sum_assignment(dist)
-    assert_allclose(dist[rows, cols], 0, atol=1e-9)
+    assert np.all(dist[rows, cols] <= 1e-9 + dense.tolerance[rows]), dist[rows, cols].max()
+    assert np.all(dist[rows, cols][dense.tolerance[rows] < 1e-9] <= 1e-9)
     assert_allclose(structured.max_abs_z, dense.max_abs_z, rtol=0, atol=1e-9)
     for a, b in ((dense.unstable_modes, structured.unstable_modes), (dense.marginal_modes, structured.marginal_modes)):
         assert [m["omega_rad_s"] for m in b] == [m["omega_rad_s"] for m in a]
@@ -61,8 +66,10 @@ def assert_same_verdict(dense, structured):
     (64, "lqr", 0, 0.0),
     (128, "lqg", 0, 0.0),
     (128, "old", 0, 0.0),
+    (128, "lqr", 2, 0.0),      # modal-state feedback through 2 samples of delay: unstable
     (256, "lqg", 0, 0.0),
     (256, "lqr", 0, 0.0),      # ~500 marginal modes, each listed by both
+    (256, "old", 0, 0.0),      # shifts up to 1.4e-3 among poles ~6e-3 apart: the sums need several steps
 ])
 def test_structured_verdict_equals_the_dense_eigen_solve(arms, elements, design, delay, zeta):
     arm, fe, modes = arms(elements)
