@@ -65,10 +65,10 @@ STABILITY = ("stable", "marginal", "unstable")
 #: Ways to find the closed-loop eigenvalues (``method=``).
 METHODS = ("auto", "structured", "dense")
 
-#: Loops up to this many states are solved densely by ``method="auto"``: measured (bench/bench_verdict.py,
-#: one BLAS thread) the dense verdict takes 0.01 s at 146 states (32 elements), the structured one 0.02-0.04 s;
-#: they are level near 274 (64 elements), and from 530 states (128) the structured one is 6.5x faster.
-AUTO_DENSE_STATES = 300
+#: Loops up to this many states are solved densely by ``method="auto"`` (measured, one BLAS thread, the
+#: bundled LQG: verdict 12.4 ms dense / 12.7 ms structured at 146 states (32 elements), 42 / 20 ms at 274;
+#: ζ* 0.07 s dense / 0.14 s structured at 146 states, 0.41 / 0.20 s at 274 (bench/bench_verdict.py)).
+AUTO_DENSE_STATES = 160
 
 #: A design is called spillover-robust when ζ* is at most this (far below a real structure's 1e-3 … 1e-2).
 ROBUST_DAMPING = 1e-4

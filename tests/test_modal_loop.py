@@ -161,7 +161,7 @@ def test_coincident_fast_poles_fall_back_to_the_dense_solve(monkeypatch):
 
 @pytest.mark.parametrize("elements, method", [(32, "dense"), (128, "structured")])
 def test_auto_takes_the_dense_solve_for_small_loops_only(arms, elements, method):
-    # AUTO_DENSE_STATES = 300: 146 loop states at 32 elements, 530 at 128 (bench/bench_verdict.py's crossover)
+    # AUTO_DENSE_STATES = 160: 130 loop states at 32 elements, 514 at 128 (the measured crossover)
     arm, fe, modes = arms(elements)
     K = fc.design_controller(fe, _spec(arm, "lqr"), modes).controller
     assert closed_loop_verdict(fe, K, modes=modes).method == method
