@@ -2,7 +2,7 @@
 
 The paper's arm on 32 elements, 5 N m held for 1 s from rest, 2 s at dt = 1e-4
 (20 000 steps).  flexctrl: :func:`flexctrl.simulate_nonlinear` (floating chord
-frame with foreshortening, trapezoidal momentum scheme).  Exudyn: 32
+frame, exact inextensible kinematics, trapezoidal momentum scheme, Newton).  Exudyn: 32
 ``ObjectANCFCable2D`` elements (absolute nodal coordinates, exact planar
 kinematics, axial stiffness EA) clamped by a ``GenericJoint`` to a hub body on a
 revolute joint, the torque a ``LoadTorqueVector`` on the hub, generalised-α

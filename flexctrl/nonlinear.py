@@ -1,71 +1,75 @@
 """Geometrically nonlinear referee: the same arm at fast, large motion.
 
-Formulation (floating frame with foreshortening)
-------------------------------------------------
+Formulation (floating frame, exact inextensible kinematics)
+-----------------------------------------------------------
 The arm's frame turns by the angle ``φ`` (exact: no small angle anywhere in
-the rigid rotation).  In the frame, a beam point at ``x`` sits at
-``(x + u(x), v(x))`` with the elastic deflection ``v = N e`` on the same
-Hermite mesh, frames and coordinates ``q = [φ, e]`` as :mod:`flexctrl.fe`, and
-the inextensible foreshortening ``u(x) = -½ ∫₀ˣ v'² ds``.  The kinetic energy
-``½ ∫ ρA |ṙ|² dx`` (plus hub inertia on the shaft angle ``φ + v'(0)``, tip
-mass at ``(L + u(L), v(L))`` and tip inertia on ``φ + v'(L)``) is kept to
-second order in the elastic coordinates:
+the rigid rotation).  In the frame, the beam point at arc length ``s`` sits at
+``r(s) = (s + u(s), v(s))``: the lateral deflection ``v = N e`` lives on the
+same Hermite mesh, frame and coordinates ``q = [φ, e]`` as :mod:`flexctrl.fe`,
+and inextensibility fixes the axial one exactly,
 
-    T = ½ q̇ᵀ M q̇ + ½ φ̇² eᵀ D e,    D = M_v − K_G,    V = ½ eᵀ K e,
+    u(s) = ∫₀ˢ (√(1 − v'²) − 1) ds,        curvature κ = v'' / √(1 − v'²),
 
-where ``M, K`` (and ``B``, ``C``) are exactly the linear FE model's, ``M_v`` is
-the translational mass of the deflection (``∫ ρA v²`` + tip mass; the
-in-plane centrifugal softening) and ``K_G = ∫ P(x) N'ᵀ N' dx`` is the
-geometric stiffness of the centrifugal axial force per unit rate²,
-``P(x) = ∫ₓᴸ ρA s ds + m_tip L`` (the foreshortening term ``2 x u``; this is
-what removes the Kane–Ryan–Banerjee (1987) spurious softening of linear
-floating-frame models).  Lagrange's equations:
+so ``v' = sin θ`` with ``θ`` the elastic rotation of the cross-section.  The
+energies are kept whole, with no truncation in the deflection:
 
-    d/dt[(I_O + eᵀDe) φ̇ + M_cᵀ ė] = τ            (φ is cyclic: momentum form)
-    M_c φ̈ + M_ee ë + C q̇ + K e − φ̇² D e = B_e τ
+    T = ½ ∫ ρA |ṙ + φ̇ ẑ × r|² ds + ½ I_hub ψ̇² + ½ m_tip |ṙ_L + φ̇ ẑ × r_L|² + ½ I_tip ψ̇_L²,
+    V = ½ ∫ EI κ² ds,
 
-with the hub torque's work on the shaft angle (``B`` as in the linear model:
-in the chord frame it enters the φ and θ₀ equations).  The deflection-
-dependent hub inertia ``eᵀDe`` and its Coriolis term ``2 φ̇ eᵀDė`` are in the
-φ equation; centrifugal stiffening and softening in the elastic ones.  At rest
-(``φ̇ = 0``) the equations are today's linear FE model exactly.
+with the shaft angle ``ψ = φ + asin v'(0)`` (on which the hub torque does its
+work, so in the chord frame it enters the φ and θ₀ equations, as ``B`` does)
+and the tip section's angle ``ψ_L = φ + asin v'(L)``.  Every term a spinning
+beam needs follows from ``T`` without being chosen: deflection-dependent hub
+inertia, Coriolis and centrifugal forces, the centrifugal stiffening through
+the foreshortening ``u`` (so the Kane–Ryan–Banerjee (1987) spurious softening
+of linear floating-frame models does not occur), and the nonlinear inertia of
+the foreshortening itself.  Linearised about rest the equations are today's
+linear FE model ``M, K, B`` exactly; linearised about a steady spin they give
+:func:`spinning_frequencies`.
 
-Neglected: terms of third and higher order in the deflection (the Coriolis
-forces ``2 φ̇ u̇`` on the foreshortening, ``u̇²``, the exact arc-length
-relation beyond ``u = -½∫v'²``, elastic slopes taken as ``v'`` rather than
-``arcsin v'``), axial elasticity (``EA → ∞``), shear and rotary inertia of the
-beam (Euler–Bernoulli, as the linear model), gravity and out-of-plane motion.
-Relative errors are therefore of order ``(v'_max)²``; both frames agree to
-that order.
+Why whole energies rather than a second-order expansion: the expansion's
+kinetic energy ``½ φ̇² eᵀ(M_v − K_G)e`` is not a sum of squares, and on a fine
+mesh the foreshortening term ``−K_G`` makes it indefinite (measured on the
+paper's arm, no hub inertia, 5 N m: divergent within 0.1 s from 48 elements,
+and 40 % of peak tip deflection away from Exudyn's exact ANCF cable at 32).
+Here ``T = ½ q̇ᵀ M(q) q̇`` with ``M(q) = ∫ ρA Jᵀ J`` positive definite.
 
-Outputs at any angle: ``hub_angle = φ + θ₀`` (shaft; φ is continuous, so
-unwrapped), ``chord_angle = φ + atan2(v_L, L + u_L)``, ``tip_position = L ×
-chord_angle``, ``tip_deflection`` (signed distance of the tip from the line
-through the hub along the shaft angle), ``root_moment = EI v''(0)`` and the
-inertial tip position ``tip_x, tip_y`` (rest ``(L, 0)``).
+Integrals use ``max(5, mass_quadrature)`` Gauss points per element; the
+foreshortening ``u`` at each point integrates the Lagrange interpolant of
+``√(1 − v'²) − 1`` through the element's Gauss points (exact for the quartic
+``−v'²/2``, hence the exact centrifugal stiffness).  Neglected: axial
+elasticity (``EA → ∞``), shear and rotary inertia of the beam (Euler–
+Bernoulli, as the linear model), gravity and out-of-plane motion.  The
+coordinates need ``|v'| < 1`` (elastic rotation below 90° from the frame); a
+run beyond :data:`SLOPE_LIMIT` is called outside the referee's validity and
+one beyond :data:`SLOPE_REFUSED` is refused.
+
+Outputs at any angle: ``hub_angle = ψ`` (φ is continuous, so unwrapped),
+``chord_angle = φ + atan2(v_L, L + u_L)``, ``tip_position = L × chord_angle``,
+``tip_deflection`` (signed distance of the tip from the line through the hub
+along the shaft), ``root_moment = EI κ(0)`` and the inertial tip position
+``tip_x, tip_y`` (rest ``(L, 0)``).
 
 Integrator
 ----------
 The trapezoidal rule (Newmark average acceleration, β = 1/4, γ = 1/2) on the
-momentum form: ``p_{n+1} − p_n = h/2 (g_n + g_{n+1}) + h B τ̄_n`` with the
-torque held at its interval mean ``τ̄_n`` and ``q_{n+1} − q_n = h/2 (q̇_n +
-q̇_{n+1})``.  The φ row is ``p_{n+1} − p_n = h τ̄_n`` exactly (undamped), so
-the angular momentum about the hub equals ``∫ τ dt`` at every step to the
-Newton tolerance (round-off).  For linear systems the rule conserves energy
-exactly; here energy balances the torque's work to ``O(h²)``.
-
-Given the new rate ``ω = φ̇_{n+1}`` the elastic equations are linear in
-``e_{n+1}`` with matrix ``A₀ − (h/2) ω² D``; ``A₀ = (2/h) M_ee + C_ee +
-(h/2) K_ee`` and ``D`` are diagonalised together once (``Ψᵀ A₀ Ψ = I``,
-``Ψᵀ D Ψ = diag δ``), so each step is one dense product and an exact scalar
-Newton iteration on ``ω`` (quadratic convergence, typically 1–2 iterations).
-Cost per step is ``O(n_e²)`` (fine to a few hundred elements).
+momentum form: with ``p = ∂T/∂q̇`` and ``F = ∂T/∂q − ∂V/∂q − C q̇``,
+``p_{n+1} − p_n = h/2 (F_n + F_{n+1}) + h/2 (Q_n + Q_{n+1}) τ̄_n`` with the
+torque held at its interval mean ``τ̄_n`` (``Q = ∂ψ/∂q``) and ``q_{n+1} − q_n
+= h/2 (q̇_n + q̇_{n+1})``.  φ is cyclic and ``Q_φ = 1``, so the φ row is
+``p_φ,n+1 − p_φ,n = h τ̄_n`` exactly (undamped); since ``p_φ`` is linear in
+``φ̇`` it is solved for ``φ̇_{n+1}`` exactly at every Newton iterate, and the
+angular momentum about the hub equals ``∫ τ dt`` at every step to round-off.
+For linear systems the rule conserves energy exactly; here energy balances
+the torque's work to ``O(h²)``.  Newton runs on the elastic rows (φ
+eliminated) with the Jacobian ``(2/h) M(q) + C + (h/2) K_t(q) − (h/2) φ̇² D``
+condensed on φ, factored at the first step and again whenever an iteration
+contracts by less than a factor 10 (modified Newton).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -75,8 +79,9 @@ from types import MappingProxyType
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
-from .elements import element_geometric_stiffness
+from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
 from .fe import OUTPUTS, FEModel, _assemble_w, _mesh, assemble, scatter_elements
 from .model import Arm
 from .simulation import SimulationResult, _Progress, _zoh_free_mode, time_grid
@@ -105,10 +110,15 @@ __all__ = [
 NONLINEAR_OUTPUTS = (*OUTPUTS, "tip_x", "tip_y")
 #: Largest relative linear-vs-nonlinear difference for which the linear model is called valid.
 LINEARITY_LIMIT = 0.05
-#: Largest elastic slope [rad] at which the second-order model itself is trusted (neglected terms ~ slope²).
-SLOPE_LIMIT = 0.5
-#: Beyond this elastic slope [rad] a run is refused as outside the model (or diverged).
-SLOPE_REFUSED = 1.0
+#: Largest elastic rotation [rad] (asin v', relative to the frame) at which the referee is called valid:
+#: beyond it the coordinates near their limit (v' → 1 at 90°) and Newton needs ever smaller steps.
+SLOPE_LIMIT = 1.0
+#: Beyond this elastic rotation [rad] a run is refused as outside the model (or diverged).
+SLOPE_REFUSED = 1.4
+#: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.
+_REFACTOR = 0.1
+#: ... and at the start of a step once its matrix is this many steps old.
+_REFACTOR_AGE = 10
 
 
 class NewtonError(ValueError):
@@ -117,41 +127,65 @@ class NewtonError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class NonlinearModel:
-    """The quadratic (in deflection) terms added to a linear FE model.
+    """The arm's exact kinematics sampled at Gauss points, beside its linear FE model.
+
+    Points are ordered element by element, ``n_q`` per element (``n_pts = n_el n_q``).
 
     Attributes
     ----------
     fe : FEModel
-        The linear model at rest in the chord frame (its ``M, C, K, B`` are used unchanged).
-    translational_mass : scipy.sparse.csr_array, shape (n_e, n_e)
-        ``M_v``: ``eᵀ M_v e = ∫ ρA v² dx + m_tip v_L²`` [kg].
-    centrifugal_stiffness : scipy.sparse.csr_array, shape (n_e, n_e)
-        ``K_G`` per unit rate², ``∫ P N'ᵀ N' dx`` [kg m²/m²].
-    foreshortening : scipy.sparse.csr_array, shape (n_e, n_e)
-        ``G``: the tip moves in by ``u_L = -½ eᵀ G e`` [1/m].
-    root_slope, tip_offset : ndarray, shape (n_e,)
-        Rows giving ``θ₀ = v'(0)`` [rad] and ``v(L)`` [m] from ``e``.
+        The linear model at rest in the chord frame (its ``M, C, K, B`` are the linearisation).
+    shapes : scipy.sparse.csr_array, shape (3 n_pts, n_e)
+        Rows giving ``v, v', v''`` at the points from ``e``; ``shapes_t`` its transpose.
+    integral : ndarray, shape (n_pts + 1, n_pts), or None
+        ``∫₀ˢ f ds`` at every point and (last row) to the tip, from ``f`` at the points (None on
+        meshes too fine for a dense matrix: then a running sum does it).
+    s : ndarray, shape (n_pts,)
+        Arc length of each point [m].
+    mass, bending : ndarray, shape (n_pts,)
+        ``ρA`` [kg/m] and ``EI`` [N m²] times the quadrature weight [m].
+    element_length : ndarray, shape (n_el,)
+        [m].
+    weights : ndarray, shape (n_q,)
+        Gauss weights on the unit element.
+    partial : ndarray, shape (n_q, n_q)
+        ``∫₀^{ξ_g} ℓ_j dξ``: integrals of the Lagrange basis through the points up to each point.
+    root, tip : int
+        Indices in ``e`` of the hub slope ``v'(0)`` and the tip slope ``v'(L)``.
+    root_moment : ndarray, shape (n_e,)
+        ``EI v''(0)`` from ``e`` [N m].
+    spin_stiffness : scipy.sparse.csr_array, shape (n_e, n_e)
+        ``D = M_v − K_G``: ``½ φ̇² eᵀ D e`` is the second-order part of the rotation's kinetic energy
+        (used by Newton's Jacobian).
     slopes : ndarray of int
-        Indices in ``e`` of the nodal elastic slopes ``v'`` (all nodes but the tip's are there).
+        Indices in ``e`` of the nodal elastic slopes (all nodes but the tip's are there).
     """
 
     fe: FEModel
-    translational_mass: sp.csr_array
-    centrifugal_stiffness: sp.csr_array
-    foreshortening: sp.csr_array
-    root_slope: np.ndarray
-    tip_offset: np.ndarray
+    shapes: sp.csr_array
+    shapes_t: sp.csr_array
+    integral: np.ndarray | None
+    s: np.ndarray
+    mass: np.ndarray
+    bending: np.ndarray
+    element_length: np.ndarray
+    weights: np.ndarray
+    partial: np.ndarray
+    root: int
+    tip: int
+    root_moment: np.ndarray
+    spin_stiffness: sp.csr_array
     slopes: np.ndarray
-
-    @functools.cached_property  # constant for the model, and read at every closed-loop sample
-    def D(self) -> sp.csr_array:
-        """``M_v − K_G``: ``½ φ̇² eᵀ D e`` is the kinetic energy of the rotation-deflection coupling."""
-        return (self.translational_mass - self.centrifugal_stiffness).tocsr()
 
     @property
     def n_dof(self) -> int:
         """Generalised coordinates, as the linear model."""
         return self.fe.n_dof
+
+    @property
+    def n_points(self) -> int:
+        """Quadrature points along the beam."""
+        return self.s.size
 
 
 def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
@@ -160,11 +194,8 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     The elastic coordinates are always the chord frame's (``v = 0`` at hub
     and tip, so the frame turns with the hub-to-tip line), whatever frame the
     model file chose: both frames span the same Hermite space, so the linear
-    model and every output are the same, but in the tangent frame the frame
-    rate is the shaft rate, which rings at the mesh's highest modes when the
-    hub has no inertia, and the ``φ̇² D`` terms pump that ringing (measured:
-    the undamped tangent-frame run of the paper's arm at 5 N m diverged in one
-    step; with hub inertia the frames agree to third order).
+    model and every output are the same, and the chord frame keeps the elastic
+    slopes (``|v'| < 1`` is the coordinates' range) smallest.
 
     Parameters
     ----------
@@ -175,42 +206,235 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     NonlinearModel
     """
     arm = model.arm if isinstance(model, FEModel) else model
-    # the chord frame whatever the file says: its rate is the arm's mean rotation, smooth
-    return _quadratic_terms(model if isinstance(model, FEModel) and model.frame == "chord" else assemble(
-        dataclasses.replace(arm, frame="chord")))
-
-
-def _quadratic_terms(fe: FEModel) -> NonlinearModel:
-    """The second-order terms in ``fe``'s own frame."""
-    arm = fe.arm
-    x, le, rho_a, _ = _mesh(arm)
-    M_w, _, _, _, _ = _assemble_w(arm)
-    n_w = M_w.shape[0]
-    rotary = np.zeros(n_w)
-    rotary[1], rotary[-1] = arm.hub_inertia, arm.tip_inertia
-    Mv_w = M_w - sp.diags_array(rotary)  # hub and tip inertia are rotary: no ∫ v² part
-    # centrifugal axial force per unit rate², P(x) = ∫_x^L ρA s ds + m_tip L, at each element's right end
-    pieces = rho_a * (x[1:] ** 2 - x[:-1] ** 2) / 2
-    P_right = arm.tip_mass * arm.length + np.concatenate([np.cumsum(pieces[::-1])[::-1][1:], [0.0]])
-    kg = np.array([element_geometric_stiffness(L_e, (p + r * (xr**2 - xl**2) / 2, -r * xl * L_e, -r * L_e**2 / 2))
-                   for L_e, p, r, xl, xr in zip(le, P_right, rho_a, x[:-1], x[1:])])
-    g = np.array([element_geometric_stiffness(L_e) for L_e in le])
-    S = fe.T[:, 1:]
-    project = lambda A: (S.T @ A @ S).tocsr()  # noqa: E731  (W-space -> elastic coordinates)
+    fe = model if isinstance(model, FEModel) and model.frame == "chord" else assemble(
+        dataclasses.replace(arm, frame="chord"))
+    x, le, rho_a, ei = _mesh(arm)
+    n_el, n_w = le.size, 2 * (le.size + 1)
+    n_q = max(5, arm.mass_quadrature)
+    points, w = np.polynomial.legendre.leggauss(n_q)
+    xi, w = (points + 1) / 2, w / 2
+    V = np.vander(xi, n_q, increasing=True)
+    powers = np.arange(1, n_q + 1)
+    partial = (xi[:, None] ** powers / powers) @ np.linalg.inv(V)
+    column = np.full(n_w, -1)
+    free = np.flatnonzero(np.asarray(fe.T[:, 1:].sum(axis=1)).ravel())
+    column[free] = np.arange(free.size)
+    blocks = []
+    for shape in (hermite_shape, hermite_shape_d, hermite_shape_dd):
+        values = np.concatenate([shape(xi, L_e) for L_e in le])  # (n_el n_q, 4)
+        dofs = (2 * np.repeat(np.arange(n_el), n_q))[:, None] + np.arange(4)
+        cols = column[dofs]
+        keep = cols >= 0
+        rows = np.broadcast_to(np.arange(n_el * n_q)[:, None], dofs.shape)
+        blocks.append(sp.csr_array((values[keep], (rows[keep], cols[keep])), shape=(n_el * n_q, free.size)))
+    dof = {name: i - 1 for i, name in enumerate(fe.dof_names)}
+    shapes = sp.vstack(blocks).tocsr()
+    # ∫₀ˢ as one matrix: earlier elements whole (Gauss weights), the point's own element up to it
+    n_pts = n_el * n_q
+    element = np.repeat(np.arange(n_el), n_q)
+    integral = None
+    if n_pts <= _DENSE_INTEGRAL_POINTS:
+        integral = np.zeros((n_pts + 1, n_pts))
+        whole = (le[:, None] * w).ravel()
+        integral[:n_pts] = np.where(element[None, :] < element[:, None], whole[None, :], 0.0)
+        for k in range(n_el):
+            integral[k * n_q:(k + 1) * n_q, k * n_q:(k + 1) * n_q] = le[k] * partial
+        integral[n_pts] = whole
     return NonlinearModel(
         fe=fe,
-        translational_mass=project(Mv_w),
-        centrifugal_stiffness=project(scatter_elements(kg)),
-        foreshortening=project(scatter_elements(g)),
-        root_slope=np.asarray(S[[1], :].todense()).ravel(),
-        tip_offset=np.asarray(S[[n_w - 2], :].todense()).ravel(),
+        shapes=shapes,
+        shapes_t=shapes.T.tocsr(),
+        integral=integral,
+        s=(x[:-1, None] + le[:, None] * xi).ravel(),
+        mass=(rho_a[:, None] * le[:, None] * w).ravel(),
+        bending=(ei[:, None] * le[:, None] * w).ravel(),
+        element_length=le,
+        weights=w,
+        partial=partial,
+        root=dof["theta_0"],
+        tip=dof[f"theta_{n_el}"],
+        root_moment=np.asarray(fe.outputs["root_moment"][1:], dtype=float),
+        spin_stiffness=_spin_stiffness(fe),
         slopes=np.array([i - 1 for i, name in enumerate(fe.dof_names) if name.startswith("theta_")]),
     )
 
 
-def _quadratic(A: sp.csr_array, e: np.ndarray) -> np.ndarray:
-    """``eᵀ A e`` for each column of ``e`` (n_e,) or (n_e, n_t)."""
-    return np.sum(e * (A @ e), axis=0)
+def _spin_stiffness(fe: FEModel) -> sp.csr_array:
+    """``D = M_v − K_G`` in ``fe``'s elastic coordinates: the second-order terms of the spin.
+
+    ``eᵀ M_v e = ∫ ρA v² + m_tip v_L²`` (the in-plane centrifugal softening) and
+    ``K_G = ∫ P N'ᵀ N'`` with the centrifugal axial force per unit rate²
+    ``P(x) = ∫ₓᴸ ρA s ds + m_tip L`` (the stiffening).
+    """
+    arm = fe.arm
+    x, le, rho_a, _ = _mesh(arm)
+    M_w, _, _, _, _ = _assemble_w(arm)
+    rotary = np.zeros(M_w.shape[0])
+    rotary[1], rotary[-1] = arm.hub_inertia, arm.tip_inertia
+    Mv_w = M_w - sp.diags_array(rotary)  # hub and tip inertia are rotary: no ∫ v² part
+    pieces = rho_a * (x[1:] ** 2 - x[:-1] ** 2) / 2
+    P_right = arm.tip_mass * arm.length + np.concatenate([np.cumsum(pieces[::-1])[::-1][1:], [0.0]])
+    kg = np.array([element_geometric_stiffness(L_e, (p + r * (xr**2 - xl**2) / 2, -r * xl * L_e, -r * L_e**2 / 2))
+                   for L_e, p, r, xl, xr in zip(le, P_right, rho_a, x[:-1], x[1:])])
+    S = fe.T[:, 1:]
+    return (S.T @ (Mv_w - scatter_elements(kg)) @ S).tocsr()
+
+
+def _integrate(model: NonlinearModel, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``∫₀ˢ f`` at every point and to the tip, from ``f`` at the points; ``f`` shape (..., n_pts)."""
+    le = model.element_length
+    f = f.reshape(*f.shape[:-1], le.size, -1)
+    whole = (f @ model.weights) * le
+    ends = np.cumsum(whole, axis=-1)
+    inside = (f @ model.partial.T) * le[:, None]
+    return ((ends - whole)[..., None] + inside).reshape(*f.shape[:-2], -1), ends[..., -1]
+
+
+def _integrate_adjoint(model: NonlinearModel, d: np.ndarray, d_tip) -> np.ndarray:
+    """Transpose of :func:`_integrate`: ``Σ d·∫₀ˢ f + d_tip ∫₀ᴸ f = Σ g·f``; returns ``g``, shape (..., n_pts)."""
+    le = model.element_length
+    d = d.reshape(*d.shape[:-1], le.size, -1)
+    sums = d.sum(axis=-1)
+    beyond = sums.sum(axis=-1, keepdims=True) - np.cumsum(sums, axis=-1) + np.asarray(d_tip)[..., None]
+    g = (beyond[..., None] * model.weights + d @ model.partial) * le[:, None]
+    return g.reshape(*d.shape[:-2], -1)
+
+
+_SLOPE2_REFUSED = math.sin(SLOPE_REFUSED) ** 2
+#: Up to this many points ``∫₀ˢ`` is one dense product (fewer array operations per step than a running sum).
+_DENSE_INTEGRAL_POINTS = 800
+
+
+def _integral_columns(m: NonlinearModel, f: np.ndarray) -> np.ndarray:
+    """``∫₀ˢ`` of the columns of ``f`` (n_pts, k) at every point, then to the tip: shape (n_pts + 1, k)."""
+    if m.integral is not None:
+        return m.integral @ f
+    inside, tip = _integrate(m, f.T)
+    return np.vstack([inside.T, tip[None, :]])
+
+
+def _integral_adjoint_columns(m: NonlinearModel, d: np.ndarray) -> np.ndarray:
+    """Transpose of :func:`_integral_columns`: ``d`` (n_pts + 1, k) -> (n_pts, k)."""
+    if m.integral is not None:
+        return m.integral.T @ d
+    return _integrate_adjoint(m, d[:-1].T, d[-1]).T
+
+
+def _slopes_in_range(vp: np.ndarray) -> bool:
+    return bool(np.all(vp * vp < _SLOPE2_REFUSED))
+
+
+class _Kinematics:
+    """The arm's exact kinematics at one elastic state (``e, ė``): everything but the frame rate.
+
+    ``p_φ = inertia · φ̇ + offset`` (linear in the rate), and :meth:`finish` gives the elastic
+    momenta and forces for a rate.  Written for the per-step cost (a few dozen array operations).
+    """
+
+    __slots__ = ("m", "n", "v", "vd", "X", "ud", "uL", "udL", "slope_factor", "rate_factor", "coef",
+                 "t0", "td0", "c0", "tL", "tdL", "cL", "inertia", "offset", "strain")
+
+    def __init__(self, m: NonlinearModel, e: np.ndarray, ed: np.ndarray) -> None:
+        arm = m.fe.arm
+        n = m.n_points
+        Y = m.shapes @ np.column_stack((e, ed))
+        v, vp, vpp, vd, vpd = Y[:n, 0], Y[n:2 * n, 0], Y[2 * n:, 0], Y[:n, 1], Y[n:2 * n, 1]
+        s2 = vp * vp
+        if not s2.max(initial=0.0) < _SLOPE2_REFUSED:
+            raise FloatingPointError("elastic slope out of range")
+        c = np.sqrt(1 - s2)
+        inv_c = 1 / c
+        f = np.empty((n, 2))
+        f[:, 0] = c - 1
+        self.slope_factor = -vp * inv_c  # ∂√(1 − v'²)/∂v'
+        f[:, 1] = self.slope_factor * vpd
+        U = _integral_columns(m, f)
+        self.X, self.ud = m.s + U[:n, 0], U[:n, 1]
+        self.uL, self.udL = U[n, 0], U[n, 1]
+        self.v, self.vd, self.n, self.m = v, vd, n, m
+        self.rate_factor = -vpd * inv_c**3  # ∂u̇'/∂v'
+        kb = m.bending * vpp * inv_c  # EI κ w
+        self.strain = 0.5 * float(kb @ (vpp * inv_c))
+        self.coef = coef = np.empty((3 * n, 2))
+        coef[2 * n:, 0] = 0.0
+        coef[2 * n:, 1] = -kb * inv_c
+        coef[n:2 * n, 1] = -kb * vpp * vp * inv_c**3
+        self.t0, self.td0 = e[m.root], ed[m.root]
+        self.tL, self.tdL = e[m.tip], ed[m.tip]
+        self.c0, self.cL = math.sqrt(1 - self.t0**2), math.sqrt(1 - self.tL**2)
+        XL = arm.length + self.uL
+        mv = m.mass * v
+        self.inertia = (float(m.mass @ (self.X * self.X) + mv @ v) + arm.tip_mass * XL * XL
+                        + arm.hub_inertia + arm.tip_inertia)
+        self.offset = (float(m.mass @ (self.X * vd) - mv @ self.ud) + arm.hub_inertia * self.td0 / self.c0
+                       + arm.tip_inertia * self.tdL / self.cL)
+
+    def finish(self, w: float) -> tuple[np.ndarray, np.ndarray]:
+        """Elastic momenta ``∂T/∂ė`` and forces ``∂T/∂e − ∂V/∂e`` (no damping) at the frame rate ``w``."""
+        m, n = self.m, self.n
+        arm = m.fe.arm
+        mass = m.mass
+        mVx = mass * (self.ud - w * self.v)
+        mVy = mass * (self.vd + w * self.X)
+        d = np.empty((n + 1, 2))
+        d[:n, 0], d[:n, 1] = mVx, w * mVy
+        d[n, 0], d[n, 1] = arm.tip_mass * self.udL, arm.tip_mass * w * w * (arm.length + self.uL)
+        g = _integral_adjoint_columns(m, d)  # the foreshortening's adjoint: how ∫₀ˢ of each point's slope term is weighted
+        coef = self.coef
+        coef[:n, 0], coef[:n, 1] = mVy, -w * mVx
+        coef[n:2 * n, 0] = self.slope_factor * g[:, 0]
+        coef[n:2 * n, 1] += self.rate_factor * g[:, 0] + self.slope_factor * g[:, 1]
+        out = m.shapes_t @ coef
+        coef[n:2 * n, 1] -= self.rate_factor * g[:, 0] + self.slope_factor * g[:, 1]  # coef stays reusable
+        p_e, force = out[:, 0], out[:, 1]
+        for inertia, i, t, td, ci in ((arm.hub_inertia, m.root, self.t0, self.td0, self.c0),
+                                      (arm.tip_inertia, m.tip, self.tL, self.tdL, self.cL)):
+            if inertia:
+                rate = w + td / ci
+                p_e[i] += inertia * rate / ci
+                force[i] += inertia * rate * t * td / ci**3
+        return p_e, force
+
+    def strain_energy(self) -> float:
+        return self.strain
+
+
+def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> dict:
+    """``M(q)``, the elastic tangent stiffness ``K_t(e)``, the bending force ``∂V/∂e`` and the
+    velocity-dependent inertia forces, dense (for Jacobians and the continuous equations)."""
+    arm = m.fe.arm
+    n = m.n_points
+    N, Nd, Ndd = (m.shapes[k * n:(k + 1) * n].toarray() for k in range(3))
+    v, vp, vpp, vd, vpd = N @ e, Nd @ e, Ndd @ e, N @ ed, Nd @ ed
+    c = np.sqrt(1 - vp * vp)
+    (u, ud, udd), (uL, udL, uddL) = _integrate(m, np.stack([c - 1, -vp * vpd / c, -vpd * vpd / c**3]))
+    X = m.s + u
+    G, GL = _integrate(m, ((-vp / c)[:, None] * Nd).T)  # ∂u/∂e at the points (n_e, n_pts) and the tip
+    Jx, Jy = np.column_stack([-v, G.T]), np.column_stack([X, N])
+    M = (Jx.T * m.mass) @ Jx + (Jy.T * m.mass) @ Jy
+    # velocity-dependent parts of the frame-component accelerations (J̇ q̇ and the frame's rotation)
+    bx, by = udd - 2 * w * vd - w * w * X, 2 * w * ud - w * w * v
+    inertia_force = Jx.T @ (m.mass * bx) + Jy.T @ (m.mass * by)
+    XL = arm.length + uL
+    jx, jy = np.concatenate([[0.0], GL]), np.zeros(M.shape[0])
+    jy[0] = XL
+    M += arm.tip_mass * (np.outer(jx, jx) + np.outer(jy, jy))
+    inertia_force += arm.tip_mass * (jx * (uddL - w * w * XL) + jy * (2 * w * udL))
+    for inertia, i in ((arm.hub_inertia, m.root), (arm.tip_inertia, m.tip)):
+        if inertia:
+            t, td = e[i], ed[i]
+            ci = math.sqrt(1 - t * t)
+            j = np.zeros(M.shape[0])
+            j[0], j[1 + i] = 1.0, 1 / ci
+            M += inertia * np.outer(j, j)
+            inertia_force += inertia * j * (t * td * td / ci**3)
+    kappa = vpp / c
+    a = Ndd / c[:, None] + (vpp * vp / c**3)[:, None] * Nd  # ∂κ/∂e
+    cross = (Ndd.T * (m.bending * kappa * vp / c**3)) @ Nd
+    K_t = ((a.T * m.bending) @ a + cross + cross.T
+           + (Nd.T * (m.bending * kappa * vpp * (1 / c**3 + 3 * vp**2 / c**5))) @ Nd)
+    return {"M": M, "K_t": K_t, "bending": a.T @ (m.bending * kappa), "inertia_force": inertia_force,
+            "root_cos": math.sqrt(1 - e[m.root] ** 2)}
 
 
 def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> dict[str, np.ndarray]:
@@ -228,11 +452,12 @@ def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> 
     -------
     dict of str to ndarray, shape (n_t,)
     """
-    fe = model.fe
-    L = fe.arm.length
-    theta0 = model.root_slope @ e
-    X = L - 0.5 * _quadratic(model.foreshortening, e)
-    Y = model.tip_offset @ e
+    L = model.fe.arm.length
+    n = model.n_points
+    vp = (model.shapes[n:2 * n] @ e).T  # (n_t, n_pts)
+    _, uL = _integrate(model, np.sqrt(np.clip(1 - vp * vp, 0.0, None)) - 1)
+    theta0 = np.arcsin(np.clip(e[model.root], -1.0, 1.0))
+    X, Y = L + uL, np.zeros_like(uL)  # chord frame: v(L) = 0
     chord = phi + np.arctan2(Y, X)
     c, s = np.cos(phi), np.sin(phi)
     return {
@@ -240,7 +465,7 @@ def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> 
         "chord_angle": chord,
         "tip_position": L * chord,
         "tip_deflection": -np.sin(theta0) * X + np.cos(theta0) * Y,
-        "root_moment": fe.outputs["root_moment"][1:] @ e,
+        "root_moment": (model.root_moment @ e) / np.cos(theta0),
         "tip_x": c * X - s * Y,
         "tip_y": s * X + c * Y,
     }
@@ -261,24 +486,22 @@ def equations_of_motion(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, ta
     Returns
     -------
     M : ndarray, shape (n_dof, n_dof)
-        Configuration-dependent mass matrix (``M[0, 0] = I_O + eᵀDe``).
+        Configuration-dependent mass matrix ``∫ ρA Jᵀ J`` (+ hub, tip).
     f : ndarray, shape (n_dof,)
-        Generalised forces: torque, damping, stiffness, centrifugal and Coriolis.
+        Generalised forces: torque, damping, bending, centrifugal and Coriolis (``f = Q τ − C q̇ +
+        ∂T/∂q − ∂V/∂q − Ṁ q̇``).
     """
     fe = model.fe
-    D = model.D
-    e, ed, w = q[1:], qd[1:], qd[0]
-    M = fe.M.toarray()
-    De = D @ e
-    M[0, 0] += e @ De
-    f = fe.B * tau - fe.K @ q
+    if not _slopes_in_range(model.shapes[model.n_points:2 * model.n_points] @ q[1:]):
+        raise ValueError(f"q: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range")
+    d = _dense_terms(model, q[1:], qd[1:], qd[0])
+    f = -d["inertia_force"]
+    f[0] += tau
+    f[1 + model.root] += tau / d["root_cos"]
+    f[1:] -= d["bending"]
     if fe.C is not None:
         f = f - fe.C @ qd
-    f[0] -= 2 * w * (De @ ed)
-    f[1:] += w * w * De
-    return M, f
-
-
+    return d["M"], f
 @dataclass(frozen=True, eq=False)
 class NonlinearResult(SimulationResult):
     """A nonlinear run: :class:`flexctrl.SimulationResult` plus its checks.
@@ -290,7 +513,7 @@ class NonlinearResult(SimulationResult):
     Attributes
     ----------
     momentum : ndarray, shape (n_t,)
-        Angular momentum about the hub from the states, ``(I_O + eᵀDe) φ̇ + M_cᵀ ė`` [N m s].
+        Angular momentum about the hub from the states, ``p_φ = ∂T/∂φ̇`` [N m s].
     impulse : ndarray, shape (n_t,)
         ``∫₀ᵗ τ dt`` of the held torque [N m s].
     hub_rate : ndarray, shape (n_t,)
@@ -300,7 +523,7 @@ class NonlinearResult(SimulationResult):
     linearity : mapping or None
         :func:`linearity_verdict` against the linear model under the same input and scheme
         (``peak_rate_rad_s``: the largest rotation rate of the arm as a whole, angular momentum
-        over the current inertia ``I_O + eᵀDe``; smooth, unlike the shaft rate).
+        over the arm's current inertia about the hub; smooth, unlike the shaft rate).
     linear : mapping of str to ndarray or None
         That linear run's outputs.
     """
@@ -378,56 +601,75 @@ class NonlinearStepper:
     dt : float
         Step [s].
     linear : bool
-        Drop the quadratic terms (``D = 0``): the linear FE model under the same scheme.
+        The linear FE model (``M, C, K, B`` at rest) under the same scheme instead.
     q0, qd0 : array_like, shape (n_dof,), optional
         Initial coordinates and rates (default rest).
     max_iterations : int
         Newton iterations per step before :class:`NewtonError`.
+    rtol : float
+        Newton's tolerance on the elastic momentum residual, relative to the momenta in play (the φ row
+        is solved exactly whatever it is).
     """
 
     def __init__(self, model: NonlinearModel, dt: float, *, linear: bool = False,
-                 q0: np.ndarray | None = None, qd0: np.ndarray | None = None, max_iterations: int = 25) -> None:
+                 q0: np.ndarray | None = None, qd0: np.ndarray | None = None, max_iterations: int = 25,
+                 rtol: float = 1e-8) -> None:
         fe = model.fe
         if fe.C is None:
             raise ValueError("nonlinear model: modal damping ([damping] modal_ratio) is defined on the linear "
                              "modes; expected rayleigh damping or none")
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r}: expected a finite time > 0 [s]")
+        if not (isinstance(rtol, (int, float)) and 0 < rtol < 1):
+            raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance in (0, 1)")
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
-        h = self.h
-        M, C, K = fe.M.toarray(), fe.C.toarray(), fe.K.toarray()
-        n_e = fe.n_dof - 1
-        D = np.zeros((n_e, n_e)) if linear else model.D.toarray()
-        A0 = (2 / h) * M[1:, 1:] + C[1:, 1:] + (h / 2) * K[1:, 1:]
-        delta, Psi = la.eigh(D, A0)
-        self.Psi, self.delta = Psi, delta
-        self.D = sp.csr_array(D)
-        self.P1 = 2 * (Psi.T @ ((2 / h) * M[1:, 1:] + C[1:, 1:]) @ Psi) - np.eye(n_e)
-        self.P2 = 2 * (Psi.T @ M[1:, 1:] @ Psi)
-        self.m_plus = Psi.T @ (M[1:, 0] + (h / 2) * C[1:, 0])
-        self.m_minus = Psi.T @ (M[1:, 0] - (h / 2) * C[1:, 0])
-        self.m = Psi.T @ M[1:, 0]
-        self.c_tilde = Psi.T @ C[1:, 0]
-        self.b_tilde = h * (Psi.T @ fe.B[1:])
-        self.B0 = float(fe.B[0])
-        self.J0 = M[0, 0] + (h / 2) * C[0, 0]
-        self.C00 = C[0, 0]
-        self.damped = bool(np.any(C))
-        q0 = np.zeros(fe.n_dof) if q0 is None else np.asarray(q0, dtype=float)
-        qd0 = np.zeros(fe.n_dof) if qd0 is None else np.asarray(qd0, dtype=float)
-        for name, v in (("q0", q0), ("qd0", qd0)):
-            if v.shape != (fe.n_dof,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"{name} has shape {v.shape}: expected {fe.n_dof} finite values (n_dof)")
-        to_xi = Psi.T @ A0  # Ψ⁻¹ = Ψᵀ A₀
+        self.rtol = float(rtol)
+        n = fe.n_dof
+        q0 = np.zeros(n) if q0 is None else np.asarray(q0, dtype=float)
+        qd0 = np.zeros(n) if qd0 is None else np.asarray(qd0, dtype=float)
+        for name, value in (("q0", q0), ("qd0", qd0)):
+            if value.shape != (n,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} has shape {value.shape}: expected {n} finite values (n_dof)")
+        self.C = fe.C.toarray()
+        self.damped = bool(np.any(self.C))
+        self.q, self.qd = q0.copy(), qd0.copy()
         self.t = 0.0
-        self.phi, self.omega, self.omega_prev = float(q0[0]), float(qd0[0]), float(qd0[0])
-        self.xi, self.xid = to_xi @ q0[1:], to_xi @ qd0[1:]
-        self.p = float((M[0, 0] + q0[1:] @ (D @ q0[1:])) * qd0[0] + M[0, 1:] @ qd0[1:])
         self.iterations = 0
+        self.factorisations = 0
+        h = self.h
+        if linear:
+            self._A = spla.splu(((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc())
+            self.p = fe.M @ self.qd
+            return
+        try:
+            kin = _Kinematics(model, self.q[1:], self.qd[1:])
+        except FloatingPointError:
+            raise ValueError(f"q0: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range") from None
+        p_e, force = kin.finish(self.qd[0])
+        self.p = np.concatenate([[kin.inertia * self.qd[0] + kin.offset], p_e])
+        self.F = -(self.C @ self.qd)
+        self.F[1:] += force
+        self.root_cos = kin.c0
+        # predictor: the linear model's step from the present state plus the nonlinear model's last
+        # departure from it (the top modes the step rings are near-linear; the departure is smooth)
+        self._A = spla.splu(((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc())
+        self._departure = np.zeros(n - 1)
+        self._lu, self._age = None, 0
 
     def _fail(self, what: str, residual: float) -> NewtonError:
-        return NewtonError(f"nonlinear step at t = {self.t:.6g} s: {what} (momentum residual {residual:.3g} N m s); "
-                           f"use a smaller --dt (now {self.h:g} s)")
+        return NewtonError(f"nonlinear step at t = {self.t:.6g} s: Newton did not converge ({what}; momentum "
+                           f"residual {residual:.3g} N m s); use a smaller --dt (now {self.h:g} s)")
+
+    def _factor(self, e: np.ndarray, ed: np.ndarray, w: float) -> None:
+        """Newton's matrix on the elastic rows, φ condensed (its row is solved exactly)."""
+        h = self.h
+        d = _dense_terms(self.model, e, ed, w)
+        J = (2 / h) * d["M"] + self.C
+        J[1:, 1:] += (h / 2) * (d["K_t"] - w * w * self.model.spin_stiffness.toarray())
+        S = J[1:, 1:] - np.outer(J[1:, 0], J[0, 1:]) / J[0, 0]
+        self._lu = la.lu_factor(S, check_finite=False)
+        self._age = 0
+        self.factorisations += 1
 
     def run(self, tau: np.ndarray, record: bool = True) -> tuple[np.ndarray, ...] | None:
         """Advance one step per held torque.
@@ -442,92 +684,129 @@ class NonlinearStepper:
         Returns
         -------
         phi, omega : ndarray, shape (n_steps,)
-        xi, xid : ndarray, shape (n_steps, n_e)
-            Diagonalised elastic coordinates and rates (``e = Ψ ξ``).
+            Frame angle [rad] and rate [rad/s].
+        e, ed : ndarray, shape (n_steps, n_e)
+            Elastic coordinates and rates.
         p : ndarray, shape (n_steps,)
             Angular momentum about the hub [N m s]; all None without ``record``.
 
         Raises
         ------
         NewtonError
-            Newton did not converge, or the state stopped being finite.
+            Newton did not converge, the iterate left the model's range, or the state stopped being finite.
         """
         tau = np.asarray(tau, dtype=float)
         n = tau.size
-        n_e = self.xi.size
+        n_e = self.q.size - 1
         if record:
             phis, omegas, ps = np.empty(n), np.empty(n), np.empty(n)
-            xis, xids = np.empty((n, n_e)), np.empty((n, n_e))
-        h, hh, two_h = self.h, self.h / 2, 2 / self.h
-        P1, P2, delta, m_plus, m_minus, b_tilde = self.P1, self.P2, self.delta, self.m_plus, self.m_minus, self.b_tilde
-        J0, c_tilde, C00, damped, linear, B0 = self.J0, self.c_tilde, self.C00, self.damped, self.linear, self.B0
-        hd = hh * delta
-        mm = two_h * (m_plus @ m_plus)
-        phi, omega, omega_prev, xi, xid, p = self.phi, self.omega, self.omega_prev, self.xi, self.xid, self.p
-        iterations = 0
-        max_it = self.max_iterations
+            es, eds = np.empty((n, n_e)), np.empty((n, n_e))
+        step = self._step_linear if self.linear else self._step
         for k in range(n):
-            tk = tau[k]
-            z = P1 @ xi + P2 @ xid + b_tilde * tk + m_minus * omega
-            known = p + h * B0 * tk
-            if damped:
-                known -= hh * (C00 * omega + c_tilde @ xid)
-            target = known + m_plus @ (two_h * xi + xid)
-            if linear:
-                w = (target - two_h * (m_plus @ z)) / (J0 - mm)
-                xn = z - m_plus * w
-                iterations += 1
-            else:
-                z += (omega * omega) * (hd * xi)
-                w = 2 * omega - omega_prev  # linear extrapolation: O(h²) from the root
-                for it in range(max_it):
-                    den = 1 - (w * w) * hd
-                    xn = (z - m_plus * w) / den
-                    dx = delta * xn
-                    J = J0 + dx @ xn
-                    elastic = two_h * (m_plus @ xn)
-                    F = J * w + elastic - target
-                    dxi = (h * w * dx - m_plus) / den
-                    Fp = J + 2 * w * (dx @ dxi) + two_h * (m_plus @ dxi)
-                    step = F / Fp
-                    w -= step
-                    # quadratic convergence: after a relative step of 1e-8 the iterate is at round-off;
-                    # a residual at round-off of its terms is converged whatever the step
-                    if abs(step) <= 1e-8 * (abs(w) + abs(omega)) or abs(F) <= 1e-14 * (
-                            abs(J * w) + abs(elastic) + abs(target)):
-                        break
-                else:
-                    self.t += k * h
-                    raise self._fail(f"Newton did not converge in {max_it} iterations", abs(F))
-                iterations += it + 1
-                den = 1 - (w * w) * hd
-                if not (math.isfinite(w) and den.min() > 0.5):
-                    self.t += k * h
-                    raise self._fail("the implicit step has no nearby solution", abs(F) if math.isfinite(F) else math.inf)
-                xn = (z - m_plus * w) / den
-            xid = two_h * (xn - xi) - xid
-            xi = xn
-            phi += hh * (omega + w)
-            omega_prev, omega = omega, w
-            p = known
-            if damped:
-                p -= hh * (C00 * w + c_tilde @ xid)
+            step(float(tau[k]))
+            if not (math.isfinite(self.q[0]) and np.all(np.isfinite(self.q))):
+                raise self._fail("the state is not finite", math.inf)
+            self.t += self.h
             if record:
-                phis[k], omegas[k], ps[k] = phi, w, p
-                xis[k], xids[k] = xi, xid
-        if not math.isfinite(phi) or not np.all(np.isfinite(xi)):
-            raise self._fail("the state is not finite", math.inf)
-        self.t += n * h
-        self.phi, self.omega, self.omega_prev, self.xi, self.xid, self.p = phi, omega, omega_prev, xi, xid, p
-        self.iterations += iterations
-        return (phis, omegas, xis, xids, ps) if record else None
+                phis[k], omegas[k], ps[k] = self.q[0], self.qd[0], self.p[0]
+                es[k], eds[k] = self.q[1:], self.qd[1:]
+        return (phis, omegas, es, eds, ps) if record else None
+
+    def _linear_step(self, tau: float) -> np.ndarray:
+        """The linear FE model's trapezoidal step from the present state: ``q_{n+1}``."""
+        fe, h = self.model.fe, self.h
+        q0, qd0 = self.q, self.qd
+        # solved for the increment: its round-off is relative to the step, not to the (large) angle
+        return q0 + self._A.solve(2 * (fe.M @ qd0) - h * (fe.K @ q0) + h * tau * fe.B)
+
+    def _step_linear(self, tau: float) -> None:
+        h = self.h
+        q0, qd0 = self.q, self.qd
+        q1 = self._linear_step(tau)
+        self.qd = (2 / h) * (q1 - q0) - qd0
+        self.q = q1
+        self.p = self.model.fe.M @ self.qd
+        self.iterations += 1
+
+    def _step(self, tau: float) -> None:
+        m, C, damped = self.model, self.C, self.damped
+        h, hh, two_h = self.h, self.h / 2, 2 / self.h
+        e0, ed0, w0 = self.q[1:], self.qd[1:], self.qd[0]
+        known = self.p + hh * self.F
+        known[0] += h * tau
+        known[1 + m.root] += hh * tau / self.root_cos
+        e_linear = self._linear_step(tau)[1:]
+        e1 = e_linear + self._departure
+        C00, C0e = C[0, 0], C[0, 1:]
+        previous = math.inf
+        self._age += 1
+        if self._age > _REFACTOR_AGE:
+            self._lu = None
+        for it in range(self.max_iterations):
+            ed1 = two_h * (e1 - e0) - ed0
+            try:
+                kin = _Kinematics(m, e1, ed1)
+            except FloatingPointError:
+                raise NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
+                                  f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the "
+                                  f"motion is too violent or the step diverged; use a smaller --dt (now {self.h:g} s) "
+                                  f"or less torque") from None
+            # the φ row, linear in the new rate: solved exactly, so p_φ is ∫ τ dt to round-off
+            w1 = (known[0] - kin.offset - (hh * (C0e @ ed1) if damped else 0.0)) / (kin.inertia + hh * C00)
+            p_e, force = kin.finish(w1)
+            F_e = force - (C[1:, 0] * w1 + C[1:, 1:] @ ed1) if damped else force
+            R = p_e - hh * F_e - known[1:]
+            R[m.root] -= hh * tau / kin.c0
+            size = float(np.abs(R).max())
+            if size <= self.rtol * (float(np.abs(p_e).max()) + float(np.abs(known[1:]).max()) + h * abs(tau)) \
+                    or size == 0.0:
+                break
+            if self._lu is None or size > _REFACTOR * previous:
+                self._factor(e1, ed1, w1)
+            previous = size
+            e1 = e1 - la.lu_solve(self._lu, R, check_finite=False)
+        else:
+            raise self._fail(f"{self.max_iterations} iterations", previous)
+        self.iterations += it + 1
+        self._departure = e1 - e_linear
+        phi1 = self.q[0] + hh * (w0 + w1)
+        self.q = np.concatenate([[phi1], e1])
+        self.qd = np.concatenate([[w1], ed1])
+        self.p = np.concatenate([[kin.inertia * w1 + kin.offset], p_e])
+        self.F = np.concatenate([[-(C00 * w1 + C0e @ ed1) if damped else 0.0], F_e])
+        self.root_cos = kin.c0
 
 
-def _energies(model: NonlinearModel, D: sp.csr_array, phi, omega, e, ed, u_held, shaft):
+def _hub_momentum(model: NonlinearModel, omega: np.ndarray, e: np.ndarray, ed: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Angular momentum about the hub from the states, and the arm's current inertia; ``e`` (n_e, n_t)."""
+    arm = model.fe.arm
+    n = model.n_points
+    Y, Yd = (model.shapes[:2 * n] @ e).T, (model.shapes[:2 * n] @ ed).T
+    v, vp, vd, vpd = Y[:, :n], Y[:, n:], Yd[:, :n], Yd[:, n:]
+    c = np.sqrt(np.clip(1 - vp * vp, 1e-300, None))
+    (u, ud), (uL, _) = _integrate(model, np.stack([c - 1, -vp * vpd / c]))
+    X = model.s + u
+    c0, cL = np.sqrt(1 - e[model.root] ** 2), np.sqrt(1 - e[model.tip] ** 2)
+    inertia = ((X * X + v * v) @ model.mass + arm.tip_mass * (arm.length + uL) ** 2
+               + arm.hub_inertia + arm.tip_inertia)
+    offset = ((X * vd - v * ud) @ model.mass + arm.hub_inertia * ed[model.root] / c0
+              + arm.tip_inertia * ed[model.tip] / cL)
+    return inertia * omega + offset, inertia
+
+
+def _energies(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, u_held, shaft, linear: bool):
     fe = model.fe
-    qd = np.vstack([omega, ed])
-    kinetic = 0.5 * np.sum(qd * (fe.M @ qd), axis=0) + 0.5 * omega**2 * _quadratic(D, e)
-    strain = 0.5 * _quadratic(fe.K[1:, 1:], e)
+    if linear:
+        kinetic = 0.5 * np.sum(qd * (fe.M @ qd), axis=0)
+        strain = 0.5 * np.sum(q * (fe.K @ q), axis=0)
+    else:
+        kinetic, strain = np.empty(q.shape[1]), np.empty(q.shape[1])
+        for k in range(q.shape[1]):
+            kin = _Kinematics(model, q[1:, k], qd[1:, k])
+            p_e, _ = kin.finish(qd[0, k])
+            kinetic[k] = 0.5 * ((kin.inertia * qd[0, k] + kin.offset) * qd[0, k] + p_e @ qd[1:, k])
+            strain[k] = kin.strain_energy()
     work = np.concatenate([[0.0], np.cumsum(u_held[:-1] * np.diff(shaft))])
     return {"kinetic": kinetic, "strain": strain, "work": work,
             "dissipated": work - (kinetic + strain) + (kinetic[0] + strain[0])}
@@ -547,6 +826,7 @@ def simulate_nonlinear(
     states: bool = False,
     energy: bool = False,
     progress: bool = False,
+    rtol: float = 1e-8,
 ) -> NonlinearResult:
     """Simulate the geometrically nonlinear arm under a hub torque.
 
@@ -572,6 +852,8 @@ def simulate_nonlinear(
         Also return kinetic and strain energy, the torque's work and the balance ``dissipated``.
     progress : bool
         Progress to stderr.
+    rtol : float
+        Newton's relative tolerance (:class:`NonlinearStepper`).
 
     Returns
     -------
@@ -593,38 +875,37 @@ def simulate_nonlinear(
     h = float(t[1] - t[0])
     u = sample_torque(torque, t, rule="interval")
     start = time.perf_counter()
-    stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0)
+    stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0, rtol=rtol)
     tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
-    pieces = [(np.array([stepper.phi]), np.array([stepper.omega]), stepper.xi[None, :], stepper.xid[None, :],
-               np.array([stepper.p]))]
+    pieces = [(stepper.q[:1], stepper.qd[:1], stepper.q[None, 1:], stepper.qd[None, 1:], stepper.p[:1])]
     for s in range(0, u.size - 1, chunk):
         pieces.append(stepper.run(u[s:min(s + chunk, u.size - 1)]))
         tick(min(s + chunk, u.size - 1))
     phi, omega = np.concatenate([p[0] for p in pieces]), np.concatenate([p[1] for p in pieces])
     p_carried = np.concatenate([p[4] for p in pieces])
-    e = stepper.Psi @ np.concatenate([p[2] for p in pieces]).T
-    ed = stepper.Psi @ np.concatenate([p[3] for p in pieces]).T
+    e = np.concatenate([p[2] for p in pieces]).T
+    ed = np.concatenate([p[3] for p in pieces]).T
     wall = time.perf_counter() - start
     fe = nl.fe
     if linear:
         q = np.vstack([phi, e])
         y_all = dict(zip(OUTPUTS, fe.output_matrix() @ q))
         c, s_ = np.cos(phi), np.sin(phi)
-        X, Y = fe.arm.length + 0 * phi, nl.tip_offset @ e
-        y_all |= {"tip_x": c * X - s_ * Y, "tip_y": s_ * X + c * Y}
+        y_all |= {"tip_x": fe.arm.length * c, "tip_y": fe.arm.length * s_}  # chord frame: v(L) = 0
+        slope = float(np.max(np.abs(e[nl.slopes]))) if nl.slopes.size else 0.0
+        if slope > SLOPE_REFUSED:  # the linear model has no range, but a diverged run is reported as one
+            k = int(np.argmax(np.max(np.abs(e[nl.slopes]), axis=0) > SLOPE_REFUSED))
+            raise NewtonError(f"linear run left the range of small slopes at t = {t[k]:.6g} s: elastic slope "
+                              f"{slope:.3g} (expected below {SLOPE_REFUSED:g}): the motion is too violent or "
+                              f"diverged; use a smaller --dt (now {h:g} s) or less torque")
+        momentum = np.asarray(fe.M[[0]] @ np.vstack([omega, ed])).ravel()
+        inertia = np.full(phi.size, fe.M[0, 0])
     else:
         y_all = nonlinear_outputs(nl, phi, e)
-    slope = float(np.max(np.abs(e[nl.slopes]))) if nl.slopes.size else 0.0
-    if slope > SLOPE_REFUSED:
-        k = int(np.argmax(np.max(np.abs(e[nl.slopes]), axis=0) > SLOPE_REFUSED))
-        raise NewtonError(f"nonlinear run left the model's range at t = {t[k]:.6g} s: elastic slope {slope:.3g} rad "
-                          f"(the model keeps terms to second order in the deflection; expected below "
-                          f"{SLOPE_REFUSED:g} rad): the motion is too violent or diverged; use a smaller --dt "
-                          f"(now {h:g} s) or less torque")
-    hub_rate = omega + nl.root_slope @ ed
-    inertia = fe.M[0, 0] + _quadratic(stepper.D, e)
-    momentum = inertia * omega + np.asarray(fe.M[[0], 1:] @ ed).ravel()
+        slope = float(np.arcsin(np.max(np.abs(e[nl.slopes])))) if nl.slopes.size else 0.0
+        momentum, inertia = _hub_momentum(nl, omega, e, ed)
+    hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2) if not linear else omega + ed[nl.root]
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
     verdict = linear_y = None
     if linearity and not linear:
@@ -633,7 +914,8 @@ def simulate_nonlinear(
         verdict = MappingProxyType(linearity_verdict(y_all, lin.y, float(np.max(np.abs(p_carried / inertia))), slope))
     energies = None
     if energy:
-        energies = MappingProxyType(_energies(nl, stepper.D, phi, omega, e, ed, u, y_all["hub_angle"]))
+        energies = MappingProxyType(_energies(nl, np.vstack([phi, e]), np.vstack([omega, ed]), u,
+                                              y_all["hub_angle"], linear))
     return NonlinearResult(
         t=t,
         u=u,
@@ -730,8 +1012,7 @@ class ClosedLoopPlant:
         self.u = 0.0
 
     def _state(self) -> tuple[np.ndarray, np.ndarray]:
-        st = self.stepper
-        return (np.concatenate([[st.phi], st.Psi @ st.xi]), np.concatenate([[st.omega], st.Psi @ st.xid]))
+        return self.stepper.q, self.stepper.qd
 
     def output(self) -> np.ndarray:
         """Every row now (accelerations under the torque held before now)."""
@@ -769,7 +1050,7 @@ class ClosedLoopPlant:
             self.u = u_hist[s] = float(decide(s, reading))
             pieces.append(self.stepper.run(np.full(n_steps, self.u)))
         phi = np.concatenate([p[0] for p in pieces])
-        e = self.stepper.Psi @ np.concatenate([p[2] for p in pieces]).T
+        e = np.concatenate([p[2] for p in pieces]).T
         y = np.empty((len(self.names), phi.size))
         exact = nonlinear_outputs(self.nl, phi, e)
         y[:n_out] = [exact[n] for n in self.names[:n_out]]
@@ -777,10 +1058,6 @@ class ClosedLoopPlant:
         L = self.nl.fe.arm.length
         #: the inertial tip after each step, with the start: columns the linear loop does not have
         self.tip = {name: np.concatenate([[start], exact[name]]) for name, start in (("tip_x", L), ("tip_y", 0.0))}
-        slope = float(np.max(np.abs(e[self.nl.slopes]))) if self.nl.slopes.size else 0.0
-        if slope > SLOPE_REFUSED:
-            raise NewtonError(f"nonlinear closed loop left the model's range: elastic slope {slope:.3g} rad "
-                              f"(expected below {SLOPE_REFUSED:g} rad); use a smaller dt or less torque")
         return y, None, u_hist
 
     def held_outputs(self, y: np.ndarray, free, u_hist, n_steps: int) -> np.ndarray:
@@ -819,9 +1096,8 @@ def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None 
     if isinstance(spin, bool) or not isinstance(spin, (int, float, np.floating)) or not math.isfinite(spin) or spin < 0:
         raise ValueError(f"spin = {spin!r}: expected a finite hub rate >= 0 [rad/s]")
     arm = model.arm if isinstance(model, FEModel) else model
-    nl = _quadratic_terms(assemble(dataclasses.replace(arm, frame="tangent")))
-    fe = nl.fe
-    K = fe.K[1:, 1:] - spin**2 * nl.D
+    fe = assemble(dataclasses.replace(arm, frame="tangent"))
+    K = fe.K[1:, 1:] - spin**2 * _spin_stiffness(fe)
     lam = la.eigh(K.toarray(), fe.M[1:, 1:].toarray(), eigvals_only=True)
     if lam[0] <= 0:
         raise ValueError(f"spin = {spin!r}: the arm has no stable in-plane equilibrium at this rate "

@@ -208,7 +208,7 @@ def _linearity_html(summary: dict, stage: Path) -> str:
                   f"(peak rate {_fmt(s['first_invalid_rate_rad_s'])} rad/s)")
     return (f"<h2>Large motion: where the linear model stops being true</h2><p>The arm ({s['elements']} elements) "
             f"spun up from rest by a torque held for 1 s, on the linear FE model and on the geometrically nonlinear "
-            f"one (floating frame with foreshortening and centrifugal stiffening, same scheme); the difference of "
+            f"one (floating frame, exact inextensible kinematics and whole energies, same scheme); the difference of "
             f"the two, relative to the peak, against a {_fmt(100 * s['limit'])} % limit: {html.escape(where)}. "
             f"{s['wall_time_s']:.1f} s.</p><table><tr><th>torque [N m]</th><th>peak rate [rad/s]</th>"
             f"<th>tip deflection off [%]</th><th>hub angle off [%]</th><th>linear valid</th></tr>{rows}</table>"

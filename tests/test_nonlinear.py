@@ -17,6 +17,7 @@ from flexctrl.cli import main
 from flexctrl.nonlinear import (
     LINEARITY_LIMIT,
     NewtonError,
+    NonlinearStepper,
     equations_of_motion,
     linearity_line,
     nonlinear_model,
@@ -82,7 +83,7 @@ def test_small_motion_difference_vanishes_with_the_torque():
     amps = np.array([0.01, 0.1, 1.0])
     rel = []
     for a in amps:
-        r = simulate_nonlinear(arm, TorqueProfile("bangbang", amplitude=a, duration=1.0), 1.5, 5e-4)
+        r = simulate_nonlinear(arm, TorqueProfile("bangbang", amplitude=a, duration=1.0), 1.5, 5e-4, rtol=1e-13)
         rel.append([r.linearity["tip_deflection_rel"], r.linearity["hub_angle_rel"]])
     rel = np.array(rel)
     slopes = np.diff(np.log(rel), axis=0) / np.diff(np.log(amps))[:, None]
@@ -92,8 +93,8 @@ def test_small_motion_difference_vanishes_with_the_torque():
 
 @pytest.mark.parametrize("arm", [paper_arm(32), stepped_arm("chord")], ids=["paper32", "stepped"])
 def test_angular_momentum_equals_torque_impulse_every_step(arm):
-    """φ is cyclic: (I_O + eᵀDe) φ̇ + M_cᵀ ė = ∫ τ dt exactly (to round-off) at every step."""
-    r = simulate_nonlinear(arm, SPIN_UP, 1.5, 1e-4, linearity=False)
+    """φ is cyclic: p_φ = ∂T/∂φ̇ (from the recorded states) equals ∫ τ dt to round-off at every step."""
+    r = simulate_nonlinear(arm, SPIN_UP, 1.5, 2.5e-4, linearity=False)
     assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
     assert r.y["hub_angle"][-1] > 4  # large motion: several radians
 
@@ -103,14 +104,15 @@ def test_energy_balance_converges_at_second_order():
     arm = paper_arm(8)
     ramped = TorqueProfile("trapezoid", amplitude=5.0, duration=1.0, ramp=0.2)
     errors = []
-    for dt in (4e-4, 2e-4, 1e-4):
-        E = simulate_nonlinear(arm, ramped, 1.5, dt, energy=True, linearity=False).energy
+    for dt in (8e-4, 4e-4, 2e-4):
+        E = simulate_nonlinear(arm, ramped, 1.5, dt, energy=True, linearity=False, rtol=1e-12).energy
         errors.append(np.abs(E["kinetic"] + E["strain"] - E["work"]).max() / E["work"][-1])
     orders = np.log2(np.array(errors[:-1]) / errors[1:])
     assert_allclose(orders, 2.0, atol=0.05)  # measured 2.001, 2.001
     assert errors[-1] < 1e-9
     E = simulate_nonlinear(arm, ramped, 1.5, 4e-4, energy=True, linear=True).energy
-    assert_allclose(E["kinetic"] + E["strain"], E["work"], rtol=0, atol=1e-12 * E["work"][-1])
+    # exact in exact arithmetic; 3750 solves at condition ~1e6 leave ~1e-11 (measured 1.3e-11)
+    assert_allclose(E["kinetic"] + E["strain"], E["work"], rtol=0, atol=1e-10 * E["work"][-1])
 
 
 @pytest.mark.parametrize("frame", ["chord", "tangent"])
@@ -145,18 +147,21 @@ def test_trapezoidal_steps_converge_to_an_independent_ode_solver():
     T = 0.5
     ref = solve_ivp(rhs, (0, T), np.zeros(2 * n), method="DOP853", rtol=1e-11, atol=1e-13).y[:, -1]
     errs = []
-    for dt in (2e-3, 1e-3):
+    for dt in (5e-4, 2.5e-4):  # the 4-element mesh's top mode is resolved from here (at 1e-3 it is not)
         r = simulate_nonlinear(nl, TorqueProfile("pulse", amplitude=tau, duration=10.0), T, dt, states=True,
-                               linearity=False)
+                               linearity=False, rtol=1e-13)
         errs.append(np.abs(r.q[:, -1] - ref[:n]).max())
     assert errs[1] < 1e-3
     assert_allclose(np.log2(errs[0] / errs[1]), 2.0, atol=0.15)
-    # the continuous equations conserve energy: E(T) = τ (shaft angle at T)
-    fe = nl.fe
+    # the continuous equations conserve energy: E(T) = τ (shaft angle at T), with the exact bending
+    # energy ½ ∫ EI κ², κ = v''/√(1 − v'²), and the shaft angle φ + asin v'(0), written out here again
     q, v = ref[:n], ref[n:]
     M, _ = equations_of_motion(nl, q, v, 0.0)
-    energy = 0.5 * v @ M @ v + 0.5 * q @ fe.K.toarray() @ q
-    assert_allclose(energy, tau * (fe.B @ q), rtol=1e-8)
+    k = nl.n_points
+    slope, curvature = nl.shapes[k:2 * k] @ q[1:], nl.shapes[2 * k:] @ q[1:]
+    bending = 0.5 * nl.bending @ (curvature**2 / (1 - slope**2))
+    energy = 0.5 * v @ M @ v + bending
+    assert_allclose(energy, tau * (q[0] + np.arcsin(q[1 + nl.root])), rtol=1e-8)
 
 
 def test_spin_up_converges_in_dt_and_mesh():
@@ -227,13 +232,16 @@ def test_linearity_verdict_flips_as_torque_grows():
 
 
 def test_newton_failure_names_time_residual_and_remedy():
-    with pytest.raises(NewtonError, match=r"at t = 0\.\d+ s: Newton did not converge .*residual .*smaller --dt"):
-        simulate_nonlinear(paper_arm(4), TorqueProfile("pulse", amplitude=1e4, duration=1.0), 1.0, 1e-2)
+    """A step Newton cannot finish in its iterations: the time, the residual and the remedy."""
+    stepper = NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-2, max_iterations=1)
+    with pytest.raises(NewtonError, match=r"at t = \d[\d.e+-]* s: Newton did not converge .*residual .*smaller --dt"):
+        stepper.run(np.full(100, 50.0))
 
 
-def test_a_run_outside_the_model_is_refused():
-    with pytest.raises(NewtonError, match=r"left the model's range at t = .* elastic slope"):
-        simulate_nonlinear(paper_arm(4), TorqueProfile("pulse", amplitude=1e5, duration=1.0), 0.1, 1e-2)
+@pytest.mark.parametrize("amplitude", [1e4, 1e5])
+def test_a_run_outside_the_model_is_refused(amplitude):
+    with pytest.raises(NewtonError, match=r"left the model's range at t = .* elastic slope .*smaller --dt"):
+        simulate_nonlinear(paper_arm(4), TorqueProfile("pulse", amplitude=amplitude, duration=1.0), 0.1, 1e-2)
 
 
 @pytest.mark.parametrize("spin", [-1.0, float("nan"), float("inf"), True, "5"])
@@ -334,7 +342,7 @@ def test_newton_failure_cli_is_one_line_exit_2_and_writes_nothing(capsys, tmp_pa
     code, out, err = _cli(capsys, "simulate", str(model), "--nonlinear", "--json", "--elements", "4",
                           "--out", str(tmp_path / "out"))
     assert code == 2 and out == ""
-    assert err.count("\n") == 1 and "Newton did not converge" in err and "use a smaller --dt" in err
+    assert err.count("\n") == 1 and "left the model's range" in err and "use a smaller --dt" in err
     assert not (tmp_path / "out").exists()
 
 
