@@ -181,7 +181,7 @@ def test_spin_up_converges_in_dt_and_mesh():
     assert np.log2(m1 / m2) > 3.0  # measured 3.6
 
 
-def test_frames_agree_to_the_neglected_order():
+def test_chord_and_tangent_files_give_the_same_run():
     """Chord- and tangent-frame model files give the same nonlinear run (the referee uses the chord frame)."""
     runs = [simulate_nonlinear(stepped_arm(frame), SPIN_UP, 1.0, 2e-4, linearity=False) for frame in ("chord", "tangent")]
     for name in ("tip_x", "tip_y", "hub_angle", "tip_deflection"):
@@ -357,3 +357,37 @@ def test_linearity_study_finds_where_the_linear_model_stops(tmp_path):
     assert_allclose(study["peak_rate_rad_s"][0], 0.05 / assemble(paper_arm(4)).hub_axis_inertia, rtol=1e-3)
     assert_allclose(np.log10(study["tip_deflection_rel"][1] / study["tip_deflection_rel"][0]), 2.0, atol=0.05)
     assert plot_linearity(study, tmp_path / "linearity.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("bend", [0.3, 1.0])
+def test_a_circular_arc_has_the_exact_chord_energy_and_moment(bend):
+    """Kinematics against plane geometry: a uniform arc of curvature κ (turning ``bend`` = κL in all).
+
+    In the chord frame the arc's slope is θ(s) = κ(s − L/2), so v = (cos(κL/2) − cos(κ(s − L/2)))/κ
+    and v' = sin θ at the nodes.  Circle geometry: the tip sits at the chord length 2 sin(κL/2)/κ,
+    sin(κL/2) × that from the hub tangent; the bending energy is ½ EI κ² L and the root moment EI κ.
+    The Hermite interpolation of v converges to them at the mesh's rates.
+    """
+    errors = []
+    for elements in (4, 8, 16):
+        nl = nonlinear_model(paper_arm(elements))
+        L, EI = nl.fe.arm.length, nl.fe.arm.segments[0].EI
+        kappa = bend / L
+        x = nl.fe.x_nodes
+        nodal = {**{f"v_{i}": (np.cos(bend / 2) - np.cos(kappa * (xi - L / 2))) / kappa for i, xi in enumerate(x)},
+                 **{f"theta_{i}": np.sin(kappa * (xi - L / 2)) for i, xi in enumerate(x)}}
+        e = np.array([nodal[name] for name in nl.fe.dof_names[1:]])
+        y = nonlinear_outputs(nl, np.zeros(1), e[:, None])
+        chord = 2 * np.sin(bend / 2) / kappa
+        k = nl.n_points
+        slope, curvature = nl.shapes[k:2 * k] @ e, nl.shapes[2 * k:] @ e
+        energy = 0.5 * nl.bending @ (curvature**2 / (1 - slope**2))
+        errors.append([abs(y["tip_x"][0] - chord) / L, abs(y["tip_deflection"][0] - np.sin(bend / 2) * chord) / L,
+                       abs(energy / (0.5 * EI * kappa**2 * L) - 1), abs(y["root_moment"][0] / (EI * kappa) - 1)])
+    errors = np.array(errors)
+    orders = np.log2(errors[1] / errors[2])
+    # tip and energy are integrals of the interpolant: h⁴ (measured 4.00); the root moment is v'' at a point: h²
+    assert_allclose(errors[-1, :3], 0.0, atol=1e-7)  # measured 2.2e-8 at κL = 1
+    assert_allclose(orders[:3], 4.0, atol=0.1)
+    assert_allclose(errors[-1, 3], 0.0, atol=1e-3)  # measured 3.3e-4
+    assert_allclose(orders[3], 2.0, atol=0.1)
