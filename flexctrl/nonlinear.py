@@ -63,8 +63,13 @@ angular momentum about the hub equals ``∫ τ dt`` at every step to round-off.
 For linear systems the rule conserves energy exactly; here energy balances
 the torque's work to ``O(h²)``.  Newton runs on the elastic rows (φ
 eliminated) with the Jacobian ``(2/h) M(q) + C + (h/2) K_t(q) − (h/2) φ̇² D``
-condensed on φ, factored at the first step and again whenever an iteration
-contracts by less than a factor 10 (modified Newton).
+condensed on φ (modified Newton: refactored when an iteration contracts by
+less than a factor 10, and every 100 steps), started from the linear model's
+step plus the nonlinear run's last departure from it (the top modes a torque
+step rings are near-linear, the departure is smooth).  Measured on the
+paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.0 iterations per step, about
+0.3 ms per step in numpy (the cost is the per-call overhead of a few dozen
+array operations per iteration, not arithmetic).
 """
 
 from __future__ import annotations
@@ -118,7 +123,7 @@ SLOPE_REFUSED = 1.4
 #: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.
 _REFACTOR = 0.1
 #: ... and at the start of a step once its matrix is this many steps old.
-_REFACTOR_AGE = 10
+_REFACTOR_AGE = 100
 
 
 class NewtonError(ValueError):
@@ -135,8 +140,9 @@ class NonlinearModel:
     ----------
     fe : FEModel
         The linear model at rest in the chord frame (its ``M, C, K, B`` are the linearisation).
-    shapes : scipy.sparse.csr_array, shape (3 n_pts, n_e)
-        Rows giving ``v, v', v''`` at the points from ``e``; ``shapes_t`` its transpose.
+    shapes : scipy.sparse.csr_array or ndarray, shape (3 n_pts, n_e)
+        Rows giving ``v, v', v''`` at the points from ``e`` (dense on small meshes); ``shapes_t`` its
+        transpose.
     integral : ndarray, shape (n_pts + 1, n_pts), or None
         ``∫₀ˢ f ds`` at every point and (last row) to the tip, from ``f`` at the points (None on
         meshes too fine for a dense matrix: then a running sum does it).
@@ -162,8 +168,8 @@ class NonlinearModel:
     """
 
     fe: FEModel
-    shapes: sp.csr_array
-    shapes_t: sp.csr_array
+    shapes: sp.csr_array | np.ndarray
+    shapes_t: sp.csr_array | np.ndarray
     integral: np.ndarray | None
     s: np.ndarray
     mass: np.ndarray
@@ -229,8 +235,10 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
         blocks.append(sp.csr_array((values[keep], (rows[keep], cols[keep])), shape=(n_el * n_q, free.size)))
     dof = {name: i - 1 for i, name in enumerate(fe.dof_names)}
     shapes = sp.vstack(blocks).tocsr()
-    # ∫₀ˢ as one matrix: earlier elements whole (Gauss weights), the point's own element up to it
     n_pts = n_el * n_q
+    if n_pts <= _DENSE_INTEGRAL_POINTS:  # small: a dense product costs less than sparse dispatch, per step
+        shapes = shapes.toarray()
+    # ∫₀ˢ as one matrix: earlier elements whole (Gauss weights), the point's own element up to it
     element = np.repeat(np.arange(n_el), n_q)
     integral = None
     if n_pts <= _DENSE_INTEGRAL_POINTS:
@@ -243,7 +251,7 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     return NonlinearModel(
         fe=fe,
         shapes=shapes,
-        shapes_t=shapes.T.tocsr(),
+        shapes_t=np.ascontiguousarray(shapes.T) if isinstance(shapes, np.ndarray) else shapes.T.tocsr(),
         integral=integral,
         s=(x[:-1, None] + le[:, None] * xi).ravel(),
         mass=(rho_a[:, None] * le[:, None] * w).ravel(),
@@ -404,7 +412,7 @@ def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> 
     velocity-dependent inertia forces, dense (for Jacobians and the continuous equations)."""
     arm = m.fe.arm
     n = m.n_points
-    N, Nd, Ndd = (m.shapes[k * n:(k + 1) * n].toarray() for k in range(3))
+    N, Nd, Ndd = (np.asarray(sp.csr_array(m.shapes[k * n:(k + 1) * n]).todense()) for k in range(3))
     v, vp, vpp, vd, vpd = N @ e, Nd @ e, Ndd @ e, N @ ed, Nd @ ed
     c = np.sqrt(1 - vp * vp)
     (u, ud, udd), (uL, udL, uddL) = _integrate(m, np.stack([c - 1, -vp * vpd / c, -vpd * vpd / c**3]))
@@ -668,6 +676,7 @@ class NonlinearStepper:
         J[1:, 1:] += (h / 2) * (d["K_t"] - w * w * self.model.spin_stiffness.toarray())
         S = J[1:, 1:] - np.outer(J[1:, 0], J[0, 1:]) / J[0, 0]
         self._lu = la.lu_factor(S, check_finite=False)
+        self._getrs = la.get_lapack_funcs("getrs", (self._lu[0],))
         self._age = 0
         self.factorisations += 1
 
@@ -764,7 +773,7 @@ class NonlinearStepper:
             if self._lu is None or size > _REFACTOR * previous:
                 self._factor(e1, ed1, w1)
             previous = size
-            e1 = e1 - la.lu_solve(self._lu, R, check_finite=False)
+            e1 = e1 - self._getrs(*self._lu, R)[0]  # lu_solve without its per-call checks
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous)
         self.iterations += it + 1

@@ -171,14 +171,16 @@ def test_spin_up_converges_in_dt_and_mesh():
     orders drop (measured 0.1-1.3 in dt, ~0.5 in h for hub angle and tip deflection).
     """
     arm = paper_arm(8, hub_inertia=0.05)
-    runs = [simulate_nonlinear(arm, SPIN_UP, 1.5, dt, linearity=False).y["hub_angle"] for dt in (4e-4, 2e-4, 1e-4)]
+    # Newton converged far below the differences measured (the default 1e-8 moves the order by ~0.1)
+    runs = [simulate_nonlinear(arm, SPIN_UP, 1.5, dt, linearity=False, rtol=1e-12).y["hub_angle"]
+            for dt in (4e-4, 2e-4, 1e-4)]
     d1 = np.abs(runs[0] - runs[1][::2]).max()
     d2 = np.abs(runs[1][::2] - runs[2][::4]).max()
-    assert_allclose(np.log2(d1 / d2), 2.0, atol=0.1)  # measured 1.98
+    assert_allclose(np.log2(d1 / d2), 2.0, atol=0.1)  # measured 2.05
     meshes = [simulate_nonlinear(dataclasses.replace(arm, elements=n), SPIN_UP, 1.5, 1e-4, linearity=False)
               .y["hub_angle"] for n in (4, 8, 16)]
     m1, m2 = np.abs(meshes[0] - meshes[1]).max(), np.abs(meshes[1] - meshes[2]).max()
-    assert np.log2(m1 / m2) > 3.0  # measured 3.6
+    assert np.log2(m1 / m2) > 3.0  # measured 3.75
 
 
 def test_chord_and_tangent_files_give_the_same_run():
