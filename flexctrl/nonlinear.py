@@ -89,7 +89,7 @@ import scipy.sparse.linalg as spla
 from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
 from .fe import OUTPUTS, FEModel, _assemble_w, _mesh, assemble, scatter_elements
 from .model import Arm
-from .simulation import SimulationResult, _Progress, _zoh_free_mode, time_grid
+from .simulation import SimulationResult, _initial_conditions, _Progress, _zoh_free_mode, time_grid
 from .torque import TorqueProfile, sample_torque
 
 __all__ = [
@@ -633,11 +633,7 @@ class NonlinearStepper:
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
         self.rtol = float(rtol)
         n = fe.n_dof
-        q0 = np.zeros(n) if q0 is None else np.asarray(q0, dtype=float)
-        qd0 = np.zeros(n) if qd0 is None else np.asarray(qd0, dtype=float)
-        for name, value in (("q0", q0), ("qd0", qd0)):
-            if value.shape != (n,) or not np.all(np.isfinite(value)):
-                raise ValueError(f"{name} has shape {value.shape}: expected {n} finite values (n_dof)")
+        q0, qd0 = _initial_conditions(n, q0, qd0)
         self.C = fe.C.toarray()
         self.damped = bool(np.any(self.C))
         self.q, self.qd = q0.copy(), qd0.copy()

@@ -169,6 +169,16 @@ def initial_undershoot(y: np.ndarray) -> float:
     return float(y[start:stop].min())
 
 
+def _initial_conditions(n: int, q0, qd0) -> tuple[np.ndarray, np.ndarray]:
+    """``q0, qd0`` as arrays of ``n`` finite values (rest when None), or a clear refusal."""
+    q0 = np.zeros(n) if q0 is None else np.asarray(q0, dtype=float)
+    qd0 = np.zeros(n) if qd0 is None else np.asarray(qd0, dtype=float)
+    for name, v in (("q0", q0), ("qd0", qd0)):
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} has shape {v.shape}: expected {n} finite values (n_dof)")
+    return q0, qd0
+
+
 def time_grid(t_end: float, dt: float) -> np.ndarray:
     """Uniform grid from 0 to ``t_end`` with step at most ``dt``.
 
@@ -426,11 +436,7 @@ def simulate(
     if method not in ("auto", "modal", "physical"):
         raise ValueError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")
     n = fe.n_dof
-    q0 = np.zeros(n) if q0 is None else np.asarray(q0, dtype=float)
-    qd0 = np.zeros(n) if qd0 is None else np.asarray(qd0, dtype=float)
-    for name, v in (("q0", q0), ("qd0", qd0)):
-        if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name} has shape {v.shape}: expected {n} finite values (n_dof)")
+    q0, qd0 = _initial_conditions(n, q0, qd0)
     if method == "auto":
         method = auto_method(fe, t.size - 1, modes=modes, scheme=scheme)
     if scheme == "exact" and (method == "physical" or states or energy):
