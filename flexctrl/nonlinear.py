@@ -37,7 +37,9 @@ Here ``T = ½ q̇ᵀ M(q) q̇`` with ``M(q) = ∫ ρA Jᵀ J`` positive definite
 Integrals use ``max(5, mass_quadrature)`` Gauss points per element; the
 foreshortening ``u`` at each point integrates the Lagrange interpolant of
 ``√(1 − v'²) − 1`` through the element's Gauss points (exact for the quartic
-``−v'²/2``, hence the exact centrifugal stiffness).  Neglected: axial
+``−v'²/2``, hence the exact centrifugal stiffness; at elastic slopes of 0.7
+the 5-point rule is still 2.5e-4 off in the kinetic energy, 8 points 4e-6:
+``[mesh] mass_quadrature`` raises it).  Neglected: axial
 elasticity (``EA → ∞``), shear and rotary inertia of the beam (Euler–
 Bernoulli, as the linear model), gravity and out-of-plane motion.  The
 coordinates need ``|v'| < 1`` (elastic rotation below 90° from the frame); a
@@ -76,6 +78,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -628,7 +631,7 @@ class NonlinearStepper:
                              "modes; expected rayleigh damping or none")
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt!r}: expected a finite time > 0 [s]")
-        if not (isinstance(rtol, (int, float)) and 0 < rtol < 1):
+        if isinstance(rtol, bool) or not (isinstance(rtol, numbers.Real) and 0 < rtol < 1):
             raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance in (0, 1)")
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
         self.rtol = float(rtol)
@@ -706,6 +709,9 @@ class NonlinearStepper:
         if record:
             phis, omegas, ps = np.empty(n), np.empty(n), np.empty(n)
             es, eds = np.empty((n, n_e)), np.empty((n, n_e))
+        if not np.all(np.isfinite(tau)):
+            k = int(np.argmax(~np.isfinite(tau)))
+            raise ValueError(f"torque at t = {self.t + k * self.h:.6g} s is {float(tau[k])}: expected a finite torque [N m]")
         step = self._step_linear if self.linear else self._step
         for k in range(n):
             step(float(tau[k]))
@@ -844,7 +850,9 @@ def simulate_nonlinear(
     t_end, dt : float
         Final time and largest step [s] (uniform grid as :func:`flexctrl.simulate`).
     q0, qd0 : array_like, shape (n_dof,), optional
-        Initial coordinates and rates (default rest).
+        Initial coordinates and rates (default rest), in the coordinates of ``model``'s frame (a
+        tangent-frame file's are mapped to the referee's chord frame by the FE models' exact linear
+        relation, i.e. as small deflections; a :class:`NonlinearModel` takes chord coordinates).
     linear : bool
         Run the linear FE model with the same scheme instead.
     linearity : bool
@@ -872,6 +880,7 @@ def simulate_nonlinear(
         Bad times, torque, outputs, initial conditions or damping.
     """
     nl = model if isinstance(model, NonlinearModel) else nonlinear_model(model)
+    q0, qd0 = _chord_initial_conditions(model, nl, q0, qd0)
     outputs = list(outputs)
     unknown = [n for n in outputs if n not in NONLINEAR_OUTPUTS]
     if unknown:
@@ -881,6 +890,7 @@ def simulate_nonlinear(
     u = sample_torque(torque, t, rule="interval")
     start = time.perf_counter()
     stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0, rtol=rtol)
+    stepper_q0, stepper_qd0 = stepper.q.copy(), stepper.qd.copy()
     tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
     pieces = [(stepper.q[:1], stepper.qd[:1], stepper.q[None, 1:], stepper.qd[None, 1:], stepper.p[:1])]
@@ -908,7 +918,7 @@ def simulate_nonlinear(
         inertia = np.full(phi.size, fe.M[0, 0])
     else:
         y_all = nonlinear_outputs(nl, phi, e)
-        slope = float(np.arcsin(np.max(np.abs(e[nl.slopes])))) if nl.slopes.size else 0.0
+        slope = float(np.arcsin(np.max(np.abs(nl.shapes[nl.n_points:2 * nl.n_points] @ e))))  # at every point
         momentum, inertia = _hub_momentum(nl, omega, e, ed)
     hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2) if not linear else omega + ed[nl.root]
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
@@ -925,7 +935,8 @@ def simulate_nonlinear(
         t=t,
         u=u,
         y=MappingProxyType({n: y_all[n] for n in outputs}),
-        rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, h, float(fe.outputs["hub_angle"] @ (np.zeros(fe.n_dof) if q0 is None else q0)))[0],
+        rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, h, float(fe.outputs["hub_angle"] @ stepper_q0),
+                                   float(fe.outputs["hub_angle"] @ stepper_qd0))[0],
         q=np.vstack([phi, e]) if states else None,
         qd=np.vstack([omega, ed]) if states else None,
         qdd=None,
@@ -941,6 +952,19 @@ def simulate_nonlinear(
         linearity=verdict,
         linear=linear_y,
     )
+
+
+def _chord_initial_conditions(model, nl: NonlinearModel, q0, qd0):
+    """``q0, qd0`` given in ``model``'s own frame, in the referee's chord coordinates."""
+    if q0 is None and qd0 is None or isinstance(model, NonlinearModel):
+        return q0, qd0
+    own = model if isinstance(model, FEModel) else None
+    if (own.frame if own is not None else model.frame) == "chord":
+        return q0, qd0
+    own = own if own is not None else assemble(model)
+    q0, qd0 = _initial_conditions(own.n_dof, q0, qd0)
+    R = np.linalg.lstsq(nl.fe.T.toarray(), own.T.toarray(), rcond=None)[0]  # q_chord = R q_own (same W)
+    return R @ q0, R @ qd0
 
 
 def linearity_study(model: NonlinearModel | FEModel | Arm, torques: Sequence[float], *, duration: float = 1.0,

@@ -76,8 +76,8 @@ def test_small_motion_difference_vanishes_with_the_torque():
 
     Not τ¹: mirroring the torque mirrors the planar motion (y → −y), so hub angle and tip
     deflection are odd in τ; the linear model is their first term and the next one is cubic.
-    The slope of the relative difference is therefore 2 (the Lagrangian's added term
-    ½ φ̇² eᵀDe is of fourth order in the amplitude).
+    The slope of the relative difference is therefore 2 (the exact energies' nonlinear terms
+    are of fourth and higher order in the amplitude).
     """
     arm = paper_arm(8)
     amps = np.array([0.01, 0.1, 1.0])
@@ -184,10 +184,79 @@ def test_spin_up_converges_in_dt_and_mesh():
 
 
 def test_chord_and_tangent_files_give_the_same_run():
-    """Chord- and tangent-frame model files give the same nonlinear run (the referee uses the chord frame)."""
-    runs = [simulate_nonlinear(stepped_arm(frame), SPIN_UP, 1.0, 2e-4, linearity=False) for frame in ("chord", "tangent")]
+    """The same small initial deflection and rate, each in its own file's coordinates, then a spin-up.
+
+    The two linear FE models span one Hermite space, ``T_c q_c = T_t q_t`` (both are the nodal values
+    of w), which maps one file's coordinates to the other's; the runs must be one motion.
+    """
+    fe_c, fe_t = assemble(stepped_arm("chord")), assemble(stepped_arm("tangent"))
+    rng = np.random.default_rng(3)
+    q_c, qd_c = 1e-3 * rng.standard_normal(fe_c.n_dof), 1e-2 * rng.standard_normal(fe_c.n_dof)
+    to_tangent = np.linalg.lstsq(fe_t.T.toarray(), fe_c.T.toarray(), rcond=None)[0]
+    runs = [simulate_nonlinear(stepped_arm("chord"), SPIN_UP, 0.5, 2e-4, q0=q_c, qd0=qd_c, linearity=False),
+            simulate_nonlinear(stepped_arm("tangent"), SPIN_UP, 0.5, 2e-4, q0=to_tangent @ q_c, qd0=to_tangent @ qd_c,
+                               linearity=False)]
+    assert runs[0].y["hub_angle"][0] != 0.0
     for name in ("tip_x", "tip_y", "hub_angle", "tip_deflection"):
         assert_allclose(runs[0].y[name], runs[1].y[name], rtol=0, atol=1e-9)
+    assert_allclose(runs[0].rigid_angle, runs[1].rigid_angle, rtol=0, atol=1e-12)
+
+
+def test_momentum_and_kinetic_energy_from_inertial_velocities():
+    """p_φ and T against the beam's inertial point velocities, computed here independently.
+
+    Inertial positions R(φ)(s + u, v) on a fine grid (u by the trapezoidal rule of √(1 − v'²) − 1,
+    from the Hermite interpolant evaluated with flexctrl.elements' shape functions), velocities by
+    central differences along (q̇): H = ∫ ρA (r × ṙ) + hub, tip terms; T = ½ ∫ ρA |ṙ|² + ....
+    """
+    from flexctrl.elements import hermite_shape, hermite_shape_d
+
+    # 12 Gauss points: the default 5 integrate the foreshortening of this wiggly state (slopes to 0.7)
+    # to 5e-5 in H and 2.5e-4 in T (measured; 6e-7 and 4e-6 with 8 points)
+    arm = paper_arm(6, hub_inertia=0.03, tip_mass=0.2, tip_inertia=2e-3, mass_quadrature=12)
+    nl = nonlinear_model(arm)
+    fe = nl.fe
+    rng = np.random.default_rng(7)
+    q = np.concatenate([[0.4], 0.05 * rng.standard_normal(fe.n_dof - 1)])  # slopes up to ~0.4
+    qd = np.concatenate([[1.7], 0.5 * rng.standard_normal(fe.n_dof - 1)])
+    x = fe.x_nodes
+    fine = 400  # points per element
+
+    def positions(qq):
+        W = fe.T.toarray()[:, 1:] @ qq[1:]  # nodal v, v' in the frame
+        pts, slopes, vals = [], [], []
+        for k in range(x.size - 1):
+            xi = np.linspace(0, 1, fine, endpoint=k == x.size - 2)
+            L_e = x[k + 1] - x[k]
+            pts.append(x[k] + L_e * xi)
+            vals.append(hermite_shape(xi, L_e) @ W[2 * k:2 * k + 4])
+            slopes.append(hermite_shape_d(xi, L_e) @ W[2 * k:2 * k + 4])
+        s_, v, vp = map(np.concatenate, (pts, vals, slopes))
+        f = np.sqrt(1 - vp**2) - 1
+        u = np.concatenate([[0.0], np.cumsum((f[1:] + f[:-1]) / 2 * np.diff(s_))])
+        c, sn = np.cos(qq[0]), np.sin(qq[0])
+        X, Y = s_ + u, v
+        return s_, np.stack([c * X - sn * Y, sn * X + c * Y]), qq[0] + np.arcsin(vp[[0, -1]])
+
+    eps = 1e-6
+    s_, r, _ = positions(q)
+    r_plus, r_minus = positions(q + eps * qd)[1], positions(q - eps * qd)[1]
+    rdot = (r_plus - r_minus) / (2 * eps)
+    angles_rate = (positions(q + eps * qd)[2] - positions(q - eps * qd)[2]) / (2 * eps)
+    rho_a = arm.segments[0].rhoA
+    weights = np.diff(s_)
+    trap = np.zeros_like(s_)
+    trap[:-1] += weights / 2
+    trap[1:] += weights / 2
+    H = rho_a * trap @ (r[0] * rdot[1] - r[1] * rdot[0]) + arm.tip_mass * (r[0, -1] * rdot[1, -1] - r[1, -1] * rdot[0, -1])
+    H += arm.hub_inertia * angles_rate[0] + arm.tip_inertia * angles_rate[1]
+    T = 0.5 * rho_a * trap @ np.sum(rdot**2, axis=0) + 0.5 * arm.tip_mass * np.sum(rdot[:, -1] ** 2)
+    T += 0.5 * arm.hub_inertia * angles_rate[0] ** 2 + 0.5 * arm.tip_inertia * angles_rate[1] ** 2
+    r_nl = simulate_nonlinear(nl, np.zeros(2), 1e-5, 1e-5, q0=q, qd0=qd, linearity=False, energy=True)
+    M, _ = equations_of_motion(nl, q, qd, 0.0)
+    assert_allclose(r_nl.momentum[0], H, rtol=1e-6)  # measured 7e-8 (the fine grid's trapezoid)
+    assert_allclose(0.5 * qd @ M @ qd, T, rtol=1e-6)  # measured 7e-9
+    assert_allclose(r_nl.energy["kinetic"][0], T, rtol=1e-6)
 
 
 # Wright, Smith, Thresher & Wang, "Vibration modes of centrifugally stiffened beams", J. Appl. Mech. 49
@@ -393,3 +462,16 @@ def test_a_circular_arc_has_the_exact_chord_energy_and_moment(bend):
     assert_allclose(orders[:3], 4.0, atol=0.1)
     assert_allclose(errors[-1, 3], 0.0, atol=1e-3)  # measured 3.3e-4
     assert_allclose(orders[3], 2.0, atol=0.1)
+
+
+def test_a_non_finite_torque_is_refused_with_its_time():
+    """A controller that returns NaN (the closed loop's decide) is named, not reported as a slope."""
+    stepper = NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3)
+    with pytest.raises(ValueError, match=r"torque at t = 0\.002 s is nan: expected a finite torque"):
+        stepper.run(np.array([0.1, 0.1, np.nan]))
+
+
+@pytest.mark.parametrize("rtol", [0.0, 1.0, -1e-8, float("nan"), True, "1e-8"])
+def test_bad_newton_tolerance_is_refused(rtol):
+    with pytest.raises(ValueError, match=r"rtol = .*expected a relative tolerance in \(0, 1\)"):
+        NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3, rtol=rtol)
