@@ -77,6 +77,7 @@ array operations per iteration, not arithmetic).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 import time
@@ -196,6 +197,11 @@ class NonlinearModel:
         """Quadrature points along the beam."""
         return self.s.size
 
+    @functools.cached_property  # read twice per Newton iteration; Arm.length sums the segments each time
+    def length(self) -> float:
+        """Arm length [m]."""
+        return self.fe.arm.length
+
 
 def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     """The nonlinear model of an arm (or of its assembled linear FE model).
@@ -314,6 +320,8 @@ def _integrate_adjoint(model: NonlinearModel, d: np.ndarray, d_tip) -> np.ndarra
 _SLOPE2_REFUSED = math.sin(SLOPE_REFUSED) ** 2
 #: Up to this many points ``∫₀ˢ`` is one dense product (fewer array operations per step than a running sum).
 _DENSE_INTEGRAL_POINTS = 800
+#: Up to this many coordinates the linear step is dense (LAPACK getrs beats SuperLU's per-call cost).
+_DENSE_LINEAR_DOF = 400
 
 
 def _integral_columns(m: NonlinearModel, f: np.ndarray) -> np.ndarray:
@@ -342,13 +350,15 @@ class _Kinematics:
     momenta and forces for a rate.  Written for the per-step cost (a few dozen array operations).
     """
 
-    __slots__ = ("m", "n", "v", "vd", "X", "ud", "uL", "udL", "slope_factor", "rate_factor", "coef",
-                 "t0", "td0", "c0", "tL", "tdL", "cL", "inertia", "offset", "strain")
+    __slots__ = ("m", "n", "v", "vd", "X", "ud", "uL", "udL", "slope_factor", "rate_factor", "coef", "bend_slope",
+                 "t0", "td0", "c0", "tL", "tdL", "cL", "inertia", "offset", "kb", "inv_c", "vpp")
 
     def __init__(self, m: NonlinearModel, e: np.ndarray, ed: np.ndarray) -> None:
         arm = m.fe.arm
         n = m.n_points
-        Y = m.shapes @ np.column_stack((e, ed))
+        state = np.empty((e.size, 2))
+        state[:, 0], state[:, 1] = e, ed
+        Y = m.shapes @ state
         v, vp, vpp, vd, vpd = Y[:n, 0], Y[n:2 * n, 0], Y[2 * n:, 0], Y[:n, 1], Y[n:2 * n, 1]
         s2 = vp * vp
         if not s2.max(initial=0.0) < _SLOPE2_REFUSED:
@@ -362,18 +372,18 @@ class _Kinematics:
         U = _integral_columns(m, f)
         self.X, self.ud = m.s + U[:n, 0], U[:n, 1]
         self.uL, self.udL = U[n, 0], U[n, 1]
+        XL = m.length + self.uL
         self.v, self.vd, self.n, self.m = v, vd, n, m
         self.rate_factor = -vpd * inv_c**3  # ∂u̇'/∂v'
-        kb = m.bending * vpp * inv_c  # EI κ w
-        self.strain = 0.5 * float(kb @ (vpp * inv_c))
+        self.kb = kb = m.bending * vpp * inv_c  # EI κ w
+        self.inv_c, self.vpp = inv_c, vpp
         self.coef = coef = np.empty((3 * n, 2))
         coef[2 * n:, 0] = 0.0
         coef[2 * n:, 1] = -kb * inv_c
-        coef[n:2 * n, 1] = -kb * vpp * vp * inv_c**3
+        self.bend_slope = kb * vpp * vp * inv_c**3
         self.t0, self.td0 = e[m.root], ed[m.root]
         self.tL, self.tdL = e[m.tip], ed[m.tip]
         self.c0, self.cL = math.sqrt(1 - self.t0**2), math.sqrt(1 - self.tL**2)
-        XL = arm.length + self.uL
         mv = m.mass * v
         self.inertia = (float(m.mass @ (self.X * self.X) + mv @ v) + arm.tip_mass * XL * XL
                         + arm.hub_inertia + arm.tip_inertia)
@@ -389,14 +399,13 @@ class _Kinematics:
         mVy = mass * (self.vd + w * self.X)
         d = np.empty((n + 1, 2))
         d[:n, 0], d[:n, 1] = mVx, w * mVy
-        d[n, 0], d[n, 1] = arm.tip_mass * self.udL, arm.tip_mass * w * w * (arm.length + self.uL)
+        d[n, 0], d[n, 1] = arm.tip_mass * self.udL, arm.tip_mass * w * w * (m.length + self.uL)
         g = _integral_adjoint_columns(m, d)  # the foreshortening's adjoint: how ∫₀ˢ of each point's slope term is weighted
         coef = self.coef
         coef[:n, 0], coef[:n, 1] = mVy, -w * mVx
         coef[n:2 * n, 0] = self.slope_factor * g[:, 0]
-        coef[n:2 * n, 1] += self.rate_factor * g[:, 0] + self.slope_factor * g[:, 1]
+        coef[n:2 * n, 1] = self.rate_factor * g[:, 0] + self.slope_factor * g[:, 1] - self.bend_slope
         out = m.shapes_t @ coef
-        coef[n:2 * n, 1] -= self.rate_factor * g[:, 0] + self.slope_factor * g[:, 1]  # coef stays reusable
         p_e, force = out[:, 0], out[:, 1]
         for inertia, i, t, td, ci in ((arm.hub_inertia, m.root, self.t0, self.td0, self.c0),
                                       (arm.tip_inertia, m.tip, self.tL, self.tdL, self.cL)):
@@ -407,7 +416,7 @@ class _Kinematics:
         return p_e, force
 
     def strain_energy(self) -> float:
-        return self.strain
+        return 0.5 * float(self.kb @ (self.vpp * self.inv_c))
 
 
 def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> dict:
@@ -644,8 +653,15 @@ class NonlinearStepper:
         self.iterations = 0
         self.factorisations = 0
         h = self.h
+        # the linear step (the linear run, and the nonlinear predictor); dense where that is cheaper per call
+        A = ((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc()
+        if n <= _DENSE_LINEAR_DOF:
+            self._M, self._K, lu = fe.M.toarray(), fe.K.toarray(), la.lu_factor(A.toarray())
+            getrs = la.get_lapack_funcs("getrs", (lu[0],))
+            self._solve_linear = lambda b: getrs(*lu, b)[0]
+        else:
+            self._M, self._K, self._solve_linear = fe.M, fe.K, spla.splu(A).solve
         if linear:
-            self._A = spla.splu(((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc())
             self.p = fe.M @ self.qd
             return
         try:
@@ -659,7 +675,6 @@ class NonlinearStepper:
         self.root_cos = kin.c0
         # predictor: the linear model's step from the present state plus the nonlinear model's last
         # departure from it (the top modes the step rings are near-linear; the departure is smooth)
-        self._A = spla.splu(((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc())
         self._departure = np.zeros(n - 1)
         self._lu, self._age = None, 0
 
@@ -725,10 +740,10 @@ class NonlinearStepper:
 
     def _linear_step(self, tau: float) -> np.ndarray:
         """The linear FE model's trapezoidal step from the present state: ``q_{n+1}``."""
-        fe, h = self.model.fe, self.h
+        h = self.h
         q0, qd0 = self.q, self.qd
         # solved for the increment: its round-off is relative to the step, not to the (large) angle
-        return q0 + self._A.solve(2 * (fe.M @ qd0) - h * (fe.K @ q0) + h * tau * fe.B)
+        return q0 + self._solve_linear(2 * (self._M @ qd0) - h * (self._K @ q0) + (h * tau) * self.model.fe.B)
 
     def _step_linear(self, tau: float) -> None:
         h = self.h
@@ -749,6 +764,7 @@ class NonlinearStepper:
         e_linear = self._linear_step(tau)[1:]
         e1 = e_linear + self._departure
         C00, C0e = C[0, 0], C[0, 1:]
+        tolerance = self.rtol * (2 * float(np.abs(known[1:]).max()) + h * abs(tau))  # p_e → known[1:]
         previous = math.inf
         self._age += 1
         if self._age > _REFACTOR_AGE:
@@ -769,8 +785,7 @@ class NonlinearStepper:
             R = p_e - hh * F_e - known[1:]
             R[m.root] -= hh * tau / kin.c0
             size = float(np.abs(R).max())
-            if size <= self.rtol * (float(np.abs(p_e).max()) + float(np.abs(known[1:]).max()) + h * abs(tau)) \
-                    or size == 0.0:
+            if size <= tolerance or size == 0.0:
                 break
             if self._lu is None or size > _REFACTOR * previous:
                 self._factor(e1, ed1, w1)
@@ -780,11 +795,11 @@ class NonlinearStepper:
             raise self._fail(f"{self.max_iterations} iterations", previous)
         self.iterations += it + 1
         self._departure = e1 - e_linear
-        phi1 = self.q[0] + hh * (w0 + w1)
-        self.q = np.concatenate([[phi1], e1])
-        self.qd = np.concatenate([[w1], ed1])
-        self.p = np.concatenate([[kin.inertia * w1 + kin.offset], p_e])
-        self.F = np.concatenate([[-(C00 * w1 + C0e @ ed1) if damped else 0.0], F_e])
+        q, qd, p, F = self.q, self.qd, self.p, self.F  # updated in place: this is the hot path
+        q[0] += hh * (w0 + w1)
+        q[1:], qd[0], qd[1:] = e1, w1, ed1
+        p[0], p[1:] = kin.inertia * w1 + kin.offset, p_e
+        F[0], F[1:] = (-(C00 * w1 + C0e @ ed1) if damped else 0.0), F_e
         self.root_cos = kin.c0
 
 
@@ -893,7 +908,9 @@ def simulate_nonlinear(
     stepper_q0, stepper_qd0 = stepper.q.copy(), stepper.qd.copy()
     tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
-    pieces = [(stepper.q[:1], stepper.qd[:1], stepper.q[None, 1:], stepper.qd[None, 1:], stepper.p[:1])]
+    # copies: the stepper updates its state in place
+    pieces = [(stepper.q[:1].copy(), stepper.qd[:1].copy(), stepper.q[None, 1:].copy(), stepper.qd[None, 1:].copy(),
+               stepper.p[:1].copy())]
     for s in range(0, u.size - 1, chunk):
         pieces.append(stepper.run(u[s:min(s + chunk, u.size - 1)]))
         tick(min(s + chunk, u.size - 1))
@@ -1041,7 +1058,7 @@ class ClosedLoopPlant:
         self.u = 0.0
 
     def _state(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.stepper.q, self.stepper.qd
+        return self.stepper.q.copy(), self.stepper.qd.copy()  # the stepper updates its state in place
 
     def output(self) -> np.ndarray:
         """Every row now (accelerations under the torque held before now)."""
