@@ -69,8 +69,8 @@ condensed on φ (modified Newton: refactored when an iteration contracts by
 less than a factor 10, and every 100 steps), started from the linear model's
 step plus the nonlinear run's last departure from it (the top modes a torque
 step rings are near-linear, the departure is smooth).  Measured on the
-paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.0 iterations per step, about
-0.3 ms per step in numpy (the cost is the per-call overhead of a few dozen
+paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations per step, about
+0.26 ms per step in numpy (the cost is the per-call overhead of a few dozen
 array operations per iteration, not arithmetic).
 """
 
