@@ -197,6 +197,13 @@ class NonlinearModel:
         """Quadrature points along the beam."""
         return self.s.size
 
+    @functools.cached_property  # every Jacobian and every equations_of_motion call (the closed loop's samples)
+    def dense_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``v, v', v''`` rows of :attr:`shapes` as dense arrays, each (n_pts, n_e)."""
+        n = self.n_points
+        rows = self.shapes if isinstance(self.shapes, np.ndarray) else self.shapes.toarray()
+        return rows[:n], rows[n:2 * n], rows[2 * n:]
+
     @functools.cached_property  # read twice per Newton iteration; Arm.length sums the segments each time
     def length(self) -> float:
         """Arm length [m]."""
@@ -424,7 +431,7 @@ def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> 
     velocity-dependent inertia forces, dense (for Jacobians and the continuous equations)."""
     arm = m.fe.arm
     n = m.n_points
-    N, Nd, Ndd = (np.asarray(sp.csr_array(m.shapes[k * n:(k + 1) * n]).todense()) for k in range(3))
+    N, Nd, Ndd = m.dense_rows
     v, vp, vpp, vd, vpd = N @ e, Nd @ e, Ndd @ e, N @ ed, Nd @ ed
     c = np.sqrt(1 - vp * vp)
     (u, ud, udd), (uL, udL, uddL) = _integrate(m, np.stack([c - 1, -vp * vpd / c, -vpd * vpd / c**3]))
@@ -676,6 +683,7 @@ class NonlinearStepper:
         # predictor: the linear model's step from the present state plus the nonlinear model's last
         # departure from it (the top modes the step rings are near-linear; the departure is smooth)
         self._departure = np.zeros(n - 1)
+        self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
         self._lu, self._age = None, 0
 
     def _fail(self, what: str, residual: float) -> NewtonError:
@@ -687,7 +695,7 @@ class NonlinearStepper:
         h = self.h
         d = _dense_terms(self.model, e, ed, w)
         J = (2 / h) * d["M"] + self.C
-        J[1:, 1:] += (h / 2) * (d["K_t"] - w * w * self.model.spin_stiffness.toarray())
+        J[1:, 1:] += (h / 2) * (d["K_t"] - w * w * self._spin_stiffness)
         S = J[1:, 1:] - np.outer(J[1:, 0], J[0, 1:]) / J[0, 0]
         self._lu = la.lu_factor(S, check_finite=False)
         self._getrs = la.get_lapack_funcs("getrs", (self._lu[0],))
@@ -932,12 +940,13 @@ def simulate_nonlinear(
                               f"{slope:.3g} (expected below {SLOPE_REFUSED:g}): the motion is too violent or "
                               f"diverged; use a smaller --dt (now {h:g} s) or less torque")
         momentum = np.asarray(fe.M[[0]] @ np.vstack([omega, ed])).ravel()
+        hub_rate = omega + ed[nl.root]
         inertia = np.full(phi.size, fe.M[0, 0])
     else:
         y_all = nonlinear_outputs(nl, phi, e)
         slope = float(np.arcsin(np.max(np.abs(nl.shapes[nl.n_points:2 * nl.n_points] @ e))))  # at every point
         momentum, inertia = _hub_momentum(nl, omega, e, ed)
-    hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2) if not linear else omega + ed[nl.root]
+        hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2)  # d/dt (φ + asin v'(0))
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
     verdict = linear_y = None
     if linearity and not linear:
