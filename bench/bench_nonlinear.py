@@ -2,7 +2,11 @@
 
 The paper's arm on 32 elements, 5 N m held for 1 s from rest, 2 s at dt = 1e-4
 (20 000 steps).  flexctrl: :func:`flexctrl.simulate_nonlinear` (floating chord
-frame, exact inextensible kinematics, trapezoidal momentum scheme, Newton).  Exudyn: 32
+frame, exact inextensible kinematics, trapezoidal momentum scheme, Newton), its
+residual compiled (``backend="auto"``: the library is built before the timed
+rounds, as a second run finds it in the cache; the first run's build is timed
+apart, in an empty cache) and on CasADi's virtual machine (``backend="vm"``,
+what a machine without a C compiler runs).  Exudyn: 32
 ``ObjectANCFCable2D`` elements (absolute nodal coordinates, exact planar
 kinematics, axial stiffness EA) clamped by a ``GenericJoint`` to a hub body on a
 revolute joint, the torque a ``LoadTorqueVector`` on the hub, generalised-α
@@ -88,28 +92,52 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    import os
+    import tempfile
+
     import exudyn
+
+    from flexctrl import _compiled
 
     print(machine_info())  # pins BLAS to one thread
     print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1)")
+    print(f"compiler   {_compiled.find_compiler()} {' '.join(_compiled.FLAGS)}")
     arm = load_arm(bundled_model(), elements=ELEMENTS)
     torque = TorqueProfile("pulse", amplitude=TORQUE, duration=T_ON)
+    with tempfile.TemporaryDirectory() as empty:  # the first run on a machine: the residual is built
+        os.environ["FLEXCTRL_CACHE_DIR"], cached = empty, os.environ.get("FLEXCTRL_CACHE_DIR")
+        start = time.perf_counter()
+        first = simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False)
+        first_wall = time.perf_counter() - start
+        if cached is None:
+            del os.environ["FLEXCTRL_CACHE_DIR"]
+        else:
+            os.environ["FLEXCTRL_CACHE_DIR"] = cached
+    simulate_nonlinear(nonlinear_model(arm), torque, 1e-3, DT, linearity=False)  # built into the user's cache
     timed = paired({
         "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
+        "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
+                                                  backend="vm"),
         "exudyn": lambda: exudyn_run(arm, ELEMENTS, TORQUE, T_ON, T_END, DT),
-    }, rounds=args.repeats, budget_s=120.0)
+    }, rounds=args.repeats, budget_s=180.0)
     ours_run, (solver_wall, exu_y) = timed["flexctrl"]["result"], timed["exudyn"]["result"]
+    vm_run = timed["flexctrl-vm"]["result"]
     start = time.perf_counter()
     judged = simulate_nonlinear(arm, torque, T_END, DT)
     with_verdict = time.perf_counter() - start
     print(f"\n{ELEMENTS} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
           f"({ours_run.steps} steps); {timed['flexctrl']['pairs']} pairs")
     print(f"flexctrl.simulate_nonlinear: median {timed['flexctrl']['median']:.3f} s (model + stepping; "
-          f"{ours_run.newton_iterations / ours_run.steps:.2f} Newton iterations per step); with the linearity "
-          f"verdict (a second, linear run) {with_verdict:.3f} s")
+          f"{ours_run.newton_iterations / ours_run.steps:.2f} Newton iterations per step; residual "
+          f"{ours_run.backend}); with the linearity verdict (a second, linear run) {with_verdict:.3f} s")
+    print(f"  first run on the machine (the residual built, {first.backend}): {first_wall:.3f} s")
+    print(f"  on CasADi's virtual machine ({vm_run.backend}): median {timed['flexctrl-vm']['median']:.3f} s, "
+          f"{timed['flexctrl-vm']['ratio']:.2f}x the compiled run; largest output difference to it "
+          f"{max(np.abs(vm_run.y[k] - ours_run.y[k]).max() for k in ours_run.y):.1e}")
     print(f"exudyn ANCF cable 2D:        median {timed['exudyn']['median']:.3f} s (of which SolveDynamic "
           f"{solver_wall:.3f} s in the last call)")
-    print(f"ratio exudyn / flexctrl:     {timed['exudyn']['ratio']:.1f}x (median of the paired ratios)")
+    print(f"ratio exudyn / flexctrl:     {timed['exudyn']['ratio']:.2f}x (median of the paired ratios; "
+          f"against the virtual machine {timed['exudyn']['ratio'] / timed['flexctrl-vm']['ratio']:.2f}x)")
     y, lin = ours_run.y, judged.linear
     print("\ndifference to Exudyn (max over the run):")
     for name, label in (("tip_deflection", "tip deflection"), ("hub_angle", "hub angle")):

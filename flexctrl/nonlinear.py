@@ -80,16 +80,19 @@ import dataclasses
 import functools
 import math
 import numbers
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
+import casadi as ca
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ._compiled import compile_function
 from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
 from .fe import OUTPUTS, FEModel, _assemble_w, _mesh, assemble, scatter_elements
 from .model import Arm
@@ -204,6 +207,11 @@ class NonlinearModel:
         rows = self.shapes if isinstance(self.shapes, np.ndarray) else self.shapes.toarray()
         return rows[:n], rows[n:2 * n], rows[2 * n:]
 
+    @functools.cached_property  # whole histories: a sparse product is 15x fewer flops than the dense rows
+    def sparse_shapes(self) -> sp.csr_array:
+        """:attr:`shapes` as a sparse array (for products with whole histories)."""
+        return sp.csr_array(self.shapes)
+
     @functools.cached_property  # read twice per Newton iteration; Arm.length sums the segments each time
     def length(self) -> float:
         """Arm length [m]."""
@@ -307,11 +315,11 @@ def _spin_stiffness(fe: FEModel) -> sp.csr_array:
 def _integrate(model: NonlinearModel, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``∫₀ˢ f`` at every point and to the tip, from ``f`` at the points; ``f`` shape (..., n_pts)."""
     le = model.element_length
-    f = f.reshape(*f.shape[:-1], le.size, -1)
-    whole = (f @ model.weights) * le
+    flat = f.reshape(-1, model.weights.size)  # one matrix product, not a stack of tiny ones (histories)
+    whole = (flat @ model.weights).reshape(*f.shape[:-1], le.size) * le
     ends = np.cumsum(whole, axis=-1)
-    inside = (f @ model.partial.T) * le[:, None]
-    return ((ends - whole)[..., None] + inside).reshape(*f.shape[:-2], -1), ends[..., -1]
+    inside = (flat @ model.partial.T).reshape(*f.shape[:-1], le.size, -1) * le[:, None]
+    return ((ends - whole)[..., None] + inside).reshape(f.shape), ends[..., -1]
 
 
 def _integrate_adjoint(model: NonlinearModel, d: np.ndarray, d_tip) -> np.ndarray:
@@ -358,7 +366,7 @@ class _Kinematics:
     """
 
     __slots__ = ("m", "n", "v", "vd", "X", "ud", "uL", "udL", "slope_factor", "rate_factor", "coef", "bend_slope",
-                 "t0", "td0", "c0", "tL", "tdL", "cL", "inertia", "offset", "kb", "inv_c", "vpp")
+                 "t0", "td0", "c0", "tL", "tdL", "cL", "inertia", "offset", "kb", "inv_c", "vpp", "slope2")
 
     def __init__(self, m: NonlinearModel, e: np.ndarray, ed: np.ndarray) -> None:
         arm = m.fe.arm
@@ -368,7 +376,8 @@ class _Kinematics:
         Y = m.shapes @ state
         v, vp, vpp, vd, vpd = Y[:n, 0], Y[n:2 * n, 0], Y[2 * n:, 0], Y[:n, 1], Y[n:2 * n, 1]
         s2 = vp * vp
-        if not s2.max(initial=0.0) < _SLOPE2_REFUSED:
+        self.slope2 = s2.max(initial=0.0)
+        if not self.slope2 < _SLOPE2_REFUSED:
             raise FloatingPointError("elastic slope out of range")
         c = np.sqrt(1 - s2)
         inv_c = 1 / c
@@ -426,11 +435,133 @@ class _Kinematics:
         return 0.5 * float(self.kb @ (self.vpp * self.inv_c))
 
 
+def _residual_data(m: NonlinearModel, h: float) -> np.ndarray:
+    """The numbers :func:`_residual_function` reads (its last argument), for the model and step ``h``."""
+    arm = m.fe.arm
+    shapes = sp.csc_array(m.shapes)
+    shapes.sort_indices()  # CasADi's column-compressed order
+    C = sp.csc_array(m.fe.C)
+    C.eliminate_zeros()
+    C.sort_indices()
+    return np.concatenate([[h, m.length, arm.tip_mass, arm.hub_inertia, arm.tip_inertia], shapes.data, C.data,
+                           m.mass, m.bending, m.s, m.element_length, m.partial.ravel(order="F"), m.weights])
+
+
+_RESIDUALS: dict = {}  # one function per structure, for the process (building one costs 0.05 s on 32 elements)
+
+
+def _residual_function(m: NonlinearModel, backend: str = "auto", note=None) -> tuple:
+    """The trapezoidal step's elastic residual as one CasADi function, compiled where possible.
+
+    Arguments ``(x, z0, tau, data)``: the iterate ``e_{n+1}`` (n_e), the previous state ``z0 = [q, q̇, p, F]``
+    (4 n_dof), the held torque and :func:`_residual_data`.  Results ``(R, z1, info)``: the elastic rows'
+    residual (n_e), the state the iterate implies (φ row solved exactly), and ``[max |R|, scale, max v'²,
+    inertia, u_L]`` with ``scale = 2 max |p_e + h/2 F_e| + h |τ|`` (Newton's tolerance is ``rtol · scale``), the
+    arm's inertia about the hub and the tip's foreshortening (recorded with the state).  The same
+    arithmetic as :class:`_Kinematics` (its check); only the sparsity is built in, so every arm of the same
+    mesh and damping pattern shares one function (and one compiled library).
+    """
+    shapes = sp.csc_array(m.shapes)
+    shapes.sort_indices()
+    C = sp.csc_array(m.fe.C)
+    C.eliminate_zeros()
+    C.sort_indices()
+    n_el, n_q = m.element_length.size, m.weights.size
+    key = (shapes.shape, shapes.indptr.tobytes(), shapes.indices.tobytes(), C.indptr.tobytes(),
+           C.indices.tobytes(), n_q, m.root, m.tip)
+    if key not in _RESIDUALS:
+        _RESIDUALS[key] = _build_residual(shapes, C, n_el, n_q, m.root, m.tip)
+    function = _RESIDUALS[key]
+    if backend == "vm":
+        return function, "casadi-vm (asked for)"
+    built, how = compile_function(function, note)
+    if backend == "compiled" and how != "compiled":
+        raise ValueError(f"backend = 'compiled': the nonlinear residual could not be compiled: {how}")
+    return built, how
+
+
+def _build_residual(shapes: sp.csc_array, C: sp.csc_array, n_el: int, n_q: int, root: int, tip: int):
+    SX = ca.SX
+    n_pts, n_e = n_el * n_q, shapes.shape[1]
+    n = n_e + 1
+    data = SX.sym("data", 5 + shapes.nnz + C.nnz + 3 * n_pts + n_el + n_q * n_q + n_q)
+    h, L, tip_mass, hub_inertia, tip_inertia = (data[k] for k in range(5))
+    at = 5
+
+    def take(size):
+        nonlocal at
+        at += size
+        return data[at - size:at]
+
+    N = SX(ca.Sparsity(*shapes.shape, shapes.indptr.tolist(), shapes.indices.tolist()), take(shapes.nnz))
+    C_ = SX(ca.Sparsity(n, n, C.indptr.tolist(), C.indices.tolist()), take(C.nnz))
+    mass, bending, s, le = take(n_pts), take(n_pts), take(n_pts), take(n_el)
+    partial, weights = ca.reshape(take(n_q * n_q), n_q, n_q), take(n_q)
+
+    def integral(f):  # _integrate: ∫₀ˢ f at every point and to the tip, a running sum
+        pieces, run = [], 0
+        for k in range(n_el):
+            fk = f[k * n_q:(k + 1) * n_q]
+            pieces.append(run + le[k] * ca.mtimes(partial, fk))
+            run = run + le[k] * ca.dot(weights, fk)
+        return ca.vertcat(*pieces), run
+
+    def integral_adjoint(d, d_tip):  # _integrate_adjoint
+        pieces, beyond = [None] * n_el, d_tip
+        for k in reversed(range(n_el)):
+            dk = d[k * n_q:(k + 1) * n_q]
+            pieces[k] = le[k] * (beyond * weights + ca.mtimes(partial.T, dk))
+            beyond = beyond + ca.sum1(dk)
+        return ca.vertcat(*pieces)
+
+    x, z0, tau = SX.sym("x", n_e), SX.sym("z0", 4 * n), SX.sym("tau")
+    q0, qd0, p0, F0 = (z0[k * n:(k + 1) * n] for k in range(4))
+    hh = h / 2
+    known = p0 + hh * F0
+    known_phi = known[0] + h * tau
+    known_e = known[1:]
+    known_e[root] = known_e[root] + hh * tau / ca.sqrt(1 - q0[1 + root] ** 2)
+    e, ed = x, (2 / h) * (x - q0[1:]) - qd0[1:]
+    Y = ca.mtimes(N, ca.horzcat(e, ed))
+    v, vp, vpp, vd, vpd = (Y[k * n_pts:(k + 1) * n_pts, j] for k, j in ((0, 0), (1, 0), (2, 0), (0, 1), (1, 1)))
+    inv_c = 1 / ca.sqrt(1 - vp * vp)
+    slope_factor = -vp * inv_c
+    u, uL = integral(1 / inv_c - 1)
+    ud, udL = integral(slope_factor * vpd)
+    X, XL = s + u, L + uL
+    rate_factor = -vpd * inv_c**3
+    kb = bending * vpp * inv_c
+    t0, td0, tL, tdL = e[root], ed[root], e[tip], ed[tip]
+    c0, cL = ca.sqrt(1 - t0**2), ca.sqrt(1 - tL**2)
+    inertia = ca.dot(mass, X * X + v * v) + tip_mass * XL * XL + hub_inertia + tip_inertia
+    offset = ca.dot(mass, X * vd - v * ud) + hub_inertia * td0 / c0 + tip_inertia * tdL / cL
+    C00, C0e, Ce0, Cee = C_[0, 0], C_[0, 1:], C_[1:, 0], C_[1:, 1:]
+    w = (known_phi - offset - hh * ca.mtimes(C0e, ed)) / (inertia + hh * C00)
+    mVx, mVy = mass * (ud - w * v), mass * (vd + w * X)
+    g0 = integral_adjoint(mVx, tip_mass * udL)
+    g1 = integral_adjoint(w * mVy, tip_mass * w * w * XL)
+    p_e = ca.mtimes(N.T, ca.vertcat(mVy, slope_factor * g0, SX.zeros(n_pts)))
+    force = ca.mtimes(N.T, ca.vertcat(-w * mVx, rate_factor * g0 + slope_factor * g1 - kb * vpp * vp * inv_c**3,
+                                      -kb * inv_c))
+    for inertia_k, i, t, td, ci in ((hub_inertia, root, t0, td0, c0), (tip_inertia, tip, tL, tdL, cL)):
+        rate = w + td / ci
+        p_e[i] = p_e[i] + inertia_k * rate / ci
+        force[i] = force[i] + inertia_k * rate * t * td / ci**3
+    F_e = force - (Ce0 * w + ca.mtimes(Cee, ed))
+    R = p_e - hh * F_e - known_e
+    R[root] = R[root] - hh * tau / c0
+    z1 = ca.vertcat(q0[0] + hh * (qd0[0] + w), e, w, ed, inertia * w + offset, p_e,
+                    -(C00 * w + ca.mtimes(C0e, ed)), F_e)
+    info = ca.vertcat(ca.mmax(ca.fabs(R)), 2 * ca.mmax(ca.fabs(known_e)) + h * ca.fabs(tau), ca.mmax(vp * vp),
+                      inertia, uL)
+    return ca.Function(f"flexctrl_nonlinear_residual_{n_el}x{n_q}", [x, z0, tau, data],
+                       [ca.densify(R), ca.densify(z1), ca.densify(info)])  # dense: the caller's arrays are read whole
+
+
 def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> dict:
     """``M(q)``, the elastic tangent stiffness ``K_t(e)``, the bending force ``∂V/∂e`` and the
     velocity-dependent inertia forces, dense (for Jacobians and the continuous equations)."""
     arm = m.fe.arm
-    n = m.n_points
     N, Nd, Ndd = m.dense_rows
     v, vp, vpp, vd, vpd = N @ e, Nd @ e, Ndd @ e, N @ ed, Nd @ ed
     c = np.sqrt(1 - vp * vp)
@@ -464,7 +595,8 @@ def _dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> 
             "root_cos": math.sqrt(1 - e[m.root] ** 2)}
 
 
-def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> dict[str, np.ndarray]:
+def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray,
+                      tip_shortening: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Outputs of :data:`NONLINEAR_OUTPUTS`, exact at any angle.
 
     Parameters
@@ -474,6 +606,9 @@ def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> 
         Frame angle [rad].
     e : ndarray, shape (n_e, n_t)
         Elastic coordinates.
+    tip_shortening : ndarray, shape (n_t,), optional
+        The tip's foreshortening ``u_L = ∫₀ᴸ (√(1 − v'²) − 1) ds`` [m] where known (a stepper records it);
+        computed from ``e`` otherwise.
 
     Returns
     -------
@@ -481,8 +616,10 @@ def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray) -> 
     """
     L = model.fe.arm.length
     n = model.n_points
-    vp = (model.shapes[n:2 * n] @ e).T  # (n_t, n_pts)
-    _, uL = _integrate(model, np.sqrt(np.clip(1 - vp * vp, 0.0, None)) - 1)
+    uL = tip_shortening
+    if uL is None:
+        vp = (model.sparse_shapes[n:2 * n] @ e).T  # (n_t, n_pts)
+        _, uL = _integrate(model, np.sqrt(np.clip(1 - vp * vp, 0.0, None)) - 1)
     theta0 = np.arcsin(np.clip(e[model.root], -1.0, 1.0))
     X, Y = L + uL, np.zeros_like(uL)  # chord frame: v(L) = 0
     chord = phi + np.arctan2(Y, X)
@@ -540,13 +677,15 @@ class NonlinearResult(SimulationResult):
     Attributes
     ----------
     momentum : ndarray, shape (n_t,)
-        Angular momentum about the hub from the states, ``p_φ = ∂T/∂φ̇`` [N m s].
+        Angular momentum about the hub of each state, ``p_φ = ∂T/∂φ̇`` [N m s].
     impulse : ndarray, shape (n_t,)
         ``∫₀ᵗ τ dt`` of the held torque [N m s].
     hub_rate : ndarray, shape (n_t,)
         Shaft rate [rad/s].
     newton_iterations : int
         Total Newton iterations.
+    backend : str
+        How the residual was evaluated (:attr:`NonlinearStepper.backend`).
     linearity : mapping or None
         :func:`linearity_verdict` against the linear model under the same input and scheme
         (``peak_rate_rad_s``: the largest rotation rate of the arm as a whole, angular momentum
@@ -559,15 +698,18 @@ class NonlinearResult(SimulationResult):
     impulse: np.ndarray
     hub_rate: np.ndarray
     newton_iterations: int
+    backend: str
     linearity: Mapping | None
     linear: Mapping[str, np.ndarray] | None
 
     def summary(self) -> dict:
-        """The linear run's summary keys plus ``tip_x_final``, ``tip_y_final`` and ``linearity``."""
+        """The linear run's summary keys plus ``tip_x_final``, ``tip_y_final``, ``newton_iterations``,
+        ``nonlinear_backend`` and ``linearity``."""
         out = super().summary()
         out["tip_x_final"] = float(self.y["tip_x"][-1])
         out["tip_y_final"] = float(self.y["tip_y"][-1])
         out["newton_iterations"] = self.newton_iterations
+        out["nonlinear_backend"] = self.backend
         if self.linearity is not None:
             out["linearity"] = dict(self.linearity)
         return out
@@ -622,6 +764,11 @@ def linearity_line(verdict: Mapping) -> str:
 class NonlinearStepper:
     """The trapezoidal momentum scheme, stepped with held torques (state: the arm's motion).
 
+    Each Newton iterate is one call of the step's residual, a CasADi function
+    (:func:`_residual_function`): machine code where a C compiler is found
+    (built once per mesh and cached, :mod:`flexctrl._compiled`), else CasADi's
+    virtual machine.  Both are the arithmetic of :class:`_Kinematics` to round-off.
+
     Parameters
     ----------
     model : NonlinearModel
@@ -636,11 +783,24 @@ class NonlinearStepper:
     rtol : float
         Newton's tolerance on the elastic momentum residual, relative to the momenta in play (the φ row
         is solved exactly whatever it is).
+    backend : {"auto", "compiled", "vm"}
+        How the residual is evaluated: compiled if possible (``"auto"``), compiled or an error
+        (``"compiled"``), or always CasADi's virtual machine (``"vm"``).
+    note : callable, optional
+        Called with one line before a compilation (which takes seconds, once per mesh).
+
+    Attributes
+    ----------
+    q, qd, p, F : ndarray, shape (n_dof,)
+        Coordinates, rates, momenta ``∂T/∂q̇`` and forces ``∂T/∂q − ∂V/∂q − C q̇`` now (views of one array,
+        updated in place).
+    backend : str
+        ``"compiled"``, ``"casadi-vm (<why>)"`` or ``"linear"``.
     """
 
     def __init__(self, model: NonlinearModel, dt: float, *, linear: bool = False,
                  q0: np.ndarray | None = None, qd0: np.ndarray | None = None, max_iterations: int = 25,
-                 rtol: float = 1e-8) -> None:
+                 rtol: float = 1e-8, backend: str = "auto", note: Callable[[str], None] | None = None) -> None:
         fe = model.fe
         if fe.C is None:
             raise ValueError("nonlinear model: modal damping ([damping] modal_ratio) is defined on the linear "
@@ -649,13 +809,15 @@ class NonlinearStepper:
             raise ValueError(f"dt = {dt!r}: expected a finite time > 0 [s]")
         if isinstance(rtol, bool) or not (isinstance(rtol, numbers.Real) and 0 < rtol < 1):
             raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance in (0, 1)")
+        if backend not in ("auto", "compiled", "vm"):
+            raise ValueError(f"backend = {backend!r}: expected 'auto', 'compiled' or 'vm'")
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
         self.rtol = float(rtol)
         n = fe.n_dof
         q0, qd0 = _initial_conditions(n, q0, qd0)
-        self.C = fe.C.toarray()
-        self.damped = bool(np.any(self.C))
-        self.q, self.qd = q0.copy(), qd0.copy()
+        self.z = np.zeros(4 * n)
+        self.q, self.qd, self.p, self.F = (self.z[k * n:(k + 1) * n] for k in range(4))
+        self.q[:], self.qd[:] = q0, qd0
         self.t = 0.0
         self.iterations = 0
         self.factorisations = 0
@@ -663,26 +825,40 @@ class NonlinearStepper:
         # the linear step (the linear run, and the nonlinear predictor); dense where that is cheaper per call
         A = ((2 / h) * fe.M + fe.C + (h / 2) * fe.K).tocsc()
         if n <= _DENSE_LINEAR_DOF:
-            self._M, self._K, lu = fe.M.toarray(), fe.K.toarray(), la.lu_factor(A.toarray())
-            getrs = la.get_lapack_funcs("getrs", (lu[0],))
-            self._solve_linear = lambda b: getrs(*lu, b)[0]
+            # q_{n+1} − q_n = A⁻¹ (2 M q̇_n − h K q_n + h B τ): one product with [q, q̇] and the torque's column
+            lu = la.lu_factor(A.toarray())
+            self._advance = la.lu_solve(lu, np.hstack([-h * fe.K.toarray(), 2 * fe.M.toarray()]))
+            self._advance_torque = la.lu_solve(lu, h * np.asarray(fe.B, dtype=float))
         else:
-            self._M, self._K, self._solve_linear = fe.M, fe.K, spla.splu(A).solve
+            self._advance, solve = None, spla.splu(A).solve
+            self._solve_linear = lambda tau: solve(2 * (fe.M @ self.qd) - h * (fe.K @ self.q) + (h * tau) * fe.B)
         if linear:
-            self.p = fe.M @ self.qd
+            self.p[:] = fe.M @ self.qd
+            self.backend = "linear"
+            self._info = np.full(5, np.nan)  # nothing recorded beyond the state
             return
         try:
             kin = _Kinematics(model, self.q[1:], self.qd[1:])
         except FloatingPointError:
             raise ValueError(f"q0: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range") from None
         p_e, force = kin.finish(self.qd[0])
-        self.p = np.concatenate([[kin.inertia * self.qd[0] + kin.offset], p_e])
-        self.F = -(self.C @ self.qd)
+        self.p[:] = np.concatenate([[kin.inertia * self.qd[0] + kin.offset], p_e])
+        self.F[:] = -(fe.C @ self.qd)
         self.F[1:] += force
-        self.root_cos = kin.c0
+        function, self.backend = _residual_function(model, backend, note)
+        # the residual reads and writes these arrays in place (no per-call conversion)
+        self._x, self._tau, self._data = np.empty(n - 1), np.zeros(1), _residual_data(model, h)
+        self._R, self._z1, self._info = np.empty(n - 1), np.empty(4 * n), np.empty(5)
+        self._info[2:] = kin.slope2, kin.inertia, kin.uL  # what a step records, for the initial state
+        self._buffer, self._evaluate = function.buffer()
+        for k, a in enumerate((self._x, self.z, self._tau, self._data)):
+            self._buffer.set_arg(k, memoryview(a))
+        for k, a in enumerate((self._R, self._z1, self._info)):
+            self._buffer.set_res(k, memoryview(a))
         # predictor: the linear model's step from the present state plus the nonlinear model's last
         # departure from it (the top modes the step rings are near-linear; the departure is smooth)
         self._departure = np.zeros(n - 1)
+        self.C = fe.C.toarray()
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
         self._lu, self._age = None, 0
 
@@ -719,7 +895,11 @@ class NonlinearStepper:
         e, ed : ndarray, shape (n_steps, n_e)
             Elastic coordinates and rates.
         p : ndarray, shape (n_steps,)
-            Angular momentum about the hub [N m s]; all None without ``record``.
+            Angular momentum about the hub [N m s].
+        recorded : ndarray, shape (n_steps, 3)
+            The largest squared elastic slope ``max v'²`` at the points, the arm's inertia about the hub
+            [kg m²] and the tip's foreshortening ``u_L`` [m] (NaN for the linear model); all None without
+            ``record``.
 
         Raises
         ------
@@ -727,106 +907,71 @@ class NonlinearStepper:
             Newton did not converge, the iterate left the model's range, or the state stopped being finite.
         """
         tau = np.asarray(tau, dtype=float)
-        n = tau.size
-        n_e = self.q.size - 1
+        n, n_dof = tau.size, self.q.size
         if record:
-            phis, omegas, ps = np.empty(n), np.empty(n), np.empty(n)
-            es, eds = np.empty((n, n_e)), np.empty((n, n_e))
+            states = np.empty((n, 2 * n_dof + 1))  # q, q̇, p_φ: the z array's head
+            recorded = np.full((n, 3), np.nan)
         if not np.all(np.isfinite(tau)):
             k = int(np.argmax(~np.isfinite(tau)))
             raise ValueError(f"torque at t = {self.t + k * self.h:.6g} s is {float(tau[k])}: expected a finite torque [N m]")
-        step = self._step_linear if self.linear else self._step
+        step, z, q = (self._step_linear if self.linear else self._step), self.z, self.q
         for k in range(n):
             step(float(tau[k]))
-            if not (math.isfinite(self.q[0]) and np.all(np.isfinite(self.q))):
+            if not math.isfinite(q.sum()):
                 raise self._fail("the state is not finite", math.inf)
             self.t += self.h
             if record:
-                phis[k], omegas[k], ps[k] = self.q[0], self.qd[0], self.p[0]
-                es[k], eds[k] = self.q[1:], self.qd[1:]
-        return (phis, omegas, es, eds, ps) if record else None
+                states[k] = z[:2 * n_dof + 1]
+                if not self.linear:
+                    recorded[k] = self._info[2:]
+        if not record:
+            return None
+        return (states[:, 0], states[:, n_dof], states[:, 1:n_dof], states[:, n_dof + 1:2 * n_dof],
+                states[:, 2 * n_dof], recorded)
 
     def _linear_step(self, tau: float) -> np.ndarray:
-        """The linear FE model's trapezoidal step from the present state: ``q_{n+1}``."""
-        h = self.h
-        q0, qd0 = self.q, self.qd
+        """The linear FE model's trapezoidal step from the present state: ``q_{n+1} − q_n``."""
         # solved for the increment: its round-off is relative to the step, not to the (large) angle
-        return q0 + self._solve_linear(2 * (self._M @ qd0) - h * (self._K @ q0) + (h * tau) * self.model.fe.B)
+        if self._advance is None:
+            return self._solve_linear(tau)
+        return self._advance @ self.z[:2 * self.q.size] + tau * self._advance_torque
 
     def _step_linear(self, tau: float) -> None:
-        h = self.h
-        q0, qd0 = self.q, self.qd
-        q1 = self._linear_step(tau)
-        self.qd = (2 / h) * (q1 - q0) - qd0
-        self.q = q1
-        self.p = self.model.fe.M @ self.qd
+        dq = self._linear_step(tau)
+        self.qd[:] = (2 / self.h) * dq - self.qd
+        self.q[:] += dq
+        self.p[:] = self.model.fe.M @ self.qd
         self.iterations += 1
 
     def _step(self, tau: float) -> None:
-        m, C, damped = self.model, self.C, self.damped
-        h, hh, two_h = self.h, self.h / 2, 2 / self.h
-        e0, ed0, w0 = self.q[1:], self.qd[1:], self.qd[0]
-        known = self.p + hh * self.F
-        known[0] += h * tau
-        known[1 + m.root] += hh * tau / self.root_cos
-        e_linear = self._linear_step(tau)[1:]
-        e1 = e_linear + self._departure
-        C00, C0e = C[0, 0], C[0, 1:]
-        tolerance = self.rtol * (2 * float(np.abs(known[1:]).max()) + h * abs(tau))  # p_e → known[1:]
+        self._tau[0] = tau
+        x, info, z1 = self._x, self._info, self._z1
+        e_linear = self.q[1:] + self._linear_step(tau)[1:]
+        np.add(e_linear, self._departure, out=x)
         previous = math.inf
         self._age += 1
         if self._age > _REFACTOR_AGE:
             self._lu = None
+        n = self.q.size
         for it in range(self.max_iterations):
-            ed1 = two_h * (e1 - e0) - ed0
-            try:
-                kin = _Kinematics(m, e1, ed1)
-            except FloatingPointError:
+            self._evaluate()
+            size = info[0]
+            if not info[2] < _SLOPE2_REFUSED:
                 raise NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
                                   f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the "
                                   f"motion is too violent or the step diverged; use a smaller --dt (now {self.h:g} s) "
-                                  f"or less torque") from None
-            # the φ row, linear in the new rate: solved exactly, so p_φ is ∫ τ dt to round-off
-            w1 = (known[0] - kin.offset - (hh * (C0e @ ed1) if damped else 0.0)) / (kin.inertia + hh * C00)
-            p_e, force = kin.finish(w1)
-            F_e = force - (C[1:, 0] * w1 + C[1:, 1:] @ ed1) if damped else force
-            R = p_e - hh * F_e - known[1:]
-            R[m.root] -= hh * tau / kin.c0
-            size = float(np.abs(R).max())
-            if size <= tolerance or size == 0.0:
+                                  f"or less torque")
+            if size <= self.rtol * info[1] or size == 0.0:
                 break
             if self._lu is None or size > _REFACTOR * previous:
-                self._factor(e1, ed1, w1)
+                self._factor(x, z1[n + 1:2 * n], z1[n])
             previous = size
-            e1 = e1 - self._getrs(*self._lu, R)[0]  # lu_solve without its per-call checks
+            x -= self._getrs(*self._lu, self._R)[0]  # lu_solve without its per-call checks
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous)
         self.iterations += it + 1
-        self._departure = e1 - e_linear
-        q, qd, p, F = self.q, self.qd, self.p, self.F  # updated in place: this is the hot path
-        q[0] += hh * (w0 + w1)
-        q[1:], qd[0], qd[1:] = e1, w1, ed1
-        p[0], p[1:] = kin.inertia * w1 + kin.offset, p_e
-        F[0], F[1:] = (-(C00 * w1 + C0e @ ed1) if damped else 0.0), F_e
-        self.root_cos = kin.c0
-
-
-def _hub_momentum(model: NonlinearModel, omega: np.ndarray, e: np.ndarray, ed: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Angular momentum about the hub from the states, and the arm's current inertia; ``e`` (n_e, n_t)."""
-    arm = model.fe.arm
-    n = model.n_points
-    Y, Yd = (model.shapes[:2 * n] @ e).T, (model.shapes[:2 * n] @ ed).T
-    v, vp, vd, vpd = Y[:, :n], Y[:, n:], Yd[:, :n], Yd[:, n:]
-    c = np.sqrt(np.clip(1 - vp * vp, 1e-300, None))
-    (u, ud), (uL, _) = _integrate(model, np.stack([c - 1, -vp * vpd / c]))
-    X = model.s + u
-    c0, cL = np.sqrt(1 - e[model.root] ** 2), np.sqrt(1 - e[model.tip] ** 2)
-    inertia = ((X * X + v * v) @ model.mass + arm.tip_mass * (arm.length + uL) ** 2
-               + arm.hub_inertia + arm.tip_inertia)
-    offset = ((X * vd - v * ud) @ model.mass + arm.hub_inertia * ed[model.root] / c0
-              + arm.tip_inertia * ed[model.tip] / cL)
-    return inertia * omega + offset, inertia
+        np.subtract(x, e_linear, out=self._departure)
+        self.z[:] = z1
 
 
 def _energies(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, u_held, shaft, linear: bool):
@@ -861,6 +1006,7 @@ def simulate_nonlinear(
     energy: bool = False,
     progress: bool = False,
     rtol: float = 1e-8,
+    backend: str = "auto",
 ) -> NonlinearResult:
     """Simulate the geometrically nonlinear arm under a hub torque.
 
@@ -890,6 +1036,8 @@ def simulate_nonlinear(
         Progress to stderr.
     rtol : float
         Newton's relative tolerance (:class:`NonlinearStepper`).
+    backend : {"auto", "compiled", "vm"}
+        How each Newton iterate's residual is evaluated (:class:`NonlinearStepper`).
 
     Returns
     -------
@@ -912,13 +1060,15 @@ def simulate_nonlinear(
     h = float(t[1] - t[0])
     u = sample_torque(torque, t, rule="interval")
     start = time.perf_counter()
-    stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0, rtol=rtol)
+    stepper = NonlinearStepper(nl, h, linear=linear, q0=q0, qd0=qd0, rtol=rtol, backend=backend,
+                               note=(lambda line: print(f"nonlinear: {line}", file=sys.stderr, flush=True))
+                               if progress else None)
     stepper_q0, stepper_qd0 = stepper.q.copy(), stepper.qd.copy()
     tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
     # copies: the stepper updates its state in place
     pieces = [(stepper.q[:1].copy(), stepper.qd[:1].copy(), stepper.q[None, 1:].copy(), stepper.qd[None, 1:].copy(),
-               stepper.p[:1].copy())]
+               stepper.p[:1].copy(), stepper._info[None, 2:].copy())]
     for s in range(0, u.size - 1, chunk):
         pieces.append(stepper.run(u[s:min(s + chunk, u.size - 1)]))
         tick(min(s + chunk, u.size - 1))
@@ -926,6 +1076,7 @@ def simulate_nonlinear(
     p_carried = np.concatenate([p[4] for p in pieces])
     e = np.concatenate([p[2] for p in pieces]).T
     ed = np.concatenate([p[3] for p in pieces]).T
+    slope2, inertia, tip_shortening = np.concatenate([p[5] for p in pieces]).T
     wall = time.perf_counter() - start
     fe = nl.fe
     if linear:
@@ -943,9 +1094,9 @@ def simulate_nonlinear(
         hub_rate = omega + ed[nl.root]
         inertia = np.full(phi.size, fe.M[0, 0])
     else:
-        y_all = nonlinear_outputs(nl, phi, e)
-        slope = float(np.arcsin(np.max(np.abs(nl.shapes[nl.n_points:2 * nl.n_points] @ e))))  # at every point
-        momentum, inertia = _hub_momentum(nl, omega, e, ed)
+        y_all = nonlinear_outputs(nl, phi, e, tip_shortening)
+        slope = float(np.arcsin(np.sqrt(slope2.max())))  # at every point, from each step's residual
+        momentum = p_carried  # ∂T/∂φ̇ of each accepted state, from the step's residual
         hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2)  # d/dt (φ + asin v'(0))
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
     verdict = linear_y = None
@@ -975,6 +1126,7 @@ def simulate_nonlinear(
         impulse=impulse,
         hub_rate=hub_rate,
         newton_iterations=stepper.iterations,
+        backend=stepper.backend,
         linearity=verdict,
         linear=linear_y,
     )
@@ -1107,7 +1259,7 @@ class ClosedLoopPlant:
         phi = np.concatenate([p[0] for p in pieces])
         e = np.concatenate([p[2] for p in pieces]).T
         y = np.empty((len(self.names), phi.size))
-        exact = nonlinear_outputs(self.nl, phi, e)
+        exact = nonlinear_outputs(self.nl, phi, e, np.concatenate([p[5][:, 2] for p in pieces]))
         y[:n_out] = [exact[n] for n in self.names[:n_out]]
         y[rows] = np.repeat(held, n_steps, axis=1)
         L = self.nl.fe.arm.length

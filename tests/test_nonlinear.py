@@ -25,6 +25,10 @@ from flexctrl.nonlinear import (
     simulate_nonlinear,
     spinning_frequencies,
 )
+from flexctrl._compiled import find_compiler
+from flexctrl.nonlinear import _Kinematics
+
+needs_compiler = pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")
 
 SPIN_UP = TorqueProfile("pulse", amplitude=5.0, duration=1.0)  # the issue's 5 N m spin-up
 
@@ -93,10 +97,85 @@ def test_small_motion_difference_vanishes_with_the_torque():
 
 @pytest.mark.parametrize("arm", [paper_arm(32), stepped_arm("chord")], ids=["paper32", "stepped"])
 def test_angular_momentum_equals_torque_impulse_every_step(arm):
-    """φ is cyclic: p_φ = ∂T/∂φ̇ (from the recorded states) equals ∫ τ dt to round-off at every step."""
-    r = simulate_nonlinear(arm, SPIN_UP, 1.5, 2.5e-4, linearity=False)
+    """φ is cyclic: p_φ = ∂T/∂φ̇ equals ∫ τ dt to round-off at every step, both as the step's residual
+    function gave it and recomputed in numpy (_Kinematics) from the recorded states."""
+    r = simulate_nonlinear(arm, SPIN_UP, 1.5, 2.5e-4, linearity=False, states=True)
     assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
+    nl = nonlinear_model(arm)
+    every = slice(None, None, 7)
+    from_states = [kin.inertia * w + kin.offset for kin, w in
+                   ((_Kinematics(nl, e, ed), w) for e, ed, w in zip(r.q[1:, every].T, r.qd[1:, every].T, r.qd[0, every]))]
+    assert_allclose(from_states, r.impulse[every], rtol=0, atol=1e-12 * np.abs(r.impulse).max())
+    # the outputs from the recorded tip foreshortening are those recomputed from the states
+    again = nonlinear_outputs(nl, r.q[0], r.q[1:])
+    for name in ("tip_x", "tip_y", "tip_deflection", "chord_angle"):
+        assert_allclose(r.y[name], again[name], rtol=0, atol=1e-13)
     assert r.y["hub_angle"][-1] > 4  # large motion: several radians
+
+
+def rayleigh_arm() -> Arm:
+    arm = stepped_arm("chord")
+    return dataclasses.replace(arm, damping=dataclasses.replace(arm.damping, rayleigh=(0.3, 2e-4)))
+
+
+@pytest.mark.parametrize("backend", ["vm", pytest.param("compiled", marks=needs_compiler)])
+@pytest.mark.parametrize("arm", [paper_arm(8), stepped_arm("chord"), rayleigh_arm()],
+                         ids=["paper8", "stepped", "stepped-rayleigh"])
+def test_step_residual_is_the_kinematics_arithmetic(arm, backend):
+    """The CasADi residual each Newton iterate calls (compiled or CasADi's virtual machine) against the
+    numpy kinematics it was written from (_Kinematics, checked above against independent inertial
+    velocities), at a large-motion state with damping, hub and tip inertia: to round-off."""
+    nl = nonlinear_model(arm)
+    n, h, hh, tau = nl.n_dof, 1e-3, 5e-4, 1.7
+    rng = np.random.default_rng(3)
+    q0 = np.concatenate([[0.3], 0.01 * rng.standard_normal(n - 1)])
+    qd0 = np.concatenate([[2.0], 0.5 * rng.standard_normal(n - 1)])
+    stepper = NonlinearStepper(nl, h, q0=q0, qd0=qd0, backend=backend)
+    assert stepper.backend.startswith("compiled" if backend == "compiled" else "casadi-vm")
+    x = q0[1:] + h * qd0[1:] + 1e-3 * rng.standard_normal(n - 1)
+    stepper._x[:], stepper._tau[0] = x, tau
+    stepper._evaluate()
+    known = stepper.p + hh * stepper.F
+    known[0] += h * tau
+    known[1 + nl.root] += hh * tau / np.sqrt(1 - q0[1 + nl.root] ** 2)
+    ed = 2 / h * (x - q0[1:]) - qd0[1:]
+    kin = _Kinematics(nl, x, ed)
+    C = nl.fe.C.toarray()
+    w = (known[0] - kin.offset - hh * (C[0, 1:] @ ed)) / (kin.inertia + hh * C[0, 0])
+    p_e, force = kin.finish(w)
+    F_e = force - (C[1:, 0] * w + C[1:, 1:] @ ed)
+    R = p_e - hh * F_e - known[1:]
+    R[nl.root] -= hh * tau / kin.c0
+    scale = np.abs(known[1:]).max()
+    assert_allclose(stepper._R, R, rtol=0, atol=1e-13 * scale)
+    z1 = np.concatenate([[q0[0] + hh * (qd0[0] + w)], x, [w], ed, [kin.inertia * w + kin.offset], p_e,
+                         [-(C[0, 0] * w + C[0, 1:] @ ed)], F_e])
+    assert_allclose(stepper._z1, z1, rtol=1e-13, atol=1e-13 * np.abs(z1).max())
+    assert_allclose(stepper._info[2:], [kin.slope2, kin.inertia, kin.uL], rtol=1e-13)
+    assert np.abs(R).max() > 1e3 * 1e-13 * scale  # a state far from the step's solution: R is not round-off
+
+
+@needs_compiler
+def test_compiled_and_virtual_machine_runs_agree():
+    """Same arithmetic, two evaluators: the spin-up's outputs and iteration counts agree."""
+    runs = [simulate_nonlinear(paper_arm(8), SPIN_UP, 0.5, 2.5e-4, linearity=False, backend=b)
+            for b in ("compiled", "vm")]
+    assert runs[0].backend == "compiled" and runs[1].backend.startswith("casadi-vm")
+    for name in ("tip_deflection", "hub_angle", "tip_x"):
+        assert_allclose(runs[0].y[name], runs[1].y[name], rtol=0, atol=1e-12 * np.abs(runs[1].y[name]).max())
+    assert runs[0].newton_iterations == runs[1].newton_iterations
+
+
+def test_bad_backend_is_refused():
+    with pytest.raises(ValueError, match="backend = 'fast': expected 'auto', 'compiled' or 'vm'"):
+        NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3, backend="fast")
+
+
+def test_compiled_backend_without_a_compiler_is_an_error(monkeypatch):
+    monkeypatch.setenv("FLEXCTRL_COMPILE", "0")
+    with pytest.raises(ValueError, match=r"backend = 'compiled': .*could not be compiled: .*FLEXCTRL_COMPILE=0"):
+        NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3, backend="compiled")
+    assert NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3).backend == "casadi-vm (FLEXCTRL_COMPILE=0)"
 
 
 def test_energy_balance_converges_at_second_order():

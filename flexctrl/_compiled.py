@@ -1,0 +1,132 @@
+"""CasADi functions built to machine code by the system's C compiler, cached on disk.
+
+A CasADi ``SX`` function is evaluated by CasADi's virtual machine (a few
+nanoseconds per scalar operation, no compiler needed).  Where a C compiler is
+found, :func:`compile_function` generates the function's C code with
+CasADi's code generator, builds it into a shared library once and loads it
+(``casadi.external``): the same arithmetic, three to five times faster.  The
+library is named after a hash of its C source, the flags and the compiler, in
+the per-user cache directory (``$FLEXCTRL_CACHE_DIR``, else
+``$XDG_CACHE_HOME/flexctrl``, else ``~/.cache/flexctrl``), written atomically,
+so a second run (or another process) loads it without compiling.  The
+compiler is ``$CC`` if set, else the first of ``cc``, ``gcc``, ``clang`` on the
+``PATH``; ``FLEXCTRL_COMPILE=0`` turns compilation off.  Whatever goes wrong
+(no compiler, a failed build, a library that does not load), the virtual
+machine runs the function and the reason is returned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shlex
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["cache_dir", "compile_function", "find_compiler"]
+
+#: Optimisation flags: -O1 is 2x faster than -O0 on the straight-line code CasADi writes and builds
+#: in a fraction of -O2's time (measured on the nonlinear residual, 28 000 operations: 8.4 µs per call,
+#: 4.8 s to build; -O0 18 µs, 1.0 s; -O2 11 µs, 9 s).
+FLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    """Where compiled functions are kept (created, private to the user)."""
+    root = os.environ.get("FLEXCTRL_CACHE_DIR")
+    if not root:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "flexctrl"
+    path = Path(root)
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    return path
+
+
+def find_compiler() -> list[str] | None:
+    """The C compiler command (``$CC`` or ``cc``/``gcc``/``clang`` on the PATH), or None."""
+    if os.environ.get("FLEXCTRL_COMPILE", "1").strip() == "0":
+        return None
+    if os.environ.get("CC"):
+        command = shlex.split(os.environ["CC"])
+        return command if command and shutil.which(command[0]) else None
+    for name in ("cc", "gcc", "clang"):
+        found = shutil.which(name)
+        if found:
+            return [found]
+    return None
+
+
+def compile_function(f: ca.Function, note=None) -> tuple[ca.Function, str]:
+    """``f`` built to machine code (from the cache if it was built before), else ``f`` itself.
+
+    Parameters
+    ----------
+    f : casadi.Function
+        An ``SX`` function (its name is the library's symbol).
+    note : callable, optional
+        Called with one line before a build that takes a while (e.g. print to stderr).
+
+    Returns
+    -------
+    function : casadi.Function
+        The compiled function, or ``f`` (CasADi's virtual machine).
+    backend : str
+        ``"compiled"``, or ``"casadi-vm (<why not compiled>)"``.
+    """
+    compiler = find_compiler()
+    if compiler is None:
+        if os.environ.get("FLEXCTRL_COMPILE", "1").strip() == "0":
+            return f, "casadi-vm (FLEXCTRL_COMPILE=0)"
+        if os.environ.get("CC"):
+            return f, f"casadi-vm (CC={os.environ['CC']!r} is not a command on the PATH)"
+        return f, "casadi-vm (no C compiler found: cc, gcc, clang; set CC)"
+    try:
+        directory = cache_dir()
+    except OSError as err:
+        return f, f"casadi-vm (cache directory not writable: {err})"
+    memo = (id(f), tuple(compiler), str(directory))
+    if memo not in _DONE:  # once per function, compiler and cache in a process (code generation costs 0.1 s)
+        _DONE[memo] = f, _compile(f, compiler, directory, note)
+    return _DONE[memo][1]
+
+
+_DONE: dict = {}
+
+
+def _compile(f: ca.Function, compiler: list[str], directory: Path, note) -> tuple[ca.Function, str]:
+    generator = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
+    generator.add(f)
+    source = generator.dump()
+    key = hashlib.sha256("\0".join([source, *FLAGS, *compiler, ca.__version__]).encode()).hexdigest()[:24]
+    library = directory / f"{f.name()}-{key}.so"
+    for _ in range(2):
+        if not library.exists():
+            failed = _build(source, library, compiler, directory, f, note)
+            if failed:
+                return f, f"casadi-vm (C compiler {compiler[0]} failed: {failed})"
+        try:
+            return ca.external(f.name(), str(library)), "compiled"
+        except RuntimeError:  # a damaged cache entry (e.g. a full disk): built again, once
+            library.unlink(missing_ok=True)
+    return f, f"casadi-vm (the library built in {directory} does not load)"
+
+
+def _build(source: str, library: Path, compiler: list[str], directory: Path, f: ca.Function, note) -> str | None:
+    """Compile ``source`` into ``library`` (atomically); the compiler's complaint, or None."""
+    if note is not None:
+        note(f"compiling {f.name()} ({f.n_instructions()} operations; once, cached in {directory})")
+    with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
+        c_file, built = Path(build) / "source.c", Path(build) / "library.so"
+        c_file.write_text(source)
+        try:
+            done = subprocess.run([*compiler, *FLAGS, "-o", str(built), str(c_file), "-lm"],
+                                  capture_output=True, text=True, timeout=600)
+        except (OSError, subprocess.TimeoutExpired) as err:
+            return str(err)
+        if done.returncode != 0:
+            return (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[0]
+        os.replace(built, library)  # atomic: another process sees no library or a whole one
+    return None
