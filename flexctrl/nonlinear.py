@@ -68,10 +68,15 @@ eliminated) with the Jacobian ``(2/h) M(q) + C + (h/2) K_t(q) − (h/2) φ̇² D
 condensed on φ (modified Newton: refactored when an iteration contracts by
 less than a factor 10, and every 100 steps), started from the linear model's
 step plus the nonlinear run's last departure from it (the top modes a torque
-step rings are near-linear, the departure is smooth).  Measured on the
-paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations per step, about
-0.26 ms per step in numpy (the cost is the per-call overhead of a few dozen
-array operations per iteration, not arithmetic).
+step rings are near-linear; the departure changes little in a step, but not
+smoothly: extrapolating it linearly or quadratically was measured worse, 3.38
+and 3.53 iterations per step against 3.26).  Each iterate is one call of the
+step's residual, a CasADi function built from the same formulas as
+:class:`_Kinematics` (:func:`_residual_function`), compiled to machine code
+where a C compiler is found (:mod:`flexctrl._compiled`).  Measured on the
+paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations per step, 57 µs
+per step compiled, 0.22 ms on CasADi's virtual machine (0.45 ms as numpy
+array operations: their per-call overhead, not arithmetic, was the cost).
 """
 
 from __future__ import annotations
