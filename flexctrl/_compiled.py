@@ -4,7 +4,7 @@ A CasADi ``SX`` function is evaluated by CasADi's virtual machine (a few
 nanoseconds per scalar operation, no compiler needed).  Where a C compiler is
 found, :func:`compile_function` generates the function's C code with
 CasADi's code generator, builds it into a shared library once and loads it
-(``casadi.external``): the same arithmetic, three to five times faster.  The
+(``casadi.external``): the same arithmetic, several times faster.  The
 library is named after a hash of its C source, the flags and the compiler, in
 the per-user cache directory (``$FLEXCTRL_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/flexctrl``, else ``~/.cache/flexctrl``), written atomically,
@@ -29,9 +29,8 @@ import casadi as ca
 
 __all__ = ["cache_dir", "compile_function", "find_compiler"]
 
-#: Optimisation flags: -O1 is 2x faster than -O0 on the straight-line code CasADi writes and builds
-#: in a fraction of -O2's time (measured on the nonlinear residual, 28 000 operations: 8.4 µs per call,
-#: 4.8 s to build; -O0 18 µs, 1.0 s; -O2 11 µs, 9 s).
+#: Optimisation flags: measured on the nonlinear residual (32 elements), -O1 runs 3.4x faster than -O0
+#: (10.6 against 36 µs per call) and builds in 0.3 s; -O2 and -O3 gain under 15 % for up to twice the time.
 FLAGS = ("-O1", "-fPIC", "-shared")
 
 

@@ -73,16 +73,20 @@ smoothly: extrapolating it linearly or quadratically was measured worse, 3.38
 and 3.53 iterations per step against 3.26).  Each iterate is one call of the
 step's residual, a CasADi function built from the same formulas as
 :class:`_Kinematics` (:func:`_residual_function`), compiled to machine code
-where a C compiler is found (:mod:`flexctrl._compiled`).  Measured on the
-paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations per step, 57 µs
-per step compiled, 0.22 ms on CasADi's virtual machine (0.45 ms as numpy
-array operations: their per-call overhead, not arithmetic, was the cost).
+where a C compiler is found (:mod:`flexctrl._compiled`; 0.3 s once per mesh).
+Measured on the paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations
+per step, 60 µs per step compiled, 0.22 ms on CasADi's virtual machine (0.45
+ms as numpy array operations: their per-call overhead, not arithmetic, was the
+cost).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
+full: the foreshortening couples every point to all the slopes inboard of it;
+on 256 elements its refactoring is most of the 3 ms a step takes).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import math
 import numbers
 import sys
@@ -177,6 +181,11 @@ class NonlinearModel:
         (used by Newton's Jacobian).
     slopes : ndarray of int
         Indices in ``e`` of the nodal elastic slopes (all nodes but the tip's are there).
+    element_dofs : ndarray of int, shape (n_el, 4)
+        Index in ``e`` of each element's ``v, θ`` at its two nodes (−1 where the frame fixes it to 0).
+    element_shapes : ndarray, shape (3, n_el, n_q, 4)
+        Hermite values of ``v, v', v''`` at each element's points from its four nodal values (the blocks
+        of :attr:`shapes`).
     """
 
     fe: FEModel
@@ -194,6 +203,8 @@ class NonlinearModel:
     root_moment: np.ndarray
     spin_stiffness: sp.csr_array
     slopes: np.ndarray
+    element_dofs: np.ndarray
+    element_shapes: np.ndarray
 
     @property
     def n_dof(self) -> int:
@@ -254,11 +265,12 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     column = np.full(n_w, -1)
     free = np.flatnonzero(np.asarray(fe.T[:, 1:].sum(axis=1)).ravel())
     column[free] = np.arange(free.size)
-    blocks = []
+    blocks, element_shapes = [], []
+    dofs = (2 * np.repeat(np.arange(n_el), n_q))[:, None] + np.arange(4)
+    cols = column[dofs]
     for shape in (hermite_shape, hermite_shape_d, hermite_shape_dd):
         values = np.concatenate([shape(xi, L_e) for L_e in le])  # (n_el n_q, 4)
-        dofs = (2 * np.repeat(np.arange(n_el), n_q))[:, None] + np.arange(4)
-        cols = column[dofs]
+        element_shapes.append(values.reshape(n_el, n_q, 4))
         keep = cols >= 0
         rows = np.broadcast_to(np.arange(n_el * n_q)[:, None], dofs.shape)
         blocks.append(sp.csr_array((values[keep], (rows[keep], cols[keep])), shape=(n_el * n_q, free.size)))
@@ -293,6 +305,8 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
         root_moment=np.asarray(fe.outputs["root_moment"][1:], dtype=float),
         spin_stiffness=_spin_stiffness(fe),
         slopes=np.array([i - 1 for i, name in enumerate(fe.dof_names) if name.startswith("theta_")]),
+        element_dofs=column[2 * np.arange(n_el)[:, None] + np.arange(4)],
+        element_shapes=np.stack(element_shapes),
     )
 
 
@@ -440,126 +454,170 @@ class _Kinematics:
         return 0.5 * float(self.kb @ (self.vpp * self.inv_c))
 
 
-def _residual_data(m: NonlinearModel, h: float) -> np.ndarray:
-    """The numbers :func:`_residual_function` reads (its last argument), for the model and step ``h``."""
-    arm = m.fe.arm
-    shapes = sp.csc_array(m.shapes)
-    shapes.sort_indices()  # CasADi's column-compressed order
+def _damping_pattern(m: NonlinearModel) -> sp.csc_array:
     C = sp.csc_array(m.fe.C)
     C.eliminate_zeros()
-    C.sort_indices()
-    return np.concatenate([[h, m.length, arm.tip_mass, arm.hub_inertia, arm.tip_inertia], shapes.data, C.data,
-                           m.mass, m.bending, m.s, m.element_length, m.partial.ravel(order="F"), m.weights])
+    C.sort_indices()  # CasADi's column-compressed order
+    return C
 
 
-_RESIDUALS: dict = {}  # one function per structure, for the process (building one costs 0.05 s on 32 elements)
+def _residual_data(m: NonlinearModel, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The numbers :func:`_residual_function` reads: the arm's, and each element's (one column each).
+
+    Returns
+    -------
+    arm : ndarray, shape (5 + nnz(C),)
+        ``h, L, m_tip, I_hub, I_tip`` and the damping matrix's nonzeros.
+    elements : ndarray, shape (n_col n_el,)
+        Per element (column-major): the Hermite values of ``v, v', v''`` at its points (3 n_q × 4), ``ρA w``,
+        ``EI w``, ``s`` at the points, its length, and the quadrature's ``partial`` (n_q²) and weights.
+    """
+    arm = m.fe.arm
+    n_el, n_q = m.element_length.size, m.weights.size
+    columns = np.hstack([
+        m.element_shapes.transpose(1, 0, 3, 2).reshape(n_el, -1),  # per element: v, v', v'' blocks, column-major
+        m.mass.reshape(n_el, n_q), m.bending.reshape(n_el, n_q), m.s.reshape(n_el, n_q), m.element_length[:, None],
+        np.broadcast_to(m.partial.ravel(order="F"), (n_el, n_q * n_q)), np.broadcast_to(m.weights, (n_el, n_q)),
+    ])
+    return (np.concatenate([[h, m.length, arm.tip_mass, arm.hub_inertia, arm.tip_inertia], _damping_pattern(m).data]),
+            np.ascontiguousarray(columns).ravel())
+
+
+_RESIDUALS: dict = {}  # one function per structure, for the process
 
 
 def _residual_function(m: NonlinearModel, backend: str = "auto", note=None) -> tuple:
     """The trapezoidal step's elastic residual as one CasADi function, compiled where possible.
 
-    Arguments ``(x, z0, tau, data)``: the iterate ``e_{n+1}`` (n_e), the previous state ``z0 = [q, q̇, p, F]``
-    (4 n_dof), the held torque and :func:`_residual_data`.  Results ``(R, z1, info)``: the elastic rows'
-    residual (n_e), the state the iterate implies (φ row solved exactly), and ``[max |R|, scale, max v'²,
-    inertia, u_L]`` with ``scale = 2 max |p_e + h/2 F_e| + h |τ|`` (Newton's tolerance is ``rtol · scale``), the
-    arm's inertia about the hub and the tip's foreshortening (recorded with the state).  The same
-    arithmetic as :class:`_Kinematics` (its check); only the sparsity is built in, so every arm of the same
-    mesh and damping pattern shares one function (and one compiled library).
+    Arguments ``(x, z0, tau, arm, elements)``: the iterate ``e_{n+1}`` (n_e), the previous state
+    ``z0 = [q, q̇, p, F]`` (4 n_dof), the held torque and :func:`_residual_data`.  Results ``(R, z1, info)``:
+    the elastic rows' residual (n_e), the state the iterate implies (φ row solved exactly), and
+    ``[max |R|, scale, max v'², inertia, u_L]`` with ``scale = 2 max |p_e + h/2 F_e| + h |τ|`` (Newton's
+    tolerance is ``rtol · scale``), the arm's inertia about the hub and the tip's foreshortening (recorded
+    with the state).  The same arithmetic as :class:`_Kinematics` (its check).  Only the mesh's structure
+    is built in (every arm of the same mesh and damping pattern shares one function), and the elements
+    are two loops (``mapaccum``: hub to tip for the foreshortening's running integral, tip to hub for its
+    adjoint), so the C code, and the time to compile it (0.3 s), do not grow with the mesh.  CasADi's
+    virtual machine runs the expanded scalar graph (its faster form there).
     """
-    shapes = sp.csc_array(m.shapes)
-    shapes.sort_indices()
-    C = sp.csc_array(m.fe.C)
-    C.eliminate_zeros()
-    C.sort_indices()
-    n_el, n_q = m.element_length.size, m.weights.size
-    key = (shapes.shape, shapes.indptr.tobytes(), shapes.indices.tobytes(), C.indptr.tobytes(),
-           C.indices.tobytes(), n_q, m.root, m.tip)
+    C = _damping_pattern(m)
+    key = (m.element_dofs.tobytes(), m.weights.size, C.indptr.tobytes(), C.indices.tobytes(), m.root, m.tip)
     if key not in _RESIDUALS:
-        _RESIDUALS[key] = _build_residual(shapes, C, n_el, n_q, m.root, m.tip)
+        # named by its structure: libraries of two structures loaded side by side export different symbols
+        name = f"flexctrl_nonlinear_residual_{hashlib.sha256(repr(key).encode()).hexdigest()[:12]}"
+        _RESIDUALS[key] = _build_residual(name, m.element_dofs, m.weights.size, C, m.root, m.tip)
     function = _RESIDUALS[key]
-    if backend == "vm":
-        return function, "casadi-vm (asked for)"
-    built, how = compile_function(function, note)
-    if backend == "compiled" and how != "compiled":
-        raise ValueError(f"backend = 'compiled': the nonlinear residual could not be compiled: {how}")
-    return built, how
+    how = "casadi-vm (asked for)"
+    if backend != "vm":
+        built, how = compile_function(function, note)
+        if how == "compiled":
+            return built, how
+        if backend == "compiled":
+            raise ValueError(f"backend = 'compiled': the nonlinear residual could not be compiled: {how}")
+    if (key, "expanded") not in _RESIDUALS:
+        _RESIDUALS[key, "expanded"] = function.expand()
+    return _RESIDUALS[key, "expanded"], how
 
 
-def _build_residual(shapes: sp.csc_array, C: sp.csc_array, n_el: int, n_q: int, root: int, tip: int):
+def _element_kernels(n_q: int) -> tuple[ca.Function, ca.Function]:
+    """One element's share of the residual, as the two passes along the arm need it.
+
+    ``outward(acc, a, ȧ, column)``: its kinematics from its four nodal values ``a`` and rates; ``acc`` carries
+    from the hub ``[∫u' , ∫u̇', Σ ρA(X² + v²), Σ ρA(X v̇ − v u̇), max v'²]``, and the points' ``v, v̇, X, u̇``,
+    slope and rate factors and bending terms go on to the second pass.  ``inward(acc, local, column, φ̇)``:
+    its momenta and forces on its four nodal values; ``acc`` carries from the tip the foreshortening's
+    adjoint (what lies beyond the element).  The formulas are :class:`_Kinematics`'s.
+    """
     SX = ca.SX
-    n_pts, n_e = n_el * n_q, shapes.shape[1]
-    n = n_e + 1
-    data = SX.sym("data", 5 + shapes.nnz + C.nnz + 3 * n_pts + n_el + n_q * n_q + n_q)
-    h, L, tip_mass, hub_inertia, tip_inertia = (data[k] for k in range(5))
-    at = 5
+    q = n_q
+    column = SX.sym("column", 15 * q + 1 + q * q + q)
+    at = 0
 
     def take(size):
         nonlocal at
         at += size
-        return data[at - size:at]
+        return column[at - size:at]
 
-    N = SX(ca.Sparsity(*shapes.shape, shapes.indptr.tolist(), shapes.indices.tolist()), take(shapes.nnz))
-    C_ = SX(ca.Sparsity(n, n, C.indptr.tolist(), C.indices.tolist()), take(C.nnz))
-    mass, bending, s, le = take(n_pts), take(n_pts), take(n_pts), take(n_el)
-    partial, weights = ca.reshape(take(n_q * n_q), n_q, n_q), take(n_q)
+    N, Nd, Ndd = (ca.reshape(take(4 * q), q, 4) for _ in range(3))
+    mass, bending, s, le = take(q), take(q), take(q), take(1)
+    partial, weights = ca.reshape(take(q * q), q, q), take(q)
+    acc, a, ad = SX.sym("acc", 5), SX.sym("a", 4), SX.sym("ad", 4)
+    v, vp, vpp, vd, vpd = ca.mtimes(N, a), ca.mtimes(Nd, a), ca.mtimes(Ndd, a), ca.mtimes(N, ad), ca.mtimes(Nd, ad)
+    inv_c = 1 / ca.sqrt(1 - vp * vp)
+    slope_factor = -vp * inv_c  # ∂√(1 − v'²)/∂v'
+    f, fd = 1 / inv_c - 1, slope_factor * vpd
+    X = s + acc[0] + le * ca.mtimes(partial, f)
+    ud = acc[1] + le * ca.mtimes(partial, fd)
+    kb = bending * vpp * inv_c  # EI κ w
+    passed = ca.vertcat(acc[0] + le * ca.dot(weights, f), acc[1] + le * ca.dot(weights, fd),
+                        acc[2] + ca.dot(mass, X * X + v * v), acc[3] + ca.dot(mass, X * vd - v * ud),
+                        ca.fmax(acc[4], ca.mmax(vp * vp)))
+    local = ca.vertcat(v, vd, X, ud, slope_factor, -vpd * inv_c**3, kb * inv_c, kb * vpp * vp * inv_c**3)
+    outward = ca.Function("outward", [acc, a, ad, column], [passed, local])
+    beyond, local, w = SX.sym("beyond", 2), SX.sym("local", 8 * q), SX.sym("w")
+    v, vd, X, ud, slope_factor, rate_factor, bend, bend_slope = (local[k * q:(k + 1) * q] for k in range(8))
+    mVx, mVy = mass * (ud - w * v), mass * (vd + w * X)
+    g0 = le * (beyond[0] * weights + ca.mtimes(partial.T, mVx))
+    g1 = le * (beyond[1] * weights + ca.mtimes(partial.T, w * mVy))
+    momenta = ca.mtimes(N.T, mVy) + ca.mtimes(Nd.T, slope_factor * g0)
+    forces = (ca.mtimes(N.T, -w * mVx) + ca.mtimes(Nd.T, rate_factor * g0 + slope_factor * g1 - bend_slope)
+              - ca.mtimes(Ndd.T, bend))
+    inward = ca.Function("inward", [beyond, local, column, w],
+                         [beyond + ca.vertcat(ca.sum1(mVx), w * ca.sum1(mVy)), ca.vertcat(momenta, forces)])
+    return outward, inward
 
-    def integral(f):  # _integrate: ∫₀ˢ f at every point and to the tip, a running sum
-        pieces, run = [], 0
-        for k in range(n_el):
-            fk = f[k * n_q:(k + 1) * n_q]
-            pieces.append(run + le[k] * ca.mtimes(partial, fk))
-            run = run + le[k] * ca.dot(weights, fk)
-        return ca.vertcat(*pieces), run
 
-    def integral_adjoint(d, d_tip):  # _integrate_adjoint
-        pieces, beyond = [None] * n_el, d_tip
-        for k in reversed(range(n_el)):
-            dk = d[k * n_q:(k + 1) * n_q]
-            pieces[k] = le[k] * (beyond * weights + ca.mtimes(partial.T, dk))
-            beyond = beyond + ca.sum1(dk)
-        return ca.vertcat(*pieces)
+def _build_residual(name: str, element_dofs: np.ndarray, n_q: int, C: sp.csc_array, root: int, tip: int
+                    ) -> ca.Function:
+    MX, SX = ca.MX, ca.SX
+    n_el = element_dofs.shape[0]
+    n_e = int(element_dofs.max()) + 1
+    n = n_e + 1
+    outward, inward = _element_kernels(n_q)
+    rows, cols = np.nonzero(element_dofs.ravel()[:, None] == np.arange(n_e)[None, :])
+    gather = ca.DM(sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=(4 * n_el, n_e)))  # e -> nodal values
 
-    x, z0, tau = SX.sym("x", n_e), SX.sym("z0", 4 * n), SX.sym("tau")
+    def unit(i):
+        return ca.DM(sp.csc_matrix(([1.0], ([i], [0])), shape=(n_e, 1)))
+
+    # C q̇ as straight-line code on C's pattern (nonzeros an argument)
+    nonzeros, rate, rates = SX.sym("c", C.nnz), SX.sym("w"), SX.sym("ed", n_e)
+    C_sx = SX(ca.Sparsity(n, n, C.indptr.tolist(), C.indices.tolist()), nonzeros)
+    damping = ca.Function("damping", [nonzeros, rate, rates],
+                          [ca.densify(C_sx[0, 0]), ca.densify(ca.mtimes(C_sx, ca.vertcat(rate, rates)))])
+    x, z0, tau = MX.sym("x", n_e), MX.sym("z0", 4 * n), MX.sym("tau")
+    arm = MX.sym("arm", 5 + C.nnz)
+    columns = MX.sym("elements", outward.size1_in(3), n_el)
+    h, L, tip_mass, hub_inertia, tip_inertia = (arm[k] for k in range(5))
     q0, qd0, p0, F0 = (z0[k * n:(k + 1) * n] for k in range(4))
     hh = h / 2
     known = p0 + hh * F0
-    known_phi = known[0] + h * tau
-    known_e = known[1:]
-    known_e[root] = known_e[root] + hh * tau / ca.sqrt(1 - q0[1 + root] ** 2)
+    known_e = known[1:] + unit(root) * (hh * tau / ca.sqrt(1 - q0[1 + root] ** 2))
     e, ed = x, (2 / h) * (x - q0[1:]) - qd0[1:]
-    Y = ca.mtimes(N, ca.horzcat(e, ed))
-    v, vp, vpp, vd, vpd = (Y[k * n_pts:(k + 1) * n_pts, j] for k, j in ((0, 0), (1, 0), (2, 0), (0, 1), (1, 1)))
-    inv_c = 1 / ca.sqrt(1 - vp * vp)
-    slope_factor = -vp * inv_c
-    u, uL = integral(1 / inv_c - 1)
-    ud, udL = integral(slope_factor * vpd)
-    X, XL = s + u, L + uL
-    rate_factor = -vpd * inv_c**3
-    kb = bending * vpp * inv_c
+    passed, local = outward.mapaccum("outward_pass", n_el)(
+        MX.zeros(5), ca.reshape(ca.mtimes(gather, e), 4, n_el), ca.reshape(ca.mtimes(gather, ed), 4, n_el), columns)
+    uL, udL, inertia, offset, slope2 = (passed[k, -1] for k in range(5))
+    XL = L + uL
     t0, td0, tL, tdL = e[root], ed[root], e[tip], ed[tip]
     c0, cL = ca.sqrt(1 - t0**2), ca.sqrt(1 - tL**2)
-    inertia = ca.dot(mass, X * X + v * v) + tip_mass * XL * XL + hub_inertia + tip_inertia
-    offset = ca.dot(mass, X * vd - v * ud) + hub_inertia * td0 / c0 + tip_inertia * tdL / cL
-    C00, C0e, Ce0, Cee = C_[0, 0], C_[0, 1:], C_[1:, 0], C_[1:, 1:]
-    w = (known_phi - offset - hh * ca.mtimes(C0e, ed)) / (inertia + hh * C00)
-    mVx, mVy = mass * (ud - w * v), mass * (vd + w * X)
-    g0 = integral_adjoint(mVx, tip_mass * udL)
-    g1 = integral_adjoint(w * mVy, tip_mass * w * w * XL)
-    p_e = ca.mtimes(N.T, ca.vertcat(mVy, slope_factor * g0, SX.zeros(n_pts)))
-    force = ca.mtimes(N.T, ca.vertcat(-w * mVx, rate_factor * g0 + slope_factor * g1 - kb * vpp * vp * inv_c**3,
-                                      -kb * inv_c))
-    for inertia_k, i, t, td, ci in ((hub_inertia, root, t0, td0, c0), (tip_inertia, tip, tL, tdL, cL)):
-        rate = w + td / ci
-        p_e[i] = p_e[i] + inertia_k * rate / ci
-        force[i] = force[i] + inertia_k * rate * t * td / ci**3
-    F_e = force - (Ce0 * w + ca.mtimes(Cee, ed))
-    R = p_e - hh * F_e - known_e
-    R[root] = R[root] - hh * tau / c0
-    z1 = ca.vertcat(q0[0] + hh * (qd0[0] + w), e, w, ed, inertia * w + offset, p_e,
-                    -(C00 * w + ca.mtimes(C0e, ed)), F_e)
-    info = ca.vertcat(ca.mmax(ca.fabs(R)), 2 * ca.mmax(ca.fabs(known_e)) + h * ca.fabs(tau), ca.mmax(vp * vp),
-                      inertia, uL)
-    return ca.Function(f"flexctrl_nonlinear_residual_{n_el}x{n_q}", [x, z0, tau, data],
+    inertia = inertia + tip_mass * XL * XL + hub_inertia + tip_inertia
+    offset = offset + hub_inertia * td0 / c0 + tip_inertia * tdL / cL
+    C00, Ced = damping(arm[5:], 0, ed)
+    w = (known[0] + h * tau - offset - hh * Ced[0]) / (inertia + hh * C00)  # the φ row, exactly
+    _, Cqd = damping(arm[5:], w, ed)
+    back = list(range(n_el - 1, -1, -1))
+    _, nodal = inward.mapaccum("inward_pass", n_el)(
+        ca.vertcat(tip_mass * udL, tip_mass * w * w * XL), local[:, back], columns[:, back], ca.repmat(w, 1, n_el))
+    nodal = nodal[:, back]
+    rate0, rateL = w + td0 / c0, w + tdL / cL
+    p_e = (ca.mtimes(gather.T, ca.vec(nodal[:4, :])) + unit(root) * (hub_inertia * rate0 / c0)
+           + unit(tip) * (tip_inertia * rateL / cL))
+    F_e = (ca.mtimes(gather.T, ca.vec(nodal[4:, :])) + unit(root) * (hub_inertia * rate0 * t0 * td0 / c0**3)
+           + unit(tip) * (tip_inertia * rateL * tL * tdL / cL**3) - Cqd[1:])
+    R = p_e - hh * F_e - known_e - unit(root) * (hh * tau / c0)
+    z1 = ca.vertcat(q0[0] + hh * (qd0[0] + w), e, w, ed, inertia * w + offset, p_e, -Cqd[0], F_e)
+    info = ca.vertcat(ca.mmax(ca.fabs(R)), 2 * ca.mmax(ca.fabs(known_e)) + h * ca.fabs(tau), slope2, inertia, uL)
+    return ca.Function(name, [x, z0, tau, arm, columns],
                        [ca.densify(R), ca.densify(z1), ca.densify(info)])  # dense: the caller's arrays are read whole
 
 
@@ -852,11 +910,12 @@ class NonlinearStepper:
         self.F[1:] += force
         function, self.backend = _residual_function(model, backend, note)
         # the residual reads and writes these arrays in place (no per-call conversion)
-        self._x, self._tau, self._data = np.empty(n - 1), np.zeros(1), _residual_data(model, h)
+        self._x, self._tau = np.empty(n - 1), np.zeros(1)
+        self._data = _residual_data(model, h)
         self._R, self._z1, self._info = np.empty(n - 1), np.empty(4 * n), np.empty(5)
         self._info[2:] = kin.slope2, kin.inertia, kin.uL  # what a step records, for the initial state
         self._buffer, self._evaluate = function.buffer()
-        for k, a in enumerate((self._x, self.z, self._tau, self._data)):
+        for k, a in enumerate((self._x, self.z, self._tau, *self._data)):
             self._buffer.set_arg(k, memoryview(a))
         for k, a in enumerate((self._R, self._z1, self._info)):
             self._buffer.set_res(k, memoryview(a))
