@@ -395,7 +395,8 @@ class _Kinematics:
         Y = m.shapes @ state
         v, vp, vpp, vd, vpd = Y[:n, 0], Y[n:2 * n, 0], Y[2 * n:, 0], Y[:n, 1], Y[n:2 * n, 1]
         s2 = vp * vp
-        self.slope2 = s2.max(initial=0.0)
+        # the points and the two end sections (their slopes enter the hub and tip inertia terms)
+        self.slope2 = max(s2.max(initial=0.0), e[m.root] ** 2, e[m.tip] ** 2)
         if not self.slope2 < _SLOPE2_REFUSED:
             raise FloatingPointError("elastic slope out of range")
         c = np.sqrt(1 - s2)
@@ -616,6 +617,7 @@ def _build_residual(name: str, element_dofs: np.ndarray, n_q: int, C: sp.csc_arr
            + unit(tip) * (tip_inertia * rateL * tL * tdL / cL**3) - Cqd[1:])
     R = p_e - hh * F_e - known_e - unit(root) * (hh * tau / c0)
     z1 = ca.vertcat(q0[0] + hh * (qd0[0] + w), e, w, ed, inertia * w + offset, p_e, -Cqd[0], F_e)
+    slope2 = ca.fmax(slope2, ca.fmax(t0**2, tL**2))  # the end sections too (c0, cL)
     info = ca.vertcat(ca.mmax(ca.fabs(R)), 2 * ca.mmax(ca.fabs(known_e)) + h * ca.fabs(tau), slope2, inertia, uL)
     return ca.Function(name, [x, z0, tau, arm, columns],
                        [ca.densify(R), ca.densify(z1), ca.densify(info)])  # dense: the caller's arrays are read whole
@@ -1020,7 +1022,8 @@ class NonlinearStepper:
         for it in range(self.max_iterations):
             self._evaluate()
             size = info[0]
-            if not info[2] < _SLOPE2_REFUSED:
+            # CasADi's max skips NaN (a NaN iterate would show slope 0 and, compiled, max |R| = −inf)
+            if not (info[2] < _SLOPE2_REFUSED and math.isfinite(size)):
                 raise NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
                                   f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the "
                                   f"motion is too violent or the step diverged; use a smaller --dt (now {self.h:g} s) "

@@ -1,8 +1,8 @@
 """Shared fixtures: the repository's models and a writer for model-file variants."""
 
-from pathlib import Path
-
 import json
+import os
+from pathlib import Path
 
 import matplotlib
 import pytest
@@ -12,6 +12,18 @@ matplotlib.use("Agg")  # no display in tests
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 PAPER_TOML = (MODELS / "bazezew_pinpin.toml").read_text()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_compile_cache(tmp_path_factory):
+    """Compiled nonlinear residuals go to a folder of the test session, not the user's ~/.cache."""
+    before = os.environ.get("FLEXCTRL_CACHE_DIR")
+    os.environ["FLEXCTRL_CACHE_DIR"] = str(tmp_path_factory.mktemp("flexctrl-cache"))
+    yield
+    if before is None:
+        del os.environ["FLEXCTRL_CACHE_DIR"]
+    else:
+        os.environ["FLEXCTRL_CACHE_DIR"] = before
 
 
 @pytest.fixture

@@ -45,18 +45,67 @@ def test_compiled_function_gives_the_virtual_machines_numbers_and_is_cached(cach
 
 
 @needs_compiler
-def test_a_damaged_cached_library_is_built_again(cache, tmp_path_factory, monkeypatch):
-    f = function("flexctrl_test_damaged")
-    elsewhere = tmp_path_factory.mktemp("first")
+@pytest.mark.parametrize("damage", ["text", "truncated", "no checksum"])
+def test_a_damaged_cached_library_is_built_again_not_loaded(cache, tmp_path_factory, monkeypatch, damage):
+    """A truncated library would kill the process (SIGBUS) when loaded: its checksum catches it."""
+    f = function(f"flexctrl_test_damaged_{damage.replace(' ', '_')}")
+    elsewhere = tmp_path_factory.mktemp("first")  # built there, damaged copies here: this process never loaded them
     monkeypatch.setenv("FLEXCTRL_CACHE_DIR", str(elsewhere))
     compile_function(f)
-    name = next(elsewhere.glob("flexctrl_test_damaged-*.so")).name
-    (cache / name).write_text("not a shared library")  # e.g. a disk that filled up mid-write elsewhere
+    good = next(elsewhere.glob(f"{f.name()}-*.so"))
+    damaged = {"text": b"not a shared library", "truncated": good.read_bytes()[:3000],
+               "no checksum": good.read_bytes()}[damage]
+    (cache / good.name).write_bytes(damaged)
+    if damage != "no checksum":
+        (cache / good.with_suffix(".sha256").name).write_text(good.with_suffix(".sha256").read_text())
     monkeypatch.setenv("FLEXCTRL_CACHE_DIR", str(cache))
+    _compiled._DONE.clear()
     notes = []
     built, backend = compile_function(f, note=notes.append)
-    assert backend == "compiled" and len(notes) == 1
+    assert backend == "compiled" and len(notes) == 1  # built again
+    assert (cache / good.name).read_bytes() == good.read_bytes()
     assert_allclose(np.array(built([1.0, 2.0, 3.0])).ravel(), np.array(f([1.0, 2.0, 3.0])).ravel(), rtol=1e-15)
+
+
+def test_a_cache_others_can_write_to_is_not_used(cache):
+    cache.chmod(0o777)  # another user could plant a library there
+    built, backend = compile_function(function("flexctrl_test_shared"))
+    assert re.fullmatch(r"casadi-vm \(no usable cache directory: .* is writable by other users .*\)", backend), backend
+
+
+def test_no_home_directory_falls_back_with_the_reason(monkeypatch):
+    monkeypatch.delenv("FLEXCTRL_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(_compiled.Path, "home", staticmethod(no_home))
+    built, backend = compile_function(function("flexctrl_test_homeless"))
+    assert "set FLEXCTRL_CACHE_DIR" in backend and backend.startswith("casadi-vm (no usable cache directory")
+
+
+def test_an_unwritable_build_folder_falls_back_with_the_reason(cache, monkeypatch):
+    if find_compiler() is None:
+        pytest.skip("no C compiler on this machine")
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(cache))
+
+    monkeypatch.setattr(_compiled.tempfile, "TemporaryDirectory", refuse)
+    built, backend = compile_function(function("flexctrl_test_readonly"))
+    assert backend.startswith("casadi-vm (cache directory ") and "Permission denied" in backend
+
+
+def test_a_hung_compiler_is_abandoned(cache, tmp_path, monkeypatch):
+    slow = tmp_path / "slow-cc"
+    slow.write_text("#!/bin/sh\nsleep 30\n")
+    slow.chmod(0o755)
+    monkeypatch.setenv("CC", str(slow))
+    monkeypatch.setattr(_compiled, "TIMEOUT_S", 0.5)
+    built, backend = compile_function(function("flexctrl_test_hung"))
+    assert built is not None and backend == f"casadi-vm (C compiler {slow} failed: no library after 0.5 s)"
+    assert not list(cache.glob("*.so")) and not list(cache.glob(".build-*"))
 
 
 @pytest.mark.parametrize("env, reason", [

@@ -119,8 +119,9 @@ def rayleigh_arm() -> Arm:
 
 
 @pytest.mark.parametrize("backend", ["vm", pytest.param("compiled", marks=needs_compiler)])
-@pytest.mark.parametrize("arm", [paper_arm(8), stepped_arm("chord"), rayleigh_arm()],
-                         ids=["paper8", "stepped", "stepped-rayleigh"])
+@pytest.mark.parametrize("arm", [paper_arm(8), stepped_arm("chord"), rayleigh_arm(), stepped_arm("tangent"),
+                                 paper_arm(1), paper_arm(2, mass_quadrature=9)],
+                         ids=["paper8", "stepped", "stepped-rayleigh", "tangent-file", "one-element", "9-point"])
 def test_step_residual_is_the_kinematics_arithmetic(arm, backend):
     """The CasADi residual each Newton iterate calls (compiled or CasADi's virtual machine) against the
     numpy kinematics it was written from (_Kinematics, checked above against independent inertial
@@ -151,7 +152,8 @@ def test_step_residual_is_the_kinematics_arithmetic(arm, backend):
     z1 = np.concatenate([[q0[0] + hh * (qd0[0] + w)], x, [w], ed, [kin.inertia * w + kin.offset], p_e,
                          [-(C[0, 0] * w + C[0, 1:] @ ed)], F_e])
     assert_allclose(stepper._z1, z1, rtol=1e-13, atol=1e-13 * np.abs(z1).max())
-    assert_allclose(stepper._info[2:], [kin.slope2, kin.inertia, kin.uL], rtol=1e-13)
+    assert_allclose(stepper._info, [np.abs(R).max(), 2 * scale + h * tau, kin.slope2, kin.inertia, kin.uL],
+                    rtol=1e-12)
     assert np.abs(R).max() > 1e3 * 1e-13 * scale  # a state far from the step's solution: R is not round-off
 
 
@@ -164,6 +166,27 @@ def test_compiled_and_virtual_machine_runs_agree():
     for name in ("tip_deflection", "hub_angle", "tip_x"):
         assert_allclose(runs[0].y[name], runs[1].y[name], rtol=0, atol=1e-12 * np.abs(runs[1].y[name]).max())
     assert runs[0].newton_iterations == runs[1].newton_iterations
+
+
+@pytest.mark.parametrize("backend", ["vm", pytest.param("compiled", marks=needs_compiler)])
+def test_a_nan_iterate_is_refused_not_accepted(backend):
+    """CasADi's max skips NaN: a NaN iterate must still end the run with the range error, state untouched."""
+    stepper = NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-3, backend=backend)
+    stepper.run(np.full(5, 1.0))
+    before = stepper.z.copy()
+    stepper._departure[:] = np.nan
+    with pytest.raises(NewtonError, match=r"left the model's range at t = 0\.005 s: .*use a smaller --dt"):
+        stepper.run(np.full(3, 1.0))
+    assert_allclose(stepper.z, before, rtol=0, atol=0)
+
+
+def test_an_end_slope_out_of_range_is_refused():
+    """The hub and tip sections' slopes (not at any Gauss point) are checked too."""
+    nl = nonlinear_model(paper_arm(4))
+    q0 = np.zeros(nl.n_dof)
+    q0[1 + nl.tip] = 1.2  # beyond 90°: sqrt(1 − v'(L)²) is not real
+    with pytest.raises(ValueError, match=r"q0: elastic slope beyond sin\(1\.4 rad\)"):
+        NonlinearStepper(nl, 1e-3, q0=q0)
 
 
 def test_bad_backend_is_refused():
