@@ -75,7 +75,7 @@ step's residual, a CasADi function built from the same formulas as
 :class:`_Kinematics` (:func:`_residual_function`), compiled to machine code
 where a C compiler is found (:mod:`flexctrl._compiled`; 0.3 s once per mesh).
 Measured on the paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations
-per step, 60 µs per step compiled, 0.22 ms on CasADi's virtual machine (0.45
+per step, 60–80 µs per step compiled, 0.22 ms on CasADi's virtual machine (0.45
 ms as numpy array operations: their per-call overhead, not arithmetic, was the
 cost).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
 full: the foreshortening couples every point to all the slopes inboard of it;
