@@ -1295,7 +1295,7 @@ class ClosedLoopPlant:
         if self.needs_acceleration:
             M, f = equations_of_motion(self.nl, q, qd, self.u)
             y += self.G[2] @ np.linalg.solve(M, f)
-        exact = nonlinear_outputs(self.nl, q[:1], q[1:, None])
+        exact = nonlinear_outputs(self.nl, q[:1], q[1:, None], self.stepper._info[4:5].copy())  # u_L recorded
         y[self.exact] = [exact[n][0] for n in np.array(self.names)[self.exact]]
         return y
 
