@@ -20,6 +20,7 @@ FIGURES = {
     "05_lqg": ["lqg.png"],
     "06_planning": ["plan.png"],
     "07_payload_robustness": ["robustness.png"],
+    "08_large_motion": ["large_motion.png"],
 }
 L, EI, RHOA, I_O = 1.5, 20.0, 0.8, 0.9  # the paper's arm (I_O = rho A L^3 / 3)
 NUMBER = r"([-+]?\d+\.?\d*(?:e[-+]?\d+)?)"
@@ -93,6 +94,18 @@ def check_07(out):
     # the robust plan's worst case over the payloads is smaller than the nominal plan's (what it is for)
     nominal, robust = (float(x) for x in re.search(rf"nominal plan {NUMBER} m, robust plan {NUMBER} m", out).groups())
     assert robust < nominal
+
+
+def check_08(out):
+    # φ is cyclic: the angular momentum about the hub is the torque's impulse, 5 N m × 1 s, to round-off
+    momentum, impulse = (float(x) for x in re.search(rf"at the end: {NUMBER} N m s, torque impulse {NUMBER}", out).groups())
+    assert_allclose([momentum, impulse], 5.0, rtol=0, atol=2e-9)
+    # Wright, Smith, Thresher & Wang (1982, J. Appl. Mech. 49), Table 1: the uniform cantilever's first
+    # flapwise frequency 3.5160 at rest and 4.1373 at Ω = 2 (units sqrt(EI/ρAL⁴)); in-plane ω² = ω_flap² − Ω²
+    rest, spinning = (float(x) for x in re.search(rf"hub clamped: {NUMBER} at rest, {NUMBER} spinning", out).groups())
+    assert_allclose([rest, spinning], [3.5160, np.sqrt(4.1373**2 - 2**2)], rtol=5e-5)
+    # 5 N m is far outside the linear model's range (the issue measured 117 % against a multibody code)
+    assert re.search(r"linearity: linear model NOT valid .*tip deflection off by \d{3}", out)
 
 
 CHECKS = {p.stem: globals()[f"check_{p.stem[:2]}"] for p in EXAMPLES}
