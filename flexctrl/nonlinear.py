@@ -852,7 +852,7 @@ class NonlinearStepper:
         How the residual is evaluated: compiled if possible (``"auto"``), compiled or an error
         (``"compiled"``), or always CasADi's virtual machine (``"vm"``).
     note : callable, optional
-        Called with one line before a compilation (which takes seconds, once per mesh).
+        Called with one line before a compilation (0.3 s, once per mesh and machine).
 
     Attributes
     ----------
@@ -1024,10 +1024,7 @@ class NonlinearStepper:
             size = info[0]
             # CasADi's max skips NaN (a NaN iterate would show slope 0 and, compiled, max |R| = −inf)
             if not (info[2] < _SLOPE2_REFUSED and math.isfinite(size)):
-                raise NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
-                                  f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the "
-                                  f"motion is too violent or the step diverged; use a smaller --dt (now {self.h:g} s) "
-                                  f"or less torque")
+                raise self._out_of_range()
             if size <= self.rtol * info[1] or size == 0.0:
                 break
             if self._lu is None or size > _REFACTOR * previous:
@@ -1036,9 +1033,16 @@ class NonlinearStepper:
             x -= self._getrs(*self._lu, self._R)[0]  # lu_solve without its per-call checks
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous)
+        if not math.isfinite(z1.sum()):  # a partly NaN iterate: its NaN rows are skipped by the max above
+            raise self._out_of_range()
         self.iterations += it + 1
         np.subtract(x, e_linear, out=self._departure)
         self.z[:] = z1
+
+    def _out_of_range(self) -> NewtonError:
+        return NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
+                           f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the motion is too "
+                           f"violent or the step diverged; use a smaller --dt (now {self.h:g} s) or less torque")
 
 
 def _energies(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, u_held, shaft, linear: bool):
