@@ -61,7 +61,8 @@ _COUPLED = 0.05
 #: (its equation is exact, so this only guards against converging to a neighbour's root).
 _APART = 0.25
 
-#: Relative size below which a control or observation path counts as absent (as the dense verdict's).
+#: Relative size below which a control or observation path counts as absent (round-off of exact zeros; the
+#: dense verdict in :mod:`flexctrl.stability` uses the same).
 _PATH_TOL = 1e-9
 
 _EPS = np.finfo(float).eps

@@ -55,7 +55,7 @@ import scipy.linalg as la
 from .design import FullOrderLoop, full_order_loop
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
-from .modal_loop import loop_spectrum, modal_loop
+from .modal_loop import _PATH_TOL, loop_spectrum, modal_loop  # one tolerance: the two verdicts agree
 
 __all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
 
@@ -72,9 +72,6 @@ AUTO_DENSE_STATES = 160
 
 #: A design is called spillover-robust when ζ* is at most this (far below a real structure's 1e-3 … 1e-2).
 ROBUST_DAMPING = 1e-4
-
-#: Relative size below which a control or observation path counts as absent (round-off of exact zeros).
-_PATH_TOL = 1e-9
 
 #: Smallest ζ* resolved: a loop stable with this much damping reports it (an upper bound).
 _ZETA_FLOOR = 1e-10
