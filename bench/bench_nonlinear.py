@@ -16,7 +16,7 @@ thread.  The hub body has 1e-6 kg and 1e-12 kg m² (the paper's arm has none).
 Timings are paired (flexctrl and Exudyn alternate; the ratio is the median of
 the per-round ratios), BLAS pinned to one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
 
-Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3]``
+Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32]``
 """
 
 from __future__ import annotations
@@ -91,6 +91,7 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--elements", type=int, default=ELEMENTS, help=f"mesh (default {ELEMENTS}, the issue's)")
     args = parser.parse_args()
     import os
     import tempfile
@@ -102,7 +103,8 @@ def main() -> None:
     print(machine_info())  # pins BLAS to one thread
     print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1)")
     print(f"compiler   {_compiled.find_compiler()} {' '.join(_compiled.FLAGS)}")
-    arm = load_arm(bundled_model(), elements=ELEMENTS)
+    elements = args.elements
+    arm = load_arm(bundled_model(), elements=elements)
     torque = TorqueProfile("pulse", amplitude=TORQUE, duration=T_ON)
     with tempfile.TemporaryDirectory() as empty:  # the first run on a machine: the residual is built
         os.environ["FLEXCTRL_CACHE_DIR"], cached = empty, os.environ.get("FLEXCTRL_CACHE_DIR")
@@ -114,18 +116,25 @@ def main() -> None:
         else:
             os.environ["FLEXCTRL_CACHE_DIR"] = cached
     simulate_nonlinear(nonlinear_model(arm), torque, 1e-3, DT, linearity=False)  # built into the user's cache
-    timed = paired({
-        "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
-        "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
-                                                  backend="vm"),
-        "exudyn": lambda: exudyn_run(arm, ELEMENTS, TORQUE, T_ON, T_END, DT),
-    }, rounds=args.repeats, budget_s=180.0)
+    try:
+        timed = paired({
+            "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
+            "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
+                                                      backend="vm"),
+            "exudyn": lambda: exudyn_run(arm, elements, TORQUE, T_ON, T_END, DT),
+        }, rounds=args.repeats, budget_s=180.0)
+    except exudyn.SolverError as err:  # measured: 128 elements at dt = 1e-4, modified or full Newton
+        alone = simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False)
+        print(f"\nexudyn's SolveDynamic failed on {elements} elements at dt = {DT:g} ({err}): no comparison on "
+              f"this mesh; flexctrl alone {alone.wall_time_s:.3f} s ({alone.newton_iterations / alone.steps:.2f} "
+              f"Newton iterations per step, residual {alone.backend})")
+        return
     ours_run, (solver_wall, exu_y) = timed["flexctrl"]["result"], timed["exudyn"]["result"]
     vm_run = timed["flexctrl-vm"]["result"]
     start = time.perf_counter()
     judged = simulate_nonlinear(arm, torque, T_END, DT)
     with_verdict = time.perf_counter() - start
-    print(f"\n{ELEMENTS} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
+    print(f"\n{elements} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
           f"({ours_run.steps} steps); {timed['flexctrl']['pairs']} pairs")
     print(f"flexctrl.simulate_nonlinear: median {timed['flexctrl']['median']:.3f} s (model + stepping; "
           f"{ours_run.newton_iterations / ours_run.steps:.2f} Newton iterations per step; residual "

@@ -107,7 +107,7 @@ def main() -> None:
     per_sample = float(np.median([before[0], after[0]]))
     per_sample_cpu = float(np.median([before[1], after[1]]))
 
-    (t1, r1), (t2, r2) = runs[1], runs[2]
+    (_, r1), (t2, r2) = runs[1], runs[2]
     speedup = r1.engine_wall_s / r2.engine_wall_s
     overhead = 2 * r2.engine_wall_s / (args.samples * per_sample)
     start_cost = t2 - r2.engine_wall_s

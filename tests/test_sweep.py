@@ -5,7 +5,6 @@ the paper's 4-element arm with its own [control.*] tables and short moves, so
 the tests do not depend on the bundled designs.
 """
 
-import csv
 import dataclasses
 import json
 import os
