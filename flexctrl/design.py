@@ -386,6 +386,10 @@ def kalman(
 
 
 def _require_detectable(A, C, sensors, discrete) -> None:
+    # every sensor row scaled to A's size: detectability does not depend on units, and the PBH test must not
+    # either (a tip accelerometer's row, 1.5e6 in SI, put the hub encoder's below the test's tolerance)
+    norms = np.linalg.norm(C, axis=1, keepdims=True)
+    C = C / np.where(norms > 0, norms, 1.0) * max(np.linalg.norm(A, 2), 1.0)
     hidden = _unobservable_modes(A, C, discrete)
     if hidden:
         raise ValueError(

@@ -144,6 +144,20 @@ def test_bad_weights(setup, Q, R, message):
         fc.lqr(P, Q, R)
 
 
+@pytest.mark.parametrize("dt", [None, 1e-3])
+def test_detectability_does_not_depend_on_sensor_units(setup, dt):
+    """The PBH rank is invariant to output scaling: the hub encoder beside a tip accelerometer (a row a
+    million times larger in SI) still sees every mode, and the accelerometer alone still cannot see the
+    rigid angle (an acceleration does not know where the arm is)."""
+    fe, modes, _, _, _, _ = setup
+    P = fc.plant(fe, 6, ["hub_angle", "tip_acceleration"], modes=modes, dt=dt)  # refused before the scaling
+    observer = fc.kalman(P, ["hub_angle", "tip_acceleration"], 1e-2, [1e-6, 1e-2])
+    stable = np.abs(observer.poles) < 1 if dt else observer.poles.real < 0
+    assert stable.all()
+    with pytest.raises(ValueError, match=r"sensors \['tip_acceleration'\]: undetectable"):
+        fc.kalman(P, ["tip_acceleration"], 1e-2, 1e-2)
+
+
 def test_undetectable_and_unknown_sensors(setup):
     fe, modes, P, _, _, _ = setup
     Pd = fc.plant(fe, 4, ["tip_deflection", "hub_angle"], modes=modes)
