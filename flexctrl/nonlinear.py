@@ -381,7 +381,8 @@ class _Kinematics:
     """The arm's exact kinematics at one elastic state (``e, ė``): everything but the frame rate.
 
     ``p_φ = inertia · φ̇ + offset`` (linear in the rate), and :meth:`finish` gives the elastic
-    momenta and forces for a rate.  Written for the per-step cost (a few dozen array operations).
+    momenta and forces for a rate.  The numpy reference of the stepper's CasADi residual
+    (:func:`_residual_function`, tested equal to it), used for initial states and energies.
     """
 
     __slots__ = ("m", "n", "v", "vd", "X", "ud", "uL", "udL", "slope_factor", "rate_factor", "coef", "bend_slope",
@@ -498,7 +499,8 @@ def _residual_function(m: NonlinearModel, backend: str = "auto", note=None) -> t
     with the state).  The same arithmetic as :class:`_Kinematics` (its check).  Only the mesh's structure
     is built in (every arm of the same mesh and damping pattern shares one function), and the elements
     are two loops (``mapaccum``: hub to tip for the foreshortening's running integral, tip to hub for its
-    adjoint), so the C code, and the time to compile it (0.3 s), do not grow with the mesh.  CasADi's
+    adjoint), so the time to compile it hardly grows with the mesh (0.30 s on 32 elements, 0.38 s on 256;
+    straight-line code took 4.8 s and 114 s).  CasADi's
     virtual machine runs the expanded scalar graph (its faster form there).
     """
     C = _damping_pattern(m)
@@ -524,7 +526,8 @@ def _element_kernels(n_q: int) -> tuple[ca.Function, ca.Function]:
     """One element's share of the residual, as the two passes along the arm need it.
 
     ``outward(acc, a, ȧ, column)``: its kinematics from its four nodal values ``a`` and rates; ``acc`` carries
-    from the hub ``[∫u' , ∫u̇', Σ ρA(X² + v²), Σ ρA(X v̇ − v u̇), max v'²]``, and the points' ``v, v̇, X, u̇``,
+    from the hub ``[u, u̇, Σ ρA(X² + v²), Σ ρA(X v̇ − v u̇), max v'²]`` (``u, u̇`` at the element's hub end,
+    the sums over the elements before it), and the points' ``v, v̇, X, u̇``,
     slope and rate factors and bending terms go on to the second pass.  ``inward(acc, local, column, φ̇)``:
     its momenta and forces on its four nodal values; ``acc`` carries from the tip the foreshortening's
     adjoint (what lies beyond the element).  The formulas are :class:`_Kinematics`'s.
