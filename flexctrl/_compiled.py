@@ -9,7 +9,8 @@ library is named after a hash of its C source, the flags, the compiler and the
 platform, in the per-user cache directory (``$FLEXCTRL_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/flexctrl``, else ``~/.cache/flexctrl``), written atomically
 with a checksum beside it, so a second run (or another process) loads it
-without compiling and a damaged file is built again rather than loaded.  The
+without compiling and a damaged file is built again rather than loaded;
+libraries unused for 30 days are removed when another is built.  The
 compiler is ``$CC`` if set, else the first of ``cc``, ``gcc``, ``clang`` on the
 ``PATH``; ``FLEXCTRL_COMPILE=0`` turns compilation off.  Whatever goes wrong
 (no compiler, a failed build, a cache directory that is not writable or not
@@ -19,6 +20,7 @@ the function and the reason is returned.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
@@ -42,6 +44,9 @@ FLAGS = ("-O1", "-fPIC", "-shared")
 TIMEOUT_S = 60.0
 #: Build folders of killed processes older than this are removed at the next build [s].
 _STALE_S = 3600.0
+#: Libraries not loaded for this long are removed at the next build (a changed residual leaves its old
+#: library behind; one pruned by mistake is built again in a fraction of a second) [s].
+_UNUSED_S = 30 * 86400.0
 
 
 def cache_dir() -> Path:
@@ -144,9 +149,13 @@ def _compile(f: ca.Function, compiler: list[str], directory: Path, note) -> tupl
         except OSError as err:
             return f, f"casadi-vm (cache directory {directory}: {err})"
         try:
-            return ca.external(f.name(), str(library)), "compiled"
+            loaded = ca.external(f.name(), str(library))
         except RuntimeError:  # intact but not loadable here: built again, once
             library.unlink(missing_ok=True)
+            continue
+        with contextlib.suppress(OSError):
+            os.utime(library)  # its modification time is its last use: what pruning goes by
+        return loaded, "compiled"
     return f, f"casadi-vm (the library built in {directory} does not load)"
 
 
@@ -155,9 +164,14 @@ def _build(source: str, library: Path, checksum: Path, compiler: list[str], dire
     """Compile ``source`` into ``library`` (atomically) and its checksum; the compiler's complaint, or None."""
     if note is not None:
         note(f"compiling {f.name()} (once, cached in {directory})")
+    now = time.time()
     for stale in directory.glob(".build-*"):  # left by killed processes
-        if time.time() - stale.stat().st_mtime > _STALE_S:
+        if now - stale.stat().st_mtime > _STALE_S:
             shutil.rmtree(stale, ignore_errors=True)
+    for old in directory.glob("flexctrl_*.so"):  # ours only (a checksum beside it): the folder may be shared
+        if old.with_suffix(".sha256").exists() and now - old.stat().st_mtime > _UNUSED_S:
+            old.unlink(missing_ok=True)
+            old.with_suffix(".sha256").unlink(missing_ok=True)
     with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as build:
         c_file, built = Path(build) / "source.c", Path(build) / "library.so"
         c_file.write_text(source)

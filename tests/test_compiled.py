@@ -4,7 +4,9 @@ The reference is CasADi's own virtual machine evaluating the same function: a co
 its numbers to round-off, and every way compilation can fail must fall back to it with the reason.
 """
 
+import os
 import re
+import time
 
 import casadi as ca
 import numpy as np
@@ -65,6 +67,26 @@ def test_a_damaged_cached_library_is_built_again_not_loaded(cache, tmp_path_fact
     assert backend == "compiled" and len(notes) == 1  # built again
     assert (cache / good.name).read_bytes() == good.read_bytes()
     assert_allclose(np.array(built([1.0, 2.0, 3.0])).ravel(), np.array(f([1.0, 2.0, 3.0])).ravel(), rtol=1e-15)
+
+
+@needs_compiler
+def test_libraries_unused_for_a_month_are_pruned_at_the_next_build(cache):
+    old_time = time.time() - 40 * 86400
+    stale, recent, foreign = (cache / "flexctrl_old-1.so", cache / "flexctrl_recent-2.so", cache / "other.so")
+    for library in (stale, recent, foreign):
+        library.write_bytes(b"library")
+        library.with_suffix(".sha256").write_text("checksum")
+    for path in (stale, stale.with_suffix(".sha256"), foreign):
+        os.utime(path, (old_time, old_time))
+    compile_function(function("flexctrl_test_prune"))
+    assert not stale.exists() and not stale.with_suffix(".sha256").exists()
+    assert recent.exists() and foreign.exists()  # used lately; not flexctrl's
+    # loading touches a library: its time is its last use
+    built = next(cache.glob("flexctrl_test_prune-*.so"))
+    os.utime(built, (old_time, old_time))
+    _compiled._DONE.clear()
+    compile_function(function("flexctrl_test_prune"))
+    assert time.time() - built.stat().st_mtime < 60
 
 
 def test_a_cache_others_can_write_to_is_not_used(cache):
