@@ -385,16 +385,40 @@ def kalman(
     return Observer(plant=Ps, sensors=sensors, L=L, poles=np.linalg.eigvals(A - L @ C), kind="kalman", P=Pe)
 
 
+def _unseen_modes(A: np.ndarray, C: np.ndarray, discrete: bool) -> list[complex]:
+    """Marginal eigenvalues (Re >= 0, |z| >= 1) of ``A`` whose modes the sensors ``C`` do not see.
+
+    Detectability depends on neither the sensors' units nor the states' scaling, so the test does not
+    either: the states are balanced (``scipy.linalg.matrix_balance``), each sensor row is scaled to unit
+    length, and an eigenvalue is unseen when ``C`` annihilates the null space of ``A − λI`` (the PBH
+    test on its eigenvectors; the null space also covers the rigid mode's Jordan block).  On raw SI rows
+    a tip accelerometer (1.5e6) hid the hub encoder, and the undamped fine mesh's modes sat at 1e-10 of
+    a stacked PBH matrix's largest singular value.
+    """
+    Ab, (scale, _) = la.matrix_balance(A, permute=False, separate=True)
+    Cb = C * scale  # x = diag(scale) x_b
+    norms = np.linalg.norm(Cb, axis=1, keepdims=True)
+    Cb = Cb / np.where(norms > 0, norms, 1.0)
+    n = A.shape[0]
+    unseen = []
+    for lam in np.linalg.eigvals(Ab):
+        marginal = abs(lam) >= 1 - 1e-9 if discrete else lam.real >= -1e-9
+        if not marginal:
+            continue
+        _, sv, Vh = la.svd(Ab - lam * np.eye(n))
+        null = Vh[sv <= 1e-9 * max(sv[0], 1.0)].conj().T
+        if np.linalg.norm(Cb @ (null if null.size else Vh[-1:].conj().T), 2) <= 1e-9:
+            unseen.append(complex(lam))
+    return unseen
+
+
 def _require_detectable(A, C, sensors, discrete) -> None:
-    # every sensor row scaled to A's size: detectability does not depend on units, and the PBH test must not
-    # either (a tip accelerometer's row, 1.5e6 in SI, put the hub encoder's below the test's tolerance)
-    norms = np.linalg.norm(C, axis=1, keepdims=True)
-    C = C / np.where(norms > 0, norms, 1.0) * max(np.linalg.norm(A, 2), 1.0)
-    hidden = _unobservable_modes(A, C, discrete)
+    hidden = _unseen_modes(A, C, discrete)
     if hidden:
+        hint = "; add the hub encoder" if "hub_angle" not in sensors else ""
         raise ValueError(
             f"sensors {list(sensors)}: undetectable, they cannot see the marginal mode(s) "
-            f"{', '.join(f'{h:.4g}' for h in hidden[:3])} (e.g. the rigid rotation); add the hub encoder"
+            f"{', '.join(f'{h:.4g}' for h in hidden[:3])} (e.g. the rigid rotation){hint}"
         )
 
 

@@ -158,6 +158,29 @@ def test_detectability_does_not_depend_on_sensor_units(setup, dt):
         fc.kalman(P, ["tip_acceleration"], 1e-2, 1e-2)
 
 
+@pytest.mark.parametrize("dt", [None, 1e-3, 1e-4])
+@pytest.mark.parametrize("n_modes", [6, 15, 22])
+def test_detectability_is_each_modes_visibility(dt, n_modes):
+    """In modal coordinates a mode (distinct frequency) is detectable exactly when some sensor row has a
+    nonzero entry on its displacement or rate: the PBH test must agree for every sensor set, whatever the
+    units or the mesh (on the undamped 32-element arm every mode is marginal: over 1-40 modes the stacked
+    PBH test on raw rows refused 197-246 of 600 such sets per sample time, the hub encoder alone at 22)."""
+    import itertools
+
+    from flexctrl.design import _unseen_modes
+
+    names = ["tip_position", "tip_deflection", "root_moment", "tip_acceleration", "hub_angle"]
+    P = fc.plant(fc.load_arm(fc.bundled_model(), elements=32), n_modes, names, dt=dt)
+    A, C, n = np.asarray(P.A), np.asarray(P.C), n_modes + 1
+    for r in (1, 2):
+        for rows in itertools.combinations(range(len(names)), r):
+            Cs = C[list(rows)]
+            rel = np.abs(Cs) / np.linalg.norm(Cs, axis=1, keepdims=True)
+            seen = np.maximum(rel[:, :n], rel[:, n:]).max(axis=0) > 1e-8
+            seen[0] = rel[:, 0].max() > 1e-12  # the rigid angle: only an angle sensor sees it
+            assert bool(_unseen_modes(A, Cs, dt is not None)) == (not seen.all()), [names[i] for i in rows]
+
+
 def test_undetectable_and_unknown_sensors(setup):
     fe, modes, P, _, _, _ = setup
     Pd = fc.plant(fe, 4, ["tip_deflection", "hub_angle"], modes=modes)
