@@ -6,7 +6,10 @@ tip 0.28 m: the geometrically nonlinear referee runs the same 32-element mesh
 and input with exact planar kinematics (foreshortening, centrifugal
 stiffening, Coriolis forces), and its linearity verdict says how far the
 linear replay of the same input is off.  Whatever the motion, the angular
-momentum about the hub is the torque's impulse.  A spinning arm is stiffer:
+momentum about the hub is the torque's impulse (the implicit scheme keeps it
+exactly), and once the torque stops the kinetic and strain energy stay what
+the torque put in (the scheme keeps that to its second-order error, which is
+no part of its equations: a check).  A spinning arm is stiffer:
 its first in-plane frequency with the hub driven at a constant rate, against
 the published rotating-cantilever value.
 """
@@ -20,12 +23,17 @@ from flexctrl.nonlinear import linearity_line
 def main() -> fc.NonlinearResult:
     arm = fc.load_arm(fc.bundled_model(), elements=32)
     spin_up = fc.TorqueProfile("pulse", amplitude=5.0, duration=1.0)
-    result = fc.simulate_nonlinear(arm, spin_up, 2.0, 2e-4)
+    result = fc.simulate_nonlinear(arm, spin_up, 2.0, 2e-4, energy=True)
     print(f"{result.steps} implicit steps in {result.wall_time_s:.2f} s ({result.backend}); peak tip deflection "
           f"{np.abs(result.y['tip_deflection']).max():.3f} m")
     print(linearity_line(result.linearity))
     print(f"angular momentum about the hub at the end: {result.momentum[-1]:.9f} N m s, torque impulse "
           f"{result.impulse[-1]:.9f} N m s")
+    e = result.energy
+    free = result.t >= spin_up.duration
+    drift = np.abs(e["kinetic"] + e["strain"] - e["work"])[free].max() / e["work"][-1]
+    print(f"energy once the torque stops: {e['kinetic'][-1] + e['strain'][-1]:.6f} J against the torque's work "
+          f"{e['work'][-1]:.6f} J, largest relative difference {drift:.2e}")
     segment = arm.segments[0]
     scale = np.sqrt(segment.EI / (segment.rhoA * arm.length**4))  # the beam's frequency unit [rad/s]
     spin = 2 * scale

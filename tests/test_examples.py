@@ -100,12 +100,18 @@ def check_08(out):
     # φ is cyclic: the angular momentum about the hub is the torque's impulse, 5 N m × 1 s, to round-off
     momentum, impulse = (float(x) for x in re.search(rf"at the end: {NUMBER} N m s, torque impulse {NUMBER}", out).groups())
     assert_allclose([momentum, impulse], 5.0, rtol=0, atol=2e-9)
+    # undamped and free after 1 s: T + V is the torque's work (conservation; the trapezoidal scheme's O(h²)
+    # error at h = 2e-4, measured 1.4e-5; a wrong inertia or stiffness term breaks it at O(1))
+    drift = float(re.search(rf"largest relative difference {NUMBER}", out).group(1))
+    assert drift < 1e-4
     # Wright, Smith, Thresher & Wang (1982, J. Appl. Mech. 49), Table 1: the uniform cantilever's first
     # flapwise frequency 3.5160 at rest and 4.1373 at Ω = 2 (units sqrt(EI/ρAL⁴)); in-plane ω² = ω_flap² − Ω²
     rest, spinning = (float(x) for x in re.search(rf"hub clamped: {NUMBER} at rest, {NUMBER} spinning", out).groups())
     assert_allclose([rest, spinning], [3.5160, np.sqrt(4.1373**2 - 2**2)], rtol=5e-5)
-    # 5 N m is far outside the linear model's range (the issue measured 117 % against a multibody code)
-    assert re.search(r"linearity: linear model NOT valid .*tip deflection off by \d{3}", out)
+    # 5 N m is far outside the linear model's range: the issue measured the linear tip deflection 117 % of
+    # its peak off a geometrically exact multibody code's (this referee is 2.3 % off that code)
+    off = float(re.search(rf"linearity: linear model NOT valid .*tip deflection off by {NUMBER} %", out).group(1))
+    assert 105 < off < 130
 
 
 CHECKS = {p.stem: globals()[f"check_{p.stem[:2]}"] for p in EXAMPLES}
