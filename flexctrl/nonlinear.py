@@ -745,7 +745,8 @@ class NonlinearResult(SimulationResult):
     Attributes
     ----------
     momentum : ndarray, shape (n_t,)
-        Angular momentum about the hub of each state, ``p_φ = ∂T/∂φ̇`` [N m s].
+        Angular momentum about the hub, ``p_φ = ∂T/∂φ̇`` [N m s], as each step's φ row carried it (equal to
+        its value recomputed from the states to round-off; the tests do that).
     impulse : ndarray, shape (n_t,)
         ``∫₀ᵗ τ dt`` of the held torque [N m s].
     hub_rate : ndarray, shape (n_t,)
@@ -925,7 +926,7 @@ class NonlinearStepper:
         for k, a in enumerate((self._R, self._z1, self._info)):
             self._buffer.set_res(k, memoryview(a))
         # predictor: the linear model's step from the present state plus the nonlinear model's last
-        # departure from it (the top modes the step rings are near-linear; the departure is smooth)
+        # departure from it (the top modes the step rings are near-linear; the departure changes little)
         self._departure = np.zeros(n - 1)
         self.C = fe.C.toarray()
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
@@ -1170,7 +1171,7 @@ def simulate_nonlinear(
     else:
         y_all = nonlinear_outputs(nl, phi, e, tip_shortening)
         slope = float(np.arcsin(np.sqrt(slope2.max())))  # at every point, from each step's residual
-        momentum = p_carried  # ∂T/∂φ̇ of each accepted state, from the step's residual
+        momentum = p_carried  # the φ row's p_φ (tests recompute it from q, q̇ with _Kinematics)
         hub_rate = omega + ed[nl.root] / np.sqrt(1 - e[nl.root] ** 2)  # d/dt (φ + asin v'(0))
     impulse = np.concatenate([[0.0], np.cumsum(h * fe.B[0] * u[:-1])]) + momentum[0]
     verdict = linear_y = None
