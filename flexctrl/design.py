@@ -172,20 +172,6 @@ def _check_weight(name: str, M: np.ndarray, n: int, *, definite: bool) -> np.nda
     return (M + M.T) / 2
 
 
-def _unobservable_modes(A: np.ndarray, C: np.ndarray, discrete: bool) -> list[complex]:
-    """Eigenvalues with Re >= 0 (|z| >= 1) that C cannot see (PBH test)."""
-    n = A.shape[0]
-    bad = []
-    for lam in np.linalg.eigvals(A):
-        marginal = abs(lam) >= 1 - 1e-9 if discrete else lam.real >= -1e-9
-        if not marginal:
-            continue
-        s = la.svdvals(np.vstack([A - lam * np.eye(n), C]))
-        if s[-1] <= 1e-9 * max(s[0], 1.0):
-            bad.append(complex(lam))
-    return bad
-
-
 def lqr_weights(
     fe: FEModel,
     n_modes: int,
@@ -309,8 +295,10 @@ def lqr(
     A, B = np.asarray(P.A), np.asarray(P.B)
     discrete = P.isdtime(strict=True)
     e, V = np.linalg.eigh(Q)
-    Q_half = (V * np.sqrt(np.clip(e, 0, None))).T
-    hidden = _unobservable_modes(A, Q_half, discrete)
+    # what the cost sees is the range of Q (its weights' sizes do not matter: a modal-energy weight of
+    # ω² ~ 1e9 beside a rigid-angle weight of 100 hid the latter from a test on Q^½)
+    weighted = V[:, e > Q.shape[0] * np.finfo(float).eps * max(float(e.max()), 0.0)].T
+    hidden = _unseen_modes(A, weighted if weighted.size else np.zeros((1, n)), discrete)
     if hidden:
         raise ValueError(
             f"Q: the weights do not see the marginal mode(s) {', '.join(f'{h:.4g}' for h in hidden[:3])}: "

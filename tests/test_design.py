@@ -144,6 +144,24 @@ def test_bad_weights(setup, Q, R, message):
         fc.lqr(P, Q, R)
 
 
+@pytest.mark.parametrize("dt, n_modes, weights", [
+    (None, 22, {"tip_position": 1.0, "modal_energy": 1e-3}),
+    (None, 40, {"tip_position": 100.0, "modal_energy": 10.0}),
+    (1e-4, 40, {"tip_position": 100.0, "modal_energy": 10.0}),
+    (None, 40, {"hub_angle": 1.0, "modal_energy": 1.0}),
+])
+def test_lqr_on_many_modes_of_the_converged_arm_is_not_refused(dt, n_modes, weights):
+    """Every mode's energy and the rigid angle are weighted, so (A, Q^½) is detectable and LQR theory
+    gives a stabilising gain: the closed loop's poles are the check.  The detectability test on Q^½ (a
+    modal-energy weight of ω² ~ 1e9 beside the angle's 100) refused these as 'the weights do not see'."""
+    fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
+    modes = fc.modal_analysis(fe)
+    P = fc.plant(fe, n_modes, ["hub_angle", "tip_position"], modes=modes, dt=dt)
+    Q, R = fc.lqr_weights(fe, n_modes, modes=modes, **weights)
+    poles = np.linalg.eigvals(np.asarray(P.A) - np.asarray(P.B) @ fc.lqr(P, Q, R).K)
+    assert (np.abs(poles).max() < 1) if dt else (poles.real.max() < 0)
+
+
 @pytest.mark.parametrize("dt", [None, 1e-3])
 def test_detectability_does_not_depend_on_sensor_units(setup, dt):
     """The PBH rank is invariant to output scaling: the hub encoder beside a tip accelerometer (a row a
