@@ -75,9 +75,13 @@ def cache_dir() -> Path:
     return path
 
 
+def _switched_off() -> bool:
+    return os.environ.get("FLEXCTRL_COMPILE", "1").strip() == "0"
+
+
 def find_compiler() -> list[str] | None:
     """The C compiler command (``$CC`` or ``cc``/``gcc``/``clang`` on the PATH), or None."""
-    if os.environ.get("FLEXCTRL_COMPILE", "1").strip() == "0":
+    if _switched_off():
         return None
     if os.environ.get("CC"):
         command = shlex.split(os.environ["CC"])
@@ -108,7 +112,7 @@ def compile_function(f: ca.Function, note=None) -> tuple[ca.Function, str]:
     """
     compiler = find_compiler()
     if compiler is None:
-        if os.environ.get("FLEXCTRL_COMPILE", "1").strip() == "0":
+        if _switched_off():
             return f, "casadi-vm (FLEXCTRL_COMPILE=0)"
         if os.environ.get("CC"):
             return f, f"casadi-vm (CC={os.environ['CC']!r} is not a command on the PATH)"

@@ -374,7 +374,8 @@ def kalman(
 
 
 def _unseen_modes(A: np.ndarray, C: np.ndarray, discrete: bool) -> list[complex]:
-    """Marginal eigenvalues (Re >= 0, |z| >= 1) of ``A`` whose modes the sensors ``C`` do not see.
+    """Marginal eigenvalues (Re >= 0, |z| >= 1) of ``A`` whose modes the rows of ``C`` do not see
+    (sensors, or the range of an LQR cost's ``Q``).
 
     Detectability depends on neither the sensors' units nor the states' scaling, so the test does not
     either: the states are balanced (``scipy.linalg.matrix_balance``), each sensor row is scaled to unit

@@ -865,6 +865,9 @@ class NonlinearStepper:
         updated in place).
     backend : str
         ``"compiled"``, ``"casadi-vm (<why>)"`` or ``"linear"``.
+    recorded : ndarray, shape (3,)
+        What the residual computed beside the present state: ``max v'²``, the inertia about the hub
+        [kg m²] and the tip's foreshortening ``u_L`` [m].
     """
 
     def __init__(self, model: NonlinearModel, dt: float, *, linear: bool = False,
@@ -993,7 +996,7 @@ class NonlinearStepper:
             if record:
                 states[k] = z[:2 * n_dof + 1]
                 if not self.linear:
-                    recorded[k] = self._info[2:]
+                    recorded[k] = self.recorded
         if not record:
             return None
         return (states[:, 0], states[:, n_dof], states[:, 1:n_dof], states[:, n_dof + 1:2 * n_dof],
@@ -1042,6 +1045,11 @@ class NonlinearStepper:
         self.iterations += it + 1
         np.subtract(x, e_linear, out=self._departure)
         self.z[:] = z1
+
+    @property
+    def recorded(self) -> np.ndarray:
+        """``[max v'², inertia about the hub, u_L]`` of the present state, shape (3,) (a view; NaN if linear)."""
+        return self._info[2:]
 
     def _out_of_range(self) -> NewtonError:
         return NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
@@ -1143,7 +1151,7 @@ def simulate_nonlinear(
     chunk = max(1, (u.size - 1) // 10)
     # copies: the stepper updates its state in place
     pieces = [(stepper.q[:1].copy(), stepper.qd[:1].copy(), stepper.q[None, 1:].copy(), stepper.qd[None, 1:].copy(),
-               stepper.p[:1].copy(), stepper._info[None, 2:].copy())]
+               stepper.p[:1].copy(), stepper.recorded[None].copy())]
     for s in range(0, u.size - 1, chunk):
         pieces.append(stepper.run(u[s:min(s + chunk, u.size - 1)]))
         tick(min(s + chunk, u.size - 1))
@@ -1303,7 +1311,7 @@ class ClosedLoopPlant:
         if self.needs_acceleration:
             M, f = equations_of_motion(self.nl, q, qd, self.u)
             y += self.G[2] @ np.linalg.solve(M, f)
-        exact = nonlinear_outputs(self.nl, q[:1], q[1:, None], self.stepper._info[4:5].copy())  # u_L recorded
+        exact = nonlinear_outputs(self.nl, q[:1], q[1:, None], self.stepper.recorded[2:].copy())  # u_L recorded
         y[self.exact] = [exact[n][0] for n in np.array(self.names)[self.exact]]
         return y
 
