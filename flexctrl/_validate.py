@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from .errors import RequestError
 
 __all__ = ["expect_type", "finite_array"]
 
@@ -60,14 +61,14 @@ def finite_array(name: str, value: Any, shape: tuple[int, ...] | None = None) ->
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} = {value!r:.60}: expected numbers") from None
+        raise RequestError(f"{name} = {value!r:.60}: expected numbers") from None
     if shape is not None and arr.shape != tuple(shape):
-        raise ValueError(f"{name} has shape {arr.shape}: expected {tuple(shape)}")
+        raise RequestError(f"{name} has shape {arr.shape}: expected {tuple(shape)}")
     finite = np.isfinite(arr)
     if not finite.all():
         if arr.ndim == 0:
-            raise ValueError(f"{name} contains {float(arr)!r}: expected finite numbers")
+            raise RequestError(f"{name} contains {float(arr)!r}: expected finite numbers")
         where = tuple(int(i) for i in np.argwhere(~finite)[0])
-        raise ValueError(f"{name} contains {float(arr[where])!r} at index {where[0] if len(where) == 1 else where}: "
+        raise RequestError(f"{name} contains {float(arr[where])!r} at index {where[0] if len(where) == 1 else where}: "
                          f"expected finite numbers")
     return arr

@@ -19,7 +19,8 @@ import scipy.sparse.linalg as spla
 
 from .fe import FEModel
 from .modal import modal_analysis
-from .plant import PLANT_OUTPUTS, _output_row, plant
+from .plant import PLANT_OUTPUTS, output_row, plant
+from .errors import RequestError
 
 __all__ = ["fe_frequency_response", "frequency_grid", "pole_zero_pairs", "reduction_report", "state_space_zeros"]
 
@@ -52,7 +53,7 @@ def frequency_grid(
     omega : ndarray, ascending, unique
     """
     if not (0 < w_min < w_max) or not np.isfinite(w_max):
-        raise ValueError(f"band = ({w_min!r}, {w_max!r}): expected 0 < w_min < w_max [rad/s]")
+        raise RequestError(f"band = ({w_min!r}, {w_max!r}): expected 0 < w_min < w_max [rad/s]")
     base = np.geomspace(w_min, w_max, n_base)
     offsets = np.geomspace(max(damping, 1e-9) * 1e-2, 0.3, n_resonance // 2)
     extra = [w * (1 + sign * offsets) for w in resonances if w_min <= w <= w_max for sign in (-1, 1)]
@@ -77,7 +78,7 @@ def state_space_zeros(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray
     """
     n, m = B.shape
     if C.shape[0] != m:
-        raise ValueError(f"C has {C.shape[0]} outputs for {m} inputs: expected a square system")
+        raise RequestError(f"C has {C.shape[0]} outputs for {m} inputs: expected a square system")
     L = np.block([[A, B], [C, D]])
     E = np.zeros_like(L)
     E[:n, :n] = np.eye(n)
@@ -125,8 +126,8 @@ def fe_frequency_response(fe: FEModel, output: str, omega: np.ndarray) -> np.nda
     H : ndarray of complex, shape (n_w,)
     """
     if output not in PLANT_OUTPUTS:
-        raise ValueError(f"output {output!r}: expected one of {', '.join(PLANT_OUTPUTS)}")
-    row, order = _output_row(fe, output)
+        raise RequestError(f"output {output!r}: expected one of {', '.join(PLANT_OUTPUTS)}")
+    row, order = output_row(fe, output)
     M, K = fe.M.tocsc(), fe.K.tocsc()
     if fe.C is not None:
         C = fe.C.tocsc()

@@ -1,7 +1,13 @@
 """The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``.
 
-Errors in the user's input (a bad model file, option or value) print one
-line, ``flexctrl: error: …``, and exit with status 2; no traceback.
+Exit status: 0 done; 1 a verdict the command reports as a failure (an
+unstable loop, an infeasible plan); 2 a refused request — a bad model file,
+option or value (:class:`flexctrl.errors.RequestError`), a file that cannot be
+read or written, not enough memory — one line ``flexctrl: error: …``, no
+traceback; 3 an internal error — anything else (a LAPACK failure, an implicit
+step that does not converge, a bug), one line ``flexctrl: internal error: …``
+and, with ``--debug`` or ``FLEXCTRL_DEBUG=1``, the traceback; 130 on Ctrl-C
+and 143 on SIGTERM.
 
 The heavy packages (python-control, scipy.signal, CasADi, matplotlib) are
 imported inside the commands that use them, after the arguments and the model
@@ -14,8 +20,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import signal
 import sys
+import traceback
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +34,7 @@ from . import __version__
 from ._io import StagedOutput, json_dumps, write_csv
 from .limits import check_elements, check_intervals, check_move_time, check_replay, check_steps, rigid_move_time
 from .fe import FEModel, assemble
+from .errors import RequestError
 from .model import Arm, ControlSpec, ModelFileError, bundled_model, load_arm
 from .modal import ModalResult, modal_analysis
 from .plant import PLANT_OUTPUTS, plant_matrices
@@ -33,7 +42,11 @@ from .simulation import SimulationResult, simulate
 from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
 
-__all__ = ["main"]
+__all__ = ["EXIT_INTERNAL", "EXIT_REFUSED", "main"]
+
+#: Exit status of a refused request (the user's input) and of an internal error (not the user's).
+EXIT_REFUSED = 2
+EXIT_INTERNAL = 3
 
 
 def _whole_number(text: str, minimum: int) -> int:
@@ -111,7 +124,7 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
 
     spin = args.spin
     if not math.isfinite(spin) or spin < 0:
-        raise ValueError(f"--spin {spin!r}: expected a finite hub rate >= 0 [rad/s]")
+        raise RequestError(f"--spin {spin!r}: expected a finite hub rate >= 0 [rad/s]")
     arm = _load(args)
     n = args.n_modes or 10
     omega = spinning_frequencies(arm, spin, n)
@@ -181,7 +194,7 @@ def _scenario_run(arm: Arm, args: argparse.Namespace, progress: bool) -> tuple[F
     check_steps(t_end, dt, rows=len(PLANT_OUTPUTS) + 3, dt_name=_key("--dt", args.dt, where + "dt"),
                 t_end_name=_key("--t-end", args.t_end, where + "t_end"))
     if dt > t_end:
-        raise ValueError(f"{_key('--dt', args.dt, where + 'dt')} {dt:g}: expected dt <= t_end = {t_end:g} s")
+        raise RequestError(f"{_key('--dt', args.dt, where + 'dt')} {dt:g}: expected dt <= t_end = {t_end:g} s")
     fe = assemble(arm)
     if getattr(args, "nonlinear", False):
         from .nonlinear import simulate_nonlinear
@@ -229,7 +242,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _check_n_modes(fe: FEModel, n_modes: int | None) -> None:
     n_max = fe.n_dof - 1
     if n_modes is not None and n_modes > n_max:
-        raise ValueError(f"--n-modes {n_modes}: expected at most {n_max} (the flexible DOFs of this "
+        raise RequestError(f"--n-modes {n_modes}: expected at most {n_max} (the flexible DOFs of this "
                          f"{fe.n_elements}-element model)")
 
 
@@ -320,7 +333,7 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
         changes["roll_off"] = {"frequency": args.roll_off, "order": 2 if order is None else order}
     elif order is not None:
         if spec.roll_off is None:
-            raise ValueError("--roll-off-order: expected --roll-off RAD_S too (the spec has no roll_off)")
+            raise RequestError("--roll-off-order: expected --roll-off RAD_S too (the spec has no roll_off)")
         changes["roll_off"] = {**spec.roll_off, "order": order}
     where = f"[control.{spec.name}] "
     check_steps(changes.get("t_end", spec.t_end), spec.dt, rows=2 * len(PLANT_OUTPUTS) + 8, dt_name=where + "dt",
@@ -340,7 +353,7 @@ def cmd_control(args: argparse.Namespace) -> int:
         try:
             sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
         except ValueError as exc:
-            raise ValueError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
+            raise RequestError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
     # the mesh the design is made and verified on (compare_move's verification_model, assembled once here:
     # closed_loop is not imported before the checks, so a refusal stays quick); the study has its own meshes
     verify = spec.verify_elements if spec.verify_elements is not None and not args.study else arm.elements
@@ -473,7 +486,7 @@ def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
 
 def cmd_plan(args: argparse.Namespace) -> int:
     if args.time is None and not args.min_time:
-        raise ValueError("plan: expected --time S or --min-time")
+        raise RequestError("plan: expected --time S or --min-time")
     fe = assemble(_load(args))
     modes = modal_analysis(fe, method="dense")
     plan, replay, runs = run_plan(fe, args, modes)
@@ -524,23 +537,23 @@ def _sweep_samples(args: argparse.Namespace):
     from .sweep import parse_vary
 
     if not args.vary:
-        raise ValueError("sweep: expected at least one --vary KEY=LO:HI:N (grid) or KEY=normal:MEAN:STD (Monte Carlo)")
+        raise RequestError("sweep: expected at least one --vary KEY=LO:HI:N (grid) or KEY=normal:MEAN:STD (Monte Carlo)")
     varies = [parse_vary(text) for text in args.vary]
     grids = [v for v in varies if v.is_grid]
     if args.samples is None:
         if len(grids) < len(varies):
             other = next(v for v in varies if not v.is_grid)
-            raise ValueError(f"--vary {other.key}={other.kind}:...: a distribution: expected --samples N (Monte Carlo)")
+            raise RequestError(f"--vary {other.key}={other.kind}:...: a distribution: expected --samples N (Monte Carlo)")
         kind = "grid"
     else:
         if grids:
-            raise ValueError(f"--vary {grids[0].key}=LO:HI:N: a grid: with --samples N (Monte Carlo) expected "
+            raise RequestError(f"--vary {grids[0].key}=LO:HI:N: a grid: with --samples N (Monte Carlo) expected "
                              "KEY=normal:MEAN:STD or KEY=uniform:LO:HI")
         kind = "monte_carlo"
     if args.design == "plan" and args.time is None and not args.min_time:
-        raise ValueError("sweep --design plan: expected --time S or --min-time")
+        raise RequestError("sweep --design plan: expected --time S or --min-time")
     if args.scheduler is not None and args.workers is not None:
-        raise ValueError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+        raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
     return varies, kind
 
 
@@ -666,7 +679,19 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
     parser = _Parser(prog="flexctrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"flexctrl {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True)
+    add_parser = sub.add_parser
+
+    def add_command(*a, **kw) -> argparse.ArgumentParser:
+        command = add_parser(*a, **kw)
+        # also after the command; SUPPRESS keeps a subcommand's default from hiding `flexctrl --debug CMD`
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
+        return command
+
+    sub.add_parser = add_command
 
     p = sub.add_parser("demo", help="run the pipeline on the bundled paper's arm")
     p.add_argument("model", nargs="?", type=Path, help="model file (default: the bundled paper's arm)")
@@ -765,6 +790,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text.strip() else type(exc).__name__
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"flexctrl: warning: {message}", file=sys.stderr)
 
@@ -780,15 +810,15 @@ def _terminate(signum, frame) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``flexctrl`` console script.
 
-    Returns 0 on success, 1 for a verdict the command reports as a failure
-    (an unstable loop, an infeasible plan), 2 for a refused request (one line
-    ``flexctrl: error: …`` on stderr), 130 on Ctrl-C and 143 on SIGTERM.
+    Returns the exit status of the module docstring: 0, 1 (a failed verdict),
+    :data:`EXIT_REFUSED` (2), :data:`EXIT_INTERNAL` (3), 130 or 143.
     """
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a refused option (already printed)
-        return exc.code if isinstance(exc.code, int) else 2
+        return exc.code if isinstance(exc.code, int) else EXIT_REFUSED
+    debug = args.debug or os.environ.get("FLEXCTRL_DEBUG", "") not in ("", "0")
     previous = signal.getsignal(signal.SIGTERM)
     handler_set = False
     try:
@@ -800,12 +830,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
             return args.run(args)
-    except (ModelFileError, ValueError, TypeError, OSError, MemoryError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    except (RequestError, OSError, MemoryError) as exc:
+        message = _first_line(exc)
         if isinstance(exc, MemoryError):
             message = f"out of memory: {message}: ask for a smaller problem"
         print(f"flexctrl: error: {message}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
+    except Exception as exc:  # not the user's input: say so, and keep the traceback within reach
+        if debug:
+            traceback.print_exc()
+        print(f"flexctrl: internal error: {type(exc).__name__}: {_first_line(exc)}"
+              + ("" if debug else " (run with --debug for the traceback)"), file=sys.stderr)
+        return EXIT_INTERNAL
     except _Terminated:
         print("flexctrl: terminated (SIGTERM)", file=sys.stderr)
         return 143

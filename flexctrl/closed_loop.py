@@ -35,11 +35,12 @@ from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
 from .newmark import ModalPropagator
 from .nonlinear import ClosedLoopPlant, linearity_verdict, simulate_nonlinear
-from .plant import _output_row, plant
+from .plant import output_row, plant
 from .planner import Plan, bangbang_plan, input_shaped_plan
-from .simulation import SimulationResult, _zoh_free_mode, simulate
+from .simulation import SimulationResult, zoh_free_mode, simulate
 from .stability import ROBUST_DAMPING, Verdict, closed_loop_verdict, damping_margin
 from .torque import TorqueProfile
+from .errors import RequestError
 
 __all__ = [
     "ClosedLoopResult",
@@ -135,9 +136,9 @@ def _input_weights(names: Sequence[str], fe: FEModel, modes: ModalResult) -> np.
             W[i, state[1]] = state[0]
             continue
         try:
-            row, order = _output_row(fe, name)
+            row, order = output_row(fe, name)
         except KeyError:
-            raise ValueError(
+            raise RequestError(
                 f"controller input {name!r}: expected an FE output, a modal state (rigid_angle, eta_k, *_rate) "
                 "or 'target'"
             ) from None
@@ -221,21 +222,21 @@ def simulate_closed_loop(
     expect_type("simulate_closed_loop(fe)", fe, FEModel)
     expect_type("simulate_closed_loop(controller)", controller, control.StateSpace)
     if not controller.isdtime(strict=True):
-        raise ValueError("controller: expected a discrete-time system (dt = the sample time); "
+        raise RequestError("controller: expected a discrete-time system (dt = the sample time); "
                          "discretise it with control.c2d or design on plant(..., dt=...)")
     Ts = float(controller.dt)
     if controller.noutputs != 1:
-        raise ValueError(f"controller has {controller.noutputs} outputs: expected one, the torque")
+        raise RequestError(f"controller has {controller.noutputs} outputs: expected one, the torque")
     for name, v in (("t_end", t_end), ("dt", dt)):
         if not np.isfinite(v) or v <= 0:
-            raise ValueError(f"{name} = {v!r}: expected a time > 0 [s]")
+            raise RequestError(f"{name} = {v!r}: expected a time > 0 [s]")
     n_sub = round(Ts / dt)
     if n_sub < 1 or abs(n_sub * dt - Ts) > 1e-9 * Ts:
-        raise ValueError(f"sample_time = {Ts!r}: expected a whole multiple of dt = {dt!r}")
+        raise RequestError(f"sample_time = {Ts!r}: expected a whole multiple of dt = {dt!r}")
     if torque_max is not None and (not np.isfinite(torque_max) or torque_max <= 0):
-        raise ValueError(f"torque_max = {torque_max!r}: expected a torque > 0 [N m]")
+        raise RequestError(f"torque_max = {torque_max!r}: expected a torque > 0 [N m]")
     if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
-        raise ValueError(f"delay = {delay!r}: expected a whole number of samples >= 0")
+        raise RequestError(f"delay = {delay!r}: expected a whole number of samples >= 0")
     target = float(finite_array("target", target, shape=()))
     check_steps(t_end, dt, rows=2 * len(OUTPUTS) + 8, dt_name="dt", t_end_name="t_end")
     names = list(controller.input_labels)
@@ -243,11 +244,11 @@ def simulate_closed_loop(
     noise = np.zeros(len(measured)) if sensor_noise is None else np.atleast_1d(
         finite_array("sensor_noise", sensor_noise))
     if noise.ndim != 1 or noise.size not in (1, len(measured)):
-        raise ValueError(f"sensor_noise has {noise.size} values for {len(measured)} measured controller inputs "
+        raise RequestError(f"sensor_noise has {noise.size} values for {len(measured)} measured controller inputs "
                          f"({', '.join(measured)}): expected one, or one per input")
     noise = np.broadcast_to(noise, (len(measured),)).copy()
     if np.any(noise < 0):
-        raise ValueError(f"sensor_noise = {sensor_noise!r}: expected standard deviations >= 0")
+        raise RequestError(f"sensor_noise = {sensor_noise!r}: expected standard deviations >= 0")
 
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
@@ -279,10 +280,10 @@ def simulate_closed_loop(
     sens_idx = [names.index(n) for n in measured]
     ff = np.zeros(n_s) if feedforward is None else finite_array("feedforward", feedforward)
     if ff.shape != (n_s,):
-        raise ValueError(f"feedforward has shape {ff.shape}: expected ({n_s},), one torque per sample")
+        raise RequestError(f"feedforward has shape {ff.shape}: expected ({n_s},), one torque per sample")
     ref = np.zeros((len(measured), n_s)) if reference is None else finite_array("reference", reference)
     if ref.shape != (len(measured), n_s):
-        raise ValueError(f"reference has shape {ref.shape}: expected ({len(measured)}, {n_s}), one row per "
+        raise RequestError(f"reference has shape {ref.shape}: expected ({len(measured)}, {n_s}), one row per "
                          f"measured input and one column per sample")
     # all the noise up front: the same draws whatever the loop does, so runs are reproducible
     draws = np.random.default_rng(seed).standard_normal((n_s, len(measured))).T * noise[:, None]
@@ -346,7 +347,7 @@ def simulate_closed_loop(
         u=u,
         u_command=u_cmd,
         y=MappingProxyType({k: v for k, v in zip(recorded, y[:n_out]) if k in wanted} | (prop.tip if nonlinear else {})),
-        rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, dt)[0],
+        rigid_angle=zoh_free_mode(u / fe.hub_axis_inertia, dt)[0],
         energy=energies,
         t_sample=np.arange(n_s) * Ts,
         measurements=meas,
@@ -727,7 +728,7 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
     noise = np.asarray(spec.noise_std, dtype=float)
     measured = [n for n in controller.input_labels if n != "target"]
     if noise.size not in (1, len(measured)):
-        raise ValueError(f"[control.{spec.name}] noise_std has {noise.size} values for {len(measured)} sensors "
+        raise RequestError(f"[control.{spec.name}] noise_std has {noise.size} values for {len(measured)} sensors "
                          f"({', '.join(measured)}): expected one, or one per sensor")
     closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
                                   torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,

@@ -36,6 +36,7 @@ from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
 from .plant import PLANT_OUTPUTS, plant
+from .errors import RequestError
 
 __all__ = [
     "SENSOR_SETS",
@@ -89,10 +90,10 @@ def sensor_names(sensors: str | Sequence[str]) -> tuple[str, ...]:
         sensors = [sensors]
     names = tuple(sensors)
     if not names:
-        raise ValueError("sensors = []: expected at least one sensor")
+        raise RequestError("sensors = []: expected at least one sensor")
     for n in names:
         if n not in PLANT_OUTPUTS:
-            raise ValueError(
+            raise RequestError(
                 f"sensor {n!r}: expected one of the sets {', '.join(SENSOR_SETS)} "
                 f"or outputs {', '.join(PLANT_OUTPUTS)}"
             )
@@ -160,15 +161,15 @@ class Observer:
 def _check_weight(name: str, M: np.ndarray, n: int, *, definite: bool) -> np.ndarray:
     M = np.atleast_2d(np.asarray(M, dtype=float))
     if M.shape != (n, n):
-        raise ValueError(f"{name} has shape {M.shape}: expected ({n}, {n})")
+        raise RequestError(f"{name} has shape {M.shape}: expected ({n}, {n})")
     if not np.all(np.isfinite(M)) or not np.allclose(M, M.T, rtol=1e-10, atol=1e-14 * np.abs(M).max(initial=1)):
-        raise ValueError(f"{name}: expected a finite symmetric matrix")
+        raise RequestError(f"{name}: expected a finite symmetric matrix")
     e = np.linalg.eigvalsh((M + M.T) / 2)
     tol = 1e-12 * max(np.abs(e).max(initial=0.0), 1e-300)
     if definite and e.min() <= tol:
-        raise ValueError(f"{name}: expected positive definite (smallest eigenvalue {e.min():.3g})")
+        raise RequestError(f"{name}: expected positive definite (smallest eigenvalue {e.min():.3g})")
     if not definite and e.min() < -tol:
-        raise ValueError(f"{name}: expected positive semi-definite (smallest eigenvalue {e.min():.3g})")
+        raise RequestError(f"{name}: expected positive semi-definite (smallest eigenvalue {e.min():.3g})")
     return (M + M.T) / 2
 
 
@@ -218,9 +219,9 @@ def lqr_weights(
     for name, w in (("tip_position", tip_position), ("hub_angle", hub_angle), ("tip_deflection", tip_deflection),
                     ("modal_energy", modal_energy), ("rigid_rate", rigid_rate)):
         if not np.isfinite(w) or w < 0:
-            raise ValueError(f"weight {name} = {w!r}: expected a finite number >= 0")
+            raise RequestError(f"weight {name} = {w!r}: expected a finite number >= 0")
     if not np.isfinite(torque) or torque <= 0:
-        raise ValueError(f"weight torque = {torque!r}: expected a finite number > 0")
+        raise RequestError(f"weight torque = {torque!r}: expected a finite number > 0")
     P = plant(fe, n_modes, ["tip_position", "hub_angle", "tip_deflection"], modes=modes)
     n = P.nstates
     C = np.asarray(P.C)
@@ -286,9 +287,9 @@ def lqr(
     R = _check_weight("R", R, P.ninputs, definite=True)
     if integral is not None:
         if "hub_angle" not in P.output_labels:
-            raise ValueError("integral: the design plant needs the output 'hub_angle'")
+            raise RequestError("integral: the design plant needs the output 'hub_angle'")
         if not np.isfinite(integral) or integral <= 0:
-            raise ValueError(f"integral = {integral!r}: expected a weight > 0")
+            raise RequestError(f"integral = {integral!r}: expected a weight > 0")
         P = _augment_integral(P)
         Q = la.block_diag(Q, [[float(integral)]])
         n += 1
@@ -300,7 +301,7 @@ def lqr(
     weighted = V[:, e > Q.shape[0] * np.finfo(float).eps * max(float(e.max()), 0.0)].T
     hidden = _unseen_modes(A, weighted if weighted.size else np.zeros((1, n)), discrete)
     if hidden:
-        raise ValueError(
+        raise RequestError(
             f"Q: the weights do not see the marginal mode(s) {', '.join(f'{h:.4g}' for h in hidden[:3])}: "
             "no stabilising LQR exists; weight the hub angle or tip position (the rigid rotation)"
         )
@@ -316,7 +317,7 @@ def lqr(
 def _sensor_plant(P: control.StateSpace, sensors: Sequence[str]) -> control.StateSpace:
     missing = [s for s in sensors if s not in P.output_labels]
     if missing:
-        raise ValueError(f"sensor {missing[0]!r}: the design plant has outputs {', '.join(P.output_labels)}")
+        raise RequestError(f"sensor {missing[0]!r}: the design plant has outputs {', '.join(P.output_labels)}")
     idx = [P.output_labels.index(s) for s in sensors]
     return control.ss(P.A, P.B, np.asarray(P.C)[idx], np.asarray(P.D)[idx], *([P.dt] if P.isdtime(strict=True) else []),
                       inputs=P.input_labels, outputs=list(sensors), states=P.state_labels, name=P.name)
@@ -405,7 +406,7 @@ def _require_detectable(A, C, sensors, discrete) -> None:
     hidden = _unseen_modes(A, C, discrete)
     if hidden:
         hint = "; add the hub encoder" if "hub_angle" not in sensors else ""
-        raise ValueError(
+        raise RequestError(
             f"sensors {list(sensors)}: undetectable, they cannot see the marginal mode(s) "
             f"{', '.join(f'{h:.4g}' for h in hidden[:3])} (e.g. the rigid rotation){hint}"
         )
@@ -433,7 +434,7 @@ def luenberger(P: control.StateSpace, sensors: str | Sequence[str], poles: Seque
     A, C = np.asarray(Ps.A), np.asarray(Ps.C)
     poles = np.asarray(poles, dtype=complex)
     if poles.shape != (A.shape[0],):
-        raise ValueError(f"poles: expected {A.shape[0]} observer poles, got {poles.size}")
+        raise RequestError(f"poles: expected {A.shape[0]} observer poles, got {poles.size}")
     _require_detectable(A, C, sensors, Ps.isdtime(strict=True))
     res = scipy.signal.place_poles(A.T, C.T, poles)
     L = res.gain_matrix.T
@@ -466,7 +467,7 @@ def lqg(regulator: Regulator, observer: Observer, name: str = "lqg") -> control.
     K = regulator.K
     Kx, Ki = K[:, :n], K[:, n:]
     if regulator.plant.nstates - (1 if regulator.integral else 0) != n:
-        raise ValueError("regulator and observer: expected designs on the same plant (same states)")
+        raise RequestError("regulator and observer: expected designs on the same plant (same states)")
     L = observer.L
     rigid = Po.state_labels.index("rigid_angle")
     e_r = np.zeros((n, 1))
@@ -484,7 +485,7 @@ def lqg(regulator: Regulator, observer: Observer, name: str = "lqg") -> control.
     if regulator.integral:
         hub = list(observer.sensors).index("hub_angle") if "hub_angle" in observer.sensors else None
         if hub is None:
-            raise ValueError("integral action needs the hub encoder among the sensors")
+            raise RequestError("integral action needs the hub encoder among the sensors")
         h = Po.dt if discrete else 1.0
         Ac = np.block([[Ac, -(B - L @ D) @ Ki], [np.zeros((1, n)), np.eye(1) if discrete else np.zeros((1, 1))]])
         row = np.zeros((1, ny))
@@ -623,7 +624,7 @@ def full_order_loop(fe: FEModel, controller: control.StateSpace, *, modes: Modal
     outputs = [n for n in names if n in PLANT_OUTPUTS] or ["hub_angle"]
     discrete = controller.isdtime(strict=True)
     if delay and not discrete:
-        raise ValueError("delay: only for discrete controllers")
+        raise RequestError("delay: only for discrete controllers")
     full = plant(fe, fe.n_dof - 1, outputs, modes=modes, dt=controller.dt if discrete else None)
     A, B = np.asarray(full.A), np.asarray(full.B)
     Cy, Dy = read_rows(names, np.asarray(full.C), np.asarray(full.D), full.output_labels, full.state_labels)
@@ -665,7 +666,7 @@ def read_rows(names: Sequence[str], C: np.ndarray, D: np.ndarray, output_labels:
         elif n in states:
             Cy[r, states[n]] = 1.0
         else:
-            raise ValueError(f"controller input {n!r}: not an output or modal state of the full model")
+            raise RequestError(f"controller input {n!r}: not an output or modal state of the full model")
     return Cy, Dy
 
 
@@ -739,9 +740,9 @@ def roll_off_filter(frequency: float, order: int, dt: float) -> control.StateSpa
         Input ``torque_command``, output ``torque``, states ``roll_off_1`` … ``roll_off_n``.
     """
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= 8:
-        raise ValueError(f"roll_off order = {order!r}: expected an integer from 1 to 8")
+        raise RequestError(f"roll_off order = {order!r}: expected an integer from 1 to 8")
     if not np.isfinite(frequency) or not 0 < frequency < np.pi / dt:
-        raise ValueError(f"roll_off frequency = {frequency!r}: expected 0 < ω_c < π/sample_time = {np.pi / dt:.6g} rad/s")
+        raise RequestError(f"roll_off frequency = {frequency!r}: expected 0 < ω_c < π/sample_time = {np.pi / dt:.6g} rad/s")
     b, a = scipy.signal.butter(int(order), frequency, analog=True)
     z, p_, k = scipy.signal.tf2zpk(b, a)
     A, B, C, D = scipy.signal.zpk2ss(*_prewarped_bilinear(z, p_, k, frequency, dt))
@@ -810,7 +811,7 @@ def truncated_band_variance(fe: FEModel, sensors: Sequence[str], kept: int, dt: 
         Variance per unit disturbance variance [sensor units² / (N m)²].
     """
     if not np.isfinite(damping) or damping <= 0:
-        raise ValueError(f"truncated-band damping = {damping!r}: expected a damping ratio > 0")
+        raise RequestError(f"truncated-band damping = {damping!r}: expected a damping ratio > 0")
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     band = dataclasses.replace(modes, modal_damping=np.where(modes.omega > 0, 2 * damping * modes.omega, 0.0))
@@ -902,7 +903,7 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
     n_observed = n_modes + spec.residual_modes
     if n_observed > fe.n_dof - 1:
         what = f"n_modes + residual_modes = {n_observed}" if spec.residual_modes else f"n_modes = {n_modes}"
-        raise ValueError(f"[control.{spec.name}] {what}: expected at most {fe.n_dof - 1} "
+        raise RequestError(f"[control.{spec.name}] {what}: expected at most {fe.n_dof - 1} "
                          f"(the flexible modes of this {fe.n_elements}-element model)")
     sensors = sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
     outputs = list(dict.fromkeys(["hub_angle", "tip_position", *sensors]))

@@ -32,6 +32,7 @@ from .elements import element_mass, element_stiffness, hermite_shape, hermite_sh
 from ._validate import expect_type
 from .limits import check_elements
 from .model import Arm
+from .errors import RequestError
 
 __all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "scatter_elements"]
 
@@ -115,11 +116,11 @@ class FEModel:
         """
         unknown = [n for n in names if n not in self.outputs]
         if unknown:
-            raise ValueError(f"output {unknown[0]!r}: expected one of {', '.join(self.outputs)}")
+            raise RequestError(f"output {unknown[0]!r}: expected one of {', '.join(self.outputs)}")
         return np.array([self.outputs[n] for n in names])
 
 
-def _mesh(arm: Arm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def mesh_coordinates(arm: Arm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Node positions and each element's length, ρA, EI."""
     lengths, rho_a, ei = [], [], []
     for segment, n in zip(arm.segments, arm.elements_per_segment()):
@@ -152,9 +153,9 @@ def scatter_elements(element_matrices: np.ndarray) -> sp.csr_array:
     return sp.coo_array((element_matrices.ravel(), (rows, cols)), shape=(n_w, n_w)).tocsr()
 
 
-def _assemble_w(arm: Arm) -> tuple[sp.csr_array, sp.csr_array, np.ndarray, np.ndarray, np.ndarray]:
+def assemble_w(arm: Arm) -> tuple[sp.csr_array, sp.csr_array, np.ndarray, np.ndarray, np.ndarray]:
     """Mass and stiffness on the Hermite nodal values W of w (no constraints)."""
-    x, le, rho_a, ei = _mesh(arm)
+    x, le, rho_a, ei = mesh_coordinates(arm)
     n_el = le.size
     m_e = np.empty((n_el, 4, 4))
     k_e = np.empty((n_el, 4, 4))
@@ -203,7 +204,7 @@ def assemble(arm: Arm) -> FEModel:
     """
     expect_type("assemble(arm)", arm, Arm)
     check_elements(arm.elements, name=f"{arm.source + ': ' if arm.source else ''}[mesh] elements")
-    M_w, K_w, x, le, ei = _assemble_w(arm)
+    M_w, K_w, x, le, ei = assemble_w(arm)
     n_el = le.size
     n_w = 2 * (n_el + 1)
     rigid = np.empty(n_w)

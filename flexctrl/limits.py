@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from .errors import RequestError
 
 __all__ = [
     "MAX_ELEMENTS",
@@ -105,7 +106,7 @@ def check_steps(t_end: float, dt: float, *, rows: int = 8, dt_name: str = "dt", 
     size = steps * max(rows, 1) * 8
     if steps > limit or size > MAX_OUTPUT_BYTES:
         advice = advice or f"use a larger {dt_name} or a shorter {t_end_name}"
-        raise ValueError(
+        raise RequestError(
             f"{dt_name} {_g(dt)} with {t_end_name} {_g(t_end)} s is {_g(steps)} steps ({_bytes(size)} of outputs); "
             f"the limit is {_g(limit)} steps and {_bytes(MAX_OUTPUT_BYTES)}: {advice}"
         )
@@ -121,7 +122,7 @@ def check_elements(elements: int, *, name: str = "elements", warn: bool = True) 
         Above the limit.
     """
     if elements > MAX_ELEMENTS:
-        raise ValueError(
+        raise RequestError(
             f"{_named(name, elements)} is {2 * elements + 1:.3g} DOFs; the limit is {MAX_ELEMENTS} elements "
             f"(round-off, cond(K) ~ N^4, already moves the first frequency by ~1e-3 at 1e4): use fewer elements"
         )
@@ -150,12 +151,12 @@ def check_intervals(intervals: int, n_states: int, *, free_time: bool, hold: str
         Above :data:`MAX_INTERVALS`, or fewer unknowns than end conditions.
     """
     if intervals > MAX_INTERVALS:
-        raise ValueError(f"{_named(name, intervals)}: the limit is {MAX_INTERVALS} intervals: use fewer")
+        raise RequestError(f"{_named(name, intervals)}: the limit is {MAX_INTERVALS} intervals: use fewer")
     linear = hold == "linear"
     needed = n_states - (1 if free_time else 0) + (1 if linear else 0)
     if intervals < needed:
         unknowns = "one torque per inner node, zero at both ends" if linear else "one torque each"
-        raise ValueError(
+        raise RequestError(
             f"{_named(name, intervals)}: a rest-to-rest plan of {n_states // 2 - 1} modes has {n_states} end "
             f"conditions, so it needs at least {needed} intervals ({unknowns}"
             f"{', plus the free duration' if free_time else ''}): use more intervals or a smaller {n_modes_name}"
@@ -194,7 +195,7 @@ def check_move_time(target: float, torque_max: float, inertia: float, t_end: flo
     """
     T = rigid_move_time(target, inertia, torque_max)
     if T > t_end:
-        raise ValueError(
+        raise RequestError(
             f"{target_name} {target:g} rad with {torque_name} {torque_max:g} N m needs {T:.4g} s even for a rigid "
             f"arm (bang-bang, I_O = {inertia:.4g} kg m^2), longer than {t_end_name} = {t_end:g} s: use a longer "
             f"{t_end_name}, a larger {torque_name} or a smaller {target_name}"
@@ -223,7 +224,7 @@ def check_replay(duration: float, first_omega: float, *, dt: float = 1e-5, durat
     t_end = duration + 2 * math.pi / first_omega + 2.0
     steps = t_end / dt
     if not steps <= limit:
-        raise ValueError(
+        raise RequestError(
             f"{duration_name}: a move of {duration:.4g} s is replayed (with its ZVD version and 2 s at rest) over "
             f"{t_end:.4g} s at dt = {dt:g} s, {steps:.3g} steps ({_bytes(steps * 12 * 8)} of outputs); the limit is "
             f"{limit:.3g} steps: ask for a shorter move")

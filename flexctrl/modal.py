@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 
 from ._validate import expect_type
 from .fe import FEModel
+from .errors import RequestError
 
 __all__ = ["DENSE_LIMIT", "ModalResult", "modal_analysis"]
 
@@ -136,15 +137,15 @@ def modal_analysis(
     if n_modes is not None and (
         isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= n_el_dof
     ):
-        raise ValueError(
+        raise RequestError(
             f"n_modes = {n_modes!r}: expected an integer from 1 to {n_el_dof} "
             f"(the flexible DOFs of this {fe.n_elements}-element model)"
         )
     if method not in ("auto", "dense", "sparse"):
-        raise ValueError(f"method = {method!r}: expected 'auto', 'dense' or 'sparse'")
+        raise RequestError(f"method = {method!r}: expected 'auto', 'dense' or 'sparse'")
     if paper_k11 is not None:
         if not np.isfinite(paper_k11) or paper_k11 <= 0:
-            raise ValueError(f"paper_k11 = {paper_k11!r}: expected a small positive stiffness [N m/rad]")
+            raise RequestError(f"paper_k11 = {paper_k11!r}: expected a small positive stiffness [N m/rad]")
         return _paper_k11(fe, n_modes, paper_k11)
 
     M = fe.M.tocsr()
@@ -168,7 +169,7 @@ def modal_analysis(
         k = 10 if n_modes is None else n_modes
         k = min(k, n_el_dof)
         if k >= n_el_dof - 1:
-            raise ValueError(
+            raise RequestError(
                 f"n_modes = {k}: a sparse solve needs fewer modes than {n_el_dof - 1}; use method='dense'"
             )
         # symmetric diagonal scaling: slopes and deflections differ by the element length, and

@@ -47,7 +47,7 @@ import scipy.linalg as la
 from .design import close_loop, controller_parts, read_rows
 from .fe import FEModel
 from .modal import ModalResult
-from .plant import PLANT_OUTPUTS, _state_names, modal_io, zoh_blocks
+from .plant import PLANT_OUTPUTS, state_names, modal_io, zoh_blocks
 
 __all__ = ["CORE_LIMIT", "LoopSpectrum", "ModalLoop", "loop_spectrum", "modal_loop"]
 
@@ -63,7 +63,7 @@ _APART = 0.25
 
 #: Relative size below which a control or observation path counts as absent (round-off of exact zeros; the
 #: dense verdict in :mod:`flexctrl.stability` uses the same).
-_PATH_TOL = 1e-9
+PATH_TOL = 1e-9
 
 _EPS = np.finfo(float).eps
 _CHUNK = 256  # roots per block of the (roots × modes) sums: ~4 MB temporaries at 1024 elements
@@ -163,7 +163,7 @@ def modal_loop(fe: FEModel, controller, modes: ModalResult, delay: int = 0) -> M
     outputs = [n for n in names if n in PLANT_OUTPUTS] or ["hub_angle"]
     n = modes.omega.size
     b, C, D = modal_io(fe, modes, outputs)
-    states = _state_names(n - 1)
+    states = state_names(n - 1)
     Cy, Dy = read_rows(names, C, D, outputs, states)
     dt = float(controller.dt)
     A, B = zoh_blocks(modes.omega, modes.modal_damping, b, dt)
@@ -422,9 +422,9 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
     right = _null_right(M)
     left = _null_left(M)
     u = np.einsum("ij,ij->i", row, right)
-    silent = np.abs(u) <= _PATH_TOL * U_norm * np.linalg.norm(right, axis=1)
+    silent = np.abs(u) <= PATH_TOL * U_norm * np.linalg.norm(right, axis=1)
     reach = np.abs(np.einsum("ij,ij->i", left.conj(), loop.B[k]))
-    unreachable = reach <= _PATH_TOL * B_norm * np.linalg.norm(left, axis=1)
+    unreachable = reach <= PATH_TOL * B_norm * np.linalg.norm(left, axis=1)
     w = np.where(loop.omega[k] > 0, loop.omega[k], 1.0)
     rb = right * np.stack([w, np.ones_like(w)], axis=1)     # balanced coordinates
     lb = left / np.stack([w, np.ones_like(w)], axis=1)
@@ -663,10 +663,10 @@ def _core_evidence(loop: ModalLoop, core: _Core, z, right, left, rest, U_norm, B
             if e_rest[j] > e_best:
                 best = rest[j]
         mode[c] = best
-        silent = abs(u) <= _PATH_TOL * U_norm * norm_x
+        silent = abs(u) <= PATH_TOL * U_norm * norm_x
         yp, yr = left[:2 * m, c], left[2 * m:, c]
         Bc = np.concatenate([loop.B[core.modes, 0], loop.B[core.modes, 1]])
-        unreachable = (abs(np.vdot(yp, Bc)) <= _PATH_TOL * B_norm * np.linalg.norm(yp)
-                       and np.linalg.norm(yr) <= _PATH_TOL * np.linalg.norm(left[:, c]))
+        unreachable = (abs(np.vdot(yp, Bc)) <= PATH_TOL * B_norm * np.linalg.norm(yp)
+                       and np.linalg.norm(yr) <= PATH_TOL * np.linalg.norm(left[:, c]))
         unc[c] = silent or unreachable
     return mode, unc

@@ -55,6 +55,7 @@ from typing import Any
 from ._validate import expect_type
 from .limits import MAX_QUADRATURE, MIN_QUADRATURE, check_elements, check_steps
 from .torque import PROFILES, TorqueProfile
+from .errors import RequestError
 
 __all__ = [
     "FRAMES",
@@ -77,7 +78,7 @@ OMEGA_SCALE = (1e-4, 1e8)
 MAX_LOAD_RATIO = 1e9
 
 
-class ModelFileError(ValueError):
+class ModelFileError(RequestError):
     """A model file (or a model parameter) that cannot be used, with the reason."""
 
 
@@ -601,7 +602,7 @@ def _scenario(path: Path, name: str, table: Any) -> Scenario:
             kwargs = {k: v for k, v in torque.items() if k != "profile"}
             for k, v in kwargs.items():
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
-                    raise ValueError(f"torque {k} = {v!r}: expected a number")
+                    raise RequestError(f"torque {k} = {v!r}: expected a number")
             profile_obj = TorqueProfile(profile, **kwargs)
     except ModelFileError:
         raise

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from .errors import RequestError
 
 __all__ = ["MAX_EIGVEC_COND", "ZERO_POLE", "Newmark", "ModalPropagator", "defective_modes", "memoryless",
            "modal_amplification", "newmark_parameters", "zoh_amplification", "zoh_flow"]
@@ -67,11 +68,11 @@ def newmark_parameters(
         unconditionally stable range ``2 beta >= gamma >= 1/2``.
     """
     if not np.isfinite(alpha) or not -1 / 3 - 1e-12 <= alpha <= 0:
-        raise ValueError(f"alpha = {alpha!r}: expected HHT-alpha in [-1/3, 0]")
+        raise RequestError(f"alpha = {alpha!r}: expected HHT-alpha in [-1/3, 0]")
     beta = (1 - alpha) ** 2 / 4 if beta is None else float(beta)
     gamma = 0.5 - alpha if gamma is None else float(gamma)
     if not (np.isfinite(beta) and np.isfinite(gamma)) or gamma < 0.5 or 2 * beta < gamma - 1e-12:
-        raise ValueError(
+        raise RequestError(
             f"beta = {beta!r}, gamma = {gamma!r}: expected the unconditionally stable range "
             "2 beta >= gamma >= 1/2 (average acceleration: beta = 1/4, gamma = 1/2)"
         )
@@ -111,7 +112,7 @@ def _as_operator(A: object, n: int, name: str) -> sp.csr_array | np.ndarray:
         if A.ndim == 2:
             A = sp.csr_array(A)
     if A.shape not in ((n,), (n, n)):
-        raise ValueError(f"{name} has shape {A.shape}: expected ({n},) or ({n}, {n})")
+        raise RequestError(f"{name} has shape {A.shape}: expected ({n},) or ({n}, {n})")
     return A
 
 
@@ -148,7 +149,7 @@ class Newmark:
     def __init__(self, M, C, K, dt: float, *, beta: float | None = None, gamma: float | None = None,
                  alpha: float = 0.0, q0=None, qd0=None, f0=None) -> None:
         if not np.isfinite(dt) or dt <= 0:
-            raise ValueError(f"dt = {dt!r}: expected a time step > 0 [s]")
+            raise RequestError(f"dt = {dt!r}: expected a time step > 0 [s]")
         self.beta, self.gamma, self.alpha = newmark_parameters(beta, gamma, alpha)
         n = M.shape[0]
         self.M = _as_operator(M, n, "M")
@@ -161,7 +162,7 @@ class Newmark:
         self.f = np.zeros(n) if f0 is None else np.array(f0, dtype=float)
         for name, v in (("q0", self.q), ("qd0", self.qd), ("f0", self.f)):
             if v.shape != (n,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"{name}: expected {n} finite values, got shape {v.shape}")
+                raise RequestError(f"{name}: expected {n} finite values, got shape {v.shape}")
         self._diagonal = all(x.ndim == 1 for x in (self.M, self.C, self.K))
         residual = self.f - self._mul(self.C, self.qd) - self._mul(self.K, self.q)
         if self._diagonal:
@@ -403,7 +404,7 @@ def diagonal_poles(A: np.ndarray, l1: np.ndarray, l0: np.ndarray, x0: np.ndarray
     """
     lam, V, D, cond = _scaled_eig(A)
     if np.any(cond > 1e10):
-        raise ValueError("defective modal recurrence (repeated pole): critical damping, or an overdamped "
+        raise RequestError("defective modal recurrence (repeated pole): critical damping, or an overdamped "
                          "mode whose fast pole underflows at this step")
     Vinv = np.linalg.inv(V) * D[:, None, :]
     V = V / D[:, :, None]
@@ -462,7 +463,7 @@ class ModalPropagator:
         v0 = np.zeros(n) if v0 is None else np.asarray(v0, dtype=float)
         x0 = np.stack([d0, v0, b * u0 - c * v0 - omega**2 * d0], axis=1)
         if scheme not in ("newmark", "exact"):
-            raise ValueError(f"scheme = {scheme!r}: expected 'newmark' or 'exact'")
+            raise RequestError(f"scheme = {scheme!r}: expected 'newmark' or 'exact'")
         self.dt, self.beta, self.gamma, self.alpha, self.scheme = dt, beta, gamma, alpha, scheme
         free = (omega == 0) & (c == 0)
         flex = ~free
@@ -498,7 +499,7 @@ class ModalPropagator:
         self._pole_left = poles["left"][order]
         self._omega_flex = omega[flex]
         if free.sum() > 1:
-            raise ValueError(f"{int(free.sum())} modes with no stiffness and no damping: expected at most one (the rigid rotation)")
+            raise RequestError(f"{int(free.sum())} modes with no stiffness and no damping: expected at most one (the rigid rotation)")
         self._free = int(np.flatnonzero(free)[0]) if free.any() else None
         if self._free is not None:
             i = self._free
@@ -538,7 +539,7 @@ class ModalPropagator:
         """
         u = float(u)
         if u != self.u:
-            raise ValueError(f"advance(u = {u!r}): the held input is {self.u!r}; call set_input first")
+            raise RequestError(f"advance(u = {u!r}): the held input is {self.u!r}; call set_input first")
         tables = self._tables.get(n_steps)
         if tables is None:
             tables = self._tables[n_steps] = self._advance_tables(n_steps)

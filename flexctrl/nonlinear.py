@@ -103,10 +103,11 @@ import scipy.sparse.linalg as spla
 
 from ._compiled import compile_function
 from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
-from .fe import OUTPUTS, FEModel, _assemble_w, _mesh, assemble, scatter_elements
+from .fe import OUTPUTS, FEModel, assemble_w, mesh_coordinates, assemble, scatter_elements
 from .model import Arm
-from .simulation import SimulationResult, _initial_conditions, _Progress, _zoh_free_mode, time_grid
+from .simulation import SimulationResult, initial_conditions, Progress, zoh_free_mode, time_grid
 from .torque import TorqueProfile, sample_torque
+from .errors import RequestError
 
 __all__ = [
     "ClosedLoopPlant",
@@ -254,7 +255,7 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     arm = model.arm if isinstance(model, FEModel) else model
     fe = model if isinstance(model, FEModel) and model.frame == "chord" else assemble(
         dataclasses.replace(arm, frame="chord"))
-    x, le, rho_a, ei = _mesh(arm)
+    x, le, rho_a, ei = mesh_coordinates(arm)
     n_el, n_w = le.size, 2 * (le.size + 1)
     n_q = max(5, arm.mass_quadrature)
     points, w = np.polynomial.legendre.leggauss(n_q)
@@ -318,8 +319,8 @@ def _spin_stiffness(fe: FEModel) -> sp.csr_array:
     ``P(x) = ∫ₓᴸ ρA s ds + m_tip L`` (the stiffening).
     """
     arm = fe.arm
-    x, le, rho_a, _ = _mesh(arm)
-    M_w, _, _, _, _ = _assemble_w(arm)
+    x, le, rho_a, _ = mesh_coordinates(arm)
+    M_w, _, _, _, _ = assemble_w(arm)
     rotary = np.zeros(M_w.shape[0])
     rotary[1], rotary[-1] = arm.hub_inertia, arm.tip_inertia
     Mv_w = M_w - sp.diags_array(rotary)  # hub and tip inertia are rotary: no ∫ v² part
@@ -516,7 +517,7 @@ def _residual_function(m: NonlinearModel, backend: str = "auto", note=None) -> t
         if how == "compiled":
             return built, how
         if backend == "compiled":
-            raise ValueError(f"backend = 'compiled': the nonlinear residual could not be compiled: {how}")
+            raise RequestError(f"backend = 'compiled': the nonlinear residual could not be compiled: {how}")
     if (key, "expanded") not in _RESIDUALS:
         _RESIDUALS[key, "expanded"] = function.expand()
     return _RESIDUALS[key, "expanded"], how
@@ -725,7 +726,7 @@ def equations_of_motion(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, ta
     """
     fe = model.fe
     if not _slopes_in_range(model.shapes[model.n_points:2 * model.n_points] @ q[1:]):
-        raise ValueError(f"q: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range")
+        raise RequestError(f"q: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range")
     d = _dense_terms(model, q[1:], qd[1:], qd[0])
     f = -d["inertia_force"]
     f[0] += tau
@@ -875,18 +876,18 @@ class NonlinearStepper:
                  rtol: float = 1e-8, backend: str = "auto", note: Callable[[str], None] | None = None) -> None:
         fe = model.fe
         if fe.C is None:
-            raise ValueError("nonlinear model: modal damping ([damping] modal_ratio) is defined on the linear "
+            raise RequestError("nonlinear model: modal damping ([damping] modal_ratio) is defined on the linear "
                              "modes; expected rayleigh damping or none")
         if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt = {dt!r}: expected a finite time > 0 [s]")
+            raise RequestError(f"dt = {dt!r}: expected a finite time > 0 [s]")
         if isinstance(rtol, bool) or not (isinstance(rtol, numbers.Real) and 0 < rtol < 1):
-            raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance in (0, 1)")
+            raise RequestError(f"rtol = {rtol!r}: expected a relative tolerance in (0, 1)")
         if backend not in ("auto", "compiled", "vm"):
-            raise ValueError(f"backend = {backend!r}: expected 'auto', 'compiled' or 'vm'")
+            raise RequestError(f"backend = {backend!r}: expected 'auto', 'compiled' or 'vm'")
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
         self.rtol = float(rtol)
         n = fe.n_dof
-        q0, qd0 = _initial_conditions(n, q0, qd0)
+        q0, qd0 = initial_conditions(n, q0, qd0)
         self.z = np.zeros(4 * n)
         self.q, self.qd, self.p, self.F = (self.z[k * n:(k + 1) * n] for k in range(4))
         self.q[:], self.qd[:] = q0, qd0
@@ -912,7 +913,7 @@ class NonlinearStepper:
         try:
             kin = _Kinematics(model, self.q[1:], self.qd[1:])
         except FloatingPointError:
-            raise ValueError(f"q0: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range") from None
+            raise RequestError(f"q0: elastic slope beyond sin({SLOPE_REFUSED:g} rad): outside the model's range") from None
         p_e, force = kin.finish(self.qd[0])
         self.p[:] = np.concatenate([[kin.inertia * self.qd[0] + kin.offset], p_e])
         self.F[:] = -(fe.C @ self.qd)
@@ -986,7 +987,7 @@ class NonlinearStepper:
             recorded = np.full((n, 3), np.nan)
         if not np.all(np.isfinite(tau)):
             k = int(np.argmax(~np.isfinite(tau)))
-            raise ValueError(f"torque at t = {self.t + k * self.h:.6g} s is {float(tau[k])}: expected a finite torque [N m]")
+            raise RequestError(f"torque at t = {self.t + k * self.h:.6g} s is {float(tau[k])}: expected a finite torque [N m]")
         step, z, q = (self._step_linear if self.linear else self._step), self.z, self.q
         for k in range(n):
             step(float(tau[k]))
@@ -1138,7 +1139,7 @@ def simulate_nonlinear(
     outputs = list(outputs)
     unknown = [n for n in outputs if n not in NONLINEAR_OUTPUTS]
     if unknown:
-        raise ValueError(f"output {unknown[0]!r}: expected one of {', '.join(NONLINEAR_OUTPUTS)}")
+        raise RequestError(f"output {unknown[0]!r}: expected one of {', '.join(NONLINEAR_OUTPUTS)}")
     t = time_grid(t_end, dt)
     h = float(t[1] - t[0])
     u = sample_torque(torque, t, rule="interval")
@@ -1147,7 +1148,7 @@ def simulate_nonlinear(
                                note=(lambda line: print(f"nonlinear: {line}", file=sys.stderr, flush=True))
                                if progress else None)
     stepper_q0, stepper_qd0 = stepper.q.copy(), stepper.qd.copy()
-    tick = _Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
+    tick = Progress(progress, u.size - 1, "nonlinear" if not linear else "linear")
     chunk = max(1, (u.size - 1) // 10)
     # copies: the stepper updates its state in place
     pieces = [(stepper.q[:1].copy(), stepper.qd[:1].copy(), stepper.q[None, 1:].copy(), stepper.qd[None, 1:].copy(),
@@ -1195,7 +1196,7 @@ def simulate_nonlinear(
         t=t,
         u=u,
         y=MappingProxyType({n: y_all[n] for n in outputs}),
-        rigid_angle=_zoh_free_mode(u / fe.hub_axis_inertia, h, float(fe.outputs["hub_angle"] @ stepper_q0),
+        rigid_angle=zoh_free_mode(u / fe.hub_axis_inertia, h, float(fe.outputs["hub_angle"] @ stepper_q0),
                                    float(fe.outputs["hub_angle"] @ stepper_qd0))[0],
         q=np.vstack([phi, e]) if states else None,
         qd=np.vstack([omega, ed]) if states else None,
@@ -1223,7 +1224,7 @@ def _chord_initial_conditions(model, nl: NonlinearModel, q0, qd0):
     if (own.frame if own is not None else model.frame) == "chord":
         return q0, qd0
     own = own if own is not None else assemble(model)
-    q0, qd0 = _initial_conditions(own.n_dof, q0, qd0)
+    q0, qd0 = initial_conditions(own.n_dof, q0, qd0)
     R = np.linalg.lstsq(nl.fe.T.toarray(), own.T.toarray(), rcond=None)[0]  # q_chord = R q_own (same W)
     return R @ q0, R @ qd0
 
@@ -1327,7 +1328,7 @@ class ClosedLoopPlant:
             The torque held over each interval.
         """
         if keep_states:
-            raise ValueError("energy: the closed-loop energy balance is for the linear model; the nonlinear "
+            raise RequestError("energy: the closed-loop energy balance is for the linear model; the nonlinear "
                              "open-loop run (simulate_nonlinear(..., energy=True)) has its own")
         rows = np.asarray(rows)
         n_out = int(self.exact[: len(OUTPUTS)].sum())
@@ -1384,12 +1385,12 @@ def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None 
         ``spin`` not a finite rate >= 0, or an arm that buckles at this rate.
     """
     if isinstance(spin, bool) or not isinstance(spin, (int, float, np.floating)) or not math.isfinite(spin) or spin < 0:
-        raise ValueError(f"spin = {spin!r}: expected a finite hub rate >= 0 [rad/s]")
+        raise RequestError(f"spin = {spin!r}: expected a finite hub rate >= 0 [rad/s]")
     arm = model.arm if isinstance(model, FEModel) else model
     fe = assemble(dataclasses.replace(arm, frame="tangent"))
     K = fe.K[1:, 1:] - spin**2 * _spin_stiffness(fe)
     lam = la.eigh(K.toarray(), fe.M[1:, 1:].toarray(), eigvals_only=True)
     if lam[0] <= 0:
-        raise ValueError(f"spin = {spin!r}: the arm has no stable in-plane equilibrium at this rate "
+        raise RequestError(f"spin = {spin!r}: the arm has no stable in-plane equilibrium at this rate "
                          f"(lowest eigenvalue {lam[0]:.3g} 1/s²)")
     return np.sqrt(lam[: n_modes or lam.size])

@@ -41,8 +41,9 @@ from .limits import check_intervals
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .newmark import zoh_flow
-from .plant import _output_row
+from .plant import output_row
 from .torque import TorqueProfile
+from .errors import RequestError
 
 __all__ = ["Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses"]
 
@@ -159,12 +160,12 @@ class _Variant:
         self.omega = modes.omega[:k]
         self.c = modes.modal_damping[:k]
         if np.any(self.c[1:] >= 2 * self.omega[1:]):
-            raise ValueError("plan: overdamped flexible modes are not supported")
+            raise RequestError("plan: overdamped flexible modes are not supported")
         Phi = modes.shapes[:, :k].copy()
         Phi[:, 0] *= math.sqrt(fe.hub_axis_inertia)
         self.b = Phi.T @ fe.B
         self.b[0] /= fe.hub_axis_inertia
-        self.rows = {name: _output_row(fe, name)[0] @ Phi for name in ("hub_angle", "tip_position", "tip_deflection", "root_moment")}
+        self.rows = {name: output_row(fe, name)[0] @ Phi for name in ("hub_angle", "tip_position", "tip_deflection", "root_moment")}
 
 
 def _status_word(ipopt_status: str) -> str:
@@ -251,40 +252,40 @@ def plan_move(
     """
     expect_type("plan_move(fe)", fe, FEModel)
     if not np.isfinite(angle):
-        raise ValueError(f"angle = {angle!r}: expected a finite target angle [rad]")
+        raise RequestError(f"angle = {angle!r}: expected a finite target angle [rad]")
     if not np.isfinite(torque_max) or torque_max <= 0:
-        raise ValueError(f"torque_max = {torque_max!r}: expected a torque bound > 0 [N m]")
+        raise RequestError(f"torque_max = {torque_max!r}: expected a torque bound > 0 [N m]")
     for name, v in (("torque_rate_max", torque_rate_max), ("tip_deflection_max", tip_deflection_max),
                     ("root_moment_max", root_moment_max)):
         if v is not None and (not np.isfinite(v) or v <= 0):
-            raise ValueError(f"{name} = {v!r}: expected a bound > 0")
+            raise RequestError(f"{name} = {v!r}: expected a bound > 0")
     if final_time is not None and (not np.isfinite(final_time) or final_time <= 0):
-        raise ValueError(f"final_time = {final_time!r}: expected a duration > 0 [s]")
+        raise RequestError(f"final_time = {final_time!r}: expected a duration > 0 [s]")
     if isinstance(intervals, bool) or not isinstance(intervals, (int, np.integer)) or intervals < 2:
-        raise ValueError(f"intervals = {intervals!r}: expected an integer >= 2")
+        raise RequestError(f"intervals = {intervals!r}: expected an integer >= 2")
     if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 0 <= n_modes <= fe.n_dof - 1:
-        raise ValueError(f"n_modes = {n_modes!r}: expected an integer from 0 to {fe.n_dof - 1}")
+        raise RequestError(f"n_modes = {n_modes!r}: expected an integer from 0 to {fe.n_dof - 1}")
     weights = {objective: 1.0} if isinstance(objective, str) else dict(objective)
     for key, w in weights.items():
         if key not in ("energy", "vibration", "time"):
-            raise ValueError(f"objective {key!r}: expected 'energy', 'vibration' or 'time'")
+            raise RequestError(f"objective {key!r}: expected 'energy', 'vibration' or 'time'")
         if not np.isfinite(w) or w < 0:
-            raise ValueError(f"objective weight {key} = {w!r}: expected >= 0")
+            raise RequestError(f"objective weight {key} = {w!r}: expected >= 0")
     if final_time is None and weights.get("time", 0) == 0:
-        raise ValueError("final_time = None (free) needs a 'time' term in the objective")
+        raise RequestError("final_time = None (free) needs a 'time' term in the objective")
     if final_time is not None and weights.get("time", 0):
         weights.pop("time")
     if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or not math.isfinite(smoothing) \
             or smoothing < 0:
-        raise ValueError(f"smoothing = {smoothing!r}: expected a fraction of the move time >= 0")
+        raise RequestError(f"smoothing = {smoothing!r}: expected a fraction of the move time >= 0")
     if hold not in ("linear", "zero"):
-        raise ValueError(f"hold = {hold!r}: expected 'linear' or 'zero'")
+        raise RequestError(f"hold = {hold!r}: expected 'linear' or 'zero'")
     if solver not in ("auto", "qp", "ipopt"):
-        raise ValueError(f"solver = {solver!r}: expected 'auto', 'qp' or 'ipopt'")
+        raise RequestError(f"solver = {solver!r}: expected 'auto', 'qp' or 'ipopt'")
     is_qp = (final_time is not None and {k for k, w in weights.items() if w} == {"energy"}
              and torque_rate_max is None and tip_deflection_max is None and root_moment_max is None)
     if solver == "qp" and not is_qp:
-        raise ValueError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
+        raise RequestError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
                          "(no torque-rate or output bounds)")
 
     check_intervals(int(intervals), 2 * (n_modes + 1), free_time=final_time is None, hold=hold)
@@ -593,7 +594,7 @@ def bangbang_plan(fe: FEModel, angle: float, *, torque_max: float | None = None,
     """
     I_O = fe.hub_axis_inertia
     if (torque_max is None) == (final_time is None):
-        raise ValueError("bangbang_plan: expected exactly one of torque_max and final_time")
+        raise RequestError("bangbang_plan: expected exactly one of torque_max and final_time")
     if final_time is None:
         final_time = 2 * math.sqrt(abs(angle) * I_O / torque_max)
     amplitude = 4 * angle * I_O / final_time**2
@@ -619,7 +620,7 @@ def shaper_impulses(omega: float, zeta: float = 0.0, kind: str = "zv") -> tuple[
         Impulse amplitudes, summing to 1.
     """
     if kind not in ("zv", "zvd"):
-        raise ValueError(f"kind = {kind!r}: expected 'zv' or 'zvd'")
+        raise RequestError(f"kind = {kind!r}: expected 'zv' or 'zvd'")
     K = math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))
     half = math.pi / (omega * math.sqrt(1 - zeta**2))
     if kind == "zv":
@@ -649,7 +650,7 @@ def input_shaped_plan(profile: TorqueProfile, omega: float, zeta: float = 0.0, k
     elif profile.profile == "steps":
         edges, levels = list(profile.times), list(profile.values)
     else:
-        raise ValueError(f"profile {profile.profile!r}: expected a piecewise-constant one (bangbang, pulse, steps)")
+        raise RequestError(f"profile {profile.profile!r}: expected a piecewise-constant one (bangbang, pulse, steps)")
     times, amps = shaper_impulses(omega, zeta, kind)
     breaks = np.unique(np.concatenate([np.asarray(edges) + ti for ti in times]))
     mid = (breaks[:-1] + breaks[1:]) / 2

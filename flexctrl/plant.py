@@ -31,6 +31,7 @@ from .fe import OUTPUT_UNITS, OUTPUTS, FEModel, assemble
 from .modal import ModalResult, modal_analysis
 from .model import Arm
 from .newmark import zoh_amplification
+from .errors import RequestError
 
 if TYPE_CHECKING:
     import control
@@ -59,14 +60,14 @@ def _check_outputs(outputs: Sequence[str]) -> list[str]:
         outputs = [outputs]
     outputs = list(outputs)
     if not outputs:
-        raise ValueError("outputs = []: expected at least one output name")
+        raise RequestError("outputs = []: expected at least one output name")
     for name in outputs:
         if name not in PLANT_OUTPUTS:
-            raise ValueError(f"output {name!r}: expected one of {', '.join(PLANT_OUTPUTS)}")
+            raise RequestError(f"output {name!r}: expected one of {', '.join(PLANT_OUTPUTS)}")
     return outputs
 
 
-def _output_row(fe: FEModel, name: str) -> tuple[np.ndarray, int]:
+def output_row(fe: FEModel, name: str) -> tuple[np.ndarray, int]:
     """Row acting on q, and the derivative order it reads (0, 1 or 2)."""
     if name == "tip_acceleration":
         return fe.outputs["tip_position"], 2
@@ -147,7 +148,7 @@ def modal_io(fe: FEModel, modes: ModalResult, outputs: Sequence[str], *, static_
     D = np.zeros((len(outputs), 1))
     residual = None
     for i, name in enumerate(outputs):
-        row, order = _output_row(fe, name)
+        row, order = output_row(fe, name)
         g = row @ Phi
         if order == 0:
             C[i, :n] = g
@@ -165,7 +166,7 @@ def modal_io(fe: FEModel, modes: ModalResult, outputs: Sequence[str], *, static_
     return b, C, D
 
 
-def _state_names(n_flex: int) -> list[str]:
+def state_names(n_flex: int) -> list[str]:
     pos = ["rigid_angle", *(f"eta_{k}" for k in range(1, n_flex + 1))]
     rate = ["rigid_rate", *(f"eta_{k}_rate" for k in range(1, n_flex + 1))]
     return pos + rate
@@ -227,7 +228,7 @@ def _balanced(A, B, C, D, n_keep: int):
     R, S = root(P), root(Q)
     U, hsv, Vt = la.svd(S.T @ R)
     if hsv[n_keep - 1] <= 1e-14 * hsv[0]:
-        raise ValueError(f"n_modes = {n_keep // 2}: balanced truncation has only numerically zero Hankel values left")
+        raise RequestError(f"n_modes = {n_keep // 2}: balanced truncation has only numerically zero Hankel values left")
     Sigma = np.diag(hsv[:n_keep] ** -0.5)
     T = R @ Vt[:n_keep].T @ Sigma
     Ti = Sigma @ U[:, :n_keep].T @ S.T
@@ -317,21 +318,21 @@ def plant_matrices(
     if n_modes is None:
         n_modes = min(10, n_max)
     if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= n_max:
-        raise ValueError(
+        raise RequestError(
             f"n_modes = {n_modes!r}: expected an integer from 1 to {n_max} "
             f"(the flexible modes of this {fe.n_elements}-element model)"
         )
     if reduction not in ("modal", "balanced"):
-        raise ValueError(f"reduction = {reduction!r}: expected 'modal' or 'balanced'")
+        raise RequestError(f"reduction = {reduction!r}: expected 'modal' or 'balanced'")
     if dt is not None and (not np.isfinite(dt) or dt <= 0):
-        raise ValueError(f"dt = {dt!r}: expected a sample time > 0 [s]")
+        raise RequestError(f"dt = {dt!r}: expected a sample time > 0 [s]")
 
     if reduction == "balanced":
         if dt is not None:
-            raise ValueError("dt: discretise a balanced plant with control.c2d; expected reduction='modal'")
+            raise RequestError("dt: discretise a balanced plant with control.c2d; expected reduction='modal'")
         full = modes if (modes is not None and modes.complete) else modal_analysis(fe)
         if np.any(full.modal_damping[full.n_rigid:] <= 0):
-            raise ValueError(
+            raise RequestError(
                 "reduction = 'balanced': the flexible modes are undamped, so their Gramians do not "
                 "exist; add [damping] to the model or use reduction='modal'"
             )
@@ -353,7 +354,7 @@ def plant_matrices(
     A, B, C, D = _modal_matrices(fe, modes, outputs, static_correction)
     if dt is not None:
         A, B = _zoh(A, B, modes.omega.size, float(dt), modes)
-    return A, B, C, D, _state_names(n_modes)
+    return A, B, C, D, state_names(n_modes)
 
 
 def _truncate(modes: ModalResult, n_modes: int) -> ModalResult:
@@ -423,7 +424,7 @@ def transmission_zeros(fe: FEModel, output: str) -> np.ndarray:
         Both roots ``±√(−λ)`` of each finite ``λ``.
     """
     if output not in OUTPUTS:
-        raise ValueError(f"output {output!r}: expected one of {', '.join(OUTPUTS)}")
+        raise RequestError(f"output {output!r}: expected one of {', '.join(OUTPUTS)}")
     n = fe.n_dof
     L = np.zeros((n + 1, n + 1))
     L[:n, :n] = fe.K.toarray()

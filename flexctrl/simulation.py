@@ -42,6 +42,7 @@ from .modal import ModalResult, modal_analysis
 from .newmark import (Newmark, defective_modes, diagonal_poles, memoryless, modal_amplification, newmark_parameters,
                       zoh_amplification)
 from .torque import TorqueProfile, sample_torque
+from .errors import RequestError
 
 __all__ = ["SimulationResult", "auto_method", "initial_undershoot", "simulate", "time_grid"]
 
@@ -169,13 +170,13 @@ def initial_undershoot(y: np.ndarray) -> float:
     return float(y[start:stop].min())
 
 
-def _initial_conditions(n: int, q0, qd0) -> tuple[np.ndarray, np.ndarray]:
+def initial_conditions(n: int, q0, qd0) -> tuple[np.ndarray, np.ndarray]:
     """``q0, qd0`` as arrays of ``n`` finite values (rest when None), or a clear refusal."""
     q0 = np.zeros(n) if q0 is None else np.asarray(q0, dtype=float)
     qd0 = np.zeros(n) if qd0 is None else np.asarray(qd0, dtype=float)
     for name, v in (("q0", q0), ("qd0", qd0)):
         if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{name} has shape {v.shape}: expected {n} finite values (n_dof)")
+            raise RequestError(f"{name} has shape {v.shape}: expected {n} finite values (n_dof)")
     return q0, qd0
 
 
@@ -195,9 +196,9 @@ def time_grid(t_end: float, dt: float) -> np.ndarray:
     """
     for name, value in (("t_end", t_end), ("dt", dt)):
         if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{name} = {value!r}: expected a finite time > 0 [s]")
+            raise RequestError(f"{name} = {value!r}: expected a finite time > 0 [s]")
     if dt > t_end:
-        raise ValueError(f"dt = {dt!r}: expected dt <= t_end = {t_end!r} [s]")
+        raise RequestError(f"dt = {dt!r}: expected dt <= t_end = {t_end!r} [s]")
     n = max(1, math.ceil(t_end / dt - 1e-9))
     return np.linspace(0.0, float(t_end), n + 1)
 
@@ -217,7 +218,7 @@ def _free_mode(f: np.ndarray, h: float, beta: float, gamma: float, alpha: float,
     return d, v, a
 
 
-def _zoh_free_mode(f: np.ndarray, h: float, d0: float = 0.0, v0: float = 0.0
+def zoh_free_mode(f: np.ndarray, h: float, d0: float = 0.0, v0: float = 0.0
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact ``ẍ = f`` with ``f`` held over each step."""
     v = np.concatenate([[v0], v0 + h * np.cumsum(f[:-1])])
@@ -343,7 +344,7 @@ def _modal_convolution(omega, c, b, W, u, recurrence, free_mode, x0):
     return y
 
 
-class _Progress:
+class Progress:
     """Prints percentage complete to stderr for long loops."""
 
     def __init__(self, enabled: bool, total: int, label: str) -> None:
@@ -426,7 +427,7 @@ def simulate(
     expect_type("simulate(fe)", fe, FEModel)
     beta, gamma, alpha = newmark_parameters(beta, gamma, alpha)
     if scheme not in ("newmark", "exact"):
-        raise ValueError(f"scheme = {scheme!r}: expected 'newmark' or 'exact'")
+        raise RequestError(f"scheme = {scheme!r}: expected 'newmark' or 'exact'")
     outputs = [outputs] if isinstance(outputs, str) else list(outputs)
     check_steps(t_end, dt, rows=len(outputs) + 3 + (3 * fe.n_dof if states or energy else 0))
     t = time_grid(t_end, dt)
@@ -434,27 +435,27 @@ def simulate(
     u = sample_torque(torque, t, rule="node" if scheme == "newmark" else "interval")
     C_y = fe.output_matrix(outputs)
     if method not in ("auto", "modal", "physical"):
-        raise ValueError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")
+        raise RequestError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")
     n = fe.n_dof
-    q0, qd0 = _initial_conditions(n, q0, qd0)
+    q0, qd0 = initial_conditions(n, q0, qd0)
     if method == "auto":
         method = auto_method(fe, t.size - 1, modes=modes, scheme=scheme)
     if scheme == "exact" and (method == "physical" or states or energy):
-        raise ValueError("scheme = 'exact': expected method='modal' without states or energy "
+        raise RequestError("scheme = 'exact': expected method='modal' without states or energy "
                          "(those come from the Newmark stepper)")
     if scheme == "newmark":
         recurrence = lambda w, c: modal_amplification(w, c, h, beta, gamma, alpha)  # noqa: E731
         free_mode = lambda f, d0=0.0, v0=0.0: _free_mode(f, h, beta, gamma, alpha, d0, v0)  # noqa: E731
     else:
         recurrence = lambda w, c: zoh_amplification(w, c, h)  # noqa: E731
-        free_mode = lambda f, d0=0.0, v0=0.0: _zoh_free_mode(f, h, d0, v0)  # noqa: E731
+        free_mode = lambda f, d0=0.0, v0=0.0: zoh_free_mode(f, h, d0, v0)  # noqa: E731
 
     start = time.perf_counter()
     if method == "modal":
         if modes is None:
             modes = modal_analysis(fe, method="dense")
         if not modes.complete or modes.n_rigid != 1:
-            raise ValueError("modes: expected the complete modal basis with the exact rigid mode")
+            raise RequestError("modes: expected the complete modal basis with the exact rigid mode")
         run = _run_modal(fe, modes, u, h, beta, gamma, alpha, q0, qd0, C_y, states, energy, progress,
                          recurrence, free_mode)
     else:
@@ -514,7 +515,7 @@ def _run_modal(fe, modes, u, h, beta, gamma, alpha, q0, qd0, C_y, states, energy
     eta_d = np.empty_like(eta)
     eta_dd = np.empty_like(eta)
     eta[:, 0], eta_d[:, 0], eta_dd[:, 0] = stepper.q, stepper.qd, stepper.qdd
-    tick = _Progress(progress, u.size - 1, "simulate")
+    tick = Progress(progress, u.size - 1, "simulate")
     for k in range(1, u.size):
         stepper.step(b * u[k])
         eta[:, k], eta_d[:, k], eta_dd[:, k] = stepper.q, stepper.qd, stepper.qdd
@@ -532,7 +533,7 @@ def _run_modal(fe, modes, u, h, beta, gamma, alpha, q0, qd0, C_y, states, energy
 
 def _run_physical(fe, u, h, beta, gamma, alpha, q0, qd0, C_y, states, energy, progress):
     if fe.C is None:
-        raise ValueError(
+        raise RequestError(
             "method = 'physical' needs a damping matrix: modal damping ([damping] modal_ratio) "
             "is defined on modes; use method='modal', or rayleigh damping"
         )
@@ -548,7 +549,7 @@ def _run_physical(fe, u, h, beta, gamma, alpha, q0, qd0, C_y, states, energy, pr
     if keep:
         Q[:, 0], Qd[:, 0], Qdd[:, 0] = stepper.q, stepper.qd, stepper.qdd
     C_dense = np.ascontiguousarray(C_y)
-    tick = _Progress(progress, n_t - 1, "simulate")
+    tick = Progress(progress, n_t - 1, "simulate")
     B = fe.B
     for k in range(1, n_t):
         stepper.step(B * u[k])

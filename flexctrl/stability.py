@@ -55,7 +55,8 @@ import scipy.linalg as la
 from .design import FullOrderLoop, full_order_loop
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
-from .modal_loop import _PATH_TOL, loop_spectrum, modal_loop  # one tolerance: the two verdicts agree
+from .modal_loop import PATH_TOL, loop_spectrum, modal_loop  # one tolerance: the two verdicts agree
+from .errors import RequestError
 
 __all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
 
@@ -138,7 +139,7 @@ def with_modal_damping(modes: ModalResult, zeta: float) -> ModalResult:
         Same shapes and frequencies; ``modal_damping`` increased by ``2 ζ ω``.
     """
     if not math.isfinite(zeta) or zeta < 0:
-        raise ValueError(f"zeta = {zeta!r}: expected a damping ratio >= 0")
+        raise RequestError(f"zeta = {zeta!r}: expected a damping ratio >= 0")
     return dataclasses.replace(modes, modal_damping=modes.modal_damping + 2 * zeta * modes.omega)
 
 
@@ -159,7 +160,7 @@ def _check_discrete(controller: control.StateSpace) -> None:
     if not isinstance(controller, control.StateSpace):
         raise TypeError(f"controller: expected a control.StateSpace, got {type(controller).__name__}")
     if not controller.isdtime(strict=True):
-        raise ValueError("controller: expected a discrete-time system (dt = the sample time); "
+        raise RequestError("controller: expected a discrete-time system (dt = the sample time); "
                          "the verdict is on the sampled loop")
 
 
@@ -181,10 +182,10 @@ def _uncoupled(loop: FullOrderLoop, right: np.ndarray, left: np.ndarray) -> bool
     and nothing on the controller).
     """
     p = loop.n_plant
-    silent = abs(loop.U @ right) <= _PATH_TOL * np.linalg.norm(loop.U) * np.linalg.norm(right)
+    silent = abs(loop.U @ right) <= PATH_TOL * np.linalg.norm(loop.U) * np.linalg.norm(right)
     yp, yr = left[:p], left[p:]
-    unreachable = (abs(np.vdot(yp, loop.B[:, 0])) <= _PATH_TOL * np.linalg.norm(loop.B) * np.linalg.norm(yp)
-                   and np.linalg.norm(yr) <= _PATH_TOL * np.linalg.norm(left))
+    unreachable = (abs(np.vdot(yp, loop.B[:, 0])) <= PATH_TOL * np.linalg.norm(loop.B) * np.linalg.norm(yp)
+                   and np.linalg.norm(yr) <= PATH_TOL * np.linalg.norm(left))
     return bool(silent or unreachable)
 
 
@@ -261,7 +262,7 @@ def _small(modes: ModalResult, controller: control.StateSpace, delay: int) -> bo
 
 def _check_method(method: str) -> None:
     if method not in METHODS:
-        raise ValueError(f"method = {method!r}: expected one of {', '.join(map(repr, METHODS))}")
+        raise RequestError(f"method = {method!r}: expected one of {', '.join(map(repr, METHODS))}")
 
 
 def _any_verdict(fe: FEModel, controller: control.StateSpace, modes: ModalResult, delay: int, method: str) -> Verdict:
@@ -272,7 +273,7 @@ def _any_verdict(fe: FEModel, controller: control.StateSpace, modes: ModalResult
         if v is not None:
             return v
         if method == "structured":
-            raise ValueError("method = 'structured': a mode's coupling is not small enough for the structured "
+            raise RequestError("method = 'structured': a mode's coupling is not small enough for the structured "
                              "eigen-solve (its core would exceed CORE_LIMIT states); expected method='dense' or 'auto'")
     return _verdict(full_order_loop(fe, controller, modes=modes, delay=delay))
 
@@ -354,9 +355,9 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
     _check_discrete(controller)
     _check_method(method)
     if not math.isfinite(rtol) or rtol <= 0:
-        raise ValueError(f"rtol = {rtol!r}: expected a relative tolerance > 0")
+        raise RequestError(f"rtol = {rtol!r}: expected a relative tolerance > 0")
     if not math.isfinite(zeta_max) or zeta_max <= 0:
-        raise ValueError(f"zeta_max = {zeta_max!r}: expected a damping ratio > 0")
+        raise RequestError(f"zeta_max = {zeta_max!r}: expected a damping ratio > 0")
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
 

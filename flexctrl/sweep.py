@@ -56,6 +56,7 @@ from .planner import plan_move
 from .simulation import simulate
 from .stability import closed_loop_verdict
 from .torque import TorqueProfile
+from .errors import RequestError
 
 __all__ = [
     "MAX_SAMPLES",
@@ -150,7 +151,7 @@ MAX_SAMPLES = 10**6
 
 def _check_count(n: int, what: str) -> None:
     if n > MAX_SAMPLES:
-        raise ValueError(f"sweep: {what} = {n:.3g} samples: expected at most {MAX_SAMPLES} (split the sweep)")
+        raise RequestError(f"sweep: {what} = {n:.3g} samples: expected at most {MAX_SAMPLES} (split the sweep)")
 
 
 @dataclass(frozen=True)
@@ -192,9 +193,9 @@ def _spec_number(text: str, spec: str, what: str) -> float:
     try:
         value = float(what)
     except ValueError:
-        raise ValueError(f"--vary {spec!r}: {text} = {what!r}: expected a number") from None
+        raise RequestError(f"--vary {spec!r}: {text} = {what!r}: expected a number") from None
     if not math.isfinite(value):
-        raise ValueError(f"--vary {spec!r}: {text} = {what!r}: expected a finite number")
+        raise RequestError(f"--vary {spec!r}: {text} = {what!r}: expected a finite number")
     return value
 
 
@@ -220,42 +221,42 @@ def parse_vary(spec: str) -> Vary:
     key, sep, rest = spec.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ValueError(f"--vary {spec!r}: expected {_FORMS}")
+        raise RequestError(f"--vary {spec!r}: expected {_FORMS}")
     if key not in SWEEP_KEYS:
-        raise ValueError(f"--vary {spec!r}: unknown key {key!r}: expected one of {', '.join(SWEEP_KEYS)}")
+        raise RequestError(f"--vary {spec!r}: unknown key {key!r}: expected one of {', '.join(SWEEP_KEYS)}")
     fields = [f.strip() for f in rest.split(":")]
     if fields[0] in ("normal", "uniform"):
         if len(fields) != 3:
-            raise ValueError(f"--vary {spec!r}: expected {key}={fields[0]}:"
+            raise RequestError(f"--vary {spec!r}: expected {key}={fields[0]}:"
                              f"{'MEAN:STD' if fields[0] == 'normal' else 'LO:HI'}")
         names = ("MEAN", "STD") if fields[0] == "normal" else ("LO", "HI")
         a, b = (_spec_number(n, spec, f) for n, f in zip(names, fields[1:]))
         if fields[0] == "normal" and b < 0:
-            raise ValueError(f"--vary {spec!r}: STD = {b:g}: expected a standard deviation >= 0")
+            raise RequestError(f"--vary {spec!r}: STD = {b:g}: expected a standard deviation >= 0")
         if fields[0] == "uniform" and a > b:
-            raise ValueError(f"--vary {spec!r}: LO = {a:g} > HI = {b:g}: expected LO <= HI")
+            raise RequestError(f"--vary {spec!r}: LO = {a:g} > HI = {b:g}: expected LO <= HI")
         if SWEEP_KEYS[key].integer:
-            raise ValueError(f"--vary {spec!r}: {key} takes whole numbers: expected a grid {key}=LO:HI:N")
+            raise RequestError(f"--vary {spec!r}: {key} takes whole numbers: expected a grid {key}=LO:HI:N")
         return Vary(key, fields[0], a, b)
     if len(fields) not in (3, 4) or (len(fields) == 4 and fields[3] != "log"):
-        raise ValueError(f"--vary {spec!r}: expected {_FORMS}")
+        raise RequestError(f"--vary {spec!r}: expected {_FORMS}")
     lo, hi = (_spec_number(n, spec, f) for n, f in zip(("LO", "HI"), fields[:2]))
     try:
         n = int(fields[2])
     except ValueError:
-        raise ValueError(f"--vary {spec!r}: N = {fields[2]!r}: expected a whole number of points >= 1") from None
+        raise RequestError(f"--vary {spec!r}: N = {fields[2]!r}: expected a whole number of points >= 1") from None
     if n < 1:
-        raise ValueError(f"--vary {spec!r}: N = {n}: expected a whole number of points >= 1")
+        raise RequestError(f"--vary {spec!r}: N = {n}: expected a whole number of points >= 1")
     if lo > hi:
-        raise ValueError(f"--vary {spec!r}: LO = {lo:g} > HI = {hi:g}: expected LO <= HI")
+        raise RequestError(f"--vary {spec!r}: LO = {lo:g} > HI = {hi:g}: expected LO <= HI")
     kind = "log" if len(fields) == 4 else "linear"
     if kind == "log" and lo <= 0:
-        raise ValueError(f"--vary {spec!r}: LO = {lo:g}: a log grid expects LO > 0")
+        raise RequestError(f"--vary {spec!r}: LO = {lo:g}: a log grid expects LO > 0")
     vary = Vary(key, kind, lo, hi, n)
     if SWEEP_KEYS[key].integer:
         raw = np.geomspace(lo, hi, n) if kind == "log" else np.linspace(lo, hi, n)
         if np.any(np.abs(raw - np.rint(raw)) > 1e-9 * np.maximum(1.0, np.abs(raw))):
-            raise ValueError(f"--vary {spec!r}: {key} takes whole numbers: expected LO, HI and N that give "
+            raise RequestError(f"--vary {spec!r}: {key} takes whole numbers: expected LO, HI and N that give "
                              f"whole-number points (got {', '.join(f'{v:g}' for v in raw)})")
     return vary
 
@@ -296,7 +297,7 @@ def monte_carlo_samples(varies: Sequence[Vary], n: int, seed: int) -> list[dict[
         One ``{key: value}`` per sample, in sample-id order.
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"samples = {n!r}: expected a whole number >= 1")
+        raise RequestError(f"samples = {n!r}: expected a whole number >= 1")
     _check_count(n, "--samples")
     rng = np.random.default_rng(seed)
     columns = {}
@@ -385,14 +386,14 @@ def check_varies(arm: Arm, spec: ControlSpec | None, varies: Sequence[Vary]) -> 
     seen = set()
     for v in varies:
         if v.key in seen:
-            raise ValueError(f"--vary {v.key}: given twice: expected each key once")
+            raise RequestError(f"--vary {v.key}: given twice: expected each key once")
         seen.add(v.key)
         probe = v.points().tolist() if v.is_grid else ([v.a] if v.kind == "normal" else [v.a, v.b])
         for value in dict.fromkeys(probe):
             try:
                 perturb(arm, spec, {v.key: value})
             except ModelFileError as exc:
-                raise ValueError(f"--vary {v.key}: {exc}") from None
+                raise RequestError(f"--vary {v.key}: {exc}") from None
 
 
 # -- one sample ------------------------------------------------------------------
@@ -469,7 +470,7 @@ class SweepSetup:
 def _plan(fe: FEModel, modes: ModalResult, angle: float, options: Mapping):
     plan = plan_move(fe, angle, modes=modes, **options)
     if plan.status != "optimal":
-        raise ValueError(f"plan: {plan.status} ({plan.solver_status}){': ' + plan.message if plan.message else ''}")
+        raise RequestError(f"plan: {plan.status} ({plan.solver_status}){': ' + plan.message if plan.message else ''}")
     return plan
 
 
@@ -506,7 +507,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         A design that cannot be made, or a plan that is not optimal, on the nominal model.
     """
     if design not in ("lqr", "lqg", "plan"):
-        raise ValueError(f"design = {design!r}: expected 'lqr', 'lqg' or 'plan'")
+        raise RequestError(f"design = {design!r}: expected 'lqr', 'lqg' or 'plan'")
     if design == "plan":
         options = dict(plan_options or {})
         fe = assemble(arm)
@@ -520,7 +521,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
                           torque=None if redesign else plan.profile(), move_time=T, replay_t_end=replay_t_end,
                           replay_dt=replay_dt, redesign=redesign, nonlinear=nonlinear)
     if spec is None:
-        raise ValueError(f"design = {design!r}: expected a ControlSpec")
+        raise RequestError(f"design = {design!r}: expected a ControlSpec")
     # the nominal model is the spec's verification mesh, as for flexctrl control
     arm = verification_model(arm, spec).arm
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
@@ -675,16 +676,16 @@ class _RowLog:
         if resume and path.is_file():
             found, rows = read_rows(path)
             if found and found != columns:
-                raise ValueError(f"{path}: columns {', '.join(found)}: expected {', '.join(columns)} "
+                raise RequestError(f"{path}: columns {', '.join(found)}: expected {', '.join(columns)} "
                                  "(written by another sweep; remove it or drop --resume)")
             for row in rows:
                 i = row["sample"]
                 if not 0 <= i < len(samples):
-                    raise ValueError(f"{path}: sample {i}: expected ids 0..{len(samples) - 1} "
+                    raise RequestError(f"{path}: sample {i}: expected ids 0..{len(samples) - 1} "
                                      "(written by another sweep; remove it or drop --resume)")
                 for key, value in samples[i].items():
                     if row[key] != float(value):
-                        raise ValueError(f"{path}: sample {i}: {key} = {row[key]!r}, this sweep has {value!r} "
+                        raise RequestError(f"{path}: sample {i}: {key} = {row[key]!r}, this sweep has {value!r} "
                                          "(written by another sweep; remove it or drop --resume)")
                 self.rows.setdefault(i, row)
             # rewrite what was complete, dropping a line cut off by the crash, then append
@@ -823,7 +824,7 @@ def local_cluster(workers: int, processes: bool = True):
     from distributed import LocalCluster
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers = {workers!r}: expected a whole number >= 1")
+        raise RequestError(f"workers = {workers!r}: expected a whole number >= 1")
     # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed
     # array back to the OS: each sample's many mid-sized numpy temporaries then cost 20 % more (measured:
     # 45.8 against 37.8 ms per 32-element sample in one process). A sweep's memory is small and steady.
@@ -841,11 +842,11 @@ def _client(scheduler: str | None, workers: int | None) -> Iterator[tuple[object
 
     if scheduler is not None:
         if workers is not None:
-            raise ValueError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+            raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
         try:
             client = Client(scheduler)  # waits distributed.comm.timeouts.connect (30 s by default)
         except OSError as exc:
-            raise ValueError(f"--scheduler {scheduler!r}: cannot connect: {exc}") from None
+            raise RequestError(f"--scheduler {scheduler!r}: cannot connect: {exc}") from None
         try:
             client.wait_for_workers(1, timeout=60)
             yield client, len(client.scheduler_info()["workers"]), scheduler
@@ -983,7 +984,7 @@ def run_sweep(
     """
     start = time.perf_counter()
     if not samples:
-        raise ValueError("samples = []: expected at least one sample")
+        raise RequestError("samples = []: expected at least one sample")
     keys = tuple(samples[0])
     log = _RowLog(Path(out) / "sweep.csv", _columns(keys), samples, resume)
     todo = [i for i in range(len(samples)) if i not in log.rows]

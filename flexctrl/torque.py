@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from .errors import RequestError
 
 __all__ = ["PROFILES", "TorqueProfile", "sample_torque"]
 
@@ -29,14 +30,14 @@ _ALL_PROFILES = (*PROFILES, "steps")
 
 def _finite(name: str, value: float, *, positive: bool = False, nonnegative: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"torque {name} = {value!r}: expected a number")
+        raise RequestError(f"torque {name} = {value!r}: expected a number")
     value = float(value)
     if not math.isfinite(value):
-        raise ValueError(f"torque {name} = {value!r}: expected a finite number")
+        raise RequestError(f"torque {name} = {value!r}: expected a finite number")
     if positive and value <= 0:
-        raise ValueError(f"torque {name} = {value!r}: expected a number > 0")
+        raise RequestError(f"torque {name} = {value!r}: expected a number > 0")
     if nonnegative and value < 0:
-        raise ValueError(f"torque {name} = {value!r}: expected a number >= 0")
+        raise RequestError(f"torque {name} = {value!r}: expected a number >= 0")
     return value
 
 
@@ -79,7 +80,7 @@ class TorqueProfile:
 
     def __post_init__(self) -> None:
         if self.profile not in _ALL_PROFILES:
-            raise ValueError(
+            raise RequestError(
                 f"torque profile = {self.profile!r}: expected one of {', '.join(_ALL_PROFILES)}"
             )
         if self.profile in ("table", "steps"):
@@ -93,7 +94,7 @@ class TorqueProfile:
         if self.profile == "trapezoid":
             _finite("ramp", self.ramp, positive=True)
             if 2 * self.ramp > self.duration:
-                raise ValueError(
+                raise RequestError(
                     f"torque ramp = {self.ramp!r}: expected 2 * ramp <= duration = {self.duration!r}"
                 )
 
@@ -102,18 +103,18 @@ class TorqueProfile:
         values = np.asarray(self.values, dtype=float)
         n_values = times.size - 1 if self.profile == "steps" else times.size
         if times.ndim != 1 or times.size < 2 or values.shape != (n_values,):
-            raise ValueError(
+            raise RequestError(
                 f"torque table has {times.size} times and {values.size} values: "
                 "expected at least two (time, torque) pairs"
             )
         if not (np.all(np.isfinite(times)) and np.all(np.isfinite(values))):
-            raise ValueError("torque table: expected finite times and torques (found NaN or inf)")
+            raise RequestError("torque table: expected finite times and torques (found NaN or inf)")
         if times[0] < 0:
-            raise ValueError(f"torque table first time = {float(times[0])!r}: expected >= 0")
+            raise RequestError(f"torque table first time = {float(times[0])!r}: expected >= 0")
         bad = np.flatnonzero(np.diff(times) <= 0)
         if bad.size:
             i = int(bad[0]) + 1
-            raise ValueError(
+            raise RequestError(
                 f"torque table time[{i}] = {float(times[i])!r} after {float(times[i - 1])!r}: "
                 "expected strictly increasing times"
             )
@@ -253,7 +254,7 @@ def sample_torque(
     """
     t = np.asarray(t, dtype=float)
     if rule not in ("node", "interval"):
-        raise ValueError(f"rule = {rule!r}: expected 'node' or 'interval'")
+        raise RequestError(f"rule = {rule!r}: expected 'node' or 'interval'")
     if isinstance(torque, TorqueProfile):
         if rule == "node":
             edges = np.concatenate([[t[0]], (t[1:] + t[:-1]) / 2, [t[-1]]])
@@ -271,11 +272,11 @@ def sample_torque(
             raise TypeError(f"torque: expected a TorqueProfile, a callable tau(t) or an array of samples, "
                             f"got {type(torque).__name__}") from None
         if u.shape != t.shape:
-            raise ValueError(
+            raise RequestError(
                 f"torque samples have shape {u.shape}: expected {t.shape}, one per time step"
             )
     bad = np.flatnonzero(~np.isfinite(u))
     if bad.size:
         k = int(bad[0])
-        raise ValueError(f"torque at t = {t[k]:.6g} s is {float(u[k])!r}: expected a finite number [N m]")
+        raise RequestError(f"torque at t = {t[k]:.6g} s is {float(u[k])!r}: expected a finite number [N m]")
     return u

@@ -24,6 +24,7 @@ from .fe import assemble
 from .modal import modal_analysis
 from .model import Arm, ControlSpec
 from .stability import ROBUST_DAMPING
+from .errors import RequestError
 
 __all__ = ["STUDY_ELEMENTS", "STUDY_MODES", "TruncationStudy", "truncation_study"]
 
@@ -119,7 +120,7 @@ def truncation_study(arm: Arm, spec: ControlSpec, *, elements: Sequence[int] = S
     elements, n_modes = tuple(elements), tuple(n_modes)
     for name, values in (("elements", elements), ("n_modes", n_modes)):
         if not values or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1 for v in values):
-            raise ValueError(f"{name} = {values!r}: expected a non-empty list of whole numbers >= 1")
+            raise RequestError(f"{name} = {values!r}: expected a non-empty list of whole numbers >= 1")
     start = time.perf_counter()
     zeta = np.full((len(elements), len(n_modes)), np.nan)
     reduction = np.full_like(zeta, np.nan)

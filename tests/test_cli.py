@@ -196,7 +196,7 @@ def test_control_checks_n_modes_on_the_mesh_it_designs_on_and_assembles_it_once(
     real = cli.assemble
     monkeypatch.setattr(cli, "assemble", lambda arm: assembled.append(arm.elements) or real(arm))
 
-    class Stop(Exception):
+    class Stop(BaseException):  # not an Exception: main reports those as internal errors
         pass
 
     def fake_compare_move(fe, spec, **kwargs):
@@ -289,3 +289,44 @@ def test_overdamped_arms_give_numbers_not_nan(write_model, capsys, damping):
     summary = strict_loads(out)
     assert code in (0, 1)
     assert all(v is not None for v in summary["closed_loop"].values() if not isinstance(v, bool))
+
+
+def _lapack_fails(*args, **kwargs):
+    raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+
+def test_internal_error_is_not_the_users(capsys, monkeypatch):
+    # a LAPACK failure inside the modal analysis is flexctrl's problem, not a refused request
+    # (flexctrl.errors; the exit statuses in flexctrl.cli's docstring)
+    import scipy.linalg
+
+    monkeypatch.setattr(scipy.linalg, "eigh", _lapack_fails)
+    monkeypatch.delenv("FLEXCTRL_DEBUG", raising=False)
+    code, out, err = run(capsys, "modes", PAPER, "--json")
+    assert code == 3 and out == ""
+    assert err.splitlines() == ["flexctrl: internal error: LinAlgError: Eigenvalues did not converge "
+                                "(run with --debug for the traceback)"]
+
+
+@pytest.mark.parametrize("where", ["after", "before", "environment"])
+def test_debug_prints_the_traceback(capsys, monkeypatch, where):
+    import scipy.linalg
+
+    monkeypatch.setattr(scipy.linalg, "eigh", _lapack_fails)
+    argv = ["modes", PAPER, "--json"]
+    if where == "after":
+        argv.append("--debug")
+    elif where == "before":
+        argv.insert(0, "--debug")
+    else:
+        monkeypatch.setenv("FLEXCTRL_DEBUG", "1")
+    code, _, err = run(capsys, *argv)
+    assert code == 3
+    assert "Traceback (most recent call last)" in err and "_lapack_fails" in err
+    assert err.splitlines()[-1] == "flexctrl: internal error: LinAlgError: Eigenvalues did not converge"
+
+
+def test_refused_request_still_exits_2(capsys):
+    code, out, err = run(capsys, "modes", PAPER, "--spin", "-1")
+    assert code == 2 and out == ""
+    assert err.splitlines() == ["flexctrl: error: --spin -1.0: expected a finite hub rate >= 0 [rad/s]"]
