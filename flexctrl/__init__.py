@@ -15,6 +15,7 @@ __version__ = "0.1.0"
 
 #: Where each public name lives: module -> names.
 _EXPORTS = {
+    "errors": ("RequestError",),
     "model": ("Arm", "ControlSpec", "Damping", "ModelFileError", "Scenario", "Segment", "bundled_model",
         "load_arm"),
     "torque": ("TorqueProfile", "sample_torque"),

@@ -88,3 +88,35 @@ def test_initial_conditions_with_nan_are_refused(fe):
     q0[3] = np.nan
     with pytest.raises(ValueError, match=r"^q0 has shape \(9,\): expected 9 finite values"):
         fc.simulate(fe, lambda t: 0.0, 1.0, 1e-3, q0=q0)
+
+
+@pytest.mark.parametrize("value", [True, 1.0, 1.5, "2", None, np.float64(3.0)])
+def test_whole_number_refuses_what_is_not_a_whole_number(value):
+    from flexctrl._validate import whole_number
+
+    with pytest.raises(fc.RequestError, match=r"^delay = .*: expected a whole number >= 0$"):
+        whole_number("delay", value)
+
+
+@pytest.mark.parametrize("value, minimum, maximum", [(-1, 0, None), (0, 1, None), (9, 1, 8)])
+def test_whole_number_range(value, minimum, maximum):
+    from flexctrl._validate import whole_number
+
+    with pytest.raises(fc.RequestError, match=rf"^order = {value}: expected a whole number >= {minimum}"):
+        whole_number("order", value, minimum, maximum)
+    assert whole_number("order", np.int32(minimum), minimum, maximum) == minimum
+    assert type(whole_number("order", np.int64(minimum), minimum)) is int
+
+
+@pytest.mark.parametrize("value", [True, "1", None, float("nan"), float("inf"), -1.0, 0.0, np.float32("nan")])
+def test_positive_number_refuses(value):
+    from flexctrl._validate import positive_number
+
+    with pytest.raises(fc.RequestError, match=r"^dt = .*: expected a time > 0 \[s\]$"):
+        positive_number("dt", value, "a time > 0 [s]")
+
+
+def test_positive_number_accepts_numpy_and_zero_when_asked():
+    from flexctrl._validate import positive_number
+
+    assert positive_number("dt", np.float32(0.5)) == 0.5 and positive_number("x", 0, allow_zero=True) == 0.0
