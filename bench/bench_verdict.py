@@ -41,7 +41,7 @@ import scipy.linalg as la
 from scipy.optimize import linear_sum_assignment
 
 import flexctrl as fc
-from flexctrl.design import full_order_loop
+from flexctrl.loop import full_order_loop
 from flexctrl.modal_loop import loop_spectrum, modal_loop
 from flexctrl.stability import closed_loop_verdict, damping_margin
 

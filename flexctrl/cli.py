@@ -32,7 +32,8 @@ import numpy as np
 
 from . import __version__
 from ._io import StagedOutput, json_dumps, write_csv
-from .limits import check_elements, check_intervals, check_move_time, check_replay, check_steps, rigid_move_time
+from .limits import (PLAN_TORQUE_MAX, check_elements, check_intervals, check_move_time, check_replay, check_steps,
+                     rigid_move_time)
 from .fe import FEModel, assemble
 from .errors import RequestError
 from .model import Arm, ControlSpec, ModelFileError, bundled_model, load_arm
@@ -365,8 +366,8 @@ def cmd_control(args: argparse.Namespace) -> int:
     _check_n_modes(fe, spec.n_modes)
     if args.study:
         return _control_study(arm, spec, args)
-    from .closed_loop import compare_move
-    from .design import loop_analysis
+    from .workflows import compare_move
+    from .loop import loop_analysis
 
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
@@ -447,8 +448,8 @@ def stability_line(summary: dict) -> str:
     return f"full-order closed loop {verdict}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
 
 
-def plan_options(fe: FEModel, args: argparse.Namespace) -> dict:
-    """Keyword arguments of :func:`flexctrl.plan_move` from the ``plan`` options."""
+def plan_options(fe: FEModel, args: argparse.Namespace, torque_max: float) -> dict:
+    """Keyword arguments of :func:`flexctrl.plan_move` from the ``plan`` options, with the plan's torque bound."""
     # minimum time: the free-time problem's exact flows oscillate in T, so fewer modes keep IPOPT fast
     # and out of local minima; fixed time: up to 8 modes, so mesh modes are left at rest too
     default_modes = 4 if args.min_time else 8
@@ -456,32 +457,18 @@ def plan_options(fe: FEModel, args: argparse.Namespace) -> dict:
     n_modes = args.n_modes if args.n_modes is not None else min(default_modes, fe.n_dof - 1)
     check_intervals(args.intervals, 2 * (n_modes + 1), free_time=args.min_time, name="--intervals",
                     n_modes_name="--n-modes")
-    options = {"torque_max": args.torque_max, "torque_rate_max": args.torque_rate_max, "n_modes": n_modes,
+    options = {"torque_max": torque_max, "torque_rate_max": args.torque_rate_max, "n_modes": n_modes,
                "intervals": args.intervals}
     if args.min_time:
         return {"final_time": None, "objective": {"time": 1.0, "energy": 1e-3}, **options}
     return {"final_time": args.time, **options}
 
 
-def run_plan(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
-    """Plan, then (if the plan is usable) replay it and the baselines on the full model."""
-    options = plan_options(fe, args)
-    n_modes = options["n_modes"]
+def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResult) -> None:
+    """A plan whose replay would not fit the work budget is refused before CasADi is imported."""
     duration = args.time if args.time is not None else rigid_move_time(args.angle, fe.hub_axis_inertia, args.torque_max)
     check_replay(duration, modes.flexible_omega[0], duration_name=f"--time {args.time:g}" if args.time is not None
                  else f"--angle {args.angle:g} with --torque-max {args.torque_max:g} (at least the rigid bang-bang)")
-    from .closed_loop import payload_error, replay_moves, replay_runs  # CasADi, python-control: after the checks
-    from .planner import plan_move
-
-    plan = plan_move(fe, args.angle, modes=modes, **options)
-    replay = runs = None
-    if plan.status == "optimal":
-        # nonlinear replays at 1e-4 s: 10x fewer implicit steps; the verdict compares the same scheme
-        dt = 1e-4 if args.nonlinear else 1e-5
-        runs = replay_runs(fe, plan, args.angle, modes=modes, dt=dt, nonlinear=args.nonlinear)
-        replay = replay_moves(fe, plan, args.angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes,
-                              modes=modes, dt=dt, nonlinear=args.nonlinear)
-    return plan, replay, runs
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -489,7 +476,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
         raise RequestError("plan: expected --time S or --min-time")
     fe = assemble(_load(args))
     modes = modal_analysis(fe, method="dense")
-    plan, replay, runs = run_plan(fe, args, modes)
+    options = plan_options(fe, args, args.torque_max)
+    _check_plan_request(fe, args, modes)
+    from .workflows import plan_and_replay  # CasADi, python-control: after the checks
+
+    run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, **options)
+    plan, replay, runs = run.plan, run.replay, run.runs
     files = []
     if args.out and plan.status == "optimal":
         from .plots import plot_plan_replays
@@ -527,9 +519,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
                     print(f"  {'':>16}  {linearity_line(m['linearity'])}")
         for f in files:
             print(f"wrote {f}")
-    tracking = (replay or {}).get("plan_lqr", {})
-    failed = tracking.get("stability") == "unstable" or tracking.get("diverged", False)
-    return 0 if plan.status == "optimal" and not failed else 1
+    return 1 if run.failed else 0
 
 
 def _sweep_samples(args: argparse.Namespace):
@@ -570,9 +560,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     check_varies(arm, spec, varies)
     samples = grid_samples(varies) if kind == "grid" else monte_carlo_samples(varies, args.samples, args.seed)
     if args.design == "plan":
-        if args.torque_max is None:
-            args.torque_max = 0.5
-        setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args),
+        torque_max = PLAN_TORQUE_MAX if args.torque_max is None else args.torque_max
+        setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args, torque_max),
                            replay_t_end=args.t_end, redesign=args.redesign, nonlinear=args.nonlinear)
     else:
         setup = make_setup(arm, args.design, spec=spec, redesign=args.redesign, nonlinear=args.nonlinear)
@@ -647,15 +636,52 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"flexctrl: error: {where}{message} (see flexctrl {command + ' ' if command else ''}--help)\n")
 
 
+#: Where a command's files go when ``--out`` is not given: the commands whose result *is* files write to
+#: ``flexctrl-COMMAND``; every other command writes files only when asked.
+FILE_COMMANDS = ("demo", "bode", "sweep")
+
+
+def _add_model(p: argparse.ArgumentParser, *, optional: bool = False) -> None:
+    if optional:
+        p.add_argument("model", nargs="?", type=Path, help="model file (default: the bundled paper's arm)")
+    else:
+        p.add_argument("model", type=Path, help="model file (TOML)")
+
+
+def _add_out(p: argparse.ArgumentParser, command: str, files: str) -> None:
+    """``--out DIR``, one rule for every command (:data:`FILE_COMMANDS`)."""
+    if command in FILE_COMMANDS:
+        p.add_argument("--out", default=f"flexctrl-{command}", help=f"folder for {files} (default: flexctrl-{command})")
+    else:
+        p.add_argument("--out", help=f"folder for {files} (nothing is written without it)")
+
+
+#: The options several commands share, declared once: name -> (flag, argparse keywords).
+_SHARED = {
+    "elements": ("--elements", dict(type=_positive_int, help="override [mesh] elements")),
+    "json": ("--json", dict(action="store_true", help="print one JSON object")),
+    "n_modes": ("--n-modes", dict(type=_positive_int, help="flexible modes (the rigid mode is always in)")),
+    "nonlinear": ("--nonlinear", dict(action="store_true",
+                                      help="run on the geometrically nonlinear arm and judge the linear model")),
+}
+
+
+def _add_shared(p: argparse.ArgumentParser, *names: str, **helps: str) -> None:
+    """Add shared options by name; a keyword gives one of them a command's own help text."""
+    for name in names:
+        flag, kwargs = _SHARED[name]
+        p.add_argument(flag, **{**kwargs, **({"help": helps[name]} if name in helps else {})})
+
+
 def _add_control_options(p: argparse.ArgumentParser) -> None:
     """The design and move options of ``control`` (also ``sweep``'s)."""
     p.add_argument("--spec", help="[control.NAME] table to start from (default: the first with this design)")
     p.add_argument("--target", type=float, help="target hub angle [rad]")
-    p.add_argument("--t-end", type=_positive_float, help="simulated time [s]")
+    p.add_argument("--t-end", type=_positive_float, help="simulated time of the move [s]")
     p.add_argument("--sensors", nargs="+", help="sensor set (encoder, encoder+strain, encoder+accelerometer) or outputs")
     p.add_argument("--sample-time", type=_positive_float, help="controller period [s]")
     p.add_argument("--torque-max", type=_positive_float, help="actuator limit [N m]")
-    p.add_argument("--n-modes", type=_positive_int, help="flexible modes in the design plant")
+    _add_shared(p, "n_modes", n_modes="flexible modes in the design plant")
     p.add_argument("--process-noise", type=_positive_float, help="Kalman disturbance-torque variance [(N m)^2]")
     p.add_argument("--roll-off", type=_positive_float, metavar="RAD_S",
                    help="LQG: Butterworth low-pass at the controller output, corner [rad/s], in the design plant")
@@ -675,85 +701,76 @@ def _add_plan_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--intervals", type=_positive_int, default=200, help="held-torque intervals (default 200)")
 
 
+def _add_debug(p: argparse.ArgumentParser, *, top: bool = False) -> None:
+    # after the command too; SUPPRESS keeps a command's default from hiding `flexctrl --debug COMMAND`
+    p.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
+
+
+def _command(sub, name: str, run, help_text: str) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help=help_text)
+    _add_debug(p)
+    p.set_defaults(run=run)
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
     parser = _Parser(prog="flexctrl", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"flexctrl {__version__}")
-    parser.add_argument("--debug", action="store_true",
-                        help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
+    _add_debug(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True)
-    add_parser = sub.add_parser
 
-    def add_command(*a, **kw) -> argparse.ArgumentParser:
-        command = add_parser(*a, **kw)
-        # also after the command; SUPPRESS keeps a subcommand's default from hiding `flexctrl --debug CMD`
-        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                             help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
-        return command
+    p = _command(sub, "demo", cmd_demo, "run the pipeline on the bundled paper's arm")
+    _add_model(p, optional=True)
+    _add_out(p, "demo", "report.html and its figures and tables")
 
-    sub.add_parser = add_command
-
-    p = sub.add_parser("demo", help="run the pipeline on the bundled paper's arm")
-    p.add_argument("model", nargs="?", type=Path, help="model file (default: the bundled paper's arm)")
-    p.add_argument("--out", default="flexctrl-demo", help="output folder (default: flexctrl-demo)")
-    p.set_defaults(run=cmd_demo)
-
-    p = sub.add_parser("modes", help="natural frequencies and mode shapes")
-    p.add_argument("model", type=Path)
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
-    p.add_argument("--n-modes", type=_positive_int, help="flexible modes to compute")
-    p.add_argument("--out", help="folder for mode_shapes.png")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p = _command(sub, "modes", cmd_modes, "natural frequencies and mode shapes")
+    _add_model(p)
+    _add_shared(p, "elements", "n_modes", n_modes="flexible modes to compute")
+    _add_out(p, "modes", "mode_shapes.png")
+    _add_shared(p, "json")
     p.add_argument("--spin", type=float, metavar="OMEGA",
                    help="in-plane frequencies with the hub driven at OMEGA rad/s (clamped to the shaft)")
-    p.set_defaults(run=cmd_modes)
 
-    for command, run, help_text in (
-        ("bode", cmd_bode, "Bode plot of torque -> output, reduced plants over the full FE model"),
-        ("pzmap", cmd_pzmap, "poles and zeros of torque -> output"),
+    for command, run, help_text, files in (
+        ("bode", cmd_bode, "Bode plot of torque -> output, reduced plants over the full FE model", "bode_OUTPUT.png"),
+        ("pzmap", cmd_pzmap, "poles and zeros of torque -> output", "pzmap_OUTPUT.png"),
     ):
-        p = sub.add_parser(command, help=help_text)
-        p.add_argument("model", type=Path)
+        p = _command(sub, command, run, help_text)
+        _add_model(p)
         p.add_argument("--output", required=True, choices=PLANT_OUTPUTS, help="plant output")
-        p.add_argument("--n-modes", type=_positive_int, help="flexible modes (default 4); the rigid mode is always in")
+        _add_shared(p, "n_modes", "elements", n_modes="flexible modes (default 4); the rigid mode is always in")
         p.add_argument("--static-correction", action="store_true", help="add the truncated modes' static response")
-        p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
-        if command == "bode":
-            p.add_argument("--out", default=".", help="folder for bode_OUTPUT.png (default: .)")
-        else:
-            p.add_argument("--out", help="folder for pzmap_OUTPUT.png")
-            p.add_argument("--json", action="store_true", help="print poles and zeros as JSON")
-        p.set_defaults(run=run)
+        _add_out(p, command, files)
+        if command == "pzmap":
+            _add_shared(p, "json")
 
-    p = sub.add_parser("control", help="design LQR/LQG, verify it on the full FE model, compare with open loop")
-    p.add_argument("model", type=Path)
+    p = _command(sub, "control", cmd_control,
+                 "design LQR/LQG, verify it on the full FE model, compare with open loop")
+    _add_model(p)
     p.add_argument("--design", required=True, choices=["lqr", "lqg"])
     _add_control_options(p)
     p.add_argument("--study", action="store_true",
                    help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements and the spec's verify_elements")
-    p.add_argument("--out", help="folder for response.csv and comparison.png")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--nonlinear", action="store_true",
-                   help="close the loop around the geometrically nonlinear arm (and judge the linear model)")
-    p.set_defaults(run=cmd_control)
+    _add_shared(p, "elements", "json", "nonlinear", elements="override [mesh] elements and the spec's verify_elements",
+                nonlinear="close the loop around the geometrically nonlinear arm (and judge the linear model)")
+    _add_out(p, "control", "response.csv and comparison.png")
 
-    p = sub.add_parser("plan", help="CasADi rest-to-rest plan, replayed on the full FE model against baselines")
-    p.add_argument("model", type=Path)
+    p = _command(sub, "plan", cmd_plan, "CasADi rest-to-rest plan, replayed on the full FE model against baselines")
+    _add_model(p)
     p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
-    p.add_argument("--torque-max", type=_positive_float, default=0.5, help="torque bound [N m] (default 0.5)")
-    p.add_argument("--n-modes", type=_positive_int,
-                   help="flexible modes in the plan (default: up to 8, or 4 with --min-time)")
+    p.add_argument("--torque-max", type=_positive_float, default=PLAN_TORQUE_MAX,
+                   help=f"torque bound [N m] (default {PLAN_TORQUE_MAX:g})")
+    _add_shared(p, "n_modes", n_modes="flexible modes in the plan (default: up to 8, or 4 with --min-time)")
     _add_plan_options(p)
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
-    p.add_argument("--out", help="folder for plan.csv and plan_comparison.png")
-    p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.add_argument("--nonlinear", action="store_true",
-                   help="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
-    p.set_defaults(run=cmd_plan)
+    _add_shared(p, "elements", "json", "nonlinear",
+                nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
+    _add_out(p, "plan", "plan.csv and plan_comparison.png")
 
-    p = sub.add_parser("sweep", help="robustness sweep: one design checked on many perturbed full FE models (Dask)")
-    p.add_argument("model", type=Path)
+    p = _command(sub, "sweep", cmd_sweep,
+                 "robustness sweep: one design checked on many perturbed full FE models (Dask)")
+    _add_model(p)
     p.add_argument("--design", required=True, choices=["lqr", "lqg", "plan"])
     p.add_argument("--vary", action="append", metavar="KEY=SPEC",
                    help="KEY=LO:HI:N, KEY=LO:HI:N:log (grid) or KEY=normal:MEAN:STD, KEY=uniform:LO:HI "
@@ -762,31 +779,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, help="Monte Carlo samples")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--redesign", action="store_true", help="design on each perturbed model instead of once")
-    p.add_argument("--nonlinear", action="store_true",
-                   help="run each move on the geometrically nonlinear arm (the verdict stays the linearised loop's)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
     p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")
     p.add_argument("--resume", action="store_true", help="keep the rows of DIR/sweep.csv, compute the missing ones")
-    _add_control_options(p)  # lqr/lqg; --t-end is the replay length of a plan, --torque-max its bound (0.5)
+    # lqr/lqg: the move's options; plan: --t-end is the replay's simulated time, --torque-max the plan's bound
+    _add_control_options(p)
     p.add_argument("--angle", type=float, default=0.5, help="plan: target hub angle [rad] (default 0.5)")
     _add_plan_options(p)
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements of the nominal model")
-    p.add_argument("--out", default="flexctrl-sweep", help="folder for sweep.csv, sweep.png, summary.json")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.set_defaults(run=cmd_sweep)
+    _add_shared(p, "elements", "json", "nonlinear", elements="override [mesh] elements of the nominal model",
+                nonlinear="run each move on the geometrically nonlinear arm (the verdict stays the linearised loop's)")
+    _add_out(p, "sweep", "sweep.csv, sweep.png, summary.json")
 
-    p = sub.add_parser("simulate", help="open-loop Newmark simulation of the full FE model")
-    p.add_argument("model", type=Path)
+    p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")
+    _add_model(p)
     p.add_argument("--scenario", help="[scenario.NAME] to run (default: the first)")
     p.add_argument("--t-end", type=_positive_float, help="final time [s]")
     p.add_argument("--dt", type=_positive_float, help="time step [s]")
-    p.add_argument("--elements", type=_positive_int, help="override [mesh] elements")
-    p.add_argument("--out", help="folder for response.csv and the figures")
-    p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.add_argument("--nonlinear", action="store_true",
-                   help="the geometrically nonlinear arm (implicit trapezoidal steps), with a linearity verdict")
-    p.set_defaults(run=cmd_simulate)
+    _add_shared(p, "elements", "json", "nonlinear",
+                nonlinear="the geometrically nonlinear arm (implicit trapezoidal steps), with a linearity verdict")
+    _add_out(p, "simulate", "response.csv and the figures")
     return parser
 
 

@@ -15,6 +15,7 @@ import warnings
 from .errors import RequestError
 
 __all__ = [
+    "PLAN_TORQUE_MAX",
     "MAX_ELEMENTS",
     "MAX_INTERVALS",
     "MAX_OUTPUT_BYTES",
@@ -161,6 +162,11 @@ def check_intervals(intervals: int, n_states: int, *, free_time: bool, hold: str
             f"conditions, so it needs at least {needed} intervals ({unknowns}"
             f"{', plus the free duration' if free_time else ''}): use more intervals or a smaller {n_modes_name}"
         )
+
+
+#: Torque bound of a planned move when the request names none [N m] (``plan``, ``sweep --design plan``,
+#: the demo): the paper's arm then moves 0.5 rad in about 2.7 s, as a rigid bang-bang.
+PLAN_TORQUE_MAX = 0.5
 
 
 def rigid_move_time(angle: float, inertia: float, torque_max: float) -> float:

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 
-from .design import close_loop, controller_parts, read_rows
+from .loop import close_loop, controller_parts, read_rows
 from .fe import FEModel
 from .modal import ModalResult
 from .plant import PLANT_OUTPUTS, state_names, modal_io, zoh_blocks

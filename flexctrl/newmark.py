@@ -508,6 +508,21 @@ class ModalPropagator:
             self.x_free = [float(x) for x in x0[i]]  # d, v, a
         self.u = float(u0)
 
+    #: The sampled loop may advance it a block of samples at a time (:meth:`block_tables`, :meth:`held_state`);
+    #: see :class:`flexctrl.closed_loop.SampledPlant`.
+    supports_blocks = True
+
+    @property
+    def extra_outputs(self) -> dict[str, np.ndarray]:
+        """No histories beyond the weight rows (:class:`flexctrl.closed_loop.SampledPlant`)."""
+        return {}
+
+    def held_state(self) -> tuple[np.ndarray, float, float, float]:
+        """Where a block of held samples starts: the complex modal state ``z``, the free (rigid) mode's
+        displacement and rate (0 without one) and the torque held now."""
+        d, v = (self.x_free[0], self.x_free[1]) if self._free is not None else (0.0, 0.0)
+        return self.z, d, v, self.u
+
     def output(self) -> np.ndarray:
         """Current outputs, shape (n_out,)."""
         y = (self._G @ self.z).real

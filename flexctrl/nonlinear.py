@@ -1290,6 +1290,14 @@ class ClosedLoopPlant:
         Integration step [s].
     """
 
+    #: Sample by sample only (:class:`flexctrl.closed_loop.SampledPlant`).
+    supports_blocks = False
+
+    @property
+    def extra_outputs(self) -> dict[str, np.ndarray]:
+        """The inertial tip ``tip_x``, ``tip_y`` after each step, with the start [m] (after :meth:`run_held`)."""
+        return getattr(self, "tip", {})
+
     def __init__(self, fe: FEModel, modes, names: Sequence[str], W: np.ndarray, dt: float) -> None:
         self.nl = nonlinear_model(fe)
         self.stepper = NonlinearStepper(self.nl, dt)

@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from ._io import StagedOutput, json_dumps, strict_json, write_csv, write_text
-from .closed_loop import compare_move, payload_error, replay_moves, replay_runs
-from .design import loop_analysis
+from .limits import PLAN_TORQUE_MAX, rigid_move_time
+from .workflows import compare_move, default_spec, plan_and_replay
+from .loop import loop_analysis
 from .fe import assemble
 from .modal import modal_analysis
 from .model import ControlSpec, Damping, load_arm
 from .plant import plant
-from .planner import plan_move
 from .plots import (
     plot_bode,
     plot_mode_shapes,
@@ -120,36 +120,31 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
     log("[4/7] LQR and LQG, verified in closed loop on the full FE model")
     summary["control"] = {}
     for design in ("lqr", "lqg"):
-        specs = [c for c in arm.controls.values() if c.design == design]
-        spec = specs[0] if specs else ControlSpec(name=design, design=design)
-        c = compare_move(fe, spec, modes)
+        c = compare_move(fe, default_spec(arm, design), modes)
         margins = loop_analysis(c.design)
         plot_move_comparison(c, stage / f"control_{design}.png")
         plot_sensitivity(margins, stage / f"sensitivity_{design}.png", title=design.upper())
         summary["control"][design] = c.summary(margins)
 
     log("[5/7] truncation study of the LQG: damping margin and vibration over mesh x design modes")
-    lqg_spec = next((c for c in arm.controls.values() if c.design == "lqg"), ControlSpec(name="lqg"))
     # the whole grid of `control --study` (8..128 elements): ~12 s of the demo on a quiet 2-core box
-    study = truncation_study(arm, lqg_spec)
+    study = truncation_study(arm, default_spec(arm, "lqg"))
     plot_truncation_study(study, stage / "truncation_study.png")
     summary["truncation_study"] = study.summary()
     summary["truncation_study"]["table"] = study.table()
 
     log("[6/7] CasADi rest-to-rest plan against bang-bang and ZV/ZVD shaping")
-    spec = next(iter(arm.controls.values()), ControlSpec())
-    angle = spec.target
-    torque_max = 0.5
-    duration = 1.3 * 2 * np.sqrt(abs(angle) * fe.hub_axis_inertia / torque_max)
+    angle = next(iter(arm.controls.values()), ControlSpec()).target
+    # 30 % above the rigid bang-bang: room for the flexible modes to come to rest
+    duration = 1.3 * rigid_move_time(angle, fe.hub_axis_inertia, PLAN_TORQUE_MAX)
     n_plan = min(8, fe.n_dof - 1)
-    p = plan_move(fe, angle, final_time=float(duration), torque_max=torque_max, n_modes=n_plan, modes=modes)
-    summary["plan"] = {**p.summary(), "angle_rad": angle, "n_modes": n_plan}
-    if p.status == "optimal":
-        runs = replay_runs(fe, p, angle, modes=modes)
-        summary["plan"]["replay"] = replay_moves(fe, p, angle, runs=runs, perturbed=payload_error(fe), n_modes=n_plan,
-                                                 modes=modes)
-        plot_plan_replays(fe, p, angle, stage / "plan_comparison.png", runs)
-        write_csv(stage / "plan.csv", p.table())
+    run = plan_and_replay(fe, angle, final_time=float(duration), torque_max=PLAN_TORQUE_MAX, n_modes=n_plan,
+                          modes=modes)
+    summary["plan"] = {**run.plan.summary(), "angle_rad": angle, "n_modes": n_plan}
+    if run.replay is not None:
+        summary["plan"]["replay"] = run.replay
+        plot_plan_replays(fe, run.plan, angle, stage / "plan_comparison.png", run.runs)
+        write_csv(stage / "plan.csv", run.plan.table())
     summary["sweep"] = _sweep(arm, stage, log)
     summary["linearity"] = _linearity(arm, stage, log)
     log("[7/7] report")
@@ -169,8 +164,7 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
     """
     from .sweep import payload_stiffness_sweep
 
-    specs = [c for c in arm.controls.values() if c.design == "lqg"]
-    spec = specs[0] if specs else ControlSpec(name="lqg", design="lqg")
+    spec = default_spec(arm, "lqg")
     if arm.damping.is_undamped:
         arm = dataclasses.replace(arm, damping=Damping(modal_ratio=(SWEEP_DAMPING,)))
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")

@@ -52,7 +52,7 @@ import control
 import numpy as np
 import scipy.linalg as la
 
-from .design import FullOrderLoop, full_order_loop
+from .loop import FullOrderLoop, full_order_loop
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .modal_loop import PATH_TOL, loop_spectrum, modal_loop  # one tolerance: the two verdicts agree

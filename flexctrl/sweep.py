@@ -45,7 +45,8 @@ import control
 import numpy as np
 
 from ._io import atomic_write
-from .closed_loop import move_metrics, verification_model, verify_move
+from .metrics import move_metrics
+from .workflows import verification_model, verify_move
 from .design import design_controller
 from .fe import FEModel, assemble
 from .limits import check_steps

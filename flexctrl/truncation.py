@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .closed_loop import compare_move
+from .workflows import compare_move
 from .fe import assemble
 from .modal import modal_analysis
 from .model import Arm, ControlSpec

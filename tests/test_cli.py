@@ -190,7 +190,7 @@ def test_control_checks_n_modes_on_the_mesh_it_designs_on_and_assembles_it_once(
     # (64): 10 modes is a valid design there, and compare_move gets that 32-element model (so it does not
     # re-mesh), assembled once
     import flexctrl.cli as cli
-    import flexctrl.closed_loop as cl
+    import flexctrl.workflows as cl
 
     assembled, seen = [], []
     real = cli.assemble

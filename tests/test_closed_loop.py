@@ -10,7 +10,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl as fc
 from flexctrl.cli import main
-from flexctrl.closed_loop import compare_move
+from flexctrl.workflows import compare_move
 
 
 @pytest.fixture(scope="module")

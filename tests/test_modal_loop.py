@@ -11,7 +11,7 @@ from scipy.optimize import linear_sum_assignment
 import flexctrl as fc
 import flexctrl.modal_loop as ml
 import flexctrl.stability as stability
-from flexctrl.design import full_order_loop
+from flexctrl.loop import full_order_loop
 from flexctrl.stability import closed_loop_verdict, damping_margin, with_modal_damping
 
 #: The LQG of before issue 10 (rigid + 4 modes, no roll-off, Kalman torque noise 1e-2): strong spillover.

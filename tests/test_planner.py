@@ -10,7 +10,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl as fc
 from flexctrl.cli import main
-from flexctrl.closed_loop import replay_moves
+from flexctrl.workflows import replay_moves
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +218,7 @@ def test_the_energy_qp_with_active_torque_bounds(paper):
 
 def test_smooth_plan_on_four_modes_survives_truncation_on_the_32_element_arm():
     """Issue 10, item 5: rigid + 4 modes planned, replayed on the 32-element arm: >= 1000x below bang-bang, |tau| <= tau_max."""
-    from flexctrl.closed_loop import replay_runs
+    from flexctrl.workflows import replay_runs
 
     fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
     modes = fc.modal_analysis(fe)

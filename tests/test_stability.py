@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl as fc
 from flexctrl.cli import main
-from flexctrl.closed_loop import compare_move
+from flexctrl.workflows import compare_move
 from flexctrl.stability import closed_loop_verdict, damping_margin, with_modal_damping
 
 N_KEPT = 4
@@ -167,7 +167,7 @@ def test_plan_lqr_tracking_is_marginal_undamped_and_stable_with_damping(arm32, p
 
 def test_an_unstable_tracking_loop_is_reported_without_numbers_and_plan_exits_1(monkeypatch, capsys):
     # the branch itself: whatever the verdict says "unstable" is not replayed, JSON has nulls, exit 1
-    import flexctrl.closed_loop as cl
+    import flexctrl.workflows as cl
 
     fake = fc.Verdict("unstable", 1.02, np.array([1.02 + 0j]), ({"omega_rad_s": 396.16, "abs_z": 1.02},))
     monkeypatch.setattr(cl, "closed_loop_verdict", lambda *a, **k: fake)

@@ -23,7 +23,8 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 import flexctrl.sweep as sw
 from flexctrl.cli import main
-from flexctrl.design import design_controller, full_order_poles
+from flexctrl.design import design_controller
+from flexctrl.loop import full_order_poles
 from flexctrl.fe import assemble
 from flexctrl.modal import modal_analysis
 from flexctrl.model import load_arm

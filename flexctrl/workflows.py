@@ -1,0 +1,566 @@
+"""Workflows: design → verify on the full model → compare, and plan → replay, as a user runs them.
+
+Each workflow strings the engines together the one way the command line, the
+report and a script all need: :func:`compare_move` designs a controller from
+a ``[control.NAME]`` spec on the reduced plant, runs the move in closed loop
+on the *full* FE model (or the nonlinear arm), gives the full-order verdict
+and damping margin, and compares with the rigid bang-bang;
+:func:`verify_move` is its verification half for a controller checked on a
+model it was not made for; :func:`plan_and_replay` plans a rest-to-rest move
+and replays it with the practitioner's baselines (:func:`replay_runs`,
+:func:`replay_moves`).  :func:`default_spec` and :func:`verification_model`
+are the two choices every caller makes the same way: which spec a design
+starts from, and which mesh it is verified on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import control
+import numpy as np
+
+from ._validate import expect_type
+from .closed_loop import ClosedLoopResult, simulate_closed_loop
+from .design import Design, design_controller, lqr, lqr_weights, state_feedback
+from .errors import RequestError
+from .fe import OUTPUTS, FEModel, assemble
+from .limits import check_move_time, check_steps
+from .metrics import RESIDUAL_KEYS, bounded, json_number, move_metrics, residual_after
+from .modal import ModalResult, modal_analysis
+from .model import Arm, ControlSpec
+from .nonlinear import linearity_verdict, simulate_nonlinear
+from .plant import plant
+from .planner import Plan, bangbang_plan, input_shaped_plan, plan_move
+from .simulation import SimulationResult, simulate
+from .stability import ROBUST_DAMPING, Verdict, closed_loop_verdict, damping_margin
+from .torque import TorqueProfile
+
+__all__ = [
+    "MoveComparison",
+    "PlanRun",
+    "compare_move",
+    "default_spec",
+    "payload_error",
+    "plan_and_replay",
+    "replay_moves",
+    "replay_runs",
+    "verification_model",
+    "verify_move",
+]
+
+def default_spec(arm: Arm, design: str) -> ControlSpec:
+    """The spec a design starts from: the model file's first ``[control.NAME]`` of that design, else the defaults.
+
+    Parameters
+    ----------
+    arm : Arm
+    design : {"lqr", "lqg"}
+
+    Returns
+    -------
+    ControlSpec
+    """
+    expect_type("default_spec(arm)", arm, Arm)
+    matching = [c for c in arm.controls.values() if c.design == design]
+    return matching[0] if matching else ControlSpec(name=design, design=design)
+
+
+@dataclass(frozen=True, eq=False)
+class MoveComparison:
+    """Open-loop bang-bang against a closed-loop move to the same target.
+
+    Attributes
+    ----------
+    design : Design
+    closed_loop : ClosedLoopResult
+    open_loop : SimulationResult
+        Rigid-model bang-bang with ``±torque_max``, on the full FE model.
+    bangbang_time : float
+        Its duration ``2 √(θ I_O / τ_max)`` [s].
+    metrics : dict
+        ``{"open_loop": {...}, "closed_loop": {...}}`` from :func:`move_metrics`,
+        residual vibration over the last quarter of the run.
+    estimates : mapping of str to ndarray, shape (n_t,)
+        The LQG observer's ``hub_angle`` and ``tip_position`` estimates, held
+        between samples (empty for state feedback).
+    verdict : flexctrl.Verdict
+        Three-way verdict of the full-order loop (:func:`flexctrl.closed_loop_verdict`).
+    damping_margin : float
+        ζ*, the uniform modal damping that makes the full-order loop stable
+        (:func:`flexctrl.damping_margin`; 0 if it is not unstable, ``inf`` if no damping does).
+    elements : int
+        Elements of the full FE model the design was verified on.
+    linearity : mapping or None
+        With ``compare_move(..., nonlinear=True)`` (the runs are then on the nonlinear arm):
+        ``{"closed_loop": ..., "open_loop": ...}`` verdicts of :func:`flexctrl.linearity_verdict`
+        against the same controller / torque on the linear model.
+    """
+
+    design: Design
+    closed_loop: ClosedLoopResult
+    open_loop: SimulationResult
+    bangbang_time: float
+    metrics: dict
+    estimates: Mapping[str, np.ndarray]
+    verdict: Verdict
+    damping_margin: float
+    elements: int
+    linearity: Mapping | None = None
+
+    @property
+    def full_order_poles(self) -> np.ndarray:
+        """Closed-loop poles of the full FE model with the controller (z-plane)."""
+        return self.verdict.poles
+
+    @property
+    def closed_loop_stable(self) -> bool:
+        """The full-order verdict is ``"stable"`` (not marginal, not unstable)."""
+        return self.verdict.stable
+
+    @property
+    def stability(self) -> str:
+        """``"stable"``, ``"marginal"`` or ``"unstable"`` (full-order loop)."""
+        return self.verdict.stability
+
+    @property
+    def unstable_modes(self) -> tuple[dict, ...]:
+        """The worst full-order eigenvalues outside the circle, ``{"omega_rad_s", "abs_z"}``."""
+        return self.verdict.unstable_modes
+
+    @property
+    def spillover_robust(self) -> bool:
+        """ζ* at most :data:`flexctrl.stability.ROBUST_DAMPING` (1e-4)."""
+        return self.damping_margin <= ROBUST_DAMPING
+
+    def summary(self, margins=None) -> dict:
+        """JSON-ready results (``inf`` as ``None``): the ``flexctrl control --json`` keys.
+
+        Parameters
+        ----------
+        margins : flexctrl.LoopAnalysis, optional
+            Adds ``gain_margin``, ``phase_margin_deg``, ``peak_sensitivity``.
+        """
+        spec = self.design.spec
+        ol, cl = self.metrics["open_loop"], self.metrics["closed_loop"]
+        out = {
+            **{run: {k: json_number(v) for k, v in m.items()} for run, m in self.metrics.items()},
+            "closed_loop_stable": self.closed_loop_stable,
+            **self.verdict.summary(),
+            "damping_margin": json_number(self.damping_margin),
+            "spillover_robust": self.spillover_robust,
+            "elements": self.elements,
+            "design": spec.design,
+            "n_modes": self.design.plant.nstates // 2 - 1,
+            "sensors": list(self.design.sensors) if spec.design == "lqg" else [],
+            "sample_time_s": spec.sample_time,
+            "target_rad": spec.target,
+            "bangbang_time_s": self.bangbang_time,
+            # no open-loop vibration (a stay-put move): nothing to reduce, no ratio
+            "vibration_reduction": (ol["residual_tip_rms_m"] / max(cl["residual_tip_rms_m"], 1e-300)
+                                    if ol["residual_tip_rms_m"] > 0 else None),
+            "wall_time_s": self.closed_loop.wall_time_s,
+        }
+        if margins is not None:
+            out |= {"gain_margin": json_number(margins.gain_margin),
+                    "phase_margin_deg": json_number(margins.phase_margin),
+                    "peak_sensitivity": margins.peak_sensitivity}
+        if self.linearity is not None:
+            out["linearity"] = dict(self.linearity["closed_loop"])
+            out["open_loop_linearity"] = dict(self.linearity["open_loop"])
+        return out
+
+
+def _residual_window(spec: ControlSpec) -> float:
+    """Residual vibration is measured over the last quarter of the run."""
+    return 0.75 * spec.t_end
+
+
+def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, modes: ModalResult | None = None,
+                progress: bool = False, nonlinear: bool = False) -> tuple[ClosedLoopResult, dict[str, float]]:
+    """Run the move of ``spec`` with a given controller on the full model ``fe``, and measure it.
+
+    The controller need not have been designed on ``fe``: this is the
+    verification half of :func:`compare_move`, for a design checked against
+    models it was not made for.
+
+    Parameters
+    ----------
+    fe : FEModel
+        The model the move is run on.
+    controller : control.StateSpace
+        Discrete controller (see :func:`simulate_closed_loop`).
+    spec : ControlSpec
+        Target, run length, integration step, torque limit, simulated sensor
+        noise, delay and seed.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe`` to reuse.
+    progress : bool
+    nonlinear : bool
+        Run it on the geometrically nonlinear arm.
+
+    Returns
+    -------
+    closed_loop : ClosedLoopResult
+    metrics : dict
+        :func:`move_metrics`, residual vibration over the last quarter of the run.
+    """
+    noise = np.asarray(spec.noise_std, dtype=float)
+    measured = [n for n in controller.input_labels if n != "target"]
+    if noise.size not in (1, len(measured)):
+        raise RequestError(f"[control.{spec.name}] noise_std has {noise.size} values for {len(measured)} sensors "
+                         f"({', '.join(measured)}): expected one, or one per sensor")
+    closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
+                                  torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
+                                  modes=modes, progress=progress, nonlinear=nonlinear)
+    return closed, move_metrics(closed.t, closed.y, closed.u, spec.target, fe.arm.length, _residual_window(spec))
+
+
+def verification_model(arm: Arm, spec: ControlSpec) -> FEModel:
+    """The full FE model a design is verified on: ``spec.verify_elements`` elements, else the arm's mesh.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+
+    Returns
+    -------
+    FEModel
+    """
+    if spec.verify_elements is None or spec.verify_elements == arm.elements:
+        return assemble(arm)
+    return assemble(dataclasses.replace(arm, elements=spec.verify_elements))
+
+
+def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None,
+                 progress: bool = False, nonlinear: bool = False, zeta_rtol: float = 0.01) -> MoveComparison:
+    """Design, verify on the full model, and compare with the open-loop move.
+
+    Parameters
+    ----------
+    fe : FEModel
+        The full model; replaced by the same arm on ``spec.verify_elements``
+        elements when the spec names another verification mesh.
+    spec : ControlSpec
+    modes : ModalResult, optional
+        Complete modal basis of ``fe`` to reuse.
+    progress : bool
+    nonlinear : bool
+        Run the closed loop and the open-loop move on the geometrically nonlinear arm, and judge
+        the linear model against it (``MoveComparison.linearity``).
+    zeta_rtol : float
+        Relative precision of the damping margin ζ*.
+
+    Returns
+    -------
+    MoveComparison
+    """
+    expect_type("compare_move(fe)", fe, FEModel)
+    expect_type("compare_move(spec)", spec, ControlSpec)
+    check_steps(spec.t_end, spec.dt, rows=2 * len(OUTPUTS) + 8)
+    T = check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end)
+    if spec.verify_elements is not None and spec.verify_elements != fe.n_elements:
+        fe, modes = verification_model(fe.arm, spec), None
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    design = design_controller(fe, spec, modes)
+    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress, nonlinear=nonlinear)
+    # staying put (target 0): the open-loop comparison is no torque at all
+    bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
+            else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
+    linearity = None
+    if nonlinear:
+        open_ = simulate_nonlinear(fe, bang, spec.t_end, spec.dt, progress=progress)
+        chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
+        linear_loop, _ = verify_move(fe, design.controller, spec, modes)
+        linearity = MappingProxyType({
+            "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
+            "open_loop": open_.linearity})
+    else:
+        open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
+    metrics = {
+        "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
+        "closed_loop": closed_metrics,
+    }
+    verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
+    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol, verdict=verdict)
+    estimates = {}
+    if design.observer is not None:
+        P = design.plant
+        # the observer's states by name: it may also track residual modes and a roll-off filter
+        labels = list(design.controller.state_labels)
+        idx = [labels.index(f"xhat_{s}") for s in P.state_labels]
+        n_sub = round(closed.sample_time / closed.dt)
+        for name in ("hub_angle", "tip_position"):
+            held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[idx]
+            estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
+    return MoveComparison(design, closed, open_, T, metrics, MappingProxyType(estimates), verdict, zeta,
+                          fe.n_elements, linearity)
+
+
+def payload_error(fe: FEModel, extra_mass: float = 0.05) -> FEModel:
+    """The model with an unplanned tip payload: the model error a tracking run is tested against.
+
+    Parameters
+    ----------
+    fe : FEModel
+    extra_mass : float
+        Payload added at the tip [kg].
+
+    Returns
+    -------
+    FEModel
+    """
+    return assemble(dataclasses.replace(fe.arm, tip_mass=fe.arm.tip_mass + extra_mass))
+
+
+def replay_runs(
+    fe: FEModel,
+    plan: Plan,
+    angle: float,
+    *,
+    t_end: float | None = None,
+    dt: float = 1e-5,
+    modes: ModalResult | None = None,
+    nonlinear: bool = False,
+) -> dict[str, tuple[SimulationResult, float]]:
+    """Newmark replays on the full model of a plan and of the baselines of the same duration.
+
+    The rigid bang-bang, and its ZV and ZVD shaped versions on the first
+    flexible mode (longer by half and one damped period).
+
+    Parameters
+    ----------
+    fe : FEModel
+    plan : Plan
+    angle : float
+        Target angle [rad].
+    t_end : float, optional
+        Replay length [s] (default: the longest move + 2 s).
+    dt : float
+        Newmark step [s]; the default 1e-5 keeps the scheme's period error on
+        the mesh's highest modes below the plans' own residual.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe``.
+    nonlinear : bool
+        Replay on the geometrically nonlinear arm (each result then carries its ``linearity``).
+
+    Returns
+    -------
+    dict
+        ``{"plan", "bangbang", "zv", "zvd"}``: ``(result, move_end)`` with
+        outputs ``tip_position`` and ``hub_angle``, and when the move ends [s].
+    """
+    expect_type("replay_runs(fe)", fe, FEModel)
+    expect_type("replay_runs(plan)", plan, Plan)
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    T = plan.final_time_s
+    w1 = modes.flexible_omega[0]
+    zeta1 = float(modes.damping_ratio[0])
+    bang = bangbang_plan(fe, angle, final_time=T)
+    zv, zvd = (input_shaped_plan(bang, w1, zeta1, kind) for kind in ("zv", "zvd"))
+    moves = {"plan": (plan.profile(), T), "bangbang": (bang, T), "zv": (zv, zv.duration), "zvd": (zvd, zvd.duration)}
+    t_end = t_end if t_end is not None else max(end for _, end in moves.values()) + 2.0
+    check_steps(t_end, dt, rows=4 * 5, dt_name="replay dt", t_end_name="replay t_end")
+    return {name: (_replay(fe, profile, t_end, dt, modes, nonlinear), end) for name, (profile, end) in moves.items()}
+
+
+def _replay(fe: FEModel, profile, t_end: float, dt: float, modes: ModalResult, nonlinear: bool) -> SimulationResult:
+    """One open-loop replay: Newmark on the linear model, or the nonlinear arm (with its linearity verdict)."""
+    if nonlinear:
+        return simulate_nonlinear(fe, profile, t_end, dt, outputs=["tip_position", "hub_angle", "tip_x", "tip_y"])
+    return simulate(fe, profile, t_end, dt, modes=modes, outputs=["tip_position", "hub_angle"])
+
+
+def replay_moves(
+    fe: FEModel,
+    plan: Plan,
+    angle: float,
+    *,
+    t_end: float | None = None,
+    dt: float = 1e-5,
+    runs: Mapping[str, tuple[SimulationResult, float]] | None = None,
+    perturbed: FEModel | None = None,
+    sample_time: float = 1e-3,
+    lqr_weights_: Mapping[str, float] | None = None,
+    n_modes: int = 4,
+    modes: ModalResult | None = None,
+    nonlinear: bool = False,
+) -> dict:
+    """Replay a plan and the practitioner's baselines on the full FE model.
+
+    Moves of the same duration as the plan: the rigid bang-bang, and its ZV
+    and ZVD shaped versions on the first flexible mode (longer by half and one
+    damped period).  The plan is also tracked by a discrete LQR (plan torque as
+    feedforward, planned modal states as reference) on ``perturbed``, a model
+    the plan was not made for.
+
+    Parameters
+    ----------
+    fe : FEModel
+        Nominal full model.
+    plan : Plan
+    angle : float
+        Target angle [rad].
+    t_end : float, optional
+        Replay length [s] (default: the longest move + 2 s).
+    dt : float
+        Newmark step [s] (see :func:`replay_runs`).
+    runs : mapping, optional
+        :func:`replay_runs` already made (then ``t_end`` and ``dt`` only set the tracking run).
+    perturbed : FEModel, optional
+        Model error for the tracking run (default: the nominal model).
+    sample_time : float
+        LQR sample time [s].
+    lqr_weights_ : mapping, optional
+        Weights for :func:`flexctrl.lqr_weights` (default tip 100, modal energy 10).
+    n_modes : int
+        Flexible modes of the tracking LQR's plant (as the plan's).
+    modes : ModalResult, optional
+        Complete modal basis of ``fe``.
+    nonlinear : bool
+        Replay on the geometrically nonlinear arm (runs, model error and tracking; each open-loop entry gets a ``linearity``).
+
+    Returns
+    -------
+    dict
+        ``{"plan", "plan_lqr", "plan_model_error", "bangbang", "zv", "zvd"}``, each with
+        ``residual_tip_rms_m``, ``residual_tip_peak_m`` (after its move ends),
+        ``final_hub_angle_rad``, ``move_time_s``.  ``plan_lqr`` also has the
+        tracking loop's ``stability`` and ``unstable_modes`` on the model it
+        runs on (:func:`flexctrl.closed_loop_verdict`), and ``diverged``; when
+        the loop is ``"unstable"`` it is not replayed, and when the replay
+        diverged, its residual keys are ``None``.
+    """
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    if runs is None:
+        runs = replay_runs(fe, plan, angle, t_end=t_end, dt=dt, modes=modes, nonlinear=nonlinear)
+    T = plan.final_time_s
+    t_end = float(runs["plan"][0].t[-1])
+    goal = fe.arm.length * angle
+    out = {name: {**residual_after(r.t, r.y, goal, end), "move_time_s": end, **_linearity(r)}
+           for name, (r, end) in runs.items()}
+
+    target = perturbed if perturbed is not None else fe
+    target_modes = modal_analysis(target, method="dense")
+    r = _replay(target, plan.profile(), t_end, dt, target_modes, nonlinear)
+    out["plan_model_error"] = {**residual_after(r.t, r.y, goal, T), "move_time_s": T, **_linearity(r)}
+
+    # tracking LQR on the nominal reduced plant; references on its sample grid
+    n_sub = 10
+    Pd_fine = plant(fe, n_modes, ["hub_angle"], dt=sample_time / n_sub, modes=modes)
+    Pd = plant(fe, n_modes, ["hub_angle"], dt=sample_time, modes=modes)
+    weights = dict(lqr_weights_ or {"tip_position": 100.0, "modal_energy": 10.0})
+    reg = lqr(Pd, *lqr_weights(fe, n_modes, modes=modes, **weights))
+    controller = state_feedback(reg, name="tracking")
+    n_s = max(1, math.ceil(t_end / sample_time - 1e-9))
+    fine_edges = np.arange(n_s * n_sub + 1) * (sample_time / n_sub)
+    profile = plan.profile()
+    u_fine = profile.cell_means(fine_edges)
+    x = np.zeros(Pd_fine.nstates)
+    A, B = np.asarray(Pd_fine.A), np.asarray(Pd_fine.B)[:, 0]
+    x_ref = np.empty((Pd.nstates, n_s))
+    for k in range(n_s * n_sub):
+        if k % n_sub == 0:
+            x_ref[:, k // n_sub] = x
+        x = A @ x + B * u_fine[k]
+    u_ff = profile.cell_means(np.arange(n_s + 1) * sample_time)
+    names = [n for n in controller.input_labels if n != "target"]
+    order = [Pd.state_labels.index(n) for n in names]
+    # the tracking loop is checked on the model it runs on before it is replayed: an unstable loop has no numbers
+    verdict = closed_loop_verdict(target, controller, modes=target_modes)
+    tracked = {"stability": verdict.stability, "unstable_modes": [dict(m) for m in verdict.unstable_modes],
+               "diverged": False, "move_time_s": T}
+    if verdict.stability == "unstable":
+        out["plan_lqr"] = {**dict.fromkeys(RESIDUAL_KEYS), **tracked}
+        return out
+    cl = simulate_closed_loop(target, controller, n_s * sample_time, sample_time / n_sub, modes=target_modes,
+                              feedforward=u_ff, reference=x_ref[order], nonlinear=nonlinear)
+    residual = residual_after(cl.t, cl.y, goal, T)
+    if not bounded(cl.y["tip_position"], fe.arm.length):
+        out["plan_lqr"] = {**dict.fromkeys(RESIDUAL_KEYS), **tracked, "diverged": True}
+    else:
+        out["plan_lqr"] = {**residual, **tracked}
+    return out
+
+
+def _linearity(run: SimulationResult) -> dict:
+    """``{"linearity": verdict}`` of a nonlinear replay, nothing for a linear one."""
+    verdict = getattr(run, "linearity", None)
+    return {} if verdict is None else {"linearity": dict(verdict)}
+
+
+@dataclass(frozen=True, eq=False)
+class PlanRun:
+    """A planned move and its replays on the full model.
+
+    Attributes
+    ----------
+    plan : flexctrl.Plan
+    replay : dict or None
+        :func:`replay_moves` of the plan (``None`` when the plan is not ``"optimal"``: no numbers to replay).
+    runs : dict or None
+        :func:`replay_runs`, the open-loop histories behind ``replay``.
+    """
+
+    plan: Plan
+    replay: dict | None
+    runs: dict | None
+
+    @property
+    def failed(self) -> bool:
+        """No usable plan, or its tracking loop unstable or diverged on the model it runs on."""
+        tracking = (self.replay or {}).get("plan_lqr", {})
+        return (self.plan.status != "optimal" or tracking.get("stability") == "unstable"
+                or tracking.get("diverged", False))
+
+
+#: Replay steps [s]: 1e-5 keeps Newmark's period error on the mesh's top modes below the plans' residual;
+#: the nonlinear replays take 1e-4 (10x fewer implicit steps; their verdict compares the same scheme).
+REPLAY_DT = 1e-5
+NONLINEAR_REPLAY_DT = 1e-4
+
+
+def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResult | None = None,
+                    nonlinear: bool = False, **options) -> PlanRun:
+    """Plan a rest-to-rest move (:func:`flexctrl.plan_move`), then replay it and the baselines on the full model.
+
+    The replays (:func:`replay_runs`, :func:`replay_moves`) run only for an
+    ``"optimal"`` plan; the tracking LQR of the plan runs on the model with an
+    unplanned payload (:func:`payload_error`).
+
+    Parameters
+    ----------
+    fe : FEModel
+    angle : float
+        Target hub angle [rad].
+    n_modes : int
+        Flexible modes of the plan and of its tracking LQR.
+    modes : ModalResult, optional
+        Complete modal basis of ``fe``.
+    nonlinear : bool
+        Replay on the geometrically nonlinear arm.
+    **options
+        The other keyword arguments of :func:`flexctrl.plan_move` (``final_time``, ``torque_max``, …).
+
+    Returns
+    -------
+    PlanRun
+    """
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    plan = plan_move(fe, angle, n_modes=n_modes, modes=modes, **options)
+    if plan.status != "optimal":
+        return PlanRun(plan, None, None)
+    dt = NONLINEAR_REPLAY_DT if nonlinear else REPLAY_DT
+    runs = replay_runs(fe, plan, angle, modes=modes, dt=dt, nonlinear=nonlinear)
+    replay = replay_moves(fe, plan, angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes, modes=modes,
+                          dt=dt, nonlinear=nonlinear)
+    return PlanRun(plan, replay, runs)
