@@ -377,7 +377,9 @@ def _external(symbol: str, fd: int) -> ca.Function:
     # never closed, even when the load fails (the library may be mapped): glibc's dlopen returns an
     # already loaded library of the same path without opening it, so a reused number would load the old one
     _PINNED.append(fd)
-    # "./": CasADi appends ".so" to a name without a dot
+    # "./": CasADi appends ".so" to a name without a dot.  CasADi tries the path under each folder of
+    # CASADI_PLUGIN_SEARCH_PATH, its own install folder and CASADIPATH before the path itself; it loads its
+    # plugins from those folders, so whoever can write there gets code loaded anyway
     return ca.external(symbol, f"/proc/self/fd/./{fd}")
 
 
