@@ -1,0 +1,267 @@
+"""Linear model-predictive control of the arm on its reduced discrete plant, within the drive's limits.
+
+The drive gives at most ``τ_max`` and can change the torque at most ``τ̇_max``
+per second; an LQR simply clipped there plans nothing around the limit.  At
+each sample the MPC solves, for the error ``e = x − x_ref`` of the reduced
+modal plant (``x_ref = target · e_rigid`` is an equilibrium with zero torque:
+the rigid rotation is a free integrator) and the held torques
+``u_0 … u_{N−1}``::
+
+    min  Σ_k (e_kᵀ Q e_k + u_kᵀ R u_k) + e_Nᵀ S e_N + ρ Σ_k s_k
+    s.t. e_{k+1} = A e_k + B u_k,  |u_k| ≤ τ_max,  |u_k − u_{k−1}| ≤ τ̇_max T  (u_{−1}: the torque applied last),
+         |δ_{k}| ≤ δ_max + s_k,  s_k ≥ 0                                      (tip deflection, soft)
+
+``S`` is the DARE's solution for ``(A, B, Q, R)``: where no bound is active
+the first move is exactly the LQR's ``u_0 = −K e_0`` (the unconstrained
+problem's value function *is* the infinite-horizon one), which is
+:meth:`MPCController.linear_law`.  The slack's weight ρ is an *exact*
+penalty (an L1 term): above the largest multiplier of the deflection bound
+the soft problem has the hard one's solution whenever that exists.
+
+The QP is condensed (the states eliminated: ``N + N_s`` unknowns, a dense
+Hessian fixed at design time, only the linear term and the bounds change per
+sample) and solved by OSQP, warm-started from the last solution shifted by
+one sample.  When the solver does not return a solution the controller
+falls back to the unconstrained LQR law clipped to the torque and rate
+bounds, and counts the sample (:attr:`MPCController.fallback_samples`).
+The state comes from a Kalman filter (predictor form, fed the torque that
+was applied) or is measured.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+
+import control
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+
+from ._validate import expect_type, positive_number, whole_number
+from .design import Observer, lqr, lqr_weights
+from .errors import RequestError
+from .fe import FEModel
+from .modal import ModalResult
+from .plant import plant
+
+__all__ = ["MPCController", "mpc_controller"]
+
+#: The longest horizon accepted [samples]: the condensed Hessian is dense, N² entries.
+MAX_HORIZON = 2000
+
+
+class MPCController:
+    """A linear MPC with a state estimate; call :meth:`step` once per sample.
+
+    Build it with :func:`mpc_controller`.  Attributes set there: ``plant``
+    (the discrete design plant), ``K`` (the LQR gain), ``S`` (terminal
+    weight), ``horizon``, ``torque_max``, ``torque_rate_max``,
+    ``tip_deflection_max``, ``slack_weight``, ``observer``; per run:
+    ``solve_times`` (s, one per QP), ``fallback_samples``.
+    """
+
+    def __init__(self, P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
+                 observer, settings):
+        self.plant, self.K, self.S = P, reg.K, reg.S
+        self.horizon, self.torque_max, self.torque_rate_max = horizon, torque_max, torque_rate_max
+        self.tip_deflection_max, self.slack_weight, self.observer = tip_deflection_max, slack_weight, observer
+        A, B = np.asarray(P.A), np.asarray(P.B)
+        n, N = A.shape[0], horizon
+        # prediction e_k = Φ_k e_0 + Γ_k u, k = 1 … N
+        Phi = np.empty((N, n, n))
+        Gam = np.zeros((N, n, N))
+        Ak = np.eye(n)
+        for k in range(N):
+            Gam[k] = A @ Gam[k - 1] if k else 0.0
+            Gam[k, :, k] = B[:, 0]
+            Ak = A @ Ak
+            Phi[k] = Ak
+        self._Phi, self._Gam = Phi, Gam
+        W = np.concatenate([np.broadcast_to(Q, (N - 1, n, n)), reg.S[None]])  # stage weights, terminal S
+        H = R[0, 0] * np.eye(N) + np.einsum("kia,kij,kjb->ab", Gam, W, Gam)
+        self._F = np.einsum("kia,kij,kjb->ab", Gam, W, Phi)  # (N, n): linear term = F e_0
+        self._H = (H + H.T) / 2
+        soft = tip_deflection_max is not None
+        self._n_s = N if soft else 0
+        rows = [sp.eye(N), sp.diags([np.ones(N), -np.ones(N - 1)], [0, -1])]  # torque, rate
+        if soft:
+            d = np.asarray(P.C)[P.output_labels.index("tip_deflection")]
+            self._Td = np.einsum("j,kjb->kb", d, Gam)  # deflection from the torques
+            self._Pd = np.einsum("j,kjl->kl", d, Phi)
+            rows = [sp.hstack([r, sp.csc_matrix((N, N))]) for r in rows]
+            rows += [sp.hstack([self._Td, -sp.eye(N)]), sp.hstack([self._Td, sp.eye(N)]),
+                     sp.hstack([sp.csc_matrix((N, N)), sp.eye(N)])]
+        self._G = sp.vstack(rows, format="csc")
+        Hz = la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
+        self._q_slack = np.full(self._n_s, slack_weight / 2 if soft else 0.0)  # ½ zᵀ(2H)z: the cost over 2
+        import osqp
+
+        self._solver = osqp.OSQP()
+        lo, hi = self.bounds(np.zeros(n), 0.0)
+        options = {"verbose": False, "warm_starting": True, "polishing": False, "max_iter": 4000,
+                   "eps_abs": 1e-6, "eps_rel": 1e-6, **settings}
+        self._solver.setup(P=sp.csc_matrix(np.triu(Hz)), q=np.concatenate([np.zeros(N), self._q_slack]),
+                           A=self._G, l=lo, u=hi, **options)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to rest: zero estimate, zero last torque, empty timing record."""
+        self.x_hat = np.zeros(self.plant.nstates)
+        self.u_prev = 0.0
+        self._z = None
+        self.solve_times: list[float] = []
+        self.fallback_samples = 0
+
+    def bounds(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the constraint rows ``G z`` at error ``e0`` and last torque ``u_prev``."""
+        N, tm = self.horizon, self.torque_max
+        dm = self.torque_rate_max * self.plant.dt if self.torque_rate_max is not None else np.inf
+        lo = [np.full(N, -tm), np.full(N, -dm)]
+        hi = [np.full(N, tm), np.full(N, dm)]
+        lo[1][0] += u_prev
+        hi[1][0] += u_prev
+        if self._n_s:
+            free = self._Pd @ e0
+            dmax = self.tip_deflection_max
+            lo += [np.full(N, -np.inf), -dmax - free, np.zeros(N)]
+            hi += [dmax - free, np.full(N, np.inf), np.full(N, np.inf)]
+        return np.concatenate(lo), np.concatenate(hi)
+
+    def qp(self, e0: np.ndarray, u_prev: float) -> dict:
+        """The QP at one state: ``min ½ zᵀ P z + qᵀ z, l ≤ G z ≤ u`` with ``z = [u_0 … u_{N−1}, s…]`` (dense arrays)."""
+        lo, hi = self.bounds(e0, u_prev)
+        Pz = 2 * la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
+        return {"P": Pz, "q": np.concatenate([2 * self._F @ e0, 2 * self._q_slack]), "G": self._G.toarray(),
+                "l": lo, "u": hi}
+
+    def solve(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray | None, str]:
+        """Solve the QP at ``e0`` (warm-started); the torques and slacks ``z``, or None, and the solver status."""
+        lo, hi = self.bounds(e0, u_prev)
+        self._solver.update(q=np.concatenate([self._F @ e0, self._q_slack]), l=lo, u=hi)
+        if self._z is not None:
+            N = self.horizon
+            shifted = np.concatenate([self._z[1:N], self._z[N - 1:N], self._z[N + 1:], self._z[-1:]]) \
+                if self._n_s else np.concatenate([self._z[1:], self._z[-1:]])
+            self._solver.warm_start(x=shifted)
+        start = time.perf_counter()
+        res = self._solver.solve()
+        self.solve_times.append(time.perf_counter() - start)
+        status = res.info.status
+        if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
+            return None, status
+        self._z = np.array(res.x)
+        return self._z, status
+
+    def _fallback(self, e0: np.ndarray) -> float:
+        u = float(-(self.K @ e0)[0])
+        if self.torque_rate_max is not None:
+            dm = self.torque_rate_max * self.plant.dt
+            u = min(max(u, self.u_prev - dm), self.u_prev + dm)
+        return min(max(u, -self.torque_max), self.torque_max)
+
+    def step(self, y: np.ndarray, target: float) -> float:
+        """One sample: the readings (sensor outputs, or the plant's states without an observer) → torque [N m]."""
+        y = np.atleast_1d(np.asarray(y, dtype=float))
+        P = self.plant
+        e_r = np.zeros(P.nstates)
+        e_r[P.state_labels.index("rigid_angle")] = 1.0
+        # predictor form: x̂ is the estimate of x_k from the readings up to k − 1; y_k corrects the next one
+        x = y if self.observer is None else self.x_hat
+        e0 = x - target * e_r
+        z, _ = self.solve(e0, self.u_prev)
+        if z is None:
+            self.fallback_samples += 1
+            u = self._fallback(e0)
+        else:
+            u = float(z[0])
+        if self.observer is not None:
+            A, B = np.asarray(P.A), np.asarray(P.B)
+            Po = self.observer.plant
+            innovation = y - np.asarray(Po.C) @ x - np.asarray(Po.D)[:, 0] * u
+            self.x_hat = A @ x + B[:, 0] * u + self.observer.L @ innovation
+        self.u_prev = u
+        return u
+
+    def linear_law(self) -> control.StateSpace:
+        """The MPC where no bound is active, as a discrete controller: the LQR ``u = −K(x̂ − x_ref)``.
+
+        With the observer: inputs ``[*sensors, "target"]``, states ``xhat_*`` (the Kalman predictor fed this
+        torque); without: inputs ``[*states, "target"]``, static.  Output ``torque``.
+        """
+        P = self.plant
+        n = P.nstates
+        e_r = np.zeros((n, 1))
+        e_r[P.state_labels.index("rigid_angle")] = 1.0
+        K = self.K
+        if self.observer is None:
+            return control.ss(np.zeros((0, 0)), np.zeros((0, n + 1)), np.zeros((1, 0)), np.hstack([-K, K @ e_r]),
+                              P.dt, inputs=[*P.state_labels, "target"], outputs=["torque"], name="mpc_linear")
+        # u_k = −K(x̂_k − x_ref) with x̂_k the predictor's estimate; x̂⁺ = A x̂ + B u + L (y − C x̂ − D u)
+        Po = self.observer.plant
+        A, B, C, D, L = (np.asarray(m) for m in (P.A, P.B, Po.C, Po.D, self.observer.L))
+        Ac = A - B @ K - L @ C + L @ D @ K
+        Bc = np.hstack([L, (B - L @ D) @ K @ e_r])
+        Dc = np.hstack([np.zeros((1, C.shape[0])), K @ e_r])
+        return control.ss(Ac, Bc, -K, Dc, P.dt, inputs=[*self.observer.sensors, "target"], outputs=["torque"],
+                          states=[f"xhat_{s}" for s in P.state_labels], name="mpc_linear")
+
+
+def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: int,
+                   weights: Mapping[str, float], torque_max: float, torque_rate_max: float | None = None,
+                   tip_deflection_max: float | None = None, slack_weight: float = 1e4,
+                   observer: Observer | None = None, sensors: Sequence[str] = ("hub_angle",),
+                   modes: ModalResult | None = None, settings: Mapping | None = None) -> MPCController:
+    """Build a linear MPC on the reduced discrete plant (module docstring).
+
+    Parameters
+    ----------
+    fe : FEModel
+    n_modes : int
+        Flexible modes of the prediction model (rigid + ``n_modes``: ``2 (n_modes + 1)`` states).
+    sample_time : float
+        [s].
+    horizon : int
+        ``N`` samples, 1 … 2000.
+    weights : mapping
+        Keyword arguments of :func:`flexctrl.lqr_weights` (``tip_position``, ``modal_energy``, ``torque`` …).
+    torque_max : float
+        Hard torque bound [N m], > 0.
+    torque_rate_max : float, optional
+        Hard torque-rate bound [N m/s], > 0.
+    tip_deflection_max : float, optional
+        Soft bound on the tip deflection [m], > 0.
+    slack_weight : float
+        Exact-penalty weight ρ on the deflection slack [1/m], > 0.
+    observer : Observer, optional
+        A Kalman filter (:func:`flexctrl.kalman`) on this plant (``plant(fe, n_modes, [..sensors], dt)``);
+        None: :meth:`MPCController.step` reads the plant's states.
+    sensors : sequence of str
+        Outputs the plant carries for the observer.
+    modes : ModalResult, optional
+    settings : mapping, optional
+        OSQP settings (e.g. ``max_iter``).
+
+    Returns
+    -------
+    MPCController
+    """
+    expect_type("mpc_controller(fe)", fe, FEModel)
+    n_modes = whole_number("n_modes", n_modes, 0, fe.n_dof - 1)
+    horizon = whole_number("horizon", horizon, 1, MAX_HORIZON, what=f"a whole number of samples from 1 to {MAX_HORIZON}")
+    sample_time = positive_number("sample_time", sample_time, "a time > 0 [s]")
+    torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
+    if torque_rate_max is not None:
+        torque_rate_max = positive_number("torque_rate_max", torque_rate_max, "a torque rate > 0 [N m/s]")
+    if tip_deflection_max is not None:
+        tip_deflection_max = positive_number("tip_deflection_max", tip_deflection_max, "a deflection > 0 [m]")
+    slack_weight = positive_number("slack_weight", slack_weight, "a penalty weight > 0 [1/m]")
+    outputs = list(dict.fromkeys(["hub_angle", "tip_position", "tip_deflection", *sensors]))
+    P = plant(fe, n_modes, outputs, modes=modes, dt=sample_time)
+    if observer is not None and (list(observer.plant.state_labels) != list(P.state_labels)
+                                 or abs(float(observer.plant.dt) - sample_time) > 1e-12 * sample_time):
+        raise RequestError("observer: expected a Kalman filter designed on plant(fe, n_modes, sensors, dt=sample_time)")
+    Q, R = lqr_weights(fe, n_modes, modes=modes, **dict(weights))
+    reg = lqr(P, Q, R)
+    return MPCController(P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
+                         observer, dict(settings or {}))
