@@ -400,7 +400,16 @@ def _solve(loop: ModalLoop, in_core: np.ndarray, lam, mu, slam, smu, alpha, beta
         if not np.abs(core_z[:, None] - allp[None, :]).min() >= 1e-8:
             return None
 
-    # --- evidence for the verdict ---
+    return _spectrum(loop, core, in_core, rest, rest_idx, real_pair, start, z, S, Tz, slam, smu,
+                     (core_z, core_right, core_left, core_kappa))
+
+
+def _spectrum(loop: ModalLoop, core: "_Core", in_core: np.ndarray, rest: np.ndarray, rest_idx: np.ndarray,
+              real_pair: np.ndarray, start: np.ndarray, z: np.ndarray, S: np.ndarray, Tz: np.ndarray, slam, smu,
+              core_roots: tuple) -> "LoopSpectrum | None":
+    """The evidence for the verdict from the converged roots of :func:`_solve`: every pole with its distance to
+    the unit circle, its round-off tolerance, its mode and whether the loop reaches it (None if not finite)."""
+    core_z, core_right, core_left, core_kappa = core_roots
     n_tot = loop.n_states
     # balanced blocks: position scaled by ω_k, so an undamped block is a rotation of 1-norm |cos| + |sin|
     wr = np.where(loop.omega[rest] > 0, loop.omega[rest], 1.0)
