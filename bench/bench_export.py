@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 import flexctrl as fc
-from flexctrl.closed_loop import simulate_closed_loop, verification_model
+from flexctrl.closed_loop import simulate_closed_loop
+from flexctrl.workflows import verification_model
 from flexctrl.export import back_calculation, controller_matrices, export_c, saturated_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

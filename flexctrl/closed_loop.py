@@ -34,7 +34,7 @@ from .limits import check_steps
 from .modal import ModalResult, modal_analysis
 from .newmark import ModalPropagator
 from .nonlinear import ClosedLoopPlant
-from .plant import output_row
+from .plant import modal_state, output_row
 from .simulation import zoh_free_mode
 
 __all__ = ["ClosedLoopResult", "SampledPlant", "simulate_closed_loop"]
@@ -130,18 +130,13 @@ class ClosedLoopResult:
 
 
 def _modal_state_row(name: str, fe: FEModel, modes: ModalResult) -> tuple[np.ndarray, int] | None:
-    """Weights on the full model's modes that read a modal state of the plant."""
-    order = 0
-    base = name
-    if name.endswith("_rate"):
-        order, base = 1, name[: -len("_rate")]
-    w = np.zeros(modes.omega.size)
-    if base == "rigid_angle" or base == "rigid":
-        w[0] = 1 / np.sqrt(fe.hub_axis_inertia)
-    elif base.startswith("eta_") and base[4:].isdigit() and 1 <= int(base[4:]) < modes.omega.size:
-        w[int(base[4:])] = 1.0
-    else:
+    """Weights on the full model's modes that read a modal state of the plant (:func:`flexctrl.plant.modal_state`)."""
+    state = modal_state(name)
+    if state is None or state[0] >= modes.omega.size:
         return None
+    mode, order = state
+    w = np.zeros(modes.omega.size)
+    w[mode] = 1 / np.sqrt(fe.hub_axis_inertia) if mode == 0 else 1.0
     return w, order
 
 

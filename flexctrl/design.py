@@ -39,6 +39,7 @@ from .errors import RequestError
 
 __all__ = [
     "SENSOR_SETS",
+    "estimate_name",
     "Observer",
     "Regulator",
     "kalman",
@@ -54,6 +55,11 @@ __all__ = [
     "sensor_names",
     "state_feedback",
 ]
+
+def estimate_name(state: str) -> str:
+    """The name of the observer state that estimates a plant state (``xhat_`` + its name)."""
+    return f"xhat_{state}"
+
 
 #: Named sensor sets.
 SENSOR_SETS = {
@@ -472,7 +478,7 @@ def lqg(regulator: Regulator, observer: Observer, name: str = "lqg") -> control.
     Cc = -Kx
     Dc_y = np.zeros((1, ny))
     Dc_r = Kx @ e_r
-    states = [f"xhat_{s}" for s in Po.state_labels]
+    states = [estimate_name(s) for s in Po.state_labels]
     if regulator.integral:
         hub = list(observer.sensors).index("hub_angle") if "hub_angle" in observer.sensors else None
         if hub is None:
@@ -661,7 +667,7 @@ def _filter_output(controller: control.StateSpace, F: control.StateSpace) -> con
     Ac, Bc, Cc, Dc = (np.asarray(x, dtype=float) for x in (controller.A, controller.B, controller.C, controller.D))
     labels = list(controller.state_labels)
     H = np.zeros((1, Ac.shape[0]))
-    first = labels.index(f"xhat_{F.state_labels[0]}")
+    first = labels.index(estimate_name(F.state_labels[0]))
     H[0, first:first + m] = Cf[0]
     return control.ss(Ac, Bc, H + Df @ Cc, Df @ Dc, controller.dt, inputs=controller.input_labels,
                       outputs=["torque"], states=labels, name=controller.name)
@@ -693,6 +699,24 @@ class Design:
     regulator: Regulator
     observer: Observer | None
     sensors: tuple[str, ...]
+
+    def estimates(self, controller_states: np.ndarray) -> np.ndarray:
+        """The observer's estimate of the design plant's states from the controller's states.
+
+        Parameters
+        ----------
+        controller_states : ndarray, shape (n_xc, n_s)
+            The controller state at each sample (:attr:`flexctrl.ClosedLoopResult.controller_states`).
+
+        Returns
+        -------
+        ndarray, shape (n_x, n_s)
+            In :attr:`plant`'s state order (the observer may also track residual modes and a roll-off filter).
+        """
+        if self.observer is None:
+            raise RequestError(f"{self.spec.name}: state feedback has no observer, so no estimates")
+        labels = list(self.controller.state_labels)
+        return controller_states[[labels.index(estimate_name(s)) for s in self.plant.state_labels]]
 
 
 def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None) -> Design:

@@ -45,6 +45,7 @@ from . import __version__
 from ._io import StagedOutput
 from ._validate import expect_type, finite_array, positive_number
 from .closed_loop import ClosedLoopResult
+from .design import estimate_name
 from .errors import RequestError
 
 __all__ = [
@@ -161,7 +162,7 @@ def back_calculation(controller: control.StateSpace, anti_windup_gain: float, *,
                            f"<= 1/sample_time = {1 / h:.6g} [1/s]")
     i = labels.index(INTEGRAL_STATE)
     if integral_gain is None:
-        if any(s.startswith("xhat_roll_off_") for s in labels):
+        if any(s.startswith(estimate_name("roll_off_")) for s in labels):
             raise RequestError("integral_gain: expected the regulator's torque per unit integral (-K[0, -1] of "
                                "Design.regulator) for a controller with a roll-off filter")
         k_i = float(C[0, i])

@@ -167,9 +167,26 @@ def modal_io(fe: FEModel, modes: ModalResult, outputs: Sequence[str], *, static_
 
 
 def state_names(n_flex: int) -> list[str]:
+    """The modal plant's state names: positions ``rigid_angle, eta_1 … eta_n``, then their ``*_rate``."""
     pos = ["rigid_angle", *(f"eta_{k}" for k in range(1, n_flex + 1))]
     rate = ["rigid_rate", *(f"eta_{k}_rate" for k in range(1, n_flex + 1))]
     return pos + rate
+
+
+def modal_state(name: str) -> tuple[int, int] | None:
+    """What a name of :func:`state_names` reads: the mode (0 the rigid one) and the order (0 position, 1 rate).
+
+    Returns
+    -------
+    (mode, order) or None
+        ``None`` for a name that is not a modal state.
+    """
+    order, base = (1, name[: -len("_rate")]) if name.endswith("_rate") else (0, name)
+    if base in ("rigid_angle", "rigid"):  # "rigid" from "rigid_rate"
+        return 0, order
+    if base.startswith("eta_") and base[4:].isdigit() and int(base[4:]) >= 1:
+        return int(base[4:]), order
+    return None
 
 
 def _zoh(A: np.ndarray, B: np.ndarray, n: int, dt: float, modes: ModalResult) -> tuple[np.ndarray, np.ndarray]:

@@ -292,12 +292,10 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     estimates = {}
     if design.observer is not None:
         P = design.plant
-        # the observer's states by name: it may also track residual modes and a roll-off filter
-        labels = list(design.controller.state_labels)
-        idx = [labels.index(f"xhat_{s}") for s in P.state_labels]
+        xhat = design.estimates(closed.controller_states)
         n_sub = round(closed.sample_time / closed.dt)
         for name in ("hub_angle", "tip_position"):
-            held = np.asarray(P.C)[P.output_labels.index(name)] @ closed.controller_states[idx]
+            held = np.asarray(P.C)[P.output_labels.index(name)] @ xhat
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
     return MoveComparison(design, closed, open_, T, metrics, MappingProxyType(estimates), verdict, zeta,
                           fe.n_elements, linearity)

@@ -18,7 +18,8 @@ import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
-from flexctrl.closed_loop import simulate_closed_loop, verification_model
+from flexctrl.closed_loop import simulate_closed_loop
+from flexctrl.workflows import verification_model
 from flexctrl.errors import RequestError
 from flexctrl.export import back_calculation, controller_matrices, export_c, replay, saturated_step
 

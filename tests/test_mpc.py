@@ -10,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
-from flexctrl.closed_loop import verification_model
+from flexctrl.workflows import verification_model
 from flexctrl.errors import RequestError
 from flexctrl.mpc import mpc_controller
 from flexctrl.stability import closed_loop_verdict
