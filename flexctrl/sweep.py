@@ -3,40 +3,41 @@
 A controller (or a plan) is designed **once on the nominal model** and
 verified against the full FE model of every perturbed arm: the truth varies,
 the design does not (``redesign=True`` designs per sample instead, to compare
-with gain scheduling).  The samples are a grid (:func:`grid_samples`) or
-Monte Carlo draws (:func:`monte_carlo_samples`), all made up front from the
-specs and the seed, so a result never depends on how the work was scheduled.
+with gain scheduling).  Each sample's row holds the full-order loop's
+stability verdict and the measured move (residual tip vibration, settling,
+torque, energy); the summary counts the samples that are not unstable, with
+the Wilson 95 % interval of that fraction, and names the worst sample.
 
-:func:`run_sweep` sends batches of samples to a Dask cluster (a local one it
-starts and closes, or an existing one by address), appends every finished row
-to ``sweep.csv`` at once, and resumes from that file: only missing rows are
-computed.  A worker that dies has its batch retried elsewhere by the
-scheduler; a sample that fails (bad perturbed value, a design that cannot be
-made, a diverged simulation) is a row with ``status = "failed"`` and the reason.
+This module is the workflow: :func:`make_setup` designs on the nominal model,
+:func:`evaluate_sample` checks one perturbed arm, :func:`run_sweep` sends
+batches of samples to a Dask cluster and appends every finished row to
+``sweep.csv`` at once (resuming from that file: only missing rows are
+computed), :func:`summarize` gives the statistics.  A worker that dies has its
+batch retried elsewhere by the scheduler; a sample that fails (bad perturbed
+value, a design that cannot be made, a diverged simulation) is a row with
+``status = "failed"`` and the reason.  Its parts live beside it:
 
-A varied quantity is named by its model-file table and key (:data:`SWEEP_KEYS`):
-``arm.tip_mass``, ``arm.youngs_modulus``, ``damping.modal_ratio``,
-``mesh.elements``, … or a controller-side one, ``control.sample_time`` (the
-controller designed for the nominal period runs at the perturbed one),
-``control.torque_max``, ``control.delay`` [samples], ``control.noise_std``.
+- :mod:`flexctrl.sweep_grammar`: what can vary (:data:`SWEEP_KEYS`), the
+  ``--vary`` grammar, the grid and Monte Carlo samples, a sample applied to the arm;
+- :mod:`flexctrl.sweep_log`: the resumable row log ``sweep.csv`` and its row format;
+- :mod:`flexctrl.sweep_cluster`: the local cluster, the scheduler address and the connection.
+
+Their public names are importable from here too.
 """
 
 from __future__ import annotations
 
 import copyreg
-import csv
 import dataclasses
 import io
-import itertools
-import logging
 import math
 import os
 import pickle
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -44,25 +45,30 @@ from types import MappingProxyType
 import control
 import numpy as np
 
-from ._io import atomic_write
+from ._validate import whole_number
 from .metrics import move_metrics
 from .workflows import verification_model, verify_move
 from .design import design_controller
+from .errors import RequestError
 from .fe import FEModel, assemble
 from .limits import check_steps
 from .modal import ModalResult, modal_analysis
-from .model import Arm, ControlSpec, Damping, ModelFileError
+from .model import Arm, ControlSpec
 from .nonlinear import simulate_nonlinear
 from .planner import plan_move
 from .simulation import simulate
 from .stability import closed_loop_verdict
+from .sweep_cluster import check_scheduler, check_workers, local_cluster, pin_blas, sweep_client
+from .sweep_grammar import (MAX_SAMPLES, SWEEP_KEYS, SweepKey, Vary, check_varies, grid_samples, monte_carlo_samples,
+                            parse_vary, perturb)
+from .sweep_log import METRICS, RowLog, read_rows, sweep_columns, sweep_row_problem
 from .torque import TorqueProfile
-from .errors import RequestError
 
 __all__ = [
     "MAX_SAMPLES",
     "METRICS",
     "SWEEP_KEYS",
+    "RowLog",
     "SweepKey",
     "SweepResult",
     "SweepSetup",
@@ -82,319 +88,8 @@ __all__ = [
     "wilson_interval",
 ]
 
-
-@dataclass(frozen=True)
-class SweepKey:
-    """A quantity a sweep can vary.
-
-    Attributes
-    ----------
-    name : str
-        ``table.key`` as in the model file (``control.*``: the controller side).
-    unit : str
-        SI unit, for labels.
-    integer : bool
-        Whole numbers only (grids of whole numbers; no Monte Carlo).
-    """
-
-    name: str
-    unit: str
-    integer: bool = False
-
-    @property
-    def controller_side(self) -> bool:
-        """A quantity of the control loop, not of the arm."""
-        return self.name.startswith("control.")
-
-
-#: Every key a sweep can vary, by name.
-SWEEP_KEYS: Mapping[str, SweepKey] = MappingProxyType({k.name: k for k in (
-    SweepKey("arm.length", "m"),
-    SweepKey("arm.youngs_modulus", "Pa"),
-    SweepKey("arm.second_moment", "m^4"),
-    SweepKey("arm.density", "kg/m^3"),
-    SweepKey("arm.area", "m^2"),
-    SweepKey("arm.hub_inertia", "kg m^2"),
-    SweepKey("arm.tip_mass", "kg"),
-    SweepKey("arm.tip_inertia", "kg m^2"),
-    SweepKey("mesh.elements", "", integer=True),
-    SweepKey("mesh.mass_quadrature", "", integer=True),
-    SweepKey("damping.modal_ratio", ""),
-    SweepKey("control.sample_time", "s"),
-    SweepKey("control.torque_max", "N m"),
-    SweepKey("control.delay", "samples", integer=True),
-    SweepKey("control.noise_std", "sensor units"),
-)})
-
-#: Per-sample metrics, the columns of ``sweep.csv`` after the varied values.
-METRICS = (
-    "stability",
-    "max_abs_z",
-    "residual_tip_rms_m",
-    "residual_tip_peak_m",
-    "settling_time_s",
-    "peak_torque_nm",
-    "final_hub_angle_error_rad",
-    "peak_tip_deflection_m",
-    "energy_j",
-)
-_TEXT_COLUMNS = {"status", "reason", "stability"}
-
-# [arm] keys every segment takes, and those of a uniform arm's only segment
-_SEGMENT_FIELDS = {"youngs_modulus", "density"}
-_UNIFORM_FIELDS = {"length", "second_moment", "area"}
-
-_FORMS = "KEY=LO:HI:N, KEY=LO:HI:N:log, KEY=normal:MEAN:STD or KEY=uniform:LO:HI"
-
-#: Most samples one sweep takes (a row each; ~0.1 core-second each on a 32-element arm).
-MAX_SAMPLES = 10**6
-
-
-def _check_count(n: int, what: str) -> None:
-    if n > MAX_SAMPLES:
-        raise RequestError(f"sweep: {what} = {n:.3g} samples: expected at most {MAX_SAMPLES} (split the sweep)")
-
-
-@dataclass(frozen=True)
-class Vary:
-    """How one key varies: a grid or a distribution.
-
-    Attributes
-    ----------
-    key : str
-        A name in :data:`SWEEP_KEYS`.
-    kind : {"linear", "log", "normal", "uniform"}
-    a, b : float
-        ``LO, HI`` (grids, uniform) or ``MEAN, STD`` (normal).
-    n : int or None
-        Grid points (grids only).
-    """
-
-    key: str
-    kind: str
-    a: float
-    b: float
-    n: int | None = None
-
-    @property
-    def is_grid(self) -> bool:
-        """A grid (else a distribution for Monte Carlo)."""
-        return self.kind in ("linear", "log")
-
-    def points(self) -> np.ndarray:
-        """The grid's values, shape (n,)."""
-        if self.kind == "log":
-            values = np.geomspace(self.a, self.b, self.n)
-        else:
-            values = np.linspace(self.a, self.b, self.n)
-        return np.rint(values) if SWEEP_KEYS[self.key].integer else values
-
-
-def _spec_number(text: str, spec: str, what: str) -> float:
-    try:
-        value = float(what)
-    except ValueError:
-        raise RequestError(f"--vary {spec!r}: {text} = {what!r}: expected a number") from None
-    if not math.isfinite(value):
-        raise RequestError(f"--vary {spec!r}: {text} = {what!r}: expected a finite number")
-    return value
-
-
-def parse_vary(spec: str) -> Vary:
-    """Parse one ``--vary`` spec.
-
-    Parameters
-    ----------
-    spec : str
-        ``KEY=LO:HI:N`` (N points, linear), ``KEY=LO:HI:N:log``,
-        ``KEY=normal:MEAN:STD`` or ``KEY=uniform:LO:HI``.
-
-    Returns
-    -------
-    Vary
-
-    Raises
-    ------
-    ValueError
-        Unknown key, non-numeric field, ``LO > HI``, ``N < 1``, ``STD < 0``,
-        a log grid through 0, or a non-integral grid of a whole-number key.
-    """
-    key, sep, rest = spec.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise RequestError(f"--vary {spec!r}: expected {_FORMS}")
-    if key not in SWEEP_KEYS:
-        raise RequestError(f"--vary {spec!r}: unknown key {key!r}: expected one of {', '.join(SWEEP_KEYS)}")
-    fields = [f.strip() for f in rest.split(":")]
-    if fields[0] in ("normal", "uniform"):
-        if len(fields) != 3:
-            raise RequestError(f"--vary {spec!r}: expected {key}={fields[0]}:"
-                             f"{'MEAN:STD' if fields[0] == 'normal' else 'LO:HI'}")
-        names = ("MEAN", "STD") if fields[0] == "normal" else ("LO", "HI")
-        a, b = (_spec_number(n, spec, f) for n, f in zip(names, fields[1:]))
-        if fields[0] == "normal" and b < 0:
-            raise RequestError(f"--vary {spec!r}: STD = {b:g}: expected a standard deviation >= 0")
-        if fields[0] == "uniform" and a > b:
-            raise RequestError(f"--vary {spec!r}: LO = {a:g} > HI = {b:g}: expected LO <= HI")
-        if SWEEP_KEYS[key].integer:
-            raise RequestError(f"--vary {spec!r}: {key} takes whole numbers: expected a grid {key}=LO:HI:N")
-        return Vary(key, fields[0], a, b)
-    if len(fields) not in (3, 4) or (len(fields) == 4 and fields[3] != "log"):
-        raise RequestError(f"--vary {spec!r}: expected {_FORMS}")
-    lo, hi = (_spec_number(n, spec, f) for n, f in zip(("LO", "HI"), fields[:2]))
-    try:
-        n = int(fields[2])
-    except ValueError:
-        raise RequestError(f"--vary {spec!r}: N = {fields[2]!r}: expected a whole number of points >= 1") from None
-    if n < 1:
-        raise RequestError(f"--vary {spec!r}: N = {n}: expected a whole number of points >= 1")
-    if lo > hi:
-        raise RequestError(f"--vary {spec!r}: LO = {lo:g} > HI = {hi:g}: expected LO <= HI")
-    kind = "log" if len(fields) == 4 else "linear"
-    if kind == "log" and lo <= 0:
-        raise RequestError(f"--vary {spec!r}: LO = {lo:g}: a log grid expects LO > 0")
-    vary = Vary(key, kind, lo, hi, n)
-    if SWEEP_KEYS[key].integer:
-        raw = np.geomspace(lo, hi, n) if kind == "log" else np.linspace(lo, hi, n)
-        if np.any(np.abs(raw - np.rint(raw)) > 1e-9 * np.maximum(1.0, np.abs(raw))):
-            raise RequestError(f"--vary {spec!r}: {key} takes whole numbers: expected LO, HI and N that give "
-                             f"whole-number points (got {', '.join(f'{v:g}' for v in raw)})")
-    return vary
-
-
-def grid_samples(varies: Sequence[Vary]) -> list[dict[str, float]]:
-    """Every combination of the grids' points, the first key varying slowest.
-
-    Parameters
-    ----------
-    varies : sequence of Vary
-        Grids, distinct keys.
-
-    Returns
-    -------
-    list of dict
-        One ``{key: value}`` per sample, in sample-id order.
-    """
-    _check_count(math.prod(v.n for v in varies), "grid " + " x ".join(str(v.n) for v in varies))
-    axes = [v.points().tolist() for v in varies]
-    return [dict(zip((v.key for v in varies), combo)) for combo in itertools.product(*axes)]
-
-
-def monte_carlo_samples(varies: Sequence[Vary], n: int, seed: int) -> list[dict[str, float]]:
-    """``n`` independent draws, made up front from ``seed`` (key by key, in order).
-
-    Parameters
-    ----------
-    varies : sequence of Vary
-        Distributions, distinct keys.
-    n : int
-        Samples, >= 1.
-    seed : int
-        Seed of :func:`numpy.random.default_rng`.
-
-    Returns
-    -------
-    list of dict
-        One ``{key: value}`` per sample, in sample-id order.
-    """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise RequestError(f"samples = {n!r}: expected a whole number >= 1")
-    _check_count(n, "--samples")
-    rng = np.random.default_rng(seed)
-    columns = {}
-    for v in varies:
-        columns[v.key] = rng.normal(v.a, v.b, n) if v.kind == "normal" else rng.uniform(v.a, v.b, n)
-    return [{k: float(col[i]) for k, col in columns.items()} for i in range(n)]
-
-
-def perturb(arm: Arm, spec: ControlSpec | None, values: Mapping[str, float]) -> tuple[Arm, ControlSpec | None]:
-    """The arm and control spec with some keys set, validated as the model loader validates them.
-
-    Parameters
-    ----------
-    arm : Arm
-        Nominal arm.
-    spec : ControlSpec or None
-        Nominal control spec (``None`` for a plan: then no ``control.*`` key).
-    values : mapping of str to float
-        ``{key: value}``, keys from :data:`SWEEP_KEYS`.  ``arm.youngs_modulus``
-        and ``arm.density`` set every segment; ``arm.length``,
-        ``arm.second_moment``, ``arm.area`` need a uniform arm;
-        ``damping.modal_ratio`` replaces the model's damping by that ratio on
-        every mode; ``control.sample_time`` also shortens the integration step,
-        if need be, to divide the new period.
-
-    Returns
-    -------
-    arm : Arm
-    spec : ControlSpec or None
-
-    Raises
-    ------
-    ModelFileError
-        A value the model file would refuse, or a key that does not apply.
-    """
-    arm_changes: dict = {}
-    segment_changes: dict = {}
-    spec_changes: dict = {}
-    for key, value in values.items():
-        table, name = key.split(".")
-        if SWEEP_KEYS[key].integer:
-            if value != round(value):
-                raise ModelFileError(f"{key} = {value!r}: expected a whole number")
-            value = int(round(value))
-        if table == "arm" and name in _SEGMENT_FIELDS | _UNIFORM_FIELDS:
-            if name in _UNIFORM_FIELDS and len(arm.segments) > 1:
-                raise ModelFileError(f"{key}: this arm has {len(arm.segments)} [[segment]] tables: "
-                                     "expected a uniform arm (vary arm.youngs_modulus or arm.density instead)")
-            segment_changes[name] = value
-        elif table in ("arm", "mesh"):
-            arm_changes[name] = value
-        elif table == "damping":
-            arm_changes["damping"] = Damping(modal_ratio=(value,))
-        elif spec is None:
-            raise ModelFileError(f"{key}: a controller quantity: expected arm.*, mesh.* or damping.* for a plan")
-        elif name == "noise_std":
-            spec_changes[name] = (value,)
-        else:
-            spec_changes[name] = value
-    if segment_changes:
-        arm_changes["segments"] = tuple(dataclasses.replace(s, **segment_changes) for s in arm.segments)
-    if arm_changes:
-        arm = dataclasses.replace(arm, **arm_changes)
-    if spec_changes:
-        Ts = spec_changes.get("sample_time")
-        if Ts is not None and Ts > 0:
-            n_sub = round(Ts / spec.dt)
-            if n_sub < 1 or abs(n_sub * spec.dt - Ts) > 1e-9 * Ts:
-                spec_changes["dt"] = Ts / math.ceil(Ts / spec.dt - 1e-9)
-        spec = dataclasses.replace(spec, **spec_changes)
-    return arm, spec
-
-
-def check_varies(arm: Arm, spec: ControlSpec | None, varies: Sequence[Vary]) -> None:
-    """Refuse specs that could not run, before anything starts.
-
-    Every grid point, a uniform distribution's bounds and a normal's mean are
-    applied alone to the nominal model (Monte Carlo draws beyond them are
-    checked per sample and fail as rows).
-
-    Raises
-    ------
-    ValueError
-        Repeated key, a value the model loader refuses, a key that does not apply.
-    """
-    seen = set()
-    for v in varies:
-        if v.key in seen:
-            raise RequestError(f"--vary {v.key}: given twice: expected each key once")
-        seen.add(v.key)
-        probe = v.points().tolist() if v.is_grid else ([v.a] if v.kind == "normal" else [v.a, v.b])
-        for value in dict.fromkeys(probe):
-            try:
-                perturb(arm, spec, {v.key: value})
-            except ModelFileError as exc:
-                raise RequestError(f"--vary {v.key}: {exc}") from None
+#: Longest ``reason`` a failed row keeps [characters] (an exception's message can echo whole arrays).
+MAX_REASON = 2000
 
 
 # -- one sample ------------------------------------------------------------------
@@ -606,120 +301,8 @@ def evaluate_sample(setup: SweepSetup, sample: int, values: Mapping[str, float])
             _evaluate(setup, values, row)
     except Exception as exc:  # every failure is a row, never a lost sample
         row["status"] = "failed"
-        row["reason"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+        row["reason"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:MAX_REASON]
     return row
-
-
-# -- the file ----------------------------------------------------------------------
-
-def _columns(keys: Sequence[str]) -> list[str]:
-    return ["sample", "status", "reason", *keys, *METRICS]
-
-
-def _cell(value) -> str:
-    if value is None:
-        return ""
-    return repr(float(value)) if isinstance(value, (float, np.floating)) else str(value)
-
-
-def _parse(row: Mapping[str, str]) -> dict:
-    out = {}
-    for k, v in row.items():
-        if k == "sample":
-            out[k] = int(v)
-        elif k in _TEXT_COLUMNS:
-            out[k] = v or (None if k == "stability" else "")
-        else:
-            out[k] = float(v) if v != "" else None
-    return out
-
-
-def read_rows(path: str | Path) -> tuple[list[str], list[dict]]:
-    """Read ``sweep.csv``: its columns, and its complete rows (a cut-off last line is dropped).
-
-    Parameters
-    ----------
-    path : str or Path
-
-    Returns
-    -------
-    columns : list of str
-    rows : list of dict
-        Typed values (``None`` for empty cells), in file order.
-    """
-    text = Path(path).read_text()
-    lines = text.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
-        lines = lines[:-1]  # a row cut off by a crash
-    reader = csv.reader(lines)
-    columns = next(reader, None)
-    if columns is None:
-        return [], []
-    rows = []
-    for cells in reader:
-        if len(cells) != len(columns):
-            continue
-        try:
-            rows.append(_parse(dict(zip(columns, cells))))
-        except ValueError:
-            continue
-    return columns, rows
-
-
-class _RowLog:
-    """``sweep.csv`` open for appending: one flushed line per finished sample."""
-
-    def __init__(self, path: Path, columns: list[str], samples: Sequence[Mapping[str, float]], resume: bool) -> None:
-        self.path = path
-        self.columns = columns
-        self.rows: dict[int, dict] = {}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if resume and path.is_file():
-            found, rows = read_rows(path)
-            if found and found != columns:
-                raise RequestError(f"{path}: columns {', '.join(found)}: expected {', '.join(columns)} "
-                                 "(written by another sweep; remove it or drop --resume)")
-            for row in rows:
-                i = row["sample"]
-                if not 0 <= i < len(samples):
-                    raise RequestError(f"{path}: sample {i}: expected ids 0..{len(samples) - 1} "
-                                     "(written by another sweep; remove it or drop --resume)")
-                for key, value in samples[i].items():
-                    if row[key] != float(value):
-                        raise RequestError(f"{path}: sample {i}: {key} = {row[key]!r}, this sweep has {value!r} "
-                                         "(written by another sweep; remove it or drop --resume)")
-                self.rows.setdefault(i, row)
-            # rewrite what was complete, dropping a line cut off by the crash, then append
-            self._rewrite()
-            self.file = path.open("a", newline="")
-        else:
-            self.file = path.open("w", newline="")
-            self.file.write(",".join(columns) + "\n")
-            self.file.flush()
-        self.writer = csv.writer(self.file, lineterminator="\n")
-
-    def _rewrite(self) -> None:
-        def write(tmp: str) -> None:
-            with open(tmp, "w", newline="") as f:
-                w = csv.writer(f, lineterminator="\n")
-                w.writerow(self.columns)
-                for i in sorted(self.rows):
-                    w.writerow([_cell(self.rows[i][c]) for c in self.columns])
-        atomic_write(self.path, write)
-
-    def append(self, rows: Sequence[dict]) -> None:
-        for row in rows:
-            if row["sample"] in self.rows:
-                continue  # a retried batch: the first result stands
-            self.rows[row["sample"]] = row
-            self.writer.writerow([_cell(row[c]) for c in self.columns])
-        self.file.flush()
-        os.fsync(self.file.fileno())
-
-    def close(self, sort: bool) -> None:
-        self.file.close()
-        if sort:
-            self._rewrite()
 
 
 # -- the engine ----------------------------------------------------------------------
@@ -737,30 +320,10 @@ def _dumps(obj) -> bytes:
     return buf.getvalue()
 
 
-_BLAS_PINNED = False
-
-
-def _pin_blas(client_pid: int) -> None:
-    """One BLAS thread in this worker process (the nanny's environment already asks for it; threadpoolctl enforces it).
-
-    Not in the caller's own process (a threaded in-process cluster): its BLAS is its business.
-    """
-    global _BLAS_PINNED
-    if _BLAS_PINNED or os.getpid() == client_pid:
-        return
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: OMP/OPENBLAS/MKL_NUM_THREADS=1 are set before the worker starts
-        pass
-    else:
-        threadpool_limits(limits=1)
-    _BLAS_PINNED = True
-
-
 def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]],
                client_pid: int) -> tuple[list[dict], float, float]:
     """A Dask task: evaluate a batch of samples; returns the rows, the wall and the CPU time of the work [s]."""
-    _pin_blas(client_pid)
+    pin_blas(client_pid)
     start, cpu = time.perf_counter(), time.process_time()
     setup = pickle.loads(payload)
     rows = [evaluate_sample(setup, i, values) for i, values in batch]
@@ -803,67 +366,6 @@ class _Progress:
     def close(self) -> None:
         if self.enabled and self.tty:
             print(file=sys.stderr, flush=True)
-
-
-def local_cluster(workers: int, processes: bool = True):
-    """A ``distributed.LocalCluster`` on 127.0.0.1: ``workers`` single-threaded worker processes, no dashboard.
-
-    Parameters
-    ----------
-    workers : int
-        Worker processes, >= 1 (each with one thread and, through its nanny,
-        ``OMP/OPENBLAS/MKL_NUM_THREADS=1`` set before numpy loads).
-    processes : bool
-        ``False``: worker threads in this process instead (no start-up cost; for small sweeps).
-
-    Returns
-    -------
-    distributed.LocalCluster
-        Close it (or use it as a context manager).
-    """
-    import dask
-    from distributed import LocalCluster
-
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise RequestError(f"workers = {workers!r}: expected a whole number >= 1")
-    # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand every freed
-    # array back to the OS: each sample's many mid-sized numpy temporaries then cost 20 % more (measured:
-    # 45.8 against 37.8 ms per 32-element sample in one process). A sweep's memory is small and steady.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
-        # the scheduler's HTTP endpoint would otherwise try port 8787 (and warn when another cluster has it)
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, host="127.0.0.1",
-                            protocol="tcp://", dashboard_address=None,
-                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, silence_logs=logging.ERROR)
-
-
-@contextmanager
-def _client(scheduler: str | None, workers: int | None) -> Iterator[tuple[object, int, str]]:
-    """A Dask client on ``scheduler``, or on a local cluster of single-threaded worker processes."""
-    from distributed import Client
-
-    if scheduler is not None:
-        if workers is not None:
-            raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
-        try:
-            client = Client(scheduler)  # waits distributed.comm.timeouts.connect (30 s by default)
-        except OSError as exc:
-            raise RequestError(f"--scheduler {scheduler!r}: cannot connect: {exc}") from None
-        try:
-            client.wait_for_workers(1, timeout=60)
-            yield client, len(client.scheduler_info()["workers"]), scheduler
-        finally:
-            client.close()
-        return
-    n = workers if workers is not None else (os.cpu_count() or 1)
-    cluster = local_cluster(n)
-    try:
-        client = Client(cluster)
-        try:
-            yield client, n, "local"
-        finally:
-            client.close()
-    finally:
-        cluster.close()
 
 
 @dataclass(frozen=True, eq=False)
@@ -931,6 +433,94 @@ def _batches(todo: Sequence[int], workers: int, batch_size: int | None) -> list[
     return [list(todo[i:i + batch_size]) for i in range(0, len(todo), batch_size)]
 
 
+def _check_request(samples, out, kind: str, scheduler, workers, batch_size) -> tuple[tuple[str, ...], str | None]:
+    """Everything :func:`run_sweep` is given, checked before a file or a process is touched."""
+    if not samples:
+        raise RequestError("samples = []: expected at least one sample")
+    _check_samples(samples)
+    if kind not in ("grid", "monte_carlo"):
+        raise RequestError(f"kind = {kind!r:.40}: expected 'grid' or 'monte_carlo'")
+    if scheduler is not None:
+        if workers is not None:
+            raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+        scheduler = check_scheduler(scheduler)
+    elif workers is not None:
+        check_workers(workers)
+    if batch_size is not None:
+        whole_number("--batch-size", batch_size, 1, what="a whole number of samples per task >= 1")
+    _check_out(Path(out))
+    return tuple(samples[0]), scheduler
+
+
+def _check_samples(samples: Sequence[Mapping[str, float]]) -> None:
+    """Every sample names the same known keys, with finite numbers."""
+    if len(samples) > MAX_SAMPLES:
+        raise RequestError(f"samples: {len(samples)}: expected at most {MAX_SAMPLES} (split the sweep)")
+    keys = tuple(samples[0])
+    unknown = [k for k in keys if k not in SWEEP_KEYS]
+    if not keys or unknown:
+        raise RequestError(f"samples[0]: keys {keys!r:.80}: expected one or more of {', '.join(SWEEP_KEYS)}")
+    for i, sample in enumerate(samples):
+        if tuple(sample) != keys:
+            raise RequestError(f"samples[{i}]: keys {tuple(sample)!r:.80}: expected {keys} (as samples[0])")
+        for k, v in sample.items():
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(v):
+                raise RequestError(f"samples[{i}][{k!r}] = {v!r:.40}: expected a finite number")
+
+
+def _check_out(out: Path) -> None:
+    """An output folder that can take ``sweep.csv``: an existing folder, or one that can be created."""
+    if out.exists() and not out.is_dir():
+        raise RequestError(f"--out {out}: exists and is not a folder")
+    existing = next((p for p in [out, *out.absolute().parents] if p.exists()), None)
+    if existing is not None and not (existing.is_dir() and os.access(existing, os.W_OK | os.X_OK)):
+        raise RequestError(f"--out {out}: cannot write there ({existing} is not a writable folder)")
+
+
+@dataclass
+class _Timing:
+    compute: float = 0.0
+    compute_cpu: float = 0.0
+    engine_wall: float = 0.0
+    workers: int = 0
+    address: str = "local"
+
+
+def _compute(setup: SweepSetup, samples, todo: list[int], log: RowLog, scheduler: str | None, workers: int | None,
+             batch_size: int | None, bar: _Progress, on_rows: Callable[[int], None] | None) -> _Timing:
+    """Send the missing samples to the cluster in batches; append each batch's rows to the log as it finishes."""
+    timing = _Timing(address=scheduler or "local")
+    payload = _dumps(setup)
+    # no more local workers than samples to compute: the rest would only start and wait
+    local = min(workers if workers is not None else (os.cpu_count() or 1), len(todo))
+    with sweep_client(scheduler, local) as (client, timing.workers, timing.address):
+        from distributed import as_completed
+
+        client.run(pin_blas, os.getpid())  # imports flexctrl on every worker before the clock starts
+        token = uuid.uuid4().hex[:12]
+        engine_start = time.perf_counter()
+        bar.restart()
+        futures = [client.submit(_run_batch, payload, [(i, samples[i]) for i in batch], os.getpid(), pure=False,
+                                 key=f"flexctrl-sweep-{token}-{b}", retries=2)
+                   for b, batch in enumerate(_batches(todo, timing.workers, batch_size))]
+        for future in as_completed(futures):
+            try:
+                rows, seconds, cpu_seconds = future.result()
+            except Exception as exc:
+                raise RuntimeError(f"sweep: a batch failed on every retry ({type(exc).__name__}: {exc}); "
+                                   f"{len(log.rows)} rows are in {log.path}: re-run with --resume") from exc
+            timing.compute += seconds
+            timing.compute_cpu += cpu_seconds
+            log.append(rows)
+            bar.update(len(rows))
+            future.release()
+            if on_rows is not None:
+                on_rows(len(log.rows))
+        timing.engine_wall = time.perf_counter() - engine_start
+    return timing
+
+
 def run_sweep(
     setup: SweepSetup,
     samples: Sequence[Mapping[str, float]],
@@ -946,24 +536,33 @@ def run_sweep(
 ) -> SweepResult:
     """Evaluate every sample on a Dask cluster, appending rows to ``out/sweep.csv`` as they finish.
 
+    Everything is checked before a file is touched or a process started; the
+    log is created (or, with ``resume``, rewritten) only when the first new
+    row arrives, so a run that fails before it (a scheduler that does not
+    answer, a cluster that cannot start) leaves ``out`` as it was.
+
     Parameters
     ----------
     setup : SweepSetup
         From :func:`make_setup`.
     samples : sequence of mapping
-        ``{key: value}`` per sample id (:func:`grid_samples`, :func:`monte_carlo_samples`).
+        ``{key: value}`` per sample id (:func:`grid_samples`, :func:`monte_carlo_samples`):
+        the same keys of :data:`SWEEP_KEYS` in every sample, finite numbers.
     out : str or Path
         Output folder.
     kind : {"grid", "monte_carlo"}
         How the samples were made (for the summary and the figure).
     scheduler : str, optional
-        Address of an existing Dask scheduler (``tcp://HOST:PORT``); default:
-        a local cluster, one single-threaded worker process per core, started
-        and closed here.
+        Address of an existing Dask scheduler (``tcp://HOST:PORT``, ``tls://HOST:PORT``,
+        see :func:`flexctrl.sweep_cluster.check_scheduler`); default: a local
+        cluster of single-threaded worker processes, started and closed here.
     workers : int, optional
-        Local workers (default: the number of cores).
+        Local workers, 1 … 4 per core (default: the number of cores; never
+        more than the samples to compute).
     resume : bool
-        Keep the complete rows of an existing ``sweep.csv`` and compute only the missing ones.
+        Keep the valid rows of an existing ``sweep.csv`` and compute only the
+        missing ones (a row that is not valid, :func:`flexctrl.sweep_log.sweep_row_problem`,
+        is recomputed, with a warning).
     batch_size : int, optional
         Samples per task (default: about 8 tasks per worker, at most 10 samples each).
     progress : bool
@@ -978,48 +577,26 @@ def run_sweep(
 
     Raises
     ------
-    ValueError
-        No samples, an unreachable scheduler, or a ``sweep.csv`` from another sweep with ``resume``.
+    RequestError
+        No samples or malformed ones, a scheduler address of another form or
+        one that does not answer, too many workers, an ``out`` that cannot
+        take the file, or a ``sweep.csv`` from another sweep with ``resume``.
     RuntimeError
         A batch that failed on every retry (the rows so far stay in ``sweep.csv``).
     """
     start = time.perf_counter()
-    if not samples:
-        raise RequestError("samples = []: expected at least one sample")
-    keys = tuple(samples[0])
-    log = _RowLog(Path(out) / "sweep.csv", _columns(keys), samples, resume)
+    keys, scheduler = _check_request(samples, out, kind, scheduler, workers, batch_size)
+    log = RowLog(Path(out) / "sweep.csv", sweep_columns(keys), samples, resume, check=sweep_row_problem)
+    if log.dropped:
+        line, reason = log.dropped[0]
+        warnings.warn(f"{log.path}: {len(log.dropped)} resumed rows not kept, computed again "
+                      f"(row {line}: {reason:.160})", stacklevel=2)
     todo = [i for i in range(len(samples)) if i not in log.rows]
-    compute = compute_cpu = engine_wall = 0.0
-    n_workers, address = 0, scheduler or "local"
     bar = _Progress(len(samples), len(samples) - len(todo), progress)
-    complete = False
+    timing, complete = _Timing(address=scheduler or "local"), False
     try:
         if todo:
-            payload = _dumps(setup)
-            with _client(scheduler, workers) as (client, n_workers, address):
-                from distributed import as_completed
-
-                client.run(_pin_blas, os.getpid())  # imports flexctrl on every worker before the clock starts
-                token = uuid.uuid4().hex[:12]
-                engine_start = time.perf_counter()
-                bar.restart()
-                futures = [client.submit(_run_batch, payload, [(i, samples[i]) for i in batch], os.getpid(), pure=False,
-                                         key=f"flexctrl-sweep-{token}-{b}", retries=2)
-                           for b, batch in enumerate(_batches(todo, n_workers, batch_size))]
-                for future in as_completed(futures):
-                    try:
-                        rows, seconds, cpu_seconds = future.result()
-                    except Exception as exc:
-                        raise RuntimeError(f"sweep: a batch failed on every retry ({type(exc).__name__}: {exc}); "
-                                           f"{len(log.rows)} rows are in {log.path}: re-run with --resume") from exc
-                    compute += seconds
-                    compute_cpu += cpu_seconds
-                    log.append(rows)
-                    bar.update(len(rows))
-                    future.release()
-                    if on_rows is not None:
-                        on_rows(len(log.rows))
-                engine_wall = time.perf_counter() - engine_start
+            timing = _compute(setup, samples, todo, log, scheduler, workers, batch_size, bar, on_rows)
         complete = True
     finally:
         bar.close()
@@ -1028,9 +605,9 @@ def run_sweep(
     if missing:
         raise RuntimeError(f"sweep: samples {missing[:5]} have no row in {log.path}: re-run with --resume")
     return SweepResult(rows=tuple(log.rows[i] for i in range(len(samples))), keys=keys, design=setup.design,
-                       kind=kind, csv_path=log.path, wall_time_s=time.perf_counter() - start, workers=n_workers,
-                       scheduler=address, computed=len(todo), compute_s=compute, compute_cpu_s=compute_cpu,
-                       engine_wall_s=engine_wall,
+                       kind=kind, csv_path=log.path, wall_time_s=time.perf_counter() - start, workers=timing.workers,
+                       scheduler=timing.address, computed=len(todo), compute_s=timing.compute,
+                       compute_cpu_s=timing.compute_cpu, engine_wall_s=timing.engine_wall,
                        referee="nonlinear" if setup.nonlinear else "linear")
 
 
