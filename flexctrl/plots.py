@@ -453,7 +453,15 @@ def plot_sweep(result, path: str | Path) -> Path:
             if m.startswith("residual") and v.size and v.min() > 0:
                 v, label = np.log10(v), "log10 " + label
             if v.size:
-                ax.hist(v, bins=min(40, max(5, int(np.sqrt(v.size)))), color="C0", alpha=0.8)
+                bins = min(40, max(5, int(np.sqrt(v.size))))
+                lo, hi = float(v.min()), float(v.max())
+                # values equal but for round-off: numpy cannot cut that range into finite bins, so one bar
+                # of a width that can be drawn (a relative 1e-6 of the value, or 1e-6 about zero)
+                if hi - lo <= 1e-9 * max(abs(lo), abs(hi), 1e-300) * bins:
+                    pad = 1e-6 * max(abs(lo), abs(hi)) or 1e-6
+                    ax.hist(v, bins=1, range=(lo - pad, hi + pad), color="C0", alpha=0.8)
+                else:
+                    ax.hist(v, bins=bins, color="C0", alpha=0.8)
             if worst is not None:
                 w = worst["values"].get(m, worst["metrics"].get(m))
                 if isinstance(w, float):

@@ -157,17 +157,93 @@ def test_wilson_interval_against_newcombe():
 
 # -- the semantics ----------------------------------------------------------------------
 
-def test_physics_free_grid_gives_identical_rows(model, cluster, tmp_path):
-    # without simulated noise the seed never enters, so the three points are the same run
+def test_sensor_noise_enters_the_rows_by_superposition(model, cluster, tmp_path):
+    # With the torque bound out of reach the sampled-data loop is linear, and the sensor noise it is fed is one
+    # seeded draw scaled by noise_std (closed_loop.simulate_closed_loop), so every output is affine in noise_std:
+    # e(0) + e(2 s) = 2 e(s) (superposition). A seed that changed with the sample, or noise that did not
+    # enter, or entered squared, breaks it. The noise-free row is the in-process replay of the same move.
+    from flexctrl.closed_loop import verify_move
+
     arm = load_arm(model)
-    spec = dataclasses.replace(arm.controls["lqg"], noise_std=(0.0,))
+    spec = dataclasses.replace(arm.controls["lqg"], torque_max=1e6, t_end=0.5)
     setup = sw.make_setup(arm, "lqg", spec=spec)
-    samples = sw.grid_samples([sw.parse_vary("control.noise_std=0:0:3")])
+    samples = sw.grid_samples([sw.parse_vary("control.noise_std=0:2e-3:3")])
     result = sw.run_sweep(setup, samples, tmp_path, scheduler=cluster.scheduler_address, progress=False)
-    assert [r["sample"] for r in result.rows] == [0, 1, 2]
-    for m in sw.METRICS:
-        assert result.rows[0][m] == result.rows[1][m] == result.rows[2][m], m
-    assert result.rows[0]["status"] == "ok" and result.rows[0]["residual_tip_rms_m"] > 0
+    assert [r["sample"] for r in result.rows] == [0, 1, 2] and all(r["status"] == "ok" for r in result.rows)
+    e = np.array([r["final_hub_angle_error_rad"] for r in result.rows])
+    assert abs(e[1] - e[0]) > 1e-7  # the noise entered
+    # round-off of 5000 Newmark steps on |e| ~ 0.5: ~1e-13 absolute, far below the noise's effect
+    assert_allclose(e[0] + e[2] - 2 * e[1], 0.0, atol=1e-6 * abs(e[1] - e[0]))
+    fe = assemble(arm)
+    controller = design_controller(fe, spec, modal_analysis(fe, method="dense")).controller
+    _, metrics = verify_move(fe, controller, dataclasses.replace(spec, noise_std=(0.0,)))
+    for key in ("residual_tip_rms_m", "peak_torque_nm", "energy_j"):
+        assert_allclose(result.rows[0][key], metrics[key], rtol=1e-12, err_msg=key)
+
+
+@pytest.mark.parametrize("spec, expected", [
+    ("mesh.elements=4:64:5:log", [4, 8, 16, 32, 64]),  # 4 * 2^k
+    ("mesh.elements=3:48:5:log", [3, 6, 12, 24, 48]),  # 3 * 2^k
+    ("mesh.elements=1:1000:4:log", [1, 10, 100, 1000]),  # 10^k
+    ("mesh.elements=4:20:5", [4, 8, 12, 16, 20]),  # 4 + 4k
+    ("control.delay=0:3:4", [0, 1, 2, 3]),
+])
+def test_whole_number_grids_are_exact(model, spec, expected):
+    # the points of a geometric grid of whole numbers are round-off away from them (np.geomspace);
+    # they must be exactly the whole numbers, and reach the model as ints
+    points = [s[spec.split("=")[0]] for s in sw.grid_samples([sw.parse_vary(spec)])]
+    assert points == expected and all(float(p).is_integer() for p in points)
+    if spec.startswith("mesh"):
+        perturbed = [sw.perturb(load_arm(model), None, {"mesh.elements": p})[0].elements for p in points]
+        assert perturbed == expected and all(type(n) is int for n in perturbed)
+
+
+def test_marginal_rows_count_as_not_unstable():
+    # flexctrl.stability: "marginal" (on the circle, uncoupled) is not unstable; a row without a verdict
+    # (failed before it) is left out. Counted by hand: 2 not unstable of 3 judged.
+    rows = [
+        {"sample": 0, "status": "ok", "stability": "stable", "max_abs_z": 0.99},
+        {"sample": 1, "status": "ok", "stability": "marginal", "max_abs_z": 1.0},
+        {"sample": 2, "status": "ok", "stability": "unstable", "max_abs_z": 1.2},
+        {"sample": 3, "status": "failed", "stability": None, "max_abs_z": None},
+    ]
+    for r in rows:
+        r.update({"reason": "", "arm.tip_mass": 0.1 * r["sample"]},
+                 **{m: 0.01 * (1 + r["sample"]) for m in sw.METRICS if m not in r})
+    s = sw.summarize(rows, ["arm.tip_mass"], "lqg")
+    assert s["n_stable"] == 2 and s["n_failed"] == 1 and s["n_samples"] == 4
+    assert_allclose(s["stable_fraction"], 2 / 3, rtol=1e-15)
+    assert_allclose(s["stable_fraction_ci95"], sw.wilson_interval(2, 3), rtol=1e-15)
+    assert s["worst"]["sample"] == 2
+
+
+def test_monte_carlo_figure_of_values_equal_but_for_round_off(tmp_path, monkeypatch):
+    # a metric that every draw leaves unchanged but for round-off (0.1 + 0.2 against 0.3: one ulp apart):
+    # its histogram is one bar holding every sample, not numpy's "too many bins for data range"
+    import matplotlib.axes
+
+    from flexctrl.plots import plot_sweep
+
+    counts = []
+    hist = matplotlib.axes.Axes.hist
+
+    def recording(self, x, *args, **kwargs):
+        n, edges, patches = hist(self, x, *args, **kwargs)
+        counts.append(np.sum(n))
+        return n, edges, patches
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "hist", recording)
+    base = {"status": "ok", "reason": "", "stability": "stable", "max_abs_z": 0.997, "settling_time_s": np.inf,
+            "final_hub_angle_error_rad": -0.48, "peak_tip_deflection_m": 0.0326, "energy_j": 0.0546}
+    rows = tuple({**base, "sample": i, "arm.tip_mass": 0.1 + 1e-3 * i, "residual_tip_rms_m": 0.3 * (1 + 2.2e-16 * i),
+                  "residual_tip_peak_m": 0.4, "peak_torque_nm": (0.1 + 0.2) if i % 2 else 0.3} for i in range(12))
+    result = sw.SweepResult(rows=rows, keys=("arm.tip_mass",), design="lqg", kind="monte_carlo",
+                            csv_path=tmp_path / "sweep.csv", wall_time_s=1.0, workers=1, scheduler="local",
+                            computed=12, compute_s=1.0, compute_cpu_s=1.0, engine_wall_s=1.0)
+    path = plot_sweep(result, tmp_path / "sweep.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # every panel's bars hold the 12 samples (settling time: all inf, no bar)
+    assert counts and all(c == 12 for c in counts), counts
 
 
 @pytest.mark.parametrize("design, referee", [("lqg", []), ("lqr", []), ("lqg", ["--nonlinear"])])
@@ -215,9 +291,12 @@ def test_stability_boundary_in_payload_matches_bisection(model, cluster, tmp_pat
     while hi - lo > 1e-6:
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if radius(mid) < 1 else (lo, mid)
-    spacing = masses[1] - masses[0]
     assert masses[k - 1] <= lo <= masses[k]
-    assert_allclose(masses[k] - masses[k - 1], spacing, rtol=1e-12)
+    # the grid is 0.4 + 0.1 j (closed form), and the rows' max |z| on either side of the boundary are those of
+    # the eigenvalues of the full-order loop built directly (another code path than closed_loop_verdict)
+    assert_allclose(masses, 0.4 + 0.1 * np.arange(9), rtol=1e-14)
+    for j in (k - 1, k):
+        assert_allclose(result.rows[j]["max_abs_z"], radius(masses[j]), rtol=1e-9)
 
 
 def test_monte_carlo_bit_for_bit_with_1_and_2_workers(capsys, model, cluster, tmp_path):
