@@ -35,7 +35,8 @@ import numpy as np
 import flexctrl as fc
 from flexctrl.closed_loop import simulate_closed_loop
 from flexctrl.workflows import verification_model
-from flexctrl.export import back_calculation, controller_matrices, export_c, saturated_step
+from flexctrl.control_law import back_calculation, controller_matrices, saturated_step
+from flexctrl.export import export_c
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 try:

@@ -544,6 +544,12 @@ def _sweep_samples(args: argparse.Namespace):
         raise RequestError("sweep --design plan: expected --time S or --min-time")
     if args.scheduler is not None and args.workers is not None:
         raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+    from .sweep_cluster import check_scheduler, check_workers  # before the model is loaded and the design made
+
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)
+    elif args.workers is not None:
+        check_workers(args.workers)
     return varies, kind
 
 
@@ -568,10 +574,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out)
     result = run_sweep(setup, samples, out, kind=kind, scheduler=args.scheduler, workers=args.workers,
                        resume=args.resume, batch_size=args.batch_size)
-    files = [result.csv_path, plot_sweep(result, out / "sweep.png")]
     summary = result.summary()
-    summary["files"] = [str(f) for f in files] + [str(out / "summary.json")]
-    write_text(out / "summary.json", json_dumps(summary, indent=1))
+    summary["files"] = [str(result.csv_path), str(out / "sweep.png"), str(out / "summary.json")]
+    # sweep.csv stays where it is (the resume point); the figure and summary are published whole
+    with StagedOutput(out, label="--out") as stage:
+        plot_sweep(result, stage / "sweep.png")
+        write_text(stage / "summary.json", json_dumps(summary, indent=1))
+        stage.publish()
     if args.json:
         print(json_dumps(summary))
         return 0
@@ -779,7 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, help="Monte Carlo samples")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--redesign", action="store_true", help="design on each perturbed model instead of once")
-    p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT or tls://HOST:PORT")
     p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
     p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")
     p.add_argument("--resume", action="store_true", help="keep the rows of DIR/sweep.csv, compute the missing ones")

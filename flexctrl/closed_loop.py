@@ -177,6 +177,7 @@ def simulate_closed_loop(
     progress: bool = False,
     nonlinear: bool = False,
     outputs: Sequence[str] = OUTPUTS,
+    anti_windup: np.ndarray | None = None,
 ) -> ClosedLoopResult:
     """Run a discrete controller in closed loop with the full FE model.
 
@@ -220,6 +221,10 @@ def simulate_closed_loop(
     outputs : sequence of str
         Names from :data:`flexctrl.OUTPUTS` to record in ``y`` (each costs a
         matrix product over every step and mode).
+    anti_windup : array_like, shape (n_xc,), optional
+        Back-calculation: after each sample the controller state moves by
+        ``anti_windup · (applied − command)`` (:func:`flexctrl.control_law.back_calculation`),
+        so an integrator does not wind up while the torque is saturated.
 
     Returns
     -------
@@ -241,6 +246,8 @@ def simulate_closed_loop(
     names = list(controller.input_labels)
     measured = [n for n in names if n != "target"]
     noise = _noise_levels(sensor_noise, measured)
+    if anti_windup is not None:
+        anti_windup = finite_array("anti_windup", anti_windup, shape=(controller.nstates,))
 
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
@@ -269,9 +276,11 @@ def simulate_closed_loop(
     y[:, 0] = prop.output()
     start = time.perf_counter()
     block = _block_length(n_s, n_sub, W.shape[0], modes.omega.size)
-    if energy or not prop.supports_blocks or not block:  # sample by sample
+    # anti-windup feeds the saturation back into the controller state: not the blocks' linear algebra
+    if energy or not prop.supports_blocks or not block or anti_windup is not None:  # sample by sample
         decide = _sample_decision(law, controller.nstates, target_idx, target, sens_idx, draws, ff,
-                                  ref if reference is not None else None, delay, torque_max, log, progress)
+                                  ref if reference is not None else None, delay, torque_max, log, progress,
+                                  anti_windup)
         ran = prop.run_held(n_s, n_sub, np.arange(n_out, W.shape[0]), decide, keep_states=energy)
         z_hist, free_hist, applied_hist = ran[:3]
         y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, n_sub)
@@ -381,7 +390,8 @@ class _SampleLog:
 
 def _sample_decision(law: np.ndarray, n_xc: int, target_idx: int | None, target: float, sens_idx: list[int],
                      draws: np.ndarray, ff: np.ndarray, ref: np.ndarray | None, delay: int,
-                     torque_max: float | None, log: _SampleLog, progress: bool) -> Callable[[int, np.ndarray], float]:
+                     torque_max: float | None, log: _SampleLog, progress: bool,
+                     anti_windup: np.ndarray | None = None) -> Callable[[int, np.ndarray], float]:
     """The controller as a ``decide(sample, reading) -> applied torque`` callback for :meth:`SampledPlant.run_held`."""
     state_and_input = np.zeros(law.shape[1])
     inp = state_and_input[n_xc:]
@@ -404,7 +414,10 @@ def _sample_decision(law: np.ndarray, n_xc: int, target_idx: int | None, target:
         commands[s] = command
         if progress and (s + 1) % step_report == 0:
             print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
-        return command if torque_max is None else min(max(command, -torque_max), torque_max)
+        applied = command if torque_max is None else min(max(command, -torque_max), torque_max)
+        if anti_windup is not None and applied != command:
+            state_and_input[:n_xc] += anti_windup * (applied - command)
+        return applied
 
     return decide
 

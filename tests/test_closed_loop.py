@@ -291,3 +291,32 @@ def test_block_loop_equals_the_sample_by_sample_loop(options):
     two = fc.simulate_closed_loop(fe, K, 0.45, 1e-4, outputs=["tip_position"], **kwargs)
     assert list(two.y) == ["tip_position"]
     assert_allclose(two.y["tip_position"], blocks.y["tip_position"], rtol=0, atol=1e-12)
+
+
+def test_back_calculation_in_the_loop_stops_the_windup():
+    # issue 22: LQR with integral action (integral = 1e3) and torque_max = 1 on a 0.5 rad move. Without
+    # anti-windup the integral winds up while the torque is saturated and the hub overshoots; with
+    # back-calculation (Astrom & Hagglund 2006, 3.5; flexctrl.control_law) the overshoot stays below 5 %
+    # (the issue's bound), and the engine's run equals control_law.saturated_step applied sample by sample
+    from flexctrl.control_law import back_calculation, controller_matrices, saturated_step
+
+    arm = fc.load_arm(fc.bundled_model())
+    fe = fc.assemble(dataclasses.replace(arm, elements=8))
+    spec = fc.ControlSpec(name="pi", design="lqr", integral=1e3, torque_max=1.0, target=0.5, t_end=6.0)
+    design = fc.design_controller(fe, spec)
+    K = design.controller
+    aw = back_calculation(K, 100.0, integral_gain=-design.regulator.K[0, -1])
+    runs = {name: fc.simulate_closed_loop(fe, K, spec.t_end, 1e-4, target=0.5, torque_max=1.0, anti_windup=a)
+            for name, a in (("wound", None), ("aw", aw))}
+    overshoot = {name: r.y["hub_angle"].max() / 0.5 - 1 for name, r in runs.items()}
+    assert overshoot["wound"] > 0.2 and overshoot["aw"] < 0.05
+    r = runs["aw"]
+    A, B, C, D = controller_matrices(K)
+    x = np.zeros(K.nstates)
+    applied = []
+    for s in range(r.t_sample.size):
+        u_in = np.append(r.measurements[:, s], 0.5) if "target" in K.input_labels else r.measurements[:, s]
+        x, torque, _ = saturated_step(A, B, C, D, x, u_in, 1.0, aw)
+        applied.append(torque)
+    n_sub = round(r.sample_time / r.dt)
+    assert_allclose(r.u[:-1:n_sub], applied, rtol=1e-9, atol=1e-12)

@@ -21,7 +21,8 @@ import flexctrl as fc
 from flexctrl.closed_loop import simulate_closed_loop
 from flexctrl.workflows import verification_model
 from flexctrl.errors import RequestError
-from flexctrl.export import back_calculation, controller_matrices, export_c, replay, saturated_step
+from flexctrl.control_law import back_calculation, controller_matrices, saturated_step
+from flexctrl.export import export_c, replay
 
 CC = shutil.which("cc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no system C compiler 'cc' on PATH")
