@@ -1,4 +1,4 @@
-"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``.
+"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``, ``export``.
 
 Exit status: 0 done; 1 a verdict the command reports as a failure (an
 unstable loop, an infeasible plan); 2 a refused request — a bad model file,
@@ -606,6 +606,38 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def export_spec(arm: Arm, name: str) -> ControlSpec:
+    """``export --design NAME``: the ``[control.NAME]`` table, or the defaults of ``lqr`` / ``lqg``."""
+    if name in arm.controls:
+        return arm.controls[name]
+    if name in ("lqr", "lqg"):
+        matching = [c for c in arm.controls.values() if c.design == name]
+        return matching[0] if matching else ControlSpec(name=name, design=name)
+    raise ModelFileError(f"{arm.source}: --design {name!r}: expected a [control.NAME] of this model "
+                         f"({', '.join(arm.controls) or 'none'}) or lqr / lqg")
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    arm = _load(args)
+    spec = export_spec(arm, args.design)
+    from .workflows import export_design
+
+    run = export_design(arm, spec, args.out, label="--out")
+    sensors = [n for n in run.design.controller.input_labels if n != "target"]
+    summary = {"name": spec.name, "design": spec.design, "sample_time_s": spec.sample_time,
+               "torque_max_nm": spec.torque_max, "n_states": run.design.controller.nstates,
+               "sensors": sensors, "samples": int(run.closed_loop.t_sample.size), "files": [str(f) for f in run.files]}
+    if args.json:
+        print(json_dumps(summary))
+        return 0
+    print(f"{spec.name}: {spec.design.upper()} at {1 / spec.sample_time:g} Hz, {summary['n_states']} states, "
+          f"y[] = {', '.join(sensors)}; |torque| <= {spec.torque_max:g} N m; test vectors from "
+          f"{summary['samples']} samples of the closed-loop move")
+    for f in run.files:
+        print(f"wrote {f}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .report import run_demo
 
@@ -647,7 +679,7 @@ class _Parser(argparse.ArgumentParser):
 
 #: Where a command's files go when ``--out`` is not given: the commands whose result *is* files write to
 #: ``flexctrl-COMMAND``; every other command writes files only when asked.
-FILE_COMMANDS = ("demo", "bode", "sweep")
+FILE_COMMANDS = ("demo", "bode", "sweep", "export")
 
 
 def _add_model(p: argparse.ArgumentParser, *, optional: bool = False) -> None:
@@ -799,6 +831,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shared(p, "elements", "json", "nonlinear", elements="override [mesh] elements of the nominal model",
                 nonlinear="run each move on the geometrically nonlinear arm (the verdict stays the linearised loop's)")
     _add_out(p, "sweep", "sweep.csv, sweep.png, summary.json")
+
+    p = _command(sub, "export", cmd_export, "write a design as dependency-free C99 for the real-time target")
+    _add_model(p)
+    p.add_argument("--design", required=True, metavar="NAME",
+                   help="the [control.NAME] to export (or lqr / lqg: the first of that design, else the defaults)")
+    _add_shared(p, "elements", "json")
+    _add_out(p, "export", "NAME.h, NAME.c, driver.c and test_vectors.csv")
 
     p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")
     _add_model(p)

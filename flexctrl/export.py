@@ -47,7 +47,7 @@ from .closed_loop import ClosedLoopResult
 from .control_law import back_calculation, controller_matrices, saturated_step
 from .errors import RequestError
 
-__all__ = ["export_c", "replay"]
+__all__ = ["check_c_name", "export_c", "replay"]
 
 
 _C_KEYWORDS = frozenset(
@@ -260,11 +260,23 @@ int main(int argc, char **argv)
 """
 
 
-def _check_name(name: str) -> str:
+def check_c_name(name: str, what: str = "name") -> str:
+    """Refuse a name that cannot name the exported files and C functions.
+
+    Parameters
+    ----------
+    name : str
+    what : str
+        How the message names it (``name``, or the spec's table).
+
+    Returns
+    -------
+    str
+    """
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,62}", name) \
             or name in _C_KEYWORDS or keyword.iskeyword(name):
-        raise RequestError(f"name = {name!r:.60}: expected a C identifier (letters, digits, '_', not first a digit, "
-                           "at most 63 characters, not a C keyword)")
+        raise RequestError(f"{what} = {name!r:.60}: expected a C identifier (letters, digits, '_', not first a "
+                           "digit, at most 63 characters, not a C keyword)")
     return name
 
 
@@ -289,7 +301,7 @@ def _test_readings(controller: control.StateSpace, test_run) -> tuple[np.ndarray
 
 def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, torque_max: float | None = None,
              anti_windup_gain: float | None = None, integral_gain: float | None = None,
-             test_run: ClosedLoopResult | np.ndarray | None = None) -> list[Path]:
+             test_run: ClosedLoopResult | np.ndarray | None = None, label: str = "out_dir") -> list[Path]:
     """Write the discrete controller as C99: ``NAME.h``, ``NAME.c``, ``driver.c`` and ``test_vectors.csv``.
 
     The folder is written whole or not at all (staged beside ``out_dir``, then renamed).
@@ -315,13 +327,15 @@ def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, 
         (run without ``reference`` and ``feedforward``), or rows ``[*sensors, target]``; default
         1000 seeded random readings.  Its ``torque`` column is :func:`replay` of them (with the
         saturation and anti-windup): what the C driver must reproduce.
+    label : str
+        How an error names ``out_dir`` (``--out`` from the command line).
 
     Returns
     -------
     list of Path
         ``NAME.h``, ``NAME.c``, ``driver.c``, ``test_vectors.csv`` in ``out_dir``.
     """
-    name = _check_name(name)
+    name = check_c_name(name)
     controller_matrices(controller)
     if torque_max is not None:
         torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
@@ -337,7 +351,7 @@ def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, 
         ",".join(format(float(v), ".17g") for v in row) + "\n" for row in table)
     files = {f"{name}.h": _header(name, controller, torque_max, aw), f"{name}.c": _source(name, controller, torque_max, aw),
              "driver.c": _driver(name), "test_vectors.csv": csv}
-    with StagedOutput(out_dir, label="out_dir") as stage:
+    with StagedOutput(out_dir, label=label) as stage:
         for fname, text in files.items():
             (stage / fname).write_text(text)
         stage.publish()

@@ -26,6 +26,7 @@ import numpy as np
 
 from ._validate import expect_type
 from .closed_loop import ClosedLoopResult, simulate_closed_loop
+from .control_law import back_calculation
 from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .errors import RequestError
 from .fe import OUTPUTS, FEModel, assemble
@@ -43,7 +44,9 @@ from .torque import TorqueProfile
 __all__ = [
     "MoveComparison",
     "PlanRun",
+    "ExportRun",
     "compare_move",
+    "export_design",
     "default_spec",
     "payload_error",
     "plan_and_replay",
@@ -52,6 +55,14 @@ __all__ = [
     "verification_model",
     "verify_move",
 ]
+
+def _anti_windup(design: Design) -> np.ndarray | None:
+    """The back-calculation vector the spec asks for (``anti_windup``, a tracking rate [1/s]), on integral action."""
+    rate = getattr(design.spec, "anti_windup", None)
+    if rate is None or not design.regulator.integral:
+        return None
+    return back_calculation(design.controller, rate, integral_gain=-design.regulator.K[0, -1])
+
 
 def default_spec(arm: Arm, design: str) -> ControlSpec:
     """The spec a design starts from: the model file's first ``[control.NAME]`` of that design, else the defaults.
@@ -181,7 +192,8 @@ def _residual_window(spec: ControlSpec) -> float:
 
 
 def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, modes: ModalResult | None = None,
-                progress: bool = False, nonlinear: bool = False) -> tuple[ClosedLoopResult, dict[str, float]]:
+                progress: bool = False, nonlinear: bool = False,
+                anti_windup: np.ndarray | None = None) -> tuple[ClosedLoopResult, dict[str, float]]:
     """Run the move of ``spec`` with a given controller on the full model ``fe``, and measure it.
 
     The controller need not have been designed on ``fe``: this is the
@@ -202,6 +214,8 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
     progress : bool
     nonlinear : bool
         Run it on the geometrically nonlinear arm.
+    anti_windup : ndarray, shape (n_xc,), optional
+        Back-calculation vector of the controller (:func:`flexctrl.simulate_closed_loop`).
 
     Returns
     -------
@@ -216,7 +230,7 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
                          f"({', '.join(measured)}): expected one, or one per sensor")
     closed = simulate_closed_loop(fe, controller, spec.t_end, spec.dt, target=spec.target,
                                   torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
-                                  modes=modes, progress=progress, nonlinear=nonlinear)
+                                  modes=modes, progress=progress, nonlinear=nonlinear, anti_windup=anti_windup)
     return closed, move_metrics(closed.t, closed.y, closed.u, spec.target, fe.arm.length, _residual_window(spec))
 
 
@@ -269,7 +283,9 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
-    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress, nonlinear=nonlinear)
+    anti_windup = _anti_windup(design)
+    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress, nonlinear=nonlinear,
+                                         anti_windup=anti_windup)
     # staying put (target 0): the open-loop comparison is no torque at all
     bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
             else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
@@ -277,7 +293,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     if nonlinear:
         open_ = simulate_nonlinear(fe, bang, spec.t_end, spec.dt, progress=progress)
         chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
-        linear_loop, _ = verify_move(fe, design.controller, spec, modes)
+        linear_loop, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
         linearity = MappingProxyType({
             "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
             "open_loop": open_.linearity})
@@ -562,3 +578,57 @@ def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResu
     replay = replay_moves(fe, plan, angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes, modes=modes,
                           dt=dt, nonlinear=nonlinear)
     return PlanRun(plan, replay, runs)
+
+
+@dataclass(frozen=True, eq=False)
+class ExportRun:
+    """A design written as C for the real-time target (:func:`export_design`).
+
+    Attributes
+    ----------
+    design : Design
+    closed_loop : ClosedLoopResult
+        The spec's move on the full model, whose readings are the test vectors.
+    files : list of Path
+        ``NAME.h``, ``NAME.c``, ``driver.c``, ``test_vectors.csv``.
+    """
+
+    design: Design
+    closed_loop: ClosedLoopResult
+    files: list
+
+
+def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") -> ExportRun:
+    """Design the spec's controller on its verification mesh and write it as C99 with its test vectors.
+
+    The test vectors are the readings of the spec's move in closed loop on
+    the full FE model (:func:`verify_move`, with the spec's saturation and
+    anti-windup), and the torque the exported code must return for them.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+        Its ``name`` names the C files and functions (a C identifier).
+    out : str
+        Folder, written whole or not at all.
+    label : str
+        How an error names ``out``.
+
+    Returns
+    -------
+    ExportRun
+    """
+    from .export import check_c_name, export_c  # the C writer only when something is exported
+
+    check_c_name(spec.name, what=f"[control.{spec.name}]")
+    fe = verification_model(arm, spec)
+    modes = modal_analysis(fe, method="dense")
+    design = design_controller(fe, spec, modes)
+    anti_windup = _anti_windup(design)
+    closed, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
+    files = export_c(design.controller, spec.name, out, torque_max=spec.torque_max,
+                     anti_windup_gain=getattr(spec, "anti_windup", None),
+                     integral_gain=-design.regulator.K[0, -1] if design.regulator.integral else None,
+                     test_run=closed, label=label)
+    return ExportRun(design, closed, files)
