@@ -1,4 +1,11 @@
-"""Atomic file output and strict JSON: a failed run leaves no half-written result, no NaN leaves as JSON."""
+"""Files in and out: bounded reads of what a model names, atomic output, strict JSON.
+
+Input: a model file and the data files it names are read only if they are
+regular files of bounded size, opened without blocking (a FIFO or a device is
+refused before it is opened), and a data file only from inside the model's own
+folder (no absolute path, no ``..`` or symbolic link leading out of it).
+Output: a failed run leaves no half-written result, and no NaN leaves as JSON.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -13,7 +21,148 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["StagedOutput", "atomic_write", "json_dumps", "strict_json", "write_csv", "write_text"]
+from .errors import RequestError
+
+__all__ = ["RefusedFile", "StagedOutput", "atomic_write", "json_dumps", "read_confined_file", "read_regular_file",
+           "strict_json", "write_csv", "write_text"]
+
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+_DIRECTORY = getattr(os, "O_DIRECTORY", 0)
+_BY_FOLDER = _NOFOLLOW != 0 and os.open in os.supports_dir_fd and os.stat in os.supports_dir_fd
+
+
+class RefusedFile(RequestError):
+    """A file that is not read: not a regular file, too large, or outside the folder it must be in (the reason).
+
+    ``too_large`` is true when the file was refused for its size alone.
+    """
+
+    def __init__(self, reason: str, *, too_large: bool = False) -> None:
+        super().__init__(reason)
+        self.too_large = too_large
+
+
+def _size(n: int) -> str:
+    for unit, size in (("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n} B"
+
+
+def _check_regular(info: os.stat_result, limit: int) -> None:
+    mode = info.st_mode
+    if not stat.S_ISREG(mode):
+        kinds = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                 (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link"))
+        kind = next((name for test, name in kinds if test(mode)), "a special file")
+        raise RefusedFile(f"is {kind}: expected a regular file")
+    if info.st_size > limit:
+        raise RefusedFile(f"is {_size(info.st_size)}: expected at most {_size(limit)}", too_large=True)
+
+
+def read_regular_file(path: str | os.PathLike, limit: int, *, dir_fd: int | None = None,
+                      follow: bool = True) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes; anything else is refused before it is read.
+
+    The file is ``stat``-ed before it is opened, so a FIFO is never opened (opening one blocks until a
+    writer comes) and a device never streams; it is opened non-blocking and checked again on the open
+    descriptor (the same file, still regular), and at most ``limit + 1`` bytes are read.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file (relative to ``dir_fd`` if given).
+    limit : int
+        Largest size [bytes].
+    dir_fd : int, optional
+        An open folder ``path`` is relative to.
+    follow : bool
+        Follow a symbolic link as the last component (False: refuse it).
+
+    Returns
+    -------
+    bytes
+
+    Raises
+    ------
+    RefusedFile
+        Not a regular file, or larger than ``limit``.
+    OSError
+        Missing, unreadable.
+    """
+    before = os.stat(path, dir_fd=dir_fd, follow_symlinks=follow)
+    _check_regular(before, limit)
+    fd = os.open(path, os.O_RDONLY | _NONBLOCK | _CLOEXEC | (0 if follow else _NOFOLLOW), dir_fd=dir_fd)
+    try:
+        opened = os.fstat(fd)
+        _check_regular(opened, limit)
+        if (opened.st_dev, opened.st_ino) != (before.st_dev, before.st_ino):
+            raise RefusedFile("was replaced while it was opened")
+        chunks, size = [], 0
+        while chunk := os.read(fd, min(2**20, limit + 1 - size)):
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > limit:
+                raise RefusedFile(f"grew beyond {_size(limit)} while it was read", too_large=True)
+    finally:
+        os.close(fd)
+    return b"".join(chunks)
+
+
+def read_confined_file(folder: str | os.PathLike, name: str, limit: int) -> tuple[Path, bytes]:
+    """Read the regular file ``name`` names inside ``folder``, and nothing outside it.
+
+    ``name`` must be relative; it is resolved (``..`` and symbolic links) and must stay inside the
+    resolved ``folder``.  The file is then opened one folder at a time from ``folder`` without following
+    any link (``O_NOFOLLOW`` with ``dir_fd``), so a link swapped in after the check cannot lead out.
+
+    Parameters
+    ----------
+    folder : str or path-like
+        The folder the file must be in (a model file's folder).
+    name : str
+        Path relative to ``folder``.
+    limit : int
+        Largest size [bytes].
+
+    Returns
+    -------
+    path : Path
+        The resolved file.
+    data : bytes
+
+    Raises
+    ------
+    RefusedFile
+        An absolute path, a path leading outside ``folder``, not a regular file, or too large.
+    OSError
+        Missing, unreadable.
+    """
+    if not name or "\x00" in name:
+        raise RefusedFile("expected a file name")
+    if os.path.isabs(name) or Path(name).drive:
+        raise RefusedFile("is an absolute path: expected a file in the model's folder, named relative to it")
+    root = Path(os.path.realpath(folder))
+    target = Path(os.path.realpath(root / name))
+    try:
+        parts = target.relative_to(root).parts
+    except ValueError:
+        raise RefusedFile(f"leads outside the model's folder {root}: expected a file inside it") from None
+    if not parts:
+        raise RefusedFile("is a folder: expected a regular file")
+    if not _BY_FOLDER:
+        return target, read_regular_file(target, limit)
+    here = os.open(root, os.O_RDONLY | _DIRECTORY | _CLOEXEC)
+    try:
+        for part in parts[:-1]:
+            inner = os.open(part, os.O_RDONLY | _DIRECTORY | _NOFOLLOW | _CLOEXEC, dir_fd=here)
+            os.close(here)
+            here = inner
+        return target, read_regular_file(parts[-1], limit, dir_fd=here, follow=False)
+    finally:
+        os.close(here)
 
 
 def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:

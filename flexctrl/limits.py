@@ -16,11 +16,16 @@ from .errors import RequestError
 
 __all__ = [
     "PLAN_TORQUE_MAX",
+    "MAX_DATA_BYTES",
     "MAX_ELEMENTS",
     "MAX_INTERVALS",
+    "MAX_MODEL_BYTES",
+    "MAX_NAME_CHARS",
+    "MAX_NESTING",
     "MAX_OUTPUT_BYTES",
     "MAX_QUADRATURE",
     "MAX_STEPS",
+    "MAX_STRING_CHARS",
     "MIN_QUADRATURE",
     "ROUNDOFF_ELEMENTS",
     "check_elements",
@@ -51,6 +56,21 @@ MAX_QUADRATURE = 32
 
 MAX_INTERVALS = 5_000
 """Largest number of held-torque intervals of a plan (IPOPT's problem grows with it)."""
+
+MAX_MODEL_BYTES = 2**18
+"""Largest model file [bytes]: the bundled ones are under 4 KiB; tomllib parses 256 KiB in 0.1-0.6 s."""
+
+MAX_DATA_BYTES = 16 * 2**20
+"""Largest total of the data files (torque tables) one model file names [bytes]: about 10⁶ rows, parsed in ~1 s."""
+
+MAX_NAME_CHARS = 200
+"""Longest name (``[arm] name``, a table key such as ``[scenario.NAME]``) [characters]: names become plot titles and file labels."""
+
+MAX_STRING_CHARS = 4096
+"""Longest other string of a model file (a data file's path: Linux's PATH_MAX) [characters]."""
+
+MAX_NESTING = 8
+"""Deepest nesting of tables and arrays in a model file (the format itself needs 3: ``[control.NAME] roll_off``)."""
 
 
 def _bytes(n: float) -> str:
