@@ -45,6 +45,9 @@ from __future__ import annotations
 import csv
 import importlib.resources
 import math
+import os
+import re
+import sys
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -52,10 +55,14 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from ._validate import expect_type
-from .limits import MAX_QUADRATURE, MIN_QUADRATURE, check_elements, check_steps
-from .torque import PROFILES, TorqueProfile
+import numpy as np
+
+from ._io import RefusedFile, read_confined_file, read_regular_file
+from ._validate import expect_type, positive_number, whole_number
 from .errors import RequestError
+from .limits import (MAX_DATA_BYTES, MAX_MODEL_BYTES, MAX_NAME_CHARS, MAX_NESTING, MAX_QUADRATURE, MAX_STRING_CHARS,
+                     MIN_QUADRATURE, check_elements, check_steps)
+from .torque import PROFILES, TorqueProfile
 
 __all__ = [
     "FRAMES",
@@ -82,29 +89,65 @@ class ModelFileError(RequestError):
     """A model file (or a model parameter) that cannot be used, with the reason."""
 
 
-def _number(where: str, key: str, value: Any, *, minimum: float = 0.0, strict: bool = True) -> float:
-    """Check one scalar parameter; ``where`` says which file/table it came from."""
-    relation = ">" if strict else ">="
-    expected = f"a finite number {relation} {minimum:g}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ModelFileError(f"{where}{key} = {value!r}: expected {expected}")
-    value = float(value)
-    if not math.isfinite(value) or value < minimum or (strict and value == minimum):
-        raise ModelFileError(f"{where}{key} = {value!r}: expected {expected}")
-    return value
+def _show(value: Any, width: int = 80) -> str:
+    """``repr(value)``, cut to ``width`` characters: a message stays one short line whatever the file held."""
+    text = repr(value)
+    return text if len(text) <= width else f"{text[:width - 3]}..."
+
+
+def _file_key(check: Any, *args: Any, **kwargs: Any) -> Any:
+    """A :mod:`._validate` check whose refusal is a :class:`ModelFileError` (same message)."""
+    try:
+        return check(*args, **kwargs)
+    except ModelFileError:
+        raise
+    except RequestError as exc:
+        raise ModelFileError(str(exc)) from None
+
+
+def _as_float(where: str, key: str, value: Any, expected: str) -> Any:
+    """A Python or numpy integer or float as a float (a bool, or any other type, is returned as it is)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return value
+    try:
+        return float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        raise ModelFileError(f"{where}{key} = an integer of {len(str(abs(int(value))))} digits: "
+                             f"expected {expected}") from None
+
+
+def _number(where: str, key: str, value: Any, *, strict: bool = True) -> float:
+    """Check one scalar parameter (> 0, or >= 0 if not ``strict``); ``where`` says which file/table it came from."""
+    expected = f"a finite number {'>' if strict else '>='} 0"
+    value = _as_float(where, key, value, expected)
+    return _file_key(positive_number, f"{where}{key}", value, what=expected, allow_zero=not strict)
+
+
+def _finite(where: str, key: str, value: Any, expected: str) -> float:
+    """A finite real number of any sign (bool refused, numpy numbers accepted)."""
+    number = _as_float(where, key, value, expected)
+    if not isinstance(number, float) or not math.isfinite(number):
+        raise ModelFileError(f"{where}{key} = {_show(number)}: expected {expected}")
+    return number
 
 
 def _quadrature(where: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not MIN_QUADRATURE <= value <= MAX_QUADRATURE:
-        raise ModelFileError(
-            f"{where}mass_quadrature = {value!r}: expected an integer from {MIN_QUADRATURE} (fewer Gauss points "
-            f"under-integrate the degree-6 Hermite mass) to {MAX_QUADRATURE} (more add nothing)")
-    return value
+    return _file_key(whole_number, f"{where}mass_quadrature", value, MIN_QUADRATURE, MAX_QUADRATURE,
+                     what=f"an integer from {MIN_QUADRATURE} (fewer Gauss points under-integrate the degree-6 "
+                          f"Hermite mass) to {MAX_QUADRATURE} (more add nothing)")
 
 
 def _integer(where: str, key: str, value: Any, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ModelFileError(f"{where}{key} = {value!r}: expected an integer >= {minimum}")
+    return _file_key(whole_number, f"{where}{key}", value, minimum, what=f"an integer >= {minimum}")
+
+
+def _name(where: str, key: str, value: Any) -> str:
+    """A name (of the arm, a scenario, a control spec): a string of at most :data:`MAX_NAME_CHARS` characters."""
+    if not isinstance(value, str):
+        raise ModelFileError(f"{where}{key} = {_show(value)}: expected a string")
+    if len(value) > MAX_NAME_CHARS:
+        raise ModelFileError(f"{where}{key} = {_show(value, 40)} ({len(value)} characters): expected a name of "
+                             f"at most {MAX_NAME_CHARS} characters")
     return value
 
 
@@ -206,6 +249,9 @@ class Scenario:
     t_end: float
     dt: float
 
+    def __post_init__(self) -> None:
+        _name(f"[scenario.{_show(self.name, 40)}] ", "name", self.name)
+
 
 @dataclass(frozen=True)
 class ControlSpec:
@@ -280,16 +326,15 @@ class ControlSpec:
     verify_elements: int | None = None
 
     def __post_init__(self) -> None:
+        _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
         where = f"[control.{self.name}] "
         if self.design not in ("lqr", "lqg"):
-            raise ModelFileError(f"{where}design = {self.design!r}: expected 'lqr' or 'lqg'")
+            raise ModelFileError(f"{where}design = {_show(self.design)}: expected 'lqr' or 'lqg'")
         if self.n_modes is not None:
-            _integer(where, "n_modes", self.n_modes, minimum=1)
+            object.__setattr__(self, "n_modes", _integer(where, "n_modes", self.n_modes, minimum=1))
         for key in ("sample_time", "t_end", "dt", "torque_max", "process_noise"):
             object.__setattr__(self, key, _number(where, key, getattr(self, key)))
-        if isinstance(self.target, bool) or not isinstance(self.target, (int, float)) or not math.isfinite(self.target):
-            raise ModelFileError(f"{where}target = {self.target!r}: expected a finite angle [rad]")
-        object.__setattr__(self, "target", float(self.target))
+        object.__setattr__(self, "target", _finite(where, "target", self.target, "a finite angle [rad]"))
         if self.dt > self.sample_time:
             raise ModelFileError(f"{where}dt = {self.dt!r}: expected dt <= sample_time = {self.sample_time!r}")
         if self.sample_time > self.t_end:
@@ -303,13 +348,13 @@ class ControlSpec:
         for key in ("sensor_noise",):
             object.__setattr__(self, key, tuple(_number(where, key, v) for v in getattr(self, key)))
         object.__setattr__(self, "noise_std", tuple(_number(where, "noise_std", v, strict=False) for v in self.noise_std))
-        _integer(where, "delay", self.delay, minimum=0)
-        _integer(where, "seed", self.seed, minimum=0)
+        object.__setattr__(self, "delay", _integer(where, "delay", self.delay, minimum=0))
+        object.__setattr__(self, "seed", _integer(where, "seed", self.seed, minimum=0))
         known = {"tip_position", "hub_angle", "tip_deflection", "modal_energy", "rigid_rate", "torque"}
         for key, value in self.weights.items():
             if key not in known:
                 raise ModelFileError(f"{where}weights: unknown key {key!r}: expected one of {', '.join(sorted(known))}")
-            _number(where, f"weights.{key}", value, strict=key == "torque")
+            _number(where, f"weights.{key}", value, strict=key == "torque")  # checked, stored as given
         object.__setattr__(self, "weights", MappingProxyType(dict(self.weights)))
         object.__setattr__(self, "sensors", tuple(self.sensors))
         self._check_spillover_options(where)
@@ -317,21 +362,21 @@ class ControlSpec:
     def _check_spillover_options(self, where: str) -> None:
         """``roll_off``, ``truncation_noise``, ``residual_modes`` (LQG only) and ``verify_elements``."""
         if self.verify_elements is not None:
-            _integer(where, "verify_elements", self.verify_elements, minimum=1)
-        _integer(where, "residual_modes", self.residual_modes, minimum=0)
+            object.__setattr__(self, "verify_elements", _integer(where, "verify_elements", self.verify_elements,
+                                                                 minimum=1))
+        object.__setattr__(self, "residual_modes", _integer(where, "residual_modes", self.residual_modes, minimum=0))
         if self.truncation_noise is not None:
             object.__setattr__(self, "truncation_noise", _number(where, "truncation_noise", self.truncation_noise))
         if self.roll_off is not None:
             if not isinstance(self.roll_off, Mapping):
-                raise ModelFileError(f"{where}roll_off = {self.roll_off!r}: expected an inline table "
+                raise ModelFileError(f"{where}roll_off = {_show(self.roll_off)}: expected an inline table "
                                      "{ frequency = RAD_S, order = N }")
             unknown = sorted(set(self.roll_off) - {"frequency", "order"})
             if unknown:
                 raise ModelFileError(f"{where}roll_off: unknown key {unknown[0]!r}: expected frequency, order")
             frequency = _number(where, "roll_off.frequency", self.roll_off.get("frequency"))
-            order = self.roll_off.get("order", 2)
-            if isinstance(order, bool) or not isinstance(order, int) or not 1 <= order <= 8:
-                raise ModelFileError(f"{where}roll_off.order = {order!r}: expected an integer from 1 to 8")
+            order = _file_key(whole_number, f"{where}roll_off.order", self.roll_off.get("order", 2), 1, 8,
+                              what="an integer from 1 to 8")
             nyquist = math.pi / self.sample_time
             if frequency >= nyquist:
                 raise ModelFileError(f"{where}roll_off.frequency = {frequency!r}: expected below the Nyquist "
@@ -340,7 +385,7 @@ class ControlSpec:
         if self.design == "lqr":
             for key, off in (("roll_off", None), ("truncation_noise", None), ("residual_modes", 0)):
                 if getattr(self, key) != off:
-                    raise ModelFileError(f"{where}{key} = {getattr(self, key)!r}: only for design = 'lqg' "
+                    raise ModelFileError(f"{where}{key} = {_show(getattr(self, key))}: only for design = 'lqg' "
                                          "(state feedback has no filter or observer to shape)")
 
 
@@ -392,18 +437,20 @@ class Arm:
     source: str = ""
 
     def __post_init__(self) -> None:
+        _name("[arm] ", "name", self.name)
         if not self.segments:
             raise ModelFileError("arm segments = (): expected at least one segment")
         for key in ("hub_inertia", "tip_mass", "tip_inertia"):
             object.__setattr__(self, key, _number("[arm] ", key, getattr(self, key), strict=False))
-        _integer("[mesh] ", "elements", self.elements, minimum=len(self.segments))
+        object.__setattr__(self, "elements", _integer("[mesh] ", "elements", self.elements,
+                                                      minimum=len(self.segments)))
         try:
             check_elements(self.elements, name="[mesh] elements", warn=False)
         except ValueError as exc:
             raise ModelFileError(str(exc)) from None
-        _quadrature("[mesh] ", self.mass_quadrature)
+        object.__setattr__(self, "mass_quadrature", _quadrature("[mesh] ", self.mass_quadrature))
         if self.frame not in FRAMES:
-            raise ModelFileError(f"[mesh] frame = {self.frame!r}: expected one of {', '.join(FRAMES)}")
+            raise ModelFileError(f"[mesh] frame = {_show(self.frame)}: expected one of {', '.join(FRAMES)}")
         object.__setattr__(self, "segments", tuple(self.segments))
         self._check_scales()
         object.__setattr__(self, "scenarios", MappingProxyType(dict(self.scenarios)))
@@ -549,60 +596,165 @@ def _table(path: str, data: Mapping[str, Any], key: str, *, required: bool) -> d
             raise ModelFileError(f"{path}: missing table [{key}]")
         return {}
     if not isinstance(value, dict):
-        raise ModelFileError(f"{path}: {key} = {value!r}: expected a table [{key}]")
+        raise ModelFileError(f"{path}: {key} = {_show(value)}: expected a table [{key}]")
     return value
 
 
-def _read_torque_table(path: Path, where: str, name: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    if not isinstance(name, str):
-        raise ModelFileError(f"{where}torque.file = {name!r}: expected a CSV file name")
-    csv_path = (path.parent / name) if not Path(name).is_absolute() else Path(name)
+# -- reading: the model file, its structure, the data files it names -----------
+
+def _read_text(path: Path) -> str:
+    """The model file's text: a regular file of at most :data:`MAX_MODEL_BYTES`, UTF-8."""
     try:
-        text = csv_path.read_text(encoding="utf-8")
+        raw = read_regular_file(path, MAX_MODEL_BYTES)
+    except RefusedFile as exc:
+        raise ModelFileError(f"{path}: model file {exc}") from None
     except OSError as exc:
-        raise ModelFileError(f"{where}torque.file = {name!r}: cannot read {csv_path}: {exc.strerror}") from None
+        raise ModelFileError(f"{path}: cannot read model file: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ModelFileError(f"{where}torque.file = {name!r}: {csv_path} is not a text (UTF-8) CSV file: "
-                             f"undecodable byte at offset {exc.start}") from None
+        raise ModelFileError(f"{path}: not a text (UTF-8) TOML file: undecodable byte at offset {exc.start}") from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")  # universal newlines, as text mode reads them
+
+
+#: Dotted keys of more parts than this are refused before tomllib sees them (it parses an n-part key in O(n^2)
+#: time: 4000 parts take a second, the parts a model-file-sized key can hold, hours); the format needs 3.
+MAX_KEY_PARTS = 32
+
+# MAX_KEY_PARTS + 1 key parts (bare or quoted, on one line) joined by dots; the look-behind starts a try only
+# at the first character of a part, and the possessive quantifiers never backtrack, so the search is linear
+_DOTTED_KEY = re.compile(r"""(?<![\w"'.-])(?:(?:[A-Za-z0-9_-]++|"[^"\n]*+"|'[^'\n]*+')[ \t]*+\.[ \t]*+){%d}"""
+                         % MAX_KEY_PARTS)
+
+
+def _parse(path: Path, text: str) -> dict[str, Any]:
+    """The TOML document, refused whole if it is not TOML or nests deeper than any model needs."""
+    long_key = _DOTTED_KEY.search(text)
+    if long_key:
+        line = text.count("\n", 0, long_key.start()) + 1
+        raise ModelFileError(f"{path}: line {line}: a dotted key of more than {MAX_KEY_PARTS} parts: expected at "
+                             f"most {MAX_KEY_PARTS} (a model file needs 3)")
+    try:
+        data = tomllib.loads(text)
+    except RecursionError:  # tomllib recurses once per nested array or inline table
+        raise ModelFileError(f"{path}: not a valid TOML file: nested too deeply to parse (a model file needs "
+                             f"at most {MAX_NESTING} levels of tables and arrays)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelFileError(f"{path}: not a valid TOML file: {exc}") from None
+    except ValueError:  # int() refuses a literal of more than sys.get_int_max_str_digits() digits
+        raise ModelFileError(f"{path}: not a valid TOML file: an integer of more than "
+                             f"{sys.get_int_max_str_digits()} digits") from None
+    _check_structure(path, data)
+    return data
+
+
+def _check_structure(path: Path, data: dict[str, Any]) -> None:
+    """Bound what the rest of the loader (and every message that shows a value) can meet, without recursing.
+
+    Tables and arrays nest at most :data:`MAX_NESTING` deep, keys (the names of scenarios and
+    control specs among them) are printable and at most :data:`MAX_NAME_CHARS` long, strings at
+    most :data:`MAX_STRING_CHARS`.
+    """
+    stack: list[tuple[tuple[str, ...], Any]] = [((), data)]
+    while stack:
+        keys, value = stack.pop()
+        dotted = ".".join(keys[:4]) + (".(...)" if len(keys) > 4 else "")
+        if isinstance(value, str) and len(value) > MAX_STRING_CHARS:
+            raise ModelFileError(f"{path}: {dotted} = {_show(value, 40)} ({len(value)} characters): expected a "
+                                 f"string of at most {MAX_STRING_CHARS} characters")
+        if not isinstance(value, (dict, list)):
+            continue
+        if len(keys) > MAX_NESTING:
+            raise ModelFileError(f"{path}: {dotted} is nested {len(keys)} tables or arrays deep: expected at most "
+                                 f"{MAX_NESTING} (a model file needs 3)")
+        if isinstance(value, list):
+            stack.extend((keys + (f"#{i + 1}",), item) for i, item in enumerate(value))
+            continue
+        for key, item in value.items():
+            if len(key) > MAX_NAME_CHARS or not key.isprintable():
+                problem = "" if key.isprintable() else "control characters, "
+                raise ModelFileError(
+                    f"{path}: {dotted + '.' if keys else ''}{_show(key, 40)} ({problem}{len(key)} characters): "
+                    f"expected a key of at most {MAX_NAME_CHARS} printable characters")
+            stack.append((keys + (key,), item))
+
+
+class _DataBudget:
+    """What is left of the :data:`MAX_DATA_BYTES` the data files of one model file may add up to."""
+
+    def __init__(self) -> None:
+        self.left = MAX_DATA_BYTES
+
+
+def _read_torque_table(path: Path, where: str, name: Any,
+                       budget: _DataBudget) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Times [s] and torques [N m] of a CSV file in the model's folder; a message never shows what it holds."""
+    if not isinstance(name, str):
+        raise ModelFileError(f"{where}torque.file = {_show(name)}: expected a CSV file name")
+    key = f"{where}torque.file = {_show(name, 120)}"
+    folder = Path(os.path.realpath(path)).parent
+    try:
+        _, raw = read_confined_file(folder, name, budget.left)
+    except RefusedFile as exc:
+        share = (f" (what is left of the {_mib(MAX_DATA_BYTES)} all data files of one model may add up to)"
+                 if exc.too_large and budget.left < MAX_DATA_BYTES else "")
+        raise ModelFileError(f"{key}: {exc}{share}") from None
+    except OSError as exc:
+        raise ModelFileError(f"{key}: cannot read {folder / name}: {exc.strerror or exc}") from None
+    budget.left -= len(raw)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ModelFileError(f"{key}: not a text (UTF-8) CSV file: undecodable byte at offset {exc.start}"
+                             ) from None
     times: list[float] = []
     values: list[float] = []
-    for row_no, row in enumerate(csv.reader(text.splitlines()), start=1):
-        if not row or all(not cell.strip() for cell in row) or row[0].lstrip().startswith("#"):
-            continue
-        try:
-            t_k, u_k = (float(cell) for cell in row)
-        except ValueError:
-            if not times:  # a header row
+    row_no = 0
+    try:
+        for row_no, row in enumerate(csv.reader(text.splitlines()), start=1):
+            if not row or all(not cell.strip() for cell in row) or row[0].lstrip().startswith("#"):
                 continue
-            raise ModelFileError(
-                f"{csv_path}: row {row_no} = {row!r}: expected two numbers, time [s] and torque [N m]"
-            ) from None
-        times.append(t_k)
-        values.append(u_k)
+            try:
+                t_k, u_k = (float(cell) for cell in row)
+            except ValueError:
+                if not times:  # a header row
+                    continue
+                raise ModelFileError(f"{key}: row {row_no}: expected two numbers, time [s] and torque [N m]"
+                                     ) from None
+            times.append(t_k)
+            values.append(u_k)
+    except csv.Error as exc:  # a NUL byte, a field beyond csv's field size limit
+        raise ModelFileError(f"{key}: row {row_no + 1}: not a CSV row ({exc})") from None
     return tuple(times), tuple(values)
 
 
-def _scenario(path: Path, name: str, table: Any) -> Scenario:
+def _mib(n: int) -> str:
+    return f"{n / 2**20:g} MiB"
+
+
+# -- the tables ------------------------------------------------------------------
+
+def _scenario(path: Path, name: str, table: Any, budget: _DataBudget) -> Scenario:
     where = f"{path}: [scenario.{name}] "
     if not isinstance(table, dict):
         raise ModelFileError(f"{where}expected a table")
     _check_keys(where, table, _SCENARIO_KEYS, _SCENARIO_KEYS)
     torque = table["torque"]
     if not isinstance(torque, dict):
-        raise ModelFileError(f"{where}torque = {torque!r}: expected an inline table {{ profile = ... }}")
+        raise ModelFileError(f"{where}torque = {_show(torque)}: expected an inline table {{ profile = ... }}")
     profile = torque.get("profile")
     if profile not in PROFILES:
-        raise ModelFileError(f"{where}torque.profile = {profile!r}: expected one of {', '.join(PROFILES)}")
+        raise ModelFileError(f"{where}torque.profile = {_show(profile)}: expected one of {', '.join(PROFILES)}")
     _check_keys(f"{where}torque: ", torque, _TORQUE_KEYS[profile], _TORQUE_KEYS[profile])
     try:
         if profile == "table":
-            times, values = _read_torque_table(path, where, torque["file"])
+            times, values = _read_torque_table(path, where, torque["file"], budget)
             profile_obj = TorqueProfile("table", times=times, values=values)
         else:
             kwargs = {k: v for k, v in torque.items() if k != "profile"}
             for k, v in kwargs.items():
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
-                    raise RequestError(f"torque {k} = {v!r}: expected a number")
+                    raise RequestError(f"torque {k} = {_show(v)}: expected a number")
             profile_obj = TorqueProfile(profile, **kwargs)
     except ModelFileError:
         raise
@@ -631,26 +783,127 @@ def _control(path: Path, name: str, table: Any) -> ControlSpec:
             if isinstance(value, (str, int, float)) and not isinstance(value, bool):
                 value = [value]
             if not isinstance(value, list):
-                raise ModelFileError(f"{where}{key} = {value!r}: expected a value or a list")
+                raise ModelFileError(f"{where}{key} = {_show(value)}: expected a value or a list")
             kwargs[key] = tuple(value)
     if "weights" in kwargs and not isinstance(kwargs["weights"], dict):
-        raise ModelFileError(f"{where}weights = {kwargs['weights']!r}: expected an inline table {{ tip_position = ... }}")
+        raise ModelFileError(f"{where}weights = {_show(kwargs['weights'])}: expected an inline table "
+                             "{ tip_position = ... }")
     if "weights" in kwargs:
         kwargs["weights"] = {"torque": 1.0, **kwargs["weights"]}
     for key in ("design",):
         if key in kwargs and not isinstance(kwargs[key], str):
-            raise ModelFileError(f"{where}{key} = {kwargs[key]!r}: expected a string")
+            raise ModelFileError(f"{where}{key} = {_show(kwargs[key])}: expected a string")
     for s in kwargs.get("sensors", ()):
         if not isinstance(s, str):
-            raise ModelFileError(f"{where}sensors = {list(kwargs['sensors'])!r}: expected sensor names")
+            raise ModelFileError(f"{where}sensors = {_show(list(kwargs['sensors']))}: expected sensor names")
     try:
         return ControlSpec(name=name, **kwargs)
     except ModelFileError as exc:
         raise ModelFileError(f"{path}: {exc}") from None
 
 
+def _tables(path: Path, data: Mapping[str, Any]) -> tuple[dict[str, Any], ...]:
+    """``[arm]``, ``[mesh]``, ``[damping]``, ``[scenario]``, ``[control]`` (``{}`` if absent) and the ``[[segment]]`` list."""
+    unknown = sorted(set(data) - _TABLES)
+    if unknown:
+        raise ModelFileError(
+            f"{path}: unknown table [{unknown[0]}]: expected {', '.join(sorted(_TABLES))}"
+        )
+    tables = tuple(_table(str(path), data, key, required=key in ("arm", "mesh"))
+                   for key in ("arm", "mesh", "damping", "scenario", "control"))
+    segment_list = data.get("segment", [])
+    if not isinstance(segment_list, list) or not all(isinstance(s, dict) for s in segment_list):
+        raise ModelFileError(f"{path}: segment = {_show(segment_list)}: expected [[segment]] tables")
+    return (*tables, segment_list)
+
+
+def _arm_table(path: Path, arm_t: dict[str, Any], segment_list: list[dict[str, Any]]
+               ) -> tuple[list[Segment], dict[str, float]]:
+    """The beam's segments (from ``[arm]`` alone, or its ``[[segment]]`` tables) and the loads of ``[arm]``."""
+    where = f"{path}: [arm] "
+    required = {"name", "length", "youngs_modulus", "density"}
+    if not segment_list:
+        required |= {"second_moment", "area"}
+    _check_keys(where, arm_t, _ARM_KEYS, required)
+    _name(where, "name", arm_t["name"])
+    length = _number(where, "length", arm_t["length"])
+    E = _number(where, "youngs_modulus", arm_t["youngs_modulus"])
+    rho = _number(where, "density", arm_t["density"])
+    if segment_list:
+        segments = _segments(path, arm_t, segment_list, length, E, rho)
+    else:
+        segments = [Segment(length=length, youngs_modulus=E,
+                            second_moment=_number(where, "second_moment", arm_t["second_moment"]),
+                            density=rho, area=_number(where, "area", arm_t["area"]))]
+    loads = {k: _number(where, k, arm_t.get(k, 0.0), strict=False) for k in ("hub_inertia", "tip_mass", "tip_inertia")}
+    return segments, loads
+
+
+def _segments(path: Path, arm_t: dict[str, Any], segment_list: list[dict[str, Any]], length: float, E: float,
+              rho: float) -> list[Segment]:
+    """The ``[[segment]]`` tables, hub to tip (``E``, ``rho``: the ``[arm]`` defaults)."""
+    both = sorted({"second_moment", "area"} & set(arm_t))
+    if both:
+        raise ModelFileError(
+            f"{path}: [arm] {both[0]} = {_show(arm_t[both[0]])}: expected it in the [[segment]] tables only"
+        )
+    segments = []
+    for i, seg in enumerate(segment_list, start=1):
+        w = f"{path}: [[segment]] #{i} "
+        _check_keys(w, seg, _SEGMENT_KEYS, {"length", "second_moment", "area"})
+        segments.append(
+            Segment(
+                length=_number(w, "length", seg["length"]),
+                youngs_modulus=_number(w, "youngs_modulus", seg.get("youngs_modulus", E)),
+                second_moment=_number(w, "second_moment", seg["second_moment"]),
+                density=_number(w, "density", seg.get("density", rho)),
+                area=_number(w, "area", seg["area"]),
+            )
+        )
+    total = sum(s.length for s in segments)
+    if not math.isclose(total, length, rel_tol=1e-9, abs_tol=0.0):
+        raise ModelFileError(
+            f"{path}: [[segment]] lengths add up to {total!r} m: expected [arm] length = {length!r} m"
+        )
+    return segments
+
+
+def _mesh(path: Path, mesh_t: dict[str, Any], n_segments: int, elements: Any, frame: Any) -> tuple[int, str, int]:
+    """Elements, frame and mass quadrature of ``[mesh]`` (``elements``, ``frame``: the caller's overrides)."""
+    where = f"{path}: [mesh] "
+    _check_keys(where, mesh_t, _MESH_KEYS, {"elements"})
+    n_el = _integer(where, "elements", mesh_t["elements"] if elements is None else elements, minimum=1)
+    if n_el < n_segments:
+        raise ModelFileError(
+            f"{where}elements = {n_el!r}: expected at least one per segment (>= {n_segments})"
+        )
+    mesh_frame = mesh_t.get("frame", "chord") if frame is None else frame
+    if mesh_frame not in FRAMES:
+        raise ModelFileError(f"{where}frame = {_show(mesh_frame)}: expected one of {', '.join(FRAMES)}")
+    return n_el, mesh_frame, _quadrature(where, mesh_t.get("mass_quadrature", 4))
+
+
+def _damping(path: Path, damping_t: dict[str, Any]) -> Damping:
+    where = f"{path}: [damping] "
+    _check_keys(where, damping_t, _DAMPING_KEYS, set())
+    ratio = damping_t.get("modal_ratio", ())
+    ratio = tuple(ratio) if isinstance(ratio, list) else ((ratio,) if "modal_ratio" in damping_t else ())
+    rayleigh = damping_t.get("rayleigh")
+    if rayleigh is not None and not isinstance(rayleigh, list):
+        raise ModelFileError(f"{where}rayleigh = {_show(rayleigh)}: expected [alpha, beta]")
+    try:
+        return Damping(modal_ratio=ratio, rayleigh=tuple(rayleigh) if rayleigh is not None else None)
+    except ModelFileError as exc:
+        raise ModelFileError(f"{path}: {exc}") from None
+
+
 def load_arm(path: str | Path, *, elements: int | None = None, frame: str | None = None) -> Arm:
     """Read an arm model file.
+
+    The file must be a regular file of at most :data:`~flexctrl.limits.MAX_MODEL_BYTES`; a data
+    file it names (a torque table) must lie in the model file's own folder (after resolving ``..``
+    and symbolic links; the folder of the file a symbolic link to the model points to), be a
+    regular file, and all of them together hold at most :data:`~flexctrl.limits.MAX_DATA_BYTES`.
 
     Parameters
     ----------
@@ -669,109 +922,19 @@ def load_arm(path: str | Path, *, elements: int | None = None, frame: str | None
     Raises
     ------
     ModelFileError
-        Unreadable file, invalid TOML, unknown table or key, missing key, wrong
-        type, out-of-range value, or segments that do not add up to the length.
+        Unreadable file, not a regular file or too large, invalid TOML, nested too deeply,
+        unknown table or key, missing key, wrong type, out-of-range value, a name or string too
+        long, segments that do not add up to the length, or a data file outside the model's folder.
     """
     expect_type("load_arm(path)", path, (str, Path))
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ModelFileError(f"{path}: cannot read model file: {exc.strerror}") from None
-    except UnicodeDecodeError as exc:
-        raise ModelFileError(f"{path}: not a text (UTF-8) TOML file: undecodable byte at offset {exc.start}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ModelFileError(f"{path}: not a valid TOML file: {exc}") from None
-
-    unknown = sorted(set(data) - _TABLES)
-    if unknown:
-        raise ModelFileError(
-            f"{path}: unknown table [{unknown[0]}]: expected {', '.join(sorted(_TABLES))}"
-        )
-    arm_t = _table(str(path), data, "arm", required=True)
-    mesh_t = _table(str(path), data, "mesh", required=True)
-    damping_t = _table(str(path), data, "damping", required=False)
-    scenario_t = _table(str(path), data, "scenario", required=False)
-    control_t = _table(str(path), data, "control", required=False)
-    segment_list = data.get("segment", [])
-    if not isinstance(segment_list, list) or not all(isinstance(s, dict) for s in segment_list):
-        raise ModelFileError(f"{path}: segment = {segment_list!r}: expected [[segment]] tables")
-
-    where = f"{path}: [arm] "
-    required = {"name", "length", "youngs_modulus", "density"}
-    if not segment_list:
-        required |= {"second_moment", "area"}
-    _check_keys(where, arm_t, _ARM_KEYS, required)
-    if not isinstance(arm_t["name"], str):
-        raise ModelFileError(f"{where}name = {arm_t['name']!r}: expected a string")
-    length = _number(where, "length", arm_t["length"])
-    E = _number(where, "youngs_modulus", arm_t["youngs_modulus"])
-    rho = _number(where, "density", arm_t["density"])
-
-    if segment_list:
-        both = sorted({"second_moment", "area"} & set(arm_t))
-        if both:
-            raise ModelFileError(
-                f"{where}{both[0]} = {arm_t[both[0]]!r}: expected it in the [[segment]] tables only"
-            )
-        segments = []
-        for i, seg in enumerate(segment_list, start=1):
-            w = f"{path}: [[segment]] #{i} "
-            _check_keys(w, seg, _SEGMENT_KEYS, {"length", "second_moment", "area"})
-            segments.append(
-                Segment(
-                    length=_number(w, "length", seg["length"]),
-                    youngs_modulus=_number(w, "youngs_modulus", seg.get("youngs_modulus", E)),
-                    second_moment=_number(w, "second_moment", seg["second_moment"]),
-                    density=_number(w, "density", seg.get("density", rho)),
-                    area=_number(w, "area", seg["area"]),
-                )
-            )
-        total = sum(s.length for s in segments)
-        if not math.isclose(total, length, rel_tol=1e-9, abs_tol=0.0):
-            raise ModelFileError(
-                f"{path}: [[segment]] lengths add up to {total!r} m: expected [arm] length = {length!r} m"
-            )
-    else:
-        segments = [
-            Segment(
-                length=length,
-                youngs_modulus=E,
-                second_moment=_number(where, "second_moment", arm_t["second_moment"]),
-                density=rho,
-                area=_number(where, "area", arm_t["area"]),
-            )
-        ]
-
-    loads = {k: _number(where, k, arm_t.get(k, 0.0), strict=False) for k in ("hub_inertia", "tip_mass", "tip_inertia")}
-
-    where = f"{path}: [mesh] "
-    _check_keys(where, mesh_t, _MESH_KEYS, {"elements"})
-    n_el = _integer(where, "elements", mesh_t["elements"] if elements is None else elements, minimum=1)
-    if n_el < len(segments):
-        raise ModelFileError(
-            f"{where}elements = {n_el!r}: expected at least one per segment (>= {len(segments)})"
-        )
-    mesh_frame = mesh_t.get("frame", "chord") if frame is None else frame
-    if mesh_frame not in FRAMES:
-        raise ModelFileError(f"{where}frame = {mesh_frame!r}: expected one of {', '.join(FRAMES)}")
-    quadrature = _quadrature(where, mesh_t.get("mass_quadrature", 4))
-
-    where = f"{path}: [damping] "
-    _check_keys(where, damping_t, _DAMPING_KEYS, set())
-    ratio = damping_t.get("modal_ratio", ())
-    ratio = tuple(ratio) if isinstance(ratio, list) else ((ratio,) if "modal_ratio" in damping_t else ())
-    rayleigh = damping_t.get("rayleigh")
-    if rayleigh is not None and not isinstance(rayleigh, list):
-        raise ModelFileError(f"{where}rayleigh = {rayleigh!r}: expected [alpha, beta]")
-    try:
-        damping = Damping(modal_ratio=ratio, rayleigh=tuple(rayleigh) if rayleigh is not None else None)
-    except ModelFileError as exc:
-        raise ModelFileError(f"{path}: {exc}") from None
-
-    scenarios = {name: _scenario(path, name, table) for name, table in scenario_t.items()}
+    data = _parse(path, _read_text(path))
+    arm_t, mesh_t, damping_t, scenario_t, control_t, segment_list = _tables(path, data)
+    segments, loads = _arm_table(path, arm_t, segment_list)
+    n_el, mesh_frame, quadrature = _mesh(path, mesh_t, len(segments), elements, frame)
+    damping = _damping(path, damping_t)
+    budget = _DataBudget()
+    scenarios = {name: _scenario(path, name, table, budget) for name, table in scenario_t.items()}
     controls = {name: _control(path, name, table) for name, table in control_t.items()}
     try:
         return Arm(

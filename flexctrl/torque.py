@@ -18,6 +18,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ._validate import positive_number
 from .errors import RequestError
 
 __all__ = ["PROFILES", "TorqueProfile", "sample_torque"]
@@ -28,17 +30,20 @@ PROFILES = ("pulse", "bangbang", "sine", "trapezoid", "table")
 _ALL_PROFILES = (*PROFILES, "steps")
 
 
-def _finite(name: str, value: float, *, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise RequestError(f"torque {name} = {value!r}: expected a number")
-    value = float(value)
-    if not math.isfinite(value):
-        raise RequestError(f"torque {name} = {value!r}: expected a finite number")
-    if positive and value <= 0:
-        raise RequestError(f"torque {name} = {value!r}: expected a number > 0")
-    if nonnegative and value < 0:
-        raise RequestError(f"torque {name} = {value!r}: expected a number >= 0")
-    return value
+def _finite(name: str, value: float, *, positive: bool = False) -> float:
+    """A finite torque parameter (> 0 if ``positive``): bool refused, numpy numbers accepted, as in :mod:`._validate`."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise RequestError(f"torque {name} = {value!r:.60}: expected a number")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        raise RequestError(f"torque {name} = an integer of {len(str(abs(int(value))))} digits: "
+                           "expected a finite number") from None
+    if positive:
+        return positive_number(f"torque {name}", number, what="a number > 0")
+    if not math.isfinite(number):
+        raise RequestError(f"torque {name} = {number!r}: expected a finite number")
+    return number
 
 
 @dataclass(frozen=True)

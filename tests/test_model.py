@@ -159,7 +159,9 @@ def test_table_torque_reads_a_csv_next_to_the_model(write_model, tmp_path):
     "csv_text, message",
     [
         ("0.0,0.0\n0.2,1.0\n0.1,0.0\n", r"time\[2\] = 0\.1 after 0\.2: expected strictly increasing times"),
-        ("0.0,0.0\n0.2,x\n", r"row 2 = \['0\.2', 'x'\]: expected two numbers"),
+        # the row is named, never shown (a model file must not get a file's content echoed)
+        ("0.0,0.0\n0.2,x\n", r"\[scenario\.paper\] torque\.file = 'torque\.csv': row 2: expected two numbers, "
+                             r"time \[s\] and torque \[N m\]$"),
         ("0.0,0.0\n0.2,nan\n", r"expected finite times and torques"),
         ("0.0,0.0\n", r"expected at least two \(time, torque\) pairs"),
     ],
