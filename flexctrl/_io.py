@@ -44,11 +44,12 @@ class RefusedFile(RequestError):
         self.too_large = too_large
 
 
-def _size(n: int) -> str:
+def _bytes(n: int) -> str:
+    """``3999 bytes (3.91 KiB)``: exact, and readable."""
     for unit, size in (("MiB", 2**20), ("KiB", 2**10)):
         if n >= size:
-            return f"{n / size:.3g} {unit}"
-    return f"{n} B"
+            return f"{n} bytes ({n / size:.3g} {unit})"
+    return f"{n} bytes"
 
 
 def _check_regular(info: os.stat_result, limit: int) -> None:
@@ -59,7 +60,7 @@ def _check_regular(info: os.stat_result, limit: int) -> None:
         kind = next((name for test, name in kinds if test(mode)), "a special file")
         raise RefusedFile(f"is {kind}: expected a regular file")
     if info.st_size > limit:
-        raise RefusedFile(f"is {_size(info.st_size)}: expected at most {_size(limit)}", too_large=True)
+        raise RefusedFile(f"is {info.st_size} bytes: expected at most {_bytes(limit)}", too_large=True)
 
 
 def read_regular_file(path: str | os.PathLike, limit: int, *, dir_fd: int | None = None,
@@ -105,7 +106,7 @@ def read_regular_file(path: str | os.PathLike, limit: int, *, dir_fd: int | None
             chunks.append(chunk)
             size += len(chunk)
             if size > limit:
-                raise RefusedFile(f"grew beyond {_size(limit)} while it was read", too_large=True)
+                raise RefusedFile(f"grew beyond {_bytes(limit)} while it was read", too_large=True)
     finally:
         os.close(fd)
     return b"".join(chunks)

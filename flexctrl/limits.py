@@ -81,11 +81,16 @@ def _bytes(n: float) -> str:
 
 
 def _g(x: float) -> str:
-    return f"{x:.3g}"
+    try:
+        return f"{x:.3g}"
+    except OverflowError:  # an integer beyond float64
+        return f"~1e+{len(str(abs(int(x)))) - 1}"
 
 
 def _named(name: str, value: object) -> str:
-    """``--option value`` for a command-line option, ``key = value`` otherwise."""
+    """``--option value`` for a command-line option, ``key = value`` otherwise (an integer of many digits: its length)."""
+    if isinstance(value, int) and abs(value) > 10**30:
+        value = f"an integer of {len(str(abs(value)))} digits"
     return f"{name} {value}" if name.startswith("--") else f"{name} = {value}"
 
 
@@ -144,7 +149,7 @@ def check_elements(elements: int, *, name: str = "elements", warn: bool = True) 
     """
     if elements > MAX_ELEMENTS:
         raise RequestError(
-            f"{_named(name, elements)} is {2 * elements + 1:.3g} DOFs; the limit is {MAX_ELEMENTS} elements "
+            f"{_named(name, elements)} is {_g(2 * elements + 1)} DOFs; the limit is {MAX_ELEMENTS} elements "
             f"(round-off, cond(K) ~ N^4, already moves the first frequency by ~1e-3 at 1e4): use fewer elements"
         )
     if warn and elements > ROUNDOFF_ELEMENTS:

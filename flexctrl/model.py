@@ -131,14 +131,23 @@ def _finite(where: str, key: str, value: Any, expected: str) -> float:
     return number
 
 
+def _whole(name: str, value: Any, minimum: int, maximum: int | None = None, *, what: str) -> int:
+    """:func:`._validate.whole_number` as a :class:`ModelFileError`, an integer of many digits shown by its length."""
+    if (isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**30
+            and (value < minimum or (maximum is not None and value > maximum))):
+        sign = "-" if value < 0 else ""
+        raise ModelFileError(f"{name} = {sign}an integer of {len(str(abs(value)))} digits: expected {what}")
+    return _file_key(whole_number, name, value, minimum, maximum, what=what)
+
+
 def _quadrature(where: str, value: Any) -> int:
-    return _file_key(whole_number, f"{where}mass_quadrature", value, MIN_QUADRATURE, MAX_QUADRATURE,
-                     what=f"an integer from {MIN_QUADRATURE} (fewer Gauss points under-integrate the degree-6 "
-                          f"Hermite mass) to {MAX_QUADRATURE} (more add nothing)")
+    return _whole(f"{where}mass_quadrature", value, MIN_QUADRATURE, MAX_QUADRATURE,
+                  what=f"an integer from {MIN_QUADRATURE} (fewer Gauss points under-integrate the degree-6 "
+                       f"Hermite mass) to {MAX_QUADRATURE} (more add nothing)")
 
 
 def _integer(where: str, key: str, value: Any, *, minimum: int) -> int:
-    return _file_key(whole_number, f"{where}{key}", value, minimum, what=f"an integer >= {minimum}")
+    return _whole(f"{where}{key}", value, minimum, what=f"an integer >= {minimum}")
 
 
 def _name(where: str, key: str, value: Any) -> str:
@@ -364,6 +373,10 @@ class ControlSpec:
         if self.verify_elements is not None:
             object.__setattr__(self, "verify_elements", _integer(where, "verify_elements", self.verify_elements,
                                                                  minimum=1))
+            try:  # a mesh, bounded as [mesh] elements is
+                check_elements(self.verify_elements, name=f"{where}verify_elements", warn=False)
+            except RequestError as exc:
+                raise ModelFileError(str(exc)) from None
         object.__setattr__(self, "residual_modes", _integer(where, "residual_modes", self.residual_modes, minimum=0))
         if self.truncation_noise is not None:
             object.__setattr__(self, "truncation_noise", _number(where, "truncation_noise", self.truncation_noise))
@@ -375,8 +388,7 @@ class ControlSpec:
             if unknown:
                 raise ModelFileError(f"{where}roll_off: unknown key {unknown[0]!r}: expected frequency, order")
             frequency = _number(where, "roll_off.frequency", self.roll_off.get("frequency"))
-            order = _file_key(whole_number, f"{where}roll_off.order", self.roll_off.get("order", 2), 1, 8,
-                              what="an integer from 1 to 8")
+            order = _whole(f"{where}roll_off.order", self.roll_off.get("order", 2), 1, 8, what="an integer from 1 to 8")
             nyquist = math.pi / self.sample_time
             if frequency >= nyquist:
                 raise ModelFileError(f"{where}roll_off.frequency = {frequency!r}: expected below the Nyquist "
@@ -696,11 +708,12 @@ def _read_torque_table(path: Path, where: str, name: Any,
     try:
         _, raw = read_confined_file(folder, name, budget.left)
     except RefusedFile as exc:
-        share = (f" (what is left of the {_mib(MAX_DATA_BYTES)} all data files of one model may add up to)"
-                 if exc.too_large and budget.left < MAX_DATA_BYTES else "")
+        used = MAX_DATA_BYTES - budget.left
+        share = (f" (the data files of one model may add up to {MAX_DATA_BYTES} bytes; the tables before it "
+                 f"hold {used})" if exc.too_large and used else "")
         raise ModelFileError(f"{key}: {exc}{share}") from None
     except OSError as exc:
-        raise ModelFileError(f"{key}: cannot read {folder / name}: {exc.strerror or exc}") from None
+        raise ModelFileError(f"{key}: cannot read it in {folder}: {exc.strerror or exc}") from None
     budget.left -= len(raw)
     try:
         text = raw.decode("utf-8")
@@ -728,10 +741,6 @@ def _read_torque_table(path: Path, where: str, name: Any,
     return tuple(times), tuple(values)
 
 
-def _mib(n: int) -> str:
-    return f"{n / 2**20:g} MiB"
-
-
 # -- the tables ------------------------------------------------------------------
 
 def _scenario(path: Path, name: str, table: Any, budget: _DataBudget) -> Scenario:
@@ -749,7 +758,10 @@ def _scenario(path: Path, name: str, table: Any, budget: _DataBudget) -> Scenari
     try:
         if profile == "table":
             times, values = _read_torque_table(path, where, torque["file"], budget)
-            profile_obj = TorqueProfile("table", times=times, values=values)
+            try:
+                profile_obj = TorqueProfile("table", times=times, values=values)
+            except RequestError as exc:
+                raise ModelFileError(f"{where}torque.file = {_show(torque['file'], 120)}: {exc}") from None
         else:
             kwargs = {k: v for k, v in torque.items() if k != "profile"}
             for k, v in kwargs.items():

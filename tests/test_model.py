@@ -2,13 +2,16 @@
 
 import dataclasses
 import math
+import os
+import re
+import time
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
-from conftest import MODELS
+from conftest import MODELS, PAPER_TOML
 
 
 @pytest.mark.parametrize("path", sorted(MODELS.glob("*.toml")), ids=lambda p: p.stem)
@@ -211,3 +214,162 @@ def test_python_constructed_arms_are_validated_too(kwargs, message):
 def test_segment_validation():
     with pytest.raises(fc.ModelFileError, match=r"\[\[segment\]\] length = -1\.0"):
         fc.Segment(-1.0, 7e10, 1e-10, 2700, 1e-4)
+
+
+# -- what a model file may make flexctrl read (issue 24) ------------------------------
+
+TABLE = 'torque = { profile = "table", file = "torque.csv" }'
+PAPER_TORQUE = 'torque = { profile = "bangbang", amplitude = 0.1, duration = 0.5 }'
+VALID_CSV = "0.0,0.0\n0.1,0.2\n0.3,0.2\n0.4,0.0\n"
+
+
+@pytest.fixture
+def model_folder(tmp_path):
+    """A model folder beside an 'outside' folder holding a valid torque table, a FIFO and links out of the model's folder."""
+    folder, outside = tmp_path / "model", tmp_path / "outside"
+    folder.mkdir()
+    outside.mkdir()
+    (outside / "torque.csv").write_text(VALID_CSV)  # valid: were it read, the model would load
+    os.mkfifo(folder / "fifo.csv")
+    (folder / "link.csv").symlink_to(outside / "torque.csv")
+    (folder / "etc.csv").symlink_to("/etc/passwd")
+    (folder / "up").symlink_to(outside)
+    yield folder
+    try:  # release a reader that (wrongly) blocked on the FIFO
+        os.close(os.open(folder / "fifo.csv", os.O_WRONLY | os.O_NONBLOCK))
+    except OSError:
+        pass
+
+
+@pytest.mark.parametrize("name, reason", [
+    ("../outside/torque.csv", r"leads outside the model's folder .*model: expected a file inside it"),
+    ("OUTSIDE", r"is an absolute path: expected a file in the model's folder, named relative to it"),
+    ("/etc/passwd", r"is an absolute path"),
+    ("link.csv", r"leads outside the model's folder"),
+    ("etc.csv", r"leads outside the model's folder"),
+    ("up/torque.csv", r"leads outside the model's folder"),
+    ("/dev/zero", r"is an absolute path"),
+    ("../../../../../../../../dev/zero", r"leads outside the model's folder"),
+    ("fifo.csv", r"is a FIFO: expected a regular file"),
+    (".", r"is a folder: expected a regular file"),
+])
+def test_a_model_file_cannot_make_flexctrl_read_outside_its_folder(model_folder, name, reason):
+    name = str(model_folder.parent / "outside" / "torque.csv") if name == "OUTSIDE" else name
+    path = model_folder / "arm.toml"
+    path.write_text(PAPER_TOML.replace(PAPER_TORQUE, f'torque = {{ profile = "table", file = "{name}" }}'))
+    start = time.perf_counter()
+    with pytest.raises(fc.ModelFileError) as info:
+        fc.load_arm(path)
+    elapsed = time.perf_counter() - start
+    message = str(info.value)
+    assert re.match(rf"{re.escape(str(path))}: \[scenario\.paper\] torque\.file = "
+                        rf"{re.escape(repr(name))}: {reason}", message), message
+    assert "\n" not in message and "root:" not in message  # one line, nothing of /etc/passwd
+    assert elapsed < 1.0
+
+
+def test_a_table_in_a_subfolder_or_through_a_link_inside_the_folder_loads(tmp_path):
+    (tmp_path / "tables").mkdir()
+    (tmp_path / "tables" / "torque.csv").write_text(VALID_CSV)
+    (tmp_path / "torque.csv").symlink_to(tmp_path / "tables" / "torque.csv")
+    for name in ("tables/torque.csv", "torque.csv"):
+        path = tmp_path / "arm.toml"
+        path.write_text(PAPER_TOML.replace(PAPER_TORQUE, f'torque = {{ profile = "table", file = "{name}" }}'))
+        torque = fc.load_arm(path).scenarios["paper"].torque
+        assert torque.times == (0.0, 0.1, 0.3, 0.4) and torque.values == (0.0, 0.2, 0.2, 0.0)
+
+
+def test_a_linked_model_file_reads_its_tables_from_the_folder_it_is_in(tmp_path):
+    # the model's folder is the real one: a link to a model elsewhere takes its tables from there
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "torque.csv").write_text(VALID_CSV)
+    (tmp_path / "shared" / "arm.toml").write_text(PAPER_TOML.replace(PAPER_TORQUE, TABLE))
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "arm.toml").symlink_to(tmp_path / "shared" / "arm.toml")
+    assert fc.load_arm(tmp_path / "mine" / "arm.toml").scenarios["paper"].torque.duration == 0.4
+
+
+def test_the_tables_of_one_model_are_bounded_together(tmp_path, monkeypatch):
+    import flexctrl.model as model
+
+    monkeypatch.setattr(model, "MAX_DATA_BYTES", 2 * len(VALID_CSV) - 1)  # room for one table, not two
+    (tmp_path / "torque.csv").write_text(VALID_CSV)
+    text = PAPER_TOML.replace(PAPER_TORQUE, TABLE) + f"\n[scenario.again]\n{TABLE}\nt_end = 1.0\ndt = 1e-3\n"
+    (tmp_path / "arm.toml").write_text(text)
+    with pytest.raises(fc.ModelFileError, match=r"\[scenario\.again\] torque\.file = 'torque\.csv': is 32 bytes: "
+                                                r"expected at most 31 bytes \(the data files of one model may add "
+                                                r"up to 63 bytes; the tables before it hold 32\)$"):
+        fc.load_arm(tmp_path / "arm.toml")
+
+
+@pytest.mark.parametrize("what, message", [
+    ("fifo", r"model file is a FIFO: expected a regular file$"),
+    ("/dev/zero", r"^/dev/zero: model file is a character device: expected a regular file$"),
+    ("folder", r"model file is a folder: expected a regular file$"),
+    ("large", r"model file is 262145 bytes: expected at most 262144 bytes \(256 KiB\)$"),
+])
+def test_the_model_file_itself_is_a_bounded_regular_file(tmp_path, what, message):
+    path = {"fifo": tmp_path / "arm.toml", "folder": tmp_path, "large": tmp_path / "arm.toml"}.get(what, what)
+    if what == "fifo":
+        os.mkfifo(path)
+    if what == "large":
+        path.write_text(PAPER_TOML + "#" * (2**18 - len(PAPER_TOML.encode()) + 1))
+    start = time.perf_counter()
+    with pytest.raises(fc.ModelFileError, match=message):
+        fc.load_arm(path)
+    assert time.perf_counter() - start < 1.0
+
+
+def test_a_model_file_at_the_size_limit_loads(tmp_path):
+    path = tmp_path / "arm.toml"
+    path.write_text(PAPER_TOML + "#" * (2**18 - len(PAPER_TOML.encode()) - 1) + "\n")
+    assert path.stat().st_size == 2**18
+    assert fc.load_arm(path).name == "Bazezew pin-pin arm"
+
+
+@pytest.mark.parametrize("csv_bytes, message", [
+    (b"0.0,0.0\n0.2,\x00\n", r"torque\.file = 'torque\.csv': row 2: expected two numbers"),
+    (b"0.0,0.0\n0.2," + b"9" * 200_000 + b"\n", r"row 2: not a CSV row \(field larger than field limit"),
+    (b"0.0,0.0\nroot:x:0:0:root:/root:/bin/bash\n", r"torque\.file = 'torque\.csv': row 2: expected two numbers"),
+])
+def test_a_bad_csv_row_is_named_never_shown(write_model, tmp_path, csv_bytes, message):
+    (tmp_path / "torque.csv").write_bytes(csv_bytes)
+    with pytest.raises(fc.ModelFileError, match=message) as info:
+        fc.load_arm(write_model(replace={PAPER_TORQUE: TABLE}))
+    assert "/bin/bash" not in str(info.value) and "99999" not in str(info.value)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: fc.Arm.uniform(length=1.0, youngs_modulus=7e10, second_moment=1e-10, density=2700, area=1e-4,
+                            name="x" * 201), r"^\[arm\] name = 'xxx.*\.\.\. \(201 characters\): expected a name of at most 200"),
+    (lambda: fc.Arm.uniform(length=1.0, youngs_modulus=7e10, second_moment=1e-10, density=2700, area=1e-4,
+                            name=3), r"^\[arm\] name = 3: expected a string$"),
+    (lambda: fc.ControlSpec(name="c" * 10**7), r"^\[control\.'ccc.*\.\.\.\] name = .* \(10000000 characters\)"),
+    (lambda: fc.Scenario(name="s" * 201, torque=fc.TorqueProfile("pulse", amplitude=1.0, duration=1.0), t_end=1.0,
+                         dt=0.1), r"^\[scenario\.'sss.*\] name = .* \(201 characters\): expected a name of at most 200"),
+])
+def test_names_are_bounded_in_python_too(make, message):
+    # a 10 MB arm name hung figure writing (issue 24); names become titles and labels
+    start = time.perf_counter()
+    with pytest.raises(fc.ModelFileError, match=message) as info:
+        make()
+    assert len(str(info.value)) < 300 and time.perf_counter() - start < 1.0
+
+
+def test_a_name_of_200_characters_loads(write_model):
+    arm = fc.load_arm(write_model(replace={'name = "Bazezew pin-pin arm"': f'name = "{"n" * 200}"',
+                                           "[scenario.paper]": f"[scenario.{'p' * 200}]"}))
+    assert arm.name == "n" * 200 and list(arm.scenarios) == ["p" * 200]
+
+
+def test_numpy_scalars_are_numbers_and_bools_are_not():
+    # one rule everywhere (flexctrl._validate): numpy integers and floats accepted, a bool never
+    arm = fc.Arm.uniform(length=np.float64(1.0), youngs_modulus=7e10, second_moment=1e-10, density=np.int64(2700),
+                         area=1e-4, elements=np.int64(6), mass_quadrature=np.int32(5), tip_mass=np.float32(0.5))
+    assert (arm.elements, arm.mass_quadrature, arm.tip_mass) == (6, 5, 0.5)
+    assert type(arm.elements) is int and type(arm.mass_quadrature) is int
+    assert fc.ControlSpec(delay=np.int64(2), n_modes=np.int16(3), target=np.float32(0.25)).delay == 2
+    for kwargs, message in [({"elements": True}, r"\[mesh\] elements = True: expected an integer >= 1"),
+                            ({"tip_mass": np.bool_(True)}, r"\[arm\] tip_mass = (np\.)?True_?: expected a finite number >= 0")]:
+        with pytest.raises(fc.ModelFileError, match=message):
+            fc.Arm.uniform(length=1.0, youngs_modulus=7e10, second_moment=1e-10, density=2700, area=1e-4, **kwargs)

@@ -83,8 +83,21 @@ def test_bad_samples(torque, message):
         (dict(profile="trapezoid", amplitude=1.0, duration=1.0, ramp=0.6), r"ramp = 0\.6: expected 2 \* ramp <= duration"),
         (dict(profile="table", times=(0.0, 0.0), values=(1.0, 1.0)), r"time\[1\] = 0\.0 after 0\.0"),
         (dict(profile="table", times=(-1.0, 0.0), values=(1.0, 1.0)), r"first time = -1\.0: expected >= 0"),
+        (dict(profile="pulse", amplitude=True, duration=1.0), r"amplitude = True: expected a number"),
+        (dict(profile="pulse", amplitude=1.0, duration=np.bool_(True)), r"duration = (np\.)?True_?: expected a number"),
+        (dict(profile="pulse", amplitude=10**400, duration=1.0), r"amplitude = an integer of 401 digits: expected a finite"),
+        (dict(profile="pulse", amplitude=1.0, duration=-10**400), r"duration = an integer of 401 digits: expected a finite"),
+        (dict(profile="pulse", amplitude=1.0, duration=np.nan), r"duration = nan: expected a number > 0"),
     ],
 )
 def test_bad_profiles(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(fc.RequestError, match=message):
         fc.TorqueProfile(**kwargs)
+
+
+def test_numpy_numbers_are_numbers():
+    # the rule of flexctrl._validate: numpy integers and floats are accepted like Python's
+    a = fc.TorqueProfile("sine", amplitude=np.float32(0.5), duration=np.int64(2), frequency=np.int8(1))
+    b = fc.TorqueProfile("sine", amplitude=0.5, duration=2.0, frequency=1.0)
+    t = np.linspace(0.0, 2.5, 11)
+    assert_allclose(a.integral(t), b.integral(t), rtol=0, atol=0)
