@@ -19,6 +19,7 @@ __all__ = [
     "MAX_DATA_BYTES",
     "MAX_ELEMENTS",
     "MAX_INTERVALS",
+    "MAX_KEY_PARTS",
     "MAX_MODEL_BYTES",
     "MAX_NAME_CHARS",
     "MAX_NESTING",
@@ -68,6 +69,10 @@ MAX_NAME_CHARS = 200
 
 MAX_STRING_CHARS = 4096
 """Longest other string of a model file (a data file's path: Linux's PATH_MAX) [characters]."""
+
+MAX_KEY_PARTS = 32
+"""Most parts of a dotted TOML key (tomllib parses an n-part key in O(n²) time: 4000 parts take a second,
+the parts a 256 KiB file can hold, minutes); the format needs 3."""
 
 MAX_NESTING = 8
 """Deepest nesting of tables and arrays in a model file (the format itself needs 3: ``[control.NAME] roll_off``)."""

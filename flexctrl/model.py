@@ -60,8 +60,8 @@ import numpy as np
 from ._io import RefusedFile, read_confined_file, read_regular_file
 from ._validate import expect_type, positive_number, whole_number
 from .errors import RequestError
-from .limits import (MAX_DATA_BYTES, MAX_MODEL_BYTES, MAX_NAME_CHARS, MAX_NESTING, MAX_QUADRATURE, MAX_STRING_CHARS,
-                     MIN_QUADRATURE, check_elements, check_steps)
+from .limits import (MAX_DATA_BYTES, MAX_KEY_PARTS, MAX_MODEL_BYTES, MAX_NAME_CHARS, MAX_NESTING, MAX_QUADRATURE,
+                     MAX_STRING_CHARS, MIN_QUADRATURE, check_elements, check_steps)
 from .torque import PROFILES, TorqueProfile
 
 __all__ = [
@@ -629,11 +629,8 @@ def _read_text(path: Path) -> str:
     return text.replace("\r\n", "\n").replace("\r", "\n")  # universal newlines, as text mode reads them
 
 
-#: Dotted keys of more parts than this are refused before tomllib sees them (it parses an n-part key in O(n^2)
-#: time: 4000 parts take a second, the parts a model-file-sized key can hold, hours); the format needs 3.
-MAX_KEY_PARTS = 32
-
-# MAX_KEY_PARTS + 1 key parts (bare or quoted, on one line) joined by dots; the look-behind starts a try only
+# More than MAX_KEY_PARTS key parts (bare or quoted, on one line) joined by dots, refused before tomllib sees
+# them (it parses an n-part key in O(n^2) time); the look-behind starts a try only
 # at the first character of a part, and the possessive quantifiers never backtrack, so the search is linear
 _DOTTED_KEY = re.compile(r"""(?<![\w"'.-])(?:(?:[A-Za-z0-9_-]++|"[^"\n]*+"|'[^'\n]*+')[ \t]*+\.[ \t]*+){%d}"""
                          % MAX_KEY_PARTS)

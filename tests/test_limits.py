@@ -80,6 +80,10 @@ def test_elements_refused_above_the_limit_and_warned_above_roundoff():
         limits.check_elements(2000)
     with pytest.raises(fc.ModelFileError, match=r"\[mesh\] elements = 100000000000000000000 is 2e\+20 DOFs"):
         dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=10**20)
+    # an integer beyond float64 is still refused in one short line (it overflowed the DOF count's format)
+    with pytest.raises(fc.RequestError, match=r"^elements = an integer of 401 digits is ~1e\+400 DOFs; the limit") as info:
+        limits.check_elements(10**400)
+    assert len(str(info.value)) < 200
 
 
 @pytest.mark.parametrize("intervals, n_states, free, hold, message", [
