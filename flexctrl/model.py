@@ -3,7 +3,10 @@
 A model file (``models/*.toml``, SI units) is read with :mod:`tomllib`; nothing
 in it is executed.  Every key is checked at this boundary, and a bad one is
 refused with a :class:`ModelFileError` that names the file, the key, the value
-and what was expected.
+and what was expected.  Model files travel between people, so loading one reads
+nothing its folder does not hold: a data file it names (a torque table) must be
+a regular file inside the model file's own folder, and every size (the file,
+its tables, names, strings, nesting) is bounded (:mod:`flexctrl.limits`).
 
 File format (``[arm]`` and ``[mesh]`` are required)::
 
