@@ -67,7 +67,7 @@ def whole_number(name: str, value: Any, minimum: int = 0, maximum: int | None = 
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise RequestError(f"{name} = {value!r:.60}: expected {what}")
     if value < minimum or (maximum is not None and value > maximum):
-        raise RequestError(f"{name} = {value!r}: expected {what}")
+        raise RequestError(f"{name} = {value!r:.60}: expected {what}")
     return int(value)
 
 
@@ -98,7 +98,10 @@ def positive_number(name: str, value: Any, what: str | None = None, *, allow_zer
         what = "a finite number >= 0" if allow_zero else "a finite number > 0"
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise RequestError(f"{name} = {value!r:.60}: expected {what}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond float range (10**400)
+        raise RequestError(f"{name} = an integer of {len(str(abs(int(value))))} digits: expected {what}") from None
     if not math.isfinite(number) or number < 0 or (number == 0 and not allow_zero):
         raise RequestError(f"{name} = {value!r}: expected {what}")
     return number

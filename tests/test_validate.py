@@ -120,3 +120,13 @@ def test_positive_number_accepts_numpy_and_zero_when_asked():
     from flexctrl._validate import positive_number
 
     assert positive_number("dt", np.float32(0.5)) == 0.5 and positive_number("x", 0, allow_zero=True) == 0.0
+
+
+def test_huge_integers_are_refused_in_one_short_line():
+    from flexctrl._validate import positive_number, whole_number
+
+    with pytest.raises(fc.RequestError, match=r"^dt = an integer of 401 digits: expected a time > 0 \[s\]$"):
+        positive_number("dt", 10**400, "a time > 0 [s]")
+    with pytest.raises(fc.RequestError) as info:
+        whole_number("n", 10**400, 1, 100)
+    assert len(str(info.value)) < 120
