@@ -78,6 +78,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _damping_ratio(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a damping ratio >= 0 and < 1") from None
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a damping ratio >= 0 and < 1")
+    return value
+
+
 def modal_table(modes: ModalResult, n_show: int) -> str:
     """Text table of the flexible modes, against closed-form theory when available."""
     arm = modes.fe.arm
@@ -313,8 +323,7 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
                                  f"{', '.join(arm.controls) or '(no [control.NAME] tables)'}")
         spec = arm.controls[args.spec]
     else:
-        matching = [c for c in arm.controls.values() if c.design == args.design]
-        spec = matching[0] if matching else ControlSpec(name=args.design, design=args.design)
+        spec = arm.control(args.design)
     changes = {"design": args.design}
     for key, value in (("target", args.target), ("t_end", args.t_end), ("sample_time", args.sample_time),
                        ("torque_max", args.torque_max), ("n_modes", args.n_modes)):
@@ -326,7 +335,7 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
         # an LQG table's observer and filter options mean nothing to state feedback
         changes |= {"roll_off": None, "truncation_noise": None, "residual_modes": 0}
     # the spillover options exist on `control` only (other commands reuse this function)
-    for key in ("process_noise", "truncation_noise", "residual_modes"):
+    for key in ("process_noise", "truncation_noise", "residual_modes", "verify_damping", "anti_windup"):
         if getattr(args, key, None) is not None:
             changes[key] = getattr(args, key)
     order = getattr(args, "roll_off_order", None)
@@ -355,10 +364,9 @@ def cmd_control(args: argparse.Namespace) -> int:
             sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
         except ValueError as exc:
             raise RequestError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
-    # the mesh the design is made and verified on (compare_move's verification_model, assembled once here:
-    # closed_loop is not imported before the checks, so a refusal stays quick); the study has its own meshes
-    verify = spec.verify_elements if spec.verify_elements is not None and not args.study else arm.elements
-    fe = assemble(arm if verify == arm.elements else dataclasses.replace(arm, elements=verify))
+    # the mesh the design is made and verified on (workflows.verification_model, assembled once here: the
+    # workflows are not imported before the checks, so a refusal stays quick); the study has its own meshes
+    fe = assemble(arm if args.study else spec.verification_arm(arm))
     check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end,
                     target_name=_key("--target", args.target, where + "target"),
                     torque_name=_key("--torque-max", args.torque_max, where + "torque_max"),
@@ -440,12 +448,20 @@ def stability_line(summary: dict) -> str:
                                   if worst else ""),
     }[summary["stability"]]
     zeta = summary["damping_margin"]
+    declared = summary.get("verify_damping")
+    undamped = "undamped it" if declared is not None else "it"
     if zeta is None:
-        margin = "no modal damping up to 0.5 makes it stable: NOT spillover-robust"
+        margin = f"no modal damping up to 0.5 makes {undamped} stable: NOT spillover-robust"
     else:
         robust = "spillover-robust" if summary["spillover_robust"] else "NOT spillover-robust"
-        margin = f"damping margin zeta* = {zeta:.3g} ({robust}, threshold 1e-4)"
-    return f"full-order closed loop {verdict}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
+        if declared is None:
+            margin = f"damping margin zeta* = {zeta:.3g} ({robust}, threshold 1e-4)"
+        elif zeta == 0:
+            margin = "undamped it is not unstable either (zeta* = 0)"
+        else:
+            margin = f"undamped it needs zeta >= {zeta:.3g} ({robust}, threshold 1e-4)"
+    arm = "" if declared is None else f" with the declared {100 * declared:.3g} % modal damping"
+    return f"full-order closed loop {verdict}{arm}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
 
 
 def plan_options(fe: FEModel, args: argparse.Namespace, torque_max: float) -> dict:
@@ -575,6 +591,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     result = run_sweep(setup, samples, out, kind=kind, scheduler=args.scheduler, workers=args.workers,
                        resume=args.resume, batch_size=args.batch_size)
     summary = result.summary()
+    # the damping the arms were judged on, where the spec declared one and the model file has none
+    summary["verify_damping"] = (spec.verify_damping if spec is not None and arm.damping.is_undamped else None)
     summary["files"] = [str(result.csv_path), str(out / "sweep.png"), str(out / "summary.json")]
     # sweep.csv stays where it is (the resume point); the figure and summary are published whole
     with StagedOutput(out, label="--out") as stage:
@@ -611,8 +629,7 @@ def export_spec(arm: Arm, name: str) -> ControlSpec:
     if name in arm.controls:
         return arm.controls[name]
     if name in ("lqr", "lqg"):
-        matching = [c for c in arm.controls.values() if c.design == name]
-        return matching[0] if matching else ControlSpec(name=name, design=name)
+        return arm.control(name)
     raise ModelFileError(f"{arm.source}: --design {name!r}: expected a [control.NAME] of this model "
                          f"({', '.join(arm.controls) or 'none'}) or lqr / lqg")
 
@@ -731,6 +748,11 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
                    help="LQG: treat the truncated modes (damping ratio ZETA) as Kalman sensor noise")
     p.add_argument("--residual-modes", type=_non_negative_int, metavar="N",
                    help="LQG: modes the observer tracks but the regulator ignores (residual-mode filter)")
+    p.add_argument("--verify-damping", type=_damping_ratio, metavar="ZETA",
+                   help="modal damping ratio of the arm the verdict is judged on, where the model has no [damping] "
+                        "(real links: 1e-3 to 1e-2); the damping margin stays the undamped arm's")
+    p.add_argument("--anti-windup", type=_positive_float, metavar="RATE",
+                   help="back-calculation tracking rate [1/s] on the integral action")
 
 
 def _add_plan_options(p: argparse.ArgumentParser) -> None:

@@ -53,6 +53,7 @@ import re
 import sys
 import tomllib
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -313,6 +314,15 @@ class ControlSpec:
         not feed back (a residual-mode filter; LQG only).
     verify_elements : int or None
         Mesh of the full FE model the design is verified on (default: the model's ``[mesh] elements``).
+    verify_damping : float or None
+        Modal damping ratio of the arm the design is judged on [-], where the model file has no
+        ``[damping]``: an undamped FE model is an idealisation no real link has (steel or aluminium:
+        1e-3 to 1e-2), and on it every sampled reduced controller pushes some truncated mode out by a hair.
+        The verdict, the runs and the exit status are the declared arm's; the damping margin ζ* stays the
+        model file's arm's.  None: the model file's damping.
+    anti_windup : float or None
+        Back-calculation tracking rate [1/s] on the integral action (``integral``), ``0 < rate · sample_time
+        <= 1`` (:mod:`flexctrl.control_law`); None: no anti-windup.
     """
 
     name: str = "default"
@@ -336,6 +346,8 @@ class ControlSpec:
     truncation_noise: float | None = None
     residual_modes: int = 0
     verify_elements: int | None = None
+    verify_damping: float | None = None
+    anti_windup: float | None = None
 
     def __post_init__(self) -> None:
         _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
@@ -381,6 +393,19 @@ class ControlSpec:
             except RequestError as exc:
                 raise ModelFileError(str(exc)) from None
         object.__setattr__(self, "residual_modes", _integer(where, "residual_modes", self.residual_modes, minimum=0))
+        if self.verify_damping is not None:
+            zeta = _finite(where, "verify_damping", self.verify_damping, "a damping ratio >= 0 and < 1")
+            if not 0 <= zeta < 1:
+                raise ModelFileError(f"{where}verify_damping = {zeta!r}: expected a damping ratio >= 0 and < 1")
+            object.__setattr__(self, "verify_damping", zeta)
+        if self.anti_windup is not None:
+            rate = _number(where, "anti_windup", self.anti_windup)
+            if self.integral is None:
+                raise ModelFileError(f"{where}anti_windup = {rate!r}: only with integral action (integral = ...)")
+            if rate * self.sample_time > 1 + 1e-12:
+                raise ModelFileError(f"{where}anti_windup = {rate!r}: expected a tracking rate <= 1/sample_time "
+                                     f"= {1 / self.sample_time:.6g} [1/s]")
+            object.__setattr__(self, "anti_windup", rate)
         if self.truncation_noise is not None:
             object.__setattr__(self, "truncation_noise", _number(where, "truncation_noise", self.truncation_noise))
         if self.roll_off is not None:
@@ -403,6 +428,19 @@ class ControlSpec:
                     raise ModelFileError(f"{where}{key} = {_show(getattr(self, key))}: only for design = 'lqg' "
                                          "(state feedback has no filter or observer to shape)")
 
+
+    def verification_arm(self, arm: "Arm") -> "Arm":
+        """The arm a design of this spec is verified on: its ``verify_elements`` mesh, the model file's damping."""
+        if self.verify_elements is None or self.verify_elements == arm.elements:
+            return arm
+        return dataclasses.replace(arm, elements=self.verify_elements)
+
+    def declared_arm(self, arm: "Arm") -> "Arm":
+        """The arm the verdict is judged on: :meth:`verification_arm` with ``verify_damping`` where it has none."""
+        arm = self.verification_arm(arm)
+        if self.verify_damping is None or not arm.damping.is_undamped:
+            return arm
+        return dataclasses.replace(arm, damping=Damping(modal_ratio=(self.verify_damping,)))
 
 @dataclass(frozen=True)
 class Arm:
@@ -544,6 +582,12 @@ class Arm:
             counts[i] -= 1
         return tuple(counts)
 
+    def control(self, design: str) -> "ControlSpec":
+        """The spec a design starts from: the model file's first ``[control.NAME]`` of that design, else the
+        defaults (``design`` ``"lqr"`` or ``"lqg"``)."""
+        matching = [c for c in self.controls.values() if c.design == design]
+        return matching[0] if matching else ControlSpec(name=design, design=design)
+
 
 # -- the TOML file -------------------------------------------------------------
 
@@ -589,7 +633,7 @@ _TABLES = {"arm", "mesh", "segment", "damping", "scenario", "control"}
 _CONTROL_KEYS = {
     "design", "n_modes", "sample_time", "target", "t_end", "dt", "torque_max", "sensors", "weights",
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
-    "roll_off", "truncation_noise", "residual_modes", "verify_elements",
+    "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup",
 }
 
 

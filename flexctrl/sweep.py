@@ -218,13 +218,15 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
                           replay_dt=replay_dt, redesign=redesign, nonlinear=nonlinear)
     if spec is None:
         raise RequestError(f"design = {design!r}: expected a ControlSpec")
-    # the nominal model is the spec's verification mesh, as for flexctrl control
-    arm = verification_model(arm, spec).arm
+    # as for flexctrl control: designed on the spec's verification mesh, judged on the arm the spec declares
+    # (its verify_damping where the model file has none), the perturbed arms varying that one
+    designed_on = verification_model(arm, spec)
+    arm = spec.declared_arm(arm)
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
     controller = None
     if not redesign:
-        fe = assemble(arm)
-        controller = _Controller.of(design_controller(fe, spec, modal_analysis(fe, method="dense")).controller)
+        controller = _Controller.of(design_controller(designed_on, spec,
+                                                      modal_analysis(designed_on, method="dense")).controller)
     return SweepSetup(design, arm, spec=spec, controller=controller, redesign=redesign, nonlinear=nonlinear)
 
 

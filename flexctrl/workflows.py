@@ -58,7 +58,7 @@ __all__ = [
 
 def _anti_windup(design: Design) -> np.ndarray | None:
     """The back-calculation vector the spec asks for (``anti_windup``, a tracking rate [1/s]), on integral action."""
-    rate = getattr(design.spec, "anti_windup", None)
+    rate = design.spec.anti_windup
     if rate is None or not design.regulator.integral:
         return None
     return back_calculation(design.controller, rate, integral_gain=-design.regulator.K[0, -1])
@@ -77,8 +77,7 @@ def default_spec(arm: Arm, design: str) -> ControlSpec:
     ControlSpec
     """
     expect_type("default_spec(arm)", arm, Arm)
-    matching = [c for c in arm.controls.values() if c.design == design]
-    return matching[0] if matching else ControlSpec(name=design, design=design)
+    return arm.control(design)
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +105,10 @@ class MoveComparison:
         (:func:`flexctrl.damping_margin`; 0 if it is not unstable, ``inf`` if no damping does).
     elements : int
         Elements of the full FE model the design was verified on.
+    verify_damping : float or None
+        The modal damping ratio of the arm the runs and the verdict were judged on, where the spec declared
+        one (``ControlSpec.verify_damping``) and the model file has none; ``damping_margin`` is then still
+        the model file's (undamped) arm's.
     linearity : mapping or None
         With ``compare_move(..., nonlinear=True)`` (the runs are then on the nonlinear arm):
         ``{"closed_loop": ..., "open_loop": ...}`` verdicts of :func:`flexctrl.linearity_verdict`
@@ -122,6 +125,7 @@ class MoveComparison:
     damping_margin: float
     elements: int
     linearity: Mapping | None = None
+    verify_damping: float | None = None
 
     @property
     def full_order_poles(self) -> np.ndarray:
@@ -163,6 +167,7 @@ class MoveComparison:
             "closed_loop_stable": self.closed_loop_stable,
             **self.verdict.summary(),
             "damping_margin": json_number(self.damping_margin),
+            "verify_damping": self.verify_damping,
             "spillover_robust": self.spillover_robust,
             "elements": self.elements,
             "design": spec.design,
@@ -246,9 +251,7 @@ def verification_model(arm: Arm, spec: ControlSpec) -> FEModel:
     -------
     FEModel
     """
-    if spec.verify_elements is None or spec.verify_elements == arm.elements:
-        return assemble(arm)
-    return assemble(dataclasses.replace(arm, elements=spec.verify_elements))
+    return assemble(spec.verification_arm(arm))
 
 
 def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None,
@@ -283,28 +286,50 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
+    # judged on the arm the user declares; the damping margin stays the model file's arm's
+    judged, judged_modes = _declared_model(fe, modes, spec)
     anti_windup = _anti_windup(design)
-    closed, closed_metrics = verify_move(fe, design.controller, spec, modes, progress=progress, nonlinear=nonlinear,
-                                         anti_windup=anti_windup)
-    # staying put (target 0): the open-loop comparison is no torque at all
-    bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
-            else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
-    linearity = None
-    if nonlinear:
-        open_ = simulate_nonlinear(fe, bang, spec.t_end, spec.dt, progress=progress)
-        chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
-        linear_loop, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
-        linearity = MappingProxyType({
-            "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
-            "open_loop": open_.linearity})
-    else:
-        open_ = simulate(fe, bang, spec.t_end, spec.dt, modes=modes)
+    closed, closed_metrics = verify_move(judged, design.controller, spec, judged_modes, progress=progress,
+                                         nonlinear=nonlinear, anti_windup=anti_windup)
+    open_, linearity = _open_loop_move(judged, judged_modes, design, spec, T, closed, anti_windup, nonlinear, progress)
     metrics = {
         "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
         "closed_loop": closed_metrics,
     }
-    verdict = closed_loop_verdict(fe, design.controller, modes=modes, delay=spec.delay)
-    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol, verdict=verdict)
+    verdict = closed_loop_verdict(judged, design.controller, modes=judged_modes, delay=spec.delay)
+    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol,
+                          verdict=verdict if judged is fe else None)
+    return MoveComparison(design, closed, open_, T, metrics, _estimates(design, closed), verdict, zeta,
+                          fe.n_elements, linearity, judged.arm.damping.modal_ratio[0] if judged is not fe else None)
+
+
+def _declared_model(fe: FEModel, modes: ModalResult, spec: ControlSpec) -> tuple[FEModel, ModalResult]:
+    """The full model of the arm the spec declares (``verify_damping``), or ``fe`` itself when it declares none."""
+    arm = spec.declared_arm(fe.arm)
+    if arm is fe.arm:
+        return fe, modes
+    judged = assemble(arm)
+    return judged, modal_analysis(judged, method="dense")
+
+
+def _open_loop_move(fe: FEModel, modes: ModalResult, design: Design, spec: ControlSpec, T: float,
+                    closed: ClosedLoopResult, anti_windup, nonlinear: bool, progress: bool):
+    """The rigid bang-bang of the same move on the same model, and the linearity verdicts of a nonlinear run."""
+    # staying put (target 0): the open-loop comparison is no torque at all
+    bang = (TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T) if T > 0
+            else TorqueProfile("pulse", amplitude=0.0, duration=spec.t_end))
+    if not nonlinear:
+        return simulate(fe, bang, spec.t_end, spec.dt, modes=modes), None
+    open_ = simulate_nonlinear(fe, bang, spec.t_end, spec.dt, progress=progress)
+    chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
+    linear_loop, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
+    return open_, MappingProxyType({
+        "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
+        "open_loop": open_.linearity})
+
+
+def _estimates(design: Design, closed: ClosedLoopResult) -> Mapping[str, np.ndarray]:
+    """The LQG observer's hub-angle and tip-position estimates, held between samples (none for state feedback)."""
     estimates = {}
     if design.observer is not None:
         P = design.plant
@@ -313,8 +338,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         for name in ("hub_angle", "tip_position"):
             held = np.asarray(P.C)[P.output_labels.index(name)] @ xhat
             estimates[name] = np.append(np.repeat(held, n_sub), held[-1])
-    return MoveComparison(design, closed, open_, T, metrics, MappingProxyType(estimates), verdict, zeta,
-                          fe.n_elements, linearity)
+    return MappingProxyType(estimates)
 
 
 def payload_error(fe: FEModel, extra_mass: float = 0.05) -> FEModel:
@@ -628,7 +652,7 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     anti_windup = _anti_windup(design)
     closed, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
     files = export_c(design.controller, spec.name, out, torque_max=spec.torque_max,
-                     anti_windup_gain=getattr(spec, "anti_windup", None),
+                     anti_windup_gain=spec.anti_windup,
                      integral_gain=-design.regulator.K[0, -1] if design.regulator.integral else None,
                      test_run=closed, label=label)
     return ExportRun(design, closed, files)
