@@ -26,7 +26,7 @@ from flexctrl.nonlinear import (
     spinning_frequencies,
 )
 from flexctrl._compiled import find_compiler
-from flexctrl.nonlinear import _Kinematics
+from flexctrl.nl_model import Kinematics
 
 needs_compiler = pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")
 
@@ -98,13 +98,13 @@ def test_small_motion_difference_vanishes_with_the_torque():
 @pytest.mark.parametrize("arm", [paper_arm(32), stepped_arm("chord")], ids=["paper32", "stepped"])
 def test_angular_momentum_equals_torque_impulse_every_step(arm):
     """φ is cyclic: p_φ = ∂T/∂φ̇ equals ∫ τ dt to round-off at every step, both as the step's residual
-    function gave it and recomputed in numpy (_Kinematics) from the recorded states."""
+    function gave it and recomputed in numpy (Kinematics) from the recorded states."""
     r = simulate_nonlinear(arm, SPIN_UP, 1.5, 2.5e-4, linearity=False, states=True)
     assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
     nl = nonlinear_model(arm)
     every = slice(None, None, 7)
     from_states = [kin.inertia * w + kin.offset for kin, w in
-                   ((_Kinematics(nl, e, ed), w) for e, ed, w in zip(r.q[1:, every].T, r.qd[1:, every].T, r.qd[0, every]))]
+                   ((Kinematics(nl, e, ed), w) for e, ed, w in zip(r.q[1:, every].T, r.qd[1:, every].T, r.qd[0, every]))]
     assert_allclose(from_states, r.impulse[every], rtol=0, atol=1e-12 * np.abs(r.impulse).max())
     # the outputs from the recorded tip foreshortening are those recomputed from the states
     again = nonlinear_outputs(nl, r.q[0], r.q[1:])
@@ -124,7 +124,7 @@ def rayleigh_arm() -> Arm:
                          ids=["paper8", "stepped", "stepped-rayleigh", "tangent-file", "one-element", "9-point"])
 def test_step_residual_is_the_kinematics_arithmetic(arm, backend):
     """The CasADi residual each Newton iterate calls (compiled or CasADi's virtual machine) against the
-    numpy kinematics it was written from (_Kinematics, checked above against independent inertial
+    numpy kinematics it was written from (Kinematics, checked above against independent inertial
     velocities), at a large-motion state with damping, hub and tip inertia: to round-off."""
     nl = nonlinear_model(arm)
     n, h, hh, tau = nl.n_dof, 1e-3, 5e-4, 1.7
@@ -140,7 +140,7 @@ def test_step_residual_is_the_kinematics_arithmetic(arm, backend):
     known[0] += h * tau
     known[1 + nl.root] += hh * tau / np.sqrt(1 - q0[1 + nl.root] ** 2)
     ed = 2 / h * (x - q0[1:]) - qd0[1:]
-    kin = _Kinematics(nl, x, ed)
+    kin = Kinematics(nl, x, ed)
     C = nl.fe.C.toarray()
     w = (known[0] - kin.offset - hh * (C[0, 1:] @ ed)) / (kin.inertia + hh * C[0, 0])
     p_e, force = kin.finish(w)
@@ -507,15 +507,17 @@ def test_modes_bad_spin_is_one_line_exit_2(capsys, spin):
     assert err.count("\n") == 1 and err.startswith(f"flexctrl: error: --spin {float(spin)!r}: expected a finite")
 
 
-def test_newton_failure_cli_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path):
+def test_newton_failure_cli_is_one_line_internal_error_and_writes_nothing(capsys, tmp_path):
+    """Not the user's input (NewtonError is no RequestError): exit 3, one line, the remedy, no files."""
     model = tmp_path / "violent.toml"
     text = open(PAPER).read().split("[scenario.paper]")[0]
     model.write_text(text + '[scenario.violent]\ntorque = { profile = "pulse", amplitude = 1e4, duration = 1.0 }\n'
                      "t_end = 1.0\ndt = 1e-2\n")
     code, out, err = _cli(capsys, "simulate", str(model), "--nonlinear", "--json", "--elements", "4",
                           "--out", str(tmp_path / "out"))
-    assert code == 2 and out == ""
-    assert err.count("\n") == 1 and "left the model's range" in err and "use a smaller --dt" in err
+    assert code == 3 and out == ""
+    assert err.count("\n") == 1 and err.startswith("flexctrl: internal error: NewtonError: ")
+    assert "left the model's range" in err and "use a smaller --dt" in err
     assert not (tmp_path / "out").exists()
 
 
