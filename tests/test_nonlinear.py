@@ -16,6 +16,7 @@ from flexctrl import Arm, Segment, TorqueProfile, assemble, bundled_model, load_
 from flexctrl.cli import main
 from flexctrl.nonlinear import (
     LINEARITY_LIMIT,
+    SLOPE_LIMIT,
     NewtonError,
     NonlinearStepper,
     equations_of_motion,
@@ -95,19 +96,26 @@ def test_small_motion_difference_vanishes_with_the_torque():
     assert rel[0].max() < 1e-5  # measured 1.7e-6 at 0.01 N m
 
 
+def test_energy_balance_with_hub_and_tip_bodies_converges_at_second_order():
+    """Every inertia term at once (two segments, hub inertia, tip mass and tip inertia): the kinetic plus strain
+    energy against the shaft torque's work, which the scheme does not impose (it imposes p_φ = ∫ τ dt, so a
+    momentum-equals-impulse check passes whatever the inertia formulas are; the trapezoidal rule's energy error
+    is O(h²) only if the momenta are the gradient of the kinetic energy the balance reads)."""
+    ramped = TorqueProfile("trapezoid", amplitude=5.0, duration=1.0, ramp=0.2)
+    errors = []
+    for dt in (8e-4, 4e-4, 2e-4):
+        E = simulate_nonlinear(stepped_arm("chord"), ramped, 1.5, dt, energy=True, linearity=False, rtol=1e-12).energy
+        errors.append(np.abs(E["kinetic"] + E["strain"] - E["work"]).max() / E["work"][-1])
+    assert_allclose(np.log2(np.array(errors[:-1]) / errors[1:]), 2.0, atol=0.05)  # measured 2.000, 2.005
+    assert errors[-1] < 5e-9  # measured 1.9e-9
+
+
 @pytest.mark.parametrize("arm", [paper_arm(32), stepped_arm("chord")], ids=["paper32", "stepped"])
-def test_angular_momentum_equals_torque_impulse_every_step(arm):
-    """φ is cyclic: p_φ = ∂T/∂φ̇ equals ∫ τ dt to round-off at every step, both as the step's residual
-    function gave it and recomputed in numpy (Kinematics) from the recorded states."""
+def test_outputs_from_the_recorded_foreshortening_are_those_of_the_states(arm):
+    """The tip's foreshortening the residual recorded at each step gives the outputs that recomputing
+    ∫ (√(1 − v'²) − 1) from the recorded states gives (nonlinear_outputs' own integral)."""
     r = simulate_nonlinear(arm, SPIN_UP, 1.5, 2.5e-4, linearity=False, states=True)
-    assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
-    nl = nonlinear_model(arm)
-    every = slice(None, None, 7)
-    from_states = [kin.inertia * w + kin.offset for kin, w in
-                   ((Kinematics(nl, e, ed), w) for e, ed, w in zip(r.q[1:, every].T, r.qd[1:, every].T, r.qd[0, every]))]
-    assert_allclose(from_states, r.impulse[every], rtol=0, atol=1e-12 * np.abs(r.impulse).max())
-    # the outputs from the recorded tip foreshortening are those recomputed from the states
-    again = nonlinear_outputs(nl, r.q[0], r.q[1:])
+    again = nonlinear_outputs(nonlinear_model(arm), r.q[0], r.q[1:])
     for name in ("tip_x", "tip_y", "tip_deflection", "chord_angle"):
         assert_allclose(r.y[name], again[name], rtol=0, atol=1e-13)
     assert r.y["hub_angle"][-1] > 4  # large motion: several radians
@@ -402,6 +410,127 @@ def test_linearity_verdict_flips_as_torque_grows():
     assert big.linearity["tip_deflection_rel"] > 1.0  # the linear tip deflection is off by its whole peak
     assert big.linearity["referee_valid"]
     assert "NOT valid" in linearity_line(big.linearity) and "NOT" not in linearity_line(small.linearity)
+
+
+def elastic_rotation_max(nl, e: np.ndarray) -> float:
+    """Largest elastic rotation [rad] of the deformed centreline over the histories ``e`` (n_e, n_t), written
+    out here: the Hermite cubic's slope v' at each element's Gauss points and at the hub and tip sections (the
+    points where the model evaluates its energies), and the rotation as the arctangent of the centreline's
+    slope dY/dX = v' / √(1 − v'²) (inextensible: (dX/ds)² + (dY/ds)² = 1)."""
+    fe = nl.fe
+    xg, _ = np.polynomial.legendre.leggauss(max(5, fe.arm.mass_quadrature))
+    nodal = fe.T.toarray()[:, 1:] @ e  # v_0, v'_0, v_1, v'_1, ... in the frame, (n_w, n_t)
+    x = fe.x_nodes
+    slopes = [nodal[1], nodal[-1]]  # the hub and tip sections
+    for k in range(x.size - 1):
+        L_e, xi = x[k + 1] - x[k], (xg[:, None] + 1) / 2
+        v1, t1, v2, t2 = nodal[2 * k:2 * k + 4]
+        # d/ds of (1 − 3ξ² + 2ξ³) v1 + L_e (ξ − 2ξ² + ξ³) t1 + (3ξ² − 2ξ³) v2 + L_e (ξ³ − ξ²) t2
+        slopes.append(((6 * xi**2 - 6 * xi) * (v1 - v2)) / L_e + (1 - 4 * xi + 3 * xi**2) * t1
+                      + (3 * xi**2 - 2 * xi) * t2)
+    vp = np.concatenate([np.atleast_2d(a) for a in slopes])
+    return float(np.abs(np.arctan(vp / np.sqrt(1 - vp**2))).max())
+
+
+@pytest.mark.parametrize("amplitude, within", [(15.0, True), (20.0, False)])
+def test_referee_reports_the_elastic_rotation_angle_and_its_limit(amplitude, within):
+    """A bang-bang that bends the paper's arm to 0.82 rad (15 N m) and past SLOPE_LIMIT = 1 rad (20 N m):
+    the verdict's elastic_slope_max_rad is the angle (its sine is 11 % and 16 % smaller), computed again from
+    the recorded states, and referee_valid says whether it stayed within the limit."""
+    arm = paper_arm(8)
+    r = simulate_nonlinear(arm, TorqueProfile("bangbang", amplitude=amplitude, duration=1.0), 1.0, 2e-4, states=True)
+    expected = elastic_rotation_max(nonlinear_model(arm), r.q[1:])
+    assert_allclose(r.linearity["elastic_slope_max_rad"], expected, rtol=1e-12)  # the same points: round-off
+    assert expected > 0.8 and (expected <= SLOPE_LIMIT) == within  # measured 0.819, 1.007
+    assert r.linearity["referee_valid"] is within
+    assert ("the nonlinear referee itself is stretched" in linearity_line(r.linearity)) is not within
+
+
+def test_hub_rate_is_the_rate_of_the_hub_angle_at_large_slope():
+    """hub_rate = d/dt (φ + asin v'(0)) against the hub angle's own increments: the trapezoidal rule makes
+    (ψ_{n+1} − ψ_n)/h the mean of the rates to O(h²) (exactly for φ, to O(h²) for the nonlinear asin v'(0)),
+    so the difference must fall fourfold as dt halves.  A root slope of 0.75 rad: leaving out the
+    1/√(1 − v'(0)²) would leave a difference of 2.5 rad/s at every dt (measured)."""
+    arm = paper_arm(8, hub_inertia=0.05)  # a motor's inertia: no ringing of the top modes at the shaft
+    nl = nonlinear_model(arm)
+    gaps = []
+    for dt in (4e-4, 2e-4):
+        r = simulate_nonlinear(nl, TorqueProfile("bangbang", amplitude=20.0, duration=1.0), 1.0, dt, states=True,
+                               linearity=False, rtol=1e-12)
+        psi, rate = r.y["hub_angle"], r.hub_rate
+        gaps.append(np.abs(np.diff(psi) / dt - (rate[1:] + rate[:-1]) / 2).max())
+        assert np.abs(r.q[1 + nl.root]).max() > 0.7  # measured 0.75
+    assert_allclose(np.log2(gaps[0] / gaps[1]), 2.0, atol=0.15)  # measured 2.03
+    assert gaps[1] < 1e-4 * np.abs(rate).max()  # measured 2.8e-5 rad/s at a peak rate of 18 rad/s
+
+
+def rotating_cantilever_ritz(rhoA, EI, L, tip_mass, tip_inertia, spin, n_basis=14, n_gauss=60):
+    """In-plane frequencies [rad/s] of a uniform cantilever clamped to a shaft turning at ``spin``, with a tip
+    body, by Rayleigh–Ritz on clamped polynomials ξ² P_k(2ξ − 1) (an independent formulation: global basis,
+    no mesh).  Energies (inextensible, second order about the straight arm):
+    T = ½ ∫ ρA v̇² + ½ m_tip v̇_L² + ½ I_tip v̇'_L², and
+    V = ½ ∫ EI v''² + ½ Ω² [∫ P v'² − ∫ ρA v² − m_tip v_L²] with the centrifugal tension
+    P(x) = ρA (L² − x²)/2 + m_tip L (the payload's pull at the tip included)."""
+    from numpy.polynomial import Legendre, Polynomial
+    from scipy.linalg import eigh
+
+    xg, wg = np.polynomial.legendre.leggauss(n_gauss)
+    xi, dx = (xg + 1) / 2, wg / 2 * L
+    basis = [Polynomial([0, 0, 1]) * Legendre.basis(k, domain=[0, 1]).convert(kind=Polynomial) for k in range(n_basis)]
+    v, v1, v2 = (np.array([b.deriv(d)(xi) for b in basis]) / L**d for d in range(3))
+    end, end_slope = np.array([b(1.0) for b in basis]), np.array([b.deriv()(1.0) for b in basis]) / L
+    P = rhoA * (L**2 - (xi * L) ** 2) / 2 + tip_mass * L
+    M = (v * rhoA * dx) @ v.T + tip_mass * np.outer(end, end) + tip_inertia * np.outer(end_slope, end_slope)
+    K = (v2 * EI * dx) @ v2.T + spin**2 * ((v1 * P * dx) @ v1.T - (v * rhoA * dx) @ v.T - tip_mass * np.outer(end, end))
+    return np.sqrt(eigh(K, M, eigvals_only=True))
+
+
+@pytest.mark.parametrize("spin_nd", [0, 5, 10])
+def test_spinning_frequencies_with_a_payload_match_an_independent_ritz_solution(spin_nd):
+    """A 0.6 kg, 2e-3 kg m² payload (half the beam's mass) at the tip of the paper's arm spinning at up to
+    10 √(EI/ρAL⁴): its centrifugal pull m_tip Ω² L tensions the whole beam.  The FE model (48 elements)
+    against the Ritz solution above (converged to 1e-9 at 14 polynomials, measured)."""
+    arm = paper_arm(48, tip_mass=0.6, tip_inertia=2e-3)
+    seg = arm.segments[0]
+    scale = np.sqrt(seg.EI / (seg.rhoA * arm.length**4))
+    expected = rotating_cantilever_ritz(seg.rhoA, seg.EI, arm.length, 0.6, 2e-3, spin_nd * scale)[:4]
+    # the FE error is h⁴ (measured 2.6e-6 on mode 1 at 48 elements and Ω = 10, 16x less than at 24)
+    assert_allclose(spinning_frequencies(arm, spin_nd * scale, 4), expected, rtol=1e-5)
+
+
+def test_closed_loop_plant_reports_the_elastic_slope_its_states_reached():
+    """The sampled-plant interface of the nonlinear arm, driven by a sample-by-sample bang-bang: its
+    elastic_slope_max is the largest elastic rotation of the states it went through (replayed here: the
+    same steps under the torques it held), measured as the open-loop run's verdict measures it."""
+    from flexctrl import OUTPUTS, modal_analysis
+    from flexctrl.nonlinear import ClosedLoopPlant
+
+    fe = assemble(paper_arm(8))
+    modes = modal_analysis(fe, method="dense")
+    names = [*OUTPUTS, "encoder"]
+    W = np.zeros((len(names), 3, modes.omega.size))
+    W[:, 0] = fe.output_matrix([*OUTPUTS, "hub_angle"]) @ modes.shapes
+    dt, n_steps, n_samples = 2e-4, 5, 1000
+    plant = ClosedLoopPlant(fe, modes, names, W, dt)
+    assert plant.supports_blocks is False and dict(plant.extra_outputs) == {} and plant.elastic_slope_max == 0.0
+    readings = []
+
+    def decide(s, reading):
+        readings.append(reading.copy())
+        return 15.0 if s < n_samples // 2 else -15.0
+
+    y, _, u_hist = plant.run_held(n_samples, n_steps, np.array([len(OUTPUTS)]), decide)
+    assert_allclose(u_hist[[0, -1]], [15.0, -15.0], rtol=0)
+    assert_allclose(readings[0], 0.0, atol=0)  # the encoder at rest
+    replay = NonlinearStepper(plant.nl, dt)
+    e = np.concatenate([np.zeros((1, fe.n_dof - 1)), replay.run(np.repeat(u_hist, n_steps))[2]]).T
+    expected = elastic_rotation_max(plant.nl, e)
+    assert expected > 0.7  # measured 0.82: the angle and its sine differ by 11 %
+    assert_allclose(plant.elastic_slope_max, expected, rtol=1e-12)
+    assert set(plant.extra_outputs) == {"tip_x", "tip_y"}
+    assert all(h.shape == (n_samples * n_steps + 1,) for h in plant.extra_outputs.values())
+    assert_allclose(np.hypot(plant.extra_outputs["tip_x"], plant.extra_outputs["tip_y"])[0], fe.arm.length, atol=0)
+    assert_allclose(plant.held_outputs(y, None, u_hist, n_steps), y, atol=0)
 
 
 def test_newton_failure_names_time_residual_and_remedy():
