@@ -72,6 +72,7 @@ import scipy.linalg as la
 import scipy.sparse as sp
 
 from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
+from ._validate import whole_number
 from .errors import RequestError
 from .fe import OUTPUTS, FEModel, assemble, assemble_w, mesh_coordinates, scatter_elements
 from .model import Arm
@@ -81,6 +82,7 @@ __all__ = [
     "SLOPE2_REFUSED",
     "SLOPE_LIMIT",
     "SLOPE_REFUSED",
+    "SPIN_STRAIN_LIMIT",
     "Kinematics",
     "NonlinearModel",
     "dense_terms",
@@ -519,12 +521,19 @@ def equations_of_motion(model: NonlinearModel, q: np.ndarray, qd: np.ndarray, ta
     return d["M"], f
 
 
+#: Largest centrifugal axial strain at which :func:`spinning_frequencies` linearises the inextensible arm:
+#: the neglected stretch changes the tension (and the stiffening) by about the strain, and past 1 % no
+#: structural metal is still elastic (yield strains of steels and aluminium alloys are 0.1-0.5 %).
+SPIN_STRAIN_LIMIT = 0.01
+
+
 def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None = None) -> np.ndarray:
     """In-plane natural frequencies of the arm with its hub driven at a constant rate.
 
     The hub is clamped to a shaft turning at ``spin`` (the tangent frame,
     ``φ = Ω t``); about the straight arm the elastic equations are
-    ``M_ee ë + (K + Ω² K_G − Ω² M_v) e = 0``: centrifugal stiffening and the
+    ``M_ee ë + (K + Ω² K_G − Ω² M_v) e = 0``: centrifugal stiffening (the
+    tension ``Ω² (∫ₓᴸ ρA s ds + m_tip L)``, the payload's pull included) and the
     in-plane softening.  The Coriolis force acts only on axial motion, which
     the inextensible beam does not have (it is of second order), so it does not
     enter.  ``spin = 0`` gives the clamped-free frequencies.
@@ -533,9 +542,10 @@ def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None 
     ----------
     model : FEModel or Arm
     spin : float
-        Hub rate Ω [rad/s], finite and >= 0.
+        Hub rate Ω [rad/s], finite and >= 0, with a centrifugal axial strain (tension over ``E A``) of at
+        most :data:`SPIN_STRAIN_LIMIT` anywhere on the arm.
     n_modes : int, optional
-        How many frequencies (default all).
+        How many frequencies (default all), at most the mesh's elastic coordinates (``2 n_el``).
 
     Returns
     -------
@@ -544,16 +554,46 @@ def spinning_frequencies(model: FEModel | Arm, spin: float, n_modes: int | None 
 
     Raises
     ------
-    ValueError
-        ``spin`` not a finite rate >= 0, or an arm that buckles at this rate.
+    RequestError
+        ``spin`` not a finite rate >= 0, one whose square overflows or that stretches the arm past
+        :data:`SPIN_STRAIN_LIMIT`, an arm that buckles at this rate, or ``n_modes`` not a whole number
+        in ``[1, 2 n_el]``.
     """
     if isinstance(spin, bool) or not isinstance(spin, (int, float, np.floating)) or not math.isfinite(spin) or spin < 0:
         raise RequestError(f"spin = {spin!r}: expected a finite hub rate >= 0 [rad/s]")
+    if not math.isfinite(float(spin) * float(spin)):  # a Python float's ** would raise OverflowError instead
+        raise RequestError(f"spin = {spin!r}: expected a hub rate whose square is finite [rad/s]")
     arm = model.arm if isinstance(model, FEModel) else model
+    strain, where = _centrifugal_strain(arm, float(spin))
+    if strain > SPIN_STRAIN_LIMIT:
+        raise RequestError(f"spin = {spin!r}: the centrifugal pull stretches the arm by {strain:.3g} at x = "
+                           f"{where:.4g} m (expected at most {SPIN_STRAIN_LIMIT:g}: the model is inextensible "
+                           f"and elastic)")
     fe = assemble(dataclasses.replace(arm, frame="tangent"))
+    n_e = fe.n_dof - 1
+    if n_modes is not None:
+        n_modes = whole_number("n_modes", n_modes, 1, n_e,
+                               what=f"a whole number of modes in [1, {n_e}] (the elastic coordinates of this "
+                                    f"{arm.elements}-element mesh)")
     K = fe.K[1:, 1:] - spin**2 * _spin_stiffness(fe)
     lam = la.eigh(K.toarray(), fe.M[1:, 1:].toarray(), eigvals_only=True)
     if lam[0] <= 0:
         raise RequestError(f"spin = {spin!r}: the arm has no stable in-plane equilibrium at this rate "
                          f"(lowest eigenvalue {lam[0]:.3g} 1/s²)")
     return np.sqrt(lam[: n_modes or lam.size])
+
+
+def _centrifugal_strain(arm: Arm, spin: float) -> tuple[float, float]:
+    """Largest axial strain ``P / (E A)`` of the arm spinning at ``spin`` [rad/s], and where [m]: at each
+    segment's inboard end, with ``P(x) = Ω² (∫ₓᴸ ρA s ds + m_tip L)``."""
+    pull = arm.tip_mass * arm.length  # ∫ₓᴸ ρA s ds + m_tip L, per unit Ω², from the tip inwards
+    outer = arm.length
+    worst, where = 0.0, 0.0
+    for seg in reversed(arm.segments):
+        inner = outer - seg.length
+        pull += seg.rhoA * (outer**2 - inner**2) / 2
+        strain = spin * spin * pull / (seg.youngs_modulus * seg.area)
+        if strain > worst:
+            worst, where = strain, inner
+        outer = inner
+    return worst, where

@@ -113,6 +113,7 @@ class NonlinearStepper:
         if backend not in ("auto", "compiled", "vm"):
             raise RequestError(f"backend = {backend!r}: expected 'auto', 'compiled' or 'vm'")
         self.model, self.h, self.linear, self.max_iterations = model, float(dt), linear, max_iterations
+        self._backend_asked, self._advise = backend, True  # a NewtonError says which smaller step works
         self.rtol = float(rtol)
         n = fe.n_dof
         q0, qd0 = initial_conditions(n, q0, qd0)
@@ -164,9 +165,10 @@ class NonlinearStepper:
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
         self._lu, self._age = None, 0
 
-    def _fail(self, what: str, residual: float) -> NewtonError:
+    def _fail(self, what: str, residual: float, advice: str = "") -> NewtonError:
+        advice = f"; {advice}" if advice else ""
         return NewtonError(f"nonlinear step at t = {self.t:.6g} s: Newton did not converge ({what}; momentum "
-                           f"residual {residual:.3g} N m s); use a smaller --dt (now {self.h:g} s)")
+                           f"residual {residual:.3g} N m s); use a smaller --dt (now {self.h:g} s){advice}")
 
     def _factor(self, e: np.ndarray, ed: np.ndarray, w: float) -> None:
         """Newton's matrix on the elastic rows, φ condensed (its row is solved exactly)."""
@@ -268,12 +270,27 @@ class NonlinearStepper:
             previous = size
             x -= self._getrs(*self._lu, self._R)[0]  # lu_solve without its per-call checks
         else:
-            raise self._fail(f"{self.max_iterations} iterations", previous)
+            raise self._fail(f"{self.max_iterations} iterations", previous,
+                             self._smaller_step(tau) if self._advise else "")
         if not math.isfinite(z1.sum()):  # a partly NaN iterate: its NaN rows are skipped by the max above
             raise self._out_of_range()
         self.iterations += it + 1
         np.subtract(x, e_linear, out=self._departure)
         self.z[:] = z1
+
+    def _smaller_step(self, tau: float, halvings: int = 4) -> str:
+        """Which smaller step (``dt/2`` to ``dt/2**halvings``) finishes the step Newton did not, from the same
+        state under the same torque: advice for the error (the state is left as it was)."""
+        for k in range(1, halvings + 1):
+            probe = NonlinearStepper(self.model, self.h / 2**k, q0=self.q, qd0=self.qd,
+                                     max_iterations=self.max_iterations, rtol=self.rtol, backend=self._backend_asked)
+            probe.z[:], probe.t, probe._advise = self.z, self.t, False
+            try:
+                probe.run(np.full(2**k, tau), record=False)
+            except NewtonError:
+                continue
+            return f"this step converges at dt = {probe.h:g} s: try --dt {probe.h:g} or smaller"
+        return f"it does not converge at dt = {self.h / 2**halvings:g} s either"
 
     @property
     def recorded(self) -> np.ndarray:

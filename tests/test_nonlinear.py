@@ -12,7 +12,8 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
-from flexctrl import Arm, Segment, TorqueProfile, assemble, bundled_model, load_arm, simulate
+from flexctrl import (Arm, RequestError, Segment, TorqueProfile, assemble, bundled_model, load_arm, sample_torque,
+                      simulate)
 from flexctrl.cli import main
 from flexctrl.nonlinear import (
     LINEARITY_LIMIT,
@@ -534,10 +535,34 @@ def test_closed_loop_plant_reports_the_elastic_slope_its_states_reached():
 
 
 def test_newton_failure_names_time_residual_and_remedy():
-    """A step Newton cannot finish in its iterations: the time, the residual and the remedy."""
+    """A step Newton cannot finish in its iterations: the time, the residual and the remedy (here no smaller
+    step helps: one iteration never converges)."""
     stepper = NonlinearStepper(nonlinear_model(paper_arm(4)), 1e-2, max_iterations=1)
-    with pytest.raises(NewtonError, match=r"at t = \d[\d.e+-]* s: Newton did not converge .*residual .*smaller --dt"):
+    with pytest.raises(NewtonError, match=r"at t = \d[\d.e+-]* s: Newton did not converge .*residual .*smaller --dt"
+                                          r".*it does not converge at dt = 0\.000625 s either$"):
         stepper.run(np.full(100, 50.0))
+    assert not issubclass(NewtonError, RequestError)  # a numerical failure, not the user's input
+
+
+def test_newton_failure_names_a_step_that_works():
+    """A payload 1e8 times the beam's mass (within the model file's limit, 1e9) under the paper's 0.1 N m
+    bang-bang: Newton stalls at the default dt = 1e-4 s right after the torque reverses; the error names a
+    smaller step, and that step (replayed here from the state the error left) does finish the interval."""
+    import re
+
+    arm = load_arm(bundled_model())
+    nl = nonlinear_model(dataclasses.replace(arm, tip_mass=1e8 * arm.mass))
+    stepper = NonlinearStepper(nl, 1e-4)
+    u = sample_torque(arm.scenarios["paper"].torque, np.arange(4001) * 1e-4, rule="interval")
+    with pytest.raises(NewtonError, match=r"this step converges at dt = (\S+) s: try --dt \1 or smaller$") as err:
+        stepper.run(u[:-1])
+    k = round(stepper.t / 1e-4)
+    assert 2500 <= k < 2600  # measured 2503: after the reversal at 0.25 s
+    small = float(re.search(r"converges at dt = (\S+) s", str(err.value)).group(1))
+    assert small < 1e-4
+    replay = NonlinearStepper(nl, small, q0=stepper.q, qd0=stepper.qd)
+    replay.run(np.full(round(1e-4 / small), u[k]))  # no NewtonError
+    assert np.isfinite(replay.q).all()
 
 
 @pytest.mark.parametrize("amplitude", [1e4, 1e5])
@@ -550,6 +575,30 @@ def test_a_run_outside_the_model_is_refused(amplitude):
 def test_bad_spin_is_refused(spin):
     with pytest.raises(ValueError, match=r"spin = .*expected a finite hub rate >= 0"):
         spinning_frequencies(paper_arm(4), spin)
+
+
+def test_a_spin_that_overflows_or_stretches_the_arm_is_refused():
+    """Ω² must be finite, and the centrifugal strain at the root of the paper's (uniform) arm,
+    Ω² ρA L² / 2 / (E A) in closed form, at most SPIN_STRAIN_LIMIT = 1 %."""
+    arm = paper_arm(4)
+    seg = arm.segments[0]
+    limit = np.sqrt(0.01 * seg.youngs_modulus * seg.area / (seg.rhoA * arm.length**2 / 2))  # 471 rad/s
+    for spin in (1e200, np.float64(1e200)):
+        with pytest.raises(RequestError, match=r"^spin = .*: expected a hub rate whose square is finite"):
+            spinning_frequencies(arm, spin)
+    with pytest.raises(RequestError, match=r"^spin = .*: the centrifugal pull stretches the arm by 0\.0101 at "
+                                           r"x = 0 m \(expected at most 0\.01"):
+        spinning_frequencies(arm, 1.005 * limit)
+    assert spinning_frequencies(arm, 0.995 * limit).size == 8
+
+
+def test_more_spinning_modes_than_the_mesh_has_are_refused():
+    arm = paper_arm(4)  # 8 elastic coordinates
+    assert spinning_frequencies(arm, 1.0, 8).size == 8
+    for n in (9, 0, 2.5):
+        with pytest.raises(RequestError, match=rf"^n_modes = {n}: expected a whole number of modes in \[1, 8\] "
+                                               r"\(the elastic coordinates of this 4-element mesh\)"):
+            spinning_frequencies(arm, 1.0, n)
 
 
 def test_modal_damping_is_refused():
