@@ -137,7 +137,7 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     if not math.isfinite(spin) or spin < 0:
         raise RequestError(f"--spin {spin!r}: expected a finite hub rate >= 0 [rad/s]")
     arm = _load(args)
-    n = args.n_modes or 10
+    n = args.n_modes or min(10, 2 * arm.elements)  # the in-plane modes a mesh has
     omega = spinning_frequencies(arm, spin, n)
     if args.json:
         print(json_dumps({

@@ -72,6 +72,10 @@ class SampledPlant(Protocol):
     def extra_outputs(self) -> Mapping[str, np.ndarray]:
         """Histories beyond ``W``'s rows after a :meth:`run_held`, shape (n_t,) each (the nonlinear tip's x, y)."""
 
+    @property
+    def elastic_slope_max(self) -> float | None:
+        """Largest elastic slope over the run [rad], where the plant's validity depends on it (None: no limit)."""
+
 
 @dataclass(frozen=True, eq=False)
 class ClosedLoopResult:
@@ -106,6 +110,8 @@ class ClosedLoopResult:
         Controller period and integration step [s].
     wall_time_s : float
         Wall-clock time of the loop [s].
+    elastic_slope_max : float or None
+        Largest elastic slope of the run [rad], measured on the nonlinear arm (None on the linear model).
     """
 
     t: np.ndarray
@@ -122,6 +128,7 @@ class ClosedLoopResult:
     sample_time: float
     dt: float
     wall_time_s: float
+    elastic_slope_max: float | None = None
 
     def table(self) -> dict[str, np.ndarray]:
         """Columns of ``response.csv``: the open-loop columns plus ``torque_command``."""
@@ -319,6 +326,7 @@ def simulate_closed_loop(
         sample_time=Ts,
         dt=float(dt),
         wall_time_s=time.perf_counter() - start,
+        elastic_slope_max=prop.elastic_slope_max,
     )
 
 

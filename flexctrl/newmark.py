@@ -517,6 +517,11 @@ class ModalPropagator:
         """No histories beyond the weight rows (:class:`flexctrl.closed_loop.SampledPlant`)."""
         return {}
 
+    @property
+    def elastic_slope_max(self) -> None:
+        """Not measured: the linear model has no slope limit (:class:`flexctrl.closed_loop.SampledPlant`)."""
+        return None
+
     def held_state(self) -> tuple[np.ndarray, float, float, float]:
         """Where a block of held samples starts: the complex modal state ``z``, the free (rigid) mode's
         displacement and rate (0 without one) and the torque held now."""

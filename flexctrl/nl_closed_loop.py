@@ -138,11 +138,6 @@ class ClosedLoopPlant:
         return self._extra
 
     @property
-    def tip(self) -> Mapping[str, np.ndarray]:
-        """:attr:`extra_outputs` under its former name, as a dict (kept while the closed loop still reads it)."""
-        return dict(self._extra)
-
-    @property
     def elastic_slope_max(self) -> float:
         """Largest elastic rotation ``asin |v'|`` [rad] over the run so far, at the Gauss points and the end
         sections, from the stepper's recorded ``max v'²`` (as :attr:`flexctrl.NonlinearResult.linearity`

@@ -45,7 +45,7 @@ from .nl_model import SLOPE2_REFUSED, SLOPE_REFUSED, Kinematics, NonlinearModel,
 from .nl_residual import residual_data, residual_function
 from .simulation import initial_conditions
 
-__all__ = ["NewtonError", "NonlinearStepper"]
+__all__ = ["ModelRangeError", "NewtonError", "NonlinearStepper"]
 
 #: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.
 _REFACTOR = 0.1
@@ -57,6 +57,14 @@ _DENSE_LINEAR_DOF = 400
 
 class NewtonError(ValueError):
     """The implicit step did not converge (too large a step for the motion)."""
+
+
+class ModelRangeError(NewtonError, RequestError):
+    """The motion asked for leaves the referee's range (elastic slopes the coordinates cannot carry).
+
+    The request, not flexctrl, is outside what the model can answer (a refusal, exit 2), unlike a
+    Newton step that does not converge within the range (an internal failure, exit 3).
+    """
 
 
 class NonlinearStepper:
@@ -298,6 +306,6 @@ class NonlinearStepper:
         return self._info[2:]
 
     def _out_of_range(self) -> NewtonError:
-        return NewtonError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
+        return ModelRangeError(f"nonlinear run left the model's range at t = {self.t:.6g} s: elastic slope beyond "
                            f"{SLOPE_REFUSED:g} rad from the frame (the coordinates need |v'| < 1): the motion is too "
                            f"violent or the step diverged; use a smaller --dt (now {self.h:g} s) or less torque")

@@ -324,7 +324,8 @@ def _open_loop_move(fe: FEModel, modes: ModalResult, design: Design, spec: Contr
     chord_rate = np.gradient(closed.y["chord_angle"], closed.dt)
     linear_loop, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
     return open_, MappingProxyType({
-        "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max())),
+        "closed_loop": linearity_verdict(closed.y, linear_loop.y, float(np.abs(chord_rate).max()),
+                                         closed.elastic_slope_max),
         "open_loop": open_.linearity})
 
 

@@ -685,17 +685,16 @@ def test_modes_bad_spin_is_one_line_exit_2(capsys, spin):
     assert err.count("\n") == 1 and err.startswith(f"flexctrl: error: --spin {float(spin)!r}: expected a finite")
 
 
-def test_newton_failure_cli_is_one_line_internal_error_and_writes_nothing(capsys, tmp_path):
-    """Not the user's input (NewtonError is no RequestError): exit 3, one line, the remedy, no files."""
+def test_newton_failure_cli_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path):
+    """A motion beyond the referee's range is the request's (ModelRangeError): exit 2, one line, the remedy."""
     model = tmp_path / "violent.toml"
     text = open(PAPER).read().split("[scenario.paper]")[0]
     model.write_text(text + '[scenario.violent]\ntorque = { profile = "pulse", amplitude = 1e4, duration = 1.0 }\n'
                      "t_end = 1.0\ndt = 1e-2\n")
     code, out, err = _cli(capsys, "simulate", str(model), "--nonlinear", "--json", "--elements", "4",
                           "--out", str(tmp_path / "out"))
-    assert code == 3 and out == ""
-    assert err.count("\n") == 1 and err.startswith("flexctrl: internal error: NewtonError: ")
-    assert "left the model's range" in err and "use a smaller --dt" in err
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and "left the model's range" in err and "use a smaller --dt" in err
     assert not (tmp_path / "out").exists()
 
 

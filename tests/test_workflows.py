@@ -1,0 +1,72 @@
+"""Workflows (flexctrl.workflows): what the command line, the report and a script share."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import flexctrl as fc
+from flexctrl.cli import main
+from flexctrl.nl_stepper import NonlinearStepper
+from flexctrl.nonlinear import nonlinear_model
+from test_nonlinear import elastic_rotation_max
+
+
+def test_closed_loop_linearity_verdict_measures_the_elastic_slope_of_the_closed_run():
+    # issue 23 item 5: the closed loop's verdict used to report elastic_slope_max_rad = 0.0 for every loop.
+    # A fast 2 rad LQR move with 15 N m on the paper's 8-element arm bends it; the verdict's slope is the
+    # largest elastic rotation of the closed nonlinear run, computed again here by replaying the torques the
+    # loop held on a fresh stepper and writing the Hermite slopes out (test_nonlinear.elastic_rotation_max)
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=8)
+    fe = fc.assemble(arm)
+    spec = fc.ControlSpec(name="fast", design="lqr", n_modes=4, target=2.0, torque_max=15.0, t_end=1.0, dt=2e-4)
+    move = fc.compare_move(fe, spec, nonlinear=True)
+    closed = move.closed_loop
+    n_sub = round(closed.sample_time / closed.dt)
+    held = closed.u[:-1:n_sub]
+    replay = NonlinearStepper(nonlinear_model(fe), closed.dt)
+    e = np.concatenate([np.zeros((1, fe.n_dof - 1)), replay.run(np.repeat(held, n_sub))[2]]).T
+    expected = elastic_rotation_max(nonlinear_model(fe), e)
+    assert expected > 0.3  # the move bends the arm: measured 0.544 rad (the old verdict said 0.0)
+    verdict = move.summary()["linearity"]
+    assert_allclose(verdict["elastic_slope_max_rad"], expected, rtol=1e-10)
+    assert verdict["referee_valid"] is (expected <= fc.nonlinear.SLOPE_LIMIT)
+
+
+def test_default_spec_is_the_first_table_of_the_design_else_the_defaults():
+    arm = fc.load_arm(fc.bundled_model())
+    assert fc.default_spec(arm, "lqg") is arm.controls["lqg"]
+    bare = dataclasses.replace(arm, controls={})
+    assert fc.default_spec(bare, "lqr") == fc.ControlSpec(name="lqr", design="lqr")
+
+
+def test_the_verdict_is_judged_on_the_declared_arm_and_zeta_star_on_the_undamped_one(capsys):
+    # issue 19 item 1: the bundled LQG declares verify_damping = 1e-3. Its full-order verdict on that arm is
+    # the verdict of the same controller on the model with Damping(modal_ratio=1e-3) (an independent call),
+    # and its zeta* the undamped arm's damping margin; both printed, exit 0
+    arm = fc.load_arm(fc.bundled_model())
+    spec = arm.controls["lqg"]
+    assert spec.verify_damping == 1e-3
+    fe = fc.verification_model(arm, spec)
+    modes = fc.modal_analysis(fe, method="dense")
+    move = fc.compare_move(fe, spec, modes)
+    damped = fc.assemble(dataclasses.replace(fe.arm, damping=fc.Damping(modal_ratio=(1e-3,))))
+    verdict = fc.closed_loop_verdict(damped, move.design.controller, modes=fc.modal_analysis(damped, method="dense"))
+    assert move.stability == verdict.stability == "stable"
+    assert_allclose(move.verdict.max_abs_z, verdict.max_abs_z, rtol=1e-12)
+    undamped = fc.damping_margin(fe, move.design.controller, modes=modes)
+    assert_allclose(move.damping_margin, undamped, rtol=1e-12)
+    assert 0 < undamped < 1e-4  # the spillover of the undamped idealisation is still there, and still reported
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0 and data["stability"] == "stable" and data["verify_damping"] == 1e-3
+    assert_allclose(data["damping_margin"], undamped, rtol=1e-12)
+
+
+@pytest.mark.parametrize("zeta", ["-0.1", "1", "nan", "x"])
+def test_verify_damping_out_of_range_is_refused(capsys, zeta):
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--verify-damping", zeta])
+    err = capsys.readouterr().err
+    assert code == 2 and "--verify-damping" in err and err.count("\n") == 1
