@@ -20,20 +20,25 @@ def paper():
     return arm, fe, fc.modal_analysis(fe)
 
 
-@pytest.mark.parametrize("name, verdict", [("lqr", "marginal"), ("lqg", "unstable")])
-def test_controllers_move_the_papers_arm_and_kill_the_vibration(paper, name, verdict):
+@pytest.mark.parametrize("name, declared, verdict", [("lqr", True, "stable"), ("lqg", True, "stable"),
+                                                      ("lqr", False, "marginal"), ("lqg", False, "unstable")])
+def test_controllers_move_the_papers_arm_and_kill_the_vibration(paper, name, declared, verdict):
     # [control.lqr] / [control.lqg] of models/bazezew_pinpin.toml: 0.5 rad, |tau| <= 1 N m, 1 kHz, rigid + 6
     # modes, verified on the converged 32-element arm (verify_elements); LQG from the hub encoder alone
-    # (noisy). On the undamped arm the LQR leaves 58 modes untouched (marginal) and the roll-off LQG's
-    # spillover needs a damping of ~2e-6 to vanish. Measured: residual tip vibration 257x (LQG) and
-    # 343x (LQR) below the rigid bang-bang move's, which never decays (no damping).
+    # (noisy). On the arm the specs declare (verify_damping = 1e-3) both are stable; on the undamped
+    # idealisation the LQR leaves 58 modes untouched (marginal) and the roll-off LQG's spillover needs a
+    # damping of ~2e-6 to vanish. Measured undamped: residual tip vibration 257x (LQG) and 343x (LQR) below
+    # the rigid bang-bang move's, which never decays (no damping).
     arm, fe, modes = paper
-    c = compare_move(fe, arm.controls[name], modes)
+    spec = arm.controls[name] if declared else dataclasses.replace(arm.controls[name], verify_damping=None)
+    c = compare_move(fe, spec, modes)
+    assert c.verify_damping == (1e-3 if declared else None)
     assert c.elements == 32 and c.stability == verdict and c.spillover_robust
     ol, cl = c.metrics["open_loop"], c.metrics["closed_loop"]
     assert abs(cl["final_hub_angle_rad"] - 0.5) < 1e-3
     assert ol["residual_tip_rms_m"] > 30 * cl["residual_tip_rms_m"]
-    assert cl["settling_time_s"] < 3.0 and ol["settling_time_s"] > 4.0
+    # undamped, the bang-bang's ringing never leaves the 2 % band; 0.1 % damping lets it in (2.78 s, measured)
+    assert cl["settling_time_s"] < 3.0 and ol["settling_time_s"] > (2.5 if declared else 4.0)
     assert cl["peak_torque_nm"] <= 1.0 + 1e-12 and np.all(np.abs(c.closed_loop.u) <= 1.0)
 
 
@@ -150,7 +155,8 @@ def test_control_spec_validation(write_model):
 
 
 def test_cli_control_json_and_csv(capsys, tmp_path):
-    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--t-end", "3", "--out", str(tmp_path), "--json"])
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--t-end", "3", "--verify-damping", "0",
+                 "--out", str(tmp_path), "--json"])
     out = capsys.readouterr().out
     data = json.loads(out)
     # the undamped arm: unstable by a spillover that a modal damping of ~2e-6 removes, exit 1 as promised

@@ -45,7 +45,7 @@ def test_report_numbers_equal_the_commands_json(demo, capsys):
     sim = cli_json(capsys, "simulate", PAPER, "--json")
     for key in ("tip_position_final", "tip_position_min", "hub_angle_final", "steps"):
         assert_allclose(summary["simulation"][key], sim[key], rtol=1e-12)
-    for design, code in (("lqr", 0), ("lqg", 1)):  # the LQG is unstable on the undamped arm by ζ* ≈ 2e-6
+    for design, code in (("lqr", 0), ("lqg", 0)):  # both stable on the declared arm (verify_damping = 1e-3)
         ctl = cli_json(capsys, "control", PAPER, "--design", design, "--json", code=code)
         for key in ("closed_loop_stable", "stability", "damping_margin", "elements"):
             assert summary["control"][design][key] == ctl[key]

@@ -136,8 +136,9 @@ def test_verdict_rejects_bad_input(arm32, old_lqg32):
 
 
 def test_cli_control_reports_marginal_with_exit_0(capsys):
+    # on the undamped idealisation (--verify-damping 0): the LQR leaves the truncated modes on the circle
     code = main(["control", str(fc.bundled_model()), "--design", "lqr", "--elements", "32", "--n-modes", "4",
-                 "--t-end", "1.5", "--json"])
+                 "--t-end", "1.5", "--verify-damping", "0", "--json"])
     data = json.loads(capsys.readouterr().out)
     assert code == 0
     assert data["stability"] == "marginal" and data["closed_loop_stable"] is False

@@ -162,7 +162,7 @@ def test_sensor_noise_enters_the_rows_by_superposition(model, cluster, tmp_path)
     # seeded draw scaled by noise_std (closed_loop.simulate_closed_loop), so every output is affine in noise_std:
     # e(0) + e(2 s) = 2 e(s) (superposition). A seed that changed with the sample, or noise that did not
     # enter, or entered squared, breaks it. The noise-free row is the in-process replay of the same move.
-    from flexctrl.closed_loop import verify_move
+    from flexctrl.workflows import verify_move
 
     arm = load_arm(model)
     spec = dataclasses.replace(arm.controls["lqg"], torque_max=1e6, t_end=0.5)
