@@ -1,0 +1,527 @@
+"""A robustness certificate: one fixed controller judged on the full FE model of every arm in a box.
+
+A payload at the tip lowers every flexible frequency of the arm (the tip
+moves in each mode, so its mass adds to every modal mass), a stiffer or
+softer link raises or lowers them as ``√E``.  A controller designed on one
+arm carries an observer, a roll-off and gains tuned to that arm's modes; on
+another arm its model is wrong, and with the small structural damping of a
+real link (ζ ≈ 1e-3) a wrong model of a lightly damped mode is the usual way
+a sampled loop goes unstable.  So a design is proven over a declared box of
+parameters, not at one point:
+
+* the **grid**: the full-order verdict (:func:`flexctrl.closed_loop_verdict`,
+  every FE mode of the ``verify_elements`` mesh) of the *fixed* controller on
+  every arm of a grid over the box, each arm with the declared modal damping;
+* the **outward search**: from each edge of the box, along each parameter
+  (with every other parameter on its grid values), steps of one grid
+  spacing outward until the loop is lost, then bisection on the verdict to
+  a fraction of the step: where stability is lost beyond the box
+  (``holds_to``), or ``None`` if it holds as far as the search goes;
+* the **baseline**: on every grid arm the move of the spec (verify_move)
+  with the fixed controller against a controller designed for exactly that
+  arm with the same spec (the per-arm redesign), and against the rigid
+  bang-bang of the same move;
+* the **evidence** at the worst arm (largest closed-loop ``|z|``): its
+  verdict with the declared damping and ζ* (:func:`flexctrl.damping_margin`)
+  of the same arm undamped.
+
+A parameter is named as ``flexctrl sweep --vary`` names it (``arm.tip_mass``,
+``arm.youngs_modulus``, … :data:`flexctrl.SWEEP_KEYS`, the arm's side only),
+and applied by :func:`flexctrl.sweep.perturb`, which refuses what the model
+file would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import control
+import numpy as np
+
+from ._validate import positive_number, whole_number
+from .closed_loop import verification_model, verify_move
+from .design import Design, design_controller, loop_analysis, sensor_names
+from .errors import RequestError
+from .fe import FEModel, assemble
+from .modal import modal_analysis
+from .model import Arm, ControlSpec, Damping
+from .plant import plant
+from .simulation import simulate
+from .stability import closed_loop_verdict, damping_margin
+from .sweep import SWEEP_KEYS, perturb
+from .torque import TorqueProfile
+
+__all__ = ["ArmCheck", "Certificate", "certify", "check_ranges", "grid_values", "holds_along", "judged_arm"]
+
+
+@dataclass(frozen=True)
+class ArmCheck:
+    """One grid arm of a certificate.
+
+    Attributes
+    ----------
+    values : mapping of str to float
+        The parameter values of this arm (SI units of :data:`flexctrl.SWEEP_KEYS`).
+    stability : {"stable", "marginal", "unstable"}
+        Full-order verdict of the fixed controller on this arm with the declared damping.
+    max_abs_z : float
+        Its spectral radius (z-plane).
+    residual_tip_rms_m : float
+        Residual tip vibration of the spec's move with the fixed controller [m] (last quarter of the run).
+    peak_torque_nm : float
+        Largest ``|τ|`` of that move [N m].
+    redesign_stability : str or None
+        Verdict of the per-arm redesign on this arm (``None`` if not run).
+    redesign_residual_tip_rms_m : float
+        The same move with the per-arm redesign [m] (``nan`` if not run).
+    bangbang_residual_tip_rms_m : float
+        The rigid bang-bang move (``±torque_max``) open loop [m] (``nan`` if not run).
+    gain_margin, phase_margin_deg : float
+        Margins at the plant input of the fixed controller on this arm's reduced plant
+        (:func:`flexctrl.loop_analysis`; ``nan`` if not run).
+    """
+
+    values: Mapping[str, float]
+    stability: str
+    max_abs_z: float
+    residual_tip_rms_m: float
+    peak_torque_nm: float
+    redesign_stability: str | None = None
+    redesign_residual_tip_rms_m: float = math.nan
+    bangbang_residual_tip_rms_m: float = math.nan
+    gain_margin: float = math.nan
+    phase_margin_deg: float = math.nan
+
+    @property
+    def vibration_vs_redesign(self) -> float:
+        """Residual vibration of the fixed controller over the per-arm redesign's [-]."""
+        return _ratio(self.residual_tip_rms_m, self.redesign_residual_tip_rms_m)
+
+    @property
+    def bangbang_vs_vibration(self) -> float:
+        """How many times the rigid bang-bang's residual vibration is above the fixed controller's [-]."""
+        return _ratio(self.bangbang_residual_tip_rms_m, self.residual_tip_rms_m)
+
+    def row(self) -> dict:
+        """A flat row (CSV): the values, then every attribute and ratio."""
+        out = dict(self.values)
+        for f in dataclasses.fields(self):
+            if f.name != "values":
+                out[f.name] = getattr(self, f.name)
+        out["vibration_vs_redesign"] = self.vibration_vs_redesign
+        out["bangbang_vs_vibration"] = self.bangbang_vs_vibration
+        return out
+
+
+def _ratio(a: float, b: float) -> float:
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return math.nan
+    return a / b if b > 0 else (math.inf if a > 0 else 1.0)
+
+
+def _nanmin(values) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return min(finite) if finite else math.nan
+
+
+def _json(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """A fixed controller's verdicts over a box of arms, and where it stops holding.
+
+    Attributes
+    ----------
+    ranges : mapping of str to (float, float)
+        The box, ``{key: (lo, hi)}``.
+    damping : float or None
+        Modal damping ratio of every judged arm (``None``: each arm's own damping).
+    elements : int
+        Elements of the full FE model of every judged arm.
+    arms : tuple of ArmCheck
+        The grid, last key fastest.
+    worst : ArmCheck
+        The arm with the largest closed-loop ``|z|``.
+    worst_damping_margin : float
+        ζ* of the worst arm undamped [-] (``nan`` if not computed).
+    holds_to : mapping of str to (float or None, float or None)
+        Per key, the value below and above the box where stability is lost
+        (within ``search_tol``), the box edge itself if the edge is not stable,
+        or ``None`` if stability holds as far as the search went.
+    search_step, search_tol : mapping of str to float
+        Step of the outward search and width of its final bracket, per key.
+    search_reach : float
+        How far the search went beyond each edge, in box widths.
+    wall_time_s : float
+    """
+
+    ranges: Mapping[str, tuple[float, float]]
+    damping: float | None
+    elements: int
+    arms: tuple[ArmCheck, ...]
+    worst: ArmCheck
+    worst_damping_margin: float
+    holds_to: Mapping[str, tuple[float | None, float | None]]
+    search_step: Mapping[str, float]
+    search_tol: Mapping[str, float]
+    search_reach: float
+    wall_time_s: float
+
+    @property
+    def n_arms(self) -> int:
+        """Grid arms judged."""
+        return len(self.arms)
+
+    @property
+    def stable_fraction(self) -> float:
+        """Fraction of the grid arms whose verdict is ``"stable"``."""
+        return sum(a.stability == "stable" for a in self.arms) / len(self.arms)
+
+    @property
+    def vibration_vs_redesign_max(self) -> float:
+        """Largest per-arm ratio of residual vibration, fixed controller over per-arm redesign (``nan``: not run)."""
+        r = [a.vibration_vs_redesign for a in self.arms if math.isfinite(a.vibration_vs_redesign)]
+        return max(r) if r else math.nan
+
+    @property
+    def bangbang_vs_vibration_min(self) -> float:
+        """Smallest per-arm factor by which the fixed controller is below the rigid bang-bang."""
+        r = [a.bangbang_vs_vibration for a in self.arms if not math.isnan(a.bangbang_vs_vibration)]
+        return min(r) if r else math.nan
+
+    @property
+    def gain_margin_min(self) -> float:
+        """Smallest gain margin over the grid arms [-]."""
+        return _nanmin(a.gain_margin for a in self.arms)
+
+    @property
+    def phase_margin_min(self) -> float:
+        """Smallest phase margin over the grid arms [deg]."""
+        return _nanmin(a.phase_margin_deg for a in self.arms)
+
+    @property
+    def peak_torque_max(self) -> float:
+        """Largest ``|τ|`` over the grid moves [N m]."""
+        return max(a.peak_torque_nm for a in self.arms)
+
+    def summary(self) -> dict:
+        """JSON-ready (non-finite as ``None``): the ``certificate`` object of the issue, and more."""
+        worst = self.worst
+        return {
+            "n_arms": self.n_arms,
+            "stable_fraction": self.stable_fraction,
+            "ranges": {k: list(v) for k, v in self.ranges.items()},
+            "damping": self.damping,
+            "elements": self.elements,
+            "worst": {"values": dict(worst.values), "stability": worst.stability, "max_abs_z": worst.max_abs_z,
+                      "damping_margin": _json(self.worst_damping_margin)},
+            "holds_to": {k: list(v) for k, v in self.holds_to.items()},
+            "search_step": dict(self.search_step),
+            "vibration_vs_redesign_max": _json(self.vibration_vs_redesign_max),
+            "bangbang_vs_vibration_min": _json(self.bangbang_vs_vibration_min),
+            "gain_margin_min": _json(self.gain_margin_min),
+            "phase_margin_min_deg": _json(self.phase_margin_min),
+            "peak_torque_max_nm": self.peak_torque_max,
+            "wall_time_s": self.wall_time_s,
+        }
+
+    def rows(self) -> list[dict]:
+        """One flat dict per grid arm (``certificate.csv``)."""
+        return [a.row() for a in self.arms]
+
+
+# -- the box -----------------------------------------------------------------------
+
+def check_ranges(arm: Arm, ranges: Mapping[str, Sequence[float]]) -> dict[str, tuple[float, float]]:
+    """Validated ranges: known arm-side keys, finite ``lo <= hi``, both edges a physical arm.
+
+    Parameters
+    ----------
+    arm : Arm
+    ranges : mapping of str to (float, float)
+        ``{key: (lo, hi)}``, keys from :data:`flexctrl.SWEEP_KEYS` (``arm.*``).
+
+    Returns
+    -------
+    dict of str to (float, float)
+
+    Raises
+    ------
+    RequestError
+        One line naming the key and value: unknown or non-arm key, not a pair of
+        numbers, an inverted range, an edge the model file would refuse.
+    """
+    if not isinstance(ranges, Mapping) or not ranges:
+        raise RequestError(f"ranges = {ranges!r:.60}: expected a mapping {{KEY: (LO, HI)}} with at least one key")
+    out: dict[str, tuple[float, float]] = {}
+    for key, pair in ranges.items():
+        if key not in SWEEP_KEYS or not key.startswith("arm."):
+            arm_keys = ", ".join(k for k in SWEEP_KEYS if k.startswith("arm."))
+            raise RequestError(f"ranges: unknown key {key!r}: expected one of {arm_keys}")
+        try:
+            lo, hi = (float(v) for v in pair)
+            if isinstance(pair, str) or any(isinstance(v, bool) for v in pair):
+                raise TypeError
+        except (TypeError, ValueError):
+            raise RequestError(f"ranges: {key} = {pair!r:.60}: expected a pair of numbers (LO, HI)") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise RequestError(f"ranges: {key} = ({lo!r}, {hi!r}): expected finite numbers")
+        if lo > hi:
+            raise RequestError(f"ranges: {key} = ({lo:g}, {hi:g}): expected LO <= HI")
+        for edge in (lo, hi):
+            try:
+                perturb(arm, None, {key: edge})
+            except RequestError as exc:
+                raise RequestError(f"ranges: {key} = ({lo:g}, {hi:g}): {exc}") from None
+        out[key] = (lo, hi)
+    return out
+
+
+def grid_values(ranges: Mapping[str, tuple[float, float]], grid: Sequence[int]) -> dict[str, np.ndarray]:
+    """Evenly spaced values of each key, ``grid[i]`` of the ``i``-th (one point: the range's middle)."""
+    return {k: (np.linspace(lo, hi, n) if n > 1 else np.array([(lo + hi) / 2]))
+            for (k, (lo, hi)), n in zip(ranges.items(), grid)}
+
+
+def judged_arm(arm: Arm, values: Mapping[str, float], damping: float | None) -> Arm:
+    """The arm with ``values`` set and, unless ``damping`` is None, modal damping ``damping`` on every mode."""
+    changed, _ = perturb(arm, None, values)
+    if damping is not None:
+        changed = dataclasses.replace(changed, damping=Damping(modal_ratio=(damping,)))
+    return changed
+
+
+# -- one arm -----------------------------------------------------------------------
+
+def _bangbang_residual(fe: FEModel, modes, spec: ControlSpec) -> float:
+    """Residual tip vibration of the rigid bang-bang move (±torque_max, duration 2 √(θ I / τ_max)), open loop."""
+    if spec.target == 0:
+        return 0.0
+    T = 2.0 * math.sqrt(abs(spec.target) * fe.hub_axis_inertia / spec.torque_max)
+    bang = TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T)
+    r = simulate(fe, bang, spec.t_end, spec.dt, modes=modes, outputs=["tip_position"])
+    after = r.t >= 0.75 * spec.t_end
+    err = r.y["tip_position"][after] - fe.arm.length * spec.target
+    return float(np.sqrt(np.mean(err**2)))
+
+
+def _margins(design: Design, fe: FEModel, modes) -> tuple[float, float]:
+    """GM and PM of the fixed controller on this arm's reduced plant (the design's modes and sensors)."""
+    spec = design.spec
+    n_modes = design.plant.nstates // 2 - 1
+    outputs = list(dict.fromkeys(["hub_angle", "tip_position", *design.plant.output_labels]))
+    P = plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time)
+    la_ = loop_analysis(dataclasses.replace(design, plant=P))
+    return la_.gain_margin, la_.phase_margin
+
+
+def _check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: float | None,
+               verdicts: dict, *, redesign: bool, bangbang: bool, margins: bool) -> ArmCheck:
+    spec = design.spec
+    judged = judged_arm(arm, values, damping)
+    fe = assemble(judged)
+    modes = modal_analysis(fe, method="dense")
+    K = design.controller
+    v = closed_loop_verdict(fe, K, modes=modes, delay=spec.delay)
+    verdicts[_key(values)] = v.stability == "stable"
+    with np.errstate(all="ignore"):
+        _, metrics = verify_move(fe, K, spec, modes)
+    extra: dict = {}
+    if redesign:
+        # the per-arm redesign: the same spec designed on exactly this arm (with the arm's own damping,
+        # as the fixed design was made on the nominal arm's), judged on the same damped arm
+        fe_design = assemble(perturb(arm, None, values)[0])
+        K_arm = design_controller(fe_design, spec, modal_analysis(fe_design, method="dense")).controller
+        with np.errstate(all="ignore"):
+            _, m_arm = verify_move(fe, K_arm, spec, modes)
+        extra["redesign_stability"] = closed_loop_verdict(fe, K_arm, modes=modes, delay=spec.delay).stability
+        extra["redesign_residual_tip_rms_m"] = m_arm["residual_tip_rms_m"]
+    if bangbang:
+        extra["bangbang_residual_tip_rms_m"] = _bangbang_residual(fe, modes, spec)
+    if margins:
+        extra["gain_margin"], extra["phase_margin_deg"] = _margins(design, fe, modes)
+    return ArmCheck(MappingProxyType(dict(values)), v.stability, v.max_abs_z, metrics["residual_tip_rms_m"],
+                    metrics["peak_torque_nm"], **extra)
+
+
+def _key(values: Mapping[str, float]) -> tuple:
+    return tuple(sorted((k, float(v)) for k, v in values.items()))
+
+
+# -- the outward search --------------------------------------------------------------
+
+def holds_along(stable: Callable[[float], bool | None], edge: float, direction: float, step: float,
+                n_steps: int, tol: float) -> float | None:
+    """Where stability is lost going outward from a box edge: steps, then bisection.
+
+    Parameters
+    ----------
+    stable : callable
+        ``stable(x)``: True if the loop holds at parameter value ``x``, False if
+        not, None if ``x`` is not a physical arm (the search stops there).
+    edge : float
+        The box edge the search starts from.
+    direction : {-1.0, +1.0}
+    step : float
+        Step outward, > 0.
+    n_steps : int
+        Steps tried before giving up.
+    tol : float
+        Width of the final bracket, > 0.
+
+    Returns
+    -------
+    float or None
+        The unstable end of the final bracket (within ``tol`` of where stability
+        is lost, assuming it is lost once between the last stable step and the next),
+        ``edge`` if the edge itself is not stable, or None if every step holds.
+    """
+    if not stable(edge):
+        return float(edge)
+    last = edge
+    for k in range(1, n_steps + 1):
+        x = edge + direction * k * step
+        s = stable(x)
+        if s is None:
+            return None
+        if not s:
+            good, bad = last, x
+            while abs(bad - good) > tol:
+                mid = 0.5 * (good + bad)
+                if stable(mid):
+                    good = mid
+                else:
+                    bad = mid
+            return float(bad)
+        last = x
+    return None
+
+
+def _search(design: Design, arm: Arm, ranges, points, damping, verdicts: dict, reach: float,
+            tol_fraction: float) -> tuple[dict, dict, dict]:
+    spec = design.spec
+    holds, steps, tols = {}, {}, {}
+    for key, (lo, hi) in ranges.items():
+        n = len(points[key])
+        width = hi - lo
+        step = width / (n - 1) if n > 1 and width > 0 else max(abs(lo), 1.0) * 0.05
+        n_steps = max(1, math.ceil(reach * max(width, step) / step - 1e-9))
+        others = [k for k in ranges if k != key]
+
+        def stable(x: float, key=key, others=others) -> bool | None:
+            for combo in itertools.product(*(points[k] for k in others)):
+                values = {key: x, **dict(zip(others, combo))}
+                cached = verdicts.get(_key(values))
+                if cached is None:
+                    try:
+                        fe = assemble(judged_arm(arm, values, damping))
+                    except RequestError:
+                        return None  # not a physical arm: the search ends here
+                    v = closed_loop_verdict(fe, design.controller, delay=spec.delay)
+                    cached = verdicts[_key(values)] = v.stability == "stable"
+                if not cached:
+                    return False
+            return True
+
+        tol = tol_fraction * step
+        holds[key] = (holds_along(stable, lo, -1.0, step, n_steps, tol),
+                      holds_along(stable, hi, +1.0, step, n_steps, tol))
+        steps[key], tols[key] = step, tol
+    return holds, steps, tols
+
+
+# -- the certificate --------------------------------------------------------------
+
+def _as_design(arm: Arm, spec_or_controller, spec: ControlSpec | None) -> tuple[Design, Arm]:
+    """The fixed design and the nominal arm on its verification mesh."""
+    if isinstance(spec_or_controller, Design):
+        spec = spec if spec is not None else spec_or_controller.spec
+        arm = verification_model(arm, spec).arm
+        return dataclasses.replace(spec_or_controller, spec=spec), arm
+    if isinstance(spec_or_controller, ControlSpec):
+        spec = spec_or_controller if spec is None else spec
+        fe = verification_model(arm, spec)
+        return design_controller(fe, spec_or_controller, modal_analysis(fe, method="dense")), fe.arm
+    if isinstance(spec_or_controller, control.StateSpace):
+        if spec is None:
+            raise RequestError("certify(spec=None): a controller needs the ControlSpec of its move and redesign")
+        fe = verification_model(arm, spec)
+        n_modes = spec.n_modes if spec.n_modes is not None else min(8, fe.n_dof - 1)
+        sensors = sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
+        outputs = list(dict.fromkeys(["hub_angle", "tip_position", *sensors]))
+        P = plant(fe, n_modes, outputs, dt=spec.sample_time)
+        return Design(spec, spec_or_controller, P, None, None, sensors), fe.arm
+    raise TypeError(f"certify(spec_or_controller): expected a ControlSpec, a Design or a control.StateSpace, "
+                    f"got {type(spec_or_controller).__name__}")
+
+
+def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]], *,
+            grid: Sequence[int] | None = None, damping: float | None = 1e-3, spec: ControlSpec | None = None,
+            reach: float = 1.0, search_tol: float = 1 / 16, redesign: bool = True, bangbang: bool = True,
+            margins: bool = True, zeta_rtol: float = 0.01) -> Certificate:
+    """Certify one fixed design on the full FE model of every arm of a grid over ``ranges``.
+
+    Parameters
+    ----------
+    arm : Arm
+        Nominal arm; every judged arm is on the spec's ``verify_elements`` mesh.
+    spec_or_controller : ControlSpec, Design or control.StateSpace
+        A spec (designed once on the nominal arm as given, as ``flexctrl control`` does), a
+        :class:`flexctrl.Design`, or a discrete controller (then ``spec`` is required).
+    ranges : mapping of str to (float, float)
+        The box, ``{key: (lo, hi)}`` with ``arm.*`` keys of :data:`flexctrl.SWEEP_KEYS` (SI units).
+    grid : sequence of int, optional
+        Points per key (default 13 for the first key, 5 for the others), each >= 1.
+    damping : float or None
+        Modal damping ratio [-] of every judged arm, on every mode (the arm the user declares);
+        ``None``: each arm's own damping from the model.
+    spec : ControlSpec, optional
+        The move, the mesh and the per-arm redesign's spec (default: the design's).
+    reach : float
+        How far the outward search goes beyond each edge, in box widths (>= one step).
+    search_tol : float
+        Final bracket of the outward search, as a fraction of its step (0 < search_tol <= 1).
+    redesign, bangbang, margins : bool
+        Per arm: the per-arm redesign's move, the rigid bang-bang's, the margins.
+    zeta_rtol : float
+        Relative precision of the worst arm's ζ*.
+
+    Returns
+    -------
+    Certificate
+    """
+    t0 = time.perf_counter()
+    design, nominal = _as_design(arm, spec_or_controller, spec)
+    box = check_ranges(nominal, ranges)
+    if grid is None:
+        grid = (13,) + (5,) * (len(box) - 1)
+    if isinstance(grid, (int, np.integer)) or len(grid) != len(box):
+        raise RequestError(f"grid = {grid!r}: expected one whole number per key ({len(box)})")
+    grid = tuple(whole_number(f"grid[{i}]", n, 1, 1000) for i, n in enumerate(grid))
+    if damping is not None:
+        damping = positive_number("damping", damping, "a modal damping ratio >= 0", allow_zero=True)
+    positive_number("reach", reach)
+    if not (0 < search_tol <= 1):
+        raise RequestError(f"search_tol = {search_tol!r}: expected a fraction of the step in (0, 1]")
+    points = grid_values(box, grid)
+    verdicts: dict = {}
+    arms = tuple(_check_arm(design, nominal, dict(zip(box, combo)), damping, verdicts, redesign=redesign,
+                            bangbang=bangbang, margins=margins)
+                 for combo in itertools.product(*points.values()))
+    worst = max(arms, key=lambda a: a.max_abs_z)
+    fe_worst = assemble(dataclasses.replace(perturb(nominal, None, worst.values)[0], damping=Damping()))
+    zeta = damping_margin(fe_worst, design.controller, delay=design.spec.delay, rtol=zeta_rtol)
+    holds, steps, tols = _search(design, nominal, box, points, damping, verdicts, reach, search_tol)
+    return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
+                       MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
+                       time.perf_counter() - t0)

@@ -1,0 +1,143 @@
+"""The robustness certificate and the robust designs (flexctrl.certify, flexctrl.robust), on small meshes.
+
+Every verdict here is checked against direct calls of the full-order verdict
+(``closed_loop_verdict(method="dense")``, the tests' oracle) on arms built by
+hand with ``dataclasses.replace``, independently of the certificate's own
+perturbation path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import flexctrl as fc
+from flexctrl.certify import certify, holds_along
+from flexctrl.errors import RequestError
+from flexctrl.robust import robust_lqg
+
+ELEMENTS = 8
+ZETA = 1e-3
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=ELEMENTS)
+
+
+@pytest.fixture(scope="module")
+def spec(arm):
+    # the bundled LQG, verified on 8 elements, a 2 s move (the certificate's moves stay cheap)
+    return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0)
+
+
+def by_hand(arm, tip_mass=None, youngs_modulus=None, zeta=ZETA):
+    """The arm with a payload, a modulus and uniform modal damping, without flexctrl.sweep.perturb."""
+    changes = {"damping": fc.Damping(modal_ratio=(zeta,)) if zeta else fc.Damping()}
+    if tip_mass is not None:
+        changes["tip_mass"] = tip_mass
+    if youngs_modulus is not None:
+        changes["segments"] = tuple(dataclasses.replace(s, youngs_modulus=youngs_modulus) for s in arm.segments)
+    return dataclasses.replace(arm, **changes)
+
+
+def direct_stable(arm, controller, **values) -> bool:
+    fe = fc.assemble(by_hand(arm, **values))
+    return fc.closed_loop_verdict(fe, controller, method="dense").stable
+
+
+@pytest.mark.parametrize("threshold, direction", [(0.2137, 1.0), (-0.4321, -1.0)])
+def test_holds_along_brackets_a_known_threshold(threshold, direction):
+    # a predicate whose loss point is known exactly: the search must land within tol, on the unstable side
+    def stable(x):
+        return (x < threshold) if direction > 0 else (x > threshold)
+
+    edge, step, tol = 0.0, 0.05, 0.05 / 16
+    found = holds_along(stable, edge, direction, step, 20, tol)
+    assert abs(found - threshold) <= tol
+    assert not stable(found)
+
+
+def test_holds_along_reports_none_and_the_edge():
+    assert holds_along(lambda x: True, 0.0, 1.0, 0.1, 5, 0.01) is None       # holds all the way
+    assert holds_along(lambda x: x < 0.0, 0.0, 1.0, 0.1, 5, 0.01) == 0.0     # lost at the edge itself
+    assert holds_along(lambda x: None if x < 0 else True, 0.0, -1.0, 0.1, 5, 0.01) is None  # unphysical
+
+
+def test_outward_search_agrees_with_direct_bisection(arm, spec):
+    cert = certify(arm, spec, {"arm.tip_mass": (0.0, 0.1)}, grid=(3,), reach=4.0,
+                   redesign=False, bangbang=False, margins=False)
+    K = fc.design_controller(fc.assemble(arm), spec).controller
+    # direct bisection on the dense full-order verdict, to 1e-5 kg (the bundled LQG on 8 elements is
+    # stable at 0.2 kg and unstable at 0.3 kg with 0.1 % damping)
+    good, bad = 0.2, 0.3
+    assert direct_stable(arm, K, tip_mass=good) and not direct_stable(arm, K, tip_mass=bad)
+    while bad - good > 1e-5:
+        mid = 0.5 * (good + bad)
+        good, bad = (mid, bad) if direct_stable(arm, K, tip_mass=mid) else (good, mid)
+    lo_side, hi_side = cert.holds_to["arm.tip_mass"]
+    step = cert.search_step["arm.tip_mass"]
+    assert_allclose(step, 0.05, rtol=1e-12)
+    assert lo_side is None                       # below 0 kg is no arm: the search ends there
+    assert abs(hi_side - bad) <= step            # the brief's requirement: within the search step
+    assert abs(hi_side - bad) <= cert.search_tol["arm.tip_mass"] + 1e-5  # and in fact within its bracket
+
+
+def test_stable_fraction_and_verdicts_equal_direct_calls(arm, spec):
+    masses, moduli = (0.0, 0.15, 0.3), (1.8e11, 2.2e11)
+    cert = certify(arm, spec, {"arm.tip_mass": (0.0, 0.3), "arm.youngs_modulus": (1.8e11, 2.2e11)},
+                   grid=(3, 2), reach=0.5, redesign=False, bangbang=False, margins=False)
+    K = fc.design_controller(fc.assemble(arm), spec).controller
+    direct = []
+    for m in masses:
+        for E in moduli:
+            fe = fc.assemble(by_hand(arm, tip_mass=m, youngs_modulus=E))
+            direct.append(fc.closed_loop_verdict(fe, K, method="dense"))
+    assert cert.n_arms == 6
+    assert [dict(a.values) for a in cert.arms] == [{"arm.tip_mass": m, "arm.youngs_modulus": E}
+                                                   for m in masses for E in moduli]
+    assert [a.stability for a in cert.arms] == [v.stability for v in direct]
+    assert cert.stable_fraction == sum(v.stable for v in direct) / 6
+    assert 0 < cert.stable_fraction < 1          # the grid straddles the loss (else the test is void)
+    # the same loop eigenvalues (auto may take the structured path): |z| to round-off
+    assert_allclose([a.max_abs_z for a in cert.arms], [v.max_abs_z for v in direct], rtol=0, atol=1e-10)
+    worst = max(range(6), key=lambda i: direct[i].max_abs_z)
+    assert dict(cert.worst.values) == dict(cert.arms[worst].values)
+    # ζ* of the worst arm undamped: the dense bisection's
+    m, E = masses[worst // 2], moduli[worst % 2]
+    fe = fc.assemble(by_hand(arm, tip_mass=m, youngs_modulus=E, zeta=0.0))
+    assert_allclose(cert.worst_damping_margin, fc.damping_margin(fe, K, method="dense"), rtol=0.02)
+    summary = cert.summary()
+    assert set(summary) >= {"n_arms", "stable_fraction", "worst", "holds_to", "vibration_vs_redesign_max"}
+    assert set(summary["worst"]) >= {"values", "stability", "damping_margin"}
+
+
+def test_redesign_on_the_nominal_arm_is_the_same_controller(arm, spec):
+    # a one-arm box at the nominal payload: the per-arm redesign is the fixed design, so the ratio is exactly 1,
+    # and the bang-bang residual is the open-loop move of compare_move on the same damped arm
+    cert = certify(arm, spec, {"arm.tip_mass": (0.0, 0.0)}, grid=(1,), reach=0.5, margins=True)
+    a = cert.arms[0]
+    assert a.vibration_vs_redesign == 1.0
+    move = fc.compare_move(fc.assemble(by_hand(arm, tip_mass=0.0)), dataclasses.replace(spec))
+    assert_allclose(a.bangbang_residual_tip_rms_m, move.metrics["open_loop"]["residual_tip_rms_m"], rtol=1e-9)
+    assert a.gain_margin > 1 and a.phase_margin_deg > 0
+
+
+@pytest.mark.parametrize("ranges, grid, match", [
+    ({"arm.tip_mass": (0.5, 0.1)}, (3,), r"arm.tip_mass = \(0.5, 0.1\): expected LO <= HI"),
+    ({"arm.tip_mass": (-0.1, 0.1)}, (3,), r"ranges: arm.tip_mass = \(-0.1, 0.1\)"),
+    ({"arm.bogus": (0, 1)}, (3,), r"unknown key 'arm.bogus'"),
+    ({"control.sample_time": (1e-3, 2e-3)}, (3,), r"unknown key 'control.sample_time'"),
+    ({"arm.tip_mass": ("a", 1)}, (3,), r"arm.tip_mass = .*expected a pair of numbers"),
+    ({"arm.tip_mass": (0, math.inf)}, (3,), r"expected finite numbers"),
+    ({}, (3,), r"ranges = \{\}"),
+    ({"arm.tip_mass": (0, 0.1)}, (3, 5), r"grid = \(3, 5\): expected one whole number per key \(1\)"),
+    ({"arm.tip_mass": (0, 0.1)}, (0,), r"grid\[0\] = 0"),
+])
+def test_bad_ranges_are_refused_in_one_line(arm, spec, ranges, grid, match):
+    with pytest.raises(RequestError, match=match):
+        certify(arm, spec, ranges, grid=grid)
