@@ -50,7 +50,7 @@ from .model import Arm, ControlSpec
 from .stability import closed_loop_verdict
 from .sweep import perturb
 
-__all__ = ["DEFAULT_OPTIONS", "Candidate", "RobustSearch", "robust_lqg", "training_arms"]
+__all__ = ["DEFAULT_OPTIONS", "Candidate", "RobustSearch", "Schedule", "robust_lqg", "scheduled_controller", "training_arms"]
 
 #: Spec fields a candidate may set (and ``design_payload``: the tip mass the candidate is designed on).
 _SEARCHABLE = {"process_noise", "sensor_noise", "n_modes", "roll_off", "truncation_noise", "residual_modes",
@@ -212,3 +212,75 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
     best = min(candidates, key=lambda c: c.score)
     return RobustSearch(best, tuple(candidates), tuple(MappingProxyType(a) for a in arms), damping,
                         time.perf_counter() - t0)
+
+
+# -- gain scheduling on a known payload ------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Schedule:
+    """Designs on a payload grid, switched at the midpoints between grid points.
+
+    Why switch, not interpolate: an LQG's states are its observer's estimate of the modal
+    coordinates of the arm it was designed on (each arm's mode shapes, mass-normalised on its own
+    mass matrix, with its own signs), plus roll-off states.  Entries of two such controllers live in
+    different bases, so a blend of them is not the observer of any arm in between; even in a common
+    basis the Riccati gains are not linear in the payload, and nothing makes the blended loop stable
+    between the grid points.  A switched schedule is a finite set of fixed LTI designs, so the
+    full-order verdict applies to each on its own cell (:func:`flexctrl.certify.certify` with the
+    cell as the range), which is a claim one can check; the grid is then refined where a cell fails.
+
+    Attributes
+    ----------
+    payloads : tuple of float
+        Grid of tip masses [kg], ascending.
+    designs : tuple of Design
+        One per grid payload, each designed on its arm with the same spec.
+    """
+
+    payloads: tuple[float, ...]
+    designs: tuple[Design, ...]
+
+    @property
+    def switch_points(self) -> tuple[float, ...]:
+        """Midpoints between neighbouring grid payloads [kg] (where the design changes)."""
+        p = self.payloads
+        return tuple(0.5 * (a + b) for a, b in zip(p[:-1], p[1:]))
+
+    def index(self, payload: float) -> int:
+        """The grid point whose design runs at ``payload``: the nearest (the heavier one at a midpoint)."""
+        positive_number("payload", payload, "a tip mass >= 0 [kg]", allow_zero=True)
+        return int(np.searchsorted(np.asarray(self.switch_points), payload, side="right"))
+
+    def design_at(self, payload: float) -> Design:
+        """The design that runs with ``payload`` [kg] at the tip."""
+        return self.designs[self.index(payload)]
+
+
+def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float]) -> Schedule:
+    """Gain scheduling on a known payload: the spec designed on each arm of a payload grid.
+
+    Parameters
+    ----------
+    arm : Arm
+        Nominal arm (designs on ``spec.verify_elements`` elements).
+    spec : ControlSpec
+    payloads : sequence of float
+        Tip masses of the grid [kg], >= 0; sorted and deduplicated.
+
+    Returns
+    -------
+    Schedule
+    """
+    nominal = verification_model(arm, spec).arm
+    try:
+        grid = sorted({positive_number(f"payloads[{i}]", p, "a tip mass >= 0 [kg]", allow_zero=True)
+                       for i, p in enumerate(payloads)})
+    except TypeError:
+        raise RequestError(f"payloads = {payloads!r:.60}: expected a sequence of tip masses [kg]") from None
+    if not grid:
+        raise RequestError("payloads = []: expected at least one tip mass [kg]")
+    designs = []
+    for p in grid:
+        fe = assemble(perturb(nominal, None, {"arm.tip_mass": p})[0])
+        designs.append(design_controller(fe, spec, modal_analysis(fe, method="dense")))
+    return Schedule(tuple(grid), tuple(designs))

@@ -18,7 +18,7 @@ from numpy.testing import assert_allclose
 import flexctrl as fc
 from flexctrl.certify import certify, holds_along
 from flexctrl.errors import RequestError
-from flexctrl.robust import robust_lqg
+from flexctrl.robust import robust_lqg, scheduled_controller
 
 ELEMENTS = 8
 ZETA = 1e-3
@@ -141,3 +141,47 @@ def test_redesign_on_the_nominal_arm_is_the_same_controller(arm, spec):
 def test_bad_ranges_are_refused_in_one_line(arm, spec, ranges, grid, match):
     with pytest.raises(RequestError, match=match):
         certify(arm, spec, ranges, grid=grid)
+
+
+def test_schedule_switches_at_midpoints(arm, spec):
+    s = scheduled_controller(arm, spec, [0.6, 0.0, 0.1, 0.3, 1.2, 0.3])
+    assert s.payloads == (0.0, 0.1, 0.3, 0.6, 1.2)
+    assert_allclose(s.switch_points, [0.05, 0.2, 0.45, 0.9], rtol=1e-12)
+    assert [s.index(p) for p in (0.0, 0.049, 0.05, 0.3, 0.899, 0.9, 2.0)] == [0, 0, 1, 2, 3, 4, 4]
+    assert s.design_at(0.7) is s.designs[3]
+    with pytest.raises(RequestError, match=r"payload = -0.1: expected a tip mass >= 0"):
+        s.index(-0.1)
+    with pytest.raises(RequestError, match=r"payloads\[0\] = -1: expected a tip mass >= 0"):
+        scheduled_controller(arm, spec, [-1, 0.5])
+
+
+@pytest.mark.parametrize("grid, holds", [
+    ((0.0, 0.1, 0.3, 0.6, 1.2), True),           # refined where the frequencies move fastest (light arms)
+    ((0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2), False),  # uniform: the empty arm's design fails at 0.1 kg
+])
+def test_schedule_holds_half_way_between_grid_points(arm, spec, grid, holds):
+    # at each switch point both neighbouring designs run (one each side of it): both must be stable there,
+    # by the dense full-order verdict, over the modulus range, with the declared damping
+    s = scheduled_controller(arm, spec, grid)
+    verdicts = [direct_stable(arm, s.designs[k].controller, tip_mass=mid, youngs_modulus=E)
+                for i, mid in enumerate(s.switch_points) for E in (1.8e11, 2.2e11) for k in (i, i + 1)]
+    assert all(verdicts) == holds
+
+
+def test_robust_search_scores_by_direct_verdicts(arm, spec):
+    box = {"arm.tip_mass": (0.0, 1.2)}
+    options = {"process_noise": (1e-3, 1.0), "roll_off": ({"frequency": 60.0, "order": 2},)}
+    search = robust_lqg(arm, spec, box, training=3, options=options)
+    assert len(search.candidates) == 2 and [dict(t) for t in search.training] == [
+        {"arm.tip_mass": 0.0}, {"arm.tip_mass": 0.6}, {"arm.tip_mass": 1.2}]
+    for cand in search.candidates:
+        direct = [fc.closed_loop_verdict(fc.assemble(by_hand(arm, tip_mass=m)), cand.design.controller,
+                                         method="dense") for m in (0.0, 0.6, 1.2)]
+        assert cand.n_stable == sum(v.stable for v in direct)
+        assert_allclose(cand.worst_abs_z, max(v.max_abs_z for v in direct), rtol=0, atol=1e-10)
+    quiet, fast = search.candidates
+    assert quiet.n_stable < 3 and fast.n_stable == 3      # the quiet Kalman filter breaks with a payload
+    assert search.best is fast
+    assert search.best.options(spec) == {"process_noise": 1.0, "roll_off": {"frequency": 60.0, "order": 2}}
+    with pytest.raises(RequestError, match=r"options: unknown key 'bogus'"):
+        robust_lqg(arm, spec, box, options={"bogus": (1,)})

@@ -1,0 +1,90 @@
+"""Robust LQG from the hub encoder for the paper's arm: the search, the candidates' certificates, the times.
+
+Run: ``PYTHONPATH=. python bench/bench_robust.py [--quick]``.  The box of issue 19: tip mass 0–1.2 kg,
+Young's modulus 1.8e11–2.2e11 Pa, declared modal damping 1e-3, the full 32-element arm, a 13 × 5 grid.
+For each candidate: stable fraction on the grid, worst arm and its undamped ζ*, the outward search's
+``holds_to``, the largest residual vibration over the per-arm redesign, the smallest factor below the
+rigid bang-bang, the smallest gain and phase margins over the grid arms, peak torque, and ζ* on the
+undamped nominal 32- and 128-element arms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+# one BLAS thread (set before numpy loads; _benchutil's pinning needs threadpoolctl, optional here)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import flexctrl as fc  # noqa: E402
+from flexctrl.certify import certify  # noqa: E402
+from flexctrl.robust import robust_lqg  # noqa: E402
+from flexctrl.sweep import perturb  # noqa: E402
+
+BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
+ZETA = 1e-3
+
+
+def candidates(spec):
+    R = dataclasses.replace
+    return {
+        "bundled (quiet Kalman 1e-3, roll-off 100)": (spec, 0.0),
+        "bundled knobs, designed at 0.6 kg": (spec, 0.6),
+        "bundled knobs, designed at 0.2 kg": (spec, 0.2),
+        "search winner: Kalman 1.0, roll-off 60": (R(spec, process_noise=1.0,
+                                                     roll_off={"frequency": 60.0, "order": 2}), 0.0),
+        "Kalman 0.3, roll-off 50/3rd, modal_energy 30": (R(spec, process_noise=0.3,
+                                                          roll_off={"frequency": 50.0, "order": 3},
+                                                          weights={"tip_position": 100.0, "modal_energy": 30.0,
+                                                                   "torque": 1.0}), 0.0),
+        "LTR direction: Kalman 10, roll-off 50": (R(spec, process_noise=10.0,
+                                                   roll_off={"frequency": 50.0, "order": 2}), 0.0),
+    }
+
+
+def zeta_star(arm, spec, design, elements):
+    fe = fc.assemble(dataclasses.replace(arm, elements=elements))
+    return fc.damping_margin(fe, design.controller, delay=spec.delay)
+
+
+def main(quick: bool = False) -> None:
+    print(f"cpu count {os.cpu_count()}, load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
+          f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
+    arm = fc.load_arm(fc.bundled_model())
+    spec = arm.controls["lqg"]
+    nominal = dataclasses.replace(arm, elements=spec.verify_elements)
+    t = time.perf_counter()
+    search = robust_lqg(arm, spec, BOX, damping=ZETA)
+    print(f"\nrobust_lqg default search: {len(search.candidates)} candidates x {len(search.training)} training arms "
+          f"in {time.perf_counter() - t:.1f} s; best {search.best.options(spec)} worst |z| {search.best.worst_abs_z:.6f}")
+    grid = (5, 3) if quick else (13, 5)
+    rows = []
+    for name, (cand, payload) in candidates(spec).items():
+        fe = fc.assemble(perturb(nominal, None, {"arm.tip_mass": payload})[0])
+        design = fc.design_controller(fe, cand, fc.modal_analysis(fe, method="dense"))
+        t = time.perf_counter()
+        cert = certify(arm, design, BOX, grid=grid, damping=ZETA)
+        elapsed = time.perf_counter() - t
+        z32 = zeta_star(arm, cand, design, 32)
+        z128 = zeta_star(arm, cand, design, 128)
+        s = cert.summary()
+        rows.append({"candidate": name, "certificate_s": elapsed, "zeta_32": z32, "zeta_128": z128, **s})
+        print(f"\n{name}: certificate {elapsed:.1f} s\n  stable {cert.stable_fraction:.3f} of {cert.n_arms}; "
+              f"worst {dict(cert.worst.values)} |z| {cert.worst.max_abs_z:.6f} ({cert.worst.stability}), "
+              f"undamped zeta* {cert.worst_damping_margin:.2e}\n  holds_to {dict(cert.holds_to)}\n"
+              f"  vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, bang-bang/vibration min "
+              f"{cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, PM min "
+              f"{cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m\n"
+              f"  nominal undamped zeta*: {z32:.2e} (32 el), {z128:.2e} (128 el)", flush=True)
+    out = Path("bench_robust.json")
+    out.write_text(json.dumps(rows, indent=1, default=str))
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)
