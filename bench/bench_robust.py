@@ -23,28 +23,42 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import flexctrl as fc  # noqa: E402
 from flexctrl.certify import certify  # noqa: E402
-from flexctrl.robust import robust_lqg  # noqa: E402
+from flexctrl.robust import robust_lqg, scheduled_controller  # noqa: E402
 from flexctrl.sweep import perturb  # noqa: E402
 
 BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
 ZETA = 1e-3
+SCHEDULE = (0.0, 0.1, 0.3, 0.6, 1.2)
 
 
-def candidates(spec):
+def candidates(spec, search):
     R = dataclasses.replace
     return {
-        "bundled (quiet Kalman 1e-3, roll-off 100)": (spec, 0.0),
-        "bundled knobs, designed at 0.6 kg": (spec, 0.6),
+        "bundled (quiet Kalman 1e-3, roll-off 100/2)": (spec, 0.0),
         "bundled knobs, designed at 0.2 kg": (spec, 0.2),
-        "search winner: Kalman 1.0, roll-off 60": (R(spec, process_noise=1.0,
-                                                     roll_off={"frequency": 60.0, "order": 2}), 0.0),
-        "Kalman 0.3, roll-off 50/3rd, modal_energy 30": (R(spec, process_noise=0.3,
-                                                          roll_off={"frequency": 50.0, "order": 3},
-                                                          weights={"tip_position": 100.0, "modal_energy": 30.0,
-                                                                   "torque": 1.0}), 0.0),
-        "LTR direction: Kalman 10, roll-off 50": (R(spec, process_noise=10.0,
-                                                   roll_off={"frequency": 50.0, "order": 2}), 0.0),
+        "bundled knobs, designed at 0.6 kg": (spec, 0.6),
+        "LTR direction: Kalman 10, roll-off 50/2": (R(spec, process_noise=10.0,
+                                                     roll_off={"frequency": 50.0, "order": 2}), 0.0),
+        "Kalman 1.0, roll-off 60/2": (R(spec, process_noise=1.0, roll_off={"frequency": 60.0, "order": 2}), 0.0),
+        "Kalman 0.3, roll-off 50/3, modal_energy 30": (R(spec, process_noise=0.3,
+                                                        roll_off={"frequency": 50.0, "order": 3},
+                                                        weights={"tip_position": 100.0, "modal_energy": 30.0,
+                                                                 "torque": 1.0}), 0.0),
+        f"robust_lqg default search's best {search.best.options(spec)}": (search.best.spec,
+                                                                         search.best.design_payload),
     }
+
+
+def schedule_cells(arm, spec, payloads, grid):
+    """Gain scheduling: each grid design certified on its own cell (between the switch points) x the modulus range."""
+    s = scheduled_controller(arm, spec, payloads)
+    edges = (payloads[0], *s.switch_points, payloads[-1])
+    out = []
+    for k, design in enumerate(s.designs):
+        box = {"arm.tip_mass": (edges[k], edges[k + 1]), "arm.youngs_modulus": BOX["arm.youngs_modulus"]}
+        cert = certify(arm, design, box, grid=grid, damping=ZETA, reach=0.25)
+        out.append((s.payloads[k], cert))
+    return out
 
 
 def zeta_star(arm, spec, design, elements):
@@ -64,7 +78,7 @@ def main(quick: bool = False) -> None:
           f"in {time.perf_counter() - t:.1f} s; best {search.best.options(spec)} worst |z| {search.best.worst_abs_z:.6f}")
     grid = (5, 3) if quick else (13, 5)
     rows = []
-    for name, (cand, payload) in candidates(spec).items():
+    for name, (cand, payload) in candidates(spec, search).items():
         fe = fc.assemble(perturb(nominal, None, {"arm.tip_mass": payload})[0])
         design = fc.design_controller(fe, cand, fc.modal_analysis(fe, method="dense"))
         t = time.perf_counter()
@@ -81,6 +95,15 @@ def main(quick: bool = False) -> None:
               f"{cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, PM min "
               f"{cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m\n"
               f"  nominal undamped zeta*: {z32:.2e} (32 el), {z128:.2e} (128 el)", flush=True)
+    t = time.perf_counter()
+    cells = schedule_cells(arm, spec, SCHEDULE, (3, 3))
+    print(f"\ngain schedule, bundled knobs, payload grid {SCHEDULE}: {time.perf_counter() - t:.1f} s")
+    for payload, cert in cells:
+        print(f"  design at {payload} kg on tip mass {cert.ranges['arm.tip_mass']}: stable "
+              f"{cert.stable_fraction:.3f} of {cert.n_arms}, vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, "
+              f"bang-bang/vibration min {cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, "
+              f"PM min {cert.phase_margin_min:.3g} deg, holds_to {dict(cert.holds_to)}", flush=True)
+        rows.append({"candidate": f"schedule cell {payload}", **cert.summary()})
     out = Path("bench_robust.json")
     out.write_text(json.dumps(rows, indent=1, default=str))
     print(f"\nwrote {out}")

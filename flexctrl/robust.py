@@ -40,7 +40,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import check_ranges, grid_values, judged_arm
+from .certify import arm_margins, check_ranges, grid_values, judged_arm
 from .closed_loop import verification_model
 from .design import Design, design_controller
 from .errors import RequestError
@@ -56,12 +56,14 @@ __all__ = ["DEFAULT_OPTIONS", "Candidate", "RobustSearch", "Schedule", "robust_l
 _SEARCHABLE = {"process_noise", "sensor_noise", "n_modes", "roll_off", "truncation_noise", "residual_modes",
                "weights", "design_payload"}
 
-#: The default search: Kalman process noise (per unit sensor noise) and roll-off corner, on the nominal arm.
+#: The default search (18 candidates): Kalman process noise (per the spec's sensor noise), the roll-off, and the
+#: LQR's modal-energy weight, designed on the nominal arm.  Chosen from wider searches on the paper's arm
+#: (docs/robust-notes.md): designing on a heavier arm, fewer modes or other tip weights ranked lower.
 DEFAULT_OPTIONS = MappingProxyType({
-    "process_noise": (1e-3, 1e-2, 1e-1, 3e-1, 1.0, 3.0),
-    "roll_off": ({"frequency": 40.0, "order": 2}, {"frequency": 50.0, "order": 2},
-                 {"frequency": 60.0, "order": 2}, {"frequency": 70.0, "order": 2}),
-    "n_modes": (6,),
+    "process_noise": (0.3, 1.0, 3.0),
+    "roll_off": ({"frequency": 50.0, "order": 2}, {"frequency": 60.0, "order": 2}, {"frequency": 50.0, "order": 3}),
+    "weights": ({"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0},
+                {"tip_position": 100.0, "modal_energy": 30.0, "torque": 1.0}),
 })
 
 
@@ -80,6 +82,11 @@ class Candidate:
         Training arms whose full-order verdict is ``"stable"``, and how many were judged.
     worst_abs_z : float
         Largest closed-loop ``|z|`` over the training arms (``inf`` if not designed).
+    gain_margin_min, phase_margin_min : float
+        Smallest gain margin [-] and phase margin [deg] over the training arms
+        (:func:`flexctrl.certify.arm_margins`; ``nan`` if not asked for).
+    n_short : int
+        Training arms below the asked-for margins (0 if none were asked for).
     reason : str
         Why the design could not be made ("" otherwise).
     """
@@ -90,12 +97,15 @@ class Candidate:
     n_stable: int
     n_arms: int
     worst_abs_z: float
+    gain_margin_min: float = math.nan
+    phase_margin_min: float = math.nan
+    n_short: int = 0
     reason: str = ""
 
     @property
-    def score(self) -> tuple[int, float]:
-        """Lower is better: unstable training arms first, then the worst ``|z|``."""
-        return (self.n_arms - self.n_stable, self.worst_abs_z)
+    def score(self) -> tuple[int, int, float]:
+        """Lower is better: unstable training arms, then arms short of the margins, then the worst ``|z|``."""
+        return (self.n_arms - self.n_stable, self.n_short, self.worst_abs_z)
 
     def options(self, base: ControlSpec) -> dict:
         """The spec fields that differ from ``base`` (and ``design_payload`` when nonzero)."""
@@ -155,7 +165,8 @@ def _candidate_specs(spec: ControlSpec, options: Mapping[str, Sequence]) -> list
 
 def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]], *,
                damping: float | None = 1e-3, training: int = 3,
-               options: Mapping[str, Sequence] | None = None) -> RobustSearch:
+               options: Mapping[str, Sequence] | None = None,
+               margins: tuple[float, float] | None = (2.0, 30.0)) -> RobustSearch:
     """A multi-model LQG: the candidate spec that holds on every training arm with the smallest worst ``|z|``.
 
     Parameters
@@ -175,6 +186,10 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
         ``roll_off``, ``truncation_noise``, ``residual_modes``, ``weights``) and
         ``design_payload`` [kg], the tip mass of the arm designed on; the full
         factorial is tried.  Default :data:`DEFAULT_OPTIONS`.
+    margins : (float, float) or None
+        Gain margin [-] and phase margin [deg] asked for on every training arm (broken at the
+        plant input, each arm's reduced plant), ranked after stability and before ``|z|``;
+        ``None``: not computed.
 
     Returns
     -------
@@ -204,11 +219,17 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
         try:
             design = design_controller(fe, cand, modes)
         except (RequestError, np.linalg.LinAlgError, ValueError) as exc:
-            candidates.append(Candidate(cand, payload, None, 0, len(arms), math.inf, f"{type(exc).__name__}: {exc}"))
+            candidates.append(Candidate(cand, payload, None, 0, len(arms), math.inf,
+                                        n_short=len(arms), reason=f"{type(exc).__name__}: {exc}"))
             continue
         zs = [closed_loop_verdict(f, design.controller, modes=m, delay=cand.delay) for f, m in judged]
+        extra: dict = {}
+        if margins is not None:
+            gm_pm = [arm_margins(design, f, m, 1e-3 if damping is None else damping) for f, m in judged]
+            extra = {"gain_margin_min": min(g for g, _ in gm_pm), "phase_margin_min": min(p for _, p in gm_pm),
+                     "n_short": sum(g < margins[0] or p < margins[1] for g, p in gm_pm)}
         candidates.append(Candidate(cand, payload, design, sum(v.stable for v in zs), len(arms),
-                                    max(v.max_abs_z for v in zs)))
+                                    max(v.max_abs_z for v in zs), **extra))
     best = min(candidates, key=lambda c: c.score)
     return RobustSearch(best, tuple(candidates), tuple(MappingProxyType(a) for a in arms), damping,
                         time.perf_counter() - t0)
