@@ -89,6 +89,8 @@ class Candidate:
         Training arms below the asked-for margins (0 if none were asked for).
     reason : str
         Why the design could not be made ("" otherwise).
+    margin_targets : (float, float) or None
+        The GM [-] and PM [deg] the score measures the shortfall from.
     """
 
     spec: ControlSpec
@@ -102,10 +104,22 @@ class Candidate:
     n_short: int = 0
     reason: str = ""
 
+    margin_targets: tuple[float, float] | None = None
+
     @property
-    def score(self) -> tuple[int, int, float]:
-        """Lower is better: unstable training arms, then arms short of the margins, then the worst ``|z|``."""
-        return (self.n_arms - self.n_stable, self.n_short, self.worst_abs_z)
+    def margin_shortfall(self) -> float:
+        """The worst relative shortfall of the margins, ``max(0, 1 − GM_min/GM*, 1 − PM_min/PM*)`` [-] (0: none asked)."""
+        if self.margin_targets is None:
+            return 0.0
+        if math.isnan(self.gain_margin_min) or math.isnan(self.phase_margin_min):
+            return math.inf
+        gm, pm = self.margin_targets
+        return max(0.0, 1.0 - self.gain_margin_min / gm, 1.0 - self.phase_margin_min / pm)
+
+    @property
+    def score(self) -> tuple[int, float, float]:
+        """Lower is better: unstable training arms, then the worst margin shortfall, then the worst ``|z|``."""
+        return (self.n_arms - self.n_stable, self.margin_shortfall, self.worst_abs_z)
 
     def options(self, base: ControlSpec) -> dict:
         """The spec fields that differ from ``base`` (and ``design_payload`` when nonzero)."""
@@ -188,7 +202,8 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
         factorial is tried.  Default :data:`DEFAULT_OPTIONS`.
     margins : (float, float) or None
         Gain margin [-] and phase margin [deg] asked for on every training arm (broken at the
-        plant input, each arm's reduced plant), ranked after stability and before ``|z|``;
+        plant input, each arm's reduced plant): the worst relative shortfall from them ranks
+        candidates after stability and before ``|z|``;
         ``None``: not computed.
 
     Returns
@@ -227,7 +242,8 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
         if margins is not None:
             gm_pm = [arm_margins(design, f, m, 1e-3 if damping is None else damping) for f, m in judged]
             extra = {"gain_margin_min": min(g for g, _ in gm_pm), "phase_margin_min": min(p for _, p in gm_pm),
-                     "n_short": sum(g < margins[0] or p < margins[1] for g, p in gm_pm)}
+                     "n_short": sum(g < margins[0] or p < margins[1] for g, p in gm_pm),
+                     "margin_targets": (float(margins[0]), float(margins[1]))}
         candidates.append(Candidate(cand, payload, design, sum(v.stable for v in zs), len(arms),
                                     max(v.max_abs_z for v in zs), **extra))
     best = min(candidates, key=lambda c: c.score)

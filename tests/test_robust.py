@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
@@ -185,3 +184,21 @@ def test_robust_search_scores_by_direct_verdicts(arm, spec):
     assert search.best.options(spec) == {"process_noise": 1.0, "roll_off": {"frequency": 60.0, "order": 2}}
     with pytest.raises(RequestError, match=r"options: unknown key 'bogus'"):
         robust_lqg(arm, spec, box, options={"bogus": (1,)})
+
+
+#: The robust [control.lqg] values measured in docs/robust-notes.md (32 elements, 13 x 5 grid, 0.1 % damping).
+ROBUST_LQG = {"process_noise": 0.3, "roll_off": {"frequency": 50.0, "order": 3},
+              "weights": {"tip_position": 100.0, "modal_energy": 30.0, "torque": 1.0}}
+
+
+@pytest.mark.parametrize("changes, all_stable", [(ROBUST_LQG, True), ({}, False)])
+def test_robust_lqg_values_hold_over_the_box_on_16_elements(changes, all_stable):
+    # the dense full-order verdict on a 5 x 3 grid over 0-1.2 kg x E +-10 % with 0.1 % modal damping:
+    # the robust values hold everywhere, the bundled ones (the negative control) do not
+    base = fc.load_arm(fc.bundled_model())
+    arm16 = dataclasses.replace(base, elements=16)
+    spec = dataclasses.replace(base.controls["lqg"], verify_elements=16, **changes)
+    K = fc.design_controller(fc.assemble(arm16), spec).controller
+    stable = [direct_stable(arm16, K, tip_mass=m, youngs_modulus=E)
+              for m in (0.0, 0.3, 0.6, 0.9, 1.2) for E in (1.8e11, 2.0e11, 2.2e11)]
+    assert all(stable) == all_stable
