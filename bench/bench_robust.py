@@ -49,6 +49,30 @@ def candidates(spec, search):
     }
 
 
+def hinf_controller(arm, spec):
+    """python-control mixed-sensitivity H-infinity (mixsyn, slycot) from the hub encoder, for comparison.
+
+    Continuous design on rigid + 6 modes with every pole shifted left by 0.05 1/s (mixsyn needs no poles on
+    the axis; the rigid double integrator has two), W1 = (s/2 + 0.3)/(s + 3e-4) on S, a 2nd-order rise
+    above 10 rad/s on KS, (s/20 + 1)/(s/2000 + 1)/2 on T (weights by hand, 27 tried: the only one of them
+    stable on 0, 0.6 and 1.2 kg); Tustin at the sample time; u = K (target - hub_angle).
+    """
+    import control as ct
+    import numpy as np
+
+    P = fc.plant(fc.assemble(dataclasses.replace(arm, elements=spec.verify_elements)), 6, ["hub_angle"])
+    Pg = ct.ss(np.asarray(P.A) - 0.05 * np.eye(P.nstates), P.B, P.C, P.D)
+    s = ct.tf("s")
+    W1 = ct.ss((s / 2.0 + 0.3) / (s + 0.3e-3))
+    W2 = ct.ss(ct.tf([1 / 10.0**2, 1.4 / 10.0, 1], [1 / 1000.0**2, 1.4 / 1000.0, 1]))
+    W3 = ct.ss(ct.tf([1 / 20.0, 1], [1 / 2000.0, 1]) * 0.5)
+    K, _, info = ct.mixsyn(Pg, W1, W2, W3)
+    Kd = ct.c2d(K, spec.sample_time, method="tustin")
+    Ak, Bk, Ck, Dk = (np.asarray(m) for m in (Kd.A, Kd.B, Kd.C, Kd.D))
+    return ct.ss(Ak, np.hstack([-Bk, Bk]), Ck, np.hstack([-Dk, Dk]), spec.sample_time,
+                 inputs=["hub_angle", "target"], outputs=["torque"], name="hinf"), float(info[0])
+
+
 def schedule_cells(arm, spec, payloads, grid):
     """Gain scheduling: each grid design certified on its own cell (between the switch points) x the modulus range."""
     s = scheduled_controller(arm, spec, payloads)
@@ -95,6 +119,18 @@ def main(quick: bool = False) -> None:
               f"{cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, PM min "
               f"{cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m\n"
               f"  nominal undamped zeta*: {z32:.2e} (32 el), {z128:.2e} (128 el)", flush=True)
+    import importlib.util
+
+    if importlib.util.find_spec("slycot") is None:
+        print("\nH-infinity: skipped (python-control's mixsyn needs slycot: pip install slycot)")
+    else:
+        K, gamma = hinf_controller(arm, spec)
+        t = time.perf_counter()
+        cert = certify(arm, K, BOX, grid=grid, damping=ZETA, spec=spec)
+        z32, z128 = (fc.damping_margin(fc.assemble(dataclasses.replace(arm, elements=n)), K) for n in (32, 128))
+        print(f"\nH-infinity mixsyn (gamma {gamma:.3f}, {K.nstates} states): certificate {time.perf_counter() - t:.1f} s"
+              f"\n  {json.dumps(cert.summary())}\n  nominal undamped zeta*: {z32:.2e} (32 el), {z128:.2e} (128 el)")
+        rows.append({"candidate": "hinf mixsyn", "zeta_32": z32, "zeta_128": z128, **cert.summary()})
     t = time.perf_counter()
     cells = schedule_cells(arm, spec, SCHEDULE, (3, 3))
     print(f"\ngain schedule, bundled knobs, payload grid {SCHEDULE}: {time.perf_counter() - t:.1f} s")
