@@ -39,6 +39,8 @@ _EXPORTS = {
     "metrics": ("move_metrics",),
     "workflows": ("MoveComparison", "PlanRun", "compare_move", "default_spec", "payload_error", "plan_and_replay",
         "replay_moves", "replay_runs", "verification_model", "verify_move"),
+    "certify": ("ArmCheck", "Certificate", "certify"),
+    "robust": ("Schedule", "robust_lqg", "scheduled_controller"),
     "truncation": ("TruncationStudy", "truncation_study"),
     "sweep": ("SWEEP_KEYS", "SweepResult", "SweepSetup", "Vary", "grid_samples", "make_setup", "monte_carlo_samples",
         "parse_vary", "run_sweep", "wilson_interval"),

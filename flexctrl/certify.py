@@ -46,8 +46,9 @@ import numpy as np
 
 from ._validate import positive_number, whole_number
 from .analysis import frequency_grid
-from .closed_loop import verification_model, verify_move
-from .design import Design, design_controller, loop_analysis, sensor_names
+from .workflows import verification_model, verify_move
+from .design import Design, design_controller, sensor_names
+from .loop import loop_analysis
 from .errors import RequestError
 from .fe import FEModel, assemble
 from .modal import modal_analysis

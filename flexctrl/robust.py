@@ -41,7 +41,7 @@ import numpy as np
 
 from ._validate import positive_number, whole_number
 from .certify import arm_margins, check_ranges, grid_values, judged_arm
-from .closed_loop import verification_model
+from .workflows import verification_model
 from .design import Design, design_controller
 from .errors import RequestError
 from .fe import assemble
