@@ -377,41 +377,110 @@ def cmd_control(args: argparse.Namespace) -> int:
     from .workflows import compare_move
     from .loop import loop_analysis
 
+    ranges = _robust_ranges(args, spec) if args.certify else None
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
-    files = []
-    if args.out:
-        from .plots import plot_move_comparison, plot_sensitivity  # matplotlib only when figures are written
-
-        with StagedOutput(args.out, label="--out") as stage:
-            estimates = {f"{k}_estimate": v for k, v in comparison.estimates.items()}
-            files.append(write_csv(stage / "response.csv", {**comparison.closed_loop.table(), **estimates}))
-            files.append(plot_move_comparison(comparison, stage / "comparison.png"))
-            files.append(plot_sensitivity(margins, stage / "sensitivity.png", title=spec.design.upper()))
-            stage.publish()
-        files = [stage.final(f) for f in files]
     summary = comparison.summary(margins)
+    certificate = None
+    if ranges is not None:
+        from .certify import certify
+
+        # judged on the arm the spec declares, as the verdict above; each arm its own damping where it has one
+        damping = spec.verify_damping if arm.damping.is_undamped else None
+        certificate = certify(arm, comparison.design, ranges, damping=damping, spec=spec)
+        summary["certificate"] = certificate.summary()
+    files = _control_files(args.out, comparison, margins, certificate) if args.out else []
     summary["files"] = [str(f) for f in files]
     if args.json:
         print(json_dumps(summary))
     else:
-        print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
-              f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
-              f"{1 / spec.sample_time:g} Hz, verified on {comparison.elements} elements; {stability_line(summary)}")
-        for key in summary["closed_loop"]:
-            print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
-        reduction = summary["vibration_reduction"]
-        print(f"residual vibration {'reduced ' + format(reduction, '.3g') + 'x' if reduction is not None else 'none open loop'}"
-              f"; at the plant input: gain margin {_num(summary['gain_margin'])}, phase margin "
-              f"{_num(summary['phase_margin_deg'])} deg, max |S| {_num(summary['peak_sensitivity'])}")
-        if "linearity" in summary:
-            from .nonlinear import linearity_line
+        _print_control(comparison, summary, files)
+    failed = summary["stability"] == "unstable" or (certificate is not None and certificate.stable_fraction < 1)
+    return 1 if failed else 0
 
-            print(f"closed loop {linearity_line(summary['linearity'])}")
-            print(f"open loop {linearity_line(summary['open_loop_linearity'])}")
-        for f in files:
-            print(f"wrote {f}")
-    return 1 if summary["stability"] == "unstable" else 0
+
+def _robust_ranges(args: argparse.Namespace, spec: ControlSpec) -> dict[str, tuple[float, float]]:
+    """The box ``--certify`` checks: ``--robust KEY=LO:HI`` (repeatable), else the spec's ``robust`` table."""
+    if not args.robust:
+        if not spec.robust:
+            raise RequestError(f"--certify: expected --robust KEY=LO:HI or a [control.{spec.name}] robust = "
+                               '{ "arm.tip_mass" = [LO, HI] }')
+        return dict(spec.robust)
+    ranges = {}
+    for text in args.robust:
+        key, _, span = text.partition("=")
+        fields = span.split(":")
+        try:
+            lo, hi = (float(v) for v in fields) if len(fields) == 2 else (None, None)
+        except ValueError:
+            lo = hi = None
+        if lo is None or not (math.isfinite(lo) and math.isfinite(hi)):
+            raise RequestError(f"--robust {text!r:.80}: expected KEY=LO:HI with finite numbers, e.g. arm.tip_mass=0:1.2")
+        if lo > hi:
+            raise RequestError(f"--robust {text!r:.80}: LO = {lo:g} > HI = {hi:g}: expected LO <= HI")
+        if key in ranges:
+            raise RequestError(f"--robust {key}: given twice: expected each key once")
+        ranges[key] = (lo, hi)
+    return ranges
+
+
+def _control_files(out: str, comparison, margins, certificate) -> list[Path]:
+    """``control --out``: the run's CSV and figures (and the certificate's), published whole."""
+    from .plots import plot_move_comparison, plot_sensitivity  # matplotlib only when figures are written
+
+    with StagedOutput(out, label="--out") as stage:
+        estimates = {f"{k}_estimate": v for k, v in comparison.estimates.items()}
+        files = [write_csv(stage / "response.csv", {**comparison.closed_loop.table(), **estimates}),
+                 plot_move_comparison(comparison, stage / "comparison.png"),
+                 plot_sensitivity(margins, stage / "sensitivity.png", title=comparison.design.spec.design.upper())]
+        if certificate is not None:
+            from .plots import plot_certificate
+
+            rows = certificate.rows()
+            files.append(write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]}))
+            files.append(plot_certificate(certificate, stage / "certificate.png"))
+        stage.publish()
+    return [stage.final(f) for f in files]
+
+
+def _print_control(comparison, summary: dict, files: list[Path]) -> None:
+    spec = comparison.design.spec
+    print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
+          f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
+          f"{1 / spec.sample_time:g} Hz, verified on {comparison.elements} elements; {stability_line(summary)}")
+    for key in summary["closed_loop"]:
+        print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
+    reduction = summary["vibration_reduction"]
+    print(f"residual vibration {'reduced ' + format(reduction, '.3g') + 'x' if reduction is not None else 'none open loop'}"
+          f"; at the plant input: gain margin {_num(summary['gain_margin'])}, phase margin "
+          f"{_num(summary['phase_margin_deg'])} deg, max |S| {_num(summary['peak_sensitivity'])}")
+    if "linearity" in summary:
+        from .nonlinear import linearity_line
+
+        print(f"closed loop {linearity_line(summary['linearity'])}")
+        print(f"open loop {linearity_line(summary['open_loop_linearity'])}")
+    if "certificate" in summary:
+        print(certificate_lines(summary["certificate"]))
+    for f in files:
+        print(f"wrote {f}")
+
+
+def certificate_lines(c: dict) -> str:
+    """A certificate (:meth:`flexctrl.Certificate.summary`) in words."""
+    box = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in c["ranges"].items())
+    w = c["worst"]
+    worst = ", ".join(f"{k} = {v:.4g}" for k, v in w["values"].items())
+    holds = "; ".join(f"{k}: " + " / ".join("holds as far as searched" if v is None else f"lost at {v:.4g}"
+                                            for v in sides) for k, sides in c["holds_to"].items())
+    damping = "each arm's own damping" if c["damping"] is None else f"{100 * c['damping']:.3g} % modal damping"
+    return (f"certificate over {box} ({c['n_arms']} arms, {c['elements']} elements, {damping}): "
+            f"{100 * c['stable_fraction']:.1f} % stable; worst arm {worst}: {w['stability']}, max |z| = "
+            f"{w['max_abs_z']:.6f}, undamped zeta* {_num(w['damping_margin'])}\n"
+            f"  outside the box: {holds}\n"
+            f"  residual vibration at most {_num(c['vibration_vs_redesign_max'])}x a per-arm redesign's, at least "
+            f"{_num(c['bangbang_vs_vibration_min'])}x below the rigid bang-bang; gain margin >= "
+            f"{_num(c['gain_margin_min'])}, phase margin >= {_num(c['phase_margin_min_deg'])} deg "
+            f"({c['wall_time_s']:.1f} s)")
 
 
 def _control_study(arm: Arm, spec: ControlSpec, args: argparse.Namespace) -> int:
@@ -816,6 +885,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_control_options(p)
     p.add_argument("--study", action="store_true",
                    help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
+    p.add_argument("--certify", action="store_true",
+                   help="check the design on the full FE model of every arm of a grid over --robust (or the spec's "
+                        "robust table), search outward for where it stops holding; certificate.csv/.png")
+    p.add_argument("--robust", action="append", metavar="KEY=LO:HI",
+                   help="uncertainty box of --certify, arm.* keys of sweep --vary (e.g. arm.tip_mass=0:1.2); repeatable")
     _add_shared(p, "elements", "json", "nonlinear", elements="override [mesh] elements and the spec's verify_elements",
                 nonlinear="close the loop around the geometrically nonlinear arm (and judge the linear model)")
     _add_out(p, "control", "response.csv and comparison.png")

@@ -266,6 +266,28 @@ class Scenario:
         _name(f"[scenario.{_show(self.name, 40)}] ", "name", self.name)
 
 
+
+def _robust_ranges(where: str, ranges: Any) -> Mapping[str, tuple[float, float]]:
+    """``robust = { "arm.tip_mass" = [LO, HI], ... }``: names and finite, ordered pairs (which keys an arm takes,
+    and whether its edges are physical, is the certificate's check)."""
+    if not isinstance(ranges, Mapping):
+        raise ModelFileError(f"{where}robust = {_show(ranges)}: expected an inline table {{ \"arm.tip_mass\" = [LO, HI] }}")
+    out = {}
+    if isinstance(ranges.get("arm"), Mapping):  # robust = { arm.tip_mass = [...] }: TOML nests a dotted key
+        ranges = {**{k: v for k, v in ranges.items() if k != "arm"},
+                  **{f"arm.{k}": v for k, v in ranges["arm"].items()}}
+    for key, pair in ranges.items():
+        if not isinstance(key, str) or not key.startswith("arm."):
+            raise ModelFileError(f"{where}robust: key {_show(key)}: expected an arm.* key of sweep --vary "
+                                 "(arm.tip_mass, arm.youngs_modulus, ...)")
+        if isinstance(pair, (str, bytes)) or not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ModelFileError(f"{where}robust.{key} = {_show(pair)}: expected [LO, HI]")
+        lo, hi = (_finite(where, f"robust.{key}", v, "a finite number") for v in pair)
+        if lo > hi:
+            raise ModelFileError(f"{where}robust.{key} = [{lo!r}, {hi!r}]: expected LO <= HI")
+        out[key] = (lo, hi)
+    return MappingProxyType(out)
+
 @dataclass(frozen=True)
 class ControlSpec:
     """A controller design and its closed-loop test, as a model file states it.
@@ -323,6 +345,10 @@ class ControlSpec:
     anti_windup : float or None
         Back-calculation tracking rate [1/s] on the integral action (``integral``), ``0 < rate · sample_time
         <= 1`` (:mod:`flexctrl.control_law`); None: no anti-windup.
+    robust : mapping of str to (float, float)
+        The uncertainty the design must hold over: ``{KEY: (LO, HI)}`` with ``arm.*`` keys of ``sweep
+        --vary`` (``arm.tip_mass``, ``arm.youngs_modulus``, …), SI units; what ``control --certify``
+        checks (:func:`flexctrl.certify`).  Empty: none declared.
     """
 
     name: str = "default"
@@ -348,6 +374,7 @@ class ControlSpec:
     verify_elements: int | None = None
     verify_damping: float | None = None
     anti_windup: float | None = None
+    robust: Mapping[str, tuple[float, float]] = field(default_factory=lambda: MappingProxyType({}))
 
     def __post_init__(self) -> None:
         _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
@@ -398,6 +425,7 @@ class ControlSpec:
             if not 0 <= zeta < 1:
                 raise ModelFileError(f"{where}verify_damping = {zeta!r}: expected a damping ratio >= 0 and < 1")
             object.__setattr__(self, "verify_damping", zeta)
+        object.__setattr__(self, "robust", _robust_ranges(where, self.robust))
         if self.anti_windup is not None:
             rate = _number(where, "anti_windup", self.anti_windup)
             if self.integral is None:
@@ -633,7 +661,7 @@ _TABLES = {"arm", "mesh", "segment", "damping", "scenario", "control"}
 _CONTROL_KEYS = {
     "design", "n_modes", "sample_time", "target", "t_end", "dt", "torque_max", "sensors", "weights",
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
-    "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup",
+    "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup", "robust",
 }
 
 

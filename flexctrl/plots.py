@@ -547,3 +547,39 @@ def plot_linearity(study: dict, path: str | Path, title: str = "") -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def plot_certificate(certificate, path: str | Path) -> Path:
+    """The certificate's grid: each arm's spectral radius (heat map over the first two keys), unstable arms marked.
+
+    One key: max |z| − 1 along it.  Two or more: a heat map of ``log10(1 − max |z|)`` (how far inside the unit
+    circle the slowest pole is) over the first two keys, the unstable arms crossed; further keys take their
+    worst value at each cell.
+    """
+    keys = list(certificate.ranges)
+    arms = certificate.arms
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    gap = np.array([a.max_abs_z - 1.0 for a in arms])
+    if len(keys) == 1:
+        x = np.array([a.values[keys[0]] for a in arms])
+        order = np.argsort(x)
+        ax.plot(x[order], gap[order], "o-")
+        ax.axhline(0.0, color="r", lw=1)
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel("max |z| − 1 (full-order loop)")
+    else:
+        xs = sorted({a.values[keys[0]] for a in arms})
+        ys = sorted({a.values[keys[1]] for a in arms})
+        worst = np.full((len(ys), len(xs)), -np.inf)
+        for a, g in zip(arms, gap):
+            i, j = ys.index(a.values[keys[1]]), xs.index(a.values[keys[0]])
+            worst[i, j] = max(worst[i, j], g)
+        inside = np.log10(np.clip(-worst, 1e-16, None))
+        mesh = ax.pcolormesh(xs, ys, inside, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label="log10(1 − max |z|)  (unstable: crossed)")
+        bad = np.argwhere(worst >= 0)
+        ax.plot([xs[j] for _, j in bad], [ys[i] for i, _ in bad], "rx", ms=10, mew=2)
+        ax.set_xlabel(keys[0])
+        ax.set_ylabel(keys[1])
+    ax.set_title(f"certificate: {100 * certificate.stable_fraction:.0f} % of {certificate.n_arms} arms stable")
+    return _save(fig, path)

@@ -28,10 +28,16 @@ def arm():
     return dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=ELEMENTS)
 
 
+#: The previous bundled [control.lqg]: a quiet Kalman filter and a 100 rad/s roll-off, which loses stability
+#: with a payload (docs/robust-notes.md): the fragile design these tests search and schedule.
+QUIET_LQG = {"process_noise": 1e-3, "roll_off": {"frequency": 100.0, "order": 2},
+             "weights": {"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0}}
+
+
 @pytest.fixture(scope="module")
 def spec(arm):
-    # the bundled LQG, verified on 8 elements, a 2 s move (the certificate's moves stay cheap)
-    return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0)
+    # the quiet LQG, verified on 8 elements, a 2 s move (the certificate's moves stay cheap)
+    return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0, **QUIET_LQG)
 
 
 def by_hand(arm, tip_mass=None, youngs_modulus=None, zeta=ZETA):
@@ -191,10 +197,10 @@ ROBUST_LQG = {"process_noise": 0.3, "roll_off": {"frequency": 50.0, "order": 3},
               "weights": {"tip_position": 100.0, "modal_energy": 30.0, "torque": 1.0}}
 
 
-@pytest.mark.parametrize("changes, all_stable", [(ROBUST_LQG, True), ({}, False)])
+@pytest.mark.parametrize("changes, all_stable", [(ROBUST_LQG, True), (QUIET_LQG, False)])
 def test_robust_lqg_values_hold_over_the_box_on_16_elements(changes, all_stable):
     # the dense full-order verdict on a 5 x 3 grid over 0-1.2 kg x E +-10 % with 0.1 % modal damping:
-    # the robust values hold everywhere, the bundled ones (the negative control) do not
+    # the robust values (now the bundled ones) hold everywhere, the previous quiet ones (the negative control) do not
     base = fc.load_arm(fc.bundled_model())
     arm16 = dataclasses.replace(base, elements=16)
     spec = dataclasses.replace(base.controls["lqg"], verify_elements=16, **changes)
