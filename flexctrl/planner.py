@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as la
 
-from ._validate import expect_type
+from ._validate import expect_type, positive_number, whole_number
 from .limits import check_intervals
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
@@ -176,6 +176,85 @@ def _status_word(ipopt_status: str) -> str:
     return ipopt_status
 
 
+@dataclass(frozen=True)
+class _Request:
+    """A checked :func:`plan_move` request (the arguments it was given, validated)."""
+
+    angle: float
+    final_time: float | None
+    weights: Mapping[str, float]
+    torque_max: float
+    torque_rate_max: float | None
+    output_bounds: tuple[tuple[str, float], ...]
+    n_modes: int
+    intervals: int
+    max_iter: int
+    hold: str
+    smoothing: float
+    solver: str
+    is_qp: bool
+
+    @property
+    def linear(self) -> bool:
+        return self.hold == "linear"
+
+
+def _finite_real(name: str, value, what: str) -> float:
+    """``value`` as a finite float (any sign), refusing booleans, strings, arrays, NaN and inf by name."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value):
+        raise RequestError(f"{name} = {value!r:.60}: expected {what}")
+    return value
+
+
+def _checked_request(fe: FEModel, angle, final_time, objective, torque_max, torque_rate_max, tip_deflection_max,
+                     root_moment_max, n_modes, intervals, variants, max_iter, hold, smoothing, solver) -> _Request:
+    """Every argument of :func:`plan_move` checked at the boundary (``RequestError`` naming the first bad one)."""
+    expect_type("plan_move(fe)", fe, FEModel)
+    _finite_real("angle", angle, "a finite target angle [rad]")
+    positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
+    for name, v in (("torque_rate_max", torque_rate_max), ("tip_deflection_max", tip_deflection_max),
+                    ("root_moment_max", root_moment_max)):
+        if v is not None:
+            positive_number(name, v, "a bound > 0")
+    if final_time is not None:
+        positive_number("final_time", final_time, "a duration > 0 [s]")
+    whole_number("intervals", intervals, 2, what="an integer >= 2")
+    whole_number("n_modes", n_modes, 0, fe.n_dof - 1, what=f"an integer from 0 to {fe.n_dof - 1}")
+    whole_number("max_iter", max_iter, 1, what="an IPOPT iteration limit >= 1")
+    for i, v in enumerate(variants):
+        expect_type(f"plan_move(variants[{i}])", v, FEModel)
+    if not isinstance(objective, (str, Mapping)):
+        raise RequestError(f"objective = {objective!r:.60}: expected 'energy', 'vibration', 'time' "
+                           f"or a mapping of them to weights")
+    weights = {objective: 1.0} if isinstance(objective, str) else dict(objective)
+    for key, w in weights.items():
+        if key not in ("energy", "vibration", "time"):
+            raise RequestError(f"objective {key!r}: expected 'energy', 'vibration' or 'time'")
+        positive_number(f"objective weight {key}", w, ">= 0", allow_zero=True)
+    if final_time is None and weights.get("time", 0) == 0:
+        raise RequestError("final_time = None (free) needs a 'time' term in the objective")
+    if final_time is not None and weights.get("time", 0):
+        weights.pop("time")
+    positive_number("smoothing", smoothing, "a fraction of the move time >= 0", allow_zero=True)
+    if hold not in ("linear", "zero"):
+        raise RequestError(f"hold = {hold!r}: expected 'linear' or 'zero'")
+    if solver not in ("auto", "qp", "ipopt"):
+        raise RequestError(f"solver = {solver!r}: expected 'auto', 'qp' or 'ipopt'")
+    is_qp = (final_time is not None and {k for k, w in weights.items() if w} == {"energy"}
+             and torque_rate_max is None and tip_deflection_max is None and root_moment_max is None)
+    if solver == "qp" and not is_qp:
+        raise RequestError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
+                           "(no torque-rate or output bounds)")
+    check_intervals(int(intervals), 2 * (n_modes + 1), free_time=final_time is None, hold=hold)
+    bounds = tuple((name, b) for name, b in (("tip_deflection", tip_deflection_max),
+                                             ("root_moment", root_moment_max)) if b is not None)
+    return _Request(angle=angle, final_time=final_time, weights=weights, torque_max=torque_max,
+                    torque_rate_max=torque_rate_max, output_bounds=bounds, n_modes=int(n_modes),
+                    intervals=int(intervals), max_iter=int(max_iter), hold=hold, smoothing=smoothing,
+                    solver=solver, is_qp=is_qp)
+
+
 def plan_move(
     fe: FEModel,
     angle: float,
@@ -247,152 +326,185 @@ def plan_move(
 
     Raises
     ------
-    ValueError
-        Bad bounds, times or objective.
+    RequestError
+        A bad argument (named), bounds, times or objective.
     """
-    expect_type("plan_move(fe)", fe, FEModel)
-    if not np.isfinite(angle):
-        raise RequestError(f"angle = {angle!r}: expected a finite target angle [rad]")
-    if not np.isfinite(torque_max) or torque_max <= 0:
-        raise RequestError(f"torque_max = {torque_max!r}: expected a torque bound > 0 [N m]")
-    for name, v in (("torque_rate_max", torque_rate_max), ("tip_deflection_max", tip_deflection_max),
-                    ("root_moment_max", root_moment_max)):
-        if v is not None and (not np.isfinite(v) or v <= 0):
-            raise RequestError(f"{name} = {v!r}: expected a bound > 0")
-    if final_time is not None and (not np.isfinite(final_time) or final_time <= 0):
-        raise RequestError(f"final_time = {final_time!r}: expected a duration > 0 [s]")
-    if isinstance(intervals, bool) or not isinstance(intervals, (int, np.integer)) or intervals < 2:
-        raise RequestError(f"intervals = {intervals!r}: expected an integer >= 2")
-    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or not 0 <= n_modes <= fe.n_dof - 1:
-        raise RequestError(f"n_modes = {n_modes!r}: expected an integer from 0 to {fe.n_dof - 1}")
-    weights = {objective: 1.0} if isinstance(objective, str) else dict(objective)
-    for key, w in weights.items():
-        if key not in ("energy", "vibration", "time"):
-            raise RequestError(f"objective {key!r}: expected 'energy', 'vibration' or 'time'")
-        if not np.isfinite(w) or w < 0:
-            raise RequestError(f"objective weight {key} = {w!r}: expected >= 0")
-    if final_time is None and weights.get("time", 0) == 0:
-        raise RequestError("final_time = None (free) needs a 'time' term in the objective")
-    if final_time is not None and weights.get("time", 0):
-        weights.pop("time")
-    if isinstance(smoothing, bool) or not isinstance(smoothing, (int, float)) or not math.isfinite(smoothing) \
-            or smoothing < 0:
-        raise RequestError(f"smoothing = {smoothing!r}: expected a fraction of the move time >= 0")
-    if hold not in ("linear", "zero"):
-        raise RequestError(f"hold = {hold!r}: expected 'linear' or 'zero'")
-    if solver not in ("auto", "qp", "ipopt"):
-        raise RequestError(f"solver = {solver!r}: expected 'auto', 'qp' or 'ipopt'")
-    is_qp = (final_time is not None and {k for k, w in weights.items() if w} == {"energy"}
-             and torque_rate_max is None and tip_deflection_max is None and root_moment_max is None)
-    if solver == "qp" and not is_qp:
-        raise RequestError("solver = 'qp': expected a fixed-time, energy-only plan with torque bounds only "
-                         "(no torque-rate or output bounds)")
-
-    check_intervals(int(intervals), 2 * (n_modes + 1), free_time=final_time is None, hold=hold)
-    N = int(intervals)
-    nominal = _Variant(fe, n_modes, modes)
-    all_variants = [nominal] + [_Variant(v, n_modes, None) for v in variants]
+    req = _checked_request(fe, angle, final_time, objective, torque_max, torque_rate_max, tip_deflection_max,
+                           root_moment_max, n_modes, intervals, variants, max_iter, hold, smoothing, solver)
+    nominal = _Variant(fe, req.n_modes, modes)
+    all_variants = [nominal] + [_Variant(v, req.n_modes, None) for v in variants]
     rigid_T = 2 * math.sqrt(abs(angle) * fe.hub_axis_inertia / torque_max)
-    if is_qp and solver != "ipopt" and rigid_T <= final_time:
-        plan = _energy_qp(all_variants, angle, final_time, torque_max, N, hold, weights["energy"],
+    if req.is_qp and solver != "ipopt" and rigid_T <= final_time:
+        plan = _energy_qp(all_variants, angle, final_time, torque_max, req.intervals, hold, req.weights["energy"],
                           smoothing * final_time)
         if plan is not None or solver == "qp":
-            return plan if plan is not None else _energy_qp_failed(final_time, N, hold)
-    linear = hold == "linear"
+            return plan if plan is not None else _energy_qp_failed(final_time, req.intervals, hold)
+    nlp = _build_nlp(req, all_variants, rigid_T)
+    return _solve_nlp(nlp, req, nominal, rigid_T)
 
-    opti = ca.Opti()
-    if linear:  # node values, zero at both ends
+
+@dataclass(frozen=True, eq=False)
+class _NLP:
+    """The CasADi Opti problem of a plan and the expressions its result is read from."""
+
+    opti: ca.Opti
+    U: ca.MX       # the torque at the nodes (linear) or on the intervals (zero hold) [N m]
+    T: ca.MX | float
+    cost: ca.MX | float
+    D: ca.MX       # the nominal plant's modal displacements at the nodes, (n, N + 1)
+    V: ca.MX       # and rates
+
+
+def _torque_variables(opti: ca.Opti, req: _Request, rigid_T: float):
+    """Decision variables of the torque and the duration, with the torque and torque-rate bounds.
+
+    Returns ``(U, T, h, U_start, U_change)``: the torque at each interval's start and its change
+    over the interval (``None`` for a held torque).
+    """
+    N = req.intervals
+    if req.linear:  # node values, zero at both ends
         U_inner = opti.variable(1, N - 1)
         U = ca.horzcat(0, U_inner, 0)
     else:
         U_inner = U = opti.variable(1, N)
-    if final_time is None:
+    if req.final_time is None:
         T = opti.variable()
         opti.subject_to(T >= rigid_T * 0.999)  # no move beats the rigid bang-bang time
         opti.set_initial(T, 1.3 * rigid_T)
     else:
-        T = final_time
+        T = req.final_time
     h = T / N
-    u_scale = torque_max
-    opti.subject_to(opti.bounded(-1, U_inner / u_scale, 1))
-    if torque_rate_max is not None:
-        du = U[1:] - U[:-1] if linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
-        opti.subject_to(opti.bounded(-torque_rate_max * h, du, torque_rate_max * h))
+    opti.subject_to(opti.bounded(-1, U_inner / req.torque_max, 1))
+    if req.torque_rate_max is not None:
+        du = U[1:] - U[:-1] if req.linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
+        opti.subject_to(opti.bounded(-req.torque_rate_max * h, du, req.torque_rate_max * h))
     # the torque at each interval's start, and its change over the interval (zero for a held torque)
-    U_start, U_change = (U[:-1], U[1:] - U[:-1]) if linear else (U, None)
+    U_start, U_change = (U[:-1], U[1:] - U[:-1]) if req.linear else (U, None)
+    return U, T, h, U_start, U_change
 
+
+def _state_scales(var: _Variant, u_scale: float, angle: float, rigid_T: float):
+    """States scaled so every mode's amplitude is O(1): d ~ b u / omega^2, v ~ b u / omega."""
+    scale_d = np.where(var.omega > 0, np.abs(var.b) * u_scale / np.maximum(var.omega, 1e-12) ** 2, abs(angle) + 1e-3)
+    scale_d = np.maximum(scale_d, 1e-12)
+    scale_v = np.where(var.omega > 0, scale_d * var.omega, abs(angle) / max(rigid_T, 1e-9) + 1e-6)
+    return scale_d, scale_v
+
+
+def _variant_dynamics(opti: ca.Opti, var: _Variant, req: _Request, h, U_start, U_change, rigid_T: float):
+    """One variant's modal states at the nodes, tied by its exact ZOH / first-order-hold flow, from rest.
+
+    Returns ``(D, V, Dn, Vn, scale_d, scale_v, Bd, dB)``: physical and scaled states, their scales,
+    and the interval-start torque and its change, repeated over the modes.
+    """
+    N, n = req.intervals, var.omega.size
+    blocks = _zoh_blocks(var.omega, var.c, h, ca)
+    E11, E12, E21, E22, G1, G2 = (ca.vertcat(*e) for e in blocks)
+    R1, R2 = (ca.vertcat(*r) for r in _ramp_blocks(var.omega, var.c, h, *blocks[4:])) if req.linear \
+        else (None, None)
+    scale_d, scale_v = _state_scales(var, req.torque_max, req.angle, rigid_T)
+    Dn = opti.variable(n, N + 1)
+    Vn = opti.variable(n, N + 1)
+    D = ca.diag(scale_d) @ Dn
+    V = ca.diag(scale_v) @ Vn
+    Bd = ca.repmat(U_start, n, 1)
+    ramp_d = ramp_v = 0
+    dB = None
+    if req.linear:
+        dB = ca.repmat(U_change, n, 1)
+        ramp_d, ramp_v = ca.repmat(R1 * var.b, 1, N) * dB, ca.repmat(R2 * var.b, 1, N) * dB
+    opti.subject_to(D[:, 1:] == ca.repmat(E11, 1, N) * D[:, :-1] + ca.repmat(E12, 1, N) * V[:, :-1]
+                    + ca.repmat(G1 * var.b, 1, N) * Bd + ramp_d)
+    opti.subject_to(V[:, 1:] == ca.repmat(E21, 1, N) * D[:, :-1] + ca.repmat(E22, 1, N) * V[:, :-1]
+                    + ca.repmat(G2 * var.b, 1, N) * Bd + ramp_v)
+    opti.subject_to(Dn[:, 0] == 0)
+    opti.subject_to(Vn[:, 0] == 0)
+    return D, V, Dn, Vn, scale_d, scale_v, Bd, dB
+
+
+def _nominal_end_and_warm_start(opti: ca.Opti, req: _Request, Dn, Vn, D, scale_d) -> None:
+    """The nominal plant at rest at ``angle`` after ``T`` (its flexible modes too, unless a vibration term
+    weighs them), and the warm start: the rigid angle along a smooth step."""
+    N = req.intervals
+    opti.subject_to(D[0, N] == req.angle)
+    opti.subject_to(Vn[0, N] == 0)
+    if req.weights.get("vibration", 0) == 0:
+        opti.subject_to(Dn[1:, N] == 0)
+        opti.subject_to(Vn[1:, N] == 0)
+    guess = np.clip(np.linspace(0, 1, N + 1), 0, 1)
+    opti.set_initial(Dn[0, :], req.angle * (3 * guess**2 - 2 * guess**3) / scale_d[0])
+
+
+def _output_bound_constraints(opti: ca.Opti, var: _Variant, req: _Request, h, D, V, Bd, dB) -> None:
+    """Tip-deflection and root-moment bounds at the nodes and at quarter points inside each interval.
+
+    The quarter points use the exact flows of a part interval: a bound checked at the nodes alone is
+    broken between them.
+    """
+    N = req.intervals
+    inner = []
+    for frac in (0.25, 0.5, 0.75):
+        part_blocks = _zoh_blocks(var.omega, var.c, frac * h, ca)
+        e11, e12, _, _, g1, _ = (ca.vertcat(*e) for e in part_blocks)
+        part = (ca.repmat(e11, 1, N) * D[:, :-1] + ca.repmat(e12, 1, N) * V[:, :-1]
+                + ca.repmat(g1 * var.b, 1, N) * Bd)
+        if req.linear:  # the ramp over the part interval reaches frac of the change
+            r1 = ca.vertcat(*_ramp_blocks(var.omega, var.c, frac * h, *part_blocks[4:])[0])
+            part += frac * ca.repmat(r1 * var.b, 1, N) * dB
+        inner.append(part)
+    for name, bound in req.output_bounds:
+        row = ca.DM(var.rows[name]).T
+        for X in (D, *inner):
+            opti.subject_to(opti.bounded(-bound, ca.mtimes(row, X), bound))
+
+
+def _add_energy_cost(cost, req: _Request, U, T, h):
+    """``cost`` plus ``∫ τ² dt + (s T)² ∫ τ̇² dt``, normalised by ``torque_max²`` (the changes between
+    nodes, and from and to rest, for the rate term), each term added in turn."""
+    u_scale = req.torque_max
+    if req.linear:  # ∫ τ² dt of the piecewise-linear torque
+        u0, u1 = U[:-1] / u_scale, U[1:] / u_scale
+        cost += req.weights["energy"] * ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3
+    else:
+        cost += req.weights["energy"] * ca.sumsqr(U / u_scale) * h
+    if req.smoothing:  # (s T)² ∫ τ̇² dt: the changes between nodes (and from and to rest)
+        jumps = (U[1:] - U[:-1]) if req.linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
+        cost += req.weights["energy"] * (req.smoothing * T) ** 2 * ca.sumsqr(jumps / u_scale) / h
+    return cost
+
+
+def _build_nlp(req: _Request, variants: list[_Variant], rigid_T: float) -> _NLP:
+    """The multiple-shooting NLP: torque and duration, each variant's exact flows, bounds, objective."""
+    opti = ca.Opti()
+    U, T, h, U_start, U_change = _torque_variables(opti, req, rigid_T)
+    N = req.intervals
     cost = 0
     X_nominal = None
-    for j, var in enumerate(all_variants):
-        n = var.omega.size
-        blocks = _zoh_blocks(var.omega, var.c, h, ca)
-        E11, E12, E21, E22, G1, G2 = (ca.vertcat(*e) for e in blocks)
-        R1, R2 = (ca.vertcat(*r) for r in _ramp_blocks(var.omega, var.c, h, *blocks[4:])) if linear else (None, None)
-        # states scaled so every mode's amplitude is O(1): d ~ b u / omega^2, v ~ b u / omega
-        scale_d = np.where(var.omega > 0, np.abs(var.b) * u_scale / np.maximum(var.omega, 1e-12) ** 2, abs(angle) + 1e-3)
-        scale_d = np.maximum(scale_d, 1e-12)
-        scale_v = np.where(var.omega > 0, scale_d * var.omega, abs(angle) / max(rigid_T, 1e-9) + 1e-6)
-        Dn = opti.variable(n, N + 1)
-        Vn = opti.variable(n, N + 1)
-        D = ca.diag(scale_d) @ Dn
-        V = ca.diag(scale_v) @ Vn
-        Bd = ca.repmat(U_start, n, 1)
-        ramp_d = ramp_v = 0
-        if linear:
-            dB = ca.repmat(U_change, n, 1)
-            ramp_d, ramp_v = ca.repmat(R1 * var.b, 1, N) * dB, ca.repmat(R2 * var.b, 1, N) * dB
-        opti.subject_to(D[:, 1:] == ca.repmat(E11, 1, N) * D[:, :-1] + ca.repmat(E12, 1, N) * V[:, :-1]
-                        + ca.repmat(G1 * var.b, 1, N) * Bd + ramp_d)
-        opti.subject_to(V[:, 1:] == ca.repmat(E21, 1, N) * D[:, :-1] + ca.repmat(E22, 1, N) * V[:, :-1]
-                        + ca.repmat(G2 * var.b, 1, N) * Bd + ramp_v)
-        opti.subject_to(Dn[:, 0] == 0)
-        opti.subject_to(Vn[:, 0] == 0)
+    for j, var in enumerate(variants):
+        D, V, Dn, Vn, scale_d, scale_v, Bd, dB = _variant_dynamics(opti, var, req, h, U_start, U_change, rigid_T)
         if j == 0:
             X_nominal = (D, V)
-            opti.subject_to(D[0, N] == angle)
-            opti.subject_to(Vn[0, N] == 0)
-            if weights.get("vibration", 0) == 0:
-                opti.subject_to(Dn[1:, N] == 0)
-                opti.subject_to(Vn[1:, N] == 0)
-            guess = np.clip(np.linspace(0, 1, N + 1), 0, 1)
-            opti.set_initial(Dn[0, :], angle * (3 * guess**2 - 2 * guess**3) / scale_d[0])
-            bounds = [(name, b) for name, b in (("tip_deflection", tip_deflection_max),
-                                                 ("root_moment", root_moment_max)) if b is not None]
-            if bounds:
-                # at the nodes and at quarter points inside each interval (exact flows of a part
-                # interval): a bound checked at the nodes alone is broken between them
-                inner = []
-                for frac in (0.25, 0.5, 0.75):
-                    part_blocks = _zoh_blocks(var.omega, var.c, frac * h, ca)
-                    e11, e12, _, _, g1, _ = (ca.vertcat(*e) for e in part_blocks)
-                    part = (ca.repmat(e11, 1, N) * D[:, :-1] + ca.repmat(e12, 1, N) * V[:, :-1]
-                            + ca.repmat(g1 * var.b, 1, N) * Bd)
-                    if linear:  # the ramp over the part interval reaches frac of the change
-                        r1 = ca.vertcat(*_ramp_blocks(var.omega, var.c, frac * h, *part_blocks[4:])[0])
-                        part += frac * ca.repmat(r1 * var.b, 1, N) * dB
-                    inner.append(part)
-                for name, bound in bounds:
-                    row = ca.DM(var.rows[name]).T
-                    for X in (D, *inner):
-                        opti.subject_to(opti.bounded(-bound, ca.mtimes(row, X), bound))
-        if weights.get("vibration", 0):
+            _nominal_end_and_warm_start(opti, req, Dn, Vn, D, scale_d)
+            if req.output_bounds:
+                _output_bound_constraints(opti, var, req, h, D, V, Bd, dB)
+        if req.weights.get("vibration", 0):
             flex_energy = ca.sumsqr(Vn[1:, N] * scale_v[1:] / np.max(scale_v[1:], initial=1.0)) + ca.sumsqr(
                 (D[1:, N] * var.omega[1:]) / np.max(scale_v[1:], initial=1.0))
-            cost += weights["vibration"] * flex_energy
-    if weights.get("energy", 0):
-        if linear:  # ∫ τ² dt of the piecewise-linear torque
-            u0, u1 = U[:-1] / u_scale, U[1:] / u_scale
-            cost += weights["energy"] * ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3
-        else:
-            cost += weights["energy"] * ca.sumsqr(U / u_scale) * h
-        if smoothing:  # (s T)² ∫ τ̇² dt: the changes between nodes (and from and to rest)
-            jumps = (U[1:] - U[:-1]) if linear else ca.horzcat(U[0], U[1:] - U[:-1], -U[-1])
-            cost += weights["energy"] * (smoothing * T) ** 2 * ca.sumsqr(jumps / u_scale) / h
-    if weights.get("time", 0):
-        cost += weights["time"] * T
+            cost += req.weights["vibration"] * flex_energy
+    if req.weights.get("energy", 0):
+        cost = _add_energy_cost(cost, req, U, T, h)
+    if req.weights.get("time", 0):
+        cost += req.weights["time"] * T
     opti.minimize(cost)
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "max_iter": max_iter, "tol": 1e-10})
+    opti.solver("ipopt", {"print_time": False},
+                {"print_level": 0, "sb": "yes", "max_iter": req.max_iter, "tol": 1e-10})
+    return _NLP(opti=opti, U=U, T=T, cost=cost, D=X_nominal[0], V=X_nominal[1])
 
+
+def _solve_nlp(nlp: _NLP, req: _Request, nominal: _Variant, rigid_T: float) -> Plan:
+    """Solve with IPOPT, map its status (a converged point that breaks a constraint is infeasible) and
+    hand back the plan, its torque clipped to the bound IPOPT relaxes by ~1e-8."""
+    opti, angle, final_time, torque_max = nlp.opti, req.angle, req.final_time, req.torque_max
     start = time.perf_counter()
     try:
         sol = opti.solve_limited()
@@ -403,30 +515,29 @@ def plan_move(
     ipopt_status = str(stats.get("return_status", "unknown"))
     status = _status_word(ipopt_status)
     value = sol.value
-    u = np.atleast_1d(np.asarray(value(U), dtype=float)).ravel()
-    T_val = float(value(T)) if final_time is None else float(final_time)
-    D_val = np.atleast_2d(np.asarray(value(X_nominal[0]), dtype=float))
-    V_val = np.atleast_2d(np.asarray(value(X_nominal[1]), dtype=float))
+    u = np.atleast_1d(np.asarray(value(nlp.U), dtype=float)).ravel()
+    T_val = float(value(nlp.T)) if final_time is None else float(final_time)
+    D_val = np.atleast_2d(np.asarray(value(nlp.D), dtype=float))
+    V_val = np.atleast_2d(np.asarray(value(nlp.V), dtype=float))
     message = ""
     if status == "optimal":
-        violation = float(stats.get("iterations", {}).get("inf_pr", [0.0])[-1]) if isinstance(stats.get("iterations"), dict) else 0.0
+        violation = float(stats.get("iterations", {}).get("inf_pr", [0.0])[-1]) \
+            if isinstance(stats.get("iterations"), dict) else 0.0
         if np.abs(u).max() > torque_max * (1 + 1e-6) or abs(D_val[0, -1] - angle) > 1e-6 * max(abs(angle), 1e-3) \
                 or violation > 1e-6:
             status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
     if status != "optimal" and final_time is not None and rigid_T > final_time:
         message = (f"a {abs(angle):g} rad move in {final_time:g} s needs at least "
-                   f"{4 * abs(angle) * fe.hub_axis_inertia / final_time**2:.3g} N m even for a rigid arm "
+                   f"{4 * abs(angle) * nominal.fe.hub_axis_inertia / final_time**2:.3g} N m even for a rigid arm "
                    f"(torque_max = {torque_max:g} N m)")
     if status == "optimal":  # IPOPT relaxes bounds by ~1e-8: hand back a torque that honours them exactly
         u = np.clip(u, -torque_max, torque_max)
-    t = np.linspace(0.0, T_val, N + 1)
-    states = np.vstack([D_val, V_val])
-    outputs = {name: nominal.rows[name] @ D_val for name in ("hub_angle", "tip_position", "tip_deflection")}
+    cost = nlp.cost
     return Plan(
-        t=t,
+        t=np.linspace(0.0, T_val, req.intervals + 1),
         torque=u,
-        states=states,
-        outputs=outputs,
+        states=np.vstack([D_val, V_val]),
+        outputs={name: nominal.rows[name] @ D_val for name in ("hub_angle", "tip_position", "tip_deflection")},
         status=status,
         solver_status=ipopt_status,
         iterations=int(stats.get("iter_count", -1)),
@@ -434,7 +545,7 @@ def plan_move(
         final_time_s=T_val,
         objective=float(value(cost)) if not isinstance(cost, (int, float)) else float(cost),
         message=message,
-        hold=hold,
+        hold=req.hold,
     )
 
 

@@ -35,7 +35,7 @@ from types import MappingProxyType
 import numpy as np
 import scipy.sparse as sp
 
-from ._validate import expect_type
+from ._validate import expect_type, positive_number
 from .fe import OUTPUTS, FEModel
 from .limits import check_steps
 from .modal import ModalResult, modal_analysis
@@ -195,8 +195,7 @@ def time_grid(t_end: float, dt: float) -> np.ndarray:
     t : ndarray, shape (ceil(t_end / dt) + 1,)
     """
     for name, value in (("t_end", t_end), ("dt", dt)):
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value <= 0:
-            raise RequestError(f"{name} = {value!r}: expected a finite time > 0 [s]")
+        positive_number(name, value, "a finite time > 0 [s]")
     if dt > t_end:
         raise RequestError(f"dt = {dt!r}: expected dt <= t_end = {t_end!r} [s]")
     n = max(1, math.ceil(t_end / dt - 1e-9))
@@ -434,21 +433,9 @@ def simulate(
     h = float(t[1] - t[0])
     u = sample_torque(torque, t, rule="node" if scheme == "newmark" else "interval")
     C_y = fe.output_matrix(outputs)
-    if method not in ("auto", "modal", "physical"):
-        raise RequestError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")
-    n = fe.n_dof
-    q0, qd0 = initial_conditions(n, q0, qd0)
-    if method == "auto":
-        method = auto_method(fe, t.size - 1, modes=modes, scheme=scheme)
-    if scheme == "exact" and (method == "physical" or states or energy):
-        raise RequestError("scheme = 'exact': expected method='modal' without states or energy "
-                         "(those come from the Newmark stepper)")
-    if scheme == "newmark":
-        recurrence = lambda w, c: modal_amplification(w, c, h, beta, gamma, alpha)  # noqa: E731
-        free_mode = lambda f, d0=0.0, v0=0.0: _free_mode(f, h, beta, gamma, alpha, d0, v0)  # noqa: E731
-    else:
-        recurrence = lambda w, c: zoh_amplification(w, c, h)  # noqa: E731
-        free_mode = lambda f, d0=0.0, v0=0.0: zoh_free_mode(f, h, d0, v0)  # noqa: E731
+    method = _chosen_method(fe, method, t.size - 1, modes, scheme, states or energy)
+    q0, qd0 = initial_conditions(fe.n_dof, q0, qd0)
+    recurrence, free_mode = _scheme_maps(scheme, h, beta, gamma, alpha)
 
     start = time.perf_counter()
     if method == "modal":
@@ -479,6 +466,30 @@ def simulate(
         scheme=scheme,
         wall_time_s=wall,
     )
+
+
+def _chosen_method(fe: FEModel, method: str, n_steps: int, modes: ModalResult | None, scheme: str,
+                   stepped: bool) -> str:
+    """``method`` checked, ``auto`` resolved (:func:`auto_method`); ``stepped``: states or energy asked for."""
+    if method not in ("auto", "modal", "physical"):
+        raise RequestError(f"method = {method!r}: expected 'auto', 'modal' or 'physical'")
+    if method == "auto":
+        method = auto_method(fe, n_steps, modes=modes, scheme=scheme)
+    if scheme == "exact" and (method == "physical" or stepped):
+        raise RequestError("scheme = 'exact': expected method='modal' without states or energy "
+                           "(those come from the Newmark stepper)")
+    return method
+
+
+def _scheme_maps(scheme: str, h: float, beta: float, gamma: float, alpha: float):
+    """The scheme's per-mode one-step recurrence ``(w, c) -> ...`` and free-mode response ``(f, d0, v0) -> ...``."""
+    if scheme == "newmark":
+        recurrence = lambda w, c: modal_amplification(w, c, h, beta, gamma, alpha)  # noqa: E731
+        free_mode = lambda f, d0=0.0, v0=0.0: _free_mode(f, h, beta, gamma, alpha, d0, v0)  # noqa: E731
+    else:
+        recurrence = lambda w, c: zoh_amplification(w, c, h)  # noqa: E731
+        free_mode = lambda f, d0=0.0, v0=0.0: zoh_free_mode(f, h, d0, v0)  # noqa: E731
+    return recurrence, free_mode
 
 
 def _work(u: np.ndarray, shaft_angle: np.ndarray) -> np.ndarray:
