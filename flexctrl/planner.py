@@ -37,7 +37,7 @@ import numpy as np
 import scipy.linalg as la
 
 from ._validate import expect_type, positive_number, whole_number
-from .limits import check_intervals
+from .limits import MAX_INTERVALS, check_intervals, check_move_time, rigid_move_time
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .newmark import zoh_flow
@@ -332,15 +332,70 @@ def plan_move(
     req = _checked_request(fe, angle, final_time, objective, torque_max, torque_rate_max, tip_deflection_max,
                            root_moment_max, n_modes, intervals, variants, max_iter, hold, smoothing, solver)
     nominal = _Variant(fe, req.n_modes, modes)
-    all_variants = [nominal] + [_Variant(v, req.n_modes, None) for v in variants]
     rigid_T = 2 * math.sqrt(abs(angle) * fe.hub_axis_inertia / torque_max)
+    _check_reachable(req, nominal, fe.hub_axis_inertia)
+    all_variants = [nominal] + [_Variant(v, req.n_modes, None) for v in variants]
     if req.is_qp and solver != "ipopt" and rigid_T <= final_time:
         plan = _energy_qp(all_variants, angle, final_time, torque_max, req.intervals, hold, req.weights["energy"],
                           smoothing * final_time)
         if plan is not None or solver == "qp":
             return plan if plan is not None else _energy_qp_failed(final_time, req.intervals, hold)
     nlp = _build_nlp(req, all_variants, rigid_T)
-    return _solve_nlp(nlp, req, nominal, rigid_T)
+    return _solve_nlp(nlp, req, nominal)
+
+
+def rate_limited_move_time(angle: float, inertia: float, torque_max: float, torque_rate_max: float) -> float:
+    """Shortest rest-to-rest time of a rigid arm with ``|τ| <= τ_max`` and ``|τ̇| <= τ̇_max`` [s].
+
+    The optimum is the symmetric S-curve (ramps at the rate bound, plateaus at the torque bound):
+    with ramp time ``a = τ_max / τ̇_max``, ``T = a + √(a² + 4 |θ| I_O / τ_max)``; when the torque
+    never reaches ``τ_max`` (``2 τ̇_max a³ = |θ| I_O`` gives ``a τ̇_max < τ_max``), a triangle,
+    ``T = 4 (|θ| I_O / (2 τ̇_max))^(1/3)``.  Both reach ``2 √(|θ| I_O / τ_max)`` as ``τ̇_max → ∞``.
+    """
+    a = torque_max / torque_rate_max
+    triangle = (abs(angle) * inertia / (2 * torque_rate_max)) ** (1 / 3)
+    if triangle * torque_rate_max <= torque_max:
+        return 4 * triangle
+    return a + math.sqrt(a * a + 4 * abs(angle) * inertia / torque_max)
+
+
+def _check_reachable(req: _Request, nominal: _Variant, inertia: float) -> None:
+    """Refuse, before any solve, what the rigid mode alone already rules out or the intervals cannot resolve.
+
+    A fixed time below the rigid bound: the rigid mode is a double integrator with ``I_O`` whatever the
+    flexible modes do, so no torque within the limits reaches ``angle`` in time (the bound with the
+    rate-limited ramps for a piecewise-linear torque; the bang-bang one for a held torque, whose steps
+    the rate bound limits only per interval).  A free time whose rigid bound leaves intervals longer
+    than half the first kept flexible period: the transcription cannot resolve that mode (measured
+    on the paper's arm, rigid + 4 modes, 200 intervals: every such request, 50 rad to 1e6 rad, took
+    7-620 s of IPOPT, two of five ending at the iteration limit; below it, 1-9 s).
+    """
+    angle, torque_max, N = req.angle, req.torque_max, req.intervals
+    if req.final_time is not None:
+        if req.torque_rate_max is None or not req.linear:
+            check_move_time(angle, torque_max, inertia, req.final_time, target_name="angle",
+                            t_end_name="final_time")
+            return
+        bound = rate_limited_move_time(angle, inertia, torque_max, req.torque_rate_max)
+        if bound > req.final_time:
+            raise RequestError(
+                f"angle {angle:g} rad with torque_max {torque_max:g} N m and torque_rate_max "
+                f"{req.torque_rate_max:g} N m/s needs {bound:.4g} s even for a rigid arm (rate-limited bang-bang, "
+                f"I_O = {inertia:.4g} kg m^2), longer than final_time = {req.final_time:g} s: use a longer "
+                f"final_time, a larger torque_max or torque_rate_max, or a smaller angle")
+        return
+    if nominal.omega.size < 2:
+        return
+    rigid_T = rigid_move_time(angle, inertia, torque_max)
+    period = 2 * math.pi / nominal.omega[1]
+    if rigid_T / N > period / 2:
+        needed = math.ceil(2 * rigid_T / period)
+        advice = f"intervals >= {needed}, " if needed <= MAX_INTERVALS else ""
+        raise RequestError(
+            f"angle = {angle:g} rad: a minimum-time move with torque_max {torque_max:g} N m takes at least "
+            f"{rigid_T:.4g} s (rigid bang-bang), so intervals = {N} are at least {rigid_T / N:.3g} s long, more "
+            f"than half the first flexible period ({period:.3g} s): the plan cannot resolve that mode; use "
+            f"{advice}a smaller angle, a larger torque_max or n_modes = 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -501,7 +556,7 @@ def _build_nlp(req: _Request, variants: list[_Variant], rigid_T: float) -> _NLP:
     return _NLP(opti=opti, U=U, T=T, cost=cost, D=X_nominal[0], V=X_nominal[1])
 
 
-def _solve_nlp(nlp: _NLP, req: _Request, nominal: _Variant, rigid_T: float) -> Plan:
+def _solve_nlp(nlp: _NLP, req: _Request, nominal: _Variant) -> Plan:
     """Solve with IPOPT, map its status (a converged point that breaks a constraint is infeasible) and
     hand back the plan, its torque clipped to the bound IPOPT relaxes by ~1e-8."""
     opti, angle, final_time, torque_max = nlp.opti, req.angle, req.final_time, req.torque_max
@@ -526,12 +581,12 @@ def _solve_nlp(nlp: _NLP, req: _Request, nominal: _Variant, rigid_T: float) -> P
         if np.abs(u).max() > torque_max * (1 + 1e-6) or abs(D_val[0, -1] - angle) > 1e-6 * max(abs(angle), 1e-3) \
                 or violation > 1e-6:
             status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
-    if status != "optimal" and final_time is not None and rigid_T > final_time:
-        message = (f"a {abs(angle):g} rad move in {final_time:g} s needs at least "
-                   f"{4 * abs(angle) * nominal.fe.hub_axis_inertia / final_time**2:.3g} N m even for a rigid arm "
-                   f"(torque_max = {torque_max:g} N m)")
     if status == "optimal":  # IPOPT relaxes bounds by ~1e-8: hand back a torque that honours them exactly
-        u = np.clip(u, -torque_max, torque_max)
+        clipped = np.clip(u, -torque_max, torque_max)
+        if not np.array_equal(clipped, u):  # and the states that torque gives (measured: 8e-7 of a state's peak)
+            u = clipped
+            D_val, V_val = _node_states(u, req.hold, *_interval_maps(nominal, T_val / req.intervals, req.hold,
+                                                                     req.intervals + 1))
     cost = nlp.cost
     return Plan(
         t=np.linspace(0.0, T_val, req.intervals + 1),
@@ -660,14 +715,7 @@ def _energy_qp(variants: list[_Variant], angle: float, T: float, torque_max: flo
         return None
     u_free = np.clip(x, -1.0, 1.0) * torque_max
     torque = np.concatenate([[0.0], u_free, [0.0]]) if hold == "linear" else u_free
-    u_start, u_end = (torque[:-1], torque[1:]) if hold == "linear" else (torque, np.zeros(N))
-    # the states at the nodes, x_k = Σ_{i<k} E^(k-1-i) (P_a u_i + P_b u_{i+1}): a causal convolution per mode
-    forcing = Pa[:, :, None] * u_start + Pb[:, :, None] * u_end  # (n, 2, N)
-    size = 2 * N + 2
-    spectrum = np.einsum("nijw,njw->niw", np.fft.rfft(powers[:, :, :, :N], size), np.fft.rfft(forcing, size))
-    states = np.zeros((n, 2, N + 1))
-    states[:, :, 1:] = np.fft.irfft(spectrum, size)[:, :, :N]
-    D, V = states[:, 0], states[:, 1]
+    D, V = _node_states(torque, hold, powers, Pa, Pb)
     solve_time = time.perf_counter() - start
     return Plan(
         t=np.linspace(0.0, T, N + 1),
@@ -682,6 +730,23 @@ def _energy_qp(variants: list[_Variant], angle: float, T: float, torque_max: flo
         objective=float(weight * 0.5 * x @ (Hd * x + np.concatenate([He * x[1:], [0.0]]) + np.concatenate([[0.0], He * x[:-1]]))),
         hold=hold,
     )
+
+
+def _node_states(torque: np.ndarray, hold: str, powers: np.ndarray, Pa: np.ndarray, Pb: np.ndarray):
+    """The modal states at the nodes from rest under ``torque``, by the exact interval maps of :func:`_interval_maps`.
+
+    ``x_k = Σ_{i<k} E^(k-1-i) (P_a u_i + P_b u_{i+1})``: a causal convolution per mode (FFT).
+    Returns ``D, V``, each (n, N + 1).
+    """
+    N = torque.size - 1 if hold == "linear" else torque.size
+    n = powers.shape[0]
+    u_start, u_end = (torque[:-1], torque[1:]) if hold == "linear" else (torque, np.zeros(N))
+    forcing = Pa[:, :, None] * u_start + Pb[:, :, None] * u_end  # (n, 2, N)
+    size = 2 * N + 2
+    spectrum = np.einsum("nijw,njw->niw", np.fft.rfft(powers[:, :, :, :N], size), np.fft.rfft(forcing, size))
+    states = np.zeros((n, 2, N + 1))
+    states[:, :, 1:] = np.fft.irfft(spectrum, size)[:, :, :N]
+    return states[:, 0], states[:, 1]
 
 
 def _energy_qp_failed(T: float, N: int, hold: str) -> Plan:
@@ -703,9 +768,15 @@ def bangbang_plan(fe: FEModel, angle: float, *, torque_max: float | None = None,
     -------
     TorqueProfile
     """
+    expect_type("bangbang_plan(fe)", fe, FEModel)
     I_O = fe.hub_axis_inertia
+    _finite_real("angle", angle, "a finite target angle [rad]")
     if (torque_max is None) == (final_time is None):
         raise RequestError("bangbang_plan: expected exactly one of torque_max and final_time")
+    if torque_max is not None:
+        positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
+    else:
+        positive_number("final_time", final_time, "a duration > 0 [s]")
     if final_time is None:
         final_time = 2 * math.sqrt(abs(angle) * I_O / torque_max)
     amplitude = 4 * angle * I_O / final_time**2
@@ -732,6 +803,9 @@ def shaper_impulses(omega: float, zeta: float = 0.0, kind: str = "zv") -> tuple[
     """
     if kind not in ("zv", "zvd"):
         raise RequestError(f"kind = {kind!r}: expected 'zv' or 'zvd'")
+    positive_number("omega", omega, "a natural frequency > 0 [rad/s]")
+    if positive_number("zeta", zeta, "a damping ratio from 0 to below 1", allow_zero=True) >= 1:
+        raise RequestError(f"zeta = {zeta!r}: expected a damping ratio from 0 to below 1")
     K = math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))
     half = math.pi / (omega * math.sqrt(1 - zeta**2))
     if kind == "zv":

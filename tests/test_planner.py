@@ -4,6 +4,7 @@ import dataclasses
 import json
 import math
 
+import casadi
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -31,8 +32,11 @@ def test_fixed_time_plan_leaves_the_full_model_at_rest(paper):
     _, fe, modes = paper
     plan = fc.plan_move(fe, 0.5, final_time=2.5, torque_max=0.5, n_modes=8, modes=modes)
     assert plan.status == "optimal" and plan.solver_status == "QP optimal"
-    assert np.all(np.abs(plan.torque) <= 0.5)
-    assert_allclose(plan.outputs["hub_angle"][-1], 0.5, rtol=1e-9)
+    # the final angle on the full FE model in physical coordinates (Newmark, no modal basis, dt = 1e-5:
+    # the top mode's (2136 rad/s) Newmark period error, (omega dt)^2 / 12, leaves it ringing: measured
+    # 1.3e-7 rad), not on the plan's own outputs
+    full = fc.simulate(fe, plan.profile(), 2.5, 1e-5, method="physical", outputs=["hub_angle"])
+    assert_allclose(full.y["hub_angle"][-1], 0.5, rtol=0, atol=1e-6)
     rep = replay_moves(fe, plan, 0.5, modes=modes, n_modes=8)
     assert rep["plan"]["residual_tip_rms_m"] * 100 < rep["bangbang"]["residual_tip_rms_m"]
     assert abs(rep["plan"]["final_hub_angle_rad"] - 0.5) < 1e-4
@@ -56,20 +60,73 @@ def test_minimum_time_respects_the_rigid_bound_and_shrinks_with_torque(paper):
     for tau in (0.5, 1.0):
         plan = fc.plan_move(fe, 0.5, final_time=None, objective={"time": 1.0, "energy": 1e-3}, torque_max=tau,
                             n_modes=4, modes=modes)
-        assert plan.status == "optimal" and np.abs(plan.torque).max() <= tau
+        assert plan.status == "optimal"  # its torque bound: test_torque_bound_holds_on_a_torque_that_reproduces_the_plan
         bound = rigid_min_time(0.5, fe.hub_axis_inertia, tau)
         assert bound * (1 - 1e-3) <= plan.final_time_s <= 1.15 * bound
         times.append(plan.final_time_s)
     assert times[1] < times[0]
 
 
-def test_impossible_move_is_reported_infeasible(paper):
-    # 0.5 rad in 1.0 s needs 4 theta I_O / T^2 = 1.8 N m even for a rigid arm
+def _no_ipopt(*args, **kwargs):
+    raise AssertionError("the request reached IPOPT")
+
+
+@pytest.mark.parametrize("final_time, bound", [(1.0, "1.897"), (1.896, "1.897")])
+def test_impossible_move_is_refused_before_any_solve(paper, monkeypatch, final_time, bound):
+    # a rigid arm's bang-bang, 2 sqrt(theta I_O / tau) = 2 sqrt(0.5 * 0.9 / 0.5) = 1.897 s, is a lower
+    # bound whatever the flexible modes do (the rigid mode is a double integrator with I_O)
     _, fe, modes = paper
-    plan = fc.plan_move(fe, 0.5, final_time=1.0, torque_max=0.5, n_modes=4, modes=modes)
-    assert plan.status == "infeasible"
-    assert "Infeasible" in plan.solver_status
-    assert "needs at least 1.8 N m" in plan.message
+    assert_allclose(rigid_min_time(0.5, fe.hub_axis_inertia, 0.5), 1.8974, rtol=1e-4)
+    monkeypatch.setattr(casadi, "Opti", _no_ipopt)
+    with pytest.raises(fc.RequestError, match=rf"^angle 0\.5 rad with torque_max 0\.5 N m needs {bound} s even for "
+                       rf"a rigid arm .* longer than final_time = {final_time:g} s"):
+        fc.plan_move(fe, 0.5, final_time=final_time, torque_max=0.5, n_modes=4, modes=modes, solver="ipopt")
+
+
+def _rigid_lp_feasible(angle, inertia, tau, rate, T, n=2000):
+    """Whether a piecewise-linear torque (n intervals, zero at both ends, |tau| and |d tau/dt| bounded)
+    moves a rigid body by ``angle`` from rest to rest in ``T`` -- an LP (scipy's HiGHS), independent of
+    the planner's closed form."""
+    from scipy.optimize import linprog
+
+    h = T / n
+    t = np.linspace(0.0, T, n + 1)[1:-1]  # the inner nodes, the unknowns
+    # rest: the impulse h sum(tau) = 0; the angle (1/I) int (T - t) tau dt, exact for hat functions
+    A_eq = np.vstack([np.full(n - 1, h), h * (T - t) / inertia])
+    diff = np.diff(np.eye(n + 1)[:, 1:-1], axis=0)  # tau_{k+1} - tau_k, k = 0 .. n-1
+    res = linprog(np.zeros(n - 1), A_ub=np.vstack([diff, -diff]), b_ub=np.full(2 * n, rate * h),
+                  A_eq=A_eq, b_eq=[0.0, angle], bounds=(-tau, tau), method="highs")
+    return res.status == 0
+
+
+def test_torque_rate_limited_rigid_bound_is_the_lp_optimum_and_refused_below(paper, monkeypatch):
+    # the S-curve's closed form (a = tau / rate = 0.25 s, T = a + sqrt(a^2 + 4 theta I_O / tau) = 2.164 s)
+    # against the rigid LP: infeasible 0.5 % below it, feasible 0.5 % above (2000 intervals)
+    _, fe, modes = paper
+    T = fc.planner.rate_limited_move_time(0.5, fe.hub_axis_inertia, 0.5, 2.0)
+    assert_allclose(T, 0.25 + math.sqrt(0.25**2 + 4 * 0.5 * 0.9 / 0.5), rtol=1e-12)
+    assert not _rigid_lp_feasible(0.5, fe.hub_axis_inertia, 0.5, 2.0, 0.995 * T)
+    assert _rigid_lp_feasible(0.5, fe.hub_axis_inertia, 0.5, 2.0, 1.005 * T)
+    # the triangle (the torque never reaches its bound): 4 (theta I_O / (2 rate))^(1/3) = 3.065 s at rate 0.5
+    T_tri = fc.planner.rate_limited_move_time(0.5, fe.hub_axis_inertia, 0.5, 0.5)
+    assert not _rigid_lp_feasible(0.5, fe.hub_axis_inertia, 0.5, 0.5, 0.995 * T_tri)
+    assert _rigid_lp_feasible(0.5, fe.hub_axis_inertia, 0.5, 0.5, 1.005 * T_tri)
+    monkeypatch.setattr(casadi, "Opti", _no_ipopt)
+    with pytest.raises(fc.RequestError, match=r"torque_rate_max 2 N m/s needs 2\.164 s even for a rigid arm"):
+        fc.plan_move(fe, 0.5, final_time=0.995 * T, torque_max=0.5, torque_rate_max=2.0, n_modes=4, modes=modes)
+
+
+def test_minimum_time_to_an_absurd_angle_is_refused_before_any_solve(paper, monkeypatch):
+    # 1e6 rad at 0.5 N m: the rigid bang-bang alone takes 2 sqrt(1e6 * 0.9 / 0.5) = 2683 s, 13.4 s per interval
+    # against a first flexible period of 2 pi / 34.28 = 0.183 s (measured before this check: 184 s of IPOPT)
+    _, fe, modes = paper
+    monkeypatch.setattr(casadi, "Opti", _no_ipopt)
+    with pytest.raises(fc.RequestError, match=r"^angle = 1e\+06 rad: .* at least 2683 s .* first flexible period "
+                                              r"\(0\.183 s\)"):
+        fc.plan_move(fe, 1e6, final_time=None, objective="time", n_modes=4, modes=modes)
+    # 50 rad: 19 s, 0.095 s intervals, more than half of 0.183 s; 400 intervals would resolve it
+    with pytest.raises(fc.RequestError, match=r"use intervals >= 208, "):
+        fc.plan_move(fe, 50.0, final_time=None, objective="time", n_modes=4, modes=modes)
 
 
 @pytest.mark.parametrize("kind", ["zv", "zvd"])
@@ -145,13 +202,31 @@ def test_torque_rate_bound_is_respected(paper):
         (dict(objective="comfort"), r"objective 'comfort': expected 'energy', 'vibration' or 'time'"),
         (dict(final_time=None), r"final_time = None \(free\) needs a 'time' term"),
         (dict(n_modes=99), r"n_modes = 99: expected an integer from 0 to 8"),
+        (dict(angle=float("nan")), r"^angle = nan: expected a finite target angle \[rad\]$"),
+        (dict(angle=float("inf")), r"^angle = inf: expected a finite target angle"),
+        (dict(angle="0.5"), r"^angle = '0\.5': expected a finite target angle"),
+        (dict(angle=True), r"^angle = True: expected a finite target angle"),
+        (dict(angle=np.array(0.5)), r"^angle = array\(0\.5\): expected a finite target angle"),
+        (dict(final_time=float("nan")), r"^final_time = nan: expected a duration > 0 \[s\]$"),
+        (dict(final_time="2.5"), r"^final_time = '2\.5': expected a duration > 0"),
+        (dict(final_time=True), r"^final_time = True: expected a duration > 0"),
+        (dict(final_time=np.array(2.5)), r"^final_time = array\(2\.5\): expected a duration > 0"),
+        (dict(torque_max=float("inf")), r"^torque_max = inf: expected a torque bound > 0"),
+        (dict(torque_rate_max="fast"), r"^torque_rate_max = 'fast': expected a bound > 0"),
+        (dict(tip_deflection_max=-1e-3), r"^tip_deflection_max = -0\.001: expected a bound > 0"),
+        (dict(intervals=200.0), r"^intervals = 200\.0: expected an integer >= 2"),
+        (dict(intervals=True), r"^intervals = True: expected an integer >= 2"),
+        (dict(n_modes=4.0), r"^n_modes = 4\.0: expected an integer from 0 to 8"),
+        (dict(max_iter=0), r"^max_iter = 0: expected an IPOPT iteration limit >= 1"),
+        (dict(objective=3), r"^objective = 3: expected 'energy', 'vibration', 'time' or a mapping"),
+        (dict(objective={"energy": float("nan")}), r"^objective weight energy = nan: expected >= 0"),
     ],
 )
 def test_bad_plan_input(paper, kwargs, message):
     _, fe, modes = paper
-    args = dict(final_time=2.5) | kwargs
-    with pytest.raises(ValueError, match=message):
-        fc.plan_move(fe, 0.5, modes=modes, **args)
+    args = dict(final_time=2.5, angle=0.5) | kwargs
+    with pytest.raises(fc.RequestError, match=message):
+        fc.plan_move(fe, modes=modes, **args)
 
 
 def test_cli_plan_json(capsys, tmp_path):
@@ -166,10 +241,12 @@ def test_cli_plan_json(capsys, tmp_path):
     assert (tmp_path / "plan.csv").is_file() and (tmp_path / "plan_comparison.png").is_file()
 
 
-def test_cli_plan_infeasible(capsys):
+def test_cli_plan_below_the_rigid_bound_is_refused(capsys):
+    # the user's request cannot be met by physics (rigid bang-bang 1.897 s > 1.0 s): refused, exit 2, no IPOPT run
     code = main(["plan", str(fc.bundled_model()), "--angle", "0.5", "--time", "1.0", "--json"])
-    data = json.loads(capsys.readouterr().out)
-    assert code == 1 and data["status"] == "infeasible" and data["replay"] is None
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    assert "needs 1.897 s even for a rigid arm" in captured.err
 
 
 def test_tip_deflection_bound_is_respected_in_the_plan_and_the_replay(paper):
@@ -181,6 +258,14 @@ def test_tip_deflection_bound_is_respected_in_the_plan_and_the_replay(paper):
                         smoothing=0.0)
     assert plan.status == "optimal"
     assert np.abs(plan.outputs["tip_deflection"]).max() <= bound * (1 + 1e-6)
+    # at the nodes and the quarter points, where the bound is imposed, by the independent expm replay on the
+    # planning model (8 modes: here the whole 4-element model): the peak there is the bound (it is active)
+    # to 1e-4 -- IPOPT relaxes each constraint bound by 1e-8 absolute (bound_relax_factor, |bound| < 1),
+    # 1e-5 of this ~1e-3 m bound, with a 10x margin; measured 7.5e-7 above it
+    _, _, C, _, _ = fc.plant_matrices(fe, 8, ["tip_deflection"], modes=modes)
+    points = _exact_replay(fe, modes, 8, plan, fractions=(0.25, 0.5, 0.75, 1.0))
+    peak = np.abs(np.einsum("j,fjk->fk", C.ravel(), points)).max()
+    assert_allclose(peak, bound, rtol=1e-4)
     # the bound is imposed at nodes and quarter points; in between, the top mesh modes (2136 rad/s,
     # a 2.9 ms period against 12.5 ms intervals) overshoot it: measured 8 % on the exact replay
     r = fc.simulate(fe, plan.profile(), 3.0, 1e-5, modes=modes, scheme="exact", outputs=["tip_deflection"])
@@ -244,3 +329,85 @@ def test_bad_plan_options(paper, kwargs, message):
     _, fe, modes = paper
     with pytest.raises(ValueError, match=message):
         fc.plan_move(fe, 0.5, final_time=2.5, modes=modes, **kwargs)
+
+
+def _exact_replay(fe, modes, n_modes, plan, fractions=(1.0,)):
+    """The plan's torque replayed on the modal plant by an independent exact method.
+
+    ``scipy.linalg.expm`` of the augmented ``[[A, B, 0], [0, 0, 1], [0, 0, 0]]`` (state, torque, torque rate:
+    a first-order hold) or ``[[A, B], [0, 0]]`` (held torque) over each interval, from ``flexctrl.plant``'s own
+    matrices, not the planner's closed-form flows.  Returns the states at ``t_k + f h`` for each fraction
+    ``f``, shape (len(fractions), 2 (n_modes + 1), N + 1) (the first column: rest; ``f = 1``: the nodes).
+    """
+    from scipy.linalg import expm
+
+    A, B, _, _, _ = fc.plant_matrices(fe, n_modes, ["hub_angle"], modes=modes)
+    n, N = A.shape[0], plan.t.size - 1
+    h = plan.t[1] - plan.t[0]
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n], M[:n, n] = A, B.ravel()
+    M[n, n + 1] = 1.0
+    u = plan.torque
+    rate = np.diff(u) / h if plan.hold == "linear" else np.zeros(N)
+    maps = [expm(M * f * h) for f in fractions]
+    out = np.zeros((len(fractions), n, N + 1))
+    x = np.zeros(n)
+    for k in range(N):
+        z = np.concatenate([x, [u[k], rate[k]]])
+        for i, E in enumerate(maps):
+            out[i, :, k + 1] = (E @ z)[:n]
+        x = out[fractions.index(1.0), :, k + 1] if 1.0 in fractions else (maps[-1] @ z)[:n]
+    return out
+
+
+@pytest.mark.parametrize("case", ["qp", "ipopt_linear", "ipopt_zero", "min_time"])
+def test_planned_states_at_every_node_are_the_exact_replay_of_its_torque(paper, case):
+    # issue 24: only the final state was checked, where a wrong ramp term can cancel; here every node of the
+    # plan's states against the expm replay (round-off: expm of the 18-state plant with omega h up to 27,
+    # ~1e-13 of each state's peak; the tolerance 1e-9 of it leaves room for IPOPT's tol 1e-10 on the
+    # scaled constraints)
+    _, fe, modes = paper
+    kwargs = {"qp": dict(final_time=2.5, n_modes=8),
+              "ipopt_linear": dict(final_time=2.5, n_modes=8, solver="ipopt", torque_rate_max=2.0),
+              "ipopt_zero": dict(final_time=2.5, n_modes=8, solver="ipopt", hold="zero"),
+              "min_time": dict(final_time=None, objective={"time": 1.0, "energy": 1e-3}, n_modes=4)}[case]
+    plan = fc.plan_move(fe, 0.5, torque_max=0.5, modes=modes, **kwargs)
+    assert plan.status == "optimal"
+    replay = _exact_replay(fe, modes, kwargs["n_modes"], plan)[0]
+    peak = np.abs(replay).max(axis=1, keepdims=True)
+    assert_allclose(plan.states / peak, replay / peak, rtol=0, atol=1e-9)  # measured <= 3e-10 (QP's FFT)
+    # and the replay ends at rest at the angle (the plant's rigid state is the rigid mode's angle); a torque
+    # clipped by IPOPT's bound relaxation (1e-8 of torque_max) leaves it off by 2e-7 of a state's peak (measured)
+    assert_allclose(replay[:, -1] / peak.ravel(), np.eye(replay.shape[0])[0] * 0.5 / peak.ravel(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("case", ["min_time", "active_bound"])
+def test_torque_bound_holds_on_a_torque_that_reproduces_the_plan(paper, case):
+    # the returned torque is clipped to the bound; that cannot hide a violation only if the clipped torque
+    # is still the one whose exact replay (expm, independent) gives the plan's states and ends at rest:
+    # clipping moves it by IPOPT's bound relaxation (1e-8 of torque_max) at most
+    _, fe, modes = paper
+    n_modes = 4 if case == "min_time" else 8
+    kwargs = (dict(final_time=None, objective={"time": 1.0, "energy": 1e-3}) if case == "min_time"
+              else dict(final_time=2.0, solver="ipopt"))
+    plan = fc.plan_move(fe, 0.5, torque_max=0.5, n_modes=n_modes, modes=modes, **kwargs)
+    assert plan.status == "optimal"
+    assert np.abs(plan.torque).max() <= 0.5
+    assert np.abs(plan.torque).max() >= 0.5 * (1 - 1e-6)  # the bound is active: the test is about it
+    replay = _exact_replay(fe, modes, n_modes, plan)[0]
+    peak = np.abs(replay).max(axis=1, keepdims=True)
+    assert_allclose(plan.states / peak, replay / peak, rtol=0, atol=1e-9)
+    assert_allclose(replay[0, -1], 0.5, rtol=1e-8)
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda fe: fc.bangbang_plan(fe, float("nan"), torque_max=0.5), r"^angle = nan: expected a finite target angle"),
+    (lambda fe: fc.bangbang_plan(fe, 0.5, final_time=0.0), r"^final_time = 0\.0: expected a duration > 0"),
+    (lambda fe: fc.bangbang_plan(fe, 0.5, torque_max="1"), r"^torque_max = '1': expected a torque bound > 0"),
+    (lambda fe: fc.shaper_impulses(0.0), r"^omega = 0\.0: expected a natural frequency > 0"),
+    (lambda fe: fc.shaper_impulses(30.0, 1.0), r"^zeta = 1\.0: expected a damping ratio from 0 to below 1$"),
+    (lambda fe: fc.shaper_impulses(30.0, float("nan")), r"^zeta = nan: expected a damping ratio"),
+])
+def test_bad_baseline_input_is_named(paper, call, message):
+    with pytest.raises(fc.RequestError, match=message):
+        call(paper[1])
