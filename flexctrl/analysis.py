@@ -20,6 +20,7 @@ import scipy.sparse.linalg as spla
 from .fe import FEModel
 from .modal import modal_analysis
 from .plant import PLANT_OUTPUTS, output_row, plant
+from ._validate import positive_number, whole_number
 from .errors import RequestError
 
 __all__ = ["fe_frequency_response", "frequency_grid", "pole_zero_pairs", "reduction_report", "state_space_zeros"]
@@ -52,8 +53,13 @@ def frequency_grid(
     -------
     omega : ndarray, ascending, unique
     """
-    if not (0 < w_min < w_max) or not np.isfinite(w_max):
+    positive_number("w_min", w_min, "a frequency > 0 [rad/s]")
+    positive_number("w_max", w_max, "a frequency > 0 [rad/s]")
+    if not w_min < w_max:
         raise RequestError(f"band = ({w_min!r}, {w_max!r}): expected 0 < w_min < w_max [rad/s]")
+    whole_number("n_base", n_base, 1)
+    whole_number("n_resonance", n_resonance, 0)
+    positive_number("damping", damping, "a damping ratio >= 0", allow_zero=True)
     base = np.geomspace(w_min, w_max, n_base)
     offsets = np.geomspace(max(damping, 1e-9) * 1e-2, 0.3, n_resonance // 2)
     extra = [w * (1 + sign * offsets) for w in resonances if w_min <= w <= w_max for sign in (-1, 1)]

@@ -224,6 +224,8 @@ def test_modal_propagator_steps_the_same_solution():
     [
         (dict(t_end=0.0), r"t_end = 0\.0: expected a finite time > 0"),
         (dict(t_end=np.nan), r"t_end = nan"),
+        (dict(t_end="2.0"), r"^t_end = '2\.0': expected a finite time > 0 \[s\]$"),
+        (dict(dt=True), r"^dt = True: expected a finite time > 0 \[s\]$"),
         (dict(dt=-1e-4), r"dt = -0\.0001: expected a finite time > 0"),
         (dict(dt=3.0), r"dt = 3\.0: expected dt <= t_end = 2\.0"),
         (dict(beta=0.1), r"beta = 0\.1, gamma = 0\.5: expected the unconditionally stable range"),
