@@ -550,7 +550,11 @@ def plan_options(fe: FEModel, args: argparse.Namespace, torque_max: float) -> di
 
 
 def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResult) -> None:
-    """A plan whose replay would not fit the work budget is refused before CasADi is imported."""
+    """A plan the rigid arm already rules out, or whose replay would not fit the work budget, is refused before
+    CasADi is imported, naming the options."""
+    if args.time is not None:
+        check_move_time(args.angle, args.torque_max, fe.hub_axis_inertia, args.time, target_name="--angle",
+                        torque_name="--torque-max", t_end_name="--time")
     duration = args.time if args.time is not None else rigid_move_time(args.angle, fe.hub_axis_inertia, args.torque_max)
     check_replay(duration, modes.flexible_omega[0], duration_name=f"--time {args.time:g}" if args.time is not None
                  else f"--angle {args.angle:g} with --torque-max {args.torque_max:g} (at least the rigid bang-bang)")
