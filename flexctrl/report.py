@@ -156,19 +156,22 @@ SWEEP_DAMPING = 1e-3
 
 
 def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
-    """Robustness: the bundled LQG, designed once, on payload x stiffness (Dask, local workers).
+    """Robustness: an LQG designed once, on payload x stiffness (Dask, local workers).
 
+    The LQG is the model's first that declares the box it must hold over (``robust``), else its first.
     The arms carry 0.1 % modal damping when the model has none: undamped, every sampled reduced design
     is formally unstable by a damping margin far below any real structure's (the truncation study's ζ*),
     and a sweep of the undamped arm would only repeat that one fact for every sample.
     """
     from .sweep import payload_stiffness_sweep
 
-    spec = default_spec(arm, "lqg")
+    robust = [c for c in arm.controls.values() if c.design == "lqg" and c.robust]
+    spec = robust[0] if robust else default_spec(arm, "lqg")
     if arm.damping.is_undamped:
         arm = dataclasses.replace(arm, damping=Damping(modal_ratio=(SWEEP_DAMPING,)))
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
-    return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio)}
+    return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio),
+            "spec": spec.name}
 
 
 #: Spin-up torques of the demo's linearity study [N m], each held 1 s from rest.
@@ -220,7 +223,7 @@ def _sweep_html(summary: dict, stage: Path) -> str:
     worst_text = "" if worst is None else (
         "; worst: " + ", ".join(f"{k} = {v:.4g}" for k, v in worst["values"].items())
         + f" ({_fmt(worst['metrics']['stability'])}, max |z| {_fmt(worst['metrics']['max_abs_z'])})")
-    return (f"<h2>Robustness: one design, many arms</h2><p>The LQG designed once on the nominal model, verified on "
+    return (f"<h2>Robustness: one design, many arms</h2><p>The LQG <code>[control.{html.escape(s.get('spec', 'lqg'))}]</code> designed once on the nominal model, verified on "
             f"the full FE model of {s['n_samples']} perturbed arms (tip payload 0 to the beam's mass × Young's modulus "
             f"±10 %, modal damping ratio {', '.join(_fmt(z) for z in s.get('modal_ratio') or [0])}), on an in-process Dask worker in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
             f" Rows in <code>sweep.csv</code>.</p>{_img(stage, 'sweep.png', 'Residual tip RMS over payload and stiffness; red: the stability boundary')}")

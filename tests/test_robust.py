@@ -28,15 +28,15 @@ def arm():
     return dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=ELEMENTS)
 
 
-#: The previous bundled [control.lqg]: a quiet Kalman filter and a 100 rad/s roll-off, which loses stability
-#: with a payload (docs/robust-notes.md): the fragile design these tests search and schedule.
+#: The bundled [control.lqg]: a quiet Kalman filter and a 100 rad/s roll-off, which loses stability with a
+#: payload (docs/robust-notes.md): the fragile design these tests search and schedule.
 QUIET_LQG = {"process_noise": 1e-3, "roll_off": {"frequency": 100.0, "order": 2},
              "weights": {"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0}}
 
 
 @pytest.fixture(scope="module")
 def spec(arm):
-    # the quiet LQG, verified on 8 elements, a 2 s move (the certificate's moves stay cheap)
+    # the bundled quiet LQG, verified on 8 elements, a 2 s move (the certificate's moves stay cheap)
     return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0, **QUIET_LQG)
 
 
@@ -192,7 +192,8 @@ def test_robust_search_scores_by_direct_verdicts(arm, spec):
         robust_lqg(arm, spec, box, options={"bogus": (1,)})
 
 
-#: The robust [control.lqg] values measured in docs/robust-notes.md (32 elements, 13 x 5 grid, 0.1 % damping).
+#: The robust values measured in docs/robust-notes.md (32 elements, 13 x 5 grid, 0.1 % damping): the bundled
+#: [control.lqg_robust].
 ROBUST_LQG = {"process_noise": 0.3, "roll_off": {"frequency": 50.0, "order": 3},
               "weights": {"tip_position": 100.0, "modal_energy": 30.0, "torque": 1.0}}
 
@@ -200,7 +201,7 @@ ROBUST_LQG = {"process_noise": 0.3, "roll_off": {"frequency": 50.0, "order": 3},
 @pytest.mark.parametrize("changes, all_stable", [(ROBUST_LQG, True), (QUIET_LQG, False)])
 def test_robust_lqg_values_hold_over_the_box_on_16_elements(changes, all_stable):
     # the dense full-order verdict on a 5 x 3 grid over 0-1.2 kg x E +-10 % with 0.1 % modal damping:
-    # the robust values (now the bundled ones) hold everywhere, the previous quiet ones (the negative control) do not
+    # the robust values (the bundled [control.lqg_robust]) hold everywhere, the quiet [control.lqg] (the negative control) does not
     base = fc.load_arm(fc.bundled_model())
     arm16 = dataclasses.replace(base, elements=16)
     spec = dataclasses.replace(base.controls["lqg"], verify_elements=16, **changes)
@@ -208,3 +209,10 @@ def test_robust_lqg_values_hold_over_the_box_on_16_elements(changes, all_stable)
     stable = [direct_stable(arm16, K, tip_mass=m, youngs_modulus=E)
               for m in (0.0, 0.3, 0.6, 0.9, 1.2) for E in (1.8e11, 2.0e11, 2.2e11)]
     assert all(stable) == all_stable
+
+
+def test_the_bundled_robust_lqg_is_the_measured_one():
+    spec = fc.load_arm(fc.bundled_model()).controls["lqg_robust"]
+    assert spec.process_noise == ROBUST_LQG["process_noise"] and dict(spec.roll_off) == ROBUST_LQG["roll_off"]
+    assert dict(spec.weights) == ROBUST_LQG["weights"]
+    assert dict(spec.robust) == {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
