@@ -245,89 +245,116 @@ def simulate_closed_loop(
     """
     expect_type("simulate_closed_loop(fe)", fe, FEModel)
     expect_type("simulate_closed_loop(controller)", controller, control.StateSpace)
-    Ts, n_sub, delay = _check_timing(controller, t_end, dt, delay)
-    if torque_max is not None:
-        torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
-    target = float(finite_array("target", target, shape=()))
-    check_steps(t_end, dt, rows=2 * len(OUTPUTS) + 8, dt_name="dt", t_end_name="t_end")
-    names = list(controller.input_labels)
-    measured = [n for n in names if n != "target"]
-    noise = _noise_levels(sensor_noise, measured)
-    if anti_windup is not None:
-        anti_windup = finite_array("anti_windup", anti_windup, shape=(controller.nstates,))
-
+    run = _LoopRun.check(controller, t_end, dt, target=target, torque_max=torque_max, sensor_noise=sensor_noise,
+                         delay=delay, seed=seed, feedforward=feedforward, reference=reference, anti_windup=anti_windup)
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
     wanted = list(outputs)
     # the sample-by-sample paths (energy, nonlinear) record every output; the block path only the wanted ones
     recorded = list(OUTPUTS) if (energy or nonlinear) else wanted
-    W = np.concatenate([np.zeros((len(recorded), 3, modes.omega.size)), _input_weights(measured, fe, modes)])
+    W = np.concatenate([np.zeros((len(recorded), 3, modes.omega.size)), _input_weights(run.measured, fe, modes)])
     W[: len(recorded), 0] = fe.output_matrix(recorded) @ modes.shapes
     prop: SampledPlant
     if nonlinear:
-        prop = ClosedLoopPlant(fe, modes, [*OUTPUTS, *measured], W, dt)
+        prop = ClosedLoopPlant(fe, modes, [*OUTPUTS, *run.measured], W, dt)
     else:
         prop = ModalPropagator(modes.omega, modes.modal_damping, modes.shapes.T @ fe.B, W, dt, scheme=scheme)
-
-    n_s = max(1, math.ceil(t_end / Ts - 1e-9))
-    n_t = n_s * n_sub + 1
-    ff, ref = _schedules(feedforward, reference, n_s, measured)
-    # all the noise up front: the same draws whatever the loop does, so runs are reproducible
-    draws = np.random.default_rng(seed).standard_normal((n_s, len(measured))).T * noise[:, None]
-    log = _SampleLog.empty(len(measured), controller.nstates, n_s)
-    law = _step_matrix(controller)
-    target_idx = names.index("target") if "target" in names else None
-    sens_idx = [names.index(n) for n in measured]
-    n_out = len(recorded)
-    y = np.empty((W.shape[0], n_t))
-    y[:, 0] = prop.output()
+    log = _SampleLog.empty(len(run.measured), controller.nstates, run.n_s)
     start = time.perf_counter()
-    block = _block_length(n_s, n_sub, W.shape[0], modes.omega.size)
-    # anti-windup feeds the saturation back into the controller state: not the blocks' linear algebra
-    if energy or not prop.supports_blocks or not block or anti_windup is not None:  # sample by sample
-        decide = _sample_decision(law, controller.nstates, target_idx, target, sens_idx, draws, ff,
-                                  ref if reference is not None else None, delay, torque_max, log, progress,
-                                  anti_windup)
-        ran = prop.run_held(n_s, n_sub, np.arange(n_out, W.shape[0]), decide, keep_states=energy)
-        z_hist, free_hist, applied_hist = ran[:3]
-        y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, n_sub)
-    else:  # a block of samples at a time: one vector operation per sample
-        n_xc = controller.nstates
-        ctrl = tuple(np.atleast_2d(law[a, b]) for a, b in (
-            (slice(0, n_xc), slice(0, n_xc)), (slice(0, n_xc), slice(n_xc, None)),
-            (slice(n_xc, None), slice(0, n_xc)), (slice(n_xc, None), slice(n_xc, None))))
-        exogenous = np.zeros((n_s, len(names)))
-        if target_idx is not None:
-            exogenous[:, target_idx] = target
-        exogenous[:, sens_idx] = -ref.T
-        applied_hist, y_fine = _run_blocks(prop, block, n_s, n_sub, n_out, ctrl, sens_idx, exogenous, draws, ff,
-                                           delay, torque_max, log, progress)
-        y[:n_out, 1:] = y_fine  # the measured-input rows are only read by the loop
-    u = np.zeros(n_t)
-    u_cmd = np.zeros(n_t)
-    u[:-1] = np.repeat(applied_hist, n_sub)
-    u_cmd[:-1] = np.repeat(log.commands, n_sub)
-    u[-1], u_cmd[-1] = u[-2], u_cmd[-2]
+    y, applied_hist, ran = _run_loop(prop, W.shape[0], len(recorded), run, log, modes.omega.size, energy, progress)
+    n_t = run.n_s * run.n_sub + 1
+    u, u_cmd = (np.append(np.repeat(h, run.n_sub), h[-1]) for h in (applied_hist, log.commands))
     energies = None
     if energy:
-        energies = _energy_balance(prop, ran, y[list(OUTPUTS).index("hub_angle"), ::n_sub][:n_s], applied_hist)
+        shaft = y[list(OUTPUTS).index("hub_angle"), ::run.n_sub][:run.n_s]
+        energies = _energy_balance(prop, ran, shaft, applied_hist)
     return ClosedLoopResult(
-        t=np.arange(n_t) * dt,
-        u=u,
-        u_command=u_cmd,
-        y=MappingProxyType({k: v for k, v in zip(recorded, y[:n_out]) if k in wanted} | dict(prop.extra_outputs)),
+        t=np.arange(n_t) * dt, u=u, u_command=u_cmd,
+        y=MappingProxyType({k: v for k, v in zip(recorded, y[:len(recorded)]) if k in wanted}
+                           | dict(prop.extra_outputs)),
         rigid_angle=zoh_free_mode(u / fe.hub_axis_inertia, dt)[0],
-        energy=energies,
-        t_sample=np.arange(n_s) * Ts,
-        measurements=log.meas,
-        controller_states=log.xcs,
-        input_names=tuple(measured),
-        target=float(target),
-        sample_time=Ts,
-        dt=float(dt),
-        wall_time_s=time.perf_counter() - start,
-        elastic_slope_max=prop.elastic_slope_max,
+        energy=energies, t_sample=np.arange(run.n_s) * run.Ts, measurements=log.meas,
+        controller_states=log.xcs, input_names=tuple(run.measured), target=run.target, sample_time=run.Ts,
+        dt=float(dt), wall_time_s=time.perf_counter() - start, elastic_slope_max=prop.elastic_slope_max,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _LoopRun:
+    """A checked closed-loop request: the controller's law and signals, the timing, and what enters per sample."""
+
+    law: np.ndarray
+    n_xc: int
+    names: list
+    measured: list
+    Ts: float
+    n_sub: int
+    n_s: int
+    delay: int
+    target: float
+    torque_max: float | None
+    ff: np.ndarray
+    ref: np.ndarray
+    tracking: bool
+    draws: np.ndarray
+    anti_windup: np.ndarray | None
+
+    @classmethod
+    def check(cls, controller: control.StateSpace, t_end: float, dt: float, *, target, torque_max, sensor_noise,
+              delay, seed, feedforward, reference, anti_windup) -> "_LoopRun":
+        Ts, n_sub, delay = _check_timing(controller, t_end, dt, delay)
+        if torque_max is not None:
+            torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
+        target = float(finite_array("target", target, shape=()))
+        check_steps(t_end, dt, rows=2 * len(OUTPUTS) + 8, dt_name="dt", t_end_name="t_end")
+        names = list(controller.input_labels)
+        measured = [n for n in names if n != "target"]
+        noise = _noise_levels(sensor_noise, measured)
+        if anti_windup is not None:
+            anti_windup = finite_array("anti_windup", anti_windup, shape=(controller.nstates,))
+        n_s = max(1, math.ceil(t_end / Ts - 1e-9))
+        ff, ref = _schedules(feedforward, reference, n_s, measured)
+        # all the noise up front: the same draws whatever the loop does, so runs are reproducible
+        draws = np.random.default_rng(seed).standard_normal((n_s, len(measured))).T * noise[:, None]
+        return cls(_step_matrix(controller), controller.nstates, names, measured, Ts, n_sub, n_s, delay, target,
+                   torque_max, ff, ref, reference is not None, draws, anti_windup)
+
+    @property
+    def target_idx(self) -> int | None:
+        return self.names.index("target") if "target" in self.names else None
+
+    @property
+    def sens_idx(self) -> list[int]:
+        return [self.names.index(n) for n in self.measured]
+
+
+def _run_loop(prop: SampledPlant, n_rows: int, n_out: int, run: _LoopRun, log: "_SampleLog", n_modes: int,
+              energy: bool, progress: bool) -> tuple[np.ndarray, np.ndarray, tuple | None]:
+    """The rows at every step (n_rows, n_t), the torque held over each sample (n_s,), and the plant's run."""
+    y = np.empty((n_rows, run.n_s * run.n_sub + 1))
+    y[:, 0] = prop.output()
+    block = _block_length(run.n_s, run.n_sub, n_rows, n_modes)
+    # anti-windup feeds the saturation back into the controller state: not the blocks' linear algebra
+    if energy or not prop.supports_blocks or not block or run.anti_windup is not None:  # sample by sample
+        decide = _sample_decision(run.law, run.n_xc, run.target_idx, run.target, run.sens_idx, run.draws, run.ff,
+                                  run.ref if run.tracking else None, run.delay, run.torque_max, log, progress,
+                                  run.anti_windup)
+        ran = prop.run_held(run.n_s, run.n_sub, np.arange(n_out, n_rows), decide, keep_states=energy)
+        z_hist, free_hist, applied_hist = ran[:3]
+        y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, run.n_sub)
+        return y, applied_hist, ran
+    n_xc = run.n_xc
+    ctrl = tuple(np.atleast_2d(run.law[a, b]) for a, b in (
+        (slice(0, n_xc), slice(0, n_xc)), (slice(0, n_xc), slice(n_xc, None)),
+        (slice(n_xc, None), slice(0, n_xc)), (slice(n_xc, None), slice(n_xc, None))))
+    exogenous = np.zeros((run.n_s, len(run.names)))
+    if run.target_idx is not None:
+        exogenous[:, run.target_idx] = run.target
+    exogenous[:, run.sens_idx] = -run.ref.T
+    applied_hist, y_fine = _run_blocks(prop, block, run.n_s, run.n_sub, n_out, ctrl, run.sens_idx, exogenous,
+                                       run.draws, run.ff, run.delay, run.torque_max, log, progress)
+    y[:n_out, 1:] = y_fine  # the measured-input rows are only read by the loop
+    return y, applied_hist, None
 
 
 def _check_timing(controller: control.StateSpace, t_end: float, dt: float, delay: int) -> tuple[float, int, int]:
