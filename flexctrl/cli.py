@@ -139,6 +139,15 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     arm = _load(args)
     n = args.n_modes or min(10, 2 * arm.elements)  # the in-plane modes a mesh has
     omega = spinning_frequencies(arm, spin, n)
+    still = spinning_frequencies(arm, 0.0, n)  # the table and the file compare with the arm at rest
+    files = []
+    if args.out:  # the spinning arm has no mode-shape figure here: its frequencies as a table
+        with StagedOutput(args.out, label="--out") as stage:
+            files.append(write_csv(stage / "spin_frequencies.csv", {
+                "mode": np.arange(1, n + 1), "omega_rad_s": omega, "f_hz": omega / (2 * np.pi),
+                "at_rest_rad_s": still}))
+            stage.publish()
+        files = [stage.final(f) for f in files]
     if args.json:
         print(json_dumps({
             "model": str(arm.source),
@@ -150,14 +159,16 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
             "frequencies_rad_s": omega.tolist(),
             "frequencies_hz": (omega / (2 * np.pi)).tolist(),
             "spin_rad_s": spin,
+            "files": [str(f) for f in files],
         }))
         return 0
     print(f"{arm.name}: {arm.elements} elements, hub clamped to a shaft turning at {spin:g} rad/s "
           f"(in-plane, in the rotating frame)")
     print(f"{'mode':>4} {'omega [rad/s]':>15} {'f [Hz]':>12} {'at rest [rad/s]':>16} {'ratio':>8}")
-    still = spinning_frequencies(arm, 0.0, n)  # the text table compares with the arm at rest; JSON does not
     for k, (w, w0) in enumerate(zip(omega, still)):
         print(f"{k + 1:>4} {w:>15.6f} {w / (2 * np.pi):>12.6f} {w0:>16.6f} {w / w0:>8.4f}")
+    for f in files:
+        print(f"wrote {f}")
     return 0
 
 

@@ -402,10 +402,11 @@ def _schedules(feedforward, reference, n_s: int, measured: Sequence[str]) -> tup
 def _step_matrix(controller: control.StateSpace) -> np.ndarray:
     """``[[Ac, Bc], [Cc, Dc]]``: one matrix-vector product per sample gives ``[xc_next; u]`` from ``[xc; inputs]``."""
     n_xc, n_in = controller.nstates, controller.ninputs
-    return np.block([[np.asarray(controller.A, dtype=float).reshape(n_xc, n_xc),
-                      np.asarray(controller.B, dtype=float).reshape(n_xc, n_in)],
-                     [np.asarray(controller.C, dtype=float).reshape(1, n_xc),
-                      np.asarray(controller.D, dtype=float).reshape(1, n_in)]])
+    law = np.block([[np.asarray(controller.A, dtype=float).reshape(n_xc, n_xc),
+                     np.asarray(controller.B, dtype=float).reshape(n_xc, n_in)],
+                    [np.asarray(controller.C, dtype=float).reshape(1, n_xc),
+                     np.asarray(controller.D, dtype=float).reshape(1, n_in)]])
+    return finite_array("controller [[A, B], [C, D]]", law)
 
 
 @dataclass(frozen=True, eq=False)

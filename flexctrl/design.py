@@ -88,6 +88,9 @@ def sensor_names(sensors: str | Sequence[str]) -> tuple[str, ...]:
     names = tuple(sensors)
     if not names:
         raise RequestError("sensors = []: expected at least one sensor")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise RequestError(f"sensors: {twice[0]!r} given twice: expected each sensor once")
     for n in names:
         if n not in PLANT_OUTPUTS:
             raise RequestError(

@@ -56,6 +56,7 @@ from .loop import FullOrderLoop, full_order_loop
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .modal_loop import PATH_TOL, loop_spectrum, modal_loop  # one tolerance: the two verdicts agree
+from ._validate import finite_array, positive_number
 from .errors import RequestError
 
 __all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
@@ -162,6 +163,8 @@ def _check_discrete(controller: control.StateSpace) -> None:
     if not controller.isdtime(strict=True):
         raise RequestError("controller: expected a discrete-time system (dt = the sample time); "
                          "the verdict is on the sampled loop")
+    for name in ("A", "B", "C", "D"):
+        finite_array(f"controller {name}", np.asarray(getattr(controller, name), dtype=float))
 
 
 def _mode_of(loop: FullOrderLoop, v: np.ndarray) -> int:
@@ -354,10 +357,12 @@ def damping_margin(fe: FEModel, controller: control.StateSpace, *, modes: ModalR
     """
     _check_discrete(controller)
     _check_method(method)
-    if not math.isfinite(rtol) or rtol <= 0:
-        raise RequestError(f"rtol = {rtol!r}: expected a relative tolerance > 0")
-    if not math.isfinite(zeta_max) or zeta_max <= 0:
-        raise RequestError(f"zeta_max = {zeta_max!r}: expected a damping ratio > 0")
+    rtol = positive_number("rtol", rtol, "a relative tolerance > 0 and < 1")
+    zeta_max = positive_number("zeta_max", zeta_max, "a damping ratio > 0 and <= 1")
+    if rtol >= 1:
+        raise RequestError(f"rtol = {rtol!r}: expected a relative tolerance > 0 and < 1")
+    if zeta_max > 1:  # beyond critical damping every mode is overdamped: no spillover question is left
+        raise RequestError(f"zeta_max = {zeta_max!r}: expected a damping ratio > 0 and <= 1")
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
 

@@ -330,3 +330,17 @@ def test_refused_request_still_exits_2(capsys):
     code, out, err = run(capsys, "modes", PAPER, "--spin", "-1")
     assert code == 2 and out == ""
     assert err.splitlines() == ["flexctrl: error: --spin -1.0: expected a finite hub rate >= 0 [rad/s]"]
+
+
+def test_modes_spin_out_writes_its_table(capsys, tmp_path):
+    # issue 24: `modes --spin --out DIR` wrote nothing and said nothing; the CSV holds what JSON prints
+    code, out, _ = run(capsys, "modes", PAPER, "--spin", "3", "--elements", "8", "--out", str(tmp_path), "--json")
+    data = strict_loads(out)
+    assert code == 0 and data["files"] == [str(tmp_path / "spin_frequencies.csv")]
+    with open(tmp_path / "spin_frequencies.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["mode", "omega_rad_s", "f_hz", "at_rest_rad_s"]
+    table = np.array(rows[1:], dtype=float)
+    assert_allclose(table[:, 1], data["frequencies_rad_s"], rtol=1e-11)  # written to 12 significant digits
+    # at rest, the hub clamped to the shaft: the clamped-free (cantilever) beam, omega_1 = 1.8751^2 sqrt(EI/rhoA)/L^2
+    assert_allclose(table[0, 3], 1.875104**2 * np.sqrt(20.0 / 0.8) / 1.5**2, rtol=1e-4)

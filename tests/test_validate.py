@@ -130,3 +130,29 @@ def test_huge_integers_are_refused_in_one_short_line():
     with pytest.raises(fc.RequestError) as info:
         whole_number("n", 10**400, 1, 100)
     assert len(str(info.value)) < 120
+
+
+def test_a_controller_with_nan_is_refused_by_name(fe, lqr_design):
+    # issue 24: numpy's or Python's message before; now the controller's matrix is named
+    import control
+
+    K = lqr_design.controller  # state feedback: no states, the law is its D
+    D = np.array(K.D, dtype=float)
+    D[0, 0] = np.nan
+    bad = control.ss(K.A, K.B, K.C, D, K.dt, inputs=K.input_labels, outputs=K.output_labels)
+    with pytest.raises(fc.RequestError, match=r"^controller \[\[A, B\], \[C, D\]\] contains nan at index \(0, 0\)"):
+        fc.simulate_closed_loop(fe, bad, 0.1, 1e-4)
+    with pytest.raises(fc.RequestError, match=r"^controller D contains nan at index \(0, 0\)"):
+        fc.closed_loop_verdict(fe, bad)
+
+
+@pytest.mark.parametrize("zeta_max", [0.0, 1.5, float("nan"), "0.5"])
+def test_damping_margin_upper_bound_is_named(fe, lqr_design, zeta_max):
+    with pytest.raises(fc.RequestError, match=r"^zeta_max = .*: expected a damping ratio > 0 and <= 1$"):
+        fc.damping_margin(fe, lqr_design.controller, zeta_max=zeta_max)
+
+
+def test_a_sensor_given_twice_is_named():
+    # issue 24: python-control's "Incompatible dimensions of B matrix" before
+    with pytest.raises(fc.RequestError, match=r"^sensors: 'hub_angle' given twice: expected each sensor once$"):
+        fc.sensor_names(["hub_angle", "hub_angle"])
