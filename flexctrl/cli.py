@@ -178,12 +178,14 @@ def cmd_modes(args: argparse.Namespace) -> int:
     arm = _load(args)
     fe = assemble(arm)
     modes = modal_analysis(fe, args.n_modes)
+    files = []
     if args.out:
         from .plots import plot_mode_shapes
 
         with StagedOutput(args.out, label="--out") as stage:
-            plot_mode_shapes(modes, stage / "mode_shapes.png")
+            files.append(plot_mode_shapes(modes, stage / "mode_shapes.png"))
             stage.publish()
+        files = [stage.final(f) for f in files]
     if args.json:
         flex = modes.flexible_omega
         print(json_dumps({
@@ -195,9 +197,12 @@ def cmd_modes(args: argparse.Namespace) -> int:
             "rigid_modes": modes.n_rigid,
             "frequencies_rad_s": flex.tolist(),
             "frequencies_hz": (flex / (2 * np.pi)).tolist(),
+            "files": [str(f) for f in files],
         }))
     else:
         print(modal_table(modes, args.n_modes or 10))
+        for f in files:
+            print(f"wrote {f}")
     return 0
 
 
@@ -624,7 +629,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def _sweep_samples(args: argparse.Namespace):
     """The ``--vary`` specs and how they sample: parsed before anything starts."""
-    from .sweep import parse_vary
+    from .sweep_grammar import parse_vary  # light: the refusals before anything heavy is imported
 
     if not args.vary:
         raise RequestError("sweep: expected at least one --vary KEY=LO:HI:N (grid) or KEY=normal:MEAN:STD (Monte Carlo)")
@@ -655,8 +660,7 @@ def _sweep_samples(args: argparse.Namespace):
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from ._io import write_text
-    from .plots import plot_sweep
-    from .sweep import check_varies, grid_samples, make_setup, monte_carlo_samples, run_sweep
+    from .sweep_grammar import check_varies, grid_samples, monte_carlo_samples
 
     varies, kind = _sweep_samples(args)
     arm = _load(args)
@@ -665,6 +669,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         spec = dataclasses.replace(spec, verify_elements=None)
     check_varies(arm, spec, varies)
     samples = grid_samples(varies) if kind == "grid" else monte_carlo_samples(varies, args.samples, args.seed)
+    from .plots import plot_sweep  # python-control, matplotlib, Dask: after the request is checked
+    from .sweep import make_setup, run_sweep
+
     if args.design == "plan":
         torque_max = PLAN_TORQUE_MAX if args.torque_max is None else args.torque_max
         setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args, torque_max),

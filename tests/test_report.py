@@ -87,7 +87,9 @@ def test_demo_sweep_rows_and_worst_sample(demo):
     assert s["n_samples"] == len(rows) == 15 and s["n_failed"] == 0
     assert s["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
     arm = fc.load_arm(PAPER)
-    spec = next(c for c in arm.controls.values() if c.design == "lqg")  # the demo's LQG
+    spec = next(c for c in arm.controls.values() if c.design == "lqg" and c.robust)  # the demo's: [control.lqg_robust]
+    assert s["spec"] == spec.name == "lqg_robust"
+    assert s["n_stable"] == 15  # it holds on every payload x stiffness arm of the demo's sweep (issue 19)
     # its verification mesh, with the light structural damping the demo's sweep gives the undamped paper arm
     arm = dataclasses.replace(arm, elements=spec.verify_elements or arm.elements,
                               damping=fc.Damping(modal_ratio=(SWEEP_DAMPING,)))
