@@ -188,15 +188,26 @@ def test_detectability_is_each_modes_visibility(dt, n_modes):
     from flexctrl.design import _unseen_modes
 
     names = ["tip_position", "tip_deflection", "root_moment", "tip_acceleration", "hub_angle"]
-    P = fc.plant(fc.load_arm(fc.bundled_model(), elements=32), n_modes, names, dt=dt)
+    arm = fc.load_arm(fc.bundled_model(), elements=32)
+    P = fc.plant(arm, n_modes, names, dt=dt)
     A, C, n = np.asarray(P.A), np.asarray(P.C), n_modes + 1
+    omega = fc.modal_analysis(fc.assemble(arm)).omega[:n]  # rigid 0, then the kept modes [rad/s]
+
+    def frequency(lam: complex) -> float:  # the mode an eigenvalue belongs to: |Im s|, or |arg z| / dt
+        return abs(lam.imag) if dt is None else abs(np.angle(lam)) / dt
+
     for r in (1, 2):
         for rows in itertools.combinations(range(len(names)), r):
             Cs = C[list(rows)]
             rel = np.abs(Cs) / np.linalg.norm(Cs, axis=1, keepdims=True)
             seen = np.maximum(rel[:, :n], rel[:, n:]).max(axis=0) > 1e-8
             seen[0] = rel[:, 0].max() > 1e-12  # the rigid angle: only an angle sensor sees it
-            assert bool(_unseen_modes(A, Cs, dt is not None)) == (not seen.all()), [names[i] for i in rows]
+            unseen = _unseen_modes(A, Cs, dt is not None)
+            assert bool(unseen) == (not seen.all()), [names[i] for i in rows]
+            # and which: each unseen mode's pair of eigenvalues (the rigid mode's double one), none other
+            expected = np.sort(np.repeat(omega[~seen], 2))
+            assert_allclose(np.sort([frequency(lam) for lam in unseen]), expected, rtol=1e-6, atol=1e-6,
+                            err_msg=str([names[i] for i in rows]))
 
 
 def test_undetectable_and_unknown_sensors(setup):

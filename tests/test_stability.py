@@ -73,7 +73,10 @@ def test_old_bundled_lqg_is_unstable_at_the_first_truncated_mode_and_damping_abo
     assert_allclose(v.unstable_modes[0]["omega_rad_s"], 604.5, rtol=1e-4)
     # observation spillover: the first mode the design plant does not have is the worst
     assert_allclose(v.unstable_modes[0]["omega_rad_s"], modes.flexible_omega[N_KEPT], rtol=1e-12)
-    assert_allclose(v.unstable_modes[0]["abs_z"], v.max_abs_z, rtol=1e-14)
+    # the worst pole's |z| from the structured solve against the dense eigen-solve of the assembled loop (an
+    # independent route; both are within their round-off bounds, ~1e-13, of the exact loop)
+    assert_allclose(v.unstable_modes[0]["abs_z"], np.abs(fc.full_order_poles(fe, old_lqg32.controller,
+                                                                             modes=modes)).max(), rtol=1e-10)
     assert v.max_abs_z > 1
     for zeta in (old_lqg32_margin, 2 * old_lqg32_margin, 1e-2):
         damped = with_modal_damping(modes, zeta)
