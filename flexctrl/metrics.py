@@ -10,15 +10,63 @@ histories, the workflows (:mod:`flexctrl.workflows`) call these.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RESIDUAL_KEYS", "bounded", "json_number", "move_metrics", "residual_after"]
+__all__ = ["RESIDUAL_KEYS", "MoveMetrics", "bounded", "json_number", "move_metrics", "residual_after"]
 
 #: The keys of a replay's residual (``None`` when there is no trustworthy number).
 RESIDUAL_KEYS = ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad")
+
+
+@dataclass(frozen=True, eq=False)
+class MoveMetrics(Mapping):
+    """How a rest-to-rest move went (:func:`move_metrics`).
+
+    Also a read-only mapping of its field names (``metrics["residual_tip_rms_m"]``, ``dict(metrics)``), as the
+    JSON summaries and CSV rows are written.
+
+    Attributes
+    ----------
+    settling_time_s : float
+        Last time the tip is outside the settling band [s]; ``inf`` if it never settles.
+    peak_tip_deflection_m : float
+        Largest tip deflection from the frame [m].
+    residual_tip_rms_m, residual_tip_peak_m : float
+        RMS and peak of the tip's error after the move ends [m].
+    peak_torque_nm : float
+        Largest applied torque [N m].
+    final_hub_angle_rad : float
+        Hub angle at the end of the run [rad].
+    energy_j : float
+        ``∫ |τ θ̇_shaft| dt`` [J].
+    """
+
+    settling_time_s: float
+    peak_tip_deflection_m: float
+    residual_tip_rms_m: float
+    residual_tip_peak_m: float
+    peak_torque_nm: float
+    final_hub_angle_rad: float
+    energy_j: float
+
+    def __getitem__(self, key: str) -> float:
+        if key not in _METRIC_KEYS:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(_METRIC_KEYS)
+
+    def __len__(self) -> int:
+        return len(_METRIC_KEYS)
+
+
+_METRIC_KEYS = tuple(f.name for f in dataclasses.fields(MoveMetrics))
 
 
 def move_metrics(
@@ -29,7 +77,7 @@ def move_metrics(
     length: float,
     move_end: float,
     band: float = 0.02,
-) -> dict[str, float]:
+) -> "MoveMetrics":
     """Metrics of a rest-to-rest move to ``target``.
 
     Parameters
@@ -51,12 +99,7 @@ def move_metrics(
 
     Returns
     -------
-    dict
-        ``settling_time_s`` (last time the tip is outside the band; ``inf``
-        if it never settles), ``peak_tip_deflection_m``, ``residual_tip_rms_m``
-        and ``residual_tip_peak_m`` (tip error after ``move_end``),
-        ``peak_torque_nm``, ``final_hub_angle_rad``, ``energy_j``
-        (``∫ |τ θ̇_shaft| dt``).
+    MoveMetrics
     """
     tip_goal = length * target
     err = y["tip_position"] - tip_goal
@@ -71,15 +114,15 @@ def move_metrics(
     after = t >= move_end
     residual = err[after] if after.any() else err[-1:]
     hub = y["hub_angle"]
-    return {
-        "settling_time_s": settling,
-        "peak_tip_deflection_m": float(np.max(np.abs(y["tip_deflection"]))),
-        "residual_tip_rms_m": float(np.sqrt(np.mean(residual**2))),
-        "residual_tip_peak_m": float(np.max(np.abs(residual))),
-        "peak_torque_nm": float(np.max(np.abs(u))),
-        "final_hub_angle_rad": float(hub[-1]),
-        "energy_j": float(np.sum(np.abs(u[:-1] * np.diff(hub)))),
-    }
+    return MoveMetrics(
+        settling_time_s=settling,
+        peak_tip_deflection_m=float(np.max(np.abs(y["tip_deflection"]))),
+        residual_tip_rms_m=float(np.sqrt(np.mean(residual**2))),
+        residual_tip_peak_m=float(np.max(np.abs(residual))),
+        peak_torque_nm=float(np.max(np.abs(u))),
+        final_hub_angle_rad=float(hub[-1]),
+        energy_j=float(np.sum(np.abs(u[:-1] * np.diff(hub)))),
+    )
 
 
 def residual_after(t: np.ndarray, y: Mapping[str, np.ndarray], goal_tip: float, move_end: float) -> dict[str, float]:

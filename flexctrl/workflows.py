@@ -93,7 +93,7 @@ class MoveComparison:
     bangbang_time : float
         Its duration ``2 √(θ I_O / τ_max)`` [s].
     metrics : dict
-        ``{"open_loop": {...}, "closed_loop": {...}}`` from :func:`move_metrics`,
+        ``{"open_loop": MoveMetrics, "closed_loop": MoveMetrics}`` (:func:`flexctrl.move_metrics`),
         residual vibration over the last quarter of the run.
     estimates : mapping of str to ndarray, shape (n_t,)
         The LQG observer's ``hub_angle`` and ``tip_position`` estimates, held
