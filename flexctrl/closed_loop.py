@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import control
 import numpy as np
@@ -37,7 +37,28 @@ from .nonlinear import ClosedLoopPlant
 from .plant import modal_state, output_row
 from .simulation import zoh_free_mode
 
-__all__ = ["ClosedLoopResult", "SampledPlant", "simulate_closed_loop"]
+__all__ = ["ClosedLoopResult", "SampledController", "SampledPlant", "simulate_closed_loop"]
+
+
+@runtime_checkable
+class SampledController(Protocol):
+    """A discrete controller that is not one linear system (an MPC solving a QP per sample), as the loop steps it.
+
+    A :class:`control.StateSpace` is the other kind the loop runs.  ``input_labels`` name what it reads
+    (plant outputs or modal states, as for a linear controller) and may include ``"target"``; the loop
+    passes the measured ones, in that order without ``target``, and the target angle.
+    """
+
+    #: Sample time [s].
+    dt: float
+    #: What it reads, by name.
+    input_labels: Sequence[str]
+
+    def reset(self) -> None:
+        """Back to rest before a run (the loop calls it once)."""
+
+    def step(self, readings: np.ndarray, target: float) -> float:
+        """One sample: the measured inputs (n_in,) and the target [rad] → the torque it commands [N m]."""
 
 
 class SampledPlant(Protocol):
@@ -244,7 +265,7 @@ def simulate_closed_loop(
         bad limits, noise, delay, or an unknown controller input.
     """
     expect_type("simulate_closed_loop(fe)", fe, FEModel)
-    expect_type("simulate_closed_loop(controller)", controller, control.StateSpace)
+    expect_type("simulate_closed_loop(controller)", controller, (control.StateSpace, SampledController))
     run = _LoopRun.check(controller, t_end, dt, target=target, torque_max=torque_max, sensor_noise=sensor_noise,
                          delay=delay, seed=seed, feedforward=feedforward, reference=reference, anti_windup=anti_windup)
     if modes is None or not modes.complete:
@@ -259,7 +280,7 @@ def simulate_closed_loop(
         prop = ClosedLoopPlant(fe, modes, [*OUTPUTS, *run.measured], W, dt)
     else:
         prop = ModalPropagator(modes.omega, modes.modal_damping, modes.shapes.T @ fe.B, W, dt, scheme=scheme)
-    log = _SampleLog.empty(len(run.measured), controller.nstates, run.n_s)
+    log = _SampleLog.empty(len(run.measured), run.n_xc, run.n_s)
     start = time.perf_counter()
     y, applied_hist, ran = _run_loop(prop, W.shape[0], len(recorded), run, log, modes.omega.size, energy, progress)
     n_t = run.n_s * run.n_sub + 1
@@ -283,7 +304,7 @@ def simulate_closed_loop(
 class _LoopRun:
     """A checked closed-loop request: the controller's law and signals, the timing, and what enters per sample."""
 
-    law: np.ndarray
+    law: np.ndarray | None
     n_xc: int
     names: list
     measured: list
@@ -298,9 +319,11 @@ class _LoopRun:
     tracking: bool
     draws: np.ndarray
     anti_windup: np.ndarray | None
+    #: A controller that is not a linear system (:class:`SampledController`), stepped sample by sample.
+    stepped: "SampledController | None" = None
 
     @classmethod
-    def check(cls, controller: control.StateSpace, t_end: float, dt: float, *, target, torque_max, sensor_noise,
+    def check(cls, controller, t_end: float, dt: float, *, target, torque_max, sensor_noise,
               delay, seed, feedforward, reference, anti_windup) -> "_LoopRun":
         Ts, n_sub, delay = _check_timing(controller, t_end, dt, delay)
         if torque_max is not None:
@@ -310,12 +333,19 @@ class _LoopRun:
         names = list(controller.input_labels)
         measured = [n for n in names if n != "target"]
         noise = _noise_levels(sensor_noise, measured)
+        linear = isinstance(controller, control.StateSpace)
         if anti_windup is not None:
+            if not linear:
+                raise RequestError("anti_windup: for a linear controller (a control.StateSpace); a "
+                                   "SampledController handles its own limits")
             anti_windup = finite_array("anti_windup", anti_windup, shape=(controller.nstates,))
         n_s = max(1, math.ceil(t_end / Ts - 1e-9))
         ff, ref = _schedules(feedforward, reference, n_s, measured)
         # all the noise up front: the same draws whatever the loop does, so runs are reproducible
         draws = np.random.default_rng(seed).standard_normal((n_s, len(measured))).T * noise[:, None]
+        if not linear:
+            return cls(None, 0, names, measured, Ts, n_sub, n_s, delay, target, torque_max, ff, ref,
+                       reference is not None, draws, None, controller)
         return cls(_step_matrix(controller), controller.nstates, names, measured, Ts, n_sub, n_s, delay, target,
                    torque_max, ff, ref, reference is not None, draws, anti_windup)
 
@@ -334,11 +364,16 @@ def _run_loop(prop: SampledPlant, n_rows: int, n_out: int, run: _LoopRun, log: "
     y = np.empty((n_rows, run.n_s * run.n_sub + 1))
     y[:, 0] = prop.output()
     block = _block_length(run.n_s, run.n_sub, n_rows, n_modes)
-    # anti-windup feeds the saturation back into the controller state: not the blocks' linear algebra
-    if energy or not prop.supports_blocks or not block or run.anti_windup is not None:  # sample by sample
-        decide = _sample_decision(run.law, run.n_xc, run.target_idx, run.target, run.sens_idx, run.draws, run.ff,
-                                  run.ref if run.tracking else None, run.delay, run.torque_max, log, progress,
-                                  run.anti_windup)
+    # anti-windup feeds the saturation back into the controller state, and a stepped controller is not linear:
+    # neither is the blocks' linear algebra
+    by_sample = energy or not prop.supports_blocks or not block or run.anti_windup is not None or run.law is None
+    if by_sample:
+        if run.stepped is not None:
+            decide = _stepped_decision(run, log, progress)
+        else:
+            decide = _sample_decision(run.law, run.n_xc, run.target_idx, run.target, run.sens_idx, run.draws,
+                                      run.ff, run.ref if run.tracking else None, run.delay, run.torque_max, log,
+                                      progress, run.anti_windup)
         ran = prop.run_held(run.n_s, run.n_sub, np.arange(n_out, n_rows), decide, keep_states=energy)
         z_hist, free_hist, applied_hist = ran[:3]
         y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, run.n_sub)
@@ -357,14 +392,15 @@ def _run_loop(prop: SampledPlant, n_rows: int, n_out: int, run: _LoopRun, log: "
     return y, applied_hist, None
 
 
-def _check_timing(controller: control.StateSpace, t_end: float, dt: float, delay: int) -> tuple[float, int, int]:
+def _check_timing(controller, t_end: float, dt: float, delay: int) -> tuple[float, int, int]:
     """The sample time, integration steps per sample and delay of a closed-loop run, refused by name when unusable."""
-    if not controller.isdtime(strict=True):
-        raise RequestError("controller: expected a discrete-time system (dt = the sample time); "
-                           "discretise it with control.c2d or design on plant(..., dt=...)")
-    Ts = float(controller.dt)
-    if controller.noutputs != 1:
-        raise RequestError(f"controller has {controller.noutputs} outputs: expected one, the torque")
+    if isinstance(controller, control.StateSpace):
+        if not controller.isdtime(strict=True):
+            raise RequestError("controller: expected a discrete-time system (dt = the sample time); "
+                               "discretise it with control.c2d or design on plant(..., dt=...)")
+        if controller.noutputs != 1:
+            raise RequestError(f"controller has {controller.noutputs} outputs: expected one, the torque")
+    Ts = positive_number("controller dt", controller.dt, "a sample time > 0 [s]")
     for name, v in (("t_end", t_end), ("dt", dt)):
         positive_number(name, v, "a time > 0 [s]")
     n_sub = round(Ts / dt)
@@ -454,6 +490,27 @@ def _sample_decision(law: np.ndarray, n_xc: int, target_idx: int | None, target:
         if anti_windup is not None and applied != command:
             state_and_input[:n_xc] += anti_windup * (applied - command)
         return applied
+
+    return decide
+
+
+def _stepped_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callable[[int, np.ndarray], float]:
+    """A :class:`SampledController` as the ``decide`` callback: readings (noisy, delayed, minus the reference) in
+    its measured-input order, the target, its command plus the feedforward, saturated."""
+    controller = run.stepped
+    controller.reset()
+    step_report = max(1, run.n_s // 10)
+    raw, meas, commands = log.raw, log.meas, log.commands
+
+    def decide(s: int, reading: np.ndarray) -> float:
+        raw[:, s] = reading + run.draws[:, s]
+        if s >= run.delay:
+            meas[:, s] = raw[:, s - run.delay]
+        command = float(controller.step(meas[:, s] - run.ref[:, s], run.target)) + run.ff[s]
+        commands[s] = command
+        if progress and (s + 1) % step_report == 0:
+            print(f"closed loop: {100 * (s + 1) // run.n_s:3d} %", file=sys.stderr, flush=True)
+        return command if run.torque_max is None else min(max(command, -run.torque_max), run.torque_max)
 
     return decide
 

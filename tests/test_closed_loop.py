@@ -326,3 +326,39 @@ def test_back_calculation_in_the_loop_stops_the_windup():
         applied.append(torque)
     n_sub = round(r.sample_time / r.dt)
     assert_allclose(r.u[:-1:n_sub], applied, rtol=1e-9, atol=1e-12)
+
+
+class _LinearStepped:
+    """The same discrete linear law as a SampledController (not a control.StateSpace): an independent path."""
+
+    def __init__(self, K):
+        self.dt, self.input_labels = float(K.dt), list(K.input_labels)
+        self.A, self.B, self.C, self.D = (np.asarray(m, dtype=float) for m in (K.A, K.B, K.C, K.D))
+        self.reset()
+
+    def reset(self):
+        self.x = np.zeros(self.A.shape[0])
+
+    def step(self, readings, target):
+        u_in = np.array([target if n == "target" else 0.0 for n in self.input_labels])
+        u_in[[i for i, n in enumerate(self.input_labels) if n != "target"]] = readings
+        command = float((self.C @ self.x + self.D @ u_in)[0])
+        self.x = self.A @ self.x + self.B @ u_in
+        return command
+
+
+def test_a_stepped_controller_runs_as_its_linear_twin(paper):
+    # the SampledController protocol (a controller that is not one linear system, e.g. an MPC): stepping the
+    # bundled LQG's own matrices sample by sample gives the StateSpace path's torques (the same arithmetic,
+    # regrouped: to round-off), with noise, saturation and a delay
+    arm, fe, modes = paper
+    spec = arm.controls["lqg"]
+    fe32 = fc.verification_model(arm, spec)
+    K = fc.design_controller(fe32, spec).controller
+    kwargs = dict(target=0.5, torque_max=1.0, sensor_noise=1e-4, delay=1, seed=3)
+    linear = fc.simulate_closed_loop(fe32, K, 1.0, 1e-4, **kwargs)
+    stepped = fc.simulate_closed_loop(fe32, _LinearStepped(K), 1.0, 1e-4, **kwargs)
+    assert np.abs(linear.u).max() == 1.0  # the saturation acts
+    assert_allclose(stepped.u, linear.u, rtol=0, atol=1e-9)
+    assert_allclose(stepped.y["tip_position"], linear.y["tip_position"], rtol=0, atol=1e-10)
+    assert stepped.controller_states.shape == (0, linear.t_sample.size)
