@@ -74,3 +74,73 @@ def test_linear_law_is_the_lqr_and_its_full_order_verdict(setup):
 def test_refused(setup, kw, match):
     with pytest.raises(RequestError, match=match):
         _mpc(setup, **kw)
+
+
+def _sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate_step, dmax, rho):
+    """The MPC's QP written from its definition (module docstring of flexctrl.mpc), states kept as unknowns.
+
+    Unknowns ``w = [x_1 … x_N, u_0 … u_{N−1}, s_1 … s_N]``; the dynamics are equality rows, nothing is condensed.
+    Returns PIQP's arguments ``(P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u)`` for ``min ½ wᵀPw + cᵀw``.
+    """
+    import scipy.sparse as sp
+
+    n = A.shape[0]
+    nx = N * n
+    Z = sp.csc_matrix
+    P = 2 * sp.block_diag([*[Z(Q)] * (N - 1), Z(S), R[0, 0] * sp.eye(N), Z((N, N))], format="csc")
+    c = np.concatenate([np.zeros(nx + N), np.full(N, rho)])
+    # x_k − A x_{k−1} − B u_{k−1} = 0 (k = 1 … N), x_0 = e0 on the right
+    A_eq = sp.hstack([sp.eye(nx) - sp.kron(sp.eye(N, k=-1), A), -sp.kron(sp.eye(N), Z(B)), Z((nx, N))], format="csc")
+    b_eq = np.concatenate([A @ e0, np.zeros(nx - n)])
+    dx = sp.kron(sp.eye(N), Z(d[None]))
+    G = sp.vstack([sp.hstack([Z((N, nx)), sp.eye(N) - sp.eye(N, k=-1), Z((N, N))]),  # u_k − u_{k−1}
+                   sp.hstack([dx, Z((N, N)), -sp.eye(N)]),  # δ_k − s_k ≤ δ_max
+                   sp.hstack([-dx, Z((N, N)), -sp.eye(N)])], format="csc")  # −δ_k − s_k ≤ δ_max
+    h_l = np.concatenate([np.full(N, -rate_step), np.full(2 * N, -np.inf)])
+    h_u = np.concatenate([np.full(N, rate_step), np.full(2 * N, dmax)])
+    h_l[0] += u_prev
+    h_u[0] += u_prev
+    x_l = np.concatenate([np.full(nx, -np.inf), np.full(N, -torque_max), np.zeros(N)])
+    x_u = np.concatenate([np.full(nx, np.inf), np.full(N, torque_max), np.full(N, np.inf)])
+    return P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u
+
+
+def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup):
+    # Independent formulation: the same optimal-control problem written from its definition with the states as
+    # unknowns (no condensing, no Φ/Γ), the terminal weight from scipy's DARE (not flexctrl.design.lqr), solved by
+    # PIQP's interior-point method (not OSQP's ADMM).  A strictly convex QP has one minimiser: both must give it.
+    import scipy.linalg as la
+
+    piqp = pytest.importorskip("piqp")
+    from flexctrl.design import lqr_weights
+
+    _, spec, fe, modes = setup
+    torque_max, rate, dmax, rho = 1.0, 200.0, 5e-3, 100.0
+    m = _mpc(setup, torque_max=torque_max, torque_rate_max=rate, tip_deflection_max=dmax, slack_weight=rho,
+             settings={"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000, "polishing": True})
+    P = m.plant
+    e0 = np.zeros(P.nstates)
+    e0[P.state_labels.index("rigid_angle")] = -0.02  # rad from the target
+    e0[P.state_labels.index("rigid_rate")] = -0.2  # rad/s, moving away from it
+    u_prev = -0.5  # N m applied last: the rate bound binds on the way up
+    z, status = m.solve(e0, u_prev)
+    assert status == "solved"
+
+    A, B = np.asarray(P.A), np.asarray(P.B)
+    Q, R = lqr_weights(fe, 4, modes=modes, **spec.weights)
+    S = la.solve_discrete_are(A, B, Q, R)
+    d = np.asarray(P.C)[P.output_labels.index("tip_deflection")]
+    solver = piqp.SparseSolver()
+    solver.settings.eps_abs, solver.settings.eps_rel = 1e-11, 1e-12
+    solver.setup(*_sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate * P.dt, dmax, rho))
+    assert solver.solve() == piqp.PIQP_SOLVED
+    w = solver.result.x
+    u, s = w[N * P.nstates:-N], w[-N:]
+    # the bounds the comparison is about are active at the independent solution
+    step = np.diff(np.concatenate([[u_prev], u]))
+    assert np.sum(np.abs(u) > torque_max - 1e-7) >= 1  # torque bound binding
+    assert np.sum(np.abs(step) > rate * P.dt - 1e-7) >= 1  # rate bound binding
+    assert np.sum(s > 1e-6) >= 1  # soft deflection bound active (the slack pays)
+    assert np.sum((np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)) >= 10  # and free moves
+    assert_allclose(z[:N], u, rtol=0, atol=1e-6)  # N m
+    assert_allclose(z[N:], s, rtol=0, atol=1e-6)  # m
