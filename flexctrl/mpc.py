@@ -23,7 +23,8 @@ Hessian fixed at design time, only the linear term and the bounds change per
 sample) and solved by OSQP, warm-started from the last solution shifted by
 one sample.  When the solver does not return a solution the controller
 falls back to the unconstrained LQR law clipped to the torque and rate
-bounds, and counts the sample (:attr:`MPCController.fallback_samples`).
+bounds (to the torque applied last when the state is not finite), and counts
+the sample (:attr:`MPCController.fallback_samples`).
 The state comes from a Kalman filter (predictor form, fed the torque that
 was applied) or is measured.
 """
@@ -57,15 +58,16 @@ class MPCController:
     Build it with :func:`mpc_controller`.  Attributes set there: ``plant``
     (the discrete design plant), ``K`` (the LQR gain), ``S`` (terminal
     weight), ``horizon``, ``torque_max``, ``torque_rate_max``,
-    ``tip_deflection_max``, ``slack_weight``, ``observer``; per run:
+    ``tip_deflection_max``, ``slack_weight``, ``observer``, ``initial_torque``; per run:
     ``solve_times`` (s, one per QP), ``fallback_samples``.
     """
 
     def __init__(self, P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                 observer, settings):
+                 observer, settings, initial_torque=0.0):
         self.plant, self.K, self.S = P, reg.K, reg.S
         self.horizon, self.torque_max, self.torque_rate_max = horizon, torque_max, torque_rate_max
         self.tip_deflection_max, self.slack_weight, self.observer = tip_deflection_max, slack_weight, observer
+        self.initial_torque = initial_torque
         A, B = np.asarray(P.A), np.asarray(P.B)
         n, N = A.shape[0], horizon
         # prediction e_k = Φ_k e_0 + Γ_k u, k = 1 … N
@@ -97,19 +99,23 @@ class MPCController:
         self._q_slack = np.full(self._n_s, slack_weight / 2 if soft else 0.0)  # ½ zᵀ(2H)z: the cost over 2
         import osqp
 
-        self._solver = osqp.OSQP()
         lo, hi = self.bounds(np.zeros(n), 0.0)
+        # check_termination 10 (OSQP's default 25): most samples converge in < 25 iterations (bench/bench_mpc.py)
         options = {"verbose": False, "warm_starting": True, "polishing": False, "max_iter": 4000,
-                   "eps_abs": 1e-6, "eps_rel": 1e-6, **settings}
+                   "eps_abs": 1e-6, "eps_rel": 1e-6, "check_termination": 10, "rho": 0.1, **settings}
+        self._solver, self._rho = osqp.OSQP(), options["rho"]
         self._solver.setup(P=sp.csc_matrix(np.triu(Hz)), q=np.concatenate([np.zeros(N), self._q_slack]),
                            A=self._G, l=lo, u=hi, **options)
         self.reset()
 
     def reset(self) -> None:
-        """Back to rest: zero estimate, zero last torque, empty timing record."""
+        """Back to the start: zero estimate, last torque ``initial_torque``, empty timing record."""
         self.x_hat = np.zeros(self.plant.nstates)
-        self.u_prev = 0.0
+        self.u_prev = self.initial_torque
         self._z = None
+        # OSQP keeps its last iterate and its adapted ρ: start cold, so that every run replays exactly
+        self._solver.update_settings(rho=self._rho)
+        self._solver.warm_start(x=np.zeros(self._G.shape[1]), y=np.zeros(self._G.shape[0]))
         self.solve_times: list[float] = []
         self.fallback_samples = 0
 
@@ -145,7 +151,7 @@ class MPCController:
                 if self._n_s else np.concatenate([self._z[1:], self._z[-1:]])
             self._solver.warm_start(x=shifted)
         start = time.perf_counter()
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)  # a failed solve is a status here: step() falls back
         self.solve_times.append(time.perf_counter() - start)
         status = res.info.status
         if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
@@ -155,6 +161,8 @@ class MPCController:
 
     def _fallback(self, e0: np.ndarray) -> float:
         u = float(-(self.K @ e0)[0])
+        if not np.isfinite(u):  # no usable state (a non-finite reading): hold the torque applied last
+            return self.u_prev
         if self.torque_rate_max is not None:
             dm = self.torque_rate_max * self.plant.dt
             u = min(max(u, self.u_prev - dm), self.u_prev + dm)
@@ -211,7 +219,8 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
                    weights: Mapping[str, float], torque_max: float, torque_rate_max: float | None = None,
                    tip_deflection_max: float | None = None, slack_weight: float = 1e4,
                    observer: Observer | None = None, sensors: Sequence[str] = ("hub_angle",),
-                   modes: ModalResult | None = None, settings: Mapping | None = None) -> MPCController:
+                   modes: ModalResult | None = None, settings: Mapping | None = None,
+                   initial_torque: float = 0.0) -> MPCController:
     """Build a linear MPC on the reduced discrete plant (module docstring).
 
     Parameters
@@ -241,6 +250,9 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     modes : ModalResult, optional
     settings : mapping, optional
         OSQP settings (e.g. ``max_iter``).
+    initial_torque : float
+        Torque applied before the first sample [N m] (the rate bound counts from it), ``|τ| ≤ torque_max``:
+        the hard torque bound must hold where the controller starts.  Default 0, at rest.
 
     Returns
     -------
@@ -256,6 +268,10 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     if tip_deflection_max is not None:
         tip_deflection_max = positive_number("tip_deflection_max", tip_deflection_max, "a deflection > 0 [m]")
     slack_weight = positive_number("slack_weight", slack_weight, "a penalty weight > 0 [1/m]")
+    if isinstance(initial_torque, bool) or not isinstance(initial_torque, (int, float, np.integer, np.floating)) \
+            or not abs(initial_torque) <= torque_max:
+        raise RequestError(f"initial_torque = {initial_torque!r}: expected a torque within the hard bound "
+                           f"|τ| <= torque_max = {torque_max:g} N m (the first QP would be infeasible)")
     outputs = list(dict.fromkeys(["hub_angle", "tip_position", "tip_deflection", *sensors]))
     P = plant(fe, n_modes, outputs, modes=modes, dt=sample_time)
     if observer is not None and (list(observer.plant.state_labels) != list(P.state_labels)
@@ -264,4 +280,4 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     Q, R = lqr_weights(fe, n_modes, modes=modes, **dict(weights))
     reg = lqr(P, Q, R)
     return MPCController(P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                         observer, dict(settings or {}))
+                         observer, dict(settings or {}), float(initial_torque))

@@ -70,6 +70,11 @@ def test_linear_law_is_the_lqr_and_its_full_order_verdict(setup):
     ({"horizon": 0}, r"horizon = 0: expected a whole number of samples from 1 to 2000"),
     ({"torque_max": 0.0}, r"torque_max = 0.0: expected a torque > 0 \[N m\]"),
     ({"torque_rate_max": -1.0}, r"torque_rate_max = -1.0: expected a torque rate > 0"),
+    ({"horizon": 10**6}, r"horizon = 1000000: expected a whole number of samples from 1 to 2000"),
+    ({"tip_deflection_max": 0.0}, r"tip_deflection_max = 0.0: expected a deflection > 0 \[m\]"),
+    # a hard bound infeasible at the start: the first QP would have no solution
+    ({"initial_torque": 1.5}, r"initial_torque = 1.5: expected a torque within the hard bound \|τ\| <= torque_max = 1 N m"),
+    ({"initial_torque": float("nan")}, r"initial_torque = nan: expected a torque within the hard bound"),
 ])
 def test_refused(setup, kw, match):
     with pytest.raises(RequestError, match=match):
@@ -144,3 +149,39 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     assert np.sum((np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)) >= 10  # and free moves
     assert_allclose(z[:N], u, rtol=0, atol=1e-6)  # N m
     assert_allclose(z[N:], s, rtol=0, atol=1e-6)  # m
+
+
+def test_initial_torque_is_where_the_rate_bound_starts(setup):
+    # the first move may leave the torque applied before it by at most τ̇_max T (the definition of the rate bound)
+    m = _mpc(setup, torque_rate_max=40.0, initial_torque=-0.3)
+    assert m.u_prev == -0.3
+    torque = m.step(np.zeros(m.plant.nstates), 0.5)  # the move wants +1 N m at once
+    assert m.fallback_samples == 0
+    assert_allclose(torque, -0.3 + 40.0 * 1e-3, rtol=0, atol=1e-6)
+
+
+def test_reset_replays_a_run_exactly(setup):
+    # exact replay: after reset() the same readings give the same torques bit for bit (no solver state carried over)
+    m = _mpc(setup, torque_rate_max=40.0, settings={})
+    A, B = np.asarray(m.plant.A), np.asarray(m.plant.B)[:, 0]
+
+    def run():
+        m.reset()
+        x, torques = np.zeros(m.plant.nstates), []
+        for _ in range(40):
+            torques.append(m.step(x, 0.5))
+            x = A @ x + B * torques[-1]
+        return np.array(torques)
+
+    first = run()
+    assert_allclose(run(), first, rtol=0, atol=0)
+
+
+def test_a_non_finite_reading_holds_the_last_torque_and_is_counted(setup):
+    # no QP can be built from a NaN state: the drive must not be sent NaN; the sample is counted, the loop goes on
+    m = _mpc(setup, torque_rate_max=40.0, settings={})
+    x = np.zeros(m.plant.nstates)
+    first = m.step(x, 0.5)
+    x[1] = np.nan
+    assert m.step(x, 0.5) == first
+    assert m.fallback_samples == 1
