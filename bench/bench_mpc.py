@@ -140,8 +140,8 @@ def osqp_settings(**extra):
 class FlexctrlStep:
     name = "flexctrl"
 
-    def __init__(self, m):
-        self.m = m
+    def __init__(self, m, name="flexctrl"):
+        self.m, self.name = m, name
 
     def reset(self):
         self.m.reset()
@@ -426,6 +426,8 @@ def main(argv=None):
     ap.add_argument("--rate", type=float, default=50.0, help="torque-rate bound [N m/s]")
     ap.add_argument("--tip", type=float, default=None, help="soft tip-deflection bound [m] (default: none)")
     ap.add_argument("--ocp-samples", type=int, default=5, help="samples solved by python-control (0: skip)")
+    ap.add_argument("--alt-osqp", type=json.loads, default=None,
+                    help='add the shipped MPC with these OSQP settings as "flexctrl-alt", JSON')
     ap.add_argument("--proxsuite-sparse", action="store_true", help="add ProxSuite sparse (slow: use --samples 300)")
     ap.add_argument("--only", default=None, help="comma-separated variant names")
     ap.add_argument("--osqp", type=json.loads, default={}, help="OSQP settings of the flexctrl MPC, JSON")
@@ -439,10 +441,12 @@ def main(argv=None):
           f"max |du|/dt {np.max(np.abs(np.diff(np.r_[0, torques]))) / 1e-3:.1f} N m/s")
     c, s = Condensed(m), Sparse(m, Q, R)
     variants = [FlexctrlStep(m), OSQPSparse(s, osqp_settings()), PIQPDense(c), PIQPSparse(s), ProxDense(c)]
+    if args.alt_osqp is not None:  # the shipped MPC with other OSQP settings, paired with the default
+        variants.append(FlexctrlStep(mpc_controller(fe, 6, **kw, settings=args.alt_osqp), "flexctrl-alt"))
     if args.proxsuite_sparse:  # ~100 ms a sample (58 inner / 13 outer iterations): opt in, on a short sequence
         variants.append(ProxSparse(s))
     if args.only:
-        keep = {"flexctrl", *args.only.split(",")}
+        keep = {"flexctrl", "flexctrl-alt", *args.only.split(",")}
         variants = [v for v in variants if v.name in keep]
     u_ref = tight_reference(s, seq)
     wall, cpu, u0 = paired_run(variants, seq, args.rounds)
