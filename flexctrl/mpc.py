@@ -20,8 +20,9 @@ the soft problem has the hard one's solution whenever that exists.
 
 The QP is condensed (the states eliminated: ``N + N_s`` unknowns, a dense
 Hessian fixed at design time, only the linear term and the bounds change per
-sample) and solved by OSQP, warm-started from the last solution shifted by
-one sample.  When the solver does not return a solution the controller
+sample) and solved by PIQP's dense interior point (or OSQP, warm-started from
+the last solution shifted by one sample); the solver and the form were chosen
+by ``bench/bench_mpc.py``.  When the solver does not return a solution the controller
 falls back to the unconstrained LQR law clipped to the torque and rate
 bounds (to the torque applied last when the state is not finite), and counts
 the sample (:attr:`MPCController.fallback_samples`).
@@ -58,12 +59,12 @@ class MPCController:
     Build it with :func:`mpc_controller`.  Attributes set there: ``plant``
     (the discrete design plant), ``K`` (the LQR gain), ``S`` (terminal
     weight), ``horizon``, ``torque_max``, ``torque_rate_max``,
-    ``tip_deflection_max``, ``slack_weight``, ``observer``, ``initial_torque``; per run:
+    ``tip_deflection_max``, ``slack_weight``, ``observer``, ``initial_torque``, ``qp_solver``; per run:
     ``solve_times`` (s, one per QP), ``fallback_samples``.
     """
 
     def __init__(self, P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                 observer, settings, initial_torque=0.0):
+                 observer, settings, initial_torque=0.0, qp_solver="piqp"):
         self.plant, self.K, self.S = P, reg.K, reg.S
         self.horizon, self.torque_max, self.torque_rate_max = horizon, torque_max, torque_rate_max
         self.tip_deflection_max, self.slack_weight, self.observer = tip_deflection_max, slack_weight, observer
@@ -97,15 +98,26 @@ class MPCController:
         self._G = sp.vstack(rows, format="csc")
         Hz = la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
         self._q_slack = np.full(self._n_s, slack_weight / 2 if soft else 0.0)  # ½ zᵀ(2H)z: the cost over 2
-        import osqp
-
+        self.qp_solver = qp_solver
         lo, hi = self.bounds(np.zeros(n), 0.0)
-        # check_termination 10 (OSQP's default 25): most samples converge in < 25 iterations (bench/bench_mpc.py)
-        options = {"verbose": False, "warm_starting": True, "polishing": False, "max_iter": 4000,
-                   "eps_abs": 1e-6, "eps_rel": 1e-6, "check_termination": 10, "rho": 0.1, **settings}
-        self._solver, self._rho = osqp.OSQP(), options["rho"]
-        self._solver.setup(P=sp.csc_matrix(np.triu(Hz)), q=np.concatenate([np.zeros(N), self._q_slack]),
-                           A=self._G, l=lo, u=hi, **options)
+        q = np.concatenate([np.zeros(N), self._q_slack])
+        if qp_solver == "osqp":
+            import osqp
+
+            # check_termination 10 (OSQP's default 25): most samples converge in < 25 iterations (bench/bench_mpc.py)
+            options = {"verbose": False, "warm_starting": True, "polishing": False, "max_iter": 4000,
+                       "eps_abs": 1e-6, "eps_rel": 1e-6, "check_termination": 10, "rho": 0.1, **settings}
+            self._solver, self._rho = osqp.OSQP(), options["rho"]
+            self._solver.setup(P=sp.csc_matrix(np.triu(Hz)), q=q, A=self._G, l=lo, u=hi, **options)
+        else:
+            import piqp
+
+            self._solver = piqp.DenseSolver()
+            for key, value in {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 250, **settings}.items():
+                if not hasattr(self._solver.settings, key):
+                    raise RequestError(f"settings: {key!r} is not a PIQP setting (qp_solver = 'piqp')")
+                setattr(self._solver.settings, key, value)
+            self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G.toarray(), lo, hi)
         self.reset()
 
     def reset(self) -> None:
@@ -113,9 +125,13 @@ class MPCController:
         self.x_hat = np.zeros(self.plant.nstates)
         self.u_prev = self.initial_torque
         self._z = None
-        # OSQP keeps its last iterate and its adapted ρ: start cold, so that every run replays exactly
-        self._solver.update_settings(rho=self._rho)
-        self._solver.warm_start(x=np.zeros(self._G.shape[1]), y=np.zeros(self._G.shape[0]))
+        # the solvers keep state between solves (OSQP its iterate and adapted ρ, PIQP its preconditioner, reused
+        # on update): start afresh, so that every run replays exactly
+        if self.qp_solver == "osqp":
+            self._solver.update_settings(rho=self._rho)
+            self._solver.warm_start(x=np.zeros(self._G.shape[1]), y=np.zeros(self._G.shape[0]))
+        else:
+            self._solver.setup(*self._piqp_data)
         self.solve_times: list[float] = []
         self.fallback_samples = 0
 
@@ -144,19 +160,28 @@ class MPCController:
     def solve(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray | None, str]:
         """Solve the QP at ``e0`` (warm-started); the torques and slacks ``z``, or None, and the solver status."""
         lo, hi = self.bounds(e0, u_prev)
-        self._solver.update(q=np.concatenate([self._F @ e0, self._q_slack]), l=lo, u=hi)
-        if self._z is not None:
-            N = self.horizon
-            shifted = np.concatenate([self._z[1:N], self._z[N - 1:N], self._z[N + 1:], self._z[-1:]]) \
-                if self._n_s else np.concatenate([self._z[1:], self._z[-1:]])
-            self._solver.warm_start(x=shifted)
-        start = time.perf_counter()
-        res = self._solver.solve(raise_error=False)  # a failed solve is a status here: step() falls back
-        self.solve_times.append(time.perf_counter() - start)
-        status = res.info.status
-        if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
+        q = np.concatenate([self._F @ e0, self._q_slack])
+        if self.qp_solver == "piqp":  # interior point: nothing to warm-start
+            self._solver.update(c=q, h_l=lo, h_u=hi)
+            start = time.perf_counter()
+            status = self._solver.solve()
+            self.solve_times.append(time.perf_counter() - start)
+            x = self._solver.result.x
+            status = "solved" if status == self._solved else str(status)
+        else:
+            self._solver.update(q=q, l=lo, u=hi)
+            if self._z is not None:
+                N = self.horizon
+                shifted = np.concatenate([self._z[1:N], self._z[N - 1:N], self._z[N + 1:], self._z[-1:]]) \
+                    if self._n_s else np.concatenate([self._z[1:], self._z[-1:]])
+                self._solver.warm_start(x=shifted)
+            start = time.perf_counter()
+            res = self._solver.solve(raise_error=False)  # a failed solve is a status here: step() falls back
+            self.solve_times.append(time.perf_counter() - start)
+            status, x = res.info.status, res.x
+        if status not in ("solved", "solved inaccurate") or x is None or not np.all(np.isfinite(x)):
             return None, status
-        self._z = np.array(res.x)
+        self._z = np.array(x)
         return self._z, status
 
     def _fallback(self, e0: np.ndarray) -> float:
@@ -220,7 +245,7 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
                    tip_deflection_max: float | None = None, slack_weight: float = 1e4,
                    observer: Observer | None = None, sensors: Sequence[str] = ("hub_angle",),
                    modes: ModalResult | None = None, settings: Mapping | None = None,
-                   initial_torque: float = 0.0) -> MPCController:
+                   initial_torque: float = 0.0, qp_solver: str = "piqp") -> MPCController:
     """Build a linear MPC on the reduced discrete plant (module docstring).
 
     Parameters
@@ -249,7 +274,11 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
         Outputs the plant carries for the observer.
     modes : ModalResult, optional
     settings : mapping, optional
-        OSQP settings (e.g. ``max_iter``).
+        Settings of the QP solver (e.g. ``max_iter``, ``eps_abs``).
+    qp_solver : {"piqp", "osqp"}
+        PIQP's dense interior point (default) or OSQP's ADMM, warm-started, on the condensed QP.  Chosen by
+        ``bench/bench_mpc.py`` (docs/export-notes.md): with the soft tip bound OSQP fails on about half the
+        samples of a 0.5 rad move (each then a counted fallback); PIQP on none.
     initial_torque : float
         Torque applied before the first sample [N m] (the rate bound counts from it), ``|τ| ≤ torque_max``:
         the hard torque bound must hold where the controller starts.  Default 0, at rest.
@@ -268,6 +297,8 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     if tip_deflection_max is not None:
         tip_deflection_max = positive_number("tip_deflection_max", tip_deflection_max, "a deflection > 0 [m]")
     slack_weight = positive_number("slack_weight", slack_weight, "a penalty weight > 0 [1/m]")
+    if qp_solver not in ("piqp", "osqp"):
+        raise RequestError(f"qp_solver = {qp_solver!r}: expected 'piqp' or 'osqp'")
     if isinstance(initial_torque, bool) or not isinstance(initial_torque, (int, float, np.integer, np.floating)) \
             or not abs(initial_torque) <= torque_max:
         raise RequestError(f"initial_torque = {initial_torque!r}: expected a torque within the hard bound "
@@ -280,4 +311,4 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     Q, R = lqr_weights(fe, n_modes, modes=modes, **dict(weights))
     reg = lqr(P, Q, R)
     return MPCController(P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                         observer, dict(settings or {}), float(initial_torque))
+                         observer, dict(settings or {}), float(initial_torque), qp_solver)

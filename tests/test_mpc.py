@@ -16,7 +16,9 @@ from flexctrl.mpc import mpc_controller
 from flexctrl.stability import closed_loop_verdict
 
 N = 30
-TIGHT = {"eps_abs": 1e-11, "eps_rel": 1e-11, "max_iter": 200000, "polishing": True}
+TIGHT = {"eps_abs": 1e-11, "eps_rel": 1e-11, "max_iter": 200000, "polishing": True}  # OSQP
+TIGHT_SOLVER = {"osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000, "polishing": True},
+                "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 500}}
 
 
 @pytest.fixture(scope="module")
@@ -30,14 +32,15 @@ def setup():
 def _mpc(setup, **kw):
     _, spec, fe, modes = setup
     args = dict(sample_time=spec.sample_time, horizon=N, weights=spec.weights, torque_max=1.0, modes=modes,
-                settings=TIGHT)
+                settings=TIGHT_SOLVER.get(kw.get("qp_solver", "piqp"), {}))
     args.update(kw)
     return mpc_controller(fe, 4, **args)
 
 
-def test_unconstrained_first_move_is_the_lqr(setup):
+@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
+def test_unconstrained_first_move_is_the_lqr(setup, qp_solver):
     # principle of optimality: with terminal cost S (the DARE's), the finite-horizon optimum is the LQR law
-    m = _mpc(setup, torque_max=1e6)
+    m = _mpc(setup, torque_max=1e6, qp_solver=qp_solver, **({"settings": TIGHT} if qp_solver == "osqp" else {}))
     e0 = np.zeros(m.plant.nstates)
     e0[0] = -1e-3  # 1 mrad from the target: far from every bound
     z, status = m.solve(e0, 0.0)
@@ -45,8 +48,9 @@ def test_unconstrained_first_move_is_the_lqr(setup):
     assert_allclose(z[0], -(m.K @ e0)[0], rtol=1e-6)
 
 
-def test_solver_failure_falls_back_to_the_clipped_lqr_and_is_counted(setup):
-    m = _mpc(setup, torque_rate_max=40.0, settings={"max_iter": 1})
+@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
+def test_solver_failure_falls_back_to_the_clipped_lqr_and_is_counted(setup, qp_solver):
+    m = _mpc(setup, torque_rate_max=40.0, settings={"max_iter": 1}, qp_solver=qp_solver)
     x = np.zeros(m.plant.nstates)
     torque = m.step(x, 0.5)
     assert m.fallback_samples == 1
@@ -75,6 +79,8 @@ def test_linear_law_is_the_lqr_and_its_full_order_verdict(setup):
     # a hard bound infeasible at the start: the first QP would have no solution
     ({"initial_torque": 1.5}, r"initial_torque = 1.5: expected a torque within the hard bound \|τ\| <= torque_max = 1 N m"),
     ({"initial_torque": float("nan")}, r"initial_torque = nan: expected a torque within the hard bound"),
+    ({"qp_solver": "cvxopt"}, r"qp_solver = 'cvxopt': expected 'piqp' or 'osqp'"),
+    ({"settings": {"polishing": True}}, r"settings: 'polishing' is not a PIQP setting"),
 ])
 def test_refused(setup, kw, match):
     with pytest.raises(RequestError, match=match):
@@ -110,10 +116,12 @@ def _sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate_step, dmax, rho
     return P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u
 
 
-def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup):
+@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
+def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup, qp_solver):
     # Independent formulation: the same optimal-control problem written from its definition with the states as
     # unknowns (no condensing, no Φ/Γ), the terminal weight from scipy's DARE (not flexctrl.design.lqr), solved by
-    # PIQP's interior-point method (not OSQP's ADMM).  A strictly convex QP has one minimiser: both must give it.
+    # PIQP's sparse interior point (the MPC's: OSQP's ADMM or PIQP's dense one, on the condensed QP).  A strictly
+    # convex QP has one minimiser: both must give it.
     import scipy.linalg as la
 
     piqp = pytest.importorskip("piqp")
@@ -122,7 +130,7 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     _, spec, fe, modes = setup
     torque_max, rate, dmax, rho = 1.0, 200.0, 5e-3, 100.0
     m = _mpc(setup, torque_max=torque_max, torque_rate_max=rate, tip_deflection_max=dmax, slack_weight=rho,
-             settings={"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100000, "polishing": True})
+             qp_solver=qp_solver)
     P = m.plant
     e0 = np.zeros(P.nstates)
     e0[P.state_labels.index("rigid_angle")] = -0.02  # rad from the target
@@ -160,9 +168,10 @@ def test_initial_torque_is_where_the_rate_bound_starts(setup):
     assert_allclose(torque, -0.3 + 40.0 * 1e-3, rtol=0, atol=1e-6)
 
 
-def test_reset_replays_a_run_exactly(setup):
+@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
+def test_reset_replays_a_run_exactly(setup, qp_solver):
     # exact replay: after reset() the same readings give the same torques bit for bit (no solver state carried over)
-    m = _mpc(setup, torque_rate_max=40.0, settings={})
+    m = _mpc(setup, torque_rate_max=40.0, settings={}, qp_solver=qp_solver)
     A, B = np.asarray(m.plant.A), np.asarray(m.plant.B)[:, 0]
 
     def run():
@@ -177,9 +186,10 @@ def test_reset_replays_a_run_exactly(setup):
     assert_allclose(run(), first, rtol=0, atol=0)
 
 
-def test_a_non_finite_reading_holds_the_last_torque_and_is_counted(setup):
+@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
+def test_a_non_finite_reading_holds_the_last_torque_and_is_counted(setup, qp_solver):
     # no QP can be built from a NaN state: the drive must not be sent NaN; the sample is counted, the loop goes on
-    m = _mpc(setup, torque_rate_max=40.0, settings={})
+    m = _mpc(setup, torque_rate_max=40.0, settings={}, qp_solver=qp_solver)
     x = np.zeros(m.plant.nstates)
     first = m.step(x, 0.5)
     x[1] = np.nan
