@@ -4,13 +4,14 @@ Problem (issue 22): the bundled arm ``models/bazezew_pinpin.toml`` on 32
 elements with 0.1 % modal damping, the bundled LQR weights, prediction model
 rigid + 6 modes, horizon N = 50 at 1 kHz, |τ| ≤ 1 N m, |τ̇| ≤ 50 N m/s
 (optionally a soft tip-deflection bound), full state.  The problem sequence is
-one closed-loop 0.5 rad move: :class:`flexctrl.mpc.MPCController` (OSQP,
-condensed) drives the full 32-element modal plant, sampled exactly, and the
+one closed-loop 0.5 rad move: :class:`flexctrl.mpc.MPCController` (as shipped)
+drives the full 32-element modal plant, sampled exactly, and the
 ``(e_0, u_prev)`` of every sample is recorded.  Every variant then solves the
 same sequence, each warm-starting from its own previous solution where the
 solver can:
 
-- ``flexctrl``: :meth:`MPCController.solve` as shipped (OSQP, condensed);
+- ``flexctrl``: :meth:`MPCController.solve` as shipped (PIQP's dense solver on the condensed QP);
+- ``flexctrl-osqp``: the same with ``qp_solver="osqp"`` (OSQP on the condensed QP, shifted warm start);
 - ``osqp-sparse``: OSQP on the sparse form (states as unknowns, dynamics as equality rows);
 - ``piqp-dense`` / ``piqp-sparse``: PIQP (interior point: no warm start);
 - ``proxsuite-dense`` / ``proxsuite-sparse``: ProxSuite's ProxQP, warm-started with the shifted solution
@@ -31,7 +32,7 @@ augmented with the last torque so the rate bound is a trajectory
 constraint, the same stage, terminal (DARE) cost and bounds — at a few
 samples of the sequence, paired with ``flexctrl`` at the same samples.
 
-Run:  taskset -c 0 python bench/bench_mpc.py [--samples 3000] [--rounds 2] [--ocp-samples 5]
+Run:  taskset -c 0 python bench/bench_mpc.py [--samples 3000] [--rounds 2] [--ocp-samples 5] [--tip 0.02]
 """
 
 from __future__ import annotations
@@ -309,9 +310,10 @@ def build(args):
     modes = fc.modal_analysis(fe, method="dense")
     kw = dict(sample_time=1e-3, horizon=args.horizon, weights=spec.weights, torque_max=1.0,
               torque_rate_max=args.rate, tip_deflection_max=args.tip, modes=modes)
-    m = mpc_controller(fe, 6, **kw, settings=args.osqp)
+    m = mpc_controller(fe, 6, **kw)
     Q, R = lqr_weights(fe, 6, modes=modes, **spec.weights)
-    return fe, modes, m, Q, R, kw
+    m_osqp = mpc_controller(fe, 6, **kw, qp_solver="osqp", settings=args.osqp)
+    return fe, modes, m, m_osqp, Q, R, kw
 
 
 def record_sequence(fe, modes, m, samples, target=0.5):
@@ -427,26 +429,28 @@ def main(argv=None):
     ap.add_argument("--tip", type=float, default=None, help="soft tip-deflection bound [m] (default: none)")
     ap.add_argument("--ocp-samples", type=int, default=5, help="samples solved by python-control (0: skip)")
     ap.add_argument("--alt-osqp", type=json.loads, default=None,
-                    help='add the shipped MPC with these OSQP settings as "flexctrl-alt", JSON')
+                    help='add the shipped MPC on OSQP with these settings as "flexctrl-osqp-alt", JSON')
     ap.add_argument("--proxsuite-sparse", action="store_true", help="add ProxSuite sparse (slow: use --samples 300)")
     ap.add_argument("--only", default=None, help="comma-separated variant names")
-    ap.add_argument("--osqp", type=json.loads, default={}, help="OSQP settings of the flexctrl MPC, JSON")
+    ap.add_argument("--osqp", type=json.loads, default={}, help='OSQP settings of "flexctrl-osqp", JSON')
     args = ap.parse_args(argv)
     print(machine_info())
-    fe, modes, m, Q, R, kw = build(args)
+    fe, modes, m, m_osqp, Q, R, kw = build(args)
     seq, torques, x_end = record_sequence(fe, modes, m, args.samples)
     print(f"problem    rigid + 6 modes, N = {args.horizon}, 1 kHz, |u| <= 1 N m, |du/dt| <= {args.rate} N m/s, "
           f"tip bound {args.tip} m; {len(seq)} samples of a 0.5 rad move on 32 elements, 0.1 % damping: "
           f"final hub angle {x_end[0]:.4f} rad, max |u| {np.max(np.abs(torques)):.3f} N m, "
           f"max |du|/dt {np.max(np.abs(np.diff(np.r_[0, torques]))) / 1e-3:.1f} N m/s")
     c, s = Condensed(m), Sparse(m, Q, R)
-    variants = [FlexctrlStep(m), OSQPSparse(s, osqp_settings()), PIQPDense(c), PIQPSparse(s), ProxDense(c)]
+    variants = [FlexctrlStep(m), FlexctrlStep(m_osqp, "flexctrl-osqp"), OSQPSparse(s, osqp_settings()),
+                PIQPDense(c), PIQPSparse(s), ProxDense(c)]
     if args.alt_osqp is not None:  # the shipped MPC with other OSQP settings, paired with the default
-        variants.append(FlexctrlStep(mpc_controller(fe, 6, **kw, settings=args.alt_osqp), "flexctrl-alt"))
+        variants.append(FlexctrlStep(mpc_controller(fe, 6, **kw, qp_solver="osqp", settings=args.alt_osqp),
+                                     "flexctrl-osqp-alt"))
     if args.proxsuite_sparse:  # ~100 ms a sample (58 inner / 13 outer iterations): opt in, on a short sequence
         variants.append(ProxSparse(s))
     if args.only:
-        keep = {"flexctrl", "flexctrl-alt", *args.only.split(",")}
+        keep = {"flexctrl", "flexctrl-osqp-alt", *args.only.split(",")}
         variants = [v for v in variants if v.name in keep]
     u_ref = tight_reference(s, seq)
     wall, cpu, u0 = paired_run(variants, seq, args.rounds)
