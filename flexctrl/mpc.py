@@ -158,7 +158,7 @@ class MPCController:
                 "l": lo, "u": hi}
 
     def solve(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray | None, str]:
-        """Solve the QP at ``e0`` (warm-started); the torques and slacks ``z``, or None, and the solver status."""
+        """Solve the QP at ``e0`` (OSQP: warm-started); the torques and slacks ``z``, or None, and the solver status."""
         lo, hi = self.bounds(e0, u_prev)
         q = np.concatenate([self._F @ e0, self._q_slack])
         if self.qp_solver == "piqp":  # interior point: nothing to warm-start
@@ -277,8 +277,9 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
         Settings of the QP solver (e.g. ``max_iter``, ``eps_abs``).
     qp_solver : {"piqp", "osqp"}
         PIQP's dense interior point (default) or OSQP's ADMM, warm-started, on the condensed QP.  Chosen by
-        ``bench/bench_mpc.py`` (docs/export-notes.md): with the soft tip bound OSQP fails on about half the
-        samples of a 0.5 rad move (each then a counted fallback); PIQP on none.
+        ``bench/bench_mpc.py`` (docs/export-notes.md): with the soft tip bound active OSQP fails on 21–57 % of
+        the samples of a 0.5 rad move (each then a counted fallback), PIQP on under 0.5 %; without it OSQP is
+        2–3× faster in median and both take well under 1 ms.
     initial_torque : float
         Torque applied before the first sample [N m] (the rate bound counts from it), ``|τ| ≤ torque_max``:
         the hard torque bound must hold where the controller starts.  Default 0, at rest.
@@ -302,7 +303,7 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     if isinstance(initial_torque, bool) or not isinstance(initial_torque, (int, float, np.integer, np.floating)) \
             or not abs(initial_torque) <= torque_max:
         raise RequestError(f"initial_torque = {initial_torque!r}: expected a torque within the hard bound "
-                           f"|τ| <= torque_max = {torque_max:g} N m (the first QP would be infeasible)")
+                           f"|τ| <= torque_max = {torque_max:g} N m (the torque applied before the first sample)")
     outputs = list(dict.fromkeys(["hub_angle", "tip_position", "tip_deflection", *sensors]))
     P = plant(fe, n_modes, outputs, modes=modes, dt=sample_time)
     if observer is not None and (list(observer.plant.state_labels) != list(P.state_labels)
