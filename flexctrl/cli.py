@@ -338,6 +338,9 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
             raise ModelFileError(f"{arm.source}: --spec {args.spec!r}: expected one of "
                                  f"{', '.join(arm.controls) or '(no [control.NAME] tables)'}")
         spec = arm.controls[args.spec]
+    elif args.design == "mpc" and not any(c.design == "mpc" for c in arm.controls.values()):
+        # no [control.*] MPC table: the model's LQG gives the move, the sensors, the Kalman filter, the meshes
+        spec = dataclasses.replace(arm.control("lqg"), name="mpc")
     else:
         spec = arm.control(args.design)
     changes = {"design": args.design}
@@ -347,11 +350,12 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
             changes[key] = value
     if args.sensors:
         changes["sensors"] = tuple(args.sensors)
-    if args.design == "lqr" and spec.design == "lqg":
-        # an LQG table's observer and filter options mean nothing to state feedback
+    if args.design in ("lqr", "mpc") and spec.design == "lqg":
+        # an LQG table's filter options mean nothing to state feedback or to the MPC's prediction model
         changes |= {"roll_off": None, "truncation_noise": None, "residual_modes": 0}
-    # the spillover options exist on `control` only (other commands reuse this function)
-    for key in ("process_noise", "truncation_noise", "residual_modes", "verify_damping", "anti_windup"):
+    # the spillover and MPC options exist on `control` only (other commands reuse this function)
+    for key in ("process_noise", "truncation_noise", "residual_modes", "verify_damping", "anti_windup", "horizon",
+                "torque_rate_max", "tip_deflection_max"):
         if getattr(args, key, None) is not None:
             changes[key] = getattr(args, key)
     order = getattr(args, "roll_off_order", None)
@@ -373,7 +377,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     if args.elements is not None:  # the command line's mesh wins over the spec's verify_elements
         spec = dataclasses.replace(spec, verify_elements=None)
     where = f"[control.{spec.name}] "
-    if spec.design == "lqg":
+    if spec.design in ("lqg", "mpc"):
         from .design import sensor_names
 
         try:
@@ -903,8 +907,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "control", cmd_control,
                  "design LQR/LQG, verify it on the full FE model, compare with open loop")
     _add_model(p)
-    p.add_argument("--design", required=True, choices=["lqr", "lqg"])
+    p.add_argument("--design", required=True, choices=["lqr", "lqg", "mpc"])
     _add_control_options(p)
+    p.add_argument("--horizon", type=_positive_int, help="MPC: prediction horizon [samples] (default 50)")
+    p.add_argument("--torque-rate-max", type=_positive_float, help="MPC: hard torque-rate bound [N m/s]")
+    p.add_argument("--tip-deflection-max", type=_positive_float, help="MPC: soft tip-deflection bound [m]")
     p.add_argument("--study", action="store_true",
                    help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
     p.add_argument("--certify", action="store_true",

@@ -694,6 +694,11 @@ class Design:
         ``None`` for state feedback.
     sensors : tuple of str
         Measured outputs (LQG) or the plant states (LQR).
+    law : control.StateSpace or None
+        For a controller that is not one linear system (an MPC, a
+        :class:`flexctrl.closed_loop.SampledController`), its linear law where no
+        bound is active: what the full-order verdict, ζ* and the margins judge.
+        None: the controller is that law (:attr:`linear_law`).
     """
 
     spec: ControlSpec
@@ -702,6 +707,12 @@ class Design:
     regulator: Regulator
     observer: Observer | None
     sensors: tuple[str, ...]
+    law: control.StateSpace | None = None
+
+    @property
+    def linear_law(self) -> control.StateSpace:
+        """The discrete linear controller the verdict, ζ* and the margins are computed on."""
+        return self.controller if self.law is None else self.law
 
     def estimates(self, controller_states: np.ndarray) -> np.ndarray:
         """The observer's estimate of the design plant's states from the controller's states.
@@ -718,7 +729,7 @@ class Design:
         """
         if self.observer is None:
             raise RequestError(f"{self.spec.name}: state feedback has no observer, so no estimates")
-        labels = list(self.controller.state_labels)
+        labels = list(self.linear_law.state_labels)
         return controller_states[[labels.index(estimate_name(s)) for s in self.plant.state_labels]]
 
 

@@ -267,7 +267,7 @@ def loop_analysis(design: Design, omega: np.ndarray | None = None) -> LoopAnalys
     LoopAnalysis
     """
     P = design.plant
-    K = design.controller
+    K = design.linear_law
     names = [n for n in K.input_labels if n != "target"]
     rows, feed = [], []
     for n in names:

@@ -296,8 +296,9 @@ class ControlSpec:
     ----------
     name : str
         The ``NAME`` of ``[control.NAME]``.
-    design : {"lqr", "lqg"}
-        State feedback of the kept modes (measured exactly), or LQG from sensors.
+    design : {"lqr", "lqg", "mpc"}
+        State feedback of the kept modes (measured exactly), LQG from sensors, or linear MPC on the
+        reduced plant with the LQG's Kalman filter for its state (:mod:`flexctrl.mpc`).
     n_modes : int or None
         Flexible modes of the design plant (default: up to 8).
     sample_time : float
@@ -345,6 +346,16 @@ class ControlSpec:
     anti_windup : float or None
         Back-calculation tracking rate [1/s] on the integral action (``integral``), ``0 < rate · sample_time
         <= 1`` (:mod:`flexctrl.control_law`); None: no anti-windup.
+    horizon : int
+        MPC: prediction horizon [samples], 1 … 2000.
+    torque_rate_max : float or None
+        MPC: hard torque-rate bound [N m/s].
+    tip_deflection_max : float or None
+        MPC: soft bound on the tip deflection [m] (a slack at ``slack_weight``).
+    slack_weight : float
+        MPC: exact-penalty weight of the deflection slack [1/m].
+    qp_solver : {"piqp", "osqp"}
+        MPC: the QP solver (PIQP by measurement, ``bench/bench_mpc.py``).
     robust : mapping of str to (float, float)
         The uncertainty the design must hold over: ``{KEY: (LO, HI)}`` with ``arm.*`` keys of ``sweep
         --vary`` (``arm.tip_mass``, ``arm.youngs_modulus``, …), SI units; what ``control --certify``
@@ -375,12 +386,18 @@ class ControlSpec:
     verify_damping: float | None = None
     anti_windup: float | None = None
     robust: Mapping[str, tuple[float, float]] = field(default_factory=lambda: MappingProxyType({}))
+    horizon: int = 50
+    torque_rate_max: float | None = None
+    tip_deflection_max: float | None = None
+    slack_weight: float = 1e4
+    qp_solver: str = "piqp"
 
     def __post_init__(self) -> None:
         _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
         where = f"[control.{self.name}] "
-        if self.design not in ("lqr", "lqg"):
-            raise ModelFileError(f"{where}design = {_show(self.design)}: expected 'lqr' or 'lqg'")
+        if self.design not in ("lqr", "lqg", "mpc"):
+            raise ModelFileError(f"{where}design = {_show(self.design)}: expected 'lqr', 'lqg' or 'mpc'")
+        self._check_mpc_options(where)
         if self.n_modes is not None:
             object.__setattr__(self, "n_modes", _integer(where, "n_modes", self.n_modes, minimum=1))
         for key in ("sample_time", "t_end", "dt", "torque_max", "process_noise"):
@@ -409,6 +426,17 @@ class ControlSpec:
         object.__setattr__(self, "weights", MappingProxyType(dict(self.weights)))
         object.__setattr__(self, "sensors", tuple(self.sensors))
         self._check_spillover_options(where)
+
+    def _check_mpc_options(self, where: str) -> None:
+        """``horizon``, ``torque_rate_max``, ``tip_deflection_max``, ``slack_weight``, ``qp_solver``."""
+        object.__setattr__(self, "horizon", _whole(f"{where}horizon", self.horizon, 1, 2000,
+                                                   what="a whole number of samples from 1 to 2000"))
+        for key in ("torque_rate_max", "tip_deflection_max"):
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, _number(where, key, getattr(self, key)))
+        object.__setattr__(self, "slack_weight", _number(where, "slack_weight", self.slack_weight))
+        if self.qp_solver not in ("piqp", "osqp"):
+            raise ModelFileError(f"{where}qp_solver = {_show(self.qp_solver)}: expected 'piqp' or 'osqp'")
 
     def _check_spillover_options(self, where: str) -> None:
         """``roll_off``, ``truncation_noise``, ``residual_modes`` (LQG only) and ``verify_elements``."""
@@ -662,6 +690,7 @@ _CONTROL_KEYS = {
     "design", "n_modes", "sample_time", "target", "t_end", "dt", "torque_max", "sensors", "weights",
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
     "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup", "robust",
+    "horizon", "torque_rate_max", "tip_deflection_max", "slack_weight", "qp_solver",
 }
 
 
@@ -874,7 +903,7 @@ def _control(path: Path, name: str, table: Any) -> ControlSpec:
                              "{ tip_position = ... }")
     if "weights" in kwargs:
         kwargs["weights"] = {"torque": 1.0, **kwargs["weights"]}
-    for key in ("design",):
+    for key in ("design", "qp_solver"):
         if key in kwargs and not isinstance(kwargs[key], str):
             raise ModelFileError(f"{where}{key} = {_show(kwargs[key])}: expected a string")
     for s in kwargs.get("sensors", ()):

@@ -41,10 +41,11 @@ import scipy.linalg as la
 import scipy.sparse as sp
 
 from ._validate import expect_type, positive_number, whole_number
-from .design import Observer, lqr, lqr_weights
+from .design import Design, Observer, kalman, lqr, lqr_weights, sensor_names
 from .errors import RequestError
 from .fe import FEModel
-from .modal import ModalResult
+from .modal import ModalResult, modal_analysis
+from .model import ControlSpec
 from .plant import plant
 
 __all__ = ["MPCController", "mpc_controller"]
@@ -65,7 +66,7 @@ class MPCController:
 
     def __init__(self, P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
                  observer, settings, initial_torque=0.0, qp_solver="piqp"):
-        self.plant, self.K, self.S = P, reg.K, reg.S
+        self.plant, self.K, self.S, self.regulator = P, reg.K, reg.S, reg
         self.horizon, self.torque_max, self.torque_rate_max = horizon, torque_max, torque_rate_max
         self.tip_deflection_max, self.slack_weight, self.observer = tip_deflection_max, slack_weight, observer
         self.initial_torque = initial_torque
@@ -119,6 +120,24 @@ class MPCController:
                 setattr(self._solver.settings, key, value)
             self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G.toarray(), lo, hi)
         self.reset()
+
+    @property
+    def dt(self) -> float:
+        """Sample time [s] (:class:`flexctrl.closed_loop.SampledController`)."""
+        return float(self.plant.dt)
+
+    @property
+    def input_labels(self) -> list[str]:
+        """What :meth:`step` reads: the observer's sensors, or the plant's states without one; then ``target``."""
+        read = self.observer.sensors if self.observer is not None else self.plant.state_labels
+        return [*read, "target"]
+
+    def solve_time_summary(self) -> dict:
+        """``median``, ``p99``, ``max`` of the QP solve times of the last run [ms] (``None`` before any)."""
+        t = 1e3 * np.asarray(self.solve_times, dtype=float)
+        if not t.size:
+            return {"median": None, "p99": None, "max": None}
+        return {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(t.max())}
 
     def reset(self) -> None:
         """Back to the start: zero estimate, last torque ``initial_torque``, empty timing record."""
@@ -313,3 +332,35 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     reg = lqr(P, Q, R)
     return MPCController(P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
                          observer, dict(settings or {}), float(initial_torque), qp_solver)
+
+
+def mpc_design(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None) -> Design:
+    """The MPC a ``design = "mpc"`` spec asks for, with the spec's Kalman filter for its state.
+
+    The prediction model is rigid + ``spec.n_modes`` (default up to 8) at the spec's sample time; the
+    weights are the spec's LQR weights (the MPC's unconstrained law is that LQR), the bounds its
+    ``torque_max``, ``torque_rate_max`` and the soft ``tip_deflection_max``; the observer is the Kalman
+    filter from ``spec.sensors`` with its process and sensor noise.
+
+    Returns
+    -------
+    Design
+        ``controller`` the :class:`MPCController` (a :class:`flexctrl.closed_loop.SampledController`),
+        ``law`` its unconstrained linear law (what the full-order verdict and ζ* judge).
+    """
+    expect_type("mpc_design(spec)", spec, ControlSpec)
+    if modes is None or not modes.complete:
+        modes = modal_analysis(fe, method="dense")
+    n_modes = spec.n_modes if spec.n_modes is not None else min(8, fe.n_dof - 1)
+    sensors = sensor_names(spec.sensors[0] if len(spec.sensors) == 1 else spec.sensors)
+    outputs = list(dict.fromkeys(["hub_angle", "tip_position", "tip_deflection", *sensors]))
+    P = plant(fe, n_modes, outputs, modes=modes, dt=spec.sample_time)
+    noise = np.broadcast_to(np.asarray(spec.sensor_noise, dtype=float), (len(sensors),))
+    observer = kalman(P, list(sensors), spec.process_noise, noise)
+    controller = mpc_controller(fe, n_modes, sample_time=spec.sample_time, horizon=spec.horizon,
+                                weights=spec.weights, torque_max=spec.torque_max,
+                                torque_rate_max=spec.torque_rate_max, tip_deflection_max=spec.tip_deflection_max,
+                                slack_weight=spec.slack_weight, observer=observer, sensors=sensors, modes=modes,
+                                qp_solver=spec.qp_solver)
+    return Design(spec, controller, controller.plant, controller.regulator, observer, tuple(sensors),
+                  law=controller.linear_law())

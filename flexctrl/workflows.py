@@ -34,6 +34,7 @@ from .limits import check_move_time, check_steps
 from .metrics import RESIDUAL_KEYS, bounded, json_number, move_metrics, residual_after
 from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
+from .mpc import mpc_design
 from .nonlinear import linearity_verdict, simulate_nonlinear
 from .plant import plant
 from .planner import Plan, bangbang_plan, input_shaped_plan, plan_move
@@ -172,7 +173,7 @@ class MoveComparison:
             "elements": self.elements,
             "design": spec.design,
             "n_modes": self.design.plant.nstates // 2 - 1,
-            "sensors": list(self.design.sensors) if spec.design == "lqg" else [],
+            "sensors": list(self.design.sensors) if spec.design in ("lqg", "mpc") else [],
             "sample_time_s": spec.sample_time,
             "target_rad": spec.target,
             "bangbang_time_s": self.bangbang_time,
@@ -185,6 +186,10 @@ class MoveComparison:
             out |= {"gain_margin": json_number(margins.gain_margin),
                     "phase_margin_deg": json_number(margins.phase_margin),
                     "peak_sensitivity": margins.peak_sensitivity}
+        if spec.design == "mpc":
+            mpc = self.design.controller
+            out["mpc"] = {"solve_time_ms": mpc.solve_time_summary(), "qp_solver": mpc.qp_solver,
+                          "horizon": mpc.horizon, "fallback_samples": mpc.fallback_samples}
         if self.linearity is not None:
             out["linearity"] = dict(self.linearity["closed_loop"])
             out["open_loop_linearity"] = dict(self.linearity["open_loop"])
@@ -285,7 +290,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         fe, modes = verification_model(fe.arm, spec), None
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
-    design = design_controller(fe, spec, modes)
+    design = mpc_design(fe, spec, modes) if spec.design == "mpc" else design_controller(fe, spec, modes)
     # judged on the arm the user declares; the damping margin stays the model file's arm's
     judged, judged_modes = _declared_model(fe, modes, spec)
     anti_windup = _anti_windup(design)
@@ -296,8 +301,9 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         "open_loop": move_metrics(open_.t, open_.y, open_.u, spec.target, fe.arm.length, _residual_window(spec)),
         "closed_loop": closed_metrics,
     }
-    verdict = closed_loop_verdict(judged, design.controller, modes=judged_modes, delay=spec.delay)
-    zeta = damping_margin(fe, design.controller, modes=modes, delay=spec.delay, rtol=zeta_rtol,
+    # a controller that is not linear (MPC) is judged by its law where no bound is active
+    verdict = closed_loop_verdict(judged, design.linear_law, modes=judged_modes, delay=spec.delay)
+    zeta = damping_margin(fe, design.linear_law, modes=modes, delay=spec.delay, rtol=zeta_rtol,
                           verdict=verdict if judged is fe else None)
     return MoveComparison(design, closed, open_, T, metrics, _estimates(design, closed), verdict, zeta,
                           fe.n_elements, linearity, judged.arm.damping.modal_ratio[0] if judged is not fe else None)
@@ -332,7 +338,7 @@ def _open_loop_move(fe: FEModel, modes: ModalResult, design: Design, spec: Contr
 def _estimates(design: Design, closed: ClosedLoopResult) -> Mapping[str, np.ndarray]:
     """The LQG observer's hub-angle and tip-position estimates, held between samples (none for state feedback)."""
     estimates = {}
-    if design.observer is not None:
+    if design.observer is not None and design.law is None:  # a stepped controller's states are its own
         P = design.plant
         xhat = design.estimates(closed.controller_states)
         n_sub = round(closed.sample_time / closed.dt)

@@ -70,3 +70,26 @@ def test_verify_damping_out_of_range_is_refused(capsys, zeta):
     code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--verify-damping", zeta])
     err = capsys.readouterr().err
     assert code == 2 and "--verify-damping" in err and err.count("\n") == 1
+
+
+def test_mpc_in_closed_loop_on_the_full_model_keeps_its_bounds_and_is_judged_by_its_linear_law(capsys):
+    # issue 22: control --design mpc. The MPC (PIQP, horizon 50, the LQG's Kalman filter from the encoder) runs
+    # the 0.5 rad move on the full FE model of the declared arm; the drive's bounds hold at every sample (hard:
+    # |tau| <= 1 N m, |dtau/dt| <= 200 N m/s, the rate counted from rest), and the verdict and zeta* are those
+    # of its unconstrained law, computed here again from MPCController.linear_law() (an independent call)
+    arm = fc.load_arm(fc.bundled_model())
+    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=16,
+                               t_end=3.5, torque_rate_max=200.0, tip_deflection_max=0.05)
+    fe = fc.verification_model(arm, spec)
+    move = fc.compare_move(fe, spec)
+    u = move.closed_loop.u[:-1:round(spec.sample_time / spec.dt)]  # the torque held over each sample
+    assert np.abs(u).max() <= 1.0 + 1e-9
+    assert np.abs(np.diff(np.concatenate([[0.0], u]))).max() <= 200.0 * spec.sample_time * (1 + 1e-6)
+    declared = fc.assemble(dataclasses.replace(fe.arm, damping=fc.Damping(modal_ratio=(1e-3,))))
+    law = move.design.controller.linear_law()
+    verdict = fc.closed_loop_verdict(declared, law, modes=fc.modal_analysis(declared, method="dense"))
+    assert move.stability == verdict.stability != "unstable"
+    summary = move.summary()
+    assert summary["mpc"]["qp_solver"] == "piqp" and summary["mpc"]["horizon"] == 50
+    assert summary["mpc"]["fallback_samples"] == 0 and summary["mpc"]["solve_time_ms"]["median"] > 0
+    assert abs(summary["closed_loop"]["final_hub_angle_rad"] - 0.5) < 1e-3
