@@ -143,7 +143,7 @@ def test_controllers_must_be_discrete_and_read_known_signals(paper):
 
 def test_control_spec_validation(write_model):
     path = write_model(replace={'design = "lqg"': 'design = "hinf"'})
-    with pytest.raises(fc.ModelFileError, match=r"\[control\.lqg\] design = 'hinf': expected 'lqr' or 'lqg'"):
+    with pytest.raises(fc.ModelFileError, match=r"\[control\.lqg\] design = 'hinf': expected 'lqr', 'lqg' or 'mpc'"):
         fc.load_arm(path)
     path = write_model(replace={"weights = { tip_position = 100.0, modal_energy = 10.0, torque = 1.0 }  #":
                                 "weights = { tip_position = 100.0, colour = 1.0 }  #"})
