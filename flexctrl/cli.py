@@ -397,7 +397,11 @@ def cmd_control(args: argparse.Namespace) -> int:
     from .workflows import compare_move
     from .loop import loop_analysis
 
-    ranges = _robust_ranges(args, spec) if args.certify else None
+    ranges = None
+    if args.certify:
+        from .certify import check_ranges
+
+        ranges = check_ranges(arm, _robust_ranges(args, spec))  # refused before the design is made
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     summary = comparison.summary(margins)

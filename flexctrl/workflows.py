@@ -652,6 +652,12 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     """
     from .export import check_c_name, export_c  # the C writer only when something is exported
 
+    if spec.design == "mpc":
+        # a QP solved per sample is not a fixed-size linear recurrence: it needs the solver on the target too
+        raise RequestError(f"[control.{spec.name}] design = 'mpc': not exported: the MPC solves a QP with PIQP "
+                           "each sample, and PIQP generates no code (OSQP does, qp_solver = 'osqp', but fails on "
+                           "21-57 % of the samples with the soft tip bound); export its linear law as an LQG "
+                           "or LQR spec")
     check_c_name(spec.name, what=f"[control.{spec.name}]")
     fe = verification_model(arm, spec)
     modes = modal_analysis(fe, method="dense")

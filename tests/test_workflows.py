@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -93,3 +94,26 @@ def test_mpc_in_closed_loop_on_the_full_model_keeps_its_bounds_and_is_judged_by_
     assert summary["mpc"]["qp_solver"] == "piqp" and summary["mpc"]["horizon"] == 50
     assert summary["mpc"]["fallback_samples"] == 0 and summary["mpc"]["solve_time_ms"]["median"] > 0
     assert abs(summary["closed_loop"]["final_hub_angle_rad"] - 0.5) < 1e-3
+
+
+@pytest.mark.parametrize("robust, message", [
+    ("arm.tip_mass=1.2:0", r"--robust 'arm.tip_mass=1.2:0': LO = 1.2 > HI = 0: expected LO <= HI"),
+    ("arm.tip_mass=x:1", r"--robust 'arm.tip_mass=x:1': expected KEY=LO:HI with finite numbers"),
+    ("arm.bogus=0:1", r"ranges: unknown key 'arm.bogus'"),
+    ("arm.tip_mass=-1:1", r"arm.tip_mass"),
+])
+def test_certify_refuses_a_bad_box_before_it_designs(capsys, tmp_path, robust, message):
+    # issue 19, bad input: one line naming the key and value, exit 2, nothing written
+    code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--certify", "--robust", robust,
+                 "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and re.search(message, err), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_mpc_is_not_exported_and_says_why(capsys, tmp_path, write_model):
+    model = write_model(replace={'[control.lqr]\ndesign = "lqr"': '[control.lqr]\ndesign = "mpc"'})
+    code = main(["export", str(model), "--design", "lqr", "--out", str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert code == 2 and "not exported" in err and "PIQP generates no code" in err
+    assert not (tmp_path / "c").exists()
