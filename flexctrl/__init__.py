@@ -36,7 +36,7 @@ _EXPORTS = {
     "stability": ("Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"),
     "planner": ("Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses"),
     "closed_loop": ("ClosedLoopResult", "SampledPlant", "simulate_closed_loop"),
-    "metrics": ("MoveMetrics", "move_metrics"),
+    "metrics": ("MoveMetrics", "ReplayMetrics", "move_metrics"),
     "workflows": ("MoveComparison", "PlanRun", "compare_move", "default_spec", "payload_error", "plan_and_replay",
         "replay_moves", "replay_runs", "verification_model", "verify_move"),
     "certify": ("ArmCheck", "Certificate", "certify"),

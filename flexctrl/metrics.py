@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RESIDUAL_KEYS", "MoveMetrics", "bounded", "json_number", "move_metrics", "residual_after"]
+__all__ = ["RESIDUAL_KEYS", "MoveMetrics", "ReplayMetrics", "bounded", "json_number", "move_metrics", "residual_after"]
 
 #: The keys of a replay's residual (``None`` when there is no trustworthy number).
 RESIDUAL_KEYS = ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad")
@@ -160,3 +160,53 @@ def bounded(tip: np.ndarray, length: float) -> bool:
 def json_number(x: float) -> float | None:
     """A number for JSON: ``inf`` and NaN (no such quantity) as ``None``."""
     return float(x) if math.isfinite(x) else None
+
+
+@dataclass(frozen=True, eq=False)
+class ReplayMetrics(Mapping):
+    """How one replayed move ended (:func:`flexctrl.replay_moves`): its residual and, for a tracking loop, its verdict.
+
+    Also a read-only mapping of the fields that apply (``replay["plan"]["residual_tip_rms_m"]``), as the JSON
+    summaries are written: the residual keys and ``move_time_s`` always, the others where they are not None.
+
+    Attributes
+    ----------
+    residual_tip_rms_m, residual_tip_peak_m : float or None
+        The tip's error after the move ends [m] (``None``: no trustworthy number, the loop unstable or diverged).
+    final_hub_angle_rad : float or None
+        [rad].
+    move_time_s : float
+        When the move ends [s].
+    linearity : mapping or None
+        The linearity verdict of a nonlinear replay.
+    stability : str or None
+        A tracking loop's full-order verdict on the model it runs on.
+    unstable_modes : list of dict or None
+        Its worst eigenvalues outside the circle.
+    diverged : bool or None
+        Whether the tracking replay left every bound.
+    """
+
+    residual_tip_rms_m: float | None
+    residual_tip_peak_m: float | None
+    final_hub_angle_rad: float | None
+    move_time_s: float
+    linearity: Mapping | None = None
+    stability: str | None = None
+    unstable_modes: list | None = None
+    diverged: bool | None = None
+
+    def _present(self) -> list[str]:
+        always = (*RESIDUAL_KEYS, "move_time_s")
+        return [f.name for f in dataclasses.fields(self) if f.name in always or getattr(self, f.name) is not None]
+
+    def __getitem__(self, key: str):
+        if key not in self._present():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._present())
+
+    def __len__(self) -> int:
+        return len(self._present())

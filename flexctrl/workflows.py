@@ -31,7 +31,7 @@ from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .errors import RequestError
 from .fe import OUTPUTS, FEModel, assemble
 from .limits import check_move_time, check_steps
-from .metrics import RESIDUAL_KEYS, bounded, json_number, move_metrics, residual_after
+from .metrics import RESIDUAL_KEYS, ReplayMetrics, bounded, json_number, move_metrics, residual_after
 from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
 from .mpc import mpc_design
@@ -474,7 +474,7 @@ def replay_moves(
 
     Returns
     -------
-    dict
+    dict of str to ReplayMetrics
         ``{"plan", "plan_lqr", "plan_model_error", "bangbang", "zv", "zvd"}``, each with
         ``residual_tip_rms_m``, ``residual_tip_peak_m`` (after its move ends),
         ``final_hub_angle_rad``, ``move_time_s``.  ``plan_lqr`` also has the
@@ -490,13 +490,14 @@ def replay_moves(
     T = plan.final_time_s
     t_end = float(runs["plan"][0].t[-1])
     goal = fe.arm.length * angle
-    out = {name: {**residual_after(r.t, r.y, goal, end), "move_time_s": end, **_linearity(r)}
+    out = {name: ReplayMetrics(**residual_after(r.t, r.y, goal, end), move_time_s=end, linearity=_linearity(r))
            for name, (r, end) in runs.items()}
 
     target = perturbed if perturbed is not None else fe
     target_modes = modal_analysis(target, method="dense")
     r = _replay(target, plan.profile(), t_end, dt, target_modes, nonlinear)
-    out["plan_model_error"] = {**residual_after(r.t, r.y, goal, T), "move_time_s": T, **_linearity(r)}
+    out["plan_model_error"] = ReplayMetrics(**residual_after(r.t, r.y, goal, T), move_time_s=T,
+                                            linearity=_linearity(r))
 
     # tracking LQR on the nominal reduced plant; references on its sample grid
     n_sub = 10
@@ -524,22 +525,22 @@ def replay_moves(
     tracked = {"stability": verdict.stability, "unstable_modes": [dict(m) for m in verdict.unstable_modes],
                "diverged": False, "move_time_s": T}
     if verdict.stability == "unstable":
-        out["plan_lqr"] = {**dict.fromkeys(RESIDUAL_KEYS), **tracked}
+        out["plan_lqr"] = ReplayMetrics(**dict.fromkeys(RESIDUAL_KEYS), **tracked)
         return out
     cl = simulate_closed_loop(target, controller, n_s * sample_time, sample_time / n_sub, modes=target_modes,
                               feedforward=u_ff, reference=x_ref[order], nonlinear=nonlinear)
     residual = residual_after(cl.t, cl.y, goal, T)
     if not bounded(cl.y["tip_position"], fe.arm.length):
-        out["plan_lqr"] = {**dict.fromkeys(RESIDUAL_KEYS), **tracked, "diverged": True}
+        out["plan_lqr"] = ReplayMetrics(**dict.fromkeys(RESIDUAL_KEYS), **{**tracked, "diverged": True})
     else:
-        out["plan_lqr"] = {**residual, **tracked}
+        out["plan_lqr"] = ReplayMetrics(**residual, **tracked)
     return out
 
 
-def _linearity(run: SimulationResult) -> dict:
-    """``{"linearity": verdict}`` of a nonlinear replay, nothing for a linear one."""
+def _linearity(run: SimulationResult) -> dict | None:
+    """The linearity verdict of a nonlinear replay, None for a linear one."""
     verdict = getattr(run, "linearity", None)
-    return {} if verdict is None else {"linearity": dict(verdict)}
+    return None if verdict is None else dict(verdict)
 
 
 @dataclass(frozen=True, eq=False)
