@@ -37,7 +37,7 @@ def test_expect_type_message():
     (lambda fe, d: fc.full_order_poles(fe, d.regulator), r"^full_order_poles\(controller\): expected a StateSpace, "
                                                          r"got Regulator$"),
     (lambda fe, d: fc.simulate_closed_loop(fe, "lqr", 1.0, 1e-4),
-     r"^simulate_closed_loop\(controller\): expected a StateSpace, got str$"),
+     r"^simulate_closed_loop\(controller\): expected a StateSpace or a SampledController, got str$"),
     (lambda fe, d: fc.compare_move(fe, {"design": "lqr"}), r"^compare_move\(spec\): expected a ControlSpec, got dict$"),
     (lambda fe, d: fc.plan_move(fe.arm, 0.5, final_time=2.5), r"^plan_move\(fe\): expected an FEModel, got Arm$"),
     (lambda fe, d: fc.replay_runs(fe, None, 0.5), r"^replay_runs\(plan\): expected a Plan, got NoneType$"),
