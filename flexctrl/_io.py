@@ -9,6 +9,7 @@ Output: a failed run leaves no half-written result, and no NaN leaves as JSON.
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -209,14 +210,33 @@ def write_csv(path: str | Path, columns: dict) -> Path:
     ----------
     path : str or Path
     columns : dict of str to array_like, each shape (n,)
+        Numbers (written to 12 significant digits), or, in a column that is not all numbers, text
+        (``None`` as an empty cell).
 
     Returns
     -------
     Path
     """
-    data = np.column_stack([np.asarray(c, dtype=float) for c in columns.values()])
+    try:
+        data = np.column_stack([np.asarray(c, dtype=float) for c in columns.values()])
+    except (TypeError, ValueError):  # a column of words (a verdict): cell by cell
+        return atomic_write(path, lambda tmp: _write_cells(tmp, columns))
     header = ",".join(columns)
     return atomic_write(path, lambda tmp: np.savetxt(tmp, data, delimiter=",", header=header, comments="", fmt="%.12g"))
+
+
+def _write_cells(path: Path, columns: dict) -> None:
+    def cell(v) -> str:
+        if v is None:
+            return ""
+        if isinstance(v, (float, np.floating)) or (isinstance(v, (int, np.integer)) and not isinstance(v, bool)):
+            return f"{float(v):.12g}"
+        return str(v)
+
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        writer.writerows([cell(v) for v in row] for row in zip(*columns.values()))
 
 
 def strict_json(obj: Any) -> Any:

@@ -212,3 +212,17 @@ def test_a_link_swapped_in_after_the_check_does_not_lead_out(tmp_path, monkeypat
         read_confined_file(folder, "sub/t.csv", 100)
     assert not isinstance(info.value, RefusedFile) and "secret" not in str(info.value)
     assert len(resolved) == 2
+
+
+def test_write_csv_with_a_column_of_words(tmp_path):
+    # certificate.csv: numbers to 12 significant digits beside verdicts, None as an empty cell
+    import csv
+
+    from flexctrl._io import write_csv
+
+    path = write_csv(tmp_path / "c.csv", {"arm.tip_mass": [0.0, 0.1], "stability": ["stable", "unstable"],
+                                          "redesign_stability": [None, "stable"], "max_abs_z": [0.99, 1.0000413]})
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows == [["arm.tip_mass", "stability", "redesign_stability", "max_abs_z"],
+                    ["0", "stable", "", "0.99"], ["0.1", "unstable", "stable", "1.0000413"]]
