@@ -36,7 +36,7 @@ from .limits import (PLAN_TORQUE_MAX, check_elements, check_intervals, check_mov
                      rigid_move_time)
 from .fe import FEModel, assemble
 from .errors import RequestError
-from .model import Arm, ControlSpec, ModelFileError, bundled_model, load_arm
+from .model import Arm, ControlSpec, Damping, ModelFileError, bundled_model, load_arm
 from .modal import ModalResult, modal_analysis
 from .plant import PLANT_OUTPUTS, plant_matrices
 from .simulation import SimulationResult, simulate
@@ -593,7 +593,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
     _check_plan_request(fe, args, modes)
     from .workflows import plan_and_replay  # CasADi, python-control: after the checks
 
-    run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, **options)
+    judged = None  # the arm the replays are judged on, with the declared damping where the model has none
+    if args.verify_damping is not None and fe.arm.damping.is_undamped:
+        judged = assemble(dataclasses.replace(fe.arm, damping=Damping(modal_ratio=(args.verify_damping,))))
+    run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
     plan, replay, runs = run.plan, run.replay, run.runs
     files = []
     if args.out and plan.status == "optimal":
@@ -604,7 +607,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
             files.append(plot_plan_replays(fe, plan, args.angle, stage / "plan_comparison.png", runs))
             stage.publish()
         files = [stage.final(f) for f in files]
-    summary = {**plan.summary(), "replay": replay}
+    summary = {**plan.summary(), "replay": replay, "verify_damping": None if judged is None else args.verify_damping}
     summary["files"] = [str(f) for f in files]
     if args.json:
         print(json_dumps(summary))
@@ -930,6 +933,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "plan", cmd_plan, "CasADi rest-to-rest plan, replayed on the full FE model against baselines")
     _add_model(p)
     p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
+    p.add_argument("--verify-damping", type=_damping_ratio, metavar="ZETA",
+                   help="modal damping ratio of the arm the replays are judged on, where the model has no [damping]")
     p.add_argument("--torque-max", type=_positive_float, default=PLAN_TORQUE_MAX,
                    help=f"torque bound [N m] (default {PLAN_TORQUE_MAX:g})")
     _add_shared(p, "n_modes", n_modes="flexible modes in the plan (default: up to 8, or 4 with --min-time)")

@@ -575,7 +575,7 @@ NONLINEAR_REPLAY_DT = 1e-4
 
 
 def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResult | None = None,
-                    nonlinear: bool = False, **options) -> PlanRun:
+                    nonlinear: bool = False, judged: FEModel | None = None, **options) -> PlanRun:
     """Plan a rest-to-rest move (:func:`flexctrl.plan_move`), then replay it and the baselines on the full model.
 
     The replays (:func:`replay_runs`, :func:`replay_moves`) run only for an
@@ -593,6 +593,9 @@ def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResu
         Complete modal basis of ``fe``.
     nonlinear : bool
         Replay on the geometrically nonlinear arm.
+    judged : FEModel, optional
+        The arm the replays are judged on (the declared one, e.g. with modal damping), if not ``fe``; the
+        plan is made on ``fe``.
     **options
         The other keyword arguments of :func:`flexctrl.plan_move` (``final_time``, ``torque_max``, …).
 
@@ -606,6 +609,8 @@ def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResu
     if plan.status != "optimal":
         return PlanRun(plan, None, None)
     dt = NONLINEAR_REPLAY_DT if nonlinear else REPLAY_DT
+    if judged is not None and judged is not fe:
+        fe, modes = judged, modal_analysis(judged, method="dense")
     runs = replay_runs(fe, plan, angle, modes=modes, dt=dt, nonlinear=nonlinear)
     replay = replay_moves(fe, plan, angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes, modes=modes,
                           dt=dt, nonlinear=nonlinear)

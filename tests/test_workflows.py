@@ -117,3 +117,22 @@ def test_an_mpc_is_not_exported_and_says_why(capsys, tmp_path, write_model):
     err = capsys.readouterr().err
     assert code == 2 and "not exported" in err and "PIQP generates no code" in err
     assert not (tmp_path / "c").exists()
+
+
+def test_plan_replays_are_judged_on_the_declared_arm(capsys):
+    # issue 19 item 1 for plan: --verify-damping judges the replays on the damped arm; its bang-bang replay is
+    # the rigid bang-bang simulated here directly on that arm (Newmark, the replays' 1e-5 s step), its residual
+    # the RMS tip error after the move, computed by hand
+    code = main(["plan", str(fc.bundled_model()), "--angle", "0.5", "--time", "2.5", "--n-modes", "4",
+                 "--verify-damping", "1e-3", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0 and data["verify_damping"] == 1e-3
+    arm = fc.load_arm(fc.bundled_model())
+    damped = fc.assemble(dataclasses.replace(arm, damping=fc.Damping(modal_ratio=(1e-3,))))
+    bang = fc.bangbang_plan(damped, 0.5, final_time=2.5)
+    t_end = data["replay"]["zvd"]["move_time_s"] + 2.0
+    r = fc.simulate(damped, bang, t_end, 1e-5, outputs=["tip_position"])
+    after = r.t >= 2.5 - 1e-12
+    rms = np.sqrt(np.mean((r.y["tip_position"][after] - 1.5 * 0.5) ** 2))
+    assert_allclose(data["replay"]["bangbang"]["residual_tip_rms_m"], rms, rtol=1e-9)
+    assert data["replay"]["plan_lqr"]["stability"] == "stable"  # undamped it is marginal (test_stability)
