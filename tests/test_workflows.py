@@ -136,3 +136,12 @@ def test_plan_replays_are_judged_on_the_declared_arm(capsys):
     rms = np.sqrt(np.mean((r.y["tip_position"][after] - 1.5 * 0.5) ** 2))
     assert_allclose(data["replay"]["bangbang"]["residual_tip_rms_m"], rms, rtol=1e-9)
     assert data["replay"]["plan_lqr"]["stability"] == "stable"  # undamped it is marginal (test_stability)
+
+
+@pytest.mark.parametrize("model", sorted(p.name for p in fc.bundled_model().parent.glob("*.toml")))
+def test_every_bundled_lqg_holds_on_its_declared_arm(capsys, model):
+    # issue 19: `flexctrl control models/*.toml --design lqg` exits 0 for every bundled model (the verdict on
+    # the arm each declares; the undamped zeta* is still printed)
+    code = main(["control", str(fc.bundled_model().parent / model), "--design", "lqg", "--t-end", "2", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0 and data["stability"] != "unstable" and data["damping_margin"] is not None
