@@ -1,11 +1,20 @@
 """Robust LQG from the hub encoder for the paper's arm: the search, the candidates' certificates, the times.
 
-Run: ``PYTHONPATH=. python bench/bench_robust.py [--quick]``.  The box of issue 19: tip mass 0–1.2 kg,
+Run: ``PYTHONPATH=. python bench/bench_robust.py [--quick] [--gpk] [--monte-carlo [N]]``.
+
+Default: the paper's arm.  The box of issue 19: tip mass 0–1.2 kg,
 Young's modulus 1.8e11–2.2e11 Pa, declared modal damping 1e-3, the full 32-element arm, a 13 × 5 grid.
 For each candidate: stable fraction on the grid, worst arm and its undamped ζ*, the outward search's
 ``holds_to``, the largest residual vibration over the per-arm redesign, the smallest factor below the
 rigid bang-bang, the smallest gain and phase margins over the grid arms, peak torque, and ζ* on the
 undamped nominal 32- and 128-element arms.
+
+``--gpk``: the Gu–Petkov–Konstantinov arm (``models/gu_petkov_konstantinov.toml``) instead: its
+``[control.lqg]`` and ``[control.lqg_robust]`` and a python-control H∞ (mixsyn) peer on the same
+certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35 kg, E ±10 %).
+
+``--monte-carlo [N]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper arm's box,
+the full-order verdict of the paper model's ``[control.lqg_robust]`` on 32 elements with 0.1 % damping.
 """
 
 from __future__ import annotations
@@ -22,9 +31,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import flexctrl as fc  # noqa: E402
-from flexctrl.certify import certify  # noqa: E402
+from flexctrl.certify import certify, judged_arm  # noqa: E402
 from flexctrl.robust import robust_lqg, scheduled_controller  # noqa: E402
-from flexctrl.sweep import perturb  # noqa: E402
+from flexctrl.stability import closed_loop_verdict  # noqa: E402
+from flexctrl.sweep import monte_carlo_samples, parse_vary, perturb  # noqa: E402
 
 BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
 ZETA = 1e-3
@@ -49,13 +59,17 @@ def candidates(spec, search):
     }
 
 
-def hinf_controller(arm, spec):
+def hinf_controller(arm, spec, w1=0.3):
     """python-control mixed-sensitivity H-infinity (mixsyn, slycot) from the hub encoder, for comparison.
 
-    Continuous design on rigid + 6 modes with every pole shifted left by 0.05 1/s (mixsyn needs no poles on
-    the axis; the rigid double integrator has two), W1 = (s/2 + 0.3)/(s + 3e-4) on S, a 2nd-order rise
-    above 10 rad/s on KS, (s/20 + 1)/(s/2000 + 1)/2 on T (weights by hand, 27 tried: the only one of them
-    stable on 0, 0.6 and 1.2 kg); Tustin at the sample time; u = K (target - hub_angle).
+    Continuous design on rigid + 6 modes of ``arm`` (its own tip mass) on ``spec.verify_elements`` elements
+    with every pole shifted left by 0.05 1/s (mixsyn needs no poles on the axis; the rigid double integrator
+    has two), W1 = (s/2 + w1)/(s + 1e-3 w1) on S, a 2nd-order rise above 10 rad/s on KS,
+    (s/20 + 1)/(s/2000 + 1)/2 on T; Tustin at the sample time; u = K (target - hub_angle).  Weights by
+    hand: on the paper's arm w1 = 0.3 (27 sets tried, the only one stable on 0, 0.6 and 1.2 kg); on the
+    Gu–Petkov–Konstantinov arm w1 = 1 (16 sets tried, w1 0.3–3, KS corner 5/10/30, T corner 20/60: the
+    fastest stable on the 6 arms 0.15/0.25/0.35 kg x E +-10 % of its box; w1 >= 1.5 with the KS corner at 10
+    and every set with it at 30 are unstable there, the KS corner at 5 is stable and slower).
     """
     import control as ct
     import numpy as np
@@ -63,7 +77,7 @@ def hinf_controller(arm, spec):
     P = fc.plant(fc.assemble(dataclasses.replace(arm, elements=spec.verify_elements)), 6, ["hub_angle"])
     Pg = ct.ss(np.asarray(P.A) - 0.05 * np.eye(P.nstates), P.B, P.C, P.D)
     s = ct.tf("s")
-    W1 = ct.ss((s / 2.0 + 0.3) / (s + 0.3e-3))
+    W1 = ct.ss((s / 2.0 + w1) / (s + w1 * 1e-3))
     W2 = ct.ss(ct.tf([1 / 10.0**2, 1.4 / 10.0, 1], [1 / 1000.0**2, 1.4 / 1000.0, 1]))
     W3 = ct.ss(ct.tf([1 / 20.0, 1], [1 / 2000.0, 1]) * 0.5)
     K, _, info = ct.mixsyn(Pg, W1, W2, W3)
@@ -71,6 +85,89 @@ def hinf_controller(arm, spec):
     Ak, Bk, Ck, Dk = (np.asarray(m) for m in (Kd.A, Kd.B, Kd.C, Kd.D))
     return ct.ss(Ak, np.hstack([-Bk, Bk]), Ck, np.hstack([-Dk, Dk]), spec.sample_time,
                  inputs=["hub_angle", "target"], outputs=["torque"], name="hinf"), float(info[0])
+
+
+def monte_carlo(arm, spec, box, n, *, seed=0, damping=ZETA):
+    """The full-order verdict of one fixed design on ``n`` arms drawn uniformly from ``box``.
+
+    Drawn as ``flexctrl sweep --samples n --seed seed --vary KEY=uniform:LO:HI`` draws them
+    (:func:`flexctrl.sweep.monte_carlo_samples`); each arm on ``spec.verify_elements`` elements with modal
+    damping ``damping`` on every mode (:func:`flexctrl.certify.judged_arm`), judged by
+    :func:`flexctrl.closed_loop_verdict` of the design made once on the nominal arm.
+
+    Returns
+    -------
+    samples : list of dict
+    verdicts : list of Verdict
+    design : Design
+    wall_time_s : float
+        Verdicts only (the design excluded).
+    """
+    nominal = dataclasses.replace(arm, elements=spec.verify_elements)
+    fe = fc.assemble(nominal)
+    design = fc.design_controller(fe, spec, fc.modal_analysis(fe, method="dense"))
+    varies = [parse_vary(f"{k}=uniform:{lo!r}:{hi!r}") for k, (lo, hi) in box.items()]
+    samples = monte_carlo_samples(varies, n, seed)
+    t = time.perf_counter()
+    verdicts = [closed_loop_verdict(fc.assemble(judged_arm(nominal, values, damping)), design.controller,
+                                    delay=spec.delay) for values in samples]
+    return samples, verdicts, design, time.perf_counter() - t
+
+
+def main_monte_carlo(n: int) -> None:
+    arm = fc.load_arm(fc.bundled_model())
+    spec = arm.controls["lqg_robust"]
+    samples, verdicts, _, elapsed = monte_carlo(arm, spec, BOX, n)
+    stable = sum(v.stability == "stable" for v in verdicts)
+    worst = max(range(n), key=lambda i: verdicts[i].max_abs_z)
+    print(f"Monte Carlo, [control.lqg_robust] of the paper arm, {spec.verify_elements} elements, zeta {ZETA}: "
+          f"{stable} of {n} stable ({n - stable} not) in {elapsed:.1f} s ({1e3 * elapsed / n:.1f} ms per arm); "
+          f"worst |z| {verdicts[worst].max_abs_z:.9f} at {samples[worst]}")
+
+
+GPK_W1 = 1.0
+
+
+def main_gpk(quick: bool = False) -> None:
+    """The Gu–Petkov–Konstantinov arm: its two LQGs and the H-infinity peer, one certificate each."""
+    import importlib.util
+
+    arm = fc.load_arm(fc.bundled_model("gu_petkov_konstantinov"))
+    robust = arm.controls["lqg_robust"]
+    box, zeta = dict(robust.robust), robust.verify_damping
+    grid = (5, 3) if quick else (13, 5)
+    contenders = {name: (arm.controls[name], None) for name in ("lqg", "lqg_robust")}
+    if importlib.util.find_spec("slycot") is None:
+        print("H-infinity: skipped (python-control's mixsyn needs slycot: pip install slycot)")
+    else:
+        t = time.perf_counter()
+        K, gamma = hinf_controller(arm, robust, w1=GPK_W1)
+        print(f"H-infinity mixsyn: gamma {gamma:.3f}, {K.nstates} states, synthesis {time.perf_counter() - t:.1f} s")
+        contenders["hinf mixsyn"] = (K, robust)
+    rows = []
+    for name, (what, spec) in contenders.items():
+        t = time.perf_counter()
+        cert = certify(arm, what, box, grid=grid, damping=zeta, spec=spec)
+        elapsed = time.perf_counter() - t
+        K = what if spec is not None else fc.design_controller(fc.verification_model(arm, what), what).controller
+        z32, z128 = (fc.damping_margin(fc.assemble(dataclasses.replace(arm, elements=n)), K) for n in (32, 128))
+        here = {"arm.tip_mass": arm.tip_mass, "arm.youngs_modulus": arm.segments[0].youngs_modulus}
+        nominal = min(cert.arms, key=lambda a: sum(abs(a.values[k] / here[k] - 1) for k in a.values))
+        row = {"candidate": name, "certificate_s": elapsed, "zeta_32": z32, "zeta_128": z128,
+               "nominal_residual_m": nominal.residual_tip_rms_m,
+               "residual_max_m": max(a.residual_tip_rms_m for a in cert.arms), **cert.summary()}
+        rows.append(row)
+        print(f"\n{name}: certificate {elapsed:.1f} s\n  stable {cert.stable_fraction:.3f} of {cert.n_arms}; "
+              f"worst {dict(cert.worst.values)} |z| {cert.worst.max_abs_z:.9f} ({cert.worst.stability}), "
+              f"undamped zeta* {cert.worst_damping_margin:.2e}\n  holds_to {dict(cert.holds_to)}\n"
+              f"  vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, bang-bang/vibration min "
+              f"{cert.bangbang_vs_vibration_min:.3g}, residual max {row['residual_max_m']:.3g} m, nominal "
+              f"{row['nominal_residual_m']:.3g} m at {dict(nominal.values)}\n  GM min {cert.gain_margin_min:.3g}, "
+              f"PM min {cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m\n"
+              f"  nominal undamped zeta*: {z32:.2e} (32 el), {z128:.2e} (128 el)", flush=True)
+    out = Path("bench_robust_gpk.json")
+    out.write_text(json.dumps(rows, indent=1, default=str))
+    print(f"\nwrote {out}")
 
 
 def schedule_cells(arm, spec, payloads, grid):
@@ -146,4 +243,10 @@ def main(quick: bool = False) -> None:
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    if "--monte-carlo" in sys.argv:
+        i = sys.argv.index("--monte-carlo")
+        main_monte_carlo(int(sys.argv[i + 1]) if i + 1 < len(sys.argv) and sys.argv[i + 1].isdigit() else 1000)
+    elif "--gpk" in sys.argv:
+        main_gpk(quick="--quick" in sys.argv)
+    else:
+        main(quick="--quick" in sys.argv)
