@@ -216,3 +216,80 @@ def test_the_bundled_robust_lqg_is_the_measured_one():
     assert spec.process_noise == ROBUST_LQG["process_noise"] and dict(spec.roll_off) == ROBUST_LQG["roll_off"]
     assert dict(spec.weights) == ROBUST_LQG["weights"]
     assert dict(spec.robust) == {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
+
+
+# -- Monte Carlo over the paper arm's box ------------------------------------------------
+
+def _bench():
+    """bench/bench_robust.py as a module (its monte_carlo is what the 1000-arm figure of the notes runs)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_robust.py"
+    spec = importlib.util.spec_from_file_location("bench_robust", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+PAPER_BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
+
+
+@pytest.mark.parametrize("name, all_stable", [("lqg_robust", True), ("lqg", False)])
+def test_monte_carlo_arms_equal_direct_verdicts_on_16_elements(name, all_stable):
+    # 40 uniform arms over the box, the bench's Monte Carlo (sweep's draws, judged_arm, auto verdict) against the
+    # dense full-order verdict on arms built by hand: the same verdicts and |z|; the bundled lqg_robust holds on
+    # all of them with 0.1 % damping, the quiet lqg (the negative control) does not
+    base = fc.load_arm(fc.bundled_model())
+    spec = dataclasses.replace(base.controls[name], verify_elements=16)
+    samples, verdicts, design, _ = _bench().monte_carlo(base, spec, PAPER_BOX, 40, seed=0, damping=ZETA)
+    assert len(samples) == 40 and len({tuple(s.values()) for s in samples}) == 40
+    for key, (lo, hi) in PAPER_BOX.items():
+        assert all(lo <= s[key] <= hi for s in samples)
+    arm16 = dataclasses.replace(base, elements=16)
+    direct = [fc.closed_loop_verdict(fc.assemble(by_hand(arm16, tip_mass=s["arm.tip_mass"],
+                                                         youngs_modulus=s["arm.youngs_modulus"])),
+                                     design.controller, method="dense") for s in samples]
+    assert [v.stability for v in verdicts] == [v.stability for v in direct]
+    # the same loop eigenvalues (auto may take the structured path): |z| to round-off
+    assert_allclose([v.max_abs_z for v in verdicts], [v.max_abs_z for v in direct], rtol=0, atol=1e-10)
+    assert all(v.stable for v in direct) == all_stable
+
+
+# -- the Gu-Petkov-Konstantinov arm ------------------------------------------------------
+
+GPK = "gu_petkov_konstantinov"
+
+
+def test_gpk_specs_are_the_measured_ones():
+    # docs/robust-notes.md, "The Gu-Petkov-Konstantinov arm": the book's payload box (Gu, Petkov, Konstantinov,
+    # Robust Control Design with MATLAB, 2nd ed., Sec. 17.1: 0.15-0.35 kg) and E +-10 %
+    arm = fc.load_arm(fc.bundled_model(GPK))
+    robust = arm.controls["lqg_robust"]
+    assert dict(robust.robust) == {"arm.tip_mass": (0.15, 0.35), "arm.youngs_modulus": (6.21e10, 7.59e10)}
+    assert dict(robust.weights) == {"tip_position": 300.0, "modal_energy": 10.0, "torque": 10.0}
+    assert dict(robust.roll_off) == {"frequency": 300.0, "order": 2}
+    for spec in arm.controls.values():
+        assert (spec.verify_elements, spec.verify_damping, spec.sensors) == (32, 1e-3, ("encoder",))
+    assert arm.control("lqg") is arm.controls["lqg"]      # what control --design lqg runs
+
+
+@pytest.mark.parametrize("tip_mass, stable", [(0.15, True), (0.25, True), (0.35, True), (0.0, False)])
+def test_gpk_robust_lqg_holds_over_the_book_box(tip_mass, stable):
+    # the dense full-order verdict of [control.lqg_robust] on its 32-element arms with 0.1 % damping, at the
+    # box's payloads x E +-10 %; the empty arm (outside the box: the certificate loses it below 0.018 kg) is
+    # the negative control
+    arm = fc.load_arm(fc.bundled_model(GPK))
+    spec = arm.controls["lqg_robust"]
+    arm32 = dataclasses.replace(arm, elements=32)
+    K = fc.design_controller(fc.assemble(arm32), spec).controller
+    verdicts = [direct_stable(arm32, K, tip_mass=tip_mass, youngs_modulus=E) for E in (6.21e10, 6.9e10, 7.59e10)]
+    assert all(verdicts) == stable
+
+
+@pytest.mark.parametrize("args", [["--design", "lqg"], ["--design", "lqg", "--spec", "lqg_robust"]])
+def test_gpk_control_exits_0(args, capsys):
+    from flexctrl.cli import main
+
+    assert main(["control", str(fc.bundled_model(GPK)), *args]) == 0
+    assert "stable with the declared 0.1 % modal damping" in capsys.readouterr().out
