@@ -13,8 +13,9 @@ undamped nominal 32- and 128-element arms.
 ``[control.lqg]`` and ``[control.lqg_robust]`` and a python-control H∞ (mixsyn) peer on the same
 certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35 kg, E ±10 %).
 
-``--monte-carlo [N]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper arm's box,
-the full-order verdict of the paper model's ``[control.lqg_robust]`` on 32 elements with 0.1 % damping.
+``--monte-carlo [N] [--spec NAME]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper
+arm's box, the full-order verdict of the paper model's ``[control.NAME]`` (default ``lqg_robust``) on 32
+elements with 0.1 % damping (seed 0).
 """
 
 from __future__ import annotations
@@ -114,13 +115,13 @@ def monte_carlo(arm, spec, box, n, *, seed=0, damping=ZETA):
     return samples, verdicts, design, time.perf_counter() - t
 
 
-def main_monte_carlo(n: int) -> None:
+def main_monte_carlo(n: int, name: str = "lqg_robust") -> None:
     arm = fc.load_arm(fc.bundled_model())
-    spec = arm.controls["lqg_robust"]
+    spec = arm.controls[name]
     samples, verdicts, _, elapsed = monte_carlo(arm, spec, BOX, n)
     stable = sum(v.stability == "stable" for v in verdicts)
     worst = max(range(n), key=lambda i: verdicts[i].max_abs_z)
-    print(f"Monte Carlo, [control.lqg_robust] of the paper arm, {spec.verify_elements} elements, zeta {ZETA}: "
+    print(f"Monte Carlo, [control.{name}] of the paper arm, {spec.verify_elements} elements, zeta {ZETA}: "
           f"{stable} of {n} stable ({n - stable} not) in {elapsed:.1f} s ({1e3 * elapsed / n:.1f} ms per arm); "
           f"worst |z| {verdicts[worst].max_abs_z:.9f} at {samples[worst]}")
 
@@ -245,7 +246,8 @@ def main(quick: bool = False) -> None:
 if __name__ == "__main__":
     if "--monte-carlo" in sys.argv:
         i = sys.argv.index("--monte-carlo")
-        main_monte_carlo(int(sys.argv[i + 1]) if i + 1 < len(sys.argv) and sys.argv[i + 1].isdigit() else 1000)
+        n = int(sys.argv[i + 1]) if i + 1 < len(sys.argv) and sys.argv[i + 1].isdigit() else 1000
+        main_monte_carlo(n, sys.argv[sys.argv.index("--spec") + 1] if "--spec" in sys.argv else "lqg_robust")
     elif "--gpk" in sys.argv:
         main_gpk(quick="--quick" in sys.argv)
     else:
