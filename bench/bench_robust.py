@@ -9,8 +9,8 @@ For each candidate: stable fraction on the grid, worst arm and its undamped ζ*,
 rigid bang-bang, the smallest gain and phase margins over the grid arms, peak torque, and ζ* on the
 undamped nominal 32- and 128-element arms.
 
-``--gpk``: the Gu–Petkov–Konstantinov arm (``models/gu_petkov_konstantinov.toml``) instead: its
-``[control.lqg]`` and ``[control.lqg_robust]`` and a python-control H∞ (mixsyn) peer on the same
+``--gpk``: the Gu–Petkov–Konstantinov arm (``models/gu_petkov_konstantinov.toml``) instead: the
+``robust_lqg`` search its robust spec came from, its ``[control.lqg]`` and ``[control.lqg_robust]`` and a python-control H∞ (mixsyn) peer on the same
 certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35 kg, E ±10 %).
 
 ``--monte-carlo [N] [--spec NAME]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper
@@ -128,6 +128,29 @@ def main_monte_carlo(n: int, name: str = "lqg_robust") -> None:
 
 GPK_W1 = 1.0
 
+#: The GPK search (its design payload the arm's nominal 0.25 kg: robust_lqg's default is 0 kg).  The 36-candidate
+#: search with DEFAULT_OPTIONS' process noise 0.3-3 and roll-off 50-60 rad/s is unstable on every training arm here.
+GPK_OPTIONS = {
+    "process_noise": (1e-4, 1e-3),
+    "roll_off": ({"frequency": 200.0, "order": 2}, {"frequency": 300.0, "order": 2}),
+    "weights": tuple({"tip_position": tp, "modal_energy": 10.0, "torque": tq}
+                     for tp in (30.0, 100.0, 300.0) for tq in (1.0, 10.0, 100.0)),
+    "design_payload": (0.25,),
+}
+
+
+def gpk_search(arm, spec, box, zeta) -> None:
+    """robust_lqg on the GPK arm: the candidates ranked (all stable ones with their margins)."""
+    search = robust_lqg(arm, spec, box, damping=zeta, options=GPK_OPTIONS)
+    ranked = sorted(search.candidates, key=lambda c: c.score)
+    print(f"robust_lqg, {len(ranked)} candidates x {len(search.training)} training arms: {search.wall_time_s:.1f} s; "
+          f"{sum(c.n_stable == c.n_arms for c in ranked)} stable on all")
+    for c in ranked[:8]:
+        w = c.spec.weights
+        print(f"  process noise {c.spec.process_noise:g}, roll-off {c.spec.roll_off['frequency']:g} rad/s, weights tip "
+              f"{w['tip_position']:g} torque {w['torque']:g}: {c.n_stable}/{c.n_arms} stable, GM min "
+              f"{c.gain_margin_min:.2f}, PM min {c.phase_margin_min:.1f} deg, worst |z| {c.worst_abs_z:.9f}")
+
 
 def main_gpk(quick: bool = False) -> None:
     """The Gu–Petkov–Konstantinov arm: its two LQGs and the H-infinity peer, one certificate each."""
@@ -137,6 +160,7 @@ def main_gpk(quick: bool = False) -> None:
     robust = arm.controls["lqg_robust"]
     box, zeta = dict(robust.robust), robust.verify_damping
     grid = (5, 3) if quick else (13, 5)
+    gpk_search(arm, arm.controls["lqg"], box, zeta)
     contenders = {name: (arm.controls[name], None) for name in ("lqg", "lqg_robust")}
     if importlib.util.find_spec("slycot") is None:
         print("H-infinity: skipped (python-control's mixsyn needs slycot: pip install slycot)")
