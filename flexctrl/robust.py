@@ -105,6 +105,8 @@ class Candidate:
     reason: str = ""
 
     margin_targets: tuple[float, float] | None = None
+    #: The nominal arm's tip mass [kg]: a candidate designed on another payload says so in :meth:`options`.
+    nominal_payload: float = 0.0
 
     @property
     def margin_shortfall(self) -> float:
@@ -122,10 +124,10 @@ class Candidate:
         return (self.n_arms - self.n_stable, self.margin_shortfall, self.worst_abs_z)
 
     def options(self, base: ControlSpec) -> dict:
-        """The spec fields that differ from ``base`` (and ``design_payload`` when nonzero)."""
+        """The spec fields that differ from ``base`` (and ``design_payload`` when it is not the nominal arm's)."""
         out = {f.name: getattr(self.spec, f.name) for f in dataclasses.fields(ControlSpec)
                if getattr(self.spec, f.name) != getattr(base, f.name)}
-        if self.design_payload:
+        if self.design_payload != self.nominal_payload:
             out["design_payload"] = self.design_payload
         return out
 
@@ -159,7 +161,8 @@ def training_arms(ranges: Mapping[str, tuple[float, float]], n: int = 3) -> list
     return [dict(zip(points, combo)) for combo in itertools.product(*points.values())]
 
 
-def _candidate_specs(spec: ControlSpec, options: Mapping[str, Sequence]) -> list[tuple[ControlSpec, float]]:
+def _candidate_specs(spec: ControlSpec, options: Mapping[str, Sequence],
+                     nominal_payload: float) -> list[tuple[ControlSpec, float]]:
     unknown = sorted(set(options) - _SEARCHABLE)
     if unknown:
         raise RequestError(f"options: unknown key {unknown[0]!r}: expected one of {', '.join(sorted(_SEARCHABLE))}")
@@ -170,7 +173,7 @@ def _candidate_specs(spec: ControlSpec, options: Mapping[str, Sequence]) -> list
     out = []
     for combo in itertools.product(*(options[k] for k in names)):
         fields = dict(zip(names, combo))
-        payload = float(fields.pop("design_payload", 0.0))
+        payload = float(fields.pop("design_payload", nominal_payload))  # default: the arm as the model gives it
         if "sensor_noise" in fields and not isinstance(fields["sensor_noise"], (tuple, list)):
             fields["sensor_noise"] = (fields["sensor_noise"],)
         out.append((dataclasses.replace(spec, **fields), payload))
@@ -218,7 +221,7 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
     training = whole_number("training", training, 1, 9)
     if damping is not None:
         damping = positive_number("damping", damping, "a modal damping ratio >= 0", allow_zero=True)
-    specs = _candidate_specs(spec, DEFAULT_OPTIONS if options is None else options)
+    specs = _candidate_specs(spec, DEFAULT_OPTIONS if options is None else options, arm.tip_mass)
     arms = training_arms(box, training)
     judged = []
     for values in arms:
@@ -234,8 +237,8 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
         try:
             design = design_controller(fe, cand, modes)
         except (RequestError, np.linalg.LinAlgError, ValueError) as exc:
-            candidates.append(Candidate(cand, payload, None, 0, len(arms), math.inf,
-                                        n_short=len(arms), reason=f"{type(exc).__name__}: {exc}"))
+            candidates.append(Candidate(cand, payload, None, 0, len(arms), math.inf, n_short=len(arms),
+                                        reason=f"{type(exc).__name__}: {exc}", nominal_payload=arm.tip_mass))
             continue
         zs = [closed_loop_verdict(f, design.controller, modes=m, delay=cand.delay) for f, m in judged]
         extra: dict = {}
@@ -245,7 +248,7 @@ def robust_lqg(arm: Arm, spec: ControlSpec, ranges: Mapping[str, Sequence[float]
                      "n_short": sum(g < margins[0] or p < margins[1] for g, p in gm_pm),
                      "margin_targets": (float(margins[0]), float(margins[1]))}
         candidates.append(Candidate(cand, payload, design, sum(v.stable for v in zs), len(arms),
-                                    max(v.max_abs_z for v in zs), **extra))
+                                    max(v.max_abs_z for v in zs), nominal_payload=arm.tip_mass, **extra))
     best = min(candidates, key=lambda c: c.score)
     return RobustSearch(best, tuple(candidates), tuple(MappingProxyType(a) for a in arms), damping,
                         time.perf_counter() - t0)
