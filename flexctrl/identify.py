@@ -336,21 +336,30 @@ class _Model:
 
 # -- the fit and its uncertainty --------------------------------------------------------------------------------
 
-def _solve(model: _Model, x0: np.ndarray, max_nfev: int) -> np.ndarray:
+#: The fit searches each parameter within this factor of its start (a record that cannot see a parameter
+#: would otherwise walk it to values the model file refuses).
+SEARCH_FACTOR = 100.0
+
+
+def _solve(model: _Model, x0: np.ndarray, theta0: np.ndarray, max_nfev: int) -> np.ndarray:
     p = len(model.keys)
     x_scale = np.concatenate([np.ones(p), [model.scale[n] for n in model.names]])
-    sol = scipy.optimize.least_squares(model.residual, x0, jac=model.jacobian, x_scale=x_scale, method="trf",
+    span = math.log(SEARCH_FACTOR)
+    lo = np.concatenate([theta0 - span, np.full(x0.size - p, -np.inf)])
+    hi = np.concatenate([theta0 + span, np.full(x0.size - p, np.inf)])
+    sol = scipy.optimize.least_squares(model.residual, np.clip(x0, lo + 1e-12, hi - 1e-12), jac=model.jacobian,
+                                       x_scale=x_scale, method="trf", bounds=(lo, hi),
                                        xtol=1e-10, ftol=1e-12, gtol=1e-10, max_nfev=max_nfev)
     return sol.x
 
 
-def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray, max_nfev: int
-         ) -> tuple[_Model, np.ndarray]:
+def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray, max_nfev: int,
+         staged: bool = True) -> tuple[_Model, np.ndarray]:
     """Output-error fit on growing windows (3 periods of the first mode, doubling), then each channel weighted by
     its own residual scatter and refitted: a long record's phase does not trap the fit in a wrong minimum."""
     omega1 = modal_analysis(assemble(with_values(arm, dict(zip(keys, np.exp(theta0))))), 1).flexible_omega[0]
     span = data.t_end - data.t_start
-    window = 3 * 2 * math.pi / omega1
+    window = 3 * 2 * math.pi / omega1 if staged else span
     x = None
     while True:
         part = data.window(data.t_start + window) if window < span else data
@@ -359,7 +368,7 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
             x = np.concatenate([theta0, np.zeros(len(model.names))])
             x[len(keys):] = [float(np.mean(model.data[n][1]) - np.mean(model.simulate(theta0)[n]))
                              for n in model.names]
-        x = _solve(model, x, max_nfev)
+        x = _solve(model, x, theta0, max_nfev)
         if window >= span:
             break
         window *= 2
@@ -371,7 +380,7 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
         model.scale[n] *= max(float(np.sqrt(np.mean(r[start:start + size] ** 2))), 1e-300)
         start += size
     model._last = None
-    x = _solve(model, x, max_nfev)
+    x = _solve(model, x, theta0, max_nfev)
     model.evaluations += evaluations
     return model, x
 
@@ -411,16 +420,25 @@ def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return std[:p], corr, warnings
 
 
+def _edge_warnings(keys: tuple[str, ...], theta: np.ndarray, theta0: np.ndarray) -> list[str]:
+    span = math.log(SEARCH_FACTOR)
+    return [f"not identifiable: {k} ran to the edge of its search range ({SEARCH_FACTOR:g} times from its start)"
+            for k, x, x0 in zip(keys, theta, theta0) if abs(x - x0) > span - 1e-3]
+
+
 # -- the frequency route ----------------------------------------------------------------------------------------
 
 def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = None, order: int | None = None,
-              t_start: float | None = None) -> ModalEstimate:
+              t_start: float | None = None, decimate: int = 2, rows: int = 600) -> ModalEstimate:
     """Natural frequencies and damping ratios from the record's free decay by eigensystem realisation.
 
-    After the torque ends, the sensors see free vibration: a sum of damped modes plus the rigid motion.  Its
-    first difference (which removes the offset and a constant angle) is realised as an impulse response
-    (python-control ``eigensys_realization``); the realisation's complex poles ``z = exp(s dt)`` give
-    ``ω = |s|`` and ``ζ = -Re s / |s|``.  No model of the arm is used.
+    After the torque ends, the sensors see free vibration: a sum of damped modes plus the rigid motion (a
+    constant angle and, with Rayleigh ``alpha``, a decaying rate) and the sensor offset.  That free response
+    is realised as if it were an impulse response (python-control ``eigensys_realization``), with two real
+    poles for the rigid motion beside the ``n_modes`` complex pairs; the pairs' poles ``z = exp(s dt)``
+    give ``ω = |s|`` and ``ζ = -Re s / |s|``.  No model of the arm is used.  The record is first
+    low-passed and decimated (``scipy.signal.decimate``, zero phase), which halves the white noise's power
+    per factor 2 and keeps the modes' poles.
 
     Parameters
     ----------
@@ -430,9 +448,13 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     channel : str, optional
         Channel to realise (default ``hub_angle`` if present, else the first).
     order : int, optional
-        Realisation order (default ``2 n_modes + 4``).
+        Realisation order (default ``2 n_modes + 2``).
     t_start : float, optional
-        Start of the free decay [s] (default the last non-zero torque sample).
+        Start of the free decay [s] (default the sample after the last non-zero torque).
+    decimate : int
+        Decimation factor (1: none); the modes sought must lie below the decimated Nyquist frequency.
+    rows : int
+        Rows and columns of the Hankel matrix (at most half the decimated samples).
 
     Returns
     -------
@@ -453,14 +475,17 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     t, y = data.channels[channel]
     keep = t >= t_start
     t, y = t[keep], y[keep]
-    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     if t.size < 200:
-        raise RequestError(f"{data.source or 'measurements'}: {t.size} samples of free decay after t = "
-                           f"{t_start:.4g} s: expected at least 200 for the frequency route")
-    grid = t[0] + dt * np.arange(int((t[-1] - t[0]) / dt) + 1)
-    yy = np.diff(np.interp(grid, t, y))
-    order = order or 2 * n_modes + 4
-    rows = min(yy.size // 2 - 1, max(10 * order, 400))
+        raise RequestError(f"{data.source or 'measurements'}: {t.size} samples of {channel} after the torque "
+                           f"ends (t = {t_start:.4g} s): expected at least 200 of free decay for the frequency route")
+    dt = float(np.median(np.diff(t)))
+    grid = t[0] + dt * np.arange(int((t[-1] - t[0]) / dt + 1e-9) + 1)
+    yy = np.interp(grid, t, y)
+    if decimate > 1:
+        yy = scipy.signal.decimate(yy, decimate, ftype="fir", zero_phase=True)
+        dt *= decimate
+    order = order or 2 * n_modes + 2
+    rows = max(order + 1, min(rows, yy.size // 2 - 1))
     sysd, _ = control.eigensys_realization(yy, order, m=rows, n=rows, dt=dt)
     z = np.linalg.eigvals(sysd.A)
     z = z[(np.imag(z) > 1e-9) & (np.abs(z) > 0)]
@@ -469,8 +494,7 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     zeta = -np.real(s) / omega
     take = np.argsort(omega)
     omega, zeta = omega[take], zeta[take]
-    real = (zeta > 0) & (zeta < 0.5)
-    return ModalEstimate(frequencies_rad_s=omega[real][:n_modes], damping_ratios=zeta[real][:n_modes],
+    return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
                          channel=channel, t_start=t_start, order=order)
 
 
@@ -495,7 +519,7 @@ def _compare(era: ModalEstimate | None, after: np.ndarray, limit: float = 5e-3) 
 def identify(arm: Arm, data: Measurements,
              fit: Sequence[str] = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio"), *,
              initial: Mapping[str, float] | None = None, n_modes: int = 3, frequency_route: bool = True,
-             max_nfev: int = 50) -> Identification:
+             max_nfev: int = 50, staged: bool = True) -> Identification:
     """Fit the arm's physical parameters to a measured record (time-domain output error), with uncertainty.
 
     Parameters
@@ -518,6 +542,10 @@ def identify(arm: Arm, data: Measurements,
         Also run :func:`era_modes` and compare.
     max_nfev : int
         Largest number of least-squares iterations per stage.
+    staged : bool
+        Fit first on the record's start (3 periods of the first mode, doubling), so that a start whose
+        frequencies are a few % off does not lock onto a wrong cycle late in the record; ``False``: the
+        whole record at once (a start already close, e.g. a previous fit's values).
 
     Returns
     -------
@@ -542,11 +570,13 @@ def identify(arm: Arm, data: Measurements,
             raise RequestError(f"initial {key} = {value!r}: expected a positive number")
         x0.append(value)
     theta0 = np.log(x0)
-    model, x = _fit(arm, data, keys, theta0, max_nfev)
+    model, x = _fit(arm, data, keys, theta0, max_nfev, staged)
     std, corr, warnings = _uncertainty(model, x)
     p = len(keys)
+    warnings = _edge_warnings(keys, x[:p], theta0) + warnings
     values = np.exp(x[:p])
-    ci = np.stack([np.exp(x[:p] - _Z95 * std), np.exp(x[:p] + _Z95 * std)], axis=1)
+    with np.errstate(over="ignore"):  # an unidentified parameter's interval may reach infinity
+        ci = np.stack([np.exp(x[:p] - _Z95 * std), np.exp(x[:p] + _Z95 * std)], axis=1)
     fitted = with_values(arm, dict(zip(keys, values)))
     r = model.residual(x)
     rms, start_row = {}, 0

@@ -184,7 +184,7 @@ def read_measurements(path: str | os.PathLike) -> Measurements:
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         k = int(back[0])
-        raise RequestError(f"{where}: row {k + 3} column 't' = {t[k + 1]!r} after {t[k]!r}: expected strictly "
+        raise RequestError(f"{where}: row {k + 3} column 't' = {float(t[k + 1])!r} after {float(t[k])!r}: expected strictly "
                            "increasing times")
 
     def present(name: str) -> tuple[np.ndarray, np.ndarray]:

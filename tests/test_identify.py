@@ -1,0 +1,209 @@
+"""Identification from measured records (issue 21).
+
+The "measured" record is made by flexctrl's geometrically NONLINEAR referee (:func:`flexctrl.simulate_nonlinear`,
+exact planar kinematics, trapezoidal steps with Newton), not the linear FE model the fit simulates, on a
+32-element arm whose parameters differ from the bundled file's: E 5 % higher, a 0.1 kg tip mass and Rayleigh
+damping giving 0.5 % and 0.3 % on the first two modes (the referee takes Rayleigh damping only, so the truth and
+the fit use the Rayleigh pair; its alpha also damps the rigid rotation, as hub friction would).  Torque: a lab's
+rest-to-rest bang-bang, +-0.2 N m over 0.5 s; encoder at 1 kHz, 1e-4 rad white noise, 0.01 rad offset.  The truth
+is the arm the referee ran: nothing here is tuned to the fit.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import flexctrl as fc
+from flexctrl.errors import RequestError
+from flexctrl.identify import era_modes, identify, propagate
+from flexctrl.measurements import Measurements, read_measurements
+
+E_NOMINAL = 2.0e11
+TIP_MASS = 0.1
+NOISE = 1e-4
+OFFSET = 0.01
+FIT4 = ("arm.youngs_modulus", "arm.tip_mass", "damping.rayleigh_alpha", "damping.rayleigh_beta")
+
+
+def rayleigh_pair(w1, w2, z1, z2):
+    """alpha, beta with alpha / (2 w) + beta w / 2 = zeta at the first two modes."""
+    return tuple(np.linalg.solve([[1 / (2 * w1), w1 / 2], [1 / (2 * w2), w2 / 2]], [z1, z2]))
+
+
+@pytest.fixture(scope="module")
+def truth():
+    arm = fc.load_arm(fc.bundled_model(), elements=32)
+    stiffer = tuple(dataclasses.replace(s, youngs_modulus=1.05 * s.youngs_modulus) for s in arm.segments)
+    undamped = dataclasses.replace(arm, segments=stiffer, tip_mass=TIP_MASS)
+    w = fc.modal_analysis(fc.assemble(undamped), 2).flexible_omega
+    alpha, beta = rayleigh_pair(w[0], w[1], 0.005, 0.003)
+    true = dataclasses.replace(undamped, damping=fc.Damping(rayleigh=(alpha, beta)))
+    modes = fc.modal_analysis(fc.assemble(true), 3)
+    torque = fc.TorqueProfile("bangbang", amplitude=0.2, duration=0.5)
+    ref = fc.simulate_nonlinear(true, torque, 3.0, 1e-4, linearity=False, outputs=["hub_angle", "tip_position"])
+    t, u, hub = ref.t[::10], ref.u[::10], ref.y["hub_angle"][::10]  # the 1 kHz encoder; u held over each 1 ms
+    return dict(arm=arm, true=true, alpha=alpha, beta=beta, omega=modes.flexible_omega[:3],
+                zeta=modes.damping_ratio[:3], t=t, u=u, hub=hub, tip=ref.y["tip_position"][::10])
+
+
+def record(truth, seed, t_end=3.0, scale=1.0):
+    rng = np.random.default_rng(seed)
+    keep = truth["t"] <= t_end + 1e-9
+    t = truth["t"][keep]
+    hub = scale * truth["hub"][keep] + OFFSET + NOISE * rng.standard_normal(t.size)
+    return Measurements("", (t, scale * truth["u"][keep]), {"hub_angle": (t, hub)})
+
+
+@pytest.fixture(scope="module")
+def fitted(truth):
+    return identify(truth["arm"], record(truth, 0), fit=FIT4)
+
+
+# -- reading records ---------------------------------------------------------------------------------------------
+
+def test_read_measurements_keeps_channels_on_their_own_clocks(tmp_path):
+    path = tmp_path / "rec.csv"
+    path.write_text("t,torque,hub_angle,tip_position,rigid_angle\n"
+                    "0.0,0.1,0.0,,9\n0.001,0.1,,0.5,9\n0.0025,,2e-3,0.25,9\n0.004,0.0,3e-3,nan,9\n")
+    m = read_measurements(path)
+    assert_allclose(m.torque[0], [0.0, 0.001, 0.004])
+    assert_allclose(m.torque[1], [0.1, 0.1, 0.0])
+    assert_allclose(m.channels["hub_angle"][0], [0.0, 0.0025, 0.004])
+    assert_allclose(m.channels["tip_position"][1], [0.5, 0.25])
+    assert m.ignored == ("rigid_angle",)
+
+
+@pytest.mark.parametrize("text, match", [
+    (b"\x89PNG\r\n\x1a\n\x00\x00", "not UTF-8|NUL"),
+    ("time,torque,hub_angle\n0,0,0\n1,0,0\n", "no column 't'"),
+    ("t,hub_angle\n0,0\n1,0\n", "no column 'torque'"),
+    ("t,torque,hub_angle\n0,0,0\n2,0,0\n1,0,0\n", "row 4 column 't' = 1.0 after 2.0"),
+    ("t,torque,hub_angle\n0,0,0\nnan,0,0\n1,0,0\n", "row 3 column 't' is empty or NaN"),
+    ("t,torque,hub_angle\n0,0,0\n,0,0\n", "row 3 column 't' is empty"),
+    ("t,torque,hub_angle\n0,0,0\n1,abc,0\n", "row 3 column 'torque' = 'abc': expected a number"),
+    ("t,torque,hub_angle\n0,0,0\n1,0\n", "row 3 has 2 cells: expected 3"),
+    ("t,torque,rigid_angle\n0,0,0\n1,0,0\n", "no sensor column"),
+])
+def test_read_measurements_refuses_bad_input_in_one_line(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(RequestError, match=match) as info:
+        read_measurements(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_read_measurements_refuses_a_folder(tmp_path):
+    with pytest.raises(RequestError, match="a folder"):
+        read_measurements(tmp_path)
+
+
+# -- the model the fit simulates ---------------------------------------------------------------------------------
+
+def test_propagate_matches_flexctrl_exact_modal_simulation(truth):
+    # independent formulation: simulate(scheme="exact") (exact per-mode flow, its own convolution code)
+    fe = fc.assemble(truth["true"])
+    t, u = truth["t"][:1001], truth["u"][:1001]
+    ours = propagate(fe, t, u, ["hub_angle", "tip_position"])
+    ref = fc.simulate(fe, u, t[-1], t[1] - t[0], scheme="exact", outputs=["hub_angle", "tip_position"])
+    for name in ours:
+        assert_allclose(ours[name], ref.y[name], rtol=0, atol=1e-9 * np.abs(ref.y[name]).max())
+
+
+def test_tip_acceleration_is_the_second_derivative_of_tip_position():
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model(), elements=6), damping=fc.Damping(modal_ratio=(0.02,)))
+    fe = fc.assemble(arm)
+    h = 1e-5
+    t = h * np.arange(20001)
+    u = 0.1 * np.sin(20 * t)  # smooth, so the held steps are an O(h) perturbation
+    y = propagate(fe, t, u, ["tip_position", "tip_acceleration"])
+    fd = (y["tip_position"][2:] - 2 * y["tip_position"][1:-1] + y["tip_position"][:-2]) / h**2
+    # central second difference: O(h^2) from the smooth part, O(h) from the hold; 1e-3 of the peak
+    assert_allclose(fd[1000:], y["tip_acceleration"][1:-1][1000:], atol=1e-3 * np.abs(fd).max())
+
+
+# -- the fit against the nonlinear referee -----------------------------------------------------------------------
+
+def test_fit_recovers_the_referees_arm(truth, fitted):
+    r = fitted
+    values = dict(zip(r.keys, r.values))
+    # issue 21: E and tip mass within 1 %, first three frequencies within 0.2 %, two damping ratios within 20 %
+    assert_allclose(values["arm.youngs_modulus"], 1.05 * E_NOMINAL, rtol=0.01)
+    assert_allclose(values["arm.tip_mass"], TIP_MASS, rtol=0.01)
+    assert_allclose(r.frequencies_rad_s["after"], truth["omega"], rtol=0.002)
+    assert_allclose(r.damping_ratios["after"][:2], truth["zeta"][:2], rtol=0.2)
+    assert_allclose(r.offsets["hub_angle"], OFFSET, atol=5 * NOISE)
+    # the residual is the encoder noise (the sample std of 3001 draws is within ~3 % of 1e-4)
+    assert_allclose(r.fit_rms["hub_angle"], NOISE, rtol=0.08)
+    assert r.warnings == ()
+    for key, truth_value in zip(FIT4, (1.05 * E_NOMINAL, TIP_MASS, truth["alpha"], truth["beta"])):
+        lo, hi = r.parameters[key]["ci95"]
+        assert lo <= truth_value <= hi, (key, lo, truth_value, hi)
+    assert r.frequencies_rad_s["before"][0] > 1.08 * truth["omega"][0]  # the file's arm really was off
+    assert isinstance(r.arm, fc.Arm) and r.arm.tip_mass == values["arm.tip_mass"]
+
+
+def test_frequency_route_agrees_with_the_fit(truth, fitted):
+    era = fitted.era
+    assert era is not None
+    # issue 21: both routes agree on the first two frequencies to 0.5 %
+    assert_allclose(era.frequencies_rad_s[:2], fitted.frequencies_rad_s["after"][:2], rtol=0.005)
+    assert_allclose(era.frequencies_rad_s[:2], truth["omega"][:2], rtol=0.005)
+    assert fitted.disagreements == ()
+
+
+def test_intervals_cover_the_truth(truth, fitted):
+    # 20 noise draws on the same referee record (bench/bench_identify.py runs 100); each parameter's 95 %
+    # interval must hold the truth in >= 16 of 20 (binomial: P(<= 15 | p = 0.95) = 1.6 %)
+    start = dict(zip(fitted.keys, fitted.values))
+    true_values = np.array([1.05 * E_NOMINAL, TIP_MASS, truth["alpha"], truth["beta"]])
+    hits = np.zeros(4, int)
+    for seed in range(1, 21):
+        r = identify(truth["arm"], record(truth, seed), fit=FIT4, initial=start, staged=False,
+                     frequency_route=False)
+        hits += (r.ci95[:, 0] <= true_values) & (true_values <= r.ci95[:, 1])
+    assert np.all(hits >= 16), dict(zip(FIT4, hits))
+
+
+@pytest.mark.parametrize("t_end, scale, quiet_key", [
+    (0.15, 1.0, "damping.rayleigh"),  # too short: under five cycles of the first mode, the decay is not seen
+    (3.0, 1e-3, "arm."),              # too quiet: 0.2 mN m moves the hub ~1e-5 rad, below the encoder noise
+])
+def test_a_record_that_cannot_see_a_parameter_is_warned(truth, t_end, scale, quiet_key):
+    # "too quiet": the referee's small-motion record scaled (its response is linear at 1e-5 rad, which the
+    # linear-vs-nonlinear difference 8e-6 rad at 0.2 N m bounds)
+    r = identify(truth["arm"], record(truth, 7, t_end, scale), fit=FIT4)
+    assert r.warnings, r.parameters
+    assert any("not identifiable" in w and quiet_key in w for w in r.warnings), r.warnings
+
+
+def test_per_mode_modal_ratios_are_fitted():
+    # a linear record (propagate: the exact modal flow, checked above) of an 8-element arm with modal damping
+    arm = fc.load_arm(fc.bundled_model(), elements=8)
+    true = dataclasses.replace(arm, tip_mass=0.05, damping=fc.Damping(modal_ratio=(0.004, 0.002)))
+    t = 1e-3 * np.arange(2001)
+    u = fc.sample_torque(fc.TorqueProfile("pulse", amplitude=0.1, duration=0.05), t, rule="interval")
+    y = propagate(fc.assemble(true), t, u, ["hub_angle"])["hub_angle"]
+    noisy = y + NOISE * np.random.default_rng(3).standard_normal(t.size)
+    r = identify(arm, Measurements("", (t, u), {"hub_angle": (t, noisy)}),
+                 fit=("arm.tip_mass", "damping.modal_ratio[1]", "damping.modal_ratio[2]"), frequency_route=False)
+    assert_allclose(r.values, [0.05, 0.004, 0.002], rtol=0.2)
+    assert_allclose(r.values[0], 0.05, rtol=0.01)
+    assert r.arm.damping.modal_ratio == tuple(r.values[1:])
+
+
+@pytest.mark.parametrize("fit, match", [
+    (("arm.length",), "fit key 'arm.length'"),
+    (("damping.modal_ratio[2]",), r"k = 1, 2, \.\.\. without gaps"),
+    (("damping.modal_ratio", "damping.rayleigh_beta"), "not both"),
+    ((), "at least one key"),
+])
+def test_bad_fit_keys_are_refused(truth, fit, match):
+    with pytest.raises(RequestError, match=match):
+        identify(truth["arm"], record(truth, 0, 0.5), fit=fit)
+
+
+def test_era_needs_a_free_decay(truth):
+    with pytest.raises(RequestError, match="expected at least 200 of free decay"):
+        era_modes(record(truth, 0, 0.6))
