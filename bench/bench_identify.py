@@ -1,0 +1,118 @@
+"""Identification of the paper's arm from a referee record (issue 21): speed, accuracy, interval coverage.
+
+Run: ``PYTHONPATH=. python bench/bench_identify.py [--repeats N]``.  The "measured" record is the
+geometrically nonlinear referee's (``fc.simulate_nonlinear``, dt 1e-4 by default) on the bundled arm at 32 elements
+(``--referee-dt``) with E 5 % higher, a 0.1 kg tip mass and Rayleigh damping of 0.5 % / 0.3 % on the first two modes, under a
++-0.2 N m, 0.5 s bang-bang, read at 1 kHz with 1e-4 rad noise and a 0.01 rad offset, 3 s long.
+
+- the 4-parameter fit (E, tip mass, Rayleigh alpha and beta, plus the offset) from the file's values: wall
+  time paired with a baseline a user would write — the same ``least_squares`` on ``fc.simulate(scheme=
+  "exact")`` with scipy's own finite-difference Jacobian, the offset a fifth parameter, whole record;
+- the errors against the truth; the ERA route's frequencies;
+- coverage of the 95 % intervals over N noise draws (default 100; each fit started from the first fit's
+  values, ``staged=False``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+import flexctrl as fc  # noqa: E402
+from _benchutil import machine_info, paired  # noqa: E402
+from flexctrl.identify import identify, with_values  # noqa: E402
+from flexctrl.measurements import Measurements  # noqa: E402
+
+FIT4 = ("arm.youngs_modulus", "arm.tip_mass", "damping.rayleigh_alpha", "damping.rayleigh_beta")
+
+
+def referee(dt: float = 1e-4):
+    arm = fc.load_arm(fc.bundled_model(), elements=32)
+    stiffer = tuple(dataclasses.replace(s, youngs_modulus=1.05 * s.youngs_modulus) for s in arm.segments)
+    undamped = dataclasses.replace(arm, segments=stiffer, tip_mass=0.1)
+    w = fc.modal_analysis(fc.assemble(undamped), 2).flexible_omega
+    alpha, beta = np.linalg.solve([[1 / (2 * w[0]), w[0] / 2], [1 / (2 * w[1]), w[1] / 2]], [0.005, 0.003])
+    true = dataclasses.replace(undamped, damping=fc.Damping(rayleigh=(alpha, beta)))
+    start = time.perf_counter()
+    ref = fc.simulate_nonlinear(true, fc.TorqueProfile("bangbang", amplitude=0.2, duration=0.5), 3.0, dt,
+                                linearity=False, outputs=["hub_angle"])
+    step = int(round(1e-3 / dt))  # the 1 kHz encoder
+    print(f"referee    {time.perf_counter() - start:.2f} s ({ref.t.size - 1} nonlinear steps of {dt:g} s, "
+          f"{ref.backend})")
+    return (arm, true, np.array([2.1e11, 0.1, alpha, beta]), ref.t[::step], ref.u[::step],
+            ref.y["hub_angle"][::step])
+
+
+def noisy(t, u, hub, seed):
+    y = hub + 0.01 + 1e-4 * np.random.default_rng(seed).standard_normal(t.size)
+    return Measurements("", (t, u), {"hub_angle": (t, y)})
+
+
+def baseline_fit(arm, data):
+    """What a user would write: least_squares on flexctrl.simulate, scipy's own Jacobian, offset as a parameter."""
+    t, u = data.torque
+    y_meas = data.channels["hub_angle"][1]
+    x0 = np.log([arm.segments[0].youngs_modulus, 0.05 * arm.mass, 0.1, 1e-5])
+
+    def residual(x):
+        model = with_values(arm, dict(zip(FIT4, np.exp(x[:4]))))
+        y = fc.simulate(fc.assemble(model), u, t[-1], t[1] - t[0], scheme="exact", outputs=["hub_angle"])
+        return (y.y["hub_angle"] + x[4] - y_meas) / 1e-4
+
+    sol = scipy.optimize.least_squares(residual, np.append(x0, 0.0), x_scale=np.append(np.ones(4), 1e-2),
+                                       xtol=1e-10, ftol=1e-12, gtol=1e-10, max_nfev=200)
+    return np.exp(sol.x[:4]), sol.nfev
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--referee-dt", type=float, default=1e-4,
+                        help="the referee's step [s], dividing 1 ms (its trapezoidal error biases E by ~0.8 std at "
+                             "1e-4, ~0.2 std at 5e-5)")
+    args = parser.parse_args()
+    print(machine_info())
+    arm, true, truth, t, u, hub = referee(args.referee_dt)
+    data = noisy(t, u, hub, 0)
+    runs = paired({"flexctrl.identify": lambda: identify(arm, data, fit=FIT4),
+                   "baseline": lambda: baseline_fit(arm, data)}, rounds=3, budget_s=60.0)
+    fit, (base_values, base_nfev) = runs["flexctrl.identify"]["result"], runs["baseline"]["result"]
+    print(f"fit        {runs['flexctrl.identify']['median']:.2f} s median of {runs['flexctrl.identify']['pairs']}"
+          f" (target <= 10 s), {fit.cost_evaluations} simulations")
+    print(f"baseline   {runs['baseline']['median']:.2f} s ({runs['baseline']['ratio']:.2f}x, {base_nfev} residual "
+          f"evaluations), rel. errors {np.array2string(base_values / truth - 1, precision=2)}")
+    modes = fc.modal_analysis(fc.assemble(true), 3)
+    print(f"errors     {dict(zip(FIT4, np.round(fit.values / truth - 1, 6)))}")
+    print(f"           std/value {np.array2string(fit.std / fit.values, precision=2)}")
+    print(f"frequencies after/truth - 1 {np.array2string(fit.frequencies_rad_s['after'] / modes.flexible_omega[:3] - 1, precision=2)}")
+    print(f"damping     after/truth - 1 {np.array2string(fit.damping_ratios['after'] / modes.damping_ratio[:3] - 1, precision=2)}")
+    print(f"ERA         measured/fit - 1 {np.array2string(fit.frequencies_rad_s['measured'] / fit.frequencies_rad_s['after'] - 1, precision=2)}"
+          f", damping {np.array2string(fit.damping_ratios['measured'], precision=4)}")
+    print(f"warnings   {list(fit.warnings)}; fit_rms {dict(fit.fit_rms)}")
+    start_values = dict(zip(fit.keys, fit.values))
+    hits, z = np.zeros(4, int), []
+    t0 = time.perf_counter()
+    for seed in range(1, args.repeats + 1):
+        r = identify(arm, noisy(t, u, hub, seed), fit=FIT4, initial=start_values, staged=False,
+                     frequency_route=False)
+        hits += (r.ci95[:, 0] <= truth) & (truth <= r.ci95[:, 1])
+        z.append(np.log(r.values / truth) / (r.std / r.values))
+    z = np.array(z)
+    print(f"coverage   {dict(zip(FIT4, hits.tolist()))} of {args.repeats} ({time.perf_counter() - t0:.1f} s)")
+    print(f"           z = log(value/truth)/std: mean {np.array2string(z.mean(0), precision=2)}, "
+          f"std {np.array2string(z.std(0), precision=2)} (1 if the intervals are honest)")
+
+
+if __name__ == "__main__":
+    main()
