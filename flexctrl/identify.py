@@ -149,6 +149,16 @@ class Identification:
         return {k: {"value": float(v), "std": float(s), "ci95": [float(lo), float(hi)]}
                 for k, v, s, (lo, hi) in zip(self.keys, self.values, self.std, self.ci95)}
 
+    def summary(self) -> dict:
+        """The issue's ``--json`` keys: ``parameters``, ``frequencies_rad_s`` and ``damping_ratios`` (``before``,
+        ``after``, ``measured``), ``offsets``, ``warnings``, ``disagreements``, ``fit_rms`` (an infinite interval
+        end stays ``inf``: pass through :func:`flexctrl._io.strict_json` for JSON)."""
+        return {"parameters": self.parameters,
+                "frequencies_rad_s": {k: v.tolist() for k, v in self.frequencies_rad_s.items()},
+                "damping_ratios": {k: v.tolist() for k, v in self.damping_ratios.items()},
+                "offsets": dict(self.offsets), "warnings": list(self.warnings),
+                "disagreements": list(self.disagreements), "fit_rms": dict(self.fit_rms)}
+
 
 # -- the model: parameters -> arm -> outputs --------------------------------------------------------------------
 
@@ -168,8 +178,6 @@ def _check_keys(arm: Arm, fit: Sequence[str]) -> tuple[str, ...]:
                            "with damping.modal_ratio")
     if modal and any(k.startswith("damping.rayleigh") for k in keys):
         raise RequestError("fit: expected either modal_ratio or rayleigh damping keys, not both")
-    if "arm.youngs_modulus" in keys and "arm.density" in keys:
-        pass  # allowed: the rigid inertia and the frequencies separate them when the record shows both
     return keys
 
 

@@ -142,6 +142,9 @@ def test_fit_recovers_the_referees_arm(truth, fitted):
         assert lo <= truth_value <= hi, (key, lo, truth_value, hi)
     assert r.frequencies_rad_s["before"][0] > 1.08 * truth["omega"][0]  # the file's arm really was off
     assert isinstance(r.arm, fc.Arm) and r.arm.tip_mass == values["arm.tip_mass"]
+    summary = r.summary()
+    assert summary["parameters"]["arm.tip_mass"]["value"] == values["arm.tip_mass"]
+    assert len(summary["frequencies_rad_s"]["measured"]) == 3 and summary["fit_rms"] == dict(r.fit_rms)
 
 
 def test_frequency_route_agrees_with_the_fit(truth, fitted):
