@@ -41,6 +41,8 @@ _EXPORTS = {
         "replay_moves", "replay_runs", "verification_model", "verify_move"),
     "certify": ("ArmCheck", "Certificate", "certify"),
     "robust": ("Schedule", "robust_lqg", "scheduled_controller"),
+    "measurements": ("Measurements", "read_measurements"),
+    "identify": ("Identification", "ModalEstimate", "era_modes", "identify"),
     "truncation": ("TruncationStudy", "truncation_study"),
     "sweep": ("SWEEP_KEYS", "SweepResult", "SweepSetup", "Vary", "grid_samples", "make_setup", "monte_carlo_samples",
         "parse_vary", "run_sweep", "wilson_interval"),

@@ -757,6 +757,36 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    """``identify``: the model's parameters fitted to a measured record, with their uncertainty."""
+    from .measurements import read_measurements
+
+    arm = _load(args)
+    data = read_measurements(args.data)
+    from .identify import identify  # scipy.optimize, python-control: after the record is read
+
+    fit = tuple(args.fit) if args.fit else ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
+    result = identify(arm, data, fit=fit)
+    summary = {"model": str(arm.source), "data": str(args.data), "elements": arm.elements, **result.summary()}
+    if args.json:
+        print(json_dumps(summary))
+        return 0
+    print(f"{arm.name}: {', '.join(fit)} fitted to {args.data} ({arm.elements} elements, "
+          f"{result.wall_time_s:.1f} s)")
+    for key, p in summary["parameters"].items():
+        lo, hi = p["ci95"]
+        print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g})")
+    f = summary["frequencies_rad_s"]
+    for k, (b, a) in enumerate(zip(f["before"], f["after"])):
+        measured = f.get("measured") or []
+        m = f" (free decay: {measured[k]:.6g})" if k < len(measured) else ""
+        print(f"  mode {k + 1}: {b:.6g} -> {a:.6g} rad/s{m}")
+    print("  fit rms: " + ", ".join(f"{k} {v:.3g}" for k, v in summary["fit_rms"].items()))
+    for w in summary["warnings"]:
+        print(f"  warning: {w}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .report import run_demo
 
@@ -972,6 +1002,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the [control.NAME] to export (or lqr / lqg: the first of that design, else the defaults)")
     _add_shared(p, "elements", "json")
     _add_out(p, "export", "NAME.h, NAME.c, driver.c and test_vectors.csv")
+
+    p = _command(sub, "identify", cmd_identify, "fit the model's parameters to a measured record, with uncertainty")
+    _add_model(p)
+    p.add_argument("--data", required=True, type=Path, metavar="FILE.csv",
+                   help="measured record: CSV with t, torque, hub_angle [, tip_position, tip_acceleration, "
+                        "root_moment] in SI units")
+    p.add_argument("--fit", nargs="+", metavar="KEY",
+                   help="parameters to fit (default arm.youngs_modulus arm.tip_mass damping.modal_ratio)")
+    _add_shared(p, "elements", "json")
 
     p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")
     _add_model(p)

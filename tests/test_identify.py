@@ -210,3 +210,32 @@ def test_bad_fit_keys_are_refused(truth, fit, match):
 def test_era_needs_a_free_decay(truth):
     with pytest.raises(RequestError, match="expected at least 200 of free decay"):
         era_modes(record(truth, 0, 0.6))
+
+
+def test_cli_identify_reads_a_record_and_fits_it(capsys, tmp_path, write_model):
+    # the command on a CSV a lab would write: an 8-element arm whose tip carries 0.05 kg the model file does not
+    # know (modal damping 0.4 %), its hub encoder at 1 kHz with noise; the fitted tip mass within 1 % of the truth
+    import json
+
+    from flexctrl.cli import main
+
+    arm = fc.load_arm(fc.bundled_model(), elements=8)
+    true = dataclasses.replace(arm, tip_mass=0.05, damping=fc.Damping(modal_ratio=(0.004,)))
+    t = 1e-3 * np.arange(2001)
+    u = fc.sample_torque(fc.TorqueProfile("pulse", amplitude=0.1, duration=0.05), t, rule="interval")
+    y = propagate(fc.assemble(true), t, u, ["hub_angle"])["hub_angle"]
+    y = y + NOISE * np.random.default_rng(5).standard_normal(t.size)
+    data = tmp_path / "record.csv"
+    data.write_text("t,torque,hub_angle\n" + "".join(f"{a:.6f},{b:.12g},{c:.12g}\n" for a, b, c in zip(t, u, y)))
+    code = main(["identify", str(fc.bundled_model()), "--elements", "8", "--data", str(data),
+                 "--fit", "arm.tip_mass", "damping.modal_ratio", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert_allclose(out["parameters"]["arm.tip_mass"]["value"], 0.05, rtol=0.01)
+    lo, hi = out["parameters"]["arm.tip_mass"]["ci95"]
+    assert lo < out["parameters"]["arm.tip_mass"]["value"] < hi
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,hub_angle\n0,0\n0.001,0\n")
+    assert main(["identify", str(fc.bundled_model()), "--data", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "torque" in err and str(bad) in err
