@@ -14,7 +14,7 @@ For linear systems the rule conserves energy exactly; here energy balances
 the torque's work to ``O(h²)``.  Newton runs on the elastic rows (φ
 eliminated) with the Jacobian ``(2/h) M(q) + C + (h/2) K_t(q) − (h/2) φ̇² D``
 condensed on φ (modified Newton: refactored when an iteration contracts by
-less than a factor 10, and every 100 steps), started from the linear model's
+less than a factor 0.3, and every 100 steps; see ``_REFACTOR`` for why not more often), started from the linear model's
 step plus the nonlinear run's last departure from it (the top modes a torque
 step rings are near-linear; the departure changes little in a step, but not
 smoothly: extrapolating it linearly or quadratically was measured worse, 3.38
@@ -47,8 +47,14 @@ from .simulation import initial_conditions
 
 __all__ = ["ModelRangeError", "NewtonError", "NonlinearStepper"]
 
-#: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.
-_REFACTOR = 0.1
+#: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.  Measured on
+#: the paper's arm (32 elements, dt = 1e-4) under a ±20 N m bang-bang: a refactoring (``dense_terms`` in
+#: numpy, 0.42 ms) costs ~30 iterations (12 µs each, compiled), and even a fresh matrix, or the residual's
+#: exact Jacobian by differences, contracts only by ~0.03–0.1 an iteration a step later (the coordinates reach
+#: 0.8 there and the matrix moves with them), so a threshold of 0.1 refactored on 13 512 of 20 000 steps
+#: (9.5 s, 6.1 iterations a step); 0.3 refactors 1 762 times for 8.4 iterations a step (2.7x faster; 0.2:
+#: 4 090 and 7.2, 0.45: 736 and 10.2, both slower).  The 5 N m spin-up is the same at either (199).
+_REFACTOR = 0.3
 #: ... and at the start of a step once its matrix is this many steps old.
 _REFACTOR_AGE = 100
 #: Up to this many coordinates the linear step is dense (LAPACK getrs beats SuperLU's per-call cost).
