@@ -1,6 +1,6 @@
 """Bench: the nonlinear referee against Exudyn's geometrically exact ANCF cable (issue 11).
 
-The paper's arm on 32 elements, 5 N m held for 1 s from rest, 2 s at dt = 1e-4
+The paper's arm on 32 elements, 5 N m held for 1 s from rest (``--run spinup5``), 2 s at dt = 1e-4
 (20 000 steps).  flexctrl: :func:`flexctrl.simulate_nonlinear` (floating chord
 frame, exact inextensible kinematics, trapezoidal momentum scheme, Newton), its
 residual compiled (``backend="auto"``: the library is built before the timed
@@ -16,7 +16,10 @@ thread.  The hub body has 1e-6 kg and 1e-12 kg m² (the paper's arm has none).
 Timings are paired (flexctrl and Exudyn alternate; the ratio is the median of
 the per-round ratios), BLAS pinned to one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
 
-Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32]``
+With ``--run bangbang20`` the run is issue 20's ±20 N m bang-bang (+20 N m for 0.5 s, −20 N m for 0.5 s,
+2 s): a 5.6 rad slew at up to 11 rad/s with a 1.1 m tip deflection, where Newton works hardest.
+
+Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32] [--run bangbang20]``
 """
 
 from __future__ import annotations
@@ -34,11 +37,21 @@ from _benchutil import machine_info, paired  # noqa: E402
 from flexctrl import TorqueProfile, bundled_model, load_arm  # noqa: E402
 from flexctrl.nonlinear import nonlinear_model, simulate_nonlinear  # noqa: E402
 
-ELEMENTS, TORQUE, T_ON, T_END, DT = 32, 5.0, 1.0, 2.0, 1e-4
+ELEMENTS, T_END, DT = 32, 2.0, 1e-4
+#: The runs: (flexctrl's profile, the same torque as a function of time for Exudyn, a label).  ``spinup5``: 5 N m
+#: held for 1 s (issue 11); ``bangbang20``: +20 N m for 0.5 s, then -20 N m for 0.5 s (issue 20: a 5.6 rad
+#: slew, peak rate 11 rad/s, tip deflection 1.1 m).
+RUNS = {
+    "spinup5": (TorqueProfile("pulse", amplitude=5.0, duration=1.0), lambda t: 5.0 if t < 1.0 else 0.0,
+                "5 N m for 1 s"),
+    "bangbang20": (TorqueProfile("bangbang", amplitude=20.0, duration=1.0),
+                   lambda t: 20.0 if t < 0.5 else (-20.0 if t < 1.0 else 0.0), "+20 N m for 0.5 s, -20 N m for 0.5 s"),
+}
 
 
-def exudyn_run(arm, elements: int, torque: float, t_on: float, t_end: float, dt: float) -> tuple[float, dict]:
-    """The same spin-up in Exudyn; returns (solver wall time [s], histories on the same grid)."""
+def exudyn_run(arm, elements: int, torque, t_end: float, dt: float) -> tuple[float, dict]:
+    """The same run in Exudyn (``torque(t)`` [N m] on the hub); returns (solver wall time [s], histories on the
+    same grid)."""
     import exudyn as exu
     from exudyn.beams import GenerateStraightLineANCFCable2D
     from exudyn.itemInterface import (Cable2D, GenericJoint, LoadTorqueVector, MarkerBodyRigid, MarkerNodeRigid,
@@ -58,8 +71,8 @@ def exudyn_run(arm, elements: int, torque: float, t_on: float, t_end: float, dt:
     hub = mbs.AddMarker(MarkerBodyRigid(bodyNumber=hub_body, localPosition=[0, 0, 0]))
     mbs.AddObject(GenericJoint(markerNumbers=[root, hub], constrainedAxes=[1, 1, 0, 0, 0, 1]))
     mbs.AddObject(RevoluteJoint2D(markerNumbers=[hub, mbs.AddMarker(MarkerBodyRigid(bodyNumber=ground))]))
-    mbs.AddLoad(LoadTorqueVector(markerNumber=hub, loadVector=[0, 0, torque],
-                                 loadVectorUserFunction=lambda mbs, t, load: [0, 0, torque if t < t_on else 0.0]))
+    mbs.AddLoad(LoadTorqueVector(markerNumber=hub, loadVector=[0, 0, 0],
+                                 loadVectorUserFunction=lambda mbs, t, load: [0, 0, torque(t)]))
     tip = mbs.AddSensor(SensorNode(nodeNumber=nodes[-1], storeInternal=True,
                                    outputVariableType=exu.OutputVariableType.Position))
     shaft = mbs.AddSensor(SensorNode(nodeNumber=hub_node, storeInternal=True,
@@ -92,6 +105,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--elements", type=int, default=ELEMENTS, help=f"mesh (default {ELEMENTS}, the issue's)")
+    parser.add_argument("--run", choices=sorted(RUNS), default="spinup5",
+                        help="spinup5: 5 N m for 1 s (issue 11); bangbang20: ±20 N m for 0.5 s each (issue 20)")
     args = parser.parse_args()
     import os
     import tempfile
@@ -105,7 +120,7 @@ def main() -> None:
     print(f"compiler   {_compiled.find_compiler()} {' '.join(_compiled.FLAGS)}")
     elements = args.elements
     arm = load_arm(bundled_model(), elements=elements)
-    torque = TorqueProfile("pulse", amplitude=TORQUE, duration=T_ON)
+    torque, torque_of_t, label = RUNS[args.run]
     with tempfile.TemporaryDirectory() as empty:  # the first run on a machine: the residual is built
         os.environ["FLEXCTRL_CACHE_DIR"], cached = empty, os.environ.get("FLEXCTRL_CACHE_DIR")
         start = time.perf_counter()
@@ -121,7 +136,7 @@ def main() -> None:
             "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
             "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
                                                       backend="vm"),
-            "exudyn": lambda: exudyn_run(arm, elements, TORQUE, T_ON, T_END, DT),
+            "exudyn": lambda: exudyn_run(arm, elements, torque_of_t, T_END, DT),
         }, rounds=args.repeats, budget_s=180.0)
     except exudyn.SolverError as err:  # measured: 128 elements at dt = 1e-4, modified or full Newton
         alone = simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False)
@@ -134,7 +149,7 @@ def main() -> None:
     start = time.perf_counter()
     judged = simulate_nonlinear(arm, torque, T_END, DT)
     with_verdict = time.perf_counter() - start
-    print(f"\n{elements} elements, {TORQUE:g} N m for {T_ON:g} s, {T_END:g} s at dt = {DT:g} "
+    print(f"\n{elements} elements, {label}, {T_END:g} s at dt = {DT:g} "
           f"({ours_run.steps} steps); {timed['flexctrl']['pairs']} pairs")
     print(f"flexctrl.simulate_nonlinear: median {timed['flexctrl']['median']:.3f} s (model + stepping; "
           f"{ours_run.newton_iterations / ours_run.steps:.2f} Newton iterations per step; residual "

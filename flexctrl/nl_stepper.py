@@ -23,9 +23,10 @@ step's residual, a CasADi function built from the same formulas as
 :class:`flexctrl.nl_model.Kinematics` (:mod:`flexctrl.nl_residual`), compiled to machine code
 where a C compiler is found (:mod:`flexctrl._compiled`; 0.3 s once per mesh).
 Measured on the paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations
-per step, 60–80 µs per step compiled, 0.22 ms on CasADi's virtual machine (0.45
-ms as numpy array operations: their per-call overhead, not arithmetic, was the
-cost).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
+per step (199 refactorings in 20 000 steps), 60–80 µs per step compiled, 0.22 ms on CasADi's
+virtual machine (0.45 ms as numpy array operations: their per-call overhead, not arithmetic, was the
+cost).  Under a ±20 N m bang-bang (coordinates to 0.82, 11 rad/s) 8.4 iterations and 1 762
+refactorings (``_REFACTOR`` says why not more).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
 full: the foreshortening couples every point to all the slopes inboard of it;
 on 256 elements its refactoring is most of the 3 ms a step takes).
 """
