@@ -65,8 +65,8 @@ __all__ = ["cache_dir", "compile_function", "find_compiler"]
 FLAGS = ("-O1", "-fPIC", "-shared")
 #: A build that takes longer is abandoned and its process group killed (they take 0.3 s) [s].
 TIMEOUT_S = 60.0
-#: A compiler that failed is not tried again for this long by any process using the cache: a hung one
-#: would otherwise cost every run TIMEOUT_S.  A changed compiler (another file, size or time) is tried at
+#: A compiler that failed is not tried again for this long by any process using the cache (a library it built
+#: before still loads): a hung one would otherwise cost every run TIMEOUT_S.  A changed compiler (another file, size or time) is tried at
 #: once; removing the ``.failed-*`` marker the reason names retries sooner [s].
 FAILED_S = 3600.0
 #: Build folders of killed processes older than this are removed at the next build [s].
@@ -258,20 +258,18 @@ def _target(f: ca.Function, compiler: list[str]) -> _Target:
 
 
 def _compile(f: ca.Function, compiler: list[str], fd: int, directory: str, note) -> tuple[ca.Function, str]:
-    marker = _failure_marker(compiler)
-    try:
-        remembered = _remembered_failure(fd, marker)
-    except OSError as err:
-        return f, f"casadi-vm (cache directory {directory}: {err})"
-    if remembered:
-        return f, (f"casadi-vm (C compiler {compiler[0]} {remembered}; not tried again before "
-                   f"{FAILED_S:g} s have passed or {os.path.join(directory, marker)} is removed)")
     target = _target(f, compiler)
+    # a library already built loads whatever a later build did: the remembered failure only stops new builds
+    marker = _failure_marker(compiler)
     for _ in range(2):
         built = False
         try:
             found = _verified(fd, target)
             if found is None:  # missing, or damaged (a truncated library would crash the process when loaded)
+                remembered = _remembered_failure(fd, marker)
+                if remembered:
+                    return f, (f"casadi-vm (C compiler {compiler[0]} {remembered}; not tried again before "
+                               f"{FAILED_S:g} s have passed or {os.path.join(directory, marker)} is removed)")
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(target.library, dir_fd=fd)
                 found = _build(target, compiler, fd, directory, note)

@@ -427,3 +427,26 @@ def test_without_usable_memory_files_the_verified_file_is_loaded(cache, monkeypa
     built, backend = compile_function(f, note=notes.append)
     assert backend == "compiled" and notes == []
     assert_allclose(np.array(built([1.0, 2.0, 3.0])).ravel(), np.array(f([1.0, 2.0, 3.0])).ravel(), rtol=1e-15)
+
+
+def test_a_remembered_failure_does_not_stop_a_library_already_built(cache, tmp_path, monkeypatch):
+    # a helper's slow build of another function left a failure marker, and every referee run on the machine fell
+    # back to the virtual machine for an hour although their libraries were in the cache: the marker stops new
+    # builds only
+    f = function("flexctrl_test_built_before")
+    built, backend = compile_function(f)
+    assert backend == "compiled"
+    broken = script(tmp_path / "broken-cc", "echo 'broken compiler' >&2\nexit 1\n")
+    monkeypatch.setenv("CC", str(broken))
+    _compiled._DONE.clear()
+    assert compile_function(function("flexctrl_test_new_one"))[1].startswith("casadi-vm (C compiler")
+    monkeypatch.delenv("CC")
+    marker = next(cache.glob(".failed-*"))
+    # the same marker now stands for the default compiler too (as a hung default compiler's would)
+    default = _compiled._failure_marker(find_compiler())
+    marker.rename(cache / default)
+    _compiled._DONE.clear()
+    again, backend = compile_function(f)
+    assert backend == "compiled" and float(again([0.0, 1.0, 0.0])[0]) == float(built([0.0, 1.0, 0.0])[0])
+    _compiled._DONE.clear()
+    assert "not tried again" in compile_function(function("flexctrl_test_another"))[1]
