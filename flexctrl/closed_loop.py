@@ -1,8 +1,10 @@
-"""Sampled-data closed loop on the full FE model, and move metrics.
+"""The sampled-data closed loop: a discrete controller driving the full FE model through a zero-order hold.
 
 :func:`simulate_closed_loop` runs a discrete controller (any
-:class:`control.StateSpace` with ``dt`` = the sample time, output ``torque``)
-against the *full* FE model integrated by Newmark at a finer step: the
+:class:`control.StateSpace` with ``dt`` = the sample time, output ``torque``,
+or a :class:`SampledController` such as an MPC) against a :class:`SampledPlant`
+— the *full* FE model integrated by Newmark at a finer step, or the nonlinear
+arm: the
 controller reads its inputs by name at its own rate — FE outputs
 (``hub_angle``, ``root_moment``, ``tip_acceleration``, …) or modal states of
 the full model (``rigid_angle``, ``eta_k``, ``*_rate``) for state feedback —
@@ -213,9 +215,11 @@ def simulate_closed_loop(
     ----------
     fe : FEModel
         The full model (its complete modal basis is used).
-    controller : control.StateSpace
+    controller : control.StateSpace or SampledController
         Discrete (``dt`` = sample time, a multiple of ``dt`` here), one output
-        ``torque`` [N m]; inputs by name (see the module docstring).
+        ``torque`` [N m]; inputs by name (see the module docstring).  A
+        :class:`SampledController` (an MPC) is stepped sample by sample; it
+        handles its own limits (no ``anti_windup``) and logs no states.
     t_end : float
         Final time [s].
     dt : float
