@@ -50,6 +50,8 @@ from .workflows import verification_model, verify_move
 from .design import Design, design_controller, sensor_names
 from .loop import loop_analysis
 from .errors import RequestError
+from .limits import rigid_move_time
+from .metrics import move_metrics
 from .fe import FEModel, assemble
 from .modal import modal_analysis
 from .model import Arm, ControlSpec, Damping
@@ -309,12 +311,11 @@ def _bangbang_residual(fe: FEModel, modes, spec: ControlSpec) -> float:
     """Residual tip vibration of the rigid bang-bang move (±torque_max, duration 2 √(θ I / τ_max)), open loop."""
     if spec.target == 0:
         return 0.0
-    T = 2.0 * math.sqrt(abs(spec.target) * fe.hub_axis_inertia / spec.torque_max)
+    T = rigid_move_time(spec.target, fe.hub_axis_inertia, spec.torque_max)
     bang = TorqueProfile("bangbang", amplitude=math.copysign(spec.torque_max, spec.target), duration=T)
-    r = simulate(fe, bang, spec.t_end, spec.dt, modes=modes, outputs=["tip_position"])
-    after = r.t >= 0.75 * spec.t_end
-    err = r.y["tip_position"][after] - fe.arm.length * spec.target
-    return float(np.sqrt(np.mean(err**2)))
+    r = simulate(fe, bang, spec.t_end, spec.dt, modes=modes, outputs=["tip_position", "tip_deflection", "hub_angle"])
+    # measured as compare_move measures its open loop: the last quarter of the run
+    return move_metrics(r.t, r.y, r.u, spec.target, fe.arm.length, 0.75 * spec.t_end)["residual_tip_rms_m"]
 
 
 def arm_margins(design: Design, fe: FEModel, modes=None, damping: float = 1e-3) -> tuple[float, float]:

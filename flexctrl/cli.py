@@ -36,7 +36,7 @@ from .limits import (PLAN_TORQUE_MAX, check_elements, check_intervals, check_mov
                      rigid_move_time)
 from .fe import FEModel, assemble
 from .errors import RequestError
-from .model import Arm, ControlSpec, Damping, ModelFileError, bundled_model, load_arm
+from .model import Arm, ControlSpec, ModelFileError, bundled_model, declared_damping, load_arm
 from .modal import ModalResult, modal_analysis
 from .plant import PLANT_OUTPUTS, plant_matrices
 from .simulation import SimulationResult, simulate
@@ -593,9 +593,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     _check_plan_request(fe, args, modes)
     from .workflows import plan_and_replay  # CasADi, python-control: after the checks
 
-    judged = None  # the arm the replays are judged on, with the declared damping where the model has none
-    if args.verify_damping is not None and fe.arm.damping.is_undamped:
-        judged = assemble(dataclasses.replace(fe.arm, damping=Damping(modal_ratio=(args.verify_damping,))))
+    declared = declared_damping(fe.arm, args.verify_damping)  # the arm the replays are judged on
+    judged = None if declared is fe.arm else assemble(declared)
     run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
     plan, replay, runs = run.plan, run.replay, run.runs
     files = []

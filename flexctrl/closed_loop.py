@@ -372,12 +372,7 @@ def _run_loop(prop: SampledPlant, n_rows: int, n_out: int, run: _LoopRun, log: "
     # neither is the blocks' linear algebra
     by_sample = energy or not prop.supports_blocks or not block or run.anti_windup is not None or run.law is None
     if by_sample:
-        if run.stepped is not None:
-            decide = _stepped_decision(run, log, progress)
-        else:
-            decide = _sample_decision(run.law, run.n_xc, run.target_idx, run.target, run.sens_idx, run.draws,
-                                      run.ff, run.ref if run.tracking else None, run.delay, run.torque_max, log,
-                                      progress, run.anti_windup)
+        decide = (_stepped_decision if run.stepped is not None else _sample_decision)(run, log, progress)
         ran = prop.run_held(run.n_s, run.n_sub, np.arange(n_out, n_rows), decide, keep_states=energy)
         z_hist, free_hist, applied_hist = ran[:3]
         y[:, 1:] = prop.held_outputs(z_hist, free_hist, applied_hist, run.n_sub)
@@ -464,17 +459,25 @@ class _SampleLog:
         return cls(np.empty((n_m, n_s)), np.zeros((n_m, n_s)), np.empty((n_xc, n_s)), np.empty(n_s))
 
 
-def _sample_decision(law: np.ndarray, n_xc: int, target_idx: int | None, target: float, sens_idx: list[int],
-                     draws: np.ndarray, ff: np.ndarray, ref: np.ndarray | None, delay: int,
-                     torque_max: float | None, log: _SampleLog, progress: bool,
-                     anti_windup: np.ndarray | None = None) -> Callable[[int, np.ndarray], float]:
-    """The controller as a ``decide(sample, reading) -> applied torque`` callback for :meth:`SampledPlant.run_held`."""
+def _saturated(command: float, torque_max: float | None) -> float:
+    return command if torque_max is None else min(max(command, -torque_max), torque_max)
+
+
+def _progress_line(s: int, n_s: int) -> None:
+    if (s + 1) % max(1, n_s // 10) == 0:
+        print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
+
+
+def _sample_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callable[[int, np.ndarray], float]:
+    """The linear controller as a ``decide(sample, reading) -> applied torque`` callback for
+    :meth:`SampledPlant.run_held`: one product ``[xc⁺; u] = law [xc; inputs]`` per sample."""
+    law, n_xc, delay, draws, ff = run.law, run.n_xc, run.delay, run.draws, run.ff
+    ref, sens_idx, torque_max, anti_windup = (run.ref if run.tracking else None), run.sens_idx, run.torque_max, \
+        run.anti_windup
     state_and_input = np.zeros(law.shape[1])
     inp = state_and_input[n_xc:]
-    if target_idx is not None:
-        inp[target_idx] = target
-    n_s = ff.size
-    step_report = max(1, n_s // 10)
+    if run.target_idx is not None:
+        inp[run.target_idx] = run.target
     noisy = bool(np.any(draws))
     raw, meas, xcs, commands = log.raw, log.meas, log.xcs, log.commands
 
@@ -488,9 +491,9 @@ def _sample_decision(law: np.ndarray, n_xc: int, target_idx: int | None, target:
         command = float(nxt[-1]) + ff[s]
         state_and_input[:n_xc] = nxt[:n_xc]
         commands[s] = command
-        if progress and (s + 1) % step_report == 0:
-            print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
-        applied = command if torque_max is None else min(max(command, -torque_max), torque_max)
+        if progress:
+            _progress_line(s, run.n_s)
+        applied = _saturated(command, torque_max)
         if anti_windup is not None and applied != command:
             state_and_input[:n_xc] += anti_windup * (applied - command)
         return applied
@@ -503,7 +506,6 @@ def _stepped_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callabl
     its measured-input order, the target, its command plus the feedforward, saturated."""
     controller = run.stepped
     controller.reset()
-    step_report = max(1, run.n_s // 10)
     raw, meas, commands = log.raw, log.meas, log.commands
 
     def decide(s: int, reading: np.ndarray) -> float:
@@ -512,9 +514,9 @@ def _stepped_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callabl
             meas[:, s] = raw[:, s - run.delay]
         command = float(controller.step(meas[:, s] - run.ref[:, s], run.target)) + run.ff[s]
         commands[s] = command
-        if progress and (s + 1) % step_report == 0:
-            print(f"closed loop: {100 * (s + 1) // run.n_s:3d} %", file=sys.stderr, flush=True)
-        return command if run.torque_max is None else min(max(command, -run.torque_max), run.torque_max)
+        if progress:
+            _progress_line(s, run.n_s)
+        return _saturated(command, run.torque_max)
 
     return decide
 

@@ -288,6 +288,14 @@ def _robust_ranges(where: str, ranges: Any) -> Mapping[str, tuple[float, float]]
         out[key] = (lo, hi)
     return MappingProxyType(out)
 
+
+def declared_damping(arm: "Arm", zeta: float | None) -> "Arm":
+    """The arm with the modal damping ratio ``zeta`` a user declares for verification, where the model file
+    gives it none (``arm`` itself when it has its own damping or ``zeta`` is None)."""
+    if zeta is None or not arm.damping.is_undamped:
+        return arm
+    return dataclasses.replace(arm, damping=Damping(modal_ratio=(zeta,)))
+
 @dataclass(frozen=True)
 class ControlSpec:
     """A controller design and its closed-loop test, as a model file states it.
@@ -493,10 +501,7 @@ class ControlSpec:
 
     def declared_arm(self, arm: "Arm") -> "Arm":
         """The arm the verdict is judged on: :meth:`verification_arm` with ``verify_damping`` where it has none."""
-        arm = self.verification_arm(arm)
-        if self.verify_damping is None or not arm.damping.is_undamped:
-            return arm
-        return dataclasses.replace(arm, damping=Damping(modal_ratio=(self.verify_damping,)))
+        return declared_damping(self.verification_arm(arm), self.verify_damping)
 
 @dataclass(frozen=True)
 class Arm:

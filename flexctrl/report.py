@@ -11,7 +11,6 @@ half-written report.
 from __future__ import annotations
 
 import base64
-import dataclasses
 import html
 import sys
 import time
@@ -26,7 +25,7 @@ from .workflows import compare_move, default_spec, plan_and_replay
 from .loop import loop_analysis
 from .fe import assemble
 from .modal import modal_analysis
-from .model import ControlSpec, Damping, load_arm
+from .model import ControlSpec, declared_damping, load_arm
 from .plant import plant
 from .plots import (
     plot_bode,
@@ -167,8 +166,7 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
 
     robust = [c for c in arm.controls.values() if c.design == "lqg" and c.robust]
     spec = robust[0] if robust else default_spec(arm, "lqg")
-    if arm.damping.is_undamped:
-        arm = dataclasses.replace(arm, damping=Damping(modal_ratio=(SWEEP_DAMPING,)))
+    arm = declared_damping(arm, SWEEP_DAMPING)
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
     return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio),
             "spec": spec.name}
