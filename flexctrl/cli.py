@@ -27,6 +27,7 @@ import traceback
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,14 +35,15 @@ from . import __version__
 from ._io import StagedOutput, json_dumps, write_csv
 from .limits import (PLAN_TORQUE_MAX, check_elements, check_intervals, check_move_time, check_replay, check_steps,
                      rigid_move_time)
-from .fe import FEModel, assemble
 from .errors import RequestError
 from .model import Arm, ControlSpec, ModelFileError, bundled_model, declared_damping, load_arm
-from .modal import ModalResult, modal_analysis
-from .plant import PLANT_OUTPUTS, plant_matrices
-from .simulation import SimulationResult, simulate
-from .analysis import pole_zero_pairs
+from .signals import PLANT_OUTPUTS
 from .theory import arm_frequencies
+
+if TYPE_CHECKING:
+    from .fe import FEModel
+    from .modal import ModalResult
+    from .simulation import SimulationResult
 
 __all__ = ["EXIT_INTERNAL", "EXIT_REFUSED", "main"]
 
@@ -176,6 +178,9 @@ def cmd_modes(args: argparse.Namespace) -> int:
     if args.spin is not None:
         return cmd_spin_modes(args)
     arm = _load(args)
+    from .fe import assemble  # scipy: after the model file is checked
+    from .modal import modal_analysis
+
     fe = assemble(arm)
     modes = modal_analysis(fe, args.n_modes)
     files = []
@@ -222,11 +227,15 @@ def _scenario_run(arm: Arm, args: argparse.Namespace, progress: bool) -> tuple[F
                 t_end_name=_key("--t-end", args.t_end, where + "t_end"))
     if dt > t_end:
         raise RequestError(f"{_key('--dt', args.dt, where + 'dt')} {dt:g}: expected dt <= t_end = {t_end:g} s")
+    from .fe import assemble  # scipy: after the request is checked
+
     fe = assemble(arm)
     if getattr(args, "nonlinear", False):
         from .nonlinear import simulate_nonlinear
 
         return fe, simulate_nonlinear(fe, sc.torque, t_end, dt, progress=progress), name
+    from .simulation import simulate
+
     return fe, simulate(fe, sc.torque, t_end, dt, progress=progress), name
 
 
@@ -279,9 +288,11 @@ def _plant_orders(fe: FEModel, n_modes: int | None) -> tuple[int, int]:
 
 
 def cmd_bode(args: argparse.Namespace) -> int:
+    arm = _load(args)
+    from .fe import assemble
     from .plots import plot_bode
 
-    fe = assemble(_load(args))
+    fe = assemble(arm)
     k, _ = _plant_orders(fe, args.n_modes)
     orders = sorted({1, max(1, k // 2), k})
     from .analysis import reduction_report
@@ -302,7 +313,12 @@ def cmd_bode(args: argparse.Namespace) -> int:
 
 
 def cmd_pzmap(args: argparse.Namespace) -> int:
-    fe = assemble(_load(args))
+    arm = _load(args)
+    from .analysis import pole_zero_pairs  # scipy: after the model file is checked
+    from .fe import assemble
+    from .modal import modal_analysis
+
+    fe = assemble(arm)
     k, _ = _plant_orders(fe, args.n_modes)
     modes = modal_analysis(fe, k)
     files = []
@@ -316,6 +332,8 @@ def cmd_pzmap(args: argparse.Namespace) -> int:
             files.append(stage.final(plot_pzmap(sys, stage / f"pzmap_{args.output}.png", modes=modes)))
             stage.publish()
     else:  # the matrices alone: no python-control import without a figure
+        from .plant import plant_matrices
+
         summary = pole_zero_pairs(plant_matrices(fe, k, [args.output], modes=modes,
                                                  static_correction=args.static_correction))
     if args.json:
@@ -386,6 +404,8 @@ def cmd_control(args: argparse.Namespace) -> int:
             raise RequestError(f"--sensors: {exc}" if args.sensors else f"{arm.source}: {where}sensors: {exc}") from None
     # the mesh the design is made and verified on (workflows.verification_model, assembled once here: the
     # workflows are not imported before the checks, so a refusal stays quick); the study has its own meshes
+    from .fe import assemble
+
     fe = assemble(arm if args.study else spec.verification_arm(arm))
     check_move_time(spec.target, spec.torque_max, fe.hub_axis_inertia, spec.t_end,
                     target_name=_key("--target", args.target, where + "target"),
@@ -587,7 +607,11 @@ def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResul
 def cmd_plan(args: argparse.Namespace) -> int:
     if args.time is None and not args.min_time:
         raise RequestError("plan: expected --time S or --min-time")
-    fe = assemble(_load(args))
+    arm = _load(args)
+    from .fe import assemble  # scipy: after the model file is checked
+    from .modal import modal_analysis
+
+    fe = assemble(arm)
     modes = modal_analysis(fe, method="dense")
     options = plan_options(fe, args, args.torque_max)
     _check_plan_request(fe, args, modes)
@@ -683,6 +707,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import make_setup, run_sweep
 
     if args.design == "plan":
+        from .fe import assemble
+
         torque_max = PLAN_TORQUE_MAX if args.torque_max is None else args.torque_max
         setup = make_setup(arm, "plan", angle=args.angle, plan_options=plan_options(assemble(arm), args, torque_max),
                            replay_t_end=args.t_end, redesign=args.redesign, nonlinear=args.nonlinear)

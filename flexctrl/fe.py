@@ -33,20 +33,9 @@ from ._validate import expect_type
 from .limits import check_elements
 from .model import Arm
 from .errors import RequestError
+from .signals import OUTPUT_UNITS, OUTPUTS
 
 __all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "scatter_elements"]
-
-#: Physical outputs of the FE model, as rows of ``C`` acting on ``q``.
-OUTPUTS = ("hub_angle", "chord_angle", "tip_position", "tip_deflection", "root_moment")
-OUTPUT_UNITS = MappingProxyType(
-    {
-        "hub_angle": "rad",
-        "chord_angle": "rad",
-        "tip_position": "m",
-        "tip_deflection": "m",
-        "root_moment": "N m",
-    }
-)
 
 
 @dataclass(frozen=True, eq=False)

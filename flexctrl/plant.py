@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,7 +26,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ._validate import expect_type
-from .fe import OUTPUT_UNITS, OUTPUTS, FEModel, assemble
+from .fe import FEModel, assemble
+from .signals import OUTPUTS, PLANT_OUTPUTS, PLANT_UNITS
 from .modal import ModalResult, modal_analysis
 from .model import Arm
 from .newmark import zoh_amplification
@@ -47,13 +47,6 @@ __all__ = [
     "static_flexibility",
     "transmission_zeros",
 ]
-
-#: Outputs a plant can have: the FE outputs, their rates, and an accelerometer at the tip.
-PLANT_OUTPUTS = (*OUTPUTS, *(f"{n}_rate" for n in OUTPUTS), "tip_acceleration")
-PLANT_UNITS = MappingProxyType(
-    {**OUTPUT_UNITS, **{f"{n}_rate": f"{u}/s" for n, u in OUTPUT_UNITS.items()}, "tip_acceleration": "m/s^2"}
-)
-
 
 def _check_outputs(outputs: Sequence[str]) -> list[str]:
     if isinstance(outputs, str):

@@ -144,6 +144,24 @@ def test_light_commands_import_no_heavy_package(argv):
     assert loaded_heavy_modules(code) == []
 
 
+@pytest.mark.parametrize("argv", [
+    ["--help"],
+    ["control", "--help"],
+    ["modes", "no-such-model.toml"],  # a refusal: the file is missing
+    ["control", PAPER, "--design", "lqr", "--spec", "nope"],  # a refusal of the spec, from the model file alone
+    ["plan", PAPER, "--angle", "0.5"],  # a refusal: neither --time nor --min-time
+])
+def test_help_and_refusals_start_without_scipy(argv):
+    """Issue 24: every command starts in <= 0.5 s. Python + numpy take ~0.13 s here, scipy.sparse alone ~0.25 s
+    more, so the parser, the model file's checks and the refusals must not import scipy."""
+    from test_init import loaded_heavy_modules
+
+    code = ("import contextlib, io\nfrom flexctrl.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), "
+            f"contextlib.suppress(SystemExit):\n    main({argv!r})")
+    assert loaded_heavy_modules(code, heavy=("scipy",)) == []
+
+
 @pytest.mark.parametrize("argv, message", [
     (["simulate", PAPER, "--dt", "1e-9"], r"^--dt 1e-09 with \[scenario\.paper\] t_end 2 s is 2e\+09 steps \(\d+ GiB of "
                                           r"outputs\); the limit is 1e\+07 steps and 4 GiB: use a larger --dt"),
@@ -189,12 +207,12 @@ def test_control_checks_n_modes_on_the_mesh_it_designs_on_and_assembles_it_once(
     # models/bazezew_pinpin.toml: [mesh] elements = 4 (8 flexible modes), [control.lqg] verify_elements = 32
     # (64): 10 modes is a valid design there, and compare_move gets that 32-element model (so it does not
     # re-mesh), assembled once
-    import flexctrl.cli as cli
+    import flexctrl.fe as fe_module
     import flexctrl.workflows as cl
 
     assembled, seen = [], []
-    real = cli.assemble
-    monkeypatch.setattr(cli, "assemble", lambda arm: assembled.append(arm.elements) or real(arm))
+    real = fe_module.assemble  # the command imports it when it runs, after the model file is checked
+    monkeypatch.setattr(fe_module, "assemble", lambda arm: assembled.append(arm.elements) or real(arm))
 
     class Stop(BaseException):  # not an Exception: main reports those as internal errors
         pass

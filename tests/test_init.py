@@ -11,9 +11,9 @@ import flexctrl as fc
 HEAVY = ("control", "scipy.signal", "scipy.optimize", "scipy.stats", "casadi", "matplotlib")
 
 
-def loaded_heavy_modules(code: str) -> list[str]:
-    """Heavy packages in ``sys.modules`` after running ``code`` in a fresh interpreter."""
-    probe = f"{code}\nimport sys\nprint(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+def loaded_heavy_modules(code: str, heavy: tuple[str, ...] = HEAVY) -> list[str]:
+    """The packages of ``heavy`` in ``sys.modules`` after running ``code`` in a fresh interpreter."""
+    probe = f"{code}\nimport sys\nprint(' '.join(m for m in {heavy!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     return out.split()
 
