@@ -47,7 +47,7 @@ import numpy as np
 
 from ._validate import whole_number
 from .metrics import move_metrics
-from .workflows import verification_model, verify_move
+from .workflows import anti_windup_vector, verification_model, verify_move
 from .design import design_controller
 from .errors import RequestError
 from .fe import FEModel, assemble
@@ -132,6 +132,9 @@ class SweepSetup:
         Nominal control spec (LQR/LQG).
     controller : _Controller or None
         The controller designed on the nominal model (``None`` with ``redesign``).
+    anti_windup : tuple of float or None
+        Its back-calculation vector, when the spec asks for anti-windup on integral action
+        (:func:`flexctrl.workflows.anti_windup_vector`), as ``flexctrl control`` runs it.
     angle : float
         Plan: target hub angle [rad].
     plan_options : mapping
@@ -153,6 +156,7 @@ class SweepSetup:
     arm: Arm
     spec: ControlSpec | None = None
     controller: _Controller | None = None
+    anti_windup: tuple[float, ...] | None = None
     angle: float = 0.0
     plan_options: Mapping = dataclasses.field(default_factory=dict)
     torque: TorqueProfile | None = None
@@ -223,11 +227,14 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     designed_on = verification_model(arm, spec)
     arm = spec.declared_arm(arm)
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
-    controller = None
+    controller = anti_windup = None
     if not redesign:
-        controller = _Controller.of(design_controller(designed_on, spec,
-                                                      modal_analysis(designed_on, method="dense")).controller)
-    return SweepSetup(design, arm, spec=spec, controller=controller, redesign=redesign, nonlinear=nonlinear)
+        nominal = design_controller(designed_on, spec, modal_analysis(designed_on, method="dense"))
+        controller = _Controller.of(nominal.controller)
+        vector = anti_windup_vector(nominal)
+        anti_windup = None if vector is None else tuple(vector.tolist())
+    return SweepSetup(design, arm, spec=spec, controller=controller, anti_windup=anti_windup, redesign=redesign,
+                      nonlinear=nonlinear)
 
 
 def _row_metrics(metrics: Mapping[str, float], target: float) -> dict:
@@ -265,12 +272,14 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
         return
     modes = modal_analysis(fe, method="dense")
     if setup.redesign:
-        controller = design_controller(fe, spec, modes).controller
+        design = design_controller(fe, spec, modes)
+        controller, anti_windup = design.controller, anti_windup_vector(design)
     else:
         controller = setup.controller.build(spec.sample_time)
+        anti_windup = None if setup.anti_windup is None else np.array(setup.anti_windup)
     verdict = closed_loop_verdict(fe, controller, modes=modes, delay=spec.delay)
     row["stability"], row["max_abs_z"] = verdict.stability, verdict.max_abs_z
-    closed, metrics = verify_move(fe, controller, spec, modes, nonlinear=setup.nonlinear)
+    closed, metrics = verify_move(fe, controller, spec, modes, nonlinear=setup.nonlinear, anti_windup=anti_windup)
     _require_finite(closed.y, metrics, f" (full-order max |z| = {row['max_abs_z']:.6g})")
     row.update(_row_metrics(metrics, spec.target))
 

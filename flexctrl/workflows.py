@@ -54,11 +54,24 @@ __all__ = [
     "replay_moves",
     "replay_runs",
     "verification_model",
+    "anti_windup_vector",
     "verify_move",
 ]
 
-def _anti_windup(design: Design) -> np.ndarray | None:
-    """The back-calculation vector the spec asks for (``anti_windup``, a tracking rate [1/s]), on integral action."""
+
+def anti_windup_vector(design: Design) -> np.ndarray | None:
+    """The back-calculation vector the spec asks for (``anti_windup``, a tracking rate [1/s]), on integral action.
+
+    Parameters
+    ----------
+    design : Design
+
+    Returns
+    -------
+    ndarray, shape (n_xc,), or None
+        :func:`flexctrl.control_law.back_calculation` of the design's controller; ``None`` when the spec asks for
+        no anti-windup or the design has no integral action.
+    """
     rate = design.spec.anti_windup
     if rate is None or not design.regulator.integral:
         return None
@@ -293,7 +306,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
     design = mpc_design(fe, spec, modes) if spec.design == "mpc" else design_controller(fe, spec, modes)
     # judged on the arm the user declares; the damping margin stays the model file's arm's
     judged, judged_modes = _declared_model(fe, modes, spec)
-    anti_windup = _anti_windup(design)
+    anti_windup = anti_windup_vector(design)
     closed, closed_metrics = verify_move(judged, design.controller, spec, judged_modes, progress=progress,
                                          nonlinear=nonlinear, anti_windup=anti_windup)
     open_, linearity = _open_loop_move(judged, judged_modes, design, spec, T, closed, anti_windup, nonlinear, progress)
@@ -668,7 +681,7 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     fe = verification_model(arm, spec)
     modes = modal_analysis(fe, method="dense")
     design = design_controller(fe, spec, modes)
-    anti_windup = _anti_windup(design)
+    anti_windup = anti_windup_vector(design)
     closed, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
     files = export_c(design.controller, spec.name, out, torque_max=spec.torque_max,
                      anti_windup_gain=spec.anti_windup,

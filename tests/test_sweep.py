@@ -539,3 +539,20 @@ def test_controller_side_keys_change_the_loop_not_the_design(model):
     _, perturbed = sw.perturb(arm, spec, {"control.sample_time": 1.05e-3})
     assert_allclose(perturbed.dt, 1.05e-3 / 11, rtol=1e-15)
     assert sw.perturb(arm, spec, {"control.sample_time": 2e-3})[1].dt == spec.dt
+
+
+@pytest.mark.parametrize("redesign", [False, True])
+def test_a_sweep_runs_the_specs_anti_windup_as_control_does(redesign):
+    # issue 22's wound-up move (LQR with integral = 1e3, torque_max = 1 N m, 0.5 rad): a sweep's row is the
+    # move compare_move runs (with the spec's back-calculation), not the wound-up one; 8 elements for speed
+    from flexctrl.workflows import compare_move
+
+    arm = dataclasses.replace(load_arm(MODELS / "bazezew_pinpin.toml"), elements=8)
+    spec = dataclasses.replace(arm.controls["lqr"], integral=1e3, torque_max=1.0, target=0.5, t_end=4.0,
+                               anti_windup=100.0, verify_elements=None, verify_damping=None, n_modes=4)
+    reference = compare_move(assemble(arm), spec).metrics["closed_loop"]
+    row = sw.evaluate_sample(sw.make_setup(arm, "lqr", spec=spec, redesign=redesign), 0, {})
+    assert row["status"] == "ok", row["reason"]
+    for key in ("residual_tip_rms_m", "peak_torque_nm", "peak_tip_deflection_m", "energy_j"):
+        assert_allclose(row[key], reference[key], rtol=1e-9, err_msg=key)
+    assert_allclose(row["final_hub_angle_error_rad"] + 0.5, reference["final_hub_angle_rad"], rtol=1e-9)
