@@ -132,6 +132,10 @@ class SweepSetup:
         Nominal control spec (LQR/LQG).
     controller : _Controller or None
         The controller designed on the nominal model (``None`` with ``redesign``).
+    design_arm : Arm or None
+        With ``redesign``: the nominal arm as the model file gives it (undamped where it declares no
+        ``[damping]``), whose perturbed copies each sample's design is made on, as ``flexctrl control`` designs
+        on the file's arm and judges on ``arm`` (``None`` when that is ``arm`` itself).
     anti_windup : tuple of float or None
         Its back-calculation vector, when the spec asks for anti-windup on integral action
         (:func:`flexctrl.workflows.anti_windup_vector`), as ``flexctrl control`` runs it.
@@ -156,6 +160,7 @@ class SweepSetup:
     arm: Arm
     spec: ControlSpec | None = None
     controller: _Controller | None = None
+    design_arm: Arm | None = None
     anti_windup: tuple[float, ...] | None = None
     angle: float = 0.0
     plan_options: Mapping = dataclasses.field(default_factory=dict)
@@ -225,7 +230,9 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     # as for flexctrl control: designed on the spec's verification mesh, judged on the arm the spec declares
     # (its verify_damping where the model file has none), the perturbed arms varying that one
     designed_on = verification_model(arm, spec)
-    arm = spec.declared_arm(arm)
+    declared = spec.declared_arm(arm)
+    design_arm = None if declared is designed_on.arm else designed_on.arm
+    arm = declared
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
     controller = anti_windup = None
     if not redesign:
@@ -233,8 +240,8 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         controller = _Controller.of(nominal.controller)
         vector = anti_windup_vector(nominal)
         anti_windup = None if vector is None else tuple(vector.tolist())
-    return SweepSetup(design, arm, spec=spec, controller=controller, anti_windup=anti_windup, redesign=redesign,
-                      nonlinear=nonlinear)
+    return SweepSetup(design, arm, spec=spec, controller=controller, design_arm=design_arm if redesign else None,
+                      anti_windup=anti_windup, redesign=redesign, nonlinear=nonlinear)
 
 
 def _row_metrics(metrics: Mapping[str, float], target: float) -> dict:
@@ -272,7 +279,11 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
         return
     modes = modal_analysis(fe, method="dense")
     if setup.redesign:
-        design = design_controller(fe, spec, modes)
+        if setup.design_arm is None:
+            design = design_controller(fe, spec, modes)
+        else:  # designed on the file's arm so perturbed, judged on the declared one
+            design_fe = assemble(perturb(setup.design_arm, spec, values)[0])
+            design = design_controller(design_fe, spec, modal_analysis(design_fe, method="dense"))
         controller, anti_windup = design.controller, anti_windup_vector(design)
     else:
         controller = setup.controller.build(spec.sample_time)

@@ -541,15 +541,17 @@ def test_controller_side_keys_change_the_loop_not_the_design(model):
     assert sw.perturb(arm, spec, {"control.sample_time": 2e-3})[1].dt == spec.dt
 
 
-@pytest.mark.parametrize("redesign", [False, True])
-def test_a_sweep_runs_the_specs_anti_windup_as_control_does(redesign):
+@pytest.mark.parametrize("redesign, verify_damping", [(False, None), (True, None), (True, 1e-3)])
+def test_a_sweeps_nominal_row_is_the_move_control_runs(redesign, verify_damping):
     # issue 22's wound-up move (LQR with integral = 1e3, torque_max = 1 N m, 0.5 rad): a sweep's row is the
-    # move compare_move runs (with the spec's back-calculation), not the wound-up one; 8 elements for speed
+    # move compare_move runs (with the spec's back-calculation), not the wound-up one; and a redesign is made,
+    # as compare_move makes it, on the model file's (undamped) arm and judged on the declared one; 8 elements
+    # for speed
     from flexctrl.workflows import compare_move
 
     arm = dataclasses.replace(load_arm(MODELS / "bazezew_pinpin.toml"), elements=8)
     spec = dataclasses.replace(arm.controls["lqr"], integral=1e3, torque_max=1.0, target=0.5, t_end=4.0,
-                               anti_windup=100.0, verify_elements=None, verify_damping=None, n_modes=4)
+                               anti_windup=100.0, verify_elements=None, verify_damping=verify_damping, n_modes=4)
     reference = compare_move(assemble(arm), spec).metrics["closed_loop"]
     row = sw.evaluate_sample(sw.make_setup(arm, "lqr", spec=spec, redesign=redesign), 0, {})
     assert row["status"] == "ok", row["reason"]
