@@ -41,6 +41,7 @@ _EXPORTS = {
         "replay_moves", "replay_runs", "verification_model", "verify_move"),
     "certify": ("ArmCheck", "Certificate", "certify"),
     "robust": ("Schedule", "robust_lqg", "scheduled_controller"),
+    "tvlqr": ("KalmanSequence", "LQRSequence", "TrackingLQG", "finite_horizon_lqr", "tv_kalman"),
     "measurements": ("Measurements", "read_measurements"),
     "identify": ("Identification", "ModalEstimate", "era_modes", "identify"),
     "truncation": ("TruncationStudy", "truncation_study"),

@@ -1,0 +1,301 @@
+"""Tracking a planned fast move: time-varying LQR and Kalman filtering along the plan.
+
+A fast slew leaves the linearisation at rest behind: the centrifugal
+stiffening and the foreshortening of a spinning arm change its modes along
+the move.  Linearised along the planned trajectory ``(x̄_k, ū_k)`` instead, the
+arm is a linear *time-varying* system in the deviations from the plan,
+
+    δx_{k+1} = A_k δx_k + B_k δu_k + c_k,        y_k = C x_k + v_k,
+
+with ``c_k = f(x̄_k, ū_k) − x̄_{k+1}`` the plan's defect on the model it is
+tracked on (zero for a plan that is exact on it).  This module holds the two
+backward/forward recursions a tracking LQG needs, as Drake's finite-horizon
+LQR writes them (affine term included), and the controller that runs them:
+
+- :func:`finite_horizon_lqr`: the discrete Riccati recursion backwards from a
+  terminal cost ``P_N`` — the DARE at the goal, so that at the end of the plan
+  the gain *is* the regulator's and the hand-over is seamless — giving the
+  gains ``K_k`` and the feedforward ``k_k`` of ``δu_k = −K_k δx_k − k_k``;
+- :func:`tv_kalman`: the Kalman filter's covariance recursion forwards
+  (predictor form, as :func:`flexctrl.design.kalman`), giving the gains ``L_k``
+  of ``x̂_{k+1} = x̄_{k+1} + A_k (x̂_k − x̄_k) + B_k (u_k − ū_k) + c_k + L_k (y_k − C x̂_k)``;
+- :class:`TrackingLQG`: both, stepped sample by sample with the torque
+  saturated and the filter fed the torque applied, then the steady regulator
+  and filter of the goal from the last sample on.  It is a
+  :class:`flexctrl.closed_loop.SampledController`, so the loop runs it on the
+  full FE model or on the nonlinear referee like any design.
+
+The recursions depend on the model only, not on the data: they run once, off
+line, and a sample costs two small matrix–vector products.
+
+Matrix sequences are stacked on the *first* axis, ``(n_t, n, n)`` (numpy's
+matrix products broadcast over it); signals keep time on the last axis,
+``(n, n_t)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as la
+
+from ._validate import positive_number
+from .errors import RequestError
+
+__all__ = ["LQRSequence", "KalmanSequence", "TrackingLQG", "finite_horizon_lqr", "tv_kalman"]
+
+
+def _sequence(name: str, value, n_t: int | None, shape: tuple[int, ...]) -> np.ndarray:
+    """A stack of ``n_t`` matrices of ``shape``, or one matrix repeated; finite, float."""
+    a = np.asarray(value, dtype=float)
+    if a.ndim == len(shape):
+        if n_t is None:
+            raise RequestError(f"{name}: a single matrix needs the horizon from another argument")
+        a = np.broadcast_to(a, (n_t, *shape))
+    if a.shape[1:] != shape or (n_t is not None and a.shape[0] != n_t):
+        want = f"({n_t if n_t is not None else 'n_t'}, {', '.join(map(str, shape))})"
+        raise RequestError(f"{name}: shape {a.shape}: expected {want} or {shape}")
+    if not np.all(np.isfinite(a)):
+        raise RequestError(f"{name}: expected finite values")
+    return a
+
+
+def _symmetric_psd(name: str, value, n: int, *, definite: bool) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (n, n) or not np.all(np.isfinite(a)):
+        raise RequestError(f"{name}: expected a finite ({n}, {n}) matrix, got shape {a.shape}")
+    a = (a + a.T) / 2
+    smallest = la.eigvalsh(a)[0]
+    floor = n * np.finfo(float).eps * max(1.0, np.abs(a).max())
+    if smallest < (floor if definite else -floor):
+        raise RequestError(f"{name}: smallest eigenvalue {smallest:.3g}: expected a symmetric positive "
+                           f"{'definite' if definite else 'semidefinite'} matrix")
+    return a
+
+
+@dataclass(frozen=True)
+class LQRSequence:
+    """The finite-horizon LQR along a trajectory: ``δu_k = −K[k] δx_k − k[k]``.
+
+    Attributes
+    ----------
+    K : ndarray, shape (n_t, n_u, n_x)
+        Feedback gains per sample.
+    k : ndarray, shape (n_u, n_t)
+        Feedforward (the affine term's answer; zero for an exact plan).
+    P : ndarray, shape (n_t + 1, n_x, n_x)
+        Cost-to-go Hessians, ``P[n_t]`` the terminal one.
+    s : ndarray, shape (n_x, n_t + 1)
+        Cost-to-go linear terms (``V_k(δx) = δxᵀ P_k δx + 2 s_kᵀ δx + const``).
+    """
+
+    K: np.ndarray
+    k: np.ndarray
+    P: np.ndarray
+    s: np.ndarray
+
+
+def finite_horizon_lqr(A, B, Q, R, P_final, c=None) -> LQRSequence:
+    """The discrete Riccati recursion backwards along a trajectory, with an affine term.
+
+    Minimises ``Σ_k (δx_kᵀ Q δx_k + δu_kᵀ R δu_k) + δx_Nᵀ P_final δx_N`` subject to
+    ``δx_{k+1} = A_k δx_k + B_k δu_k + c_k`` (Drake's ``FiniteHorizonLinearQuadraticRegulator``
+    in discrete time).
+
+    Parameters
+    ----------
+    A : array_like, shape (n_t, n_x, n_x) or (n_x, n_x)
+        State matrices along the trajectory (one matrix: the same at every sample).
+    B : array_like, shape (n_t, n_x, n_u) or (n_x, n_u)
+        Input matrices [state unit / N m].
+    Q : array_like, shape (n_x, n_x)
+        State weight, symmetric positive semidefinite.
+    R : array_like, shape (n_u, n_u)
+        Input weight [1/(N m)²], symmetric positive definite.
+    P_final : array_like, shape (n_x, n_x)
+        Terminal cost, symmetric positive semidefinite (the DARE of the goal hands over to its regulator).
+    c : array_like, shape (n_x, n_t), optional
+        The plan's defect on the model, ``f(x̄_k, ū_k) − x̄_{k+1}`` (default zero).
+
+    Returns
+    -------
+    LQRSequence
+    """
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    stacked = [m.shape[0] for m in (A, B) if m.ndim == 3]
+    if not stacked or B.ndim < 2:
+        raise RequestError(f"A, B: shapes {A.shape}, {B.shape}: expected a sequence of matrices (n_t, n_x, n_x) "
+                           "or (n_t, n_x, n_u) for at least one of them")
+    n_t, n_x, n_u = stacked[0], A.shape[-1], B.shape[-1]
+    A = _sequence("A", A, n_t, (n_x, n_x))
+    B = _sequence("B", B, n_t, (n_x, n_u))
+    Q = _symmetric_psd("Q", Q, n_x, definite=False)
+    R = _symmetric_psd("R", R, n_u, definite=True)
+    P = _symmetric_psd("P_final", P_final, n_x, definite=False)
+    c = np.zeros((n_x, n_t)) if c is None else np.asarray(c, dtype=float)
+    if c.shape != (n_x, n_t) or not np.all(np.isfinite(c)):
+        raise RequestError(f"c: shape {c.shape}: expected finite values of shape ({n_x}, {n_t})")
+    Ks, ks = np.empty((n_t, n_u, n_x)), np.empty((n_u, n_t))
+    Ps, ss = np.empty((n_t + 1, n_x, n_x)), np.empty((n_x, n_t + 1))
+    s = np.zeros(n_x)
+    Ps[n_t], ss[:, n_t] = P, s
+    for i in range(n_t - 1, -1, -1):
+        Ai, Bi = A[i], B[i]
+        g = s + P @ c[:, i]  # the next cost-to-go's gradient at the defect
+        PB = P @ Bi
+        lu = la.cho_factor(R + Bi.T @ PB)
+        K = la.cho_solve(lu, PB.T @ Ai)
+        k = la.cho_solve(lu, Bi.T @ g)
+        closed = Ai - Bi @ K
+        # Joseph-like symmetric form: P = Q + Kᵀ R K + (A − B K)ᵀ P (A − B K), exact for any K and PSD in
+        # floating point, where the textbook difference form loses symmetry over thousands of samples
+        P = Q + K.T @ R @ K + closed.T @ P @ closed
+        P = (P + P.T) / 2
+        s = closed.T @ g  # the terms in k cancel at the optimum: Kᵀ R k = (A − B K)ᵀ P B k
+        Ks[i], ks[:, i], Ps[i], ss[:, i] = K, k, P, s
+    return LQRSequence(K=Ks, k=ks, P=Ps, s=ss)
+
+
+@dataclass(frozen=True)
+class KalmanSequence:
+    """The time-varying Kalman filter (predictor form) along a trajectory.
+
+    Attributes
+    ----------
+    L : ndarray, shape (n_t, n_x, n_y)
+        Filter gains: ``x̂_{k+1} = … + L[k] (y_k − C x̂_k)``.
+    P : ndarray, shape (n_t + 1, n_x, n_x)
+        Covariances of the predicted state ``x̂_k`` (``P[0]`` the initial one).
+    """
+
+    L: np.ndarray
+    P: np.ndarray
+
+
+def tv_kalman(A, C, W, V, P0) -> KalmanSequence:
+    """The Kalman filter's covariance recursion forwards along a trajectory (predictor form).
+
+    For ``x_{k+1} = A_k x_k + B_k u_k + w_k``, ``y_k = C x_k + v_k`` with ``w ~ N(0, W)``,
+    ``v ~ N(0, V)``: ``L_k = A_k P_k Cᵀ (C P_k Cᵀ + V)⁻¹`` and
+    ``P_{k+1} = A_k P_k A_kᵀ + W − L_k (C P_k Cᵀ + V) L_kᵀ`` (as :func:`flexctrl.design.kalman` in
+    the steady state).
+
+    Parameters
+    ----------
+    A : array_like, shape (n_t, n_x, n_x)
+        State matrices along the trajectory.
+    C : array_like, shape (n_y, n_x)
+        Sensor rows.
+    W : array_like, shape (n_x, n_x)
+        Process-noise covariance per sample, symmetric positive semidefinite.
+    V : array_like, shape (n_y, n_y)
+        Sensor-noise covariance [sensor unit²], symmetric positive definite.
+    P0 : array_like, shape (n_x, n_x)
+        Covariance of the initial estimate.
+
+    Returns
+    -------
+    KalmanSequence
+    """
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 3:
+        raise RequestError(f"A: shape {A.shape}: expected a sequence of matrices (n_t, n_x, n_x)")
+    n_t, n_x = A.shape[0], A.shape[-1]
+    A = _sequence("A", A, n_t, (n_x, n_x))
+    C = np.atleast_2d(np.asarray(C, dtype=float))
+    if C.shape[1] != n_x or not np.all(np.isfinite(C)):
+        raise RequestError(f"C: shape {C.shape}: expected finite values of shape (n_y, {n_x})")
+    n_y = C.shape[0]
+    W = _symmetric_psd("W", W, n_x, definite=False)
+    V = _symmetric_psd("V", V, n_y, definite=True)
+    P = _symmetric_psd("P0", P0, n_x, definite=False)
+    Ls, Ps = np.empty((n_t, n_x, n_y)), np.empty((n_t + 1, n_x, n_x))
+    Ps[0] = P
+    for i in range(n_t):
+        S = C @ P @ C.T + V
+        L = la.solve(S, C @ P @ A[i].T, assume_a="pos").T
+        closed = A[i] - L @ C
+        P = closed @ P @ closed.T + W + L @ V @ L.T  # Joseph form: symmetric, PSD in floating point
+        P = (P + P.T) / 2
+        Ls[i], Ps[i + 1] = L, P
+    return KalmanSequence(L=Ls, P=Ps)
+
+
+class TrackingLQG:
+    """Time-varying LQG tracking of a planned move, then the goal's steady LQG (state: estimate, sample).
+
+    At sample ``k < n_t`` it commands ``u_k = ū_k − K_k (x̂_k − x̄_k) − k_k``, saturated; from ``n_t`` on
+    the regulator of the goal, ``u = ū_goal − K_goal (x̂ − x̄_goal)``.  The estimate is propagated along
+    the plan with the torque applied (saturated), so a saturation does not fool the filter.
+
+    Parameters
+    ----------
+    lqr : LQRSequence
+        Along the plan (:func:`finite_horizon_lqr`).
+    kalman : KalmanSequence
+        Along the plan (:func:`tv_kalman`).
+    A, B : ndarray, shape (n_t, n_x, n_x), (n_t, n_x, n_u)
+        The linearisation the recursions were made on.
+    C : ndarray, shape (n_y, n_x)
+        Sensor rows (``input_labels`` name them).
+    x_plan : ndarray, shape (n_x, n_t + 1)
+        Planned states; ``x_plan[:, n_t]`` is the goal.
+    u_plan : ndarray, shape (n_u, n_t)
+        Planned torques [N m].
+    goal : tuple of (K, L, u)
+        The steady regulator gain (n_u, n_x), filter gain (n_x, n_y) and torque (n_u,) at the goal, with
+        ``A[-1], B[-1]`` its model.
+    sample_time : float
+        [s].
+    input_labels : sequence of str
+        The sensors, in the order of ``C``'s rows.
+    torque_max : float, optional
+        Saturation [N m].
+    c : ndarray, shape (n_x, n_t), optional
+        The plan's defect on the model.
+    x0 : ndarray, shape (n_x,), optional
+        Initial estimate (default the plan's start).
+    """
+
+    def __init__(self, lqr: LQRSequence, kalman: KalmanSequence, A, B, C, x_plan, u_plan, goal, sample_time: float,
+                 input_labels: Sequence[str], torque_max: float | None = None, c=None, x0=None) -> None:
+        self.A, self.B, self.C = (np.asarray(m, dtype=float) for m in (A, B, C))
+        self.x_plan, self.u_plan = np.asarray(x_plan, dtype=float), np.asarray(u_plan, dtype=float)
+        n_t = self.u_plan.shape[1]
+        if not (lqr.K.shape[0] == kalman.L.shape[0] == self.A.shape[0] == n_t == self.x_plan.shape[1] - 1):
+            raise RequestError(f"TrackingLQG: the LQR ({lqr.K.shape[0]}), Kalman ({kalman.L.shape[0]}), model "
+                               f"({self.A.shape[0]}) and plan ({n_t} torques, {self.x_plan.shape[1]} states) "
+                               "sequences must cover the same samples")
+        self.lqr, self.kalman, self.n_t = lqr, kalman, n_t
+        self.K_goal, self.L_goal, self.u_goal = (np.asarray(g, dtype=float) for g in goal)
+        self.dt = positive_number("sample_time", sample_time, "a sample time > 0 [s]")
+        self.input_labels = tuple(input_labels)
+        self.torque_max = None if torque_max is None else positive_number("torque_max", torque_max)
+        self.c = np.zeros_like(self.x_plan[:, :-1]) if c is None else np.asarray(c, dtype=float)
+        self.x0 = self.x_plan[:, 0].copy() if x0 is None else np.asarray(x0, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x_hat, self.sample = self.x0.copy(), 0
+
+    def _saturate(self, u: np.ndarray) -> np.ndarray:
+        return u if self.torque_max is None else np.clip(u, -self.torque_max, self.torque_max)
+
+    def step(self, readings: np.ndarray, target: float = 0.0) -> float:
+        """One sample: the sensors' readings (n_y,) → the torque to apply [N m] (the plan sets the target)."""
+        k, x_hat = self.sample, self.x_hat
+        innovation = np.asarray(readings, dtype=float) - self.C @ x_hat
+        if k < self.n_t:
+            dx = x_hat - self.x_plan[:, k]
+            u = self._saturate(self.u_plan[:, k] - self.lqr.K[k] @ dx - self.lqr.k[:, k])
+            self.x_hat = (self.x_plan[:, k + 1] + self.A[k] @ dx + self.B[k] @ (u - self.u_plan[:, k])
+                          + self.c[:, k] + self.kalman.L[k] @ innovation)
+        else:
+            goal = self.x_plan[:, -1]
+            dx = x_hat - goal
+            u = self._saturate(self.u_goal - self.K_goal @ dx)
+            self.x_hat = goal + self.A[-1] @ dx + self.B[-1] @ (u - self.u_goal) + self.L_goal @ innovation
+        self.sample = k + 1
+        return float(u[0])
