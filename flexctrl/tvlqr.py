@@ -5,10 +5,12 @@ stiffening and the foreshortening of a spinning arm change its modes along
 the move.  Linearised along the planned trajectory ``(x̄_k, ū_k)`` instead, the
 arm is a linear *time-varying* system in the deviations from the plan,
 
-    δx_{k+1} = A_k δx_k + B_k δu_k + c_k,        y_k = C x_k + v_k,
+    δx_{k+1} = A_k δx_k + B_k δu_k + c_k,        y_k = ȳ_k + C_k δx_k + v_k,
 
 with ``c_k = f(x̄_k, ū_k) − x̄_{k+1}`` the plan's defect on the model it is
-tracked on (zero for a plan that is exact on it).  This module holds the two
+tracked on (zero for a plan that is exact on it) and ``ȳ_k`` the readings the
+plan implies (the hub angle ``φ + asin v'(0)`` is not linear in the elastic
+coordinates).  This module holds the two
 backward/forward recursions a tracking LQG needs, as Drake's finite-horizon
 LQR writes them (affine term included), and the controller that runs them:
 
@@ -18,8 +20,9 @@ LQR writes them (affine term included), and the controller that runs them:
   gains ``K_k`` and the feedforward ``k_k`` of ``δu_k = −K_k δx_k − k_k``;
 - :func:`tv_kalman`: the Kalman filter's covariance recursion forwards
   (predictor form, as :func:`flexctrl.design.kalman`), giving the gains ``L_k``
-  of ``x̂_{k+1} = x̄_{k+1} + A_k (x̂_k − x̄_k) + B_k (u_k − ū_k) + c_k + L_k (y_k − C x̂_k)``;
-- :class:`TrackingLQG`: both, stepped sample by sample with the torque
+  of ``x̂_{k+1} = x̄_{k+1} + A_k (x̂_k − x̄_k) + B_k (u_k − ū_k) + c_k + L_k (y_k − ŷ_k)``;
+- :class:`TrackingLQG` (made by :func:`tracking_lqg` from a
+  :class:`TrajectoryModel`): both, stepped sample by sample with the torque
   saturated and the filter fed the torque applied, then the steady regulator
   and filter of the goal from the last sample on.  It is a
   :class:`flexctrl.closed_loop.SampledController`, so the loop runs it on the
@@ -44,7 +47,8 @@ import scipy.linalg as la
 from ._validate import positive_number
 from .errors import RequestError
 
-__all__ = ["LQRSequence", "KalmanSequence", "TrackingLQG", "finite_horizon_lqr", "tv_kalman"]
+__all__ = ["KalmanSequence", "LQRSequence", "TrackingLQG", "TrajectoryModel", "finite_horizon_lqr", "tracking_lqg",
+           "tv_kalman"]
 
 
 def _sequence(name: str, value, n_t: int | None, shape: tuple[int, ...]) -> np.ndarray:
@@ -165,7 +169,7 @@ class KalmanSequence:
     Attributes
     ----------
     L : ndarray, shape (n_t, n_x, n_y)
-        Filter gains: ``x̂_{k+1} = … + L[k] (y_k − C x̂_k)``.
+        Filter gains: ``x̂_{k+1} = … + L[k] (y_k − ŷ_k)``.
     P : ndarray, shape (n_t + 1, n_x, n_x)
         Covariances of the predicted state ``x̂_k`` (``P[0]`` the initial one).
     """
@@ -177,17 +181,17 @@ class KalmanSequence:
 def tv_kalman(A, C, W, V, P0) -> KalmanSequence:
     """The Kalman filter's covariance recursion forwards along a trajectory (predictor form).
 
-    For ``x_{k+1} = A_k x_k + B_k u_k + w_k``, ``y_k = C x_k + v_k`` with ``w ~ N(0, W)``,
-    ``v ~ N(0, V)``: ``L_k = A_k P_k Cᵀ (C P_k Cᵀ + V)⁻¹`` and
-    ``P_{k+1} = A_k P_k A_kᵀ + W − L_k (C P_k Cᵀ + V) L_kᵀ`` (as :func:`flexctrl.design.kalman` in
+    For ``x_{k+1} = A_k x_k + B_k u_k + w_k``, ``y_k = C_k x_k + v_k`` with ``w ~ N(0, W)``,
+    ``v ~ N(0, V)``: ``L_k = A_k P_k C_kᵀ (C_k P_k C_kᵀ + V)⁻¹`` and
+    ``P_{k+1} = A_k P_k A_kᵀ + W − L_k (C_k P_k C_kᵀ + V) L_kᵀ`` (as :func:`flexctrl.design.kalman` in
     the steady state).
 
     Parameters
     ----------
     A : array_like, shape (n_t, n_x, n_x)
         State matrices along the trajectory.
-    C : array_like, shape (n_y, n_x)
-        Sensor rows.
+    C : array_like, shape (n_t, n_y, n_x) or (n_y, n_x)
+        Sensor rows along the trajectory (one matrix: the same at every sample).
     W : array_like, shape (n_x, n_x)
         Process-noise covariance per sample, symmetric positive semidefinite.
     V : array_like, shape (n_y, n_y)
@@ -205,22 +209,92 @@ def tv_kalman(A, C, W, V, P0) -> KalmanSequence:
     n_t, n_x = A.shape[0], A.shape[-1]
     A = _sequence("A", A, n_t, (n_x, n_x))
     C = np.atleast_2d(np.asarray(C, dtype=float))
-    if C.shape[1] != n_x or not np.all(np.isfinite(C)):
-        raise RequestError(f"C: shape {C.shape}: expected finite values of shape (n_y, {n_x})")
-    n_y = C.shape[0]
+    n_y = C.shape[-2]
+    C = _sequence("C", C, n_t, (n_y, n_x))
     W = _symmetric_psd("W", W, n_x, definite=False)
     V = _symmetric_psd("V", V, n_y, definite=True)
     P = _symmetric_psd("P0", P0, n_x, definite=False)
     Ls, Ps = np.empty((n_t, n_x, n_y)), np.empty((n_t + 1, n_x, n_x))
     Ps[0] = P
     for i in range(n_t):
-        S = C @ P @ C.T + V
-        L = la.solve(S, C @ P @ A[i].T, assume_a="pos").T
-        closed = A[i] - L @ C
+        Ci = C[i]
+        S = Ci @ P @ Ci.T + V
+        L = la.solve(S, Ci @ P @ A[i].T, assume_a="pos").T
+        closed = A[i] - L @ Ci
         P = closed @ P @ closed.T + W + L @ V @ L.T  # Joseph form: symmetric, PSD in floating point
         P = (P + P.T) / 2
         Ls[i], Ps[i + 1] = L, P
     return KalmanSequence(L=Ls, P=Ps)
+
+
+@dataclass(frozen=True)
+class TrajectoryModel:
+    """A planned move and the model linearised along it, sampled at the controller's period.
+
+    Attributes
+    ----------
+    A : ndarray, shape (n_t, n_x, n_x)
+        ``∂f/∂x`` of the sampled dynamics ``x_{k+1} = f(x_k, u_k)`` at ``(x̄_k, ū_k)``.
+    B : ndarray, shape (n_t, n_x, n_u)
+        ``∂f/∂u`` there [state unit / N m].
+    C : ndarray, shape (n_t + 1, n_y, n_x)
+        ``∂h/∂x`` of the readings ``y = h(x)`` at ``x̄_k`` (the last at the goal).
+    x : ndarray, shape (n_x, n_t + 1)
+        Planned states, ``x[:, n_t]`` the goal (an equilibrium under ``u_goal``).
+    u : ndarray, shape (n_u, n_t)
+        Planned torques [N m].
+    y : ndarray, shape (n_y, n_t + 1)
+        The readings the plan implies, ``h(x̄_k)``.
+    c : ndarray, shape (n_x, n_t)
+        The plan's defect on the model, ``f(x̄_k, ū_k) − x̄_{k+1}``.
+    A_goal, B_goal : ndarray, shape (n_x, n_x), (n_x, n_u)
+        The sampled model linearised at the goal (the regulator's plant).
+    u_goal : ndarray, shape (n_u,)
+        The torque that holds the goal [N m] (zero at rest).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    c: np.ndarray
+    A_goal: np.ndarray
+    B_goal: np.ndarray
+    u_goal: np.ndarray
+
+    def __post_init__(self) -> None:
+        n_t, n_x, n_u = self.B.shape
+        n_y = self.C.shape[1]
+        want = {"A": (n_t, n_x, n_x), "B": (n_t, n_x, n_u), "C": (n_t + 1, n_y, n_x), "x": (n_x, n_t + 1),
+                "u": (n_u, n_t), "y": (n_y, n_t + 1), "c": (n_x, n_t), "A_goal": (n_x, n_x), "B_goal": (n_x, n_u),
+                "u_goal": (n_u,)}
+        for name, shape in want.items():
+            value = getattr(self, name)
+            if value.shape != shape or not np.all(np.isfinite(value)):
+                raise RequestError(f"TrajectoryModel.{name}: shape {value.shape}: expected finite values of "
+                                   f"shape {shape}")
+
+    @classmethod
+    def linear(cls, A, B, C, u) -> "TrajectoryModel":
+        """A plan run open loop on a discrete LTI model from rest: the states it implies, no defect.
+
+        Parameters
+        ----------
+        A, B, C : array_like, shape (n_x, n_x), (n_x, n_u), (n_y, n_x)
+            Discrete model (e.g. ``flexctrl.plant(fe, n_modes, sensors, dt=…)``).
+        u : array_like, shape (n_u, n_t)
+            Torque per sample [N m]; the move ends at rest with zero torque.
+        """
+        A, B, C, u = (np.atleast_2d(np.asarray(m, dtype=float)) for m in (A, B, C, u))
+        n_t = u.shape[1]
+        x = np.zeros((A.shape[0], n_t + 1))
+        for k in range(n_t):
+            x[:, k + 1] = A @ x[:, k] + B @ u[:, k]
+        return cls(A=np.broadcast_to(A, (n_t, *A.shape)).copy(), B=np.broadcast_to(B, (n_t, *B.shape)).copy(),
+                   C=np.broadcast_to(C, (n_t + 1, *C.shape)).copy(), x=x, u=u, y=C @ x, c=np.zeros((A.shape[0], n_t)),
+                   A_goal=A, B_goal=B, u_goal=np.zeros(B.shape[1]))
 
 
 class TrackingLQG:
@@ -228,53 +302,45 @@ class TrackingLQG:
 
     At sample ``k < n_t`` it commands ``u_k = ū_k − K_k (x̂_k − x̄_k) − k_k``, saturated; from ``n_t`` on
     the regulator of the goal, ``u = ū_goal − K_goal (x̂ − x̄_goal)``.  The estimate is propagated along
-    the plan with the torque applied (saturated), so a saturation does not fool the filter.
+    the plan with the torque applied (saturated), so a saturation does not fool the filter.  Made by
+    :func:`tracking_lqg`.
 
     Parameters
     ----------
+    model : TrajectoryModel
     lqr : LQRSequence
         Along the plan (:func:`finite_horizon_lqr`).
     kalman : KalmanSequence
         Along the plan (:func:`tv_kalman`).
-    A, B : ndarray, shape (n_t, n_x, n_x), (n_t, n_x, n_u)
-        The linearisation the recursions were made on.
-    C : ndarray, shape (n_y, n_x)
-        Sensor rows (``input_labels`` name them).
-    x_plan : ndarray, shape (n_x, n_t + 1)
-        Planned states; ``x_plan[:, n_t]`` is the goal.
-    u_plan : ndarray, shape (n_u, n_t)
-        Planned torques [N m].
-    goal : tuple of (K, L, u)
-        The steady regulator gain (n_u, n_x), filter gain (n_x, n_y) and torque (n_u,) at the goal, with
-        ``A[-1], B[-1]`` its model.
+    K_goal : ndarray, shape (n_u, n_x)
+        The goal's steady regulator gain.
+    L_goal : ndarray, shape (n_x, n_y)
+        The goal's steady filter gain (predictor form).
     sample_time : float
         [s].
     input_labels : sequence of str
         The sensors, in the order of ``C``'s rows.
     torque_max : float, optional
         Saturation [N m].
-    c : ndarray, shape (n_x, n_t), optional
-        The plan's defect on the model.
     x0 : ndarray, shape (n_x,), optional
         Initial estimate (default the plan's start).
     """
 
-    def __init__(self, lqr: LQRSequence, kalman: KalmanSequence, A, B, C, x_plan, u_plan, goal, sample_time: float,
-                 input_labels: Sequence[str], torque_max: float | None = None, c=None, x0=None) -> None:
-        self.A, self.B, self.C = (np.asarray(m, dtype=float) for m in (A, B, C))
-        self.x_plan, self.u_plan = np.asarray(x_plan, dtype=float), np.asarray(u_plan, dtype=float)
-        n_t = self.u_plan.shape[1]
-        if not (lqr.K.shape[0] == kalman.L.shape[0] == self.A.shape[0] == n_t == self.x_plan.shape[1] - 1):
-            raise RequestError(f"TrackingLQG: the LQR ({lqr.K.shape[0]}), Kalman ({kalman.L.shape[0]}), model "
-                               f"({self.A.shape[0]}) and plan ({n_t} torques, {self.x_plan.shape[1]} states) "
-                               "sequences must cover the same samples")
-        self.lqr, self.kalman, self.n_t = lqr, kalman, n_t
-        self.K_goal, self.L_goal, self.u_goal = (np.asarray(g, dtype=float) for g in goal)
+    def __init__(self, model: TrajectoryModel, lqr: LQRSequence, kalman: KalmanSequence, K_goal, L_goal,
+                 sample_time: float, input_labels: Sequence[str], torque_max: float | None = None,
+                 x0=None) -> None:
+        n_t = model.u.shape[1]
+        if not lqr.K.shape[0] == kalman.L.shape[0] == n_t:
+            raise RequestError(f"TrackingLQG: the LQR ({lqr.K.shape[0]} samples), Kalman ({kalman.L.shape[0]}) and "
+                               f"plan ({n_t}) sequences must cover the same samples")
+        self.model, self.lqr, self.kalman, self.n_t = model, lqr, kalman, n_t
+        self.K_goal, self.L_goal = np.asarray(K_goal, dtype=float), np.asarray(L_goal, dtype=float)
         self.dt = positive_number("sample_time", sample_time, "a sample time > 0 [s]")
         self.input_labels = tuple(input_labels)
+        if len(self.input_labels) != model.C.shape[1]:
+            raise RequestError(f"input_labels: {len(self.input_labels)} names for {model.C.shape[1]} sensor rows")
         self.torque_max = None if torque_max is None else positive_number("torque_max", torque_max)
-        self.c = np.zeros_like(self.x_plan[:, :-1]) if c is None else np.asarray(c, dtype=float)
-        self.x0 = self.x_plan[:, 0].copy() if x0 is None else np.asarray(x0, dtype=float)
+        self.x0 = model.x[:, 0].copy() if x0 is None else np.asarray(x0, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -285,17 +351,60 @@ class TrackingLQG:
 
     def step(self, readings: np.ndarray, target: float = 0.0) -> float:
         """One sample: the sensors' readings (n_y,) → the torque to apply [N m] (the plan sets the target)."""
-        k, x_hat = self.sample, self.x_hat
-        innovation = np.asarray(readings, dtype=float) - self.C @ x_hat
+        m, k = self.model, min(self.sample, self.n_t)
+        dx = self.x_hat - m.x[:, k]
+        innovation = np.asarray(readings, dtype=float) - m.y[:, k] - m.C[k] @ dx
         if k < self.n_t:
-            dx = x_hat - self.x_plan[:, k]
-            u = self._saturate(self.u_plan[:, k] - self.lqr.K[k] @ dx - self.lqr.k[:, k])
-            self.x_hat = (self.x_plan[:, k + 1] + self.A[k] @ dx + self.B[k] @ (u - self.u_plan[:, k])
-                          + self.c[:, k] + self.kalman.L[k] @ innovation)
+            u = self._saturate(m.u[:, k] - self.lqr.K[k] @ dx - self.lqr.k[:, k])
+            self.x_hat = (m.x[:, k + 1] + m.A[k] @ dx + m.B[k] @ (u - m.u[:, k]) + m.c[:, k]
+                          + self.kalman.L[k] @ innovation)
         else:
-            goal = self.x_plan[:, -1]
-            dx = x_hat - goal
-            u = self._saturate(self.u_goal - self.K_goal @ dx)
-            self.x_hat = goal + self.A[-1] @ dx + self.B[-1] @ (u - self.u_goal) + self.L_goal @ innovation
-        self.sample = k + 1
+            u = self._saturate(m.u_goal - self.K_goal @ dx)
+            self.x_hat = m.x[:, k] + m.A_goal @ dx + m.B_goal @ (u - m.u_goal) + self.L_goal @ innovation
+        self.sample += 1
         return float(u[0])
+
+
+def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, input_labels: Sequence[str],
+                 torque_max: float | None = None, P0=None) -> TrackingLQG:
+    """The TV-LQG that tracks a plan and hands over to the goal's steady LQG.
+
+    The regulator's terminal cost is the DARE of the goal (so the last gains are the goal regulator's),
+    the filter starts from the steady covariance at the start (the arm at rest before the move) unless
+    ``P0`` is given.
+
+    Parameters
+    ----------
+    model : TrajectoryModel
+    Q, R : array_like, shape (n_x, n_x), (n_u, n_u)
+        LQR weights (as :func:`flexctrl.lqr_weights` gives them).
+    W, V : array_like, shape (n_x, n_x), (n_y, n_y)
+        Process- and sensor-noise covariances per sample.
+    sample_time : float
+        [s].
+    input_labels : sequence of str
+        The sensors, in the order of the rows of ``model.C``.
+    torque_max : float, optional
+        Saturation [N m].
+    P0 : array_like, shape (n_x, n_x), optional
+        Covariance of the initial estimate.
+
+    Returns
+    -------
+    TrackingLQG
+    """
+    n_t, n_x = model.u.shape[1], model.x.shape[0]
+    Q = _symmetric_psd("Q", Q, n_x, definite=False)
+    R = _symmetric_psd("R", R, model.u.shape[0], definite=True)
+    W = _symmetric_psd("W", W, n_x, definite=False)
+    V = _symmetric_psd("V", V, model.C.shape[1], definite=True)
+    S = la.solve_discrete_are(model.A_goal, model.B_goal, Q, R)
+    K_goal = la.solve(R + model.B_goal.T @ S @ model.B_goal, model.B_goal.T @ S @ model.A_goal, assume_a="pos")
+    C_goal = model.C[n_t]
+    Pe = la.solve_discrete_are(model.A_goal.T, C_goal.T, W, V)
+    L_goal = model.A_goal @ Pe @ C_goal.T @ la.inv(C_goal @ Pe @ C_goal.T + V)
+    if P0 is None:
+        P0 = la.solve_discrete_are(model.A[0].T, model.C[0].T, W, V)
+    lqr_seq = finite_horizon_lqr(model.A, model.B, Q, R, S, c=model.c)
+    kalman_seq = tv_kalman(model.A, model.C[:n_t], W, V, P0)
+    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max)

@@ -13,7 +13,7 @@ import scipy.linalg as la
 from numpy.testing import assert_allclose
 
 from flexctrl.errors import RequestError
-from flexctrl.tvlqr import TrackingLQG, finite_horizon_lqr, tv_kalman
+from flexctrl.tvlqr import TrackingLQG, TrajectoryModel, finite_horizon_lqr, tracking_lqg, tv_kalman
 
 
 def random_tv_system(seed, n_t, n_x, n_u):
@@ -84,26 +84,27 @@ def test_affine_term_is_what_the_cost_to_go_says():
 
 
 def test_tracking_lqg_on_its_own_model_commands_the_batch_optimum():
-    # the plant is the model (deviations obey A_k, B_k with the plan's defect c_k), the estimate starts exact,
-    # no noise: the innovations stay zero and the torques are the plan's plus the stacked QP's optimum
+    # the plant is the model (deviations obey A_k, B_k with the plan's defect c_k, readings y_k + C_k dx), the
+    # estimate starts exact, no noise: the innovations stay zero and the torques are the plan's plus the
+    # stacked QP's optimum
     n_t, n_x = 20, 4
     rng, A, B, Q, R, P_final = random_tv_system(6, n_t, n_x, 1)
-    C = rng.standard_normal((1, n_x))
-    c = 0.1 * rng.standard_normal((n_x, n_t))
-    x_plan, u_plan = rng.standard_normal((n_x, n_t + 1)), rng.standard_normal((1, n_t))
-    x0 = x_plan[:, 0] + rng.standard_normal(n_x)
-    lqr_seq = finite_horizon_lqr(A, B, Q, R, P_final, c=c)
-    kf = tv_kalman(A, C, 0.1 * np.eye(n_x), np.eye(1), np.eye(n_x))
-    goal = (np.zeros((1, n_x)), np.zeros((n_x, 1)), np.zeros(1))
-    controller = TrackingLQG(lqr_seq, kf, A, B, C, x_plan, u_plan, goal, 1e-3, ["y"], c=c, x0=x0)
+    C = rng.standard_normal((n_t + 1, 1, n_x))
+    model = TrajectoryModel(A=A, B=B, C=C, x=rng.standard_normal((n_x, n_t + 1)), u=rng.standard_normal((1, n_t)),
+                            y=rng.standard_normal((1, n_t + 1)), c=0.1 * rng.standard_normal((n_x, n_t)),
+                            A_goal=A[-1], B_goal=B[-1], u_goal=np.zeros(1))
+    x0 = model.x[:, 0] + rng.standard_normal(n_x)
+    lqr_seq = finite_horizon_lqr(A, B, Q, R, P_final, c=model.c)
+    kf = tv_kalman(A, C[:n_t], 0.1 * np.eye(n_x), np.eye(1), np.eye(n_x))
+    controller = TrackingLQG(model, lqr_seq, kf, np.zeros((1, n_x)), np.zeros((n_x, 1)), 1e-3, ["y"], x0=x0)
     x, u = x0.copy(), np.empty((1, n_t))
     for k in range(n_t):
-        u[:, k] = controller.step(C @ x)
-        x = x_plan[:, k + 1] + A[k] @ (x - x_plan[:, k]) + B[k] @ (u[:, k] - u_plan[:, k]) + c[:, k]
-    expected = u_plan + batch_lqr_inputs(A, B, Q, R, P_final, c, x0 - x_plan[:, 0])
+        u[:, k] = controller.step(model.y[:, k] + C[k] @ (x - model.x[:, k]))
+        x = model.x[:, k + 1] + A[k] @ (x - model.x[:, k]) + B[k] @ (u[:, k] - model.u[:, k]) + model.c[:, k]
+    expected = model.u + batch_lqr_inputs(A, B, Q, R, P_final, model.c, x0 - model.x[:, 0])
     assert_allclose(u, expected, rtol=1e-9, atol=1e-11)
     controller.reset()  # a second run from rest is the same run
-    assert_allclose(controller.step(C @ x0), u[0, 0], rtol=1e-15)
+    assert_allclose(controller.step(model.y[:, 0] + C[0] @ (x0 - model.x[:, 0])), u[0, 0], rtol=1e-15)
 
 
 def arm_plant(n_modes=4, dt=1e-3):
@@ -220,19 +221,16 @@ def test_tracking_lqg_follows_a_plan_on_the_full_model_with_a_payload_error():
     plan = fc.plan_move(fe, 0.5, final_time=n_t * dt, torque_max=0.5, n_modes=8)
     u_plan = plan.profile().cell_means(np.arange(n_t + 1) * dt)[None, :]  # each sample's mean torque
     P = fc.plant(fe, n_modes, ["hub_angle"], dt=dt)
-    A, B, C = (np.asarray(m) for m in (P.A, P.B, P.C))
-    x_plan = np.zeros((A.shape[0], n_t + 1))
-    for k in range(n_t):  # the plan as the reduced model moves under it: c = 0
-        x_plan[:, k + 1] = A @ x_plan[:, k] + B @ u_plan[:, k]
+    model = TrajectoryModel.linear(P.A, P.B, P.C, u_plan)  # the plan as the reduced model moves under it
+    assert_allclose(model.y[0, -1], 0.5, rtol=1e-6)  # the rigid impulse balance (1.2e-8 measured: the planner)
     Q, R = fc.lqr_weights(fe, n_modes, **spec.weights)
-    K_goal, S, _ = control.dlqr(A, B, Q, R)
-    W = spec.process_noise * B @ B.T + 1e-14 * np.eye(A.shape[0])  # a disturbance torque, as the bundled LQG
+    B = np.asarray(P.B)
+    W = spec.process_noise * B @ B.T + 1e-14 * np.eye(B.shape[0])  # a disturbance torque, as the bundled LQG
     V = np.diag(np.atleast_1d(np.asarray(spec.sensor_noise, dtype=float)))
-    Pk = la.solve_discrete_are(A.T, C.T, W, V)
-    L_goal = A @ Pk @ C.T @ la.inv(C @ Pk @ C.T + V)
-    As, Bs = np.broadcast_to(A, (n_t, *A.shape)), np.broadcast_to(B, (n_t, *B.shape))
-    controller = TrackingLQG(finite_horizon_lqr(As, Bs, Q, R, S), tv_kalman(As, C, W, V, Pk), As, Bs, C, x_plan,
-                             u_plan, (K_goal, L_goal, np.zeros(1)), dt, ["hub_angle"], torque_max=spec.torque_max)
+    controller = tracking_lqg(model, Q, R, W, V, sample_time=dt, input_labels=["hub_angle"],
+                              torque_max=spec.torque_max)
+    K_goal, _, _ = control.dlqr(P.A, P.B, Q, R)
+    assert_allclose(controller.lqr.K[-1], K_goal, rtol=1e-6)  # issue 20: the last gain is the goal's LQR
     loaded_arm = dataclasses.replace(arm, tip_mass=arm.tip_mass + 0.1, elements=32)
     loaded = fc.assemble(declared_damping(loaded_arm, 1e-3))
     tracked = fc.simulate_closed_loop(loaded, controller, 6.0, 1e-4, target=0.5, torque_max=spec.torque_max,
