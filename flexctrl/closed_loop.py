@@ -39,7 +39,8 @@ from .nonlinear import ClosedLoopPlant
 from .plant import modal_state, output_row
 from .simulation import zoh_free_mode
 
-__all__ = ["ClosedLoopResult", "SampledController", "SampledPlant", "simulate_closed_loop"]
+__all__ = ["ClosedLoopResult", "PlantSwitch", "SampledController", "SampledPlant", "SwitchState",
+           "simulate_closed_loop", "simulate_switched_loop"]
 
 
 @runtime_checkable
@@ -305,6 +306,184 @@ def simulate_closed_loop(
 
 
 @dataclass(frozen=True, eq=False)
+class PlantSwitch:
+    """The plant and its controller changed at one controller sample of a run: a payload grabbed mid-move.
+
+    At the switch the FE displacements are kept and the generalised momentum is conserved,
+    ``M_after q̇⁺ = M_before q̇⁻ + p`` with ``p`` the payload's own momentum before it was grabbed: the
+    grab is an impulsive attachment, whose contact impulse is internal to arm and payload, while the
+    held torque and the elastic forces are finite and give no impulse over the instant.
+
+    - ``capture="rest"``: the payload was at rest (picked off a table), ``p = 0``: an inelastic capture
+      that slows the arm (its angular momentum about the hub is conserved) and excites its modes.
+    - ``capture="moving"``: it moved with the point it is attached to (handed over at matched speed),
+      ``p = (M_after − M_before) q̇⁻``, so ``q̇⁺ = q̇⁻``.
+
+    Attributes
+    ----------
+    time : float
+        When [s]: a whole number of controller samples, ``0 < time < t_end``.
+    fe : FEModel
+        The plant from then on (same frame and DOFs; a payload changes ``M`` only).
+    controller : control.StateSpace
+        The controller from then on: same ``dt``, inputs and number of states as the one before.
+    handover : ndarray, shape (n_xc, n_xc), or None
+        Its state at the switch is ``handover @`` the state the one before reached (None: the identity).
+    capture : {"rest", "moving"}
+    modes : ModalResult or None
+        The complete modal basis of ``fe`` to reuse.
+    """
+
+    time: float
+    fe: FEModel
+    controller: control.StateSpace
+    handover: np.ndarray | None = None
+    capture: str = "rest"
+    modes: ModalResult | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SwitchState:
+    """The FE state at a :class:`PlantSwitch`.
+
+    Attributes
+    ----------
+    sample : int
+        The controller sample the new plant and controller start at.
+    q : ndarray, shape (n_dof,)
+        Displacements at the switch (kept).
+    qd_before, qd_after : ndarray, shape (n_dof,)
+        Velocities just before and just after.
+    """
+
+    sample: int
+    q: np.ndarray
+    qd_before: np.ndarray
+    qd_after: np.ndarray
+
+
+def _loop_weights(recorded: Sequence[str], measured: Sequence[str], fe: FEModel, modes: ModalResult) -> np.ndarray:
+    """The plant's rows: the recorded outputs, then the controller's measured inputs, on ``modes``."""
+    W = np.concatenate([np.zeros((len(recorded), 3, modes.omega.size)), _input_weights(measured, fe, modes)])
+    W[: len(recorded), 0] = fe.output_matrix(list(recorded)) @ modes.shapes
+    return W
+
+
+def _checked_switch(switch: PlantSwitch, fe: FEModel, controller: control.StateSpace, run: "_LoopRun") -> int:
+    """The sample a switch happens at, the switch refused by name where the run cannot make it."""
+    expect_type("simulate_switched_loop(switch)", switch, PlantSwitch)
+    expect_type("PlantSwitch.fe", switch.fe, FEModel)
+    expect_type("PlantSwitch.controller", switch.controller, control.StateSpace)
+    after = switch.controller
+    if switch.fe.dof_names != fe.dof_names or switch.fe.frame != fe.frame:
+        raise RequestError("PlantSwitch.fe: expected the same frame and degrees of freedom as the plant before")
+    if (not after.isdtime(strict=True) or abs(after.dt - run.Ts) > 1e-12 * run.Ts
+            or list(after.input_labels) != run.names or after.nstates != run.n_xc or after.noutputs != 1):
+        raise RequestError("PlantSwitch.controller: expected a discrete controller with the same sample time, "
+                           f"inputs ({', '.join(run.names)}), {run.n_xc} states and one output as the one before")
+    if switch.capture not in ("rest", "moving"):
+        raise RequestError(f"PlantSwitch.capture = {switch.capture!r}: expected 'rest' or 'moving'")
+    t = positive_number("PlantSwitch.time", switch.time, "a time > 0 [s]")
+    sample = round(t / run.Ts)
+    if abs(sample * run.Ts - t) > 1e-9 * run.Ts or not 0 < sample < run.n_s:
+        raise RequestError(f"PlantSwitch.time = {t!r}: expected a whole number of sample times "
+                           f"({run.Ts!r} s) between 0 and t_end")
+    return sample
+
+
+def simulate_switched_loop(
+    fe: FEModel,
+    controller: control.StateSpace,
+    t_end: float,
+    dt: float,
+    switch: PlantSwitch,
+    *,
+    target: float = 0.0,
+    torque_max: float | None = None,
+    sensor_noise: float | Sequence[float] | None = None,
+    delay: int = 0,
+    seed: int = 0,
+    modes: ModalResult | None = None,
+    scheme: str = "newmark",
+    outputs: Sequence[str] = OUTPUTS,
+) -> tuple[ClosedLoopResult, SwitchState]:
+    """:func:`simulate_closed_loop` with the plant and the controller changed at one sample (:class:`PlantSwitch`).
+
+    The run before the switch is the one :func:`simulate_closed_loop` makes sample by sample; at the
+    switch the full FE state is mapped through the physical coordinates (displacements kept,
+    generalised momentum conserved, see :class:`PlantSwitch`) onto the new plant's complete modal
+    basis, the controller's state through ``switch.handover``, and the run goes on from there.  The
+    measurement delay line and the noise draws run through the switch.
+
+    Parameters
+    ----------
+    fe, controller, t_end, dt, target, torque_max, sensor_noise, delay, seed, modes, scheme, outputs
+        As for :func:`simulate_closed_loop` (the plant and the controller before the switch; a linear
+        controller only, without anti-windup).
+    switch : PlantSwitch
+
+    Returns
+    -------
+    result : ClosedLoopResult
+        The whole run (``rigid_angle``: a rigid arm that captures the payload the same way).
+    state : SwitchState
+    """
+    expect_type("simulate_switched_loop(fe)", fe, FEModel)
+    expect_type("simulate_switched_loop(controller)", controller, control.StateSpace)
+    run = _LoopRun.check(controller, t_end, dt, target=target, torque_max=torque_max, sensor_noise=sensor_noise,
+                         delay=delay, seed=seed, feedforward=None, reference=None, anti_windup=None)
+    n1 = _checked_switch(switch, fe, controller, run)
+    handover = np.eye(run.n_xc) if switch.handover is None else finite_array(
+        "PlantSwitch.handover", switch.handover, shape=(run.n_xc, run.n_xc))
+    bases = [m if m is not None and m.complete else modal_analysis(f, method="dense")
+             for f, m in ((fe, modes), (switch.fe, switch.modes))]
+    recorded = list(outputs)
+    n_out = len(recorded)
+    log = _SampleLog.empty(len(run.measured), run.n_xc, run.n_s)
+    decide = _sample_decision(run, log, False, switch=(n1, _step_matrix(switch.controller), handover))
+    start = time.perf_counter()
+    W = [_loop_weights(recorded, run.measured, f, m) for f, m in ((fe, bases[0]), (switch.fe, bases[1]))]
+    rows = np.arange(n_out, W[0].shape[0])
+    before = ModalPropagator(bases[0].omega, bases[0].modal_damping, bases[0].shapes.T @ fe.B, W[0], dt,
+                             scheme=scheme)
+    y0 = before.output()[:n_out]
+    z_hist, free_hist, u1 = before.run_held(n1, run.n_sub, rows, decide)
+    y1 = before.held_outputs(z_hist, free_hist, u1, run.n_sub)[:n_out]
+    state, d0, v0 = _captured(before, bases, fe, switch, n1)
+    after = ModalPropagator(bases[1].omega, bases[1].modal_damping, bases[1].shapes.T @ switch.fe.B, W[1], dt,
+                            d0=d0, v0=v0, u0=before.u, scheme=scheme)
+    z_hist, free_hist, u2 = after.run_held(run.n_s - n1, run.n_sub, rows, lambda s, r: decide(s + n1, r))
+    y2 = after.held_outputs(z_hist, free_hist, u2, run.n_sub)[:n_out]
+    y = np.concatenate([y0[:, None], y1, y2], axis=1)
+    applied = np.concatenate([u1, u2])
+    u, u_cmd = (np.append(np.repeat(h, run.n_sub), h[-1]) for h in (applied, log.commands))
+    split = n1 * run.n_sub
+    inertia = (fe.hub_axis_inertia, switch.fe.hub_axis_inertia)
+    rigid1, rate1, _ = zoh_free_mode(u[: split + 1] / inertia[0], dt)
+    # the rigid arm's capture: its angular momentum is kept (at rest) or its rate (moving with the tip)
+    rate0 = rate1[-1] * (inertia[0] / inertia[1] if switch.capture == "rest" else 1.0)
+    rigid2 = zoh_free_mode(u[split:] / inertia[1], dt, rigid1[-1], rate0)[0]
+    return ClosedLoopResult(
+        t=np.arange(y.shape[1]) * dt, u=u, u_command=u_cmd, y=MappingProxyType(dict(zip(recorded, y))),
+        rigid_angle=np.concatenate([rigid1[:-1], rigid2]), energy=None, t_sample=np.arange(run.n_s) * run.Ts,
+        measurements=log.meas, controller_states=log.xcs, input_names=tuple(run.measured), target=run.target,
+        sample_time=run.Ts, dt=float(dt), wall_time_s=time.perf_counter() - start,
+    ), state
+
+
+def _captured(before: ModalPropagator, bases: Sequence[ModalResult], fe: FEModel, switch: PlantSwitch,
+              sample: int) -> tuple[SwitchState, np.ndarray, np.ndarray]:
+    """The FE state at the switch, and the new plant's modal displacements and velocities to start from."""
+    d, v = before.modal_state()
+    q, qd = bases[0].shapes @ d, bases[0].shapes @ v
+    M_after = switch.fe.M
+    momentum = (fe.M if switch.capture == "rest" else M_after) @ qd
+    # the complete, M-orthonormal basis after: η = Φᵀ M q exactly, and η̇⁺ = Φᵀ (M q̇⁺) = Φᵀ momentum
+    d0, v0 = bases[1].shapes.T @ (M_after @ q), bases[1].shapes.T @ momentum
+    return SwitchState(sample, q, qd, bases[1].shapes @ v0), d0, v0
+
+
+@dataclass(frozen=True, eq=False)
 class _LoopRun:
     """A checked closed-loop request: the controller's law and signals, the timing, and what enters per sample."""
 
@@ -468,9 +647,13 @@ def _progress_line(s: int, n_s: int) -> None:
         print(f"closed loop: {100 * (s + 1) // n_s:3d} %", file=sys.stderr, flush=True)
 
 
-def _sample_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callable[[int, np.ndarray], float]:
+def _sample_decision(run: _LoopRun, log: _SampleLog, progress: bool,
+                     switch: tuple[int, np.ndarray, np.ndarray] | None = None) -> Callable[[int, np.ndarray], float]:
     """The linear controller as a ``decide(sample, reading) -> applied torque`` callback for
-    :meth:`SampledPlant.run_held`: one product ``[xc⁺; u] = law [xc; inputs]`` per sample."""
+    :meth:`SampledPlant.run_held`: one product ``[xc⁺; u] = law [xc; inputs]`` per sample.
+
+    ``switch = (sample, law after, handover)``: from that sample on the law is the other one, its state
+    ``handover @ xc`` (:func:`simulate_switched_loop`)."""
     law, n_xc, delay, draws, ff = run.law, run.n_xc, run.delay, run.draws, run.ff
     ref, sens_idx, torque_max, anti_windup = (run.ref if run.tracking else None), run.sens_idx, run.torque_max, \
         run.anti_windup
@@ -482,6 +665,10 @@ def _sample_decision(run: _LoopRun, log: _SampleLog, progress: bool) -> Callable
     raw, meas, xcs, commands = log.raw, log.meas, log.xcs, log.commands
 
     def decide(s: int, reading: np.ndarray) -> float:
+        nonlocal law
+        if switch is not None and s == switch[0]:
+            law = switch[1]
+            state_and_input[:n_xc] = switch[2] @ state_and_input[:n_xc]
         raw[:, s] = reading + draws[:, s] if noisy else reading
         if s >= delay:
             meas[:, s] = raw[:, s - delay]

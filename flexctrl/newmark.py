@@ -620,6 +620,22 @@ class ModalPropagator:
             y += np.einsum("ojk,ks->osj", free_out, free_start)
         return y.reshape(y.shape[0], n_s * n_steps)
 
+    def modal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current modal displacements and velocities, each shape (n_modes,), in the ``omega`` order.
+
+        What a new propagator takes as ``d0, v0`` to continue from here (on another plant, mapped through
+        the physical coordinates: a payload grabbed mid-run, :func:`flexctrl.closed_loop.simulate_switched_loop`).
+        """
+        n_modes = self._omega_flex.size + (self._free is not None)
+        flex = np.flatnonzero(np.arange(n_modes) != (self._free if self._free is not None else -1))
+        d, v = np.zeros(n_modes), np.zeros(n_modes)
+        dv = np.zeros((2, self._omega_flex.size))
+        np.add.at(dv.T, self._pole_mode, (self._pole_left[:, :2] * self.z[:, None]).real)
+        d[flex], v[flex] = dv
+        if self._free is not None:
+            d[self._free], v[self._free] = self.x_free[0], self.x_free[1]
+        return d, v
+
     def energies(self, z: np.ndarray, free: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Kinetic and strain energy of states (unit modal masses) [J].
 

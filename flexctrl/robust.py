@@ -41,16 +41,19 @@ import numpy as np
 
 from ._validate import positive_number, whole_number
 from .certify import arm_margins, check_ranges, grid_values, judged_arm
+from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
 from .design import Design, design_controller
 from .errors import RequestError
-from .fe import assemble
-from .modal import modal_analysis
+from .fe import FEModel, assemble
+from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
-from .stability import closed_loop_verdict
+from .plant import modal_state
+from .stability import Verdict, closed_loop_verdict
 from .sweep import perturb
 
-__all__ = ["DEFAULT_OPTIONS", "Candidate", "RobustSearch", "Schedule", "robust_lqg", "scheduled_controller", "training_arms"]
+__all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "observer_handover",
+           "payload_step", "robust_lqg", "scheduled_controller", "training_arms"]
 
 #: Spec fields a candidate may set (and ``design_payload``: the tip mass the candidate is designed on).
 _SEARCHABLE = {"process_noise", "sensor_noise", "n_modes", "roll_off", "truncation_noise", "residual_modes",
@@ -324,3 +327,160 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float])
         fe = assemble(perturb(nominal, None, {"arm.tip_mass": p})[0])
         designs.append(design_controller(fe, spec, modal_analysis(fe, method="dense")))
     return Schedule(tuple(grid), tuple(designs))
+
+
+# -- a payload grabbed mid-run ---------------------------------------------------------
+
+def _design_arm(nominal: Arm, payload: float) -> tuple[FEModel, ModalResult]:
+    """The arm a schedule's design at ``payload`` was made on (as :func:`scheduled_controller` builds it)."""
+    fe = assemble(perturb(nominal, None, {"arm.tip_mass": payload})[0])
+    return fe, modal_analysis(fe, method="dense")
+
+
+def observer_handover(before: Design, after: Design, bases: Sequence[tuple[FEModel, ModalResult]],
+                      velocity: np.ndarray | None = None) -> np.ndarray:
+    """The map of one LQG's state onto another's through the arm's physical coordinates: a bumpless handover.
+
+    An LQG's states estimate the modal coordinates of the arm it was designed on (rigid angle
+    ``η₀/√I_O``, then ``η_k`` and the rates) plus states that are not the arm's (a roll-off filter, an
+    integral).  The estimate of the FE displacements ``q̂ = Φ x̂`` and velocities is carried over
+    (velocities through ``velocity``, the grab's ``q̇⁻ → q̇⁺``) and projected on the other design's
+    complete, mass-orthonormal basis (``η = Φᵀ M q``); the other states are copied by name.  The new
+    controller thus starts from the estimate the old one had, of the arm it is now on.
+
+    Parameters
+    ----------
+    before, after : Design
+        LQGs with the same controller state names.
+    bases : ((FEModel, ModalResult), (FEModel, ModalResult))
+        The arms ``before`` and ``after`` were designed on, with their complete modal bases.
+    velocity : ndarray, shape (n_dof, n_dof), optional
+        ``q̇⁺ = velocity @ q̇⁻`` at the switch (default: the identity).
+
+    Returns
+    -------
+    ndarray, shape (n_xc, n_xc)
+        ``x_after = H @ x_before``.
+    """
+    labels = [list(d.linear_law.state_labels) for d in (before, after)]
+    if before.observer is None or after.observer is None or sorted(labels[0]) != sorted(labels[1]):
+        raise RequestError("observer_handover: expected two LQGs with the same controller states")
+    (fe0, m0), (fe1, m1) = bases
+    n_dof = fe0.n_dof
+    V = np.eye(n_dof) if velocity is None else np.asarray(velocity, dtype=float)
+    scale = [np.where(np.arange(m.omega.size) == 0, np.sqrt(fe.hub_axis_inertia), 1.0) for fe, m in bases]
+    physical = np.zeros((2, n_dof, len(labels[0])))  # q̂ and q̂̇ from the state before
+    for j, name in enumerate(labels[0]):
+        state = modal_state(name[len("xhat_"):]) if name.startswith("xhat_") else None
+        if state is not None:
+            physical[state[1], :, j] = m0.shapes[:, state[0]] * scale[0][state[0]]
+    physical[1] = V @ physical[1]
+    H = np.zeros((len(labels[1]), len(labels[0])))
+    M1 = fe1.M.toarray()
+    for i, name in enumerate(labels[1]):
+        state = modal_state(name[len("xhat_"):]) if name.startswith("xhat_") else None
+        if state is None:
+            H[i, labels[0].index(name)] = 1.0
+        else:
+            mode, order = state
+            H[i] = m1.shapes[:, mode] @ M1 @ physical[order] / scale[1][mode]
+    return H
+
+
+@dataclass(frozen=True, eq=False)
+class PayloadStep:
+    """A move that grabs a payload mid-run, the schedule told (:func:`payload_step`).
+
+    Attributes
+    ----------
+    result : ClosedLoopResult
+        The whole run on the full FE model (the tip mass steps at ``time``).
+    switch : SwitchState
+        The FE state at the grab.
+    payload, time : float
+        The payload grabbed [kg] and when [s].
+    before, after : Design
+        The schedule's designs that run before and after.
+    verdict : Verdict
+        Full-order verdict of ``after`` on the loaded arm (with the declared damping).
+    torque_jump : float
+        ``|τ|`` step between the sample before the grab and the grab's sample [N m].
+    torque_peak : float
+        Largest ``|τ|`` of the run [N m].
+    decay : float
+        Peak ``|tip deflection|`` over the last quarter of the time after the grab, over its peak over the
+        first quarter [-] (< 1: the vibration the grab excites dies out).
+    """
+
+    result: ClosedLoopResult
+    switch: SwitchState
+    payload: float
+    time: float
+    before: Design
+    after: Design
+    verdict: Verdict
+    torque_jump: float
+    torque_peak: float
+    decay: float
+
+
+def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float, time: float, *,
+                 damping: float | None = 1e-3, capture: str = "rest", handover: bool = True) -> PayloadStep:
+    """The spec's move that starts with the arm's own payload and grabs ``payload`` at ``time``, scheduled.
+
+    The full FE model (``spec.verify_elements``, modal damping ``damping``) runs the schedule's design
+    for the arm's payload; at ``time`` its tip mass becomes ``payload``
+    (:class:`flexctrl.closed_loop.PlantSwitch`: displacements kept, generalised momentum conserved,
+    the payload at rest before, ``capture="rest"``, or moving with the tip, ``"moving"``) and the
+    schedule switches to its design for ``payload``, the state handed over by
+    :func:`observer_handover` (the estimate mapped the same way; ``handover=False``: copied as it is, the
+    naive switch).
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+        The scheduled LQG's spec (target, run, torque limit, noise, delay).
+    schedule : Schedule
+        Designs from :func:`scheduled_controller` on ``arm`` with ``spec``.
+    payload : float
+        Tip mass after the grab [kg], >= 0.
+    time : float
+        When [s], a whole number of sample times inside the run.
+    damping : float or None
+        Modal damping ratio of the simulated arm (``None``: the arm's own).
+    capture : {"rest", "moving"}
+    handover : bool
+
+    Returns
+    -------
+    PayloadStep
+    """
+    payload = positive_number("payload", payload, "a tip mass >= 0 [kg]", allow_zero=True)
+    nominal = verification_model(arm, spec).arm
+    start = nominal.tip_mass
+    fes = [assemble(judged_arm(nominal, {"arm.tip_mass": p}, damping)) for p in (start, payload)]
+    modes = [modal_analysis(fe, method="dense") for fe in fes]
+    i0, i1 = schedule.index(start), schedule.index(payload)
+    before, after = schedule.designs[i0], schedule.designs[i1]
+    M0, M1 = (fe.M.toarray() for fe in fes)
+    velocity = np.linalg.solve(M1, M0) if capture == "rest" else np.eye(M0.shape[0])
+    H = None
+    if handover:
+        H = observer_handover(before, after, [_design_arm(nominal, schedule.payloads[i]) for i in (i0, i1)],
+                              velocity)
+    noise = np.asarray(spec.noise_std, dtype=float)
+    result, state = simulate_switched_loop(
+        fes[0], before.controller, spec.t_end, spec.dt,
+        PlantSwitch(time, fes[1], after.controller, H, capture, modes[1]),
+        target=spec.target, torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
+        modes=modes[0])
+    verdict = closed_loop_verdict(fes[1], after.controller, modes=modes[1], delay=spec.delay)
+    k = state.sample * round(spec.sample_time / spec.dt)
+    u = result.u
+    tip = np.abs(result.y["tip_deflection"][k:])
+    quarter = max(1, tip.size // 4)
+    return PayloadStep(result, state, payload, float(time), before, after, verdict,
+                       float(abs(u[k] - u[k - 1])), float(np.max(np.abs(u))),
+                       float(tip[-quarter:].max() / tip[:quarter].max()))
+

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
@@ -293,3 +294,154 @@ def test_gpk_control_exits_0(args, capsys):
 
     assert main(["control", str(fc.bundled_model(GPK)), *args]) == 0
     assert "stable with the declared 0.1 % modal damping" in capsys.readouterr().out
+
+
+# -- a payload grabbed mid-run ------------------------------------------------------------
+
+from flexctrl.closed_loop import PlantSwitch, simulate_closed_loop, simulate_switched_loop  # noqa: E402
+from flexctrl.robust import Schedule, observer_handover, payload_step  # noqa: E402
+
+#: The schedule's grid of the notes (refined on light arms; holds half-way, test above).
+GRID = (0.0, 0.1, 0.3, 0.6, 1.2)
+
+
+@pytest.fixture(scope="module")
+def loop_case(arm, spec):
+    """The 8-element arm with 0.1 % damping and the robust LQG (stable empty and loaded): a plant to switch."""
+    K = fc.design_controller(fc.assemble(arm), dataclasses.replace(spec, **ROBUST_LQG)).controller
+    return fc.assemble(by_hand(arm)), K
+
+
+def test_a_switch_to_the_same_plant_and_controller_replays_the_unswitched_run(loop_case):
+    # exact replay: the state mapped through the physical coordinates onto the same basis and the identity handover
+    # are no switch, so the run equals simulate_closed_loop's (its block path, another arithmetic) to round-off
+    fe, K = loop_case
+    ref = simulate_closed_loop(fe, K, 1.0, 1e-4, target=0.5, torque_max=1.0)
+    run, state = simulate_switched_loop(fe, K, 1.0, 1e-4, PlantSwitch(0.37, fe, K), target=0.5, torque_max=1.0)
+    assert state.sample == 370
+    assert_allclose(state.qd_after, state.qd_before, rtol=0, atol=1e-12 * abs(state.qd_before).max())
+    for key in ("hub_angle", "tip_position", "root_moment"):
+        assert_allclose(run.y[key], ref.y[key], rtol=0, atol=1e-9 * abs(ref.y[key]).max())
+    assert_allclose(run.u, ref.u, rtol=0, atol=1e-9)
+    assert_allclose(run.rigid_angle, ref.rigid_angle, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("capture", ["rest", "moving"])
+def test_the_grab_conserves_angular_momentum_about_the_hub(arm, loop_case, capture):
+    # the payload (1.2 kg and 2e-3 kg m^2 at the tip) grabbed mid-move: the angular momentum about the hub
+    # of arm + payload, computed from the EMPTY arm's mass matrix (its rigid-rotation row, e_phi^T M q') plus the
+    # payload's own m x_L w'(L) + J w''(L) from the tip kinematics (fe.T), is conserved by the impulsive grab
+    # (a conservation law; the capture itself uses the loaded arm's M); at rest the payload adds nothing before
+    fe, K = loop_case
+    m, J = 1.2, 2e-3
+    loaded = fc.assemble(dataclasses.replace(by_hand(arm), tip_mass=m, tip_inertia=J))
+    _, state = simulate_switched_loop(fe, K, 1.0, 1e-4, PlantSwitch(0.3, loaded, K, capture=capture), target=0.5,
+                                      torque_max=1.0)
+    T = fe.T.toarray()
+    L = fe.x_nodes[-1]
+
+    def payload_momentum(qd):
+        return m * L * (T[-2] @ qd) + J * (T[-1] @ qd)
+
+    hub_row = fe.M.toarray()[0]
+    before = hub_row @ state.qd_before + (0.0 if capture == "rest" else payload_momentum(state.qd_before))
+    after = hub_row @ state.qd_after + payload_momentum(state.qd_after)
+    assert abs(before) > 0.1                       # the arm is moving at the grab
+    assert_allclose(after, before, rtol=1e-12)
+    if capture == "moving":
+        # q'+ = Phi Phi^T M q'-: the identity up to the basis's round-off (its condition number ~1e3)
+        assert_allclose(state.qd_after, state.qd_before, rtol=0, atol=1e-10 * abs(state.qd_before).max())
+    else:
+        # an inelastic capture loses kinetic energy
+        M0, M1 = fe.M.toarray(), loaded.M.toarray()
+        assert state.qd_after @ M1 @ state.qd_after < state.qd_before @ M0 @ state.qd_before
+
+
+def test_the_observer_handover_of_a_rigid_rotation(arm, spec):
+    # a rigid rotation at rate w, grabbed at rest by the 1.2 kg design's arm: angular momentum about the hub
+    # gives the rigid rate I_0 / I_1 w (I = the arms' hub_axis_inertia), and the impulse -m x_L w on the tip
+    # gives mode k the rate -m x_L w phi_k(L) (phi_k(L): the loaded mode's tip displacement from the output row,
+    # mass-normalised), closed forms of the inelastic capture; the estimate of an angle stays the angle
+    s = scheduled_controller(arm, spec, (0.0, 1.2))
+    bases = []
+    for p in s.payloads:
+        fe = fc.assemble(dataclasses.replace(arm, tip_mass=p))
+        bases.append((fe, fc.modal_analysis(fe, method="dense")))
+    (fe0, _), (fe1, m1) = bases
+    velocity = la_solve(fe1.M.toarray(), fe0.M.toarray())
+    H = observer_handover(s.designs[0], s.designs[1], bases, velocity)
+    labels = list(s.designs[0].controller.state_labels)
+    rows = list(s.designs[1].controller.state_labels)
+    angle, rate = labels.index("xhat_rigid_angle"), labels.index("xhat_rigid_rate")
+    x = 0.3 * (np.arange(len(labels)) == angle) + 2.0 * (np.arange(len(labels)) == rate)
+    mapped = dict(zip(rows, H @ x))
+    assert_allclose(mapped["xhat_rigid_angle"], 0.3, rtol=1e-12)
+    assert_allclose(mapped["xhat_rigid_rate"], 2.0 * fe0.hub_axis_inertia / fe1.hub_axis_inertia, rtol=1e-10)
+    tip = fe1.outputs["tip_position"] @ m1.shapes  # w(L) of each loaded mode
+    n = s.designs[1].plant.nstates // 2 - 1
+    for k in range(1, n + 1):
+        assert_allclose(mapped[f"xhat_eta_{k}_rate"], -1.2 * fe1.x_nodes[-1] * 2.0 * tip[k], rtol=1e-8,
+                        atol=1e-10)
+        assert abs(mapped[f"xhat_eta_{k}"]) < 1e-12
+    for name in rows:                               # the roll-off filter's states are copied
+        if not name.startswith("xhat_") or not name[5:].startswith(("rigid", "eta_")):
+            assert mapped[name] == x[labels.index(name)]
+
+
+def la_solve(A, B):
+    return np.linalg.solve(A, B)
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    """The bundled quiet [control.lqg] (32 elements, declared 0.1 % damping; unstable from 0.4 kg unscheduled),
+    its schedule, and the same spec without roll-off (the gains then switch on the torque directly)."""
+    base = fc.load_arm(fc.bundled_model())
+    spec = base.controls["lqg"]
+    bare = dataclasses.replace(spec, roll_off=None)
+    return base, spec, scheduled_controller(base, spec, GRID), bare, scheduled_controller(base, bare, GRID)
+
+
+@pytest.mark.parametrize("payload", [1.2, 0.45])
+def test_a_move_that_grabs_its_payload_mid_run_stays_stable_and_bumpless(bundled, payload):
+    # the issue's check: the move starts empty, grabs the payload at rest 1 s in (moving at speed, the torque
+    # near its limit), the schedule told; the loaded arm's verdict, the response dying out, the target reached,
+    # |tau| <= tau_max and no command jump above tau_max at the grab.  The negative control: the same run with
+    # the empty arm's design kept (no schedule) is unstable on the loaded arm and its vibration grows
+    base, spec, schedule, _, _ = bundled
+    step = payload_step(base, spec, schedule, payload, 1.0)
+    c, k = step.result.u_command, step.switch.sample * round(spec.sample_time / spec.dt)
+    assert step.verdict.stability == "stable"
+    assert step.decay < 0.2
+    assert abs(step.result.y["hub_angle"][-1] - spec.target) < 0.01 * spec.target
+    assert step.torque_peak <= spec.torque_max
+    assert abs(c[k] - c[k - 1]) < spec.torque_max and step.torque_jump < spec.torque_max
+    fixed = payload_step(base, spec, Schedule((0.0,), (schedule.designs[0],)), payload, 1.0)
+    assert fixed.verdict.stability == "unstable" and fixed.decay > 1.0
+
+
+def test_the_handover_keeps_the_jump_below_tau_max_where_copying_the_state_does_not(bundled):
+    # without a roll-off the torque is -K x_hat: copying the empty arm's estimate into the loaded arm's design
+    # (other modal coordinates) commands a 2.3 N m jump; the estimate handed over through the FE coordinates
+    # leaves only the gains' difference on the same estimate (0.54 N m, docs/robust-notes.md)
+    base, _, _, bare, schedule = bundled
+    jumps = []
+    for handover in (True, False):
+        step = payload_step(base, bare, schedule, 1.2, 1.0, handover=handover)
+        c, k = step.result.u_command, step.switch.sample * round(bare.sample_time / bare.dt)
+        assert step.verdict.stability == "stable"
+        jumps.append(abs(c[k] - c[k - 1]))
+    assert jumps[0] < bare.torque_max < jumps[1]
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"time": 0.3705}, r"PlantSwitch.time = 0.3705: expected a whole number of sample times"),
+    ({"time": 1.0}, r"PlantSwitch.time = 1.0: expected .* between 0 and t_end"),
+    ({"capture": "thrown"}, r"PlantSwitch.capture = 'thrown': expected 'rest' or 'moving'"),
+    ({"handover": np.eye(2)}, r"PlantSwitch.handover"),
+])
+def test_a_bad_switch_is_refused_in_one_line(loop_case, changes, match):
+    fe, K = loop_case
+    switch = dataclasses.replace(PlantSwitch(0.3, fe, K), **changes)
+    with pytest.raises(RequestError, match=match):
+        simulate_switched_loop(fe, K, 1.0, 1e-4, switch)
