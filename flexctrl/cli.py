@@ -816,7 +816,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .report import run_demo
 
     model = args.model if args.model is not None else bundled_model()
-    summary = run_demo(model, args.out, label="--out")
+    summary = run_demo(model, args.out, label="--out", certify=args.certify)
     m = summary["modes"]
     print(f"{summary['name']}: {summary['elements']} elements, {summary['n_dof']} DOFs")
     print(f"{'mode':>4} {'omega [rad/s]':>15} {'closed form':>15} {'rel. error':>11}")
@@ -838,7 +838,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
                  f"stops being true from {study['first_invalid_torque_nm']:g} N m "
                  f"(peak rate {study['first_invalid_rate_rad_s']:.3g} rad/s)")
         print(f"large motion: the linear model {where} against the nonlinear arm ({study['wall_time_s']:.1f} s)")
+    if "certificate" in summary:
+        print(certificate_lines(summary["certificate"]))
     print(f"report: {Path(args.out) / 'report.html'} ({summary['wall_time_s']:.1f} s)")
+    if "certificate" in summary and summary["certificate"]["stable_fraction"] < 1:
+        return 1  # as control --certify: a certificate with an arm that is not stable is a failed verdict
     return 0
 
 
@@ -944,6 +948,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "demo", cmd_demo, "run the pipeline on the bundled paper's arm")
     _add_model(p, optional=True)
     _add_out(p, "demo", "report.html and its figures and tables")
+    p.add_argument("--certify", action="store_true",
+                   help="also certify the robust LQG over its robust box (13 x 5 arms and an outward search; about "
+                        "doubles the run time): certificate.csv/.png and a report section")
 
     p = _command(sub, "modes", cmd_modes, "natural frequencies and mode shapes")
     _add_model(p)

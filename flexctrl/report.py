@@ -14,7 +14,7 @@ import base64
 import html
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,8 @@ from .workflows import compare_move, default_spec, plan_and_replay
 from .loop import loop_analysis
 from .fe import assemble
 from .modal import modal_analysis
-from .model import ControlSpec, declared_damping, load_arm
+from .errors import RequestError
+from .model import Arm, ControlSpec, declared_damping, load_arm
 from .plant import plant
 from .plots import (
     plot_bode,
@@ -42,11 +43,11 @@ from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
 from .truncation import truncation_study
 
-__all__ = ["run_demo"]
+__all__ = ["certificate_html", "certified_spec", "render_certificate", "run_demo"]
 
 
 def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
-             label: str = "out") -> dict:
+             label: str = "out", certify: bool = False) -> dict:
     """Run the whole pipeline on ``model`` and write the report into ``out``.
 
     Parameters
@@ -59,6 +60,11 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
         Receives one progress line per stage (default: print to stderr).
     label : str
         How an error names ``out`` (``"--out"`` from the command line).
+    certify : bool
+        Also certify the robustness sweep's LQG over its declared ``robust`` box (the default 13 × 5
+        grid, :func:`flexctrl.certify.certify`): ``certificate.csv``, ``certificate.png`` and a report
+        section.  Off by default, so it runs when asked for: it costs about three times the rest of the
+        demo (docs/robust-notes.md: 31 s of CPU for the demo, 117 s with the certificate).
 
     Returns
     -------
@@ -68,9 +74,12 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     out = Path(out)
     start = time.perf_counter()
+    boxed = None
+    if certify:  # refused before anything is run or written
+        boxed = certified_spec(load_arm(Path(model)))
     with StagedOutput(out, label=label) as staged:
         stage = staged.path
-        summary = _run(Path(model), stage, log)
+        summary = _run(Path(model), stage, log, boxed)
         summary["wall_time_s"] = time.perf_counter() - start
         summary = strict_json(summary)
         write_text(stage / "summary.json", json_dumps(summary, indent=1))
@@ -80,7 +89,7 @@ def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | No
     return summary
 
 
-def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
+def _run(model: Path, stage: Path, log: Callable[[str], None], boxed: tuple | None = None) -> dict:
     arm = load_arm(model)
     fe = assemble(arm)
     log(f"[1/7] modal analysis: {arm.name}, {fe.n_elements} elements, {fe.n_dof} DOFs")
@@ -146,6 +155,9 @@ def _run(model: Path, stage: Path, log: Callable[[str], None]) -> dict:
         write_csv(stage / "plan.csv", run.plan.table())
     summary["sweep"] = _sweep(arm, stage, log)
     summary["linearity"] = _linearity(arm, stage, log)
+    if boxed is not None:
+        log(f"      certificate: [control.{boxed[1].name}] on every arm of a 13 x 5 grid over its box, and beyond it")
+        summary["certificate"] = render_certificate(*boxed, stage)
     log("[7/7] report")
     return summary
 
@@ -170,6 +182,76 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
     log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
     return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio),
             "spec": spec.name}
+
+
+def certified_spec(arm: Arm) -> tuple[Arm, ControlSpec]:
+    """The arm and the LQG the demo certifies: the robustness sweep's, which must declare its ``robust`` box."""
+    robust = [c for c in arm.controls.values() if c.design == "lqg" and c.robust]
+    if not robust:
+        raise RequestError(f"demo --certify: {arm.name}: expected an LQG spec with a robust = {{ ... }} box to "
+                           "certify (or run control MODEL --certify --robust KEY=LO:HI)")
+    return arm, robust[0]
+
+
+def render_certificate(arm: Arm, spec: ControlSpec, stage: Path, grid: Sequence[int] | None = None) -> dict:
+    """Certify ``spec`` over its ``robust`` box (as ``control --certify`` does) and write its CSV and heat map.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+        An LQG spec with a ``robust`` box.
+    stage : Path
+        Folder to write ``certificate.csv`` and ``certificate.png`` into.
+    grid : sequence of int, optional
+        Points per key (default: :func:`flexctrl.certify.certify`'s 13 × 5).
+
+    Returns
+    -------
+    dict
+        :meth:`flexctrl.certify.Certificate.summary` and the spec's name (``spec``), for the report section.
+    """
+    from .certify import certify
+    from .plots import plot_certificate
+
+    damping = spec.verify_damping if arm.damping.is_undamped else None
+    cert = certify(arm, spec, spec.robust, grid=grid, damping=damping)
+    rows = cert.rows()
+    write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]})
+    plot_certificate(cert, stage / "certificate.png")
+    return {**cert.summary(), "spec": spec.name}
+
+
+def certificate_html(summary: dict, stage: Path) -> str:
+    """The report's certificate section (``summary["certificate"]``, from :func:`render_certificate`), or ""."""
+    c = summary.get("certificate")
+    if not c:
+        return ""
+    box = ", ".join(f"{html.escape(k)} {lo:.4g}–{hi:.4g}" for k, (lo, hi) in c["ranges"].items())
+    worst = c["worst"]
+    where = ", ".join(f"{html.escape(k)} = {v:.4g}" for k, v in worst["values"].items())
+    holds = "".join(
+        f"<tr><td>{html.escape(k)}</td>" + "".join(
+            f"<td>{'holds as far as searched' if v is None else f'lost at {v:.4g}'}</td>" for v in sides) + "</tr>"
+        for k, sides in c["holds_to"].items())
+    damping = "each arm's own damping" if c["damping"] is None else f"{_fmt(100 * c['damping'])} % modal damping"
+    rows = (("stable fraction", f"{100 * c['stable_fraction']:.1f} % of {c['n_arms']} arms"),
+            ("worst arm", f"{where}: {worst['stability']}, max |z| {worst['max_abs_z']:.6f}"),
+            ("worst arm's ζ* (undamped)", _fmt(worst["damping_margin"])),
+            ("residual vibration over a per-arm redesign's, max", f"{_fmt(c['vibration_vs_redesign_max'])}×"),
+            ("rigid bang-bang's over it, min", f"{_fmt(c['bangbang_vs_vibration_min'])}×"),
+            ("gain margin, min / phase margin, min",
+             f"{_fmt(c['gain_margin_min'])} / {_fmt(c['phase_margin_min_deg'])} deg"),
+            ("peak |τ|, max", f"{_fmt(c['peak_torque_max_nm'])} N m"))
+    table = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in rows)
+    return (f"<h2>Certificate: the robust LQG on every arm of its box</h2><p><code>[control."
+            f"{html.escape(c.get('spec', 'lqg'))}]</code> designed once, its full-order verdict on the full FE model "
+            f"({c['elements']} elements, {html.escape(damping)}) of every arm of a grid over {box}, then an outward "
+            f"search for where it stops holding; {c['wall_time_s']:.1f} s. Rows in <code>certificate.csv</code>; "
+            f"<code>flexctrl control MODEL --design lqg --spec {html.escape(c.get('spec', 'lqg'))} --certify</code> prints the "
+            f"same.</p><table><tr><th>measure</th><th>value</th></tr>{table}</table>"
+            f"<table><tr><th>key</th><th>below the box</th><th>above the box</th></tr>{holds}</table>"
+            f"{_img(stage, 'certificate.png', 'Certificate: log10(1 − max |z|) over the box; crossed: unstable')}")
 
 
 #: Spin-up torques of the demo's linearity study [N m], each held 1 s from rest.
@@ -350,6 +432,7 @@ def _html(summary: dict, stage: Path) -> str:
 <th>final hub angle [rad]</th></tr>{''.join(plan_rows)}</table>
 {_img(stage, 'plan_comparison.png', 'CasADi plan against bang-bang and ZV/ZVD shaping (Newmark replay)')}
 {_sweep_html(summary, stage)}
+{certificate_html(summary, stage)}
 {_linearity_html(summary, stage)}
 </body></html>
 """

@@ -445,3 +445,44 @@ def test_a_bad_switch_is_refused_in_one_line(loop_case, changes, match):
     switch = dataclasses.replace(PlantSwitch(0.3, fe, K), **changes)
     with pytest.raises(RequestError, match=match):
         simulate_switched_loop(fe, K, 1.0, 1e-4, switch)
+
+
+# -- the report's certificate section -------------------------------------------------------
+
+def test_the_report_section_shows_the_certificate_it_ships(arm, spec, tmp_path):
+    # the section's numbers are those of the certificate.csv it ships, recomputed from the rows (stable fraction,
+    # worst vibration ratio, the worst arm = the largest |z|); the heat map is embedded; no certificate, no section
+    import csv
+
+    from flexctrl.report import certificate_html, render_certificate
+
+    boxed = dataclasses.replace(spec, **ROBUST_LQG, robust={"arm.tip_mass": (0.0, 0.6)})
+    summary = render_certificate(arm, boxed, tmp_path, grid=(3,))
+    with open(tmp_path / "certificate.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == summary["n_arms"] == 3
+    fraction = sum(r["stability"] == "stable" for r in rows) / len(rows)
+    ratio = max(float(r["vibration_vs_redesign"]) for r in rows)
+    worst = max(rows, key=lambda r: float(r["max_abs_z"]))
+    assert_allclose([summary["stable_fraction"], summary["vibration_vs_redesign_max"]], [fraction, ratio],
+                    rtol=1e-12)
+    assert_allclose(summary["worst"]["values"]["arm.tip_mass"], float(worst["arm.tip_mass"]), rtol=1e-12)
+    page = certificate_html({"certificate": summary}, tmp_path)
+    assert f"{100 * fraction:.1f} % of 3 arms" in page and f"{ratio:.4g}×" in page
+    assert f"arm.tip_mass = {float(worst['arm.tip_mass']):.4g}" in page
+    assert f"ζ* (undamped)</td><td>{summary['worst']['damping_margin']:.4g}" in page
+    assert "holds as far as searched" in page or "lost at" in page
+    assert page.count("data:image/png;base64,") == 1
+    assert certificate_html({}, tmp_path) == ""
+
+
+def test_demo_certify_without_a_robust_box_is_refused_before_anything_runs(tmp_path, write_model, capsys):
+    from flexctrl.cli import main
+
+    path = write_model(replace={'robust = { "arm.tip_mass" = [0.0, 1.2], "arm.youngs_modulus" = [1.8e11, 2.2e11] }':
+                                ""})
+    out = tmp_path / "out"
+    assert main(["demo", str(path), "--certify", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "demo --certify: " in err and "expected an LQG spec with a robust" in err and err.count("\n") == 1
+    assert not out.exists()
