@@ -13,6 +13,11 @@ undamped nominal 32- and 128-element arms.
 ``robust_lqg`` search its robust spec came from, its ``[control.lqg]`` and ``[control.lqg_robust]`` and a python-control H∞ (mixsyn) peer on the same
 certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35 kg, E ±10 %).
 
+``--schedule``: the gain schedule on the same 13 × 5 certificate as the fixed designs
+(:func:`flexctrl.robust.certify_schedule`: at each arm the design the schedule runs at its payload), for the
+paper model's ``[control.lqg]`` and ``[control.lqg_robust]`` on the notes' 5-point payload grid and on the
+certificate's own 13 payloads, and the bumpless payload grab (:func:`flexctrl.robust.payload_step`).
+
 ``--monte-carlo [N] [--spec NAME]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper
 arm's box, the full-order verdict of the paper model's ``[control.NAME]`` (default ``lqg_robust``) on 32
 elements with 0.1 % damping (seed 0).
@@ -267,11 +272,60 @@ def main(quick: bool = False) -> None:
     print(f"\nwrote {out}")
 
 
+def main_schedule() -> None:
+    """The schedule on the certificate's metrics, and the mid-move grab."""
+    from flexctrl.robust import Schedule, certify_schedule, payload_step
+
+    print(f"cpu count {os.cpu_count()}, load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
+          f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
+    arm = fc.load_arm(fc.bundled_model())
+    rows = []
+    for name in ("lqg", "lqg_robust"):
+        spec = arm.controls[name]
+        for grid in (SCHEDULE, tuple(round(0.1 * k, 10) for k in range(13))):
+            t = time.perf_counter()
+            schedule = scheduled_controller(arm, spec, grid)
+            t_design = time.perf_counter() - t
+            cert = certify_schedule(arm, spec, schedule, BOX, damping=ZETA)
+            s = cert.summary()
+            rows.append({"spec": name, "grid": grid, "design_s": t_design, **s})
+            print(f"\nschedule of [control.{name}] on {grid}: {len(grid)} designs {t_design:.1f} s, certificate "
+                  f"{cert.wall_time_s:.1f} s\n  stable {cert.stable_fraction:.3f} of {cert.n_arms}; worst "
+                  f"{dict(cert.worst.values)} |z| {cert.worst.max_abs_z:.6f}, undamped zeta* "
+                  f"{cert.worst_damping_margin:.2e}\n  vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, "
+                  f"bang-bang/vibration min {cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, "
+                  f"PM min {cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m", flush=True)
+            worst_gm = min(cert.arms, key=lambda a: a.gain_margin)
+            worst_pm = min(cert.arms, key=lambda a: a.phase_margin_deg)
+            worst_vib = max(cert.arms, key=lambda a: a.vibration_vs_redesign)
+            print(f"  worst GM at {dict(worst_gm.values)}, worst PM at {dict(worst_pm.values)}, worst vibration ratio "
+                  f"at {dict(worst_vib.values)}", flush=True)
+    spec = arm.controls["lqg"]
+    schedule = scheduled_controller(arm, spec, SCHEDULE)
+    fixed = Schedule((0.0,), (schedule.designs[0],))
+    print("\nthe grab: [control.lqg] scheduled on", SCHEDULE, "empty until t_grab, then the payload (at rest before)")
+    for payload in (0.45, 1.2):
+        for t_grab in (0.5, 1.0, 2.0):
+            for label, sched, handover in (("handover", schedule, True), ("state copied", schedule, False),
+                                           ("unscheduled", fixed, True)):
+                t = time.perf_counter()
+                r = payload_step(arm, spec, sched, payload, t_grab, handover=handover)
+                k = r.switch.sample * round(spec.sample_time / spec.dt)
+                c = r.result.u_command
+                print(f"  {payload} kg at {t_grab} s, {label}: {r.verdict.stability} (|z| {r.verdict.max_abs_z:.6f}), "
+                      f"torque jump {r.torque_jump:.3g} N m, command jump {abs(c[k] - c[k - 1]):.3g} N m, peak |tau| "
+                      f"{r.torque_peak:.3g}, decay {r.decay:.3g}, final hub {r.result.y['hub_angle'][-1]:.4f} rad "
+                      f"({time.perf_counter() - t:.2f} s)", flush=True)
+    Path("bench_robust_schedule.json").write_text(json.dumps(rows, indent=1, default=str))
+
+
 if __name__ == "__main__":
     if "--monte-carlo" in sys.argv:
         i = sys.argv.index("--monte-carlo")
         n = int(sys.argv[i + 1]) if i + 1 < len(sys.argv) and sys.argv[i + 1].isdigit() else 1000
         main_monte_carlo(n, sys.argv[sys.argv.index("--spec") + 1] if "--spec" in sys.argv else "lqg_robust")
+    elif "--schedule" in sys.argv:
+        main_schedule()
     elif "--gpk" in sys.argv:
         main_gpk(quick="--quick" in sys.argv)
     else:

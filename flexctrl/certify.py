@@ -366,6 +366,30 @@ def _check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: f
                     metrics["peak_torque_nm"], **extra)
 
 
+def check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: float | None, *,
+              redesign: bool = True, bangbang: bool = True, margins: bool = True) -> ArmCheck:
+    """One arm of a certificate, for a design chosen per arm (a schedule's, :func:`flexctrl.robust.certify_schedule`).
+
+    Parameters
+    ----------
+    design : Design
+        The design that runs on this arm.
+    arm : Arm
+        The nominal arm, on the verification mesh.
+    values : mapping of str to float
+        This arm's parameter values (``arm.*`` keys).
+    damping : float or None
+        Its modal damping ratio (``None``: the arm's own).
+    redesign, bangbang, margins : bool
+        As for :func:`certify`.
+
+    Returns
+    -------
+    ArmCheck
+    """
+    return _check_arm(design, arm, values, damping, {}, redesign=redesign, bangbang=bangbang, margins=margins)
+
+
 def _key(values: Mapping[str, float]) -> tuple:
     return tuple(sorted((k, float(v)) for k, v in values.items()))
 

@@ -40,7 +40,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import arm_margins, check_ranges, grid_values, judged_arm
+from .certify import Certificate, arm_margins, check_arm, check_ranges, grid_values, judged_arm
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
 from .design import Design, design_controller
@@ -49,10 +49,11 @@ from .fe import FEModel, assemble
 from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
 from .plant import modal_state
-from .stability import Verdict, closed_loop_verdict
+from .stability import Verdict, closed_loop_verdict, damping_margin
 from .sweep import perturb
 
-__all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "observer_handover",
+__all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "certify_schedule",
+           "observer_handover",
            "payload_step", "robust_lqg", "scheduled_controller", "training_arms"]
 
 #: Spec fields a candidate may set (and ``design_payload``: the tip mass the candidate is designed on).
@@ -329,6 +330,60 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float])
     return Schedule(tuple(grid), tuple(designs))
 
 
+def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Mapping[str, Sequence[float]], *,
+                     grid: Sequence[int] | None = None, damping: float | None = 1e-3,
+                     zeta_rtol: float = 0.01) -> Certificate:
+    """A schedule on a certificate's grid: at every arm the design the schedule runs at that arm's payload.
+
+    The same per-arm checks as :func:`flexctrl.certify.certify` (verdict, the move, the per-arm redesign,
+    the rigid bang-bang, margins), so a schedule and a fixed design compare on the same numbers.  The
+    schedule knows the payload, not the other keys (a modulus is not measured): its designs are the
+    nominal arm's in everything but the payload.  No outward search (``holds_to`` is empty): along the
+    payload a schedule reaches as far as its grid.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+        The spec the schedule was designed with (the move, the mesh, the redesign's spec).
+    schedule : Schedule
+    ranges : mapping of str to (float, float)
+        The box; must include ``arm.tip_mass``.
+    grid : sequence of int, optional
+        Points per key (default 13 for the first, 5 for the others).
+    damping : float or None
+        Modal damping ratio of every judged arm (``None``: each arm's own).
+    zeta_rtol : float
+        Relative precision of the worst arm's undamped ζ*.
+
+    Returns
+    -------
+    Certificate
+    """
+    t0 = time.perf_counter()
+    nominal = verification_model(arm, spec).arm
+    box = check_ranges(nominal, ranges)
+    if "arm.tip_mass" not in box:
+        raise RequestError(f"ranges: {', '.join(box)}: expected arm.tip_mass among the keys (what a schedule knows)")
+    grid = (13,) + (5,) * (len(box) - 1) if grid is None else tuple(
+        whole_number(f"grid[{i}]", n, 1, 1000) for i, n in enumerate(grid))
+    if len(grid) != len(box):
+        raise RequestError(f"grid = {grid!r}: expected one whole number per key ({len(box)})")
+    points = grid_values(box, grid)
+    checks = []
+    for combo in itertools.product(*points.values()):
+        values = dict(zip(box, combo))
+        design = dataclasses.replace(schedule.design_at(values["arm.tip_mass"]), spec=spec)
+        checks.append(check_arm(design, nominal, values, damping))
+    worst = max(checks, key=lambda a: a.max_abs_z)
+    fe_worst = assemble(perturb(nominal, None, worst.values)[0])
+    zeta = damping_margin(fe_worst, schedule.design_at(worst.values["arm.tip_mass"]).controller, delay=spec.delay,
+                          rtol=zeta_rtol)
+    return Certificate(MappingProxyType(box), damping, nominal.elements, tuple(checks), worst, zeta,
+                       MappingProxyType({}), MappingProxyType({}), MappingProxyType({}), 0.0,
+                       time.perf_counter() - t0)
+
+
 # -- a payload grabbed mid-run ---------------------------------------------------------
 
 def _design_arm(nominal: Arm, payload: float) -> tuple[FEModel, ModalResult]:
@@ -394,10 +449,10 @@ class PayloadStep:
     Attributes
     ----------
     result : ClosedLoopResult
-        The whole run on the full FE model (the tip mass steps at ``time``).
+        The whole run on the full FE model (the tip mass steps at ``t_grab``).
     switch : SwitchState
         The FE state at the grab.
-    payload, time : float
+    payload, t_grab : float
         The payload grabbed [kg] and when [s].
     before, after : Design
         The schedule's designs that run before and after.
@@ -415,7 +470,7 @@ class PayloadStep:
     result: ClosedLoopResult
     switch: SwitchState
     payload: float
-    time: float
+    t_grab: float
     before: Design
     after: Design
     verdict: Verdict
@@ -424,12 +479,12 @@ class PayloadStep:
     decay: float
 
 
-def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float, time: float, *,
+def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float, t_grab: float, *,
                  damping: float | None = 1e-3, capture: str = "rest", handover: bool = True) -> PayloadStep:
-    """The spec's move that starts with the arm's own payload and grabs ``payload`` at ``time``, scheduled.
+    """The spec's move that starts with the arm's own payload and grabs ``payload`` at ``t_grab``, scheduled.
 
     The full FE model (``spec.verify_elements``, modal damping ``damping``) runs the schedule's design
-    for the arm's payload; at ``time`` its tip mass becomes ``payload``
+    for the arm's payload; at ``t_grab`` its tip mass becomes ``payload``
     (:class:`flexctrl.closed_loop.PlantSwitch`: displacements kept, generalised momentum conserved,
     the payload at rest before, ``capture="rest"``, or moving with the tip, ``"moving"``) and the
     schedule switches to its design for ``payload``, the state handed over by
@@ -445,7 +500,7 @@ def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float
         Designs from :func:`scheduled_controller` on ``arm`` with ``spec``.
     payload : float
         Tip mass after the grab [kg], >= 0.
-    time : float
+    t_grab : float
         When [s], a whole number of sample times inside the run.
     damping : float or None
         Modal damping ratio of the simulated arm (``None``: the arm's own).
@@ -472,7 +527,7 @@ def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float
     noise = np.asarray(spec.noise_std, dtype=float)
     result, state = simulate_switched_loop(
         fes[0], before.controller, spec.t_end, spec.dt,
-        PlantSwitch(time, fes[1], after.controller, H, capture, modes[1]),
+        PlantSwitch(t_grab, fes[1], after.controller, H, capture, modes[1]),
         target=spec.target, torque_max=spec.torque_max, sensor_noise=noise, delay=spec.delay, seed=spec.seed,
         modes=modes[0])
     verdict = closed_loop_verdict(fes[1], after.controller, modes=modes[1], delay=spec.delay)
@@ -480,7 +535,7 @@ def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float
     u = result.u
     tip = np.abs(result.y["tip_deflection"][k:])
     quarter = max(1, tip.size // 4)
-    return PayloadStep(result, state, payload, float(time), before, after, verdict,
+    return PayloadStep(result, state, payload, float(t_grab), before, after, verdict,
                        float(abs(u[k] - u[k - 1])), float(np.max(np.abs(u))),
                        float(tip[-quarter:].max() / tip[:quarter].max()))
 

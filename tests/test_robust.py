@@ -486,3 +486,22 @@ def test_demo_certify_without_a_robust_box_is_refused_before_anything_runs(tmp_p
     err = capsys.readouterr().err
     assert "demo --certify: " in err and "expected an LQG spec with a robust" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
+    # at grid payloads the schedule's design is the per-arm redesign (the same spec on the same arm), so its
+    # vibration ratio is exactly 1; every verdict equals the dense one of the design the schedule picks there
+    from flexctrl.robust import certify_schedule
+
+    s = scheduled_controller(arm, spec, (0.0, 0.3, 0.6))
+    cert = certify_schedule(arm, spec, s, {"arm.tip_mass": (0.0, 0.6)}, grid=(3,))
+    assert [a.values["arm.tip_mass"] for a in cert.arms] == [0.0, 0.3, 0.6]
+    assert [a.vibration_vs_redesign for a in cert.arms] == [1.0, 1.0, 1.0]
+    for a, design in zip(cert.arms, s.designs):
+        direct = fc.closed_loop_verdict(fc.assemble(by_hand(arm, tip_mass=a.values["arm.tip_mass"])),
+                                        design.controller, method="dense")
+        assert a.stability == direct.stability
+        assert_allclose(a.max_abs_z, direct.max_abs_z, rtol=0, atol=1e-10)
+    assert cert.summary()["holds_to"] == {}
+    with pytest.raises(RequestError, match=r"expected arm.tip_mass among the keys"):
+        certify_schedule(arm, spec, s, {"arm.youngs_modulus": (1.9e11, 2.1e11)}, grid=(3,))
