@@ -326,6 +326,28 @@ def test_a_switch_to_the_same_plant_and_controller_replays_the_unswitched_run(lo
     assert_allclose(run.rigid_angle, ref.rigid_angle, rtol=0, atol=1e-12)
 
 
+def test_the_propagators_modal_state_is_the_exact_flow():
+    # what the switch reads the FE state with: after 0.5 s under a held input, from a given start, the exact
+    # scheme's (d, v) of an undamped mode equal the closed-form response and the free (rigid) mode's
+    # d0 + v0 t + b u t^2 / 2; at the start they are the start
+    from flexctrl.newmark import ModalPropagator
+
+    omega, b, u, t = np.array([0.0, 3.0, 10.0]), np.array([1.0, 0.5, 0.2]), 0.7, 0.5
+    d0, v0 = np.array([0.1, 0.2, -0.3]), np.array([1.0, -2.0, 0.5])
+    prop = ModalPropagator(omega, np.zeros(3), b, np.zeros((1, 3, 3)), 1e-3, d0=d0, v0=v0, u0=u, scheme="exact")
+    assert_allclose(prop.modal_state(), (d0, v0), rtol=0, atol=1e-15)
+    prop.advance(u, 500, outputs=False)
+    d, v = prop.modal_state()
+    w = omega[1:]
+    wt = w * t
+    static = b[1:] * u / w**2
+    d_exact = (d0[1:] - static) * np.cos(wt) + v0[1:] / w * np.sin(wt) + static
+    v_exact = -(d0[1:] - static) * w * np.sin(wt) + v0[1:] * np.cos(wt)
+    assert_allclose(d[1:], d_exact, rtol=0, atol=1e-13)
+    assert_allclose(v[1:], v_exact, rtol=0, atol=1e-13)
+    assert_allclose([d[0], v[0]], [d0[0] + v0[0] * t + b[0] * u * t * t / 2, v0[0] + b[0] * u * t], rtol=1e-13)
+
+
 @pytest.mark.parametrize("capture", ["rest", "moving"])
 def test_the_grab_conserves_angular_momentum_about_the_hub(arm, loop_case, capture):
     # the payload (1.2 kg and 2e-3 kg m^2 at the tip) grabbed mid-move: the angular momentum about the hub
