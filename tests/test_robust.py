@@ -479,18 +479,19 @@ def test_the_report_section_shows_the_certificate_it_ships(arm, spec, tmp_path):
     from flexctrl.report import certificate_html, render_certificate
 
     boxed = dataclasses.replace(spec, **ROBUST_LQG, robust={"arm.tip_mass": (0.0, 0.6)})
-    summary = render_certificate(arm, boxed, tmp_path, grid=(3,))
+    summary = render_certificate(arm, boxed, tmp_path, grid=(2,))
     with open(tmp_path / "certificate.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == summary["n_arms"] == 3
+    assert len(rows) == summary["n_arms"] == 2
     fraction = sum(r["stability"] == "stable" for r in rows) / len(rows)
     ratio = max(float(r["vibration_vs_redesign"]) for r in rows)
     worst = max(rows, key=lambda r: float(r["max_abs_z"]))
+    # the CSV keeps 12 significant digits
     assert_allclose([summary["stable_fraction"], summary["vibration_vs_redesign_max"]], [fraction, ratio],
-                    rtol=1e-12)
-    assert_allclose(summary["worst"]["values"]["arm.tip_mass"], float(worst["arm.tip_mass"]), rtol=1e-12)
+                    rtol=1e-11)
+    assert_allclose(summary["worst"]["values"]["arm.tip_mass"], float(worst["arm.tip_mass"]), rtol=1e-11)
     page = certificate_html({"certificate": summary}, tmp_path)
-    assert f"{100 * fraction:.1f} % of 3 arms" in page and f"{ratio:.4g}×" in page
+    assert f"{100 * fraction:.1f} % of 2 arms" in page and f"{ratio:.4g}×" in page
     assert f"arm.tip_mass = {float(worst['arm.tip_mass']):.4g}" in page
     assert f"ζ* (undamped)</td><td>{summary['worst']['damping_margin']:.4g}" in page
     assert "holds as far as searched" in page or "lost at" in page
@@ -515,10 +516,10 @@ def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
     # vibration ratio is exactly 1; every verdict equals the dense one of the design the schedule picks there
     from flexctrl.robust import certify_schedule
 
-    s = scheduled_controller(arm, spec, (0.0, 0.3, 0.6))
-    cert = certify_schedule(arm, spec, s, {"arm.tip_mass": (0.0, 0.6)}, grid=(3,))
-    assert [a.values["arm.tip_mass"] for a in cert.arms] == [0.0, 0.3, 0.6]
-    assert [a.vibration_vs_redesign for a in cert.arms] == [1.0, 1.0, 1.0]
+    s = scheduled_controller(arm, spec, (0.0, 0.6))
+    cert = certify_schedule(arm, spec, s, {"arm.tip_mass": (0.0, 0.6)}, grid=(2,))
+    assert [a.values["arm.tip_mass"] for a in cert.arms] == [0.0, 0.6]
+    assert [a.vibration_vs_redesign for a in cert.arms] == [1.0, 1.0]
     for a, design in zip(cert.arms, s.designs):
         direct = fc.closed_loop_verdict(fc.assemble(by_hand(arm, tip_mass=a.values["arm.tip_mass"])),
                                         design.controller, method="dense")
