@@ -16,7 +16,8 @@ certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35
 ``--schedule``: the gain schedule on the same 13 × 5 certificate as the fixed designs
 (:func:`flexctrl.robust.certify_schedule`: at each arm the design the schedule runs at its payload), for the
 paper model's ``[control.lqg]`` and ``[control.lqg_robust]`` on the notes' 5-point payload grid and on the
-certificate's own 13 payloads, and the bumpless payload grab (:func:`flexctrl.robust.payload_step`).
+certificate's own 13 payloads, the quiet knobs with other observer speeds and roll-offs, the 1e-2 schedule
+half-way between its points (both neighbours, 5 moduli), and the payload grab (:func:`flexctrl.robust.payload_step`).
 
 ``--monte-carlo [N] [--spec NAME]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper
 arm's box, the full-order verdict of the paper model's ``[control.NAME]`` (default ``lqg_robust``) on 32
@@ -272,51 +273,101 @@ def main(quick: bool = False) -> None:
     print(f"\nwrote {out}")
 
 
+#: The certificate's own payloads (0, 0.1, ..., 1.2 kg), and a schedule refined on light arms.
+GRID13 = tuple(round(0.1 * k, 10) for k in range(13))
+GRID18 = (0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2)
+
+
+def schedule_midpoints(arm, spec, schedule, moduli=5):
+    """Both neighbouring designs at every switch point of a schedule x ``moduli`` values of E: (payload, E, index, check)."""
+    import numpy as np
+
+    from flexctrl.certify import check_arm
+    from flexctrl.workflows import verification_model
+
+    nominal = verification_model(arm, spec).arm
+    out = []
+    for i, mid in enumerate(schedule.switch_points):
+        for E in np.linspace(*BOX["arm.youngs_modulus"], moduli):
+            for k in (i, i + 1):
+                design = dataclasses.replace(schedule.designs[k], spec=spec)
+                out.append((mid, float(E), k, check_arm(design, nominal, {"arm.tip_mass": mid,
+                                                                          "arm.youngs_modulus": float(E)}, ZETA)))
+    return out
+
+
+def _print_schedule_certificate(label, cert, t_design):
+    worst = {k: min(cert.arms, key=f) for k, f in (("GM", lambda a: a.gain_margin), ("PM", lambda a: a.phase_margin_deg),
+                                                   ("vibration", lambda a: -a.vibration_vs_redesign))}
+    print(f"\n{label}: designs {t_design:.1f} s, certificate {cert.wall_time_s:.1f} s\n  stable {cert.stable_fraction:.3f} "
+          f"of {cert.n_arms}; worst {dict(cert.worst.values)} |z| {cert.worst.max_abs_z:.6f}, undamped zeta* "
+          f"{cert.worst_damping_margin:.2e}\n  vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, bang-bang/"
+          f"vibration min {cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, PM min "
+          f"{cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m\n  worst at: "
+          + ", ".join(f"{k} {dict(a.values)}" for k, a in worst.items()), flush=True)
+
+
 def main_schedule() -> None:
-    """The schedule on the certificate's metrics, and the mid-move grab."""
+    """The schedule on the certificate's metrics, half-way between its points, and the mid-move grab."""
     from flexctrl.robust import Schedule, certify_schedule, payload_step
 
     print(f"cpu count {os.cpu_count()}, load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
     arm = fc.load_arm(fc.bundled_model())
+    R = dataclasses.replace
+    quiet = arm.controls["lqg"]
+    cases = [("lqg", quiet, SCHEDULE), ("lqg", quiet, GRID13),
+             ("lqg_robust", arm.controls["lqg_robust"], SCHEDULE), ("lqg_robust", arm.controls["lqg_robust"], GRID13)]
+    cases += [(f"lqg, process noise {p:g}", R(quiet, process_noise=p), GRID13) for p in (3e-3, 1e-2, 3e-2, 0.1)]
+    cases += [("lqg, roll-off 150/2", R(quiet, roll_off={"frequency": 150.0, "order": 2}), GRID13),
+              ("lqg, no roll-off", R(quiet, roll_off=None), GRID13)]
     rows = []
-    for name in ("lqg", "lqg_robust"):
-        spec = arm.controls[name]
-        for grid in (SCHEDULE, tuple(round(0.1 * k, 10) for k in range(13))):
-            t = time.perf_counter()
-            schedule = scheduled_controller(arm, spec, grid)
-            t_design = time.perf_counter() - t
-            cert = certify_schedule(arm, spec, schedule, BOX, damping=ZETA)
-            s = cert.summary()
-            rows.append({"spec": name, "grid": grid, "design_s": t_design, **s})
-            print(f"\nschedule of [control.{name}] on {grid}: {len(grid)} designs {t_design:.1f} s, certificate "
-                  f"{cert.wall_time_s:.1f} s\n  stable {cert.stable_fraction:.3f} of {cert.n_arms}; worst "
-                  f"{dict(cert.worst.values)} |z| {cert.worst.max_abs_z:.6f}, undamped zeta* "
-                  f"{cert.worst_damping_margin:.2e}\n  vibration/redesign max {cert.vibration_vs_redesign_max:.3g}, "
-                  f"bang-bang/vibration min {cert.bangbang_vs_vibration_min:.3g}, GM min {cert.gain_margin_min:.3g}, "
-                  f"PM min {cert.phase_margin_min:.3g} deg, peak torque {cert.peak_torque_max:.3g} N m", flush=True)
-            worst_gm = min(cert.arms, key=lambda a: a.gain_margin)
-            worst_pm = min(cert.arms, key=lambda a: a.phase_margin_deg)
-            worst_vib = max(cert.arms, key=lambda a: a.vibration_vs_redesign)
-            print(f"  worst GM at {dict(worst_gm.values)}, worst PM at {dict(worst_pm.values)}, worst vibration ratio "
-                  f"at {dict(worst_vib.values)}", flush=True)
-    spec = arm.controls["lqg"]
-    schedule = scheduled_controller(arm, spec, SCHEDULE)
+    for name, spec, grid in cases:
+        t = time.perf_counter()
+        schedule = scheduled_controller(arm, spec, grid)
+        t_design = time.perf_counter() - t
+        cert = certify_schedule(arm, spec, schedule, BOX, damping=ZETA)
+        rows.append({"spec": name, "grid": grid, "design_s": t_design, **cert.summary()})
+        _print_schedule_certificate(f"schedule of [control.{name}] on {len(grid)} payloads {grid}", cert, t_design)
+    fast = R(quiet, process_noise=1e-2)
+    for grid in (GRID13, GRID18):
+        t = time.perf_counter()
+        checks = schedule_midpoints(arm, fast, scheduled_controller(arm, fast, grid))
+        a = [c[3] for c in checks]
+        worst = {k: min(checks, key=f)[:3] for k, f in (("vibration", lambda c: -c[3].vibration_vs_redesign),
+                                                        ("GM", lambda c: c[3].gain_margin),
+                                                        ("PM", lambda c: c[3].phase_margin_deg))}
+        print(f"\nhalf-way, process noise 1e-2 on {len(grid)} payloads: {sum(c.stability == 'stable' for c in a)}/{len(a)} "
+              f"stable; vibration/redesign max {max(c.vibration_vs_redesign for c in a):.3g}, GM min "
+              f"{min(c.gain_margin for c in a):.3g}, PM min {min(c.phase_margin_deg for c in a):.3g} deg; worst (payload, "
+              f"E, design index) {worst}; {time.perf_counter() - t:.1f} s", flush=True)
+    schedule = scheduled_controller(arm, quiet, SCHEDULE)
     fixed = Schedule((0.0,), (schedule.designs[0],))
     print("\nthe grab: [control.lqg] scheduled on", SCHEDULE, "empty until t_grab, then the payload (at rest before)")
     for payload in (0.45, 1.2):
         for t_grab in (0.5, 1.0, 2.0):
             for label, sched, handover in (("handover", schedule, True), ("state copied", schedule, False),
                                            ("unscheduled", fixed, True)):
-                t = time.perf_counter()
-                r = payload_step(arm, spec, sched, payload, t_grab, handover=handover)
-                k = r.switch.sample * round(spec.sample_time / spec.dt)
-                c = r.result.u_command
-                print(f"  {payload} kg at {t_grab} s, {label}: {r.verdict.stability} (|z| {r.verdict.max_abs_z:.6f}), "
-                      f"torque jump {r.torque_jump:.3g} N m, command jump {abs(c[k] - c[k - 1]):.3g} N m, peak |tau| "
-                      f"{r.torque_peak:.3g}, decay {r.decay:.3g}, final hub {r.result.y['hub_angle'][-1]:.4f} rad "
-                      f"({time.perf_counter() - t:.2f} s)", flush=True)
+                _print_grab(arm, quiet, sched, payload, t_grab, label, handover)
+    bare = R(quiet, roll_off=None)
+    bare_schedule = scheduled_controller(arm, bare, SCHEDULE)
+    for handover in (True, False):
+        _print_grab(arm, bare, bare_schedule, 1.2, 1.0, "no roll-off, " + ("handover" if handover else "state copied"),
+                    handover)
     Path("bench_robust_schedule.json").write_text(json.dumps(rows, indent=1, default=str))
+
+
+def _print_grab(arm, spec, schedule, payload, t_grab, label, handover):
+    from flexctrl.robust import payload_step
+
+    t = time.perf_counter()
+    r = payload_step(arm, spec, schedule, payload, t_grab, handover=handover)
+    k = r.switch.sample * round(spec.sample_time / spec.dt)
+    c = r.result.u_command
+    print(f"  {payload} kg at {t_grab} s, {label}: {r.verdict.stability} (|z| {r.verdict.max_abs_z:.6f}), torque jump "
+          f"{r.torque_jump:.3g} N m, command jump {abs(c[k] - c[k - 1]):.3g} N m, peak |tau| {r.torque_peak:.3g}, "
+          f"decay {r.decay:.3g}, final hub {r.result.y['hub_angle'][-1]:.4f} rad ({time.perf_counter() - t:.2f} s)",
+          flush=True)
 
 
 if __name__ == "__main__":

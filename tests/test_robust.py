@@ -312,12 +312,15 @@ def loop_case(arm, spec):
     return fc.assemble(by_hand(arm)), K
 
 
-def test_a_switch_to_the_same_plant_and_controller_replays_the_unswitched_run(loop_case):
+@pytest.mark.parametrize("delay, noise", [(0, None), (2, 1e-4)])
+def test_a_switch_to_the_same_plant_and_controller_replays_the_unswitched_run(loop_case, delay, noise):
     # exact replay: the state mapped through the physical coordinates onto the same basis and the identity handover
-    # are no switch, so the run equals simulate_closed_loop's (its block path, another arithmetic) to round-off
+    # are no switch, so the run equals simulate_closed_loop's (its block path, another arithmetic) to round-off,
+    # with the delay line and the noise draws running through the switch
     fe, K = loop_case
-    ref = simulate_closed_loop(fe, K, 1.0, 1e-4, target=0.5, torque_max=1.0)
-    run, state = simulate_switched_loop(fe, K, 1.0, 1e-4, PlantSwitch(0.37, fe, K), target=0.5, torque_max=1.0)
+    kw = {"target": 0.5, "torque_max": 1.0, "delay": delay, "sensor_noise": noise}
+    ref = simulate_closed_loop(fe, K, 1.0, 1e-4, **kw)
+    run, state = simulate_switched_loop(fe, K, 1.0, 1e-4, PlantSwitch(0.37, fe, K), **kw)
     assert state.sample == 370
     assert_allclose(state.qd_after, state.qd_before, rtol=0, atol=1e-12 * abs(state.qd_before).max())
     for key in ("hub_angle", "tip_position", "root_moment"):
