@@ -4,7 +4,14 @@ import json
 import os
 from pathlib import Path
 
-import matplotlib
+# One BLAS thread per process, set before numpy loads (a user's own setting is kept): the suite's matrices are
+# small (tens to a few hundred rows), where OpenBLAS's threads only contend with each other, with the Dask
+# workers and with the subprocesses the tests start. Measured on the 2-core box under load:
+# tests/test_design.py -k many_modes took 13-53 s with the default two threads, 2.7-3.3 s with one.
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import matplotlib  # noqa: E402  (after the thread settings: it imports numpy)
 import pytest
 
 matplotlib.use("Agg")  # no display in tests

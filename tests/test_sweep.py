@@ -5,6 +5,7 @@ the paper's 4-element arm with its own [control.*] tables and short moves, so
 the tests do not depend on the bundled designs.
 """
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -66,8 +67,18 @@ def model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """Two single-threaded worker processes, shared by the tests of this module."""
-    with sw.local_cluster(2) as c:
+    """Two single-threaded worker processes, shared by the tests of this module.
+
+    The suite pins BLAS to one thread (conftest.py); the workers are started from an environment without
+    that setting, as a user's shell is, so that their one thread is local_cluster's doing
+    (test_workers_run_one_blas_thread).
+    """
+    with contextlib.ExitStack() as stack:
+        saved = {v: os.environ.pop(v, None) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+        try:
+            c = stack.enter_context(sw.local_cluster(2))
+        finally:
+            os.environ.update({v: value for v, value in saved.items() if value is not None})
         yield c
 
 
