@@ -791,8 +791,17 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from .identify import identify  # scipy.optimize, python-control: after the record is read
 
     fit = tuple(args.fit) if args.fit else ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
-    result = identify(arm, data, fit=fit)
+    if args.out:  # the folder and the model's tables checked before the fit, the files published after it
+        tables = _torque_files(arm)
+        with StagedOutput(args.out, label="--out") as stage:
+            result = identify(arm, data, fit=fit)
+            files = _identify_files(stage, args, arm, result, tables)
+            stage.publish()
+        files = [stage.final(f) for f in files]
+    else:
+        result, files = identify(arm, data, fit=fit), []
     summary = {"model": str(arm.source), "data": str(args.data), "elements": arm.elements, **result.summary()}
+    summary["files"] = [str(f) for f in files]
     if args.json:
         print(json_dumps(summary))
         return 0
@@ -801,15 +810,63 @@ def cmd_identify(args: argparse.Namespace) -> int:
     for key, p in summary["parameters"].items():
         lo, hi = p["ci95"]
         print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g})")
-    f = summary["frequencies_rad_s"]
-    for k, (b, a) in enumerate(zip(f["before"], f["after"])):
-        measured = f.get("measured") or []
-        m = f" (free decay: {measured[k]:.6g})" if k < len(measured) else ""
-        print(f"  mode {k + 1}: {b:.6g} -> {a:.6g} rad/s{m}")
+    from .identify import modes_table
+
+    print(f"  {'mode':>4} {'before [rad/s]':>15} {'after [rad/s]':>15} {'change':>9} {'free decay':>12} "
+          f"{'zeta after':>11} {'zeta decay':>11}")
+    table = modes_table(result)
+    for k in range(table["mode"].size):
+        print(f"  {k + 1:>4} {table['before_rad_s'][k]:>15.6g} {table['after_rad_s'][k]:>15.6g} "
+              f"{100 * table['change'][k]:>+8.3f}% {table['measured_rad_s'][k]:>12.6g} "
+              f"{table['zeta_after'][k]:>11.4g} {table['zeta_measured'][k]:>11.4g}")
     print("  fit rms: " + ", ".join(f"{k} {v:.3g}" for k, v in summary["fit_rms"].items()))
+    if summary["robust_option"]:
+        print(f"  robust range (95 % intervals): flexctrl control MODEL --certify {summary['robust_option']}")
     for w in summary["warnings"]:
         print(f"  warning: {w}")
+    for f in files:
+        print(f"wrote {f}")
     return 0
+
+
+def _identify_files(stage: StagedOutput, args: argparse.Namespace, arm: Arm, result, tables: list[str]
+                    ) -> list[Path]:
+    """``identify --out``: the updated model.toml, the residual plot, the modes table and the torque tables."""
+    from ._io import atomic_write, read_confined_file, write_text
+    from .identify import modes_table, updated_model_text
+    from .limits import MAX_DATA_BYTES
+    from .plots import plot_identification
+
+    text = updated_model_text(_model_text(arm), arm, result, source=str(args.data))
+    files = [write_text(stage / "model.toml", text),
+             plot_identification(result, stage / "residuals.png"),
+             write_csv(stage / "modes.csv", modes_table(result))]
+    for name in tables:  # the torque tables it names, beside it, so that it loads from there
+        _, table = read_confined_file(Path(arm.source).parent, name, MAX_DATA_BYTES)
+        files.append(atomic_write(stage / name, lambda tmp, table=table: Path(tmp).write_bytes(table)))
+    return files
+
+
+def _model_text(arm: Arm) -> str:
+    from ._io import read_regular_file
+    from .limits import MAX_MODEL_BYTES
+
+    raw = read_regular_file(arm.source, MAX_MODEL_BYTES)  # the file load_arm has just read and accepted
+    return raw.decode("utf-8").replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _torque_files(arm: Arm) -> list[str]:
+    """The ``torque.file`` names of the model's scenarios (each a name inside the model's folder)."""
+    import tomllib
+
+    scenarios = tomllib.loads(_model_text(arm)).get("scenario", {}).values()
+    names = {s.get("torque", {}).get("file") for s in scenarios}
+    names.discard(None)
+    for name in names:
+        if Path(name).name != name:
+            raise RequestError(f"--out: the model's torque table {name!r} is in a subfolder: the updated "
+                               "model.toml is written only beside torque tables named by file name alone")
+    return sorted(names)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -1043,6 +1100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", nargs="+", metavar="KEY",
                    help="parameters to fit (default arm.youngs_modulus arm.tip_mass damping.modal_ratio)")
     _add_shared(p, "elements", "json")
+    _add_out(p, "identify", "model.toml (the fitted values, their intervals in comments), residuals.png, modes.csv")
 
     p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")
     _add_model(p)

@@ -25,6 +25,11 @@ A second, independent route (:func:`era_modes`): the eigensystem realisation
 (python-control's ``eigensys_realization``) of the record's free decay after
 the torque ends gives the natural frequencies and damping ratios with no
 model at all; :func:`identify` compares them with the fitted model's.
+
+What a user takes away (``flexctrl identify --out``): :func:`updated_model_text` (the model file with the
+fitted values in place and their intervals in comments, parsed back and checked), :func:`modes_table`
+(the first modes before and after) and :func:`robust_ranges` / :func:`robust_option` (the 95 % intervals as
+``control --certify --robust KEY=LO:HI``).
 """
 
 from __future__ import annotations
@@ -48,7 +53,8 @@ from .measurements import Measurements
 from .modal import modal_analysis
 from .model import Arm, Damping, ModelFileError
 
-__all__ = ["FIT_KEYS", "Identification", "ModalEstimate", "era_modes", "identify", "propagate"]
+__all__ = ["FIT_KEYS", "Identification", "ModalEstimate", "era_modes", "identify", "modes_table", "propagate",
+           "robust_option", "robust_ranges", "updated_model_text"]
 
 #: Parameters :func:`identify` can fit (``damping.modal_ratio[k]``: the ratio of flexible mode k = 1, 2, ...;
 #: the last one fitted applies to the higher modes, as in a model file).
@@ -124,6 +130,8 @@ class Identification:
         Model simulations run.
     wall_time_s : float
         Wall-clock time [s].
+    channels : mapping of str to tuple of ndarray
+        Per channel ``(times [s], measured, fitted)``, shape (n,) each; ``fitted`` includes the fitted offset.
     """
 
     keys: tuple[str, ...]
@@ -142,6 +150,8 @@ class Identification:
     disagreements: tuple[str, ...]
     cost_evaluations: int
     wall_time_s: float
+    channels: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
+        default_factory=lambda: MappingProxyType({}))
 
     @property
     def parameters(self) -> dict[str, dict]:
@@ -151,13 +161,16 @@ class Identification:
 
     def summary(self) -> dict:
         """The issue's ``--json`` keys: ``parameters``, ``frequencies_rad_s`` and ``damping_ratios`` (``before``,
-        ``after``, ``measured``), ``offsets``, ``warnings``, ``disagreements``, ``fit_rms`` (an infinite interval
-        end stays ``inf``: pass through :func:`flexctrl._io.strict_json` for JSON)."""
+        ``after``, ``measured``), ``offsets``, ``warnings``, ``disagreements``, ``fit_rms``, and ``robust``
+        (``{key: [lo, hi]}``, :func:`robust_ranges`) with ``robust_option`` (the same as ``control --certify``
+        options); an infinite interval end stays ``inf``: pass through :func:`flexctrl._io.strict_json`."""
+        ranges = robust_ranges(self)
         return {"parameters": self.parameters,
                 "frequencies_rad_s": {k: v.tolist() for k, v in self.frequencies_rad_s.items()},
                 "damping_ratios": {k: v.tolist() for k, v in self.damping_ratios.items()},
                 "offsets": dict(self.offsets), "warnings": list(self.warnings),
-                "disagreements": list(self.disagreements), "fit_rms": dict(self.fit_rms)}
+                "disagreements": list(self.disagreements), "fit_rms": dict(self.fit_rms),
+                "robust": {k: list(v) for k, v in ranges.items()}, "robust_option": robust_option(ranges)}
 
 
 # -- the model: parameters -> arm -> outputs --------------------------------------------------------------------
@@ -592,6 +605,8 @@ def identify(arm: Arm, data: Measurements,
         size = model.data[n][0].size
         rms[n] = float(np.sqrt(np.mean(r[start_row:start_row + size] ** 2)) * model.scale[n])
         start_row += size
+    y = model.simulate(x[:p])
+    channels = {n: (model.data[n][0], model.data[n][1], y[n] + o) for n, o in zip(model.names, x[p:])}
     before, zeta_before = _modes(arm, n_modes)
     after, zeta_after = _modes(fitted, n_modes)
     era = None
@@ -609,4 +624,218 @@ def identify(arm: Arm, data: Measurements,
         damping_ratios=MappingProxyType({"before": zeta_before, "after": zeta_after,
                                          "measured": era.damping_ratios if era else np.zeros(0)}),
         era=era, disagreements=tuple(_compare(era, after)), cost_evaluations=model.evaluations,
-        wall_time_s=time.perf_counter() - start)
+        wall_time_s=time.perf_counter() - start, channels=MappingProxyType(channels))
+
+
+# -- outputs a user takes away ----------------------------------------------------------------------------------
+
+def _not_identified(result: Identification, key: str) -> bool:
+    return any(w.startswith("not identifiable") and key in w for w in result.warnings)
+
+
+def robust_ranges(result: Identification, multiple: float = 1.0) -> dict[str, tuple[float, float]]:
+    """The fitted ``arm.*`` parameters' 95 % intervals as the box ``control --certify --robust`` checks.
+
+    Parameters
+    ----------
+    result : Identification
+    multiple : float
+        Widen each interval by this factor in the fitted (log) coordinate (1: the 95 % interval itself).
+
+    Returns
+    -------
+    dict of str to (float, float)
+        ``{key: (lo, hi)}`` in SI units, rounded outward to 6 significant digits; a parameter named in a
+        "not identifiable" warning, an infinite end, a damping key (``--robust`` takes ``arm.*`` keys only)
+        and ``arm.youngs_modulus`` / ``arm.density`` of an arm whose segments differ in it (``--robust`` sets
+        every segment alike) are left out.
+    """
+    out = {}
+    for key, value, std, (lo, hi) in zip(result.keys, result.values, result.std, result.ci95):
+        if not key.startswith("arm.") or _not_identified(result, key):
+            continue
+        if key in ("arm.youngs_modulus", "arm.density") and \
+                len({getattr(s, key[4:]) for s in result.arm.segments}) > 1:
+            continue
+        if multiple != 1.0:
+            log_std = math.log(hi / lo) / (2 * _Z95) if lo > 0 else math.inf
+            lo, hi = value * math.exp(-multiple * _Z95 * log_std), value * math.exp(multiple * _Z95 * log_std)
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            continue
+        out[key] = (_round_to(lo, math.floor), _round_to(hi, math.ceil))
+    return out
+
+
+def _round_to(x: float, direction, digits: int = 6) -> float:
+    if x == 0:
+        return 0.0
+    scale = 10.0 ** (math.floor(math.log10(abs(x))) - digits + 1)
+    return float(f"{direction(x / scale) * scale:.{digits}g}")
+
+
+def robust_option(ranges: Mapping[str, tuple[float, float]]) -> str:
+    """``--robust KEY=LO:HI ...`` for ``flexctrl control MODEL --certify`` ("" for no range)."""
+    return " ".join(f"--robust {k}={lo:.6g}:{hi:.6g}" for k, (lo, hi) in ranges.items())
+
+
+def modes_table(result: Identification) -> dict[str, np.ndarray]:
+    """The first modes before and after the fit and from the frequency route, as CSV columns.
+
+    Returns
+    -------
+    dict of str to ndarray, shape (k,)
+        ``mode``, ``before_rad_s``, ``after_rad_s``, ``change``, ``measured_rad_s`` (NaN where the frequency
+        route gave none), ``zeta_before``, ``zeta_after``, ``zeta_measured``.
+    """
+    f, z = result.frequencies_rad_s, result.damping_ratios
+    k = f["after"].size
+
+    def padded(a: np.ndarray) -> np.ndarray:
+        return np.concatenate([a[:k], np.full(max(k - a.size, 0), np.nan)])
+
+    return {"mode": np.arange(1, k + 1), "before_rad_s": f["before"], "after_rad_s": f["after"],
+            "change": f["after"] / f["before"] - 1, "measured_rad_s": padded(f["measured"]),
+            "zeta_before": z["before"], "zeta_after": z["after"], "zeta_measured": padded(z["measured"])}
+
+
+_HEADER = re.compile(r"""^\s*(\[\[?)\s*([A-Za-z0-9_."' -]+?)\s*\]\]?\s*(#.*)?$""")
+_KEY_LINE = re.compile(r"^(\s*)([A-Za-z0-9_-]+)(\s*=\s*)(.*?)\s*(#.*)?$")
+
+
+def _note(arm: Arm, result: Identification, key: str, label: str = "") -> str:
+    i = result.keys.index(key)
+    lo, hi = result.ci95[i]
+    return (f"{label}fitted {result.values[i]:.6g}, std {result.std[i]:.2g}, 95 % [{lo:.6g}, {hi:.6g}]"
+            f" (the file had {_current(arm, key):.6g})")
+
+
+def _model_changes(data: dict, arm: Arm, result: Identification) -> tuple[dict, dict, dict | None, dict]:
+    """What the fit changes in the file: ``[arm]`` keys, ``[[segment]]`` keys by index, a new ``[damping]``
+    table (or None), and the comment of each changed line."""
+    arm_t, segments = {}, {}
+    notes: dict = {}
+    for key in result.keys:
+        name = key.split(".", 1)[1]
+        if name in ("youngs_modulus", "density"):
+            factor = getattr(result.arm.segments[0], name) / getattr(arm.segments[0], name)
+            arm_t[name] = float(data["arm"][name]) * factor
+            for i, seg in enumerate(data.get("segment", [])):
+                if name in seg:
+                    segments.setdefault(i, {})[name] = float(seg[name]) * factor
+                    notes[("segment", i, name)] = f"scaled x {factor:.8g} with [arm] {name}"
+            notes[("arm", name)] = _note(arm, result, key)
+        elif key.startswith("arm."):
+            arm_t[name] = float(getattr(result.arm, name))
+            notes[("arm", name)] = _note(arm, result, key)
+    damping = None
+    fitted_damping = [k for k in result.keys if k.startswith("damping.")]
+    if fitted_damping:
+        d = result.arm.damping
+        damping = ({"rayleigh": [float(v) for v in d.rayleigh]} if d.rayleigh is not None
+                   else {"modal_ratio": [float(v) for v in d.modal_ratio]})
+        notes[("damping", next(iter(damping)))] = "; ".join(_note(arm, result, k, k.split(".", 1)[1] + ": ")
+                                                            for k in fitted_damping)
+    return arm_t, segments, damping, notes
+
+
+def _toml_value(v) -> str:
+    return "[" + ", ".join(repr(float(x)) for x in v) + "]" if isinstance(v, list) else repr(float(v))
+
+
+def updated_model_text(text: str, arm: Arm, result: Identification, *, source: str = "") -> str:
+    """The model file's text with the fitted values substituted, each with its std and 95 % interval beside it.
+
+    Every other line (comments, scenarios, control specs) is kept as written; a key the file left out (a
+    tip mass, a ``[damping]`` table) is added.  The new text is parsed back and must differ from the old
+    only in the fitted values.
+
+    Parameters
+    ----------
+    text : str
+        The model file ``arm`` was loaded from.
+    arm : Arm
+        The arm the fit started from (the file's).
+    result : Identification
+    source : str
+        The record's name, for the header comment.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    RequestError
+        A file whose ``[arm]``, ``[[segment]]`` or ``[damping]`` tables are not written one ``key = value`` a
+        line (an inline table, a dotted key, a value over several lines), which this rewrite does not edit.
+    """
+    import copy
+    import tomllib
+
+    data = tomllib.loads(text)
+    arm_t, segments, damping, notes = _model_changes(data, arm, result)
+    lines = text.split("\n")
+    out: list[str] = []
+    table, last_key = None, {}
+    seg_index = -1
+    pending = {("arm", None): dict(arm_t), ("damping", None): dict(damping or {})}
+    for i, seg in segments.items():
+        pending[("segment", i)] = dict(seg)
+    for line in lines:
+        header = _HEADER.match(line)
+        if header:
+            table = header.group(2)
+            if table == "segment" and header.group(1) == "[[":
+                seg_index += 1
+            where = ("segment", seg_index) if table == "segment" else (table, None)
+            last_key[where] = len(out)
+            out.append(line)
+            continue
+        where = ("segment", seg_index) if table == "segment" else (table, None)
+        m = _KEY_LINE.match(line)
+        if m and where in pending:
+            indent, key, eq, _, comment = m.groups()
+            changes = pending[where]
+            if where[0] == "damping" and damping is not None and key in ("modal_ratio", "rayleigh") \
+                    and key not in changes:
+                continue  # the other kind of damping, replaced
+            if key in changes:
+                note = notes.get((where[0], where[1], key) if where[0] == "segment" else (where[0], key), "")
+                old = (comment or "#")[1:].strip()
+                comment = "# " + "; ".join(c for c in (old, note) if c)
+                line = f"{indent}{key}{eq}{_toml_value(changes.pop(key))}  {comment}"
+            last_key[where] = len(out)
+        out.append(line)
+    inserts = []
+    for where, changes in pending.items():
+        if not changes:
+            continue
+        if where not in last_key and where[0] != "damping":
+            raise RequestError(f"{arm.source}: cannot write the updated model: no [{where[0]}] table written as "
+                               "a [header] with one key = value a line")
+        new = [f"{k} = {_toml_value(v)}  # " + notes.get((where[0], k), "") for k, v in changes.items()]
+        if where not in last_key:
+            out += ["", "[damping]"] + new
+        else:
+            inserts.append((last_key[where] + 1, new))
+    for at, new in sorted(inserts, reverse=True):
+        out[at:at] = new
+    head = [f"# Updated by flexctrl identify{' from ' + source if source else ''}: {', '.join(result.keys)} fitted "
+            "(std and 95 % interval beside each value; fit rms " +
+            ", ".join(f"{k} {v:.3g}" for k, v in result.fit_rms.items()) + ")."]
+    head += [f"# warning: {w}" for w in result.warnings]
+    new_text = "\n".join(head + out).rstrip("\n") + "\n"
+    expected = copy.deepcopy(data)
+    expected["arm"].update(arm_t)
+    for i, seg in segments.items():
+        expected["segment"][i].update(seg)
+    if damping is not None:
+        expected["damping"] = damping
+    try:
+        ok = tomllib.loads(new_text) == expected
+    except tomllib.TOMLDecodeError:
+        ok = False
+    if not ok:
+        raise RequestError(f"{arm.source}: cannot write the updated model: its [arm], [[segment]] or [damping] "
+                           "tables are not one key = value a line (the fitted values are in --json)")
+    return new_text

@@ -26,6 +26,7 @@ from .simulation import SimulationResult  # noqa: E402
 
 __all__ = [
     "plot_bode",
+    "plot_identification",
     "plot_mode_shapes",
     "plot_move_comparison",
     "plot_paper_figures",
@@ -582,4 +583,36 @@ def plot_certificate(certificate, path: str | Path) -> Path:
         ax.set_xlabel(keys[0])
         ax.set_ylabel(keys[1])
     ax.set_title(f"certificate: {100 * certificate.stable_fraction:.0f} % of {certificate.n_arms} arms stable")
+    return _save(fig, path)
+
+
+def plot_identification(result, path: str | Path) -> Path:
+    """Measured against fitted, per channel, with the residual beneath (``flexctrl identify --out``).
+
+    Parameters
+    ----------
+    result : flexctrl.identify.Identification
+        Its ``channels``: per channel ``(t, measured, fitted)``.
+    path : str or Path
+
+    Returns
+    -------
+    Path
+    """
+    names = list(result.channels)
+    fig, axes = plt.subplots(2 * len(names), 1, sharex=True, figsize=(7.5, 3.6 * len(names)), squeeze=False)
+    for i, name in enumerate(names):
+        t, measured, fitted = result.channels[name]
+        top, bottom = axes[2 * i, 0], axes[2 * i + 1, 0]
+        top.plot(t, measured, color="0.5", lw=0.8, label="measured")
+        top.plot(t, fitted, color="C0", lw=0.8, ls="--", label="fitted model")
+        top.set_ylabel(name)
+        top.legend(fontsize=8)
+        bottom.plot(t, measured - fitted, color="C3", lw=0.5)
+        bottom.set_ylabel(f"residual (rms {result.fit_rms[name]:.3g})")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].set_title("identify: " + ", ".join(result.keys))
+    fig.tight_layout()
     return _save(fig, path)

@@ -212,30 +212,214 @@ def test_era_needs_a_free_decay(truth):
         era_modes(record(truth, 0, 0.6))
 
 
-def test_cli_identify_reads_a_record_and_fits_it(capsys, tmp_path, write_model):
-    # the command on a CSV a lab would write: an 8-element arm whose tip carries 0.05 kg the model file does not
-    # know (modal damping 0.4 %), its hub encoder at 1 kHz with noise; the fitted tip mass within 1 % of the truth
-    import json
-
-    from flexctrl.cli import main
-
+@pytest.fixture(scope="module")
+def lab_csv(tmp_path_factory):
+    """A CSV a lab would write: an 8-element arm whose tip carries 0.05 kg the model file does not know (modal
+    damping 0.4 %), its hub encoder at 1 kHz with noise (the linear record: propagate, checked above)."""
     arm = fc.load_arm(fc.bundled_model(), elements=8)
     true = dataclasses.replace(arm, tip_mass=0.05, damping=fc.Damping(modal_ratio=(0.004,)))
     t = 1e-3 * np.arange(2001)
     u = fc.sample_torque(fc.TorqueProfile("pulse", amplitude=0.1, duration=0.05), t, rule="interval")
     y = propagate(fc.assemble(true), t, u, ["hub_angle"])["hub_angle"]
     y = y + NOISE * np.random.default_rng(5).standard_normal(t.size)
-    data = tmp_path / "record.csv"
+    data = tmp_path_factory.mktemp("lab") / "record.csv"
     data.write_text("t,torque,hub_angle\n" + "".join(f"{a:.6f},{b:.12g},{c:.12g}\n" for a, b, c in zip(t, u, y)))
-    code = main(["identify", str(fc.bundled_model()), "--elements", "8", "--data", str(data),
-                 "--fit", "arm.tip_mass", "damping.modal_ratio", "--json"])
-    out = json.loads(capsys.readouterr().out)
+    return data
+
+
+@pytest.fixture(scope="module")
+def cli_run(lab_csv, tmp_path_factory):
+    import json
+    import io
+    import contextlib
+
+    from flexctrl.cli import main
+
+    out = tmp_path_factory.mktemp("identify") / "out"
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        code = main(["identify", str(fc.bundled_model()), "--elements", "8", "--data", str(lab_csv),
+                     "--fit", "arm.tip_mass", "damping.modal_ratio", "--json", "--out", str(out)])
+    return code, json.loads(buffer.getvalue()), out
+
+
+def test_cli_identify_reads_a_record_and_fits_it(cli_run, lab_csv, capsys, tmp_path, monkeypatch):
+    import importlib
+
+    from flexctrl.cli import main
+
+    code, out, _ = cli_run
     assert code == 0
-    assert_allclose(out["parameters"]["arm.tip_mass"]["value"], 0.05, rtol=0.01)
+    # the issue's --json keys
+    assert {"parameters", "frequencies_rad_s", "damping_ratios", "warnings", "fit_rms", "robust"} <= set(out)
+    assert set(out["frequencies_rad_s"]) == set(out["damping_ratios"]) == {"before", "after", "measured"}
+    assert set(out["parameters"]["arm.tip_mass"]) == {"value", "std", "ci95"}
+    assert_allclose(out["parameters"]["arm.tip_mass"]["value"], 0.05, rtol=0.01)  # the truth, within 1 %
     lo, hi = out["parameters"]["arm.tip_mass"]["ci95"]
     assert lo < out["parameters"]["arm.tip_mass"]["value"] < hi
+    assert lo <= 0.05 <= hi
     bad = tmp_path / "bad.csv"
     bad.write_text("t,hub_angle\n0,0\n0.001,0\n")
-    assert main(["identify", str(fc.bundled_model()), "--data", str(bad)]) == 2
+    assert main(["identify", str(fc.bundled_model()), "--data", str(bad), "--out", str(tmp_path / "no")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "torque" in err and str(bad) in err
+    assert not (tmp_path / "no").exists()
+    # an --out that cannot be written is refused before the fit runs
+    monkeypatch.setattr(importlib.import_module("flexctrl.identify"), "identify", None)  # would raise TypeError
+    assert main(["identify", str(fc.bundled_model()), "--data", str(lab_csv), "--out", "/proc/x"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("flexctrl: error: --out /proc/x: cannot write there") and err.count("\n") == 1
+
+
+def test_cli_identify_out_writes_a_model_that_loads_back_with_the_fitted_values(cli_run):
+    code, out, folder = cli_run
+    assert sorted(p.name for p in folder.iterdir()) == ["model.toml", "modes.csv", "residuals.png"]
+    assert sorted(out["files"]) == sorted(str(folder / n) for n in ("model.toml", "modes.csv", "residuals.png"))
+    text = (folder / "model.toml").read_text()
+    updated = fc.load_arm(folder / "model.toml", elements=8)  # the normal loader
+    original = fc.load_arm(fc.bundled_model(), elements=8)
+    p = out["parameters"]
+    assert updated.tip_mass == p["arm.tip_mass"]["value"]  # repr round-trips a float exactly
+    assert updated.damping.modal_ratio == (p["damping.modal_ratio"]["value"],)
+    assert updated.segments == original.segments and updated.controls.keys() == original.controls.keys()
+    lo, hi = p["arm.tip_mass"]["ci95"]
+    tip_line = next(line for line in text.splitlines() if line.startswith("tip_mass ="))
+    assert f"{lo:.6g}" in tip_line and f"{hi:.6g}" in tip_line and "std" in tip_line
+    # the modes table against modal analyses of the file given and the file written (independent of the fit)
+    table = np.genfromtxt(folder / "modes.csv", delimiter=",", names=True)
+    assert_allclose(table["before_rad_s"], fc.modal_analysis(fc.assemble(original), 3).flexible_omega[:3],
+                    rtol=1e-10)
+    assert_allclose(table["after_rad_s"], fc.modal_analysis(fc.assemble(updated), 3).flexible_omega[:3],
+                    rtol=1e-10)
+    assert_allclose(table["measured_rad_s"], out["frequencies_rad_s"]["measured"], rtol=1e-10)
+    assert (folder / "residuals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_robust_range_is_what_control_certify_parses(cli_run, monkeypatch):
+    # parsing only: the command is stopped where the design would start (a certificate takes minutes)
+    import importlib
+    import shlex
+
+    from flexctrl.cli import main
+
+    certify_module = importlib.import_module("flexctrl.certify")  # flexctrl.certify is also the function
+    workflows = importlib.import_module("flexctrl.workflows")
+
+    code, out, folder = cli_run
+    lo, hi = out["parameters"]["arm.tip_mass"]["ci95"]
+    r_lo, r_hi = out["robust"]["arm.tip_mass"]
+    assert r_lo <= lo and hi <= r_hi and r_hi - r_lo <= hi - lo + 2e-5 * hi  # outward, 6 digits
+    seen = {}
+    check = certify_module.check_ranges
+
+    def spy(arm, ranges):
+        seen.update(check(arm, ranges))
+        return seen
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(certify_module, "check_ranges", spy)
+    monkeypatch.setattr(workflows, "compare_move", stop)
+    argv = ["control", str(folder / "model.toml"), "--design", "lqg", "--elements", "8", "--certify", *shlex.split(out["robust_option"])]
+    assert main(argv) == 3  # the Stop: the ranges were accepted
+    assert seen == {k: tuple(v) for k, v in out["robust"].items()} and "arm.tip_mass" in seen
+
+
+def _result_for(arm, values, warnings=()):
+    """An Identification holding given values (std 1 % of each), to test the model-file rewrite alone."""
+    from types import MappingProxyType
+
+    from flexctrl.identify import Identification, with_values
+
+    keys = tuple(values)
+    v = np.array([values[k] for k in keys])
+    empty = MappingProxyType({k: np.zeros(0) for k in ("before", "after", "measured")})
+    t = np.linspace(0, 1, 11)
+    return Identification(channels=MappingProxyType({"hub_angle": (t, t, t)}),keys=keys, values=v, std=0.01 * v, ci95=np.stack([0.98 * v, 1.02 * v], 1), initial=v,
+                          correlation=np.eye(v.size), offsets=MappingProxyType({}), fit_rms=MappingProxyType({"hub_angle": 0.0}),
+                          warnings=tuple(warnings), arm=with_values(arm, values), frequencies_rad_s=empty,
+                          damping_ratios=empty, era=None, disagreements=(), cost_evaluations=0, wall_time_s=0.0)
+
+
+SEGMENTED = """[arm]
+name = "stepped"  # two segments
+length = 1.0
+youngs_modulus = 7.0e10
+density = 2700.0
+
+[[segment]]
+length = 0.4
+second_moment = 2e-10
+area = 2e-4
+youngs_modulus = 1.4e11  # a steel root
+
+[[segment]]
+length = 0.6
+second_moment = 1e-10
+area = 1e-4
+
+[mesh]
+elements = 5
+
+[scenario.s]
+torque = { profile = "pulse", amplitude = 0.1, duration = 0.1 }
+t_end = 1.0
+dt = 1e-3
+"""
+
+
+def test_the_updated_model_of_a_stepped_arm_without_damping_loads_back(tmp_path):
+    from flexctrl.identify import updated_model_text, with_values
+
+    (tmp_path / "in.toml").write_text(SEGMENTED)
+    arm = fc.load_arm(tmp_path / "in.toml")
+    values = {"arm.youngs_modulus": 1.5e11, "arm.tip_mass": 0.2, "damping.rayleigh_alpha": 0.3,
+              "damping.rayleigh_beta": 2e-5, "arm.hub_inertia": 1e-3}
+    (tmp_path / "out.toml").write_text(updated_model_text(SEGMENTED, arm, _result_for(arm, values)))
+    back = fc.load_arm(tmp_path / "out.toml")
+    want = with_values(arm, values)  # every segment's E scaled alike, a new [damping] table
+    assert_allclose([s.youngs_modulus for s in back.segments], [s.youngs_modulus for s in want.segments], rtol=1e-15)
+    assert_allclose([s.youngs_modulus for s in back.segments], [1.5e11, 7.0e10 * 1.5 / 1.4], rtol=1e-15)  # the key is the first segment's E
+    assert (back.tip_mass, back.hub_inertia, back.damping.rayleigh) == (0.2, 1e-3, (0.3, 2e-5))
+    assert back.scenarios.keys() == arm.scenarios.keys() and back.name == "stepped"
+    # a stepped arm's E is not one number: no --robust range for it (--robust sets every segment alike)
+    from flexctrl.identify import robust_ranges
+
+    assert set(robust_ranges(_result_for(arm, values))) == {"arm.tip_mass", "arm.hub_inertia"}
+
+
+def test_a_model_file_the_rewrite_cannot_edit_is_refused():
+    from flexctrl.identify import updated_model_text
+
+    arm = fc.load_arm(fc.bundled_model(), elements=4)
+    inline = 'arm = { name = "a", length = 1.5, youngs_modulus = 2e11, second_moment = 1e-10, density = 8000.0, ' \
+             'area = 1e-4 }\n[mesh]\nelements = 4\n'
+    with pytest.raises(RequestError, match="cannot write the updated model"):
+        updated_model_text(inline, arm, _result_for(arm, {"arm.tip_mass": 0.1}))
+
+
+def test_cli_identify_out_copies_the_torque_tables_the_model_names(lab_csv, tmp_path, write_model, capsys,
+                                                                   monkeypatch):
+    # the updated model.toml must load from --out, so the table its scenario reads travels with it (the fit
+    # itself is replaced by a given result: the files are what is tested here)
+    import importlib
+
+    from flexctrl.cli import main
+
+    module = importlib.import_module("flexctrl.identify")
+    monkeypatch.setattr(module, "identify", lambda arm, data, fit: _result_for(arm, {"arm.tip_mass": 0.05}))
+
+    (tmp_path / "push.csv").write_text("time,torque\n0,0.1\n0.05,0.1\n0.0501,0\n")
+    model = write_model(replace={'torque = { profile = "bangbang", amplitude = 0.1, duration = 0.5 }':
+                                 'torque = { profile = "table", file = "push.csv" }'})
+    out = tmp_path / "out"
+    assert main(["identify", str(model), "--elements", "8", "--data", str(lab_csv), "--fit", "arm.tip_mass",
+                 "damping.modal_ratio", "--out", str(out)]) == 0
+    assert (out / "push.csv").read_bytes() == (tmp_path / "push.csv").read_bytes()
+    back = fc.load_arm(out / "model.toml", elements=8)
+    assert back.tip_mass == 0.05
+    assert "wrote" in capsys.readouterr().out
