@@ -794,12 +794,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if args.out:  # the folder and the model's tables checked before the fit, the files published after it
         tables = _torque_files(arm)
         with StagedOutput(args.out, label="--out") as stage:
-            result = identify(arm, data, fit=fit)
+            result = identify(arm, data, fit=fit, bootstrap=args.bootstrap)
             files = _identify_files(stage, args, arm, result, tables)
             stage.publish()
         files = [stage.final(f) for f in files]
     else:
-        result, files = identify(arm, data, fit=fit), []
+        result, files = identify(arm, data, fit=fit, bootstrap=args.bootstrap), []
     summary = {"model": str(arm.source), "data": str(args.data), "elements": arm.elements, **result.summary()}
     summary["files"] = [str(f) for f in files]
     if args.json:
@@ -809,7 +809,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
           f"{result.wall_time_s:.1f} s)")
     for key, p in summary["parameters"].items():
         lo, hi = p["ci95"]
-        print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g})")
+        print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g}; "
+              f"bootstrap std {p['bootstrap_std']:.2g})")
     from .identify import modes_table
 
     print(f"  {'mode':>4} {'before [rad/s]':>15} {'after [rad/s]':>15} {'change':>9} {'free decay':>12} "
@@ -1100,6 +1101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", nargs="+", metavar="KEY",
                    help="parameters to fit (default arm.youngs_modulus arm.tip_mass damping.modal_ratio)")
     _add_shared(p, "elements", "json")
+    p.add_argument("--bootstrap", type=int, default=30, metavar="N",
+                   help="residual-bootstrap refits that check the standard errors (0: none; default 30)")
     _add_out(p, "identify", "model.toml (the fitted values, their intervals in comments), residuals.png, modes.csv")
 
     p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")

@@ -47,6 +47,7 @@ import scipy.linalg
 import scipy.optimize
 import scipy.signal
 
+from ._validate import whole_number
 from .errors import RequestError
 from .fe import FEModel, assemble
 from .measurements import Measurements
@@ -130,6 +131,8 @@ class Identification:
         Model simulations run.
     wall_time_s : float
         Wall-clock time [s].
+    bootstrap_std : ndarray, shape (p,), or None
+        Standard errors by the residual bootstrap (NaN if it was not run), to compare with ``std``.
     channels : mapping of str to tuple of ndarray
         Per channel ``(times [s], measured, fitted)``, shape (n,) each; ``fitted`` includes the fitted offset.
     """
@@ -150,14 +153,16 @@ class Identification:
     disagreements: tuple[str, ...]
     cost_evaluations: int
     wall_time_s: float
+    bootstrap_std: np.ndarray | None = None
     channels: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
         default_factory=lambda: MappingProxyType({}))
 
     @property
     def parameters(self) -> dict[str, dict]:
-        """``{key: {"value", "std", "ci95": [lo, hi]}}`` (the ``--json`` block)."""
-        return {k: {"value": float(v), "std": float(s), "ci95": [float(lo), float(hi)]}
-                for k, v, s, (lo, hi) in zip(self.keys, self.values, self.std, self.ci95)}
+        """``{key: {"value", "std", "ci95": [lo, hi], "bootstrap_std"}}`` (the ``--json`` block)."""
+        boot = self.bootstrap_std if self.bootstrap_std is not None else np.full(len(self.keys), np.nan)
+        return {k: {"value": float(v), "std": float(s), "ci95": [float(lo), float(hi)], "bootstrap_std": float(b)}
+                for k, v, s, (lo, hi), b in zip(self.keys, self.values, self.std, self.ci95, boot)}
 
     def summary(self) -> dict:
         """The issue's ``--json`` keys: ``parameters``, ``frequencies_rad_s`` and ``damping_ratios`` (``before``,
@@ -406,8 +411,8 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
     return model, x
 
 
-def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Standard errors of the log-parameters, their correlation, and the identifiability warnings."""
+def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """Standard errors of the log-parameters, their correlation, the identifiability warnings, the Jacobian."""
     p = len(model.keys)
     J = model.jacobian(x, central=True)
     r = model.residual(x)
@@ -438,13 +443,71 @@ def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
         if not std[i] <= LOG_STD_LIMIT:
             warnings.append(f"not identifiable: {model.keys[i]}: the record's sensitivity to it is below the "
                             f"noise (standard error {100 * std[i]:.3g} % of its value)")
-    return std[:p], corr, warnings
+    return std[:p], corr, warnings, J
 
 
 def _edge_warnings(keys: tuple[str, ...], theta: np.ndarray, theta0: np.ndarray) -> list[str]:
     span = math.log(SEARCH_FACTOR)
     return [f"not identifiable: {k} ran to the edge of its search range ({SEARCH_FACTOR:g} times from its start)"
             for k, x, x0 in zip(keys, theta, theta0) if abs(x - x0) > span - 1e-3]
+
+
+#: Bootstrap standard errors differing from the Jacobian's by more than this factor are warned of.
+BOOTSTRAP_FACTOR = 1.5
+
+
+def _bootstrap(model: _Model, x: np.ndarray, J: np.ndarray, theta0: np.ndarray, std: np.ndarray, replicates: int,
+               seed: int, iterations: int = 6) -> np.ndarray:
+    """Standard errors of the log-parameters by a moving-block residual bootstrap.
+
+    Each replicate is the fitted outputs plus the record's own residuals resampled in blocks of
+    ``n^(1/3)`` samples (circular; a block keeps what colour the residual has), refitted from the optimum
+    by Gauss-Newton steps with the optimum's Jacobian held (one simulation a step, the chord method:
+    it converges to the replicate's own nonlinear optimum, which a linear refit would not see).
+    """
+    p = len(model.keys)
+    span = math.log(SEARCH_FACTOR)
+    lo, hi = theta0 - span, theta0 + span
+    step = -np.linalg.pinv(J)
+    rng = np.random.default_rng(seed)
+    measured = dict(model.data)
+    y = model.simulate(x[:p])
+    fitted = {n: y[n] + o for n, o in zip(model.names, x[p:])}
+    draws = np.empty((replicates, p))
+    try:
+        for b in range(replicates):
+            for n in model.names:
+                t, v = measured[n]
+                e = v - fitted[n]
+                block = max(1, round(e.size ** (1 / 3)))
+                starts = rng.integers(0, e.size, size=-(-e.size // block))
+                idx = (starts[:, None] + np.arange(block)[None, :]).ravel()[:e.size] % e.size
+                model.data[n] = (t, fitted[n] + e[idx])
+            xb = x.copy()
+            for _ in range(iterations):
+                dx = step @ model.residual(xb)
+                xb = xb + dx
+                xb[:p] = np.clip(xb[:p], lo, hi)
+                if np.all(np.abs(dx[:p]) < 0.01 * std):  # converged well inside the spread sought
+                    break
+            draws[b] = xb[:p]
+    finally:
+        model.data.update(measured)
+        model.residual(x)
+    return draws.std(axis=0, ddof=1)
+
+
+def _bootstrap_warnings(keys: tuple[str, ...], std: np.ndarray, boot: np.ndarray) -> list[str]:
+    out = []
+    for key, s, b in zip(keys, std, boot):
+        if b > BOOTSTRAP_FACTOR * s:
+            out.append(f"interval not confirmed: {key}: the bootstrap's standard error {100 * b:.3g} % is "
+                       f"{b / s:.2g} times the Jacobian's {100 * s:.3g} % (more than {BOOTSTRAP_FACTOR:g}): the "
+                       "record pins it less than its 95 % interval says")
+        elif s > BOOTSTRAP_FACTOR * b:
+            out.append(f"interval conservative: {key}: the bootstrap's standard error {100 * b:.3g} % is "
+                       f"{s / b:.2g} times below the Jacobian's {100 * s:.3g} %: its 95 % interval is conservative")
+    return out
 
 
 # -- the frequency route ----------------------------------------------------------------------------------------
@@ -540,7 +603,7 @@ def _compare(era: ModalEstimate | None, after: np.ndarray, limit: float = 5e-3) 
 def identify(arm: Arm, data: Measurements,
              fit: Sequence[str] = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio"), *,
              initial: Mapping[str, float] | None = None, n_modes: int = 3, frequency_route: bool = True,
-             max_nfev: int = 50, staged: bool = True) -> Identification:
+             max_nfev: int = 50, staged: bool = True, bootstrap: int = 30, seed: int = 0) -> Identification:
     """Fit the arm's physical parameters to a measured record (time-domain output error), with uncertainty.
 
     Parameters
@@ -567,6 +630,11 @@ def identify(arm: Arm, data: Measurements,
         Fit first on the record's start (3 periods of the first mode, doubling), so that a start whose
         frequencies are a few % off does not lock onto a wrong cycle late in the record; ``False``: the
         whole record at once (a start already close, e.g. a previous fit's values).
+    bootstrap : int
+        Replicates of the residual bootstrap that checks the Jacobian's standard errors (0: none; at least 10
+        otherwise); a disagreement by more than :data:`BOOTSTRAP_FACTOR` is warned of.
+    seed : int
+        The bootstrap's random seed (a run is reproducible).
 
     Returns
     -------
@@ -580,6 +648,9 @@ def identify(arm: Arm, data: Measurements,
     """
     start = time.perf_counter()
     keys = _check_keys(arm, fit)
+    bootstrap = whole_number("bootstrap", bootstrap, minimum=0)
+    if 0 < bootstrap < 10:
+        raise RequestError(f"bootstrap = {bootstrap}: expected 0 (none) or at least 10 replicates")
     initial = dict(initial or {})
     for key in initial:
         if key not in keys:
@@ -592,9 +663,13 @@ def identify(arm: Arm, data: Measurements,
         x0.append(value)
     theta0 = np.log(x0)
     model, x = _fit(arm, data, keys, theta0, max_nfev, staged)
-    std, corr, warnings = _uncertainty(model, x)
+    std, corr, warnings, J = _uncertainty(model, x)
     p = len(keys)
     warnings = _edge_warnings(keys, x[:p], theta0) + warnings
+    boot = np.full(p, np.nan)
+    if bootstrap:
+        boot = _bootstrap(model, x, J, theta0, std, bootstrap, seed)
+        warnings += _bootstrap_warnings(keys, std, boot)
     values = np.exp(x[:p])
     with np.errstate(over="ignore"):  # an unidentified parameter's interval may reach infinity
         ci = np.stack([np.exp(x[:p] - _Z95 * std), np.exp(x[:p] + _Z95 * std)], axis=1)
@@ -616,7 +691,7 @@ def identify(arm: Arm, data: Measurements,
         except RequestError as exc:
             warnings.append(f"frequency route not run: {exc}")
     return Identification(
-        keys=keys, values=values, std=values * std, ci95=ci, initial=np.exp(theta0), correlation=corr,
+        keys=keys, values=values, std=values * std, bootstrap_std=values * boot, ci95=ci, initial=np.exp(theta0), correlation=corr,
         offsets=MappingProxyType({n: float(o) for n, o in zip(model.names, x[p:])}),
         fit_rms=MappingProxyType(rms), warnings=tuple(warnings), arm=fitted,
         frequencies_rad_s=MappingProxyType({"before": before, "after": after,
@@ -630,7 +705,7 @@ def identify(arm: Arm, data: Measurements,
 # -- outputs a user takes away ----------------------------------------------------------------------------------
 
 def _not_identified(result: Identification, key: str) -> bool:
-    return any(w.startswith("not identifiable") and key in w for w in result.warnings)
+    return any(w.startswith(("not identifiable", "interval not confirmed")) and key in w for w in result.warnings)
 
 
 def robust_ranges(result: Identification, multiple: float = 1.0) -> dict[str, tuple[float, float]]:

@@ -164,9 +164,35 @@ def test_intervals_cover_the_truth(truth, fitted):
     hits = np.zeros(4, int)
     for seed in range(1, 21):
         r = identify(truth["arm"], record(truth, seed), fit=FIT4, initial=start, staged=False,
-                     frequency_route=False)
+                     frequency_route=False, bootstrap=0)
         hits += (r.ci95[:, 0] <= true_values) & (true_values <= r.ci95[:, 1])
     assert np.all(hits >= 16), dict(zip(FIT4, hits))
+
+
+def test_bootstrap_confirms_the_jacobian_intervals_on_white_noise(fitted):
+    # white encoder noise: the residual bootstrap (30 refits) and the Jacobian estimate the same standard errors;
+    # a standard deviation from 30 draws scatters by 1/sqrt(2 * 29) = 13 %, so 35 % is 2.7 sigma
+    assert_allclose(fitted.bootstrap_std, fitted.std, rtol=0.35)
+    assert not any("interval" in w for w in fitted.warnings)
+    assert fitted.parameters["arm.tip_mass"]["bootstrap_std"] == fitted.bootstrap_std[1]
+
+
+def test_bootstrap_warns_when_the_residual_is_not_white(truth, fitted):
+    # an encoder whose noise is filtered (AR(1), phi = 0.9, the same 1e-4 rad std): the Jacobian's intervals
+    # assume white noise and are too narrow by up to sqrt((1 + phi) / (1 - phi)) = 4.4 (the variance of a mean
+    # of AR(1) samples); the block bootstrap keeps the colour and must say so
+    import scipy.signal
+
+    phi = 0.9
+    t = truth["t"]
+    white = np.random.default_rng(11).standard_normal(t.size)
+    noise = NOISE * scipy.signal.lfilter([np.sqrt(1 - phi**2)], [1, -phi], white)
+    data = Measurements("", (t, truth["u"]), {"hub_angle": (t, truth["hub"] + OFFSET + noise)})
+    r = identify(truth["arm"], data, fit=FIT4, initial=dict(zip(fitted.keys, fitted.values)), staged=False,
+                 frequency_route=False)
+    ratio = r.bootstrap_std / r.std
+    assert np.all(ratio > 1.5) and np.all(ratio < 1.35 * np.sqrt((1 + phi) / (1 - phi))), ratio
+    assert sum(w.startswith("interval not confirmed") for w in r.warnings) == 4, r.warnings
 
 
 @pytest.mark.parametrize("t_end, scale, quiet_key", [
@@ -253,7 +279,7 @@ def test_cli_identify_reads_a_record_and_fits_it(cli_run, lab_csv, capsys, tmp_p
     # the issue's --json keys
     assert {"parameters", "frequencies_rad_s", "damping_ratios", "warnings", "fit_rms", "robust"} <= set(out)
     assert set(out["frequencies_rad_s"]) == set(out["damping_ratios"]) == {"before", "after", "measured"}
-    assert set(out["parameters"]["arm.tip_mass"]) == {"value", "std", "ci95"}
+    assert set(out["parameters"]["arm.tip_mass"]) == {"value", "std", "ci95", "bootstrap_std"}
     assert_allclose(out["parameters"]["arm.tip_mass"]["value"], 0.05, rtol=0.01)  # the truth, within 1 %
     lo, hi = out["parameters"]["arm.tip_mass"]["ci95"]
     assert lo < out["parameters"]["arm.tip_mass"]["value"] < hi
@@ -411,7 +437,7 @@ def test_cli_identify_out_copies_the_torque_tables_the_model_names(lab_csv, tmp_
     from flexctrl.cli import main
 
     module = importlib.import_module("flexctrl.identify")
-    monkeypatch.setattr(module, "identify", lambda arm, data, fit: _result_for(arm, {"arm.tip_mass": 0.05}))
+    monkeypatch.setattr(module, "identify", lambda arm, data, fit, **kw: _result_for(arm, {"arm.tip_mass": 0.05}))
 
     (tmp_path / "push.csv").write_text("time,torque\n0,0.1\n0.05,0.1\n0.0501,0\n")
     model = write_model(replace={'torque = { profile = "bangbang", amplitude = 0.1, duration = 0.5 }':
