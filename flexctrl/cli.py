@@ -809,8 +809,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
           f"{result.wall_time_s:.1f} s)")
     for key, p in summary["parameters"].items():
         lo, hi = p["ci95"]
+        route = summary["frequency_route"].get(key)
         print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g}; "
-              f"bootstrap std {p['bootstrap_std']:.2g})")
+              f"bootstrap std {p['bootstrap_std']:.2g}; frequency route {_num(route)})")
     from .identify import modes_table
 
     print(f"  {'mode':>4} {'before [rad/s]':>15} {'after [rad/s]':>15} {'change':>9} {'free decay':>12} "
@@ -825,6 +826,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(f"  robust range (95 % intervals): flexctrl control MODEL --certify {summary['robust_option']}")
     for w in summary["warnings"]:
         print(f"  warning: {w}")
+    for d in summary["disagreements"]:
+        print(f"  the routes disagree: {d}")
     for f in files:
         print(f"wrote {f}")
     return 0

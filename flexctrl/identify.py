@@ -54,7 +54,9 @@ from .measurements import Measurements
 from .modal import modal_analysis
 from .model import Arm, Damping, ModelFileError
 
-__all__ = ["FIT_KEYS", "Identification", "ModalEstimate", "era_modes", "identify", "modes_table", "propagate",
+__all__ = ["FIT_KEYS", "Identification", "ModalEstimate", "ModeFit", "compare_routes", "era_modes", "fit_modes",
+           "identify",
+           "modes_table", "propagate",
            "robust_option", "robust_ranges", "updated_model_text"]
 
 #: Parameters :func:`identify` can fit (``damping.modal_ratio[k]``: the ratio of flexible mode k = 1, 2, ...;
@@ -126,11 +128,15 @@ class Identification:
     era : ModalEstimate or None
         The frequency route's estimate.
     disagreements : tuple of str
-        Where the two routes disagree by more than 0.5 % in frequency.
+        Where the two routes disagree: by more than 0.5 % in a frequency, or in a fitted parameter by more
+        than :data:`ROUTE_TOLERANCE`.
     cost_evaluations : int
         Model simulations run.
     wall_time_s : float
         Wall-clock time [s].
+    mode_fit : ModeFit or None
+        The fitted keys from the frequency route's modes alone (:func:`fit_modes`), started from the same
+        values as the time-domain fit.
     bootstrap_std : ndarray, shape (p,), or None
         Standard errors by the residual bootstrap (NaN if it was not run), to compare with ``std``.
     channels : mapping of str to tuple of ndarray
@@ -154,6 +160,7 @@ class Identification:
     cost_evaluations: int
     wall_time_s: float
     bootstrap_std: np.ndarray | None = None
+    mode_fit: "ModeFit | None" = None
     channels: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
         default_factory=lambda: MappingProxyType({}))
 
@@ -175,7 +182,9 @@ class Identification:
                 "damping_ratios": {k: v.tolist() for k, v in self.damping_ratios.items()},
                 "offsets": dict(self.offsets), "warnings": list(self.warnings),
                 "disagreements": list(self.disagreements), "fit_rms": dict(self.fit_rms),
-                "robust": {k: list(v) for k, v in ranges.items()}, "robust_option": robust_option(ranges)}
+                "robust": {k: list(v) for k, v in ranges.items()}, "robust_option": robust_option(ranges),
+                "frequency_route": ({k: float(v) for k, v in zip(self.mode_fit.keys, self.mode_fit.values)}
+                                    if self.mode_fit is not None else {})}
 
 
 # -- the model: parameters -> arm -> outputs --------------------------------------------------------------------
@@ -510,6 +519,27 @@ def _bootstrap_warnings(keys: tuple[str, ...], std: np.ndarray, boot: np.ndarray
     return out
 
 
+#: A channel's fit RMS beyond this multiple of the record's own noise level is warned of.
+NOISE_FLOOR_FACTOR = 1.5
+
+
+def _noise_floor_warnings(channels: Mapping[str, tuple], rms: Mapping[str, float]) -> list[str]:
+    """A fit whose residual is well above the sensor's noise has left part of the response unexplained (a
+    local minimum, a parameter not fitted, a model that does not fit): its intervals describe the wrong arm.
+
+    The noise level is read off the record itself: the second difference of white noise has variance
+    6 σ², and at a sample rate well above the modes the signal's own second difference is small beside it.
+    """
+    out = []
+    for name, (_, measured, _) in channels.items():
+        noise = float(np.std(np.diff(measured, 2))) / math.sqrt(6)
+        if measured.size > 10 and rms[name] > NOISE_FLOOR_FACTOR * noise:
+            out.append(f"fit not at the noise: {name}: the residual rms {rms[name]:.3g} is {rms[name] / noise:.2g} "
+                       f"times the record's own noise {noise:.3g} (from its second differences): part of the "
+                       "response is not explained by the fitted parameters; their intervals do not hold")
+    return out
+
+
 # -- the frequency route ----------------------------------------------------------------------------------------
 
 def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = None, order: int | None = None,
@@ -580,6 +610,134 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     omega, zeta = omega[take], zeta[take]
     return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
                          channel=channel, t_start=t_start, order=order)
+
+
+@dataclass(frozen=True, eq=False)
+class ModeFit:
+    """FE parameters fitted to the frequency route's natural frequencies and damping ratios (:func:`fit_modes`).
+
+    Attributes
+    ----------
+    keys : tuple of str
+    values : ndarray, shape (p,)
+        Fitted values (SI); NaN for a parameter the frequencies alone do not pin.
+    std : ndarray, shape (p,)
+        Standard errors from the modes' scatter about the fitted arm (NaN where there is no redundancy).
+    frequencies_rad_s, damping_ratios : ndarray, shape (k,)
+        The fitted arm's first modes, to compare with the estimate's.
+    warnings : tuple of str
+        Identifiability from the modes alone (each starting "frequency route").
+    """
+
+    keys: tuple[str, ...]
+    values: np.ndarray
+    std: np.ndarray
+    frequencies_rad_s: np.ndarray
+    damping_ratios: np.ndarray
+    warnings: tuple[str, ...]
+
+
+#: Scaled-Jacobian condition number beyond which the modes are said not to separate two parameters.
+MODE_CONDITION_LIMIT = 1e6
+
+
+def _fit_block(arm: Arm, fixed: Mapping[str, float], keys: list[str], x0: np.ndarray, residual,
+               what: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Least squares of one block of the mode fit in log-parameters: values and standard errors (from the
+    modes' scatter about the fit), NaN where the block cannot pin a key."""
+    if not keys:
+        return np.zeros(0), np.zeros(0), []
+    span = math.log(SEARCH_FACTOR)
+
+    def r(theta):
+        return residual(with_values(arm, {**fixed, **dict(zip(keys, np.exp(theta)))}))
+
+    sol = scipy.optimize.least_squares(r, x0, bounds=(x0 - span, x0 + span), x_scale=1.0, xtol=1e-12, ftol=1e-14,
+                                       gtol=1e-14, diff_step=1e-6, max_nfev=200)
+    _, sv, Vt = np.linalg.svd(sol.jac, full_matrices=True)
+    sv = np.concatenate([sv, np.zeros(len(keys) - sv.size)])  # more parameters than data: blind directions
+    blind = Vt[sv <= sv[0] / MODE_CONDITION_LIMIT]
+    weak = {keys[i] for v in blind for i in np.flatnonzero(np.abs(v) > 0.1)}
+    weak |= {k for k, x, s in zip(keys, sol.x, x0) if abs(x - s) > span - 1e-3}  # ran to the edge
+    dof = sol.fun.size - len(keys)
+    std = np.full(len(keys), np.nan)
+    if dof > 0 and not weak:  # the scatter of the modes about the fitted arm is the only noise estimate
+        cov = float(sol.fun @ sol.fun) / dof * np.linalg.pinv(sol.jac.T @ sol.jac)
+        std = np.sqrt(np.clip(np.diag(cov), 0, None))
+        weak |= {k for k, sd in zip(keys, std) if not sd <= LOG_STD_LIMIT}
+    values = np.exp(sol.x)
+    warnings = []
+    if weak:
+        weak = sorted(weak)
+        values[[keys.index(k) for k in weak]] = np.nan
+        warnings.append(f"frequency route: the {what} alone do not pin {' and '.join(weak)} "
+                        f"({sol.fun.size} measured for {len(keys)} parameters, condition number "
+                        f"{sv[0] / max(sv[-1], 1e-300):.2g}): not reported")
+    elif dof <= 0:
+        values[:] = np.nan
+        warnings.append(f"frequency route: {sol.fun.size} {what} for {len(keys)} parameters ({', '.join(keys)}) "
+                        "leave no redundancy to check them by: not reported (ask for more modes)")
+    return values, values * std, warnings
+
+
+def fit_modes(arm: Arm, estimate: ModalEstimate, keys: Sequence[str],
+              initial: Mapping[str, float] | None = None) -> ModeFit:
+    """Fit FE parameters to the natural frequencies and damping ratios of :func:`era_modes` (the frequency route).
+
+    The stiffness and inertia keys (``arm.*``) are fitted to the log of the measured natural frequencies;
+    then, with them fixed, the damping keys to the measured damping ratios (relative).  Where the modes
+    cannot tell parameters apart — E and density (the frequencies see only E/ρ), more parameters than
+    modes, a near-singular Jacobian — the values are NaN and a warning names them.
+
+    Parameters
+    ----------
+    arm : Arm
+    estimate : ModalEstimate
+    keys : sequence of str
+        Keys of :data:`FIT_KEYS`.
+    initial : mapping of str to float, optional
+        Start (default the arm's values, a zero from the same seed as :func:`identify`'s).
+
+    Returns
+    -------
+    ModeFit
+    """
+    keys = _check_keys(arm, keys)
+    initial = dict(initial or {})
+    start = {k: float(initial.get(k, _current(arm, k) or _seed(arm, k))) for k in keys}
+    k = estimate.frequencies_rad_s.size
+    w_meas, z_meas = estimate.frequencies_rad_s, estimate.damping_ratios
+    stiff = [key for key in keys if key.startswith("arm.")]
+    damp = [key for key in keys if key.startswith("damping.")]
+    v_stiff, s_stiff, warn = _fit_block(arm, {}, stiff, np.log([start[key] for key in stiff]),
+                               lambda a: np.log(_modes(a, k)[0] / w_meas), "natural frequencies")
+    fixed = {key: (v if math.isfinite(v) else start[key]) for key, v in zip(stiff, v_stiff)}
+    v_damp, s_damp, warn_d = _fit_block(arm, fixed, damp, np.log([start[key] for key in damp]),
+                                lambda a: _modes(a, k)[1] / z_meas - 1, "damping ratios")
+    values = dict(zip(stiff, v_stiff)) | dict(zip(damp, v_damp))
+    std = dict(zip(stiff, s_stiff)) | dict(zip(damp, s_damp))
+    known = {key: (v if math.isfinite(v) else start[key]) for key, v in values.items()}
+    w, z = _modes(with_values(arm, known), k)
+    return ModeFit(keys=keys, values=np.array([values[key] for key in keys]),
+                   std=np.array([std[key] for key in keys]), frequencies_rad_s=w,
+                   damping_ratios=z, warnings=tuple(warn + warn_d))
+
+
+#: How far the frequency route's parameter may lie from the time-domain fit's before it is reported: the
+#: issue's accuracy targets (1 % for stiffness and masses, 20 % for damping).
+ROUTE_TOLERANCE = MappingProxyType({"arm": 0.01, "damping": 0.2})
+
+
+def compare_routes(keys: Sequence[str], time_values: np.ndarray, mode_fit: ModeFit) -> list[str]:
+    """Where the frequency route's parameters differ from the time-domain fit's by more than
+    :data:`ROUTE_TOLERANCE` (one line each; a parameter the modes do not pin is not compared)."""
+    out = []
+    for key, a, b in zip(keys, time_values, mode_fit.values):
+        tol = ROUTE_TOLERANCE[key.split(".", 1)[0]]
+        if math.isfinite(b) and abs(b / a - 1) > tol:
+            out.append(f"{key}: the frequency route gives {b:.6g}, the time-domain fit {a:.6g} "
+                       f"({100 * (b / a - 1):+.2f} %, more than {100 * tol:g} %)")
+    return out
 
 
 # -- the public entry -------------------------------------------------------------------------------------------
@@ -682,14 +840,19 @@ def identify(arm: Arm, data: Measurements,
         start_row += size
     y = model.simulate(x[:p])
     channels = {n: (model.data[n][0], model.data[n][1], y[n] + o) for n, o in zip(model.names, x[p:])}
+    warnings += _noise_floor_warnings(channels, rms)
     before, zeta_before = _modes(arm, n_modes)
     after, zeta_after = _modes(fitted, n_modes)
-    era = None
+    era, mode_fit, route = None, None, []
     if frequency_route:
         try:
             era = era_modes(data, n_modes)
         except RequestError as exc:
             warnings.append(f"frequency route not run: {exc}")
+        else:
+            mode_fit = fit_modes(arm, era, keys, initial=dict(zip(keys, np.exp(theta0))))
+            warnings += mode_fit.warnings
+            route = compare_routes(keys, values, mode_fit)
     return Identification(
         keys=keys, values=values, std=values * std, bootstrap_std=values * boot, ci95=ci, initial=np.exp(theta0), correlation=corr,
         offsets=MappingProxyType({n: float(o) for n, o in zip(model.names, x[p:])}),
@@ -698,14 +861,15 @@ def identify(arm: Arm, data: Measurements,
                                             "measured": era.frequencies_rad_s if era else np.zeros(0)}),
         damping_ratios=MappingProxyType({"before": zeta_before, "after": zeta_after,
                                          "measured": era.damping_ratios if era else np.zeros(0)}),
-        era=era, disagreements=tuple(_compare(era, after)), cost_evaluations=model.evaluations,
+        era=era, mode_fit=mode_fit, disagreements=tuple(_compare(era, after) + route), cost_evaluations=model.evaluations,
         wall_time_s=time.perf_counter() - start, channels=MappingProxyType(channels))
 
 
 # -- outputs a user takes away ----------------------------------------------------------------------------------
 
 def _not_identified(result: Identification, key: str) -> bool:
-    return any(w.startswith(("not identifiable", "interval not confirmed")) and key in w for w in result.warnings)
+    return any((w.startswith(("not identifiable", "interval not confirmed")) and key in w)
+               or w.startswith("fit not at the noise") for w in result.warnings)
 
 
 def robust_ranges(result: Identification, multiple: float = 1.0) -> dict[str, tuple[float, float]]:

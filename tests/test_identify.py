@@ -156,6 +156,52 @@ def test_frequency_route_agrees_with_the_fit(truth, fitted):
     assert fitted.disagreements == ()
 
 
+def test_frequency_route_fits_the_fe_parameters_to_the_modes(truth, fitted):
+    # the FE parameters fitted to the ERA modes alone (no time history): the accuracy targets against
+    # the referee's truth, E and tip mass within 1 %, the Rayleigh pair within 20 %; and no disagreement
+    mode_fit = fitted.mode_fit
+    true_values = [1.05 * E_NOMINAL, TIP_MASS, truth["alpha"], truth["beta"]]
+    assert_allclose(mode_fit.values[:2], true_values[:2], rtol=0.01)
+    assert_allclose(mode_fit.values[2:], true_values[2:], rtol=0.2)
+    assert_allclose(mode_fit.frequencies_rad_s, fitted.era.frequencies_rad_s, rtol=2e-3)
+    assert np.all(np.isfinite(mode_fit.std)) and fitted.summary()["frequency_route"]["arm.tip_mass"] > 0
+
+
+def test_frequencies_alone_cannot_separate_e_and_density(truth, fitted):
+    # Euler-Bernoulli: scaling E and rho alike leaves every natural frequency of the bare beam unchanged
+    # (omega ~ sqrt(EI / rho A)), so the modes must refuse to give either
+    from flexctrl.identify import fit_modes
+
+    r = fit_modes(truth["arm"], fitted.era, ("arm.youngs_modulus", "arm.density"))
+    assert np.all(np.isnan(r.values))
+    assert any("do not pin arm.density and arm.youngs_modulus" in w for w in r.warnings), r.warnings
+    # three frequencies for three stiffness parameters: nothing left to check them by
+    r = fit_modes(truth["arm"], fitted.era, ("arm.youngs_modulus", "arm.tip_mass", "arm.tip_inertia"))
+    assert np.all(np.isnan(r.values)) and any("no redundancy" in w for w in r.warnings), r.warnings
+
+
+def test_the_routes_disagreeing_is_reported(truth, fitted):
+    # modes 2 % stiffer than the record's: E from the modes alone must come out ~4 % high (omega ~ sqrt(E)),
+    # beyond the 1 % the two routes are allowed, and be reported
+    from flexctrl.identify import compare_routes, fit_modes
+
+    stiff = dataclasses.replace(fitted.era, frequencies_rad_s=1.02 * fitted.era.frequencies_rad_s)
+    r = fit_modes(truth["arm"], stiff, fitted.keys, initial=dict(zip(fitted.keys, fitted.initial)))
+    assert_allclose(r.values[0], 1.02**2 * fitted.mode_fit.values[0], rtol=2e-3)
+    lines = compare_routes(fitted.keys, fitted.values, r)
+    assert any(line.startswith("arm.youngs_modulus: the frequency route gives") for line in lines), lines
+    assert compare_routes(fitted.keys, fitted.values, fitted.mode_fit) == []
+
+
+def test_a_tip_inertia_a_hub_record_cannot_see_is_warned(truth):
+    # the truth has no tip inertia; a 1 s record of the hub encoder cannot tell a small one from none
+    fit5 = FIT4[:2] + ("arm.tip_inertia",) + FIT4[2:]
+    r = identify(truth["arm"], record(truth, 0, t_end=1.0), fit=fit5, bootstrap=0)
+    assert any(w.startswith("not identifiable") and "arm.tip_inertia" in w for w in r.warnings), r.warnings
+    assert any(w.startswith("frequency route") and "arm.tip_inertia" in w for w in r.warnings), r.warnings
+    assert "arm.tip_inertia" not in r.summary()["robust"]
+
+
 def test_intervals_cover_the_truth(truth, fitted):
     # 20 noise draws on the same referee record (bench/bench_identify.py runs 100); each parameter's 95 %
     # interval must hold the truth in >= 16 of 20 (binomial: P(<= 15 | p = 0.95) = 1.6 %)
@@ -195,6 +241,21 @@ def test_bootstrap_warns_when_the_residual_is_not_white(truth, fitted):
     assert sum(w.startswith("interval not confirmed") for w in r.warnings) == 4, r.warnings
 
 
+def test_a_fit_that_leaves_the_response_unexplained_is_warned(lab_csv):
+    # the lab arm carries 0.05 kg at its tip; fitting the damping alone (the tip mass left at the file's 0)
+    # cannot reach the noise, and its interval must not be offered as known
+    from flexctrl.measurements import read_measurements
+
+    arm = fc.load_arm(fc.bundled_model(), elements=8)
+    r = identify(arm, read_measurements(lab_csv), fit=("damping.modal_ratio",), bootstrap=0, frequency_route=False)
+    assert r.fit_rms["hub_angle"] > 3 * NOISE
+    assert any(w.startswith("fit not at the noise: hub_angle") for w in r.warnings), r.warnings
+    good = identify(arm, read_measurements(lab_csv), fit=("arm.tip_mass", "damping.modal_ratio"), bootstrap=0,
+                    frequency_route=False)
+    assert not any(w.startswith("fit not at the noise") for w in good.warnings), good.warnings
+    assert good.summary()["robust"] and not r.summary()["robust"]
+
+
 @pytest.mark.parametrize("t_end, scale, quiet_key", [
     (0.15, 1.0, "damping.rayleigh"),  # too short: under five cycles of the first mode, the decay is not seen
     (3.0, 1e-3, "arm."),              # too quiet: 0.2 mN m moves the hub ~1e-5 rad, below the encoder noise
@@ -202,7 +263,7 @@ def test_bootstrap_warns_when_the_residual_is_not_white(truth, fitted):
 def test_a_record_that_cannot_see_a_parameter_is_warned(truth, t_end, scale, quiet_key):
     # "too quiet": the referee's small-motion record scaled (its response is linear at 1e-5 rad, which the
     # linear-vs-nonlinear difference 8e-6 rad at 0.2 N m bounds)
-    r = identify(truth["arm"], record(truth, 7, t_end, scale), fit=FIT4)
+    r = identify(truth["arm"], record(truth, 7, t_end, scale), fit=FIT4, bootstrap=0)
     assert r.warnings, r.parameters
     assert any("not identifiable" in w and quiet_key in w for w in r.warnings), r.warnings
 
