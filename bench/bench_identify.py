@@ -37,7 +37,7 @@ from flexctrl.measurements import Measurements  # noqa: E402
 FIT4 = ("arm.youngs_modulus", "arm.tip_mass", "damping.rayleigh_alpha", "damping.rayleigh_beta")
 
 
-def referee(dt: float = 1e-4):
+def referee(dt: float = 5e-5):
     arm = fc.load_arm(fc.bundled_model(), elements=32)
     stiffer = tuple(dataclasses.replace(s, youngs_modulus=1.05 * s.youngs_modulus) for s in arm.segments)
     undamped = dataclasses.replace(arm, segments=stiffer, tip_mass=0.1)
@@ -52,6 +52,10 @@ def referee(dt: float = 1e-4):
           f"{ref.backend})")
     return (arm, true, np.array([2.1e11, 0.1, alpha, beta]), ref.t[::step], ref.u[::step],
             ref.y["hub_angle"][::step])
+
+
+def _fmt(a, precision: int = 2) -> str:
+    return np.array2string(np.asarray(a), formatter={"float_kind": lambda v: f"{v:.{precision}e}"})
 
 
 def noisy(t, u, hub, seed):
@@ -78,7 +82,7 @@ def baseline_fit(arm, data):
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=100)
-    parser.add_argument("--referee-dt", type=float, default=1e-4,
+    parser.add_argument("--referee-dt", type=float, default=5e-5,
                         help="the referee's step [s], dividing 1 ms (its trapezoidal error biases E by ~0.8 std at "
                              "1e-4, ~0.2 std at 5e-5)")
     args = parser.parse_args()
@@ -86,32 +90,42 @@ def main() -> None:
     arm, true, truth, t, u, hub = referee(args.referee_dt)
     data = noisy(t, u, hub, 0)
     runs = paired({"flexctrl.identify": lambda: identify(arm, data, fit=FIT4),
-                   "baseline": lambda: baseline_fit(arm, data)}, rounds=3, budget_s=60.0)
+                   "baseline": lambda: baseline_fit(arm, data),
+                   "no bootstrap": lambda: identify(arm, data, fit=FIT4, bootstrap=0, frequency_route=False)},
+                  rounds=3, budget_s=90.0)
     fit, (base_values, base_nfev) = runs["flexctrl.identify"]["result"], runs["baseline"]["result"]
     print(f"fit        {runs['flexctrl.identify']['median']:.2f} s median of {runs['flexctrl.identify']['pairs']}"
           f" (target <= 10 s), {fit.cost_evaluations} simulations")
+    bare = runs["no bootstrap"]["median"]
+    print(f"           of which the fit alone {bare:.2f} s; bootstrap (30 refits) + ERA + mode fit "
+          f"{runs['flexctrl.identify']['median'] - bare:.2f} s")
     print(f"baseline   {runs['baseline']['median']:.2f} s ({runs['baseline']['ratio']:.2f}x, {base_nfev} residual "
-          f"evaluations), rel. errors {np.array2string(base_values / truth - 1, precision=2)}")
+          f"evaluations), rel. errors {_fmt(base_values / truth - 1, precision=2)}")
     modes = fc.modal_analysis(fc.assemble(true), 3)
     print(f"errors     {dict(zip(FIT4, np.round(fit.values / truth - 1, 6)))}")
-    print(f"           std/value {np.array2string(fit.std / fit.values, precision=2)}")
-    print(f"frequencies after/truth - 1 {np.array2string(fit.frequencies_rad_s['after'] / modes.flexible_omega[:3] - 1, precision=2)}")
-    print(f"damping     after/truth - 1 {np.array2string(fit.damping_ratios['after'] / modes.damping_ratio[:3] - 1, precision=2)}")
-    print(f"ERA         measured/fit - 1 {np.array2string(fit.frequencies_rad_s['measured'] / fit.frequencies_rad_s['after'] - 1, precision=2)}"
-          f", damping {np.array2string(fit.damping_ratios['measured'], precision=4)}")
+    print(f"           std/value {_fmt(fit.std / fit.values, precision=2)}, bootstrap "
+          f"{_fmt(fit.bootstrap_std / fit.values, precision=2)}")
+    if fit.mode_fit is not None:
+        print(f"frequency route errors {_fmt(fit.mode_fit.values / truth - 1, precision=2)}, std/value "
+              f"{_fmt(fit.mode_fit.std / fit.mode_fit.values, precision=2)}; disagreements "
+              f"{list(fit.disagreements)}")
+    print(f"frequencies after/truth - 1 {_fmt(fit.frequencies_rad_s['after'] / modes.flexible_omega[:3] - 1, precision=2)}")
+    print(f"damping     after/truth - 1 {_fmt(fit.damping_ratios['after'] / modes.damping_ratio[:3] - 1, precision=2)}")
+    print(f"ERA         measured/fit - 1 {_fmt(fit.frequencies_rad_s['measured'] / fit.frequencies_rad_s['after'] - 1, precision=2)}"
+          f", damping {_fmt(fit.damping_ratios['measured'], precision=4)}")
     print(f"warnings   {list(fit.warnings)}; fit_rms {dict(fit.fit_rms)}")
     start_values = dict(zip(fit.keys, fit.values))
     hits, z = np.zeros(4, int), []
     t0 = time.perf_counter()
     for seed in range(1, args.repeats + 1):
         r = identify(arm, noisy(t, u, hub, seed), fit=FIT4, initial=start_values, staged=False,
-                     frequency_route=False)
+                     frequency_route=False, bootstrap=0)
         hits += (r.ci95[:, 0] <= truth) & (truth <= r.ci95[:, 1])
         z.append(np.log(r.values / truth) / (r.std / r.values))
     z = np.array(z)
     print(f"coverage   {dict(zip(FIT4, hits.tolist()))} of {args.repeats} ({time.perf_counter() - t0:.1f} s)")
-    print(f"           z = log(value/truth)/std: mean {np.array2string(z.mean(0), precision=2)}, "
-          f"std {np.array2string(z.std(0), precision=2)} (1 if the intervals are honest)")
+    print(f"           z = log(value/truth)/std: mean {_fmt(z.mean(0), precision=2)}, "
+          f"std {_fmt(z.std(0), precision=2)} (1 if the intervals are honest)")
 
 
 if __name__ == "__main__":

@@ -317,6 +317,59 @@ def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str])
     return out
 
 
+class _AffineFE:
+    """The FE model at trial values of the fitted ``arm.*`` keys without assembling it again.
+
+    ``M`` and ``K`` (and the output rows, a root moment's EI) are linear in E, the density and the point
+    loads, so each is its value at the start plus one slope per key, taken from one extra assembly.  The
+    affinity is checked once against an assembly at a point moving every key (1e-9 of each matrix's
+    largest entry); where it fails, or no ``arm.*`` key is fitted, :meth:`fe` assembles as before.
+    Damping keys change only ``arm.damping``, which the modal solve reads.
+    """
+
+    def __init__(self, arm: Arm, keys: tuple[str, ...], start: Mapping[str, float]) -> None:
+        self.keys = [k for k in keys if k.startswith("arm.")]
+        self.start = {k: float(start[k]) for k in self.keys}
+        self.fe0 = assemble(with_values(arm, self.start)) if self.keys else None
+        self.ok = False
+        if not self.keys:
+            return
+        base = self._parts(self.fe0)
+        self.base, self.slopes = base, {}
+        for k in self.keys:
+            moved = self._parts(assemble(with_values(arm, {**self.start, k: 2 * self.start[k]})))
+            self.slopes[k] = {n: (moved[n] - base[n]) / self.start[k] for n in base}
+        probe = {k: v * (1.3 + 0.1 * i) for i, (k, v) in enumerate(self.start.items())}
+        exact = self._parts(assemble(with_values(arm, probe)))
+        guess = self._combine(probe)
+        self.ok = all(np.abs(guess[n] - exact[n]).max() <= 1e-9 * max(np.abs(exact[n]).max(), 1e-300)
+                      for n in exact)
+
+    @staticmethod
+    def _parts(fe: FEModel) -> dict[str, np.ndarray]:
+        return {"M": fe.M.toarray(), "K": fe.K.toarray(), "B": np.asarray(fe.B, float),
+                **{"y:" + n: np.asarray(row, float) for n, row in fe.outputs.items()}}
+
+    def _combine(self, values: Mapping[str, float]) -> dict[str, np.ndarray]:
+        out = {n: a.copy() for n, a in self.base.items()}
+        for k in self.keys:
+            step = values[k] - self.start[k]
+            for n, slope in self.slopes[k].items():
+                out[n] += step * slope
+        return out
+
+    def fe(self, arm: Arm) -> FEModel:
+        """The FE model of ``arm`` (the fitted arm at trial values)."""
+        if not self.ok:
+            return assemble(arm)
+        parts = self._combine({k: _current(arm, k) for k in self.keys})
+        import scipy.sparse as sp
+
+        outputs = MappingProxyType({n[2:]: v for n, v in parts.items() if n.startswith("y:")})
+        return dataclasses.replace(self.fe0, arm=arm, M=sp.csr_array(parts["M"]), K=sp.csr_array(parts["K"]),
+                                   C=None, B=parts["B"], outputs=outputs)
+
+
 class _Model:
     """Residuals of the record against the model at log-parameters θ, cached (one simulation per θ)."""
 
@@ -336,12 +389,14 @@ class _Model:
         self.scale = {k: max(float(np.std(v)), 1e-300) for k, (_, v) in self.data.items()}
         self.evaluations = 0
         self._last: tuple[bytes, dict] | None = None
+        self.affine: _AffineFE | None = None  # set by _fit: one for all its windows
 
     def simulate(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         key = theta.tobytes()
         if self._last is None or self._last[0] != key:
             arm = with_values(self.arm, dict(zip(self.keys, np.exp(theta))))
-            y = propagate(assemble(arm), self.t, self.u, self.names)
+            y = propagate(self.affine.fe(arm) if self.affine is not None else assemble(arm), self.t, self.u,
+                          self.names)
             self.evaluations += 1
             self._last = (key, {n: np.interp(self.data[n][0], self.t, y[n]) for n in self.names})
         return self._last[1]
@@ -396,9 +451,11 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
     span = data.t_end - data.t_start
     window = 3 * 2 * math.pi / omega1 if staged else span
     x = None
+    affine = _AffineFE(arm, keys, dict(zip(keys, np.exp(theta0))))
     while True:
         part = data.window(data.t_start + window) if window < span else data
         model = _Model(arm, part, keys)
+        model.affine = affine
         if x is None:
             x = np.concatenate([theta0, np.zeros(len(model.names))])
             x[len(keys):] = [float(np.mean(model.data[n][1]) - np.mean(model.simulate(theta0)[n]))
@@ -414,8 +471,8 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
         size = model.data[n][0].size
         model.scale[n] *= max(float(np.sqrt(np.mean(r[start:start + size] ** 2))), 1e-300)
         start += size
-    model._last = None
-    x = _solve(model, x, theta0, max_nfev)
+    if len(model.names) > 1:  # one channel: a common scale leaves the optimum where it is
+        x = _solve(model, x, theta0, max_nfev)
     model.evaluations += evaluations
     return model, x
 
@@ -702,8 +759,11 @@ def fit_modes(arm: Arm, estimate: ModalEstimate, keys: Sequence[str],
     -------
     ModeFit
     """
-    keys = _check_keys(arm, keys)
-    initial = dict(initial or {})
+    with _one_blas_thread():
+        return _fit_modes(arm, estimate, _check_keys(arm, keys), dict(initial or {}))
+
+
+def _fit_modes(arm: Arm, estimate: ModalEstimate, keys: tuple[str, ...], initial: dict[str, float]) -> ModeFit:
     start = {k: float(initial.get(k, _current(arm, k) or _seed(arm, k))) for k in keys}
     k = estimate.frequencies_rad_s.size
     w_meas, z_meas = estimate.frequencies_rad_s, estimate.damping_ratios
@@ -804,6 +864,25 @@ def identify(arm: Arm, data: Measurements,
         An unknown or conflicting fit key, a non-positive initial value, or a fitted arm the model file
         would refuse.
     """
+    with _one_blas_thread():
+        return _identify(arm, data, fit, initial, n_modes, frequency_route, max_nfev, staged, bootstrap, seed)
+
+
+def _one_blas_thread():
+    """One BLAS thread for the fit (threadpoolctl, if installed): its solves are 64-DOF eigenproblems and 3x3
+    exponentials, which OpenBLAS's threads slow down; measured on the shared 2-core box at load 7, one fit
+    from a close start took 2-30 s with the default threads and 0.55-0.66 s with one."""
+    import contextlib
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it the BLAS default applies
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
+def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping[str, float] | None, n_modes: int,
+              frequency_route: bool, max_nfev: int, staged: bool, bootstrap: int, seed: int) -> Identification:
     start = time.perf_counter()
     keys = _check_keys(arm, fit)
     bootstrap = whole_number("bootstrap", bootstrap, minimum=0)

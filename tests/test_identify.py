@@ -24,7 +24,18 @@ E_NOMINAL = 2.0e11
 TIP_MASS = 0.1
 NOISE = 1e-4
 OFFSET = 0.01
+REFEREE_DT = 5e-5
 FIT4 = ("arm.youngs_modulus", "arm.tip_mass", "damping.rayleigh_alpha", "damping.rayleigh_beta")
+
+
+def _one_blas_thread():
+    import contextlib
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
 
 
 def rayleigh_pair(w1, w2, z1, z2):
@@ -42,10 +53,15 @@ def truth():
     true = dataclasses.replace(undamped, damping=fc.Damping(rayleigh=(alpha, beta)))
     modes = fc.modal_analysis(fc.assemble(true), 3)
     torque = fc.TorqueProfile("bangbang", amplitude=0.2, duration=0.5)
-    ref = fc.simulate_nonlinear(true, torque, 3.0, 1e-4, linearity=False, outputs=["hub_angle", "tip_position"])
-    t, u, hub = ref.t[::10], ref.u[::10], ref.y["hub_angle"][::10]  # the 1 kHz encoder; u held over each 1 ms
+    # the referee at 5e-5 s: its trapezoidal O(dt^2) error biased E by 0.8 of the fit's std at 1e-4 s (0.2 here,
+    # docs/identify-notes.md), which the intervals must not be charged with; the finer step costs ~0.6 s
+    with _one_blas_thread():  # the referee's small dense solves: OpenBLAS's threads made it 51 s instead of 3 s
+        ref = fc.simulate_nonlinear(true, torque, 3.0, REFEREE_DT, linearity=False,
+                                    outputs=["hub_angle", "tip_position"])
+    step = round(1e-3 / REFEREE_DT)
+    t, u, hub = ref.t[::step], ref.u[::step], ref.y["hub_angle"][::step]  # the 1 kHz encoder; u held over 1 ms
     return dict(arm=arm, true=true, alpha=alpha, beta=beta, omega=modes.flexible_omega[:3],
-                zeta=modes.damping_ratio[:3], t=t, u=u, hub=hub, tip=ref.y["tip_position"][::10])
+                zeta=modes.damping_ratio[:3], t=t, u=u, hub=hub, tip=ref.y["tip_position"][::step])
 
 
 def record(truth, seed, t_end=3.0, scale=1.0):
@@ -109,6 +125,25 @@ def test_propagate_matches_flexctrl_exact_modal_simulation(truth):
     ref = fc.simulate(fe, u, t[-1], t[1] - t[0], scheme="exact", outputs=["hub_angle", "tip_position"])
     for name in ours:
         assert_allclose(ours[name], ref.y[name], rtol=0, atol=1e-9 * np.abs(ref.y[name]).max())
+
+
+def test_the_fits_fe_model_at_trial_values_is_the_assembled_one():
+    # the fit updates M, K and the output rows as affine functions of the arm.* keys instead of assembling
+    # each trial: the same model as fc.assemble at a point moving every key (round-off: 1e-12 of each entry)
+    from flexctrl.identify import _AffineFE, with_values
+
+    arm = fc.load_arm(fc.bundled_model(), elements=6)
+    keys = ("arm.youngs_modulus", "arm.density", "arm.hub_inertia", "arm.tip_mass", "arm.tip_inertia",
+            "damping.rayleigh_alpha", "damping.rayleigh_beta")
+    start = dict(zip(keys, (2e11, 8000.0, 0.01, 0.1, 1e-4, 0.3, 3e-5)))
+    affine = _AffineFE(arm, keys, start)
+    assert affine.ok
+    trial = with_values(arm, dict(zip(keys, (2.3e11, 7100.0, 0.03, 0.02, 4e-4, 0.1, 1e-5))))
+    ours, exact = affine.fe(trial), fc.assemble(trial)
+    for a, b in [(ours.M.toarray(), exact.M.toarray()), (ours.K.toarray(), exact.K.toarray()), (ours.B, exact.B),
+                 *((ours.outputs[n], exact.outputs[n]) for n in exact.outputs)]:
+        assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+    assert ours.arm is trial and set(ours.outputs) == set(exact.outputs)
 
 
 def test_tip_acceleration_is_the_second_derivative_of_tip_position():
