@@ -386,6 +386,8 @@ def test_cli_identify_reads_a_record_and_fits_it(cli_run, lab_csv, capsys, tmp_p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "torque" in err and str(bad) in err
     assert not (tmp_path / "no").exists()
+    assert main(["identify", str(fc.bundled_model()), "--data", str(lab_csv), "--bootstrap", "3"]) == 2
+    assert capsys.readouterr().err.startswith("flexctrl: error: --bootstrap 3: expected 0 (none) or at least 10")
     # an --out that cannot be written is refused before the fit runs
     monkeypatch.setattr(importlib.import_module("flexctrl.identify"), "identify", None)  # would raise TypeError
     assert main(["identify", str(fc.bundled_model()), "--data", str(lab_csv), "--out", "/proc/x"]) == 2
