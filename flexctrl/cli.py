@@ -786,13 +786,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     """``identify``: the model's parameters fitted to a measured record, with their uncertainty."""
     from .measurements import read_measurements
 
+    if args.bootstrap < 0 or 0 < args.bootstrap < 10:
+        raise RequestError(f"--bootstrap {args.bootstrap}: expected 0 (none) or at least 10 replicates")
     arm = _load(args)
     data = read_measurements(args.data)
     from .identify import identify  # scipy.optimize, python-control: after the record is read
 
     fit = tuple(args.fit) if args.fit else ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
-    if args.bootstrap < 0 or 0 < args.bootstrap < 10:
-        raise RequestError(f"--bootstrap {args.bootstrap}: expected 0 (none) or at least 10 replicates")
     if args.out:  # the folder and the model's tables checked before the fit, the files published after it
         tables = _torque_files(arm)
         with StagedOutput(args.out, label="--out") as stage:
