@@ -26,6 +26,7 @@ from .simulation import SimulationResult  # noqa: E402
 
 __all__ = [
     "plot_bode",
+    "plot_certificate",
     "plot_identification",
     "plot_mode_shapes",
     "plot_move_comparison",
