@@ -46,7 +46,7 @@ import numpy as np
 
 from ._validate import positive_number, whole_number
 from .analysis import frequency_grid
-from .workflows import verification_model, verify_move
+from .workflows import anti_windup_vector, verification_model, verify_move
 from .design import Design, design_controller, sensor_names
 from .loop import loop_analysis
 from .errors import RequestError
@@ -346,16 +346,17 @@ def _check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: f
     K = design.controller
     v = closed_loop_verdict(fe, K, modes=modes, delay=spec.delay)
     verdicts[_key(values)] = v.stability == "stable"
-    with np.errstate(all="ignore"):
-        _, metrics = verify_move(fe, K, spec, modes)
+    with np.errstate(all="ignore"):  # the move as flexctrl control runs it, with the spec's anti-windup
+        _, metrics = verify_move(fe, K, spec, modes, anti_windup=anti_windup_vector(design))
     extra: dict = {}
     if redesign:
         # the per-arm redesign: the same spec designed on exactly this arm (with the arm's own damping,
         # as the fixed design was made on the nominal arm's), judged on the same damped arm
         fe_design = assemble(perturb(arm, None, values)[0])
-        K_arm = design_controller(fe_design, spec, modal_analysis(fe_design, method="dense")).controller
+        arm_design = design_controller(fe_design, spec, modal_analysis(fe_design, method="dense"))
+        K_arm = arm_design.controller
         with np.errstate(all="ignore"):
-            _, m_arm = verify_move(fe, K_arm, spec, modes)
+            _, m_arm = verify_move(fe, K_arm, spec, modes, anti_windup=anti_windup_vector(arm_design))
         extra["redesign_stability"] = closed_loop_verdict(fe, K_arm, modes=modes, delay=spec.delay).stability
         extra["redesign_residual_tip_rms_m"] = m_arm["residual_tip_rms_m"]
     if bangbang:

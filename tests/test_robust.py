@@ -531,3 +531,22 @@ def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
     assert cert.summary()["holds_to"] == {}
     with pytest.raises(RequestError, match=r"expected arm.tip_mass among the keys"):
         certify_schedule(arm, spec, s, {"arm.youngs_modulus": (1.9e11, 2.1e11)}, grid=(3,))
+
+
+def test_a_certificate_runs_the_specs_anti_windup_as_control_does():
+    # issue 22's wound-up move (LQR with integral = 1e3, torque_max = 1 N m, 0.5 rad): a certificate's arm is
+    # the move compare_move runs with the spec's back-calculation (the design's own arm, no perturbation,
+    # undamped), not the wound-up one; 8 elements for speed
+    from flexctrl.certify import check_arm
+    from flexctrl.workflows import compare_move
+
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=8)
+    spec = dataclasses.replace(arm.controls["lqr"], integral=1e3, torque_max=1.0, target=0.5, t_end=4.0,
+                               anti_windup=100.0, verify_elements=None, verify_damping=None, n_modes=4)
+    comparison = compare_move(fc.assemble(arm), spec)
+    check = check_arm(comparison.design, arm, {}, None, bangbang=False, margins=False)
+    reference = comparison.metrics["closed_loop"]
+    assert_allclose(check.residual_tip_rms_m, reference["residual_tip_rms_m"], rtol=1e-9)
+    assert_allclose(check.peak_torque_nm, reference["peak_torque_nm"], rtol=1e-9)
+    # the per-arm redesign on the same arm is the same design, run the same way
+    assert_allclose(check.redesign_residual_tip_rms_m, reference["residual_tip_rms_m"], rtol=1e-9)
