@@ -5,12 +5,13 @@ stiffening and the foreshortening of a spinning arm change its modes along
 the move.  Linearised along the planned trajectory ``(x̄_k, ū_k)`` instead, the
 arm is a linear *time-varying* system in the deviations from the plan,
 
-    δx_{k+1} = A_k δx_k + B_k δu_k + c_k,        y_k = ȳ_k + C_k δx_k + v_k,
+    δx_{k+1} = A_k δx_k + B_k δu_k + c_k,        y_k = ȳ_k + C_k δx_k + D u_{k−1} + v_k,
 
 with ``c_k = f(x̄_k, ū_k) − x̄_{k+1}`` the plan's defect on the model it is
-tracked on (zero for a plan that is exact on it) and ``ȳ_k`` the readings the
-plan implies (the hub angle ``φ + asin v'(0)`` is not linear in the elastic
-coordinates).  This module holds the two
+tracked on (zero for a plan that is exact on it), ``ȳ_k = h(x̄_k)`` the
+readings of the planned states (the hub angle ``φ + asin v'(0)`` is not
+linear in the elastic coordinates) and ``D u_{k−1}`` what the torque held
+over the last period adds to them through the modes the model leaves out.  This module holds the two
 backward/forward recursions a tracking LQG needs, as Drake's finite-horizon
 LQR writes them (affine term included), and the controller that runs them:
 
@@ -244,13 +245,18 @@ class TrajectoryModel:
     u : ndarray, shape (n_u, n_t)
         Planned torques [N m].
     y : ndarray, shape (n_y, n_t + 1)
-        The readings the plan implies, ``h(x̄_k)``.
+        The readings of the planned states, ``h(x̄_k)`` (a reading is ``h(x_k) + D u_{k−1}``).
     c : ndarray, shape (n_x, n_t)
         The plan's defect on the model, ``f(x̄_k, ū_k) − x̄_{k+1}``.
     A_goal, B_goal : ndarray, shape (n_x, n_x), (n_x, n_u)
         The sampled model linearised at the goal (the regulator's plant).
     u_goal : ndarray, shape (n_u,)
         The torque that holds the goal [N m] (zero at rest).
+    D : ndarray, shape (n_y, n_u)
+        What the torque held over the last period adds to the readings: the quasi-static response of the
+        modes the model leaves out (:func:`flexctrl.plant`'s static correction; zero by default).  A torque
+        at the hub bends the root at once, and the encoder sees it (on the paper's arm, 3.2 mrad per N m
+        with four modes kept).
     """
 
     A: np.ndarray
@@ -263,13 +269,16 @@ class TrajectoryModel:
     A_goal: np.ndarray
     B_goal: np.ndarray
     u_goal: np.ndarray
+    D: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n_t, n_x, n_u = self.B.shape
         n_y = self.C.shape[1]
+        if self.D is None:
+            object.__setattr__(self, "D", np.zeros((n_y, n_u)))
         want = {"A": (n_t, n_x, n_x), "B": (n_t, n_x, n_u), "C": (n_t + 1, n_y, n_x), "x": (n_x, n_t + 1),
                 "u": (n_u, n_t), "y": (n_y, n_t + 1), "c": (n_x, n_t), "A_goal": (n_x, n_x), "B_goal": (n_x, n_u),
-                "u_goal": (n_u,)}
+                "u_goal": (n_u,), "D": (n_y, n_u)}
         for name, shape in want.items():
             value = getattr(self, name)
             if value.shape != shape or not np.all(np.isfinite(value)):
@@ -345,6 +354,7 @@ class TrackingLQG:
 
     def reset(self) -> None:
         self.x_hat, self.sample = self.x0.copy(), 0
+        self.u_last = np.zeros(self.model.u.shape[0])  # at rest before the move
 
     def _saturate(self, u: np.ndarray) -> np.ndarray:
         return u if self.torque_max is None else np.clip(u, -self.torque_max, self.torque_max)
@@ -353,7 +363,7 @@ class TrackingLQG:
         """One sample: the sensors' readings (n_y,) → the torque to apply [N m] (the plan sets the target)."""
         m, k = self.model, min(self.sample, self.n_t)
         dx = self.x_hat - m.x[:, k]
-        innovation = np.asarray(readings, dtype=float) - m.y[:, k] - m.C[k] @ dx
+        innovation = np.asarray(readings, dtype=float) - m.y[:, k] - m.C[k] @ dx - m.D @ self.u_last
         if k < self.n_t:
             u = self._saturate(m.u[:, k] - self.lqr.K[k] @ dx - self.lqr.k[:, k])
             self.x_hat = (m.x[:, k + 1] + m.A[k] @ dx + m.B[k] @ (u - m.u[:, k]) + m.c[:, k]
@@ -362,6 +372,7 @@ class TrackingLQG:
             u = self._saturate(m.u_goal - self.K_goal @ dx)
             self.x_hat = m.x[:, k] + m.A_goal @ dx + m.B_goal @ (u - m.u_goal) + self.L_goal @ innovation
         self.sample += 1
+        self.u_last = u
         return float(u[0])
 
 

@@ -86,20 +86,20 @@ def test_affine_term_is_what_the_cost_to_go_says():
 def test_tracking_lqg_on_its_own_model_commands_the_batch_optimum():
     # the plant is the model (deviations obey A_k, B_k with the plan's defect c_k, readings y_k + C_k dx), the
     # estimate starts exact, no noise: the innovations stay zero and the torques are the plan's plus the
-    # stacked QP's optimum
+    # stacked QP's optimum (the readings' torque feedthrough D included)
     n_t, n_x = 20, 4
     rng, A, B, Q, R, P_final = random_tv_system(6, n_t, n_x, 1)
     C = rng.standard_normal((n_t + 1, 1, n_x))
     model = TrajectoryModel(A=A, B=B, C=C, x=rng.standard_normal((n_x, n_t + 1)), u=rng.standard_normal((1, n_t)),
                             y=rng.standard_normal((1, n_t + 1)), c=0.1 * rng.standard_normal((n_x, n_t)),
-                            A_goal=A[-1], B_goal=B[-1], u_goal=np.zeros(1))
+                            A_goal=A[-1], B_goal=B[-1], u_goal=np.zeros(1), D=np.array([[0.7]]))
     x0 = model.x[:, 0] + rng.standard_normal(n_x)
     lqr_seq = finite_horizon_lqr(A, B, Q, R, P_final, c=model.c)
     kf = tv_kalman(A, C[:n_t], 0.1 * np.eye(n_x), np.eye(1), np.eye(n_x))
     controller = TrackingLQG(model, lqr_seq, kf, np.zeros((1, n_x)), np.zeros((n_x, 1)), 1e-3, ["y"], x0=x0)
     x, u = x0.copy(), np.empty((1, n_t))
-    for k in range(n_t):
-        u[:, k] = controller.step(model.y[:, k] + C[k] @ (x - model.x[:, k]))
+    for k in range(n_t):  # a reading carries D times the torque held over the period before it (0 at first)
+        u[:, k] = controller.step(model.y[:, k] + C[k] @ (x - model.x[:, k]) + model.D @ (u[:, k - 1] if k else np.zeros(1)))
         x = model.x[:, k + 1] + A[k] @ (x - model.x[:, k]) + B[k] @ (u[:, k] - model.u[:, k]) + model.c[:, k]
     expected = model.u + batch_lqr_inputs(A, B, Q, R, P_final, model.c, x0 - model.x[:, 0])
     assert_allclose(u, expected, rtol=1e-9, atol=1e-11)
