@@ -48,7 +48,7 @@ from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
 from .plant import plant
 
-__all__ = ["MPCController", "mpc_controller"]
+__all__ = ["MPCController", "block_lengths", "mpc_controller"]
 
 #: The longest horizon accepted [samples]: the condensed Hessian is dense, N² entries.
 MAX_HORIZON = 2000
@@ -65,44 +65,52 @@ class MPCController:
     """
 
     def __init__(self, P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                 observer, settings, initial_torque=0.0, qp_solver="piqp"):
+                 observer, settings, initial_torque=0.0, qp_solver="piqp", blocks=None, tip_points=None,
+                 shortcut=True):
         self.plant, self.K, self.S, self.regulator = P, reg.K, reg.S, reg
         self.horizon, self.torque_max, self.torque_rate_max = horizon, torque_max, torque_rate_max
         self.tip_deflection_max, self.slack_weight, self.observer = tip_deflection_max, slack_weight, observer
-        self.initial_torque = initial_torque
+        self.initial_torque, self.shortcut = initial_torque, shortcut
+        self.blocks = tuple(blocks) if blocks is not None else (1,) * horizon
         A, B = np.asarray(P.A), np.asarray(P.B)
-        n, N = A.shape[0], horizon
-        # prediction e_k = Φ_k e_0 + Γ_k u, k = 1 … N
-        Phi = np.empty((N, n, n))
-        Gam = np.zeros((N, n, N))
-        Ak = np.eye(n)
-        for k in range(N):
-            Gam[k] = A @ Gam[k - 1] if k else 0.0
-            Gam[k, :, k] = B[:, 0]
-            Ak = A @ Ak
-            Phi[k] = Ak
+        n, N, M = A.shape[0], horizon, len(self.blocks)
+        Phi, Gam = _prediction(A, B, self.blocks)
         self._Phi, self._Gam = Phi, Gam
         W = np.concatenate([np.broadcast_to(Q, (N - 1, n, n)), reg.S[None]])  # stage weights, terminal S
-        H = R[0, 0] * np.eye(N) + np.einsum("kia,kij,kjb->ab", Gam, W, Gam)
-        self._F = np.einsum("kia,kij,kjb->ab", Gam, W, Phi)  # (N, n): linear term = F e_0
+        # Σ_k R u_k²: a move held over a block of m samples is paid m times
+        H = R[0, 0] * np.diag(np.asarray(self.blocks, dtype=float)) + np.einsum("kia,kij,kjb->ab", Gam, W, Gam)
+        self._F = np.einsum("kia,kij,kjb->ab", Gam, W, Phi)  # (M, n): linear term = F e0
         self._H = (H + H.T) / 2
+        # the unconstrained minimiser z = −H⁻¹ F e0; its first move is the law where no bound is active
+        self._K_free = la.cho_solve(la.cho_factor(self._H), self._F)
         soft = tip_deflection_max is not None
-        self._n_s = N if soft else 0
-        rows = [sp.eye(N), sp.diags([np.ones(N), -np.ones(N - 1)], [0, -1])]  # torque, rate
+        self.tip_points = np.asarray(tip_points if tip_points is not None else np.arange(1, N + 1), dtype=int) \
+            if soft else np.zeros(0, dtype=int)
+        # one slack, the largest violation over the horizon: an exact (L∞) penalty at one unknown, not one per point
+        self._n_s = ns = 1 if soft else 0
+        rows = [sp.eye(M), sp.diags([np.ones(M), -np.ones(M - 1)], [0, -1])]  # torque, rate (at block starts)
         if soft:
             d = np.asarray(P.C)[P.output_labels.index("tip_deflection")]
-            self._Td = np.einsum("j,kjb->kb", d, Gam)  # deflection from the torques
-            self._Pd = np.einsum("j,kjl->kl", d, Phi)
-            rows = [sp.hstack([r, sp.csc_matrix((N, N))]) for r in rows]
-            rows += [sp.hstack([self._Td, -sp.eye(N)]), sp.hstack([self._Td, sp.eye(N)]),
-                     sp.hstack([sp.csc_matrix((N, N)), sp.eye(N)])]
+            self._Td = np.einsum("j,kjb->kb", d, Gam[self.tip_points - 1])  # deflection from the moves
+            self._Pd = np.einsum("j,kjl->kl", d, Phi[self.tip_points - 1])
+            nt = self.tip_points.size
+            rows = [sp.hstack([r, sp.csc_matrix((M, 1))]) for r in rows]
+            rows += [sp.hstack([sp.csc_matrix(self._Td), -sp.csc_matrix(np.ones((nt, 1)))]),
+                     sp.hstack([sp.csc_matrix(self._Td), sp.csc_matrix(np.ones((nt, 1)))]),
+                     sp.hstack([sp.csc_matrix((1, M)), sp.eye(1)])]
         self._G = sp.vstack(rows, format="csc")
-        Hz = la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
-        self._q_slack = np.full(self._n_s, slack_weight / 2 if soft else 0.0)  # ½ zᵀ(2H)z: the cost over 2
+        self._G_dense = self._G.toarray()
+        Hz = la.block_diag(self._H, np.zeros((ns, ns)))
+        self._q_slack = np.full(ns, slack_weight / 2 if soft else 0.0)  # ½ zᵀ(2H)z: the cost over 2
         self.qp_solver = qp_solver
-        lo, hi = self.bounds(np.zeros(n), 0.0)
-        q = np.concatenate([np.zeros(N), self._q_slack])
-        if qp_solver == "osqp":
+        self._setup_solver(Hz, settings)
+        self.reset()
+
+    def _setup_solver(self, Hz: np.ndarray, settings: Mapping) -> None:
+        """OSQP or PIQP on the condensed QP, with its settings (an unknown PIQP setting is refused)."""
+        lo, hi = self.bounds(np.zeros(self.plant.nstates), 0.0)
+        q = np.concatenate([np.zeros(len(self.blocks)), self._q_slack])
+        if self.qp_solver == "osqp":
             import osqp
 
             # check_termination 10 (OSQP's default 25): most samples converge in < 25 iterations (bench/bench_mpc.py)
@@ -118,8 +126,7 @@ class MPCController:
                 if not hasattr(self._solver.settings, key):
                     raise RequestError(f"settings: {key!r} is not a PIQP setting (qp_solver = 'piqp')")
                 setattr(self._solver.settings, key, value)
-            self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G.toarray(), lo, hi)
-        self.reset()
+            self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G_dense, lo, hi)
 
     @property
     def dt(self) -> float:
@@ -156,33 +163,55 @@ class MPCController:
 
     def bounds(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of the constraint rows ``G z`` at error ``e0`` and last torque ``u_prev``."""
-        N, tm = self.horizon, self.torque_max
+        M, tm = len(self.blocks), self.torque_max
         dm = self.torque_rate_max * self.plant.dt if self.torque_rate_max is not None else np.inf
-        lo = [np.full(N, -tm), np.full(N, -dm)]
-        hi = [np.full(N, tm), np.full(N, dm)]
+        lo = [np.full(M, -tm), np.full(M, -dm)]
+        hi = [np.full(M, tm), np.full(M, dm)]
         lo[1][0] += u_prev
         hi[1][0] += u_prev
         if self._n_s:
             free = self._Pd @ e0
-            dmax = self.tip_deflection_max
-            lo += [np.full(N, -np.inf), -dmax - free, np.zeros(N)]
-            hi += [dmax - free, np.full(N, np.inf), np.full(N, np.inf)]
+            dmax, nt = self.tip_deflection_max, self.tip_points.size
+            lo += [np.full(nt, -np.inf), -dmax - free, np.zeros(1)]
+            hi += [dmax - free, np.full(nt, np.inf), np.full(1, np.inf)]
         return np.concatenate(lo), np.concatenate(hi)
 
     def qp(self, e0: np.ndarray, u_prev: float) -> dict:
-        """The QP at one state: ``min ½ zᵀ P z + qᵀ z, l ≤ G z ≤ u`` with ``z = [u_0 … u_{N−1}, s…]`` (dense arrays)."""
+        """The QP at one state: ``min ½ zᵀ P z + qᵀ z, l ≤ G z ≤ u`` with ``z = [v_0 … v_{M−1}, s…]`` (dense arrays).
+
+        ``v_j`` is the torque held over block ``j`` (``blocks``; one sample each without blocking), ``s`` the
+        slacks of the deflection bound at ``tip_points``.
+        """
         lo, hi = self.bounds(e0, u_prev)
         Pz = 2 * la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
         return {"P": Pz, "q": np.concatenate([2 * self._F @ e0, 2 * self._q_slack]), "G": self._G.toarray(),
                 "l": lo, "u": hi}
 
+    def _shifted(self, z: np.ndarray) -> np.ndarray:
+        """The last solution one sample on: each block's move read one sample later; the slacks as they were."""
+        M = len(self.blocks)
+        starts = np.concatenate([[0], np.cumsum(self.blocks)[:-1]])
+        u = np.repeat(z[:M], self.blocks)
+        return np.concatenate([np.append(u[1:], u[-1])[starts], z[M:]])
+
     def solve(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray | None, str]:
-        """Solve the QP at ``e0`` (OSQP: warm-started); the torques and slacks ``z``, or None, and the solver status."""
+        """Solve the QP at ``e0``; the moves and slacks ``z``, or None, and the status.
+
+        With ``shortcut`` the unconstrained minimiser ``−H⁻¹F e0`` (slacks 0) is tried first: when it meets
+        every bound it *is* the QP's solution (a convex QP; status ``"unconstrained"``), and no solver runs.
+        """
         lo, hi = self.bounds(e0, u_prev)
+        start = time.perf_counter()
+        if self.shortcut:
+            z = np.concatenate([-self._K_free @ e0, np.zeros(self._n_s)])
+            Gz = self._G_dense @ z
+            if np.all(np.isfinite(z)) and np.all(Gz >= lo) and np.all(Gz <= hi):
+                self.solve_times.append(time.perf_counter() - start)
+                self._z = z
+                return z, "unconstrained"
         q = np.concatenate([self._F @ e0, self._q_slack])
         if self.qp_solver == "piqp":  # interior point: nothing to warm-start
             self._solver.update(c=q, h_l=lo, h_u=hi)
-            start = time.perf_counter()
             status = self._solver.solve()
             self.solve_times.append(time.perf_counter() - start)
             x = self._solver.result.x
@@ -190,11 +219,7 @@ class MPCController:
         else:
             self._solver.update(q=q, l=lo, u=hi)
             if self._z is not None:
-                N = self.horizon
-                shifted = np.concatenate([self._z[1:N], self._z[N - 1:N], self._z[N + 1:], self._z[-1:]]) \
-                    if self._n_s else np.concatenate([self._z[1:], self._z[-1:]])
-                self._solver.warm_start(x=shifted)
-            start = time.perf_counter()
+                self._solver.warm_start(x=self._shifted(self._z))
             res = self._solver.solve(raise_error=False)  # a failed solve is a status here: step() falls back
             self.solve_times.append(time.perf_counter() - start)
             status, x = res.info.status, res.x
@@ -235,8 +260,16 @@ class MPCController:
         self.u_prev = u
         return u
 
+    @property
+    def free_gain(self) -> np.ndarray:
+        """``K_free`` (1, n): the first move of the unconstrained QP is ``−K_free e0``."""
+        return self._K_free[:1].copy()
+
     def linear_law(self) -> control.StateSpace:
-        """The MPC where no bound is active, as a discrete controller: the LQR ``u = −K(x̂ − x_ref)``.
+        """The MPC where no bound is active, as a discrete controller: ``u = −K_free(x̂ − x_ref)``.
+
+        ``K_free`` is the first row of ``H⁻¹F``, the unconstrained QP's first move: without move blocking it is
+        the LQR's ``K`` (the DARE terminal cost; tested), with blocking the blocked horizon's own gain.
 
         With the observer: inputs ``[*sensors, "target"]``, states ``xhat_*`` (the Kalman predictor fed this
         torque); without: inputs ``[*states, "target"]``, static.  Output ``torque``.
@@ -245,7 +278,7 @@ class MPCController:
         n = P.nstates
         e_r = np.zeros((n, 1))
         e_r[P.state_labels.index("rigid_angle")] = 1.0
-        K = self.K
+        K = self.free_gain
         if self.observer is None:
             return control.ss(np.zeros((0, 0)), np.zeros((0, n + 1)), np.zeros((1, 0)), np.hstack([-K, K @ e_r]),
                               P.dt, inputs=[*P.state_labels, "target"], outputs=["torque"], name="mpc_linear")
@@ -259,12 +292,48 @@ class MPCController:
                           states=[f"xhat_{s}" for s in P.state_labels], name="mpc_linear")
 
 
+def _prediction(A: np.ndarray, B: np.ndarray, blocks: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """``e_k = Φ_k e_0 + Γ_k v`` for ``k = 1 … N`` with the torque ``v_j`` held over block ``j``: Φ (N, n, n), Γ (N, n, M)."""
+    n, N, M = A.shape[0], int(sum(blocks)), len(blocks)
+    block_of = np.repeat(np.arange(M), blocks)  # the block that holds u_k
+    Phi = np.empty((N, n, n))
+    Gam = np.zeros((N, n, M))
+    Ak = np.eye(n)
+    for k in range(N):
+        if k:
+            Gam[k] = A @ Gam[k - 1]
+        Gam[k, :, block_of[k]] += B[:, 0]
+        Ak = A @ Ak
+        Phi[k] = Ak
+    return Phi, Gam
+
+
+def block_lengths(horizon: int, blocks: Sequence[int] | None) -> tuple[int, ...] | None:
+    """The block lengths of a horizon, as MATLAB's MPC Toolbox reads a control-horizon vector ``[m1, m2, …]``.
+
+    The moves are held over blocks of ``m1, m2, …`` samples; when they sum to less than ``horizon`` a last block
+    fills it.  More than ``horizon`` is refused (MATLAB truncates silently).  None: no blocking.
+    """
+    if blocks is None:
+        return None
+    if isinstance(blocks, (str, bytes)) or not isinstance(blocks, Sequence) or not len(blocks):
+        raise RequestError(f"move_blocks = {blocks!r}: expected a list of whole numbers of samples >= 1")
+    out = [whole_number("move_blocks", b, 1, MAX_HORIZON * 10, what="whole numbers of samples >= 1") for b in blocks]
+    if sum(out) > horizon:
+        raise RequestError(f"move_blocks = {list(blocks)!r}: they sum to {sum(out)} samples, expected at most "
+                           f"horizon = {horizon}")
+    if sum(out) < horizon:
+        out.append(horizon - sum(out))
+    return tuple(out)
+
+
 def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: int,
                    weights: Mapping[str, float], torque_max: float, torque_rate_max: float | None = None,
                    tip_deflection_max: float | None = None, slack_weight: float = 1e4,
                    observer: Observer | None = None, sensors: Sequence[str] = ("hub_angle",),
                    modes: ModalResult | None = None, settings: Mapping | None = None,
-                   initial_torque: float = 0.0, qp_solver: str = "piqp") -> MPCController:
+                   initial_torque: float = 0.0, qp_solver: str = "piqp", move_blocks: Sequence[int] | None = None,
+                   tip_stride: int | None = None, shortcut: bool = True) -> MPCController:
     """Build a linear MPC on the reduced discrete plant (module docstring).
 
     Parameters
@@ -302,6 +371,16 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     initial_torque : float
         Torque applied before the first sample [N m] (the rate bound counts from it), ``|τ| ≤ torque_max``:
         the hard torque bound must hold where the controller starts.  Default 0, at rest.
+    move_blocks : sequence of int, optional
+        Move blocking (:func:`block_lengths`): the torque is held over blocks of these many samples, one unknown
+        per block, while the cost and the prediction stay on every sample of the horizon; the rate bound is
+        applied at each block's start, where the only change happens, so it holds exactly at every sample.
+        None: one move per sample.
+    tip_stride : int, optional
+        The deflection bound is imposed every ``tip_stride`` samples of the horizon (and at its end), one slack
+        each.  Default ``ceil(horizon / 100)``: every sample up to a 100-sample horizon.
+    shortcut : bool
+        Try the unconstrained minimiser first (:meth:`MPCController.solve`); exact, it only skips the solver.
 
     Returns
     -------
@@ -310,6 +389,9 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     expect_type("mpc_controller(fe)", fe, FEModel)
     n_modes = whole_number("n_modes", n_modes, 0, fe.n_dof - 1)
     horizon = whole_number("horizon", horizon, 1, MAX_HORIZON, what=f"a whole number of samples from 1 to {MAX_HORIZON}")
+    blocks = block_lengths(horizon, move_blocks)
+    stride = -(-horizon // 100) if tip_stride is None else whole_number("tip_stride", tip_stride, 1, horizon)
+    tip_points = np.unique(np.append(np.arange(stride, horizon + 1, stride), horizon))
     sample_time = positive_number("sample_time", sample_time, "a time > 0 [s]")
     torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
     if torque_rate_max is not None:
@@ -331,7 +413,8 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     Q, R = lqr_weights(fe, n_modes, modes=modes, **dict(weights))
     reg = lqr(P, Q, R)
     return MPCController(P, Q, R, reg, horizon, torque_max, torque_rate_max, tip_deflection_max, slack_weight,
-                         observer, dict(settings or {}), float(initial_torque), qp_solver)
+                         observer, dict(settings or {}), float(initial_torque), qp_solver, blocks, tip_points,
+                         bool(shortcut))
 
 
 def mpc_design(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None) -> Design:

@@ -37,15 +37,18 @@ def _mpc(setup, **kw):
     return mpc_controller(fe, 4, **args)
 
 
-@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
-def test_unconstrained_first_move_is_the_lqr(setup, qp_solver):
-    # principle of optimality: with terminal cost S (the DARE's), the finite-horizon optimum is the LQR law
-    m = _mpc(setup, torque_max=1e6, qp_solver=qp_solver, **({"settings": TIGHT} if qp_solver == "osqp" else {}))
+@pytest.mark.parametrize("qp_solver, shortcut", [("piqp", False), ("osqp", False), ("piqp", True)])
+def test_unconstrained_first_move_is_the_lqr(setup, qp_solver, shortcut):
+    # principle of optimality: with terminal cost S (the DARE's), the finite-horizon optimum is the LQR law; the
+    # shortcut (the unconstrained minimiser, used when it meets every bound) must give it too, without a solver
+    m = _mpc(setup, torque_max=1e6, qp_solver=qp_solver, shortcut=shortcut,
+             **({"settings": TIGHT} if qp_solver == "osqp" else {}))
     e0 = np.zeros(m.plant.nstates)
     e0[0] = -1e-3  # 1 mrad from the target: far from every bound
     z, status = m.solve(e0, 0.0)
-    assert status == "solved"
+    assert status == ("unconstrained" if shortcut else "solved")
     assert_allclose(z[0], -(m.K @ e0)[0], rtol=1e-6)
+    assert_allclose(m.free_gain, m.K, rtol=1e-8)
 
 
 @pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
@@ -65,7 +68,7 @@ def test_linear_law_is_the_lqr_and_its_full_order_verdict(setup):
     m = _mpc(setup)
     law = m.linear_law()
     K = np.asarray(law.D)[:, :-1]
-    assert_allclose(K, -m.K, rtol=0, atol=0)
+    assert_allclose(K, -m.K, rtol=1e-8)  # unblocked: the first move of H⁻¹F is the LQR gain (principle of optimality)
     verdict = closed_loop_verdict(fe, law, modes=modes)
     assert verdict.stability != "unstable"
 
