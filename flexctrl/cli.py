@@ -70,6 +70,15 @@ def _non_negative_int(text: str) -> int:
     return _whole_number(text, 0)
 
 
+def _block_list(text: str) -> tuple[int, ...]:
+    """``--move-blocks 1,1,2,4``: whole numbers of samples >= 1, comma-separated."""
+    try:
+        return tuple(_positive_int(part) for part in text.split(","))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected whole numbers of samples >= 1, comma-separated "
+                                         "(e.g. 1,1,2,4)") from None
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -373,7 +382,7 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
         changes |= {"roll_off": None, "truncation_noise": None, "residual_modes": 0}
     # the spillover and MPC options exist on `control` only (other commands reuse this function)
     for key in ("process_noise", "truncation_noise", "residual_modes", "verify_damping", "anti_windup", "horizon",
-                "torque_rate_max", "tip_deflection_max"):
+                "torque_rate_max", "tip_deflection_max", "move_blocks"):
         if getattr(args, key, None) is not None:
             changes[key] = getattr(args, key)
     order = getattr(args, "roll_off_order", None)
@@ -1044,6 +1053,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=_positive_int, help="MPC: prediction horizon [samples] (default 50)")
     p.add_argument("--torque-rate-max", type=_positive_float, help="MPC: hard torque-rate bound [N m/s]")
     p.add_argument("--tip-deflection-max", type=_positive_float, help="MPC: soft tip-deflection bound [m]")
+    p.add_argument("--move-blocks", type=_block_list, metavar="M1,M2,...",
+                   help="MPC: move blocking, the torque held over blocks of these many samples (a last block fills "
+                        "the horizon)")
     p.add_argument("--study", action="store_true",
                    help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
     p.add_argument("--certify", action="store_true",

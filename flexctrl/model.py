@@ -364,6 +364,9 @@ class ControlSpec:
         MPC: exact-penalty weight of the deflection slack [1/m].
     qp_solver : {"piqp", "osqp"}
         MPC: the QP solver (PIQP by measurement, ``bench/bench_mpc.py``).
+    move_blocks : tuple of int or None
+        MPC: move blocking, the torque held over blocks of these many samples (MATLAB's control-horizon
+        vector; a last block fills the horizon); their sum at most ``horizon``.  None: a move per sample.
     robust : mapping of str to (float, float)
         The uncertainty the design must hold over: ``{KEY: (LO, HI)}`` with ``arm.*`` keys of ``sweep
         --vary`` (``arm.tip_mass``, ``arm.youngs_modulus``, …), SI units; what ``control --certify``
@@ -399,6 +402,7 @@ class ControlSpec:
     tip_deflection_max: float | None = None
     slack_weight: float = 1e4
     qp_solver: str = "piqp"
+    move_blocks: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
@@ -445,6 +449,17 @@ class ControlSpec:
         object.__setattr__(self, "slack_weight", _number(where, "slack_weight", self.slack_weight))
         if self.qp_solver not in ("piqp", "osqp"):
             raise ModelFileError(f"{where}qp_solver = {_show(self.qp_solver)}: expected 'piqp' or 'osqp'")
+        if self.move_blocks is not None:
+            blocks = self.move_blocks
+            if isinstance(blocks, (str, bytes)) or not isinstance(blocks, (list, tuple)) or not blocks:
+                raise ModelFileError(f"{where}move_blocks = {_show(blocks)}: expected a list of whole numbers of "
+                                     "samples >= 1")
+            blocks = tuple(_whole(f"{where}move_blocks", b, 1, self.horizon, what="whole numbers of samples >= 1 "
+                                  f"and <= horizon = {self.horizon}") for b in blocks)
+            if sum(blocks) > self.horizon:
+                raise ModelFileError(f"{where}move_blocks: they sum to {sum(blocks)} samples: expected at most "
+                                     f"horizon = {self.horizon}")
+            object.__setattr__(self, "move_blocks", blocks)
 
     def _check_spillover_options(self, where: str) -> None:
         """``roll_off``, ``truncation_noise``, ``residual_modes`` (LQG only) and ``verify_elements``."""
@@ -695,7 +710,7 @@ _CONTROL_KEYS = {
     "design", "n_modes", "sample_time", "target", "t_end", "dt", "torque_max", "sensors", "weights",
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
     "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup", "robust",
-    "horizon", "torque_rate_max", "tip_deflection_max", "slack_weight", "qp_solver",
+    "horizon", "torque_rate_max", "tip_deflection_max", "slack_weight", "qp_solver", "move_blocks",
 }
 
 

@@ -7,22 +7,37 @@ modal plant (``x_ref = target · e_rigid`` is an equilibrium with zero torque:
 the rigid rotation is a free integrator) and the held torques
 ``u_0 … u_{N−1}``::
 
-    min  Σ_k (e_kᵀ Q e_k + u_kᵀ R u_k) + e_Nᵀ S e_N + ρ Σ_k s_k
+    min  Σ_k (e_kᵀ Q e_k + u_kᵀ R u_k) + e_Nᵀ S e_N + ρ s
     s.t. e_{k+1} = A e_k + B u_k,  |u_k| ≤ τ_max,  |u_k − u_{k−1}| ≤ τ̇_max T  (u_{−1}: the torque applied last),
-         |δ_{k}| ≤ δ_max + s_k,  s_k ≥ 0                                      (tip deflection, soft)
+         |δ_k| ≤ δ_max + s (k on the tip grid),  s ≥ 0                        (tip deflection, soft)
 
 ``S`` is the DARE's solution for ``(A, B, Q, R)``: where no bound is active
 the first move is exactly the LQR's ``u_0 = −K e_0`` (the unconstrained
-problem's value function *is* the infinite-horizon one), which is
-:meth:`MPCController.linear_law`.  The slack's weight ρ is an *exact*
-penalty (an L1 term): above the largest multiplier of the deflection bound
-the soft problem has the hard one's solution whenever that exists.
+problem's value function *is* the infinite-horizon one).  The slack's
+weight ρ is an *exact* penalty (an L∞ term, one slack for the largest
+violation): above the sum of the deflection rows' multipliers the soft
+problem has the hard one's solution whenever that exists.
 
-The QP is condensed (the states eliminated: ``N + N_s`` unknowns, a dense
+**Move blocking** (MATLAB's MPC Toolbox "manipulated variable blocking": a
+control-horizon vector ``[m1, m2, …]`` of block lengths): the torque is held
+over blocks of ``m_j`` samples, ``u_k = v_j``, one unknown per block, while
+the prediction and the cost stay on every sample of the horizon.  A long
+horizon (e.g. 2000 samples, 2 s, the length of the move) then costs a few
+dozen unknowns: short blocks first (the move applied now is exact), longer
+ones later.  The torque changes only at a block's start, so the rate bound
+there (``|v_j − v_{j−1}| ≤ τ̇_max T``) is the rate bound at every sample,
+exactly.  The deflection bound is imposed on a grid of every ``tip_stride``
+samples.  With blocking the unconstrained first move is no longer the LQR's:
+:meth:`MPCController.linear_law` is the blocked QP's own, ``−K_free e_0``
+(the first row of ``H⁻¹F``), and that is what the verdict judges.
+
+The QP is condensed (the states eliminated: ``M + 1`` unknowns, a dense
 Hessian fixed at design time, only the linear term and the bounds change per
-sample) and solved by PIQP's dense interior point (or OSQP, warm-started from
-the last solution shifted by one sample); the solver and the form were chosen
-by ``bench/bench_mpc.py``.  When the solver does not return a solution the controller
+sample).  Each sample first tries the unconstrained minimiser ``−H⁻¹F e_0``:
+when it meets every bound it is the QP's solution (a convex QP) and no solver
+runs; otherwise PIQP's dense interior point (or OSQP, warm-started from the
+last solution shifted by one sample) solves it; the solver and the form were
+chosen by ``bench/bench_mpc.py``.  When the solver does not return a solution the controller
 falls back to the unconstrained LQR law clipped to the torque and rate
 bounds (to the torque applied last when the state is not finite), and counts
 the sample (:attr:`MPCController.fallback_samples`).
@@ -186,6 +201,14 @@ class MPCController:
         Pz = 2 * la.block_diag(self._H, np.zeros((self._n_s, self._n_s)))
         return {"P": Pz, "q": np.concatenate([2 * self._F @ e0, 2 * self._q_slack]), "G": self._G.toarray(),
                 "l": lo, "u": hi}
+
+    def predicted_tip_deflection(self, e0: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The tip deflection the QP predicts on its grid for the moves ``z`` from ``e0``: samples (1-based), [m]."""
+        if not self._n_s:
+            d = np.asarray(self.plant.C)[self.plant.output_labels.index("tip_deflection")]
+            k = np.arange(1, self.horizon + 1)
+            return k, np.einsum("j,kjb->kb", d, self._Gam) @ z[:len(self.blocks)] + np.einsum("j,kjl->kl", d, self._Phi) @ e0
+        return self.tip_points.copy(), self._Td @ z[:len(self.blocks)] + self._Pd @ e0
 
     def _shifted(self, z: np.ndarray) -> np.ndarray:
         """The last solution one sample on: each block's move read one sample later; the slacks as they were."""
@@ -377,8 +400,8 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
         applied at each block's start, where the only change happens, so it holds exactly at every sample.
         None: one move per sample.
     tip_stride : int, optional
-        The deflection bound is imposed every ``tip_stride`` samples of the horizon (and at its end), one slack
-        each.  Default ``ceil(horizon / 100)``: every sample up to a 100-sample horizon.
+        The deflection bound is imposed every ``tip_stride`` samples of the horizon (and at its end), with one
+        slack for them all (the largest violation).  Default ``ceil(horizon / 400)``: every sample up to a 400-sample horizon.
     shortcut : bool
         Try the unconstrained minimiser first (:meth:`MPCController.solve`); exact, it only skips the solver.
 
@@ -390,7 +413,7 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
     n_modes = whole_number("n_modes", n_modes, 0, fe.n_dof - 1)
     horizon = whole_number("horizon", horizon, 1, MAX_HORIZON, what=f"a whole number of samples from 1 to {MAX_HORIZON}")
     blocks = block_lengths(horizon, move_blocks)
-    stride = -(-horizon // 100) if tip_stride is None else whole_number("tip_stride", tip_stride, 1, horizon)
+    stride = -(-horizon // 400) if tip_stride is None else whole_number("tip_stride", tip_stride, 1, horizon)
     tip_points = np.unique(np.append(np.arange(stride, horizon + 1, stride), horizon))
     sample_time = positive_number("sample_time", sample_time, "a time > 0 [s]")
     torque_max = positive_number("torque_max", torque_max, "a torque > 0 [N m]")
@@ -444,6 +467,6 @@ def mpc_design(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None)
                                 weights=spec.weights, torque_max=spec.torque_max,
                                 torque_rate_max=spec.torque_rate_max, tip_deflection_max=spec.tip_deflection_max,
                                 slack_weight=spec.slack_weight, observer=observer, sensors=sensors, modes=modes,
-                                qp_solver=spec.qp_solver)
+                                qp_solver=spec.qp_solver, move_blocks=spec.move_blocks)
     return Design(spec, controller, controller.plant, controller.regulator, observer, tuple(sensors),
                   law=controller.linear_law())

@@ -90,50 +90,61 @@ def test_refused(setup, kw, match):
         _mpc(setup, **kw)
 
 
-def _sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate_step, dmax, rho):
+def _sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate_step, dmax, rho, starts, tip_points):
     """The MPC's QP written from its definition (module docstring of flexctrl.mpc), states kept as unknowns.
 
-    Unknowns ``w = [x_1 … x_N, u_0 … u_{N−1}, s_1 … s_N]``; the dynamics are equality rows, nothing is condensed.
-    Returns PIQP's arguments ``(P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u)`` for ``min ½ wᵀPw + cᵀw``.
+    Unknowns ``w = [x_1 … x_N, u_0 … u_{N−1}, s]``: one torque per sample, the dynamics as equality rows, the
+    blocking as equalities ``u_k = u_{k−1}`` inside a block (``starts``: the samples where a block starts), the
+    rate bound on every sample, the deflection bound at ``tip_points`` (1-based samples) with one slack.
+    Nothing is condensed.  Returns PIQP's arguments ``(P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u)``.
     """
     import scipy.sparse as sp
 
     n = A.shape[0]
-    nx = N * n
+    nx, nt = N * n, len(tip_points)
     Z = sp.csc_matrix
-    P = 2 * sp.block_diag([*[Z(Q)] * (N - 1), Z(S), R[0, 0] * sp.eye(N), Z((N, N))], format="csc")
-    c = np.concatenate([np.zeros(nx + N), np.full(N, rho)])
-    # x_k − A x_{k−1} − B u_{k−1} = 0 (k = 1 … N), x_0 = e0 on the right
-    A_eq = sp.hstack([sp.eye(nx) - sp.kron(sp.eye(N, k=-1), A), -sp.kron(sp.eye(N), Z(B)), Z((nx, N))], format="csc")
-    b_eq = np.concatenate([A @ e0, np.zeros(nx - n)])
-    dx = sp.kron(sp.eye(N), Z(d[None]))
-    G = sp.vstack([sp.hstack([Z((N, nx)), sp.eye(N) - sp.eye(N, k=-1), Z((N, N))]),  # u_k − u_{k−1}
-                   sp.hstack([dx, Z((N, N)), -sp.eye(N)]),  # δ_k − s_k ≤ δ_max
-                   sp.hstack([-dx, Z((N, N)), -sp.eye(N)])], format="csc")  # −δ_k − s_k ≤ δ_max
-    h_l = np.concatenate([np.full(N, -rate_step), np.full(2 * N, -np.inf)])
-    h_u = np.concatenate([np.full(N, rate_step), np.full(2 * N, dmax)])
+    P = 2 * sp.block_diag([*[Z(Q)] * (N - 1), Z(S), R[0, 0] * sp.eye(N), Z((1, 1))], format="csc")
+    c = np.concatenate([np.zeros(nx + N), [rho]])
+    held = [k for k in range(1, N) if k not in set(starts)]
+    diff = (sp.eye(N) - sp.eye(N, k=-1)).tocsr()  # row k: u_k − u_{k−1} (row 0: u_0, u_prev on the right)
+    # x_k − A x_{k−1} − B u_{k−1} = 0 (k = 1 … N), x_0 = e0 on the right; then the blocking
+    A_eq = sp.vstack([sp.hstack([sp.eye(nx) - sp.kron(sp.eye(N, k=-1), A), -sp.kron(sp.eye(N), Z(B)), Z((nx, 1))]),
+                      sp.hstack([Z((len(held), nx)), diff[held], Z((len(held), 1))])], format="csc")
+    b_eq = np.concatenate([A @ e0, np.zeros(nx - n + len(held))])
+    dx = sp.kron(sp.eye(N), Z(d[None])).tocsr()[np.asarray(tip_points) - 1]
+    ones = Z(np.ones((nt, 1)))
+    G = sp.vstack([sp.hstack([Z((N, nx)), diff, Z((N, 1))]),  # u_k − u_{k−1}
+                   sp.hstack([dx, Z((nt, N)), -ones]),  # δ_k − s ≤ δ_max
+                   sp.hstack([-dx, Z((nt, N)), -ones])], format="csc")  # −δ_k − s ≤ δ_max
+    h_l = np.concatenate([np.full(N, -rate_step), np.full(2 * nt, -np.inf)])
+    h_u = np.concatenate([np.full(N, rate_step), np.full(2 * nt, dmax)])
     h_l[0] += u_prev
     h_u[0] += u_prev
-    x_l = np.concatenate([np.full(nx, -np.inf), np.full(N, -torque_max), np.zeros(N)])
-    x_u = np.concatenate([np.full(nx, np.inf), np.full(N, torque_max), np.full(N, np.inf)])
+    x_l = np.concatenate([np.full(nx, -np.inf), np.full(N, -torque_max), [0.0]])
+    x_u = np.concatenate([np.full(nx, np.inf), np.full(N, torque_max), [np.inf]])
     return P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u
 
 
-@pytest.mark.parametrize("qp_solver", ["piqp", "osqp"])
-def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup, qp_solver):
+@pytest.mark.parametrize("qp_solver, blocks, stride, torque_max", [
+    ("piqp", None, None, 1.0), ("osqp", None, None, 1.0),
+    ("piqp", (1, 1, 1, 2, 3, 5, 8), 3, 0.8),  # blocked: the rate bound holds the torque under 0.92 N m
+])
+def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup, qp_solver, blocks,
+                                                                                       stride, torque_max):
     # Independent formulation: the same optimal-control problem written from its definition with the states as
-    # unknowns (no condensing, no Φ/Γ), the terminal weight from scipy's DARE (not flexctrl.design.lqr), solved by
-    # PIQP's sparse interior point (the MPC's: OSQP's ADMM or PIQP's dense one, on the condensed QP).  A strictly
-    # convex QP has one minimiser: both must give it.
+    # unknowns (no condensing, no Φ/Γ), one torque per sample (blocking as equality rows, the rate bound on every
+    # sample), the terminal weight from scipy's DARE (not flexctrl.design.lqr), solved by PIQP's sparse interior
+    # point (the MPC's: OSQP's ADMM or PIQP's dense one, on the condensed QP).  A strictly convex QP has one
+    # minimiser: both must give it.
     import scipy.linalg as la
 
     piqp = pytest.importorskip("piqp")
     from flexctrl.design import lqr_weights
 
     _, spec, fe, modes = setup
-    torque_max, rate, dmax, rho = 1.0, 200.0, 5e-3, 100.0
+    rate, dmax, rho = 200.0, 5e-3, 100.0
     m = _mpc(setup, torque_max=torque_max, torque_rate_max=rate, tip_deflection_max=dmax, slack_weight=rho,
-             qp_solver=qp_solver)
+             qp_solver=qp_solver, move_blocks=blocks, tip_stride=stride)
     P = m.plant
     e0 = np.zeros(P.nstates)
     e0[P.state_labels.index("rigid_angle")] = -0.02  # rad from the target
@@ -146,20 +157,25 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     Q, R = lqr_weights(fe, 4, modes=modes, **spec.weights)
     S = la.solve_discrete_are(A, B, Q, R)
     d = np.asarray(P.C)[P.output_labels.index("tip_deflection")]
+    lengths = list(blocks or ()) + [N - sum(blocks or ())] if blocks else [1] * N  # MATLAB's: a last block fills N
+    starts = np.cumsum([0, *lengths[:-1]])
+    tip_points = np.arange(1, N + 1) if stride is None else sorted({*range(stride, N + 1, stride), N})
     solver = piqp.SparseSolver()
     solver.settings.eps_abs, solver.settings.eps_rel = 1e-11, 1e-12
-    solver.setup(*_sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate * P.dt, dmax, rho))
+    solver.setup(*_sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate * P.dt, dmax, rho, starts,
+                             tip_points))
     assert solver.solve() == piqp.PIQP_SOLVED
     w = solver.result.x
-    u, s = w[N * P.nstates:-N], w[-N:]
+    u, s = w[N * P.nstates:-1], w[-1]
     # the bounds the comparison is about are active at the independent solution
     step = np.diff(np.concatenate([[u_prev], u]))
     assert np.sum(np.abs(u) > torque_max - 1e-7) >= 1  # torque bound binding
     assert np.sum(np.abs(step) > rate * P.dt - 1e-7) >= 1  # rate bound binding
-    assert np.sum(s > 1e-6) >= 1  # soft deflection bound active (the slack pays)
-    assert np.sum((np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)) >= 10  # and free moves
-    assert_allclose(z[:N], u, rtol=0, atol=1e-6)  # N m
-    assert_allclose(z[N:], s, rtol=0, atol=1e-6)  # m
+    assert s > 1e-6  # soft deflection bound active (the slack pays)
+    assert np.sum((np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)) >= 3  # and free moves
+    assert len(m.blocks) == len(lengths)
+    assert_allclose(np.repeat(z[:len(lengths)], lengths), u, rtol=0, atol=1e-6)  # N m, every sample
+    assert_allclose(z[len(lengths):], [s], rtol=0, atol=1e-6)  # m
 
 
 def test_initial_torque_is_where_the_rate_bound_starts(setup):
@@ -198,3 +214,65 @@ def test_a_non_finite_reading_holds_the_last_torque_and_is_counted(setup, qp_sol
     x[1] = np.nan
     assert m.step(x, 0.5) == first
     assert m.fallback_samples == 1
+
+
+def _growing_blocks(horizon, ones=10, growth=1.3, longest=200):
+    """Move blocks: ``ones`` single samples, then blocks growing by ``growth`` up to ``longest``, to ``horizon``."""
+    blocks, length = [1] * ones, 1.0
+    while sum(blocks) < horizon:
+        length = min(length * growth, longest)
+        blocks.append(round(length))
+    blocks[-1] -= sum(blocks) - horizon
+    return [b for b in blocks if b > 0]
+
+
+def test_mpc_settles_20_percent_faster_than_the_clipped_lqr_with_the_same_weights(setup):
+    # Issue 22's headline: the 0.5 rad move on the bundled arm (32 elements, the declared 0.1 % damping), the
+    # drive's |tau| <= 1 N m and |dtau/dt| <= 200 N m/s at every sample, the soft tip bound active; the MPC must
+    # settle >= 20 % sooner than the LQR with the same weights clipped at 1 N m, run here on the same arm, with
+    # less residual vibration, and its unconstrained law must not be judged unstable. Both read the exact state.
+    # The weights: the bundled ones with a 10x tip weight. With the bundled ones the target is out of reach for
+    # any controller with that cost: the LQR unclipped (6.6 N m peak) settles in 1.52 s against 1.84 s clipped,
+    # 17 % (docs/export-notes.md). The MPC: a 2 s horizon (the move's length) in 36 blocks growing from 1 ms.
+    import dataclasses
+
+    from flexctrl.design import design_controller
+    from flexctrl.workflows import verify_move
+
+    _, spec, fe, modes = setup
+    weights = {**spec.weights, "tip_position": 1e3}
+    lqr_spec = dataclasses.replace(spec, weights=weights)  # t_end 5 s: the residual over 3.75-5 s, both settled
+    judged = fc.assemble(lqr_spec.declared_arm(fe.arm))
+    judged_modes = fc.modal_analysis(judged, method="dense")
+    rate, dmax, horizon = 200.0, 0.045, 2000
+    m = mpc_controller(fe, 6, sample_time=spec.sample_time, horizon=horizon, weights=weights, torque_max=1.0,
+                       torque_rate_max=rate, tip_deflection_max=dmax, slack_weight=1e6, modes=modes,
+                       move_blocks=_growing_blocks(horizon), tip_stride=5)
+    lqr = design_controller(fe, lqr_spec, modes).controller
+    clipped, lqr_move = verify_move(judged, lqr, lqr_spec, judged_modes)
+    run, mpc_move = verify_move(judged, m, lqr_spec, judged_modes)
+
+    u = run.u[:-1:round(spec.sample_time / spec.dt)]  # the torque held over each sample
+    assert np.abs(u).max() <= 1.0 + 1e-9
+    assert np.abs(np.diff(np.concatenate([[0.0], u]))).max() <= rate * spec.sample_time * (1 + 1e-9)
+    assert m.fallback_samples == 0
+    # the tip bound is active: the first plan (from rest) predicts the deflection up to the bound, and would
+    # exceed it without the bound
+    e0 = -0.5 * np.eye(m.plant.nstates)[m.plant.state_labels.index("rigid_angle")]
+    m.reset()
+    z, _ = m.solve(e0, 0.0)
+    assert np.abs(m.predicted_tip_deflection(e0, z)[1]).max() >= dmax - 1e-6
+    free = mpc_controller(fe, 6, sample_time=spec.sample_time, horizon=horizon, weights=weights, torque_max=1.0,
+                          torque_rate_max=rate, modes=modes, move_blocks=_growing_blocks(horizon))
+    zf, _ = free.solve(e0, 0.0)
+    assert np.abs(free.predicted_tip_deflection(e0, zf)[1]).max() > 1.1 * dmax
+    assert mpc_move.peak_tip_deflection_m < lqr_move.peak_tip_deflection_m
+
+    assert np.isfinite(lqr_move.settling_time_s)
+    assert mpc_move.settling_time_s <= 0.8 * lqr_move.settling_time_s
+    assert mpc_move.residual_tip_rms_m < lqr_move.residual_tip_rms_m
+    verdict = closed_loop_verdict(judged, m.linear_law(), modes=judged_modes)
+    assert verdict.stability != "unstable"
+    print(f"settling MPC {mpc_move.settling_time_s:.3f} s, clipped LQR {lqr_move.settling_time_s:.3f} s; residual "
+          f"{mpc_move.residual_tip_rms_m:.2e} / {lqr_move.residual_tip_rms_m:.2e} m; peak deflection "
+          f"{mpc_move.peak_tip_deflection_m:.4f} / {lqr_move.peak_tip_deflection_m:.4f} m; {verdict.stability}")
