@@ -125,12 +125,13 @@ def _sparse_qp(A, B, Q, R, S, d, e0, u_prev, N, torque_max, rate_step, dmax, rho
     return P, c, A_eq, b_eq, G, h_l, h_u, x_l, x_u
 
 
-@pytest.mark.parametrize("qp_solver, blocks, stride, torque_max", [
-    ("piqp", None, None, 1.0), ("osqp", None, None, 1.0),
-    ("piqp", (1, 1, 1, 2, 3, 5, 8), 3, 0.8),  # blocked: the rate bound holds the torque under 0.92 N m
+@pytest.mark.parametrize("qp_solver, blocks, stride, torque_max, u_prev", [
+    ("piqp", None, None, 1.0, -0.5), ("osqp", None, None, 1.0, -0.5),
+    # blocked (8 moves): from rest the rate bound binds on 4 blocks, the torque bound on one, 3 are free
+    ("piqp", (1, 1, 1, 2, 3, 5, 8), 3, 0.95, 0.0),
 ])
 def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_active(setup, qp_solver, blocks,
-                                                                                       stride, torque_max):
+                                                                                       stride, torque_max, u_prev):
     # Independent formulation: the same optimal-control problem written from its definition with the states as
     # unknowns (no condensing, no Φ/Γ), one torque per sample (blocking as equality rows, the rate bound on every
     # sample), the terminal weight from scipy's DARE (not flexctrl.design.lqr), solved by PIQP's sparse interior
@@ -149,8 +150,7 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     e0 = np.zeros(P.nstates)
     e0[P.state_labels.index("rigid_angle")] = -0.02  # rad from the target
     e0[P.state_labels.index("rigid_rate")] = -0.2  # rad/s, moving away from it
-    u_prev = -0.5  # N m applied last: the rate bound binds on the way up
-    z, status = m.solve(e0, u_prev)
+    z, status = m.solve(e0, u_prev)  # u_prev: N m applied last; the rate bound binds on the way up
     assert status == "solved"
 
     A, B = np.asarray(P.A), np.asarray(P.B)
@@ -172,7 +172,8 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     assert np.sum(np.abs(u) > torque_max - 1e-7) >= 1  # torque bound binding
     assert np.sum(np.abs(step) > rate * P.dt - 1e-7) >= 1  # rate bound binding
     assert s > 1e-6  # soft deflection bound active (the slack pays)
-    assert np.sum((np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)) >= 3  # and free moves
+    free = (np.abs(u) < torque_max - 1e-4) & (np.abs(step) < rate * P.dt - 1e-4)
+    assert np.sum(free[starts]) >= 3  # and free moves
     assert len(m.blocks) == len(lengths)
     assert_allclose(np.repeat(z[:len(lengths)], lengths), u, rtol=0, atol=1e-6)  # N m, every sample
     assert_allclose(z[len(lengths):], [s], rtol=0, atol=1e-6)  # m
@@ -276,3 +277,21 @@ def test_mpc_settles_20_percent_faster_than_the_clipped_lqr_with_the_same_weight
     print(f"settling MPC {mpc_move.settling_time_s:.3f} s, clipped LQR {lqr_move.settling_time_s:.3f} s; residual "
           f"{mpc_move.residual_tip_rms_m:.2e} / {lqr_move.residual_tip_rms_m:.2e} m; peak deflection "
           f"{mpc_move.peak_tip_deflection_m:.4f} / {lqr_move.peak_tip_deflection_m:.4f} m; {verdict.stability}")
+
+
+def test_the_unconstrained_shortcut_gives_the_solvers_solution(setup):
+    # a convex QP whose unconstrained minimiser meets every bound has that minimiser as its solution: with and
+    # without the shortcut the same states must give the same moves (1e-6 N m: PIQP's tolerance), and the
+    # shortcut must be taken on some states and refused on the others (a bound it would break, the tip's included)
+    rng = np.random.default_rng(3)
+    kw = dict(torque_rate_max=200.0, tip_deflection_max=2e-3, slack_weight=1e6, move_blocks=(1, 1, 2, 4))
+    fast, slow = _mpc(setup, **kw), _mpc(setup, shortcut=False, **kw)
+    taken = {"unconstrained": 0, "solved": 0}
+    for scale in np.geomspace(1e-5, 3e-2, 24):
+        e0 = scale * rng.standard_normal(fast.plant.nstates)
+        z1, s1 = fast.solve(e0, 0.0)
+        z2, s2 = slow.solve(e0, 0.0)
+        assert s2 == "solved"
+        taken[s1] += 1
+        assert_allclose(z1[:-1], z2[:-1], rtol=0, atol=1e-6)
+    assert taken["unconstrained"] >= 3 and taken["solved"] >= 3, taken
