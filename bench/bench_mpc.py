@@ -75,15 +75,15 @@ class Condensed:
         return self.q0 + self.F @ e0, lo, hi
 
     def shift(self, z):
-        N = self.N
-        return np.concatenate([z[1:N], z[N - 1:N], z[N + 1:], z[-1:]]) if len(z) > N else np.concatenate([z[1:], z[-1:]])
+        return self.m.shifted(z)
 
 
 class Sparse:
-    """The same QP with the states as unknowns: ``w = [x_1 … x_N, u_0 … u_{N−1}, s_1 … s_N]``.
+    """The same QP with the states as unknowns: ``w = [x_1 … x_N, u_0 … u_{N−1}, s]``.
 
-    Rows: dynamics ``x_k − A x_{k−1} − B u_{k−1} = 0`` (``A e0`` on the right of the first), then rate
-    ``u_k − u_{k−1}``, then (soft tip) ``±δ_k − s_k ≤ δ_max``; the torque and slack bounds are bounds on ``w``.
+    Rows: dynamics ``x_k − A x_{k−1} − B u_{k−1} = 0`` (``A e0`` on the right of the first) and, with move
+    blocking, ``u_k = u_{k−1}`` inside a block; then rate ``u_k − u_{k−1}`` on every sample, then (soft tip)
+    ``±δ_k − s ≤ δ_max`` on the MPC's tip grid; the torque and slack bounds are bounds on ``w``.
     """
 
     def __init__(self, m, Q, R):
@@ -91,22 +91,29 @@ class Sparse:
         n, N = A.shape[0], m.horizon
         self.n, self.N, self.A, self.m = n, N, A, m
         soft = m.tip_deflection_max is not None
-        ns = N if soft else 0
+        ns = 1 if soft else 0
         self.nx, self.ns = n * N, ns
         Z = sp.csc_matrix
         self.P = 2 * sp.block_diag([*[Z(Q)] * (N - 1), Z(m.S), R[0, 0] * sp.eye(N), Z((ns, ns))], format="csc")
         self.c = np.concatenate([np.zeros(self.nx + N), np.full(ns, m.slack_weight)])
-        self.Aeq = sp.hstack([sp.eye(self.nx) - sp.kron(sp.eye(N, k=-1), A), -sp.kron(sp.eye(N), Z(B)),
-                              Z((self.nx, ns))], format="csc")
-        rows = [sp.hstack([Z((N, self.nx)), sp.eye(N) - sp.eye(N, k=-1), Z((N, ns))])]
+        diff = (sp.eye(N) - sp.eye(N, k=-1)).tocsr()
+        starts = set(np.cumsum([0, *m.blocks[:-1]]).tolist())
+        held = [k for k in range(1, N) if k not in starts]
+        self.Aeq = sp.vstack([sp.hstack([sp.eye(self.nx) - sp.kron(sp.eye(N, k=-1), A), -sp.kron(sp.eye(N), Z(B)),
+                                         Z((self.nx, ns))]),
+                              sp.hstack([Z((len(held), self.nx)), diff[held], Z((len(held), ns))])], format="csc")
+        self.n_eq = self.Aeq.shape[0]
+        rows = [sp.hstack([Z((N, self.nx)), diff, Z((N, ns))])]
         dm = m.torque_rate_max * m.plant.dt if m.torque_rate_max is not None else np.inf
         self.h_l, self.h_u = [np.full(N, -dm)], [np.full(N, dm)]
         if soft:
             d = np.asarray(m.plant.C)[m.plant.output_labels.index("tip_deflection")]
-            dx = sp.kron(sp.eye(N), Z(d[None]))
-            rows += [sp.hstack([dx, Z((N, N)), -sp.eye(N)]), sp.hstack([-dx, Z((N, N)), -sp.eye(N)])]
-            self.h_l += [np.full(2 * N, -np.inf)]
-            self.h_u += [np.full(2 * N, m.tip_deflection_max)]
+            dx = sp.kron(sp.eye(N), Z(d[None])).tocsr()[m.tip_points - 1]
+            nt = len(m.tip_points)
+            ones = Z(np.ones((nt, 1)))
+            rows += [sp.hstack([dx, Z((nt, N)), -ones]), sp.hstack([-dx, Z((nt, N)), -ones])]
+            self.h_l += [np.full(2 * nt, -np.inf)]
+            self.h_u += [np.full(2 * nt, m.tip_deflection_max)]
         self.Gin = sp.vstack(rows, format="csc")
         self.h_l, self.h_u = np.concatenate(self.h_l), np.concatenate(self.h_u)
         tm = m.torque_max
@@ -114,7 +121,7 @@ class Sparse:
         self.x_u = np.concatenate([np.full(self.nx, np.inf), np.full(N, tm), np.full(ns, np.inf)])
 
     def data(self, e0, u_prev):
-        b = np.zeros(self.nx)
+        b = np.zeros(self.n_eq)
         b[:self.n] = self.A @ e0
         h_l, h_u = self.h_l.copy(), self.h_u.copy()
         h_l[0] += u_prev
@@ -127,10 +134,7 @@ class Sparse:
     def shift(self, w):
         n, nx, N = self.n, self.nx, self.N
         x, u, s = w[:nx], w[nx:nx + N], w[nx + N:]
-        parts = [x[n:], x[-n:], u[1:], u[-1:]]
-        if len(s):
-            parts += [s[1:], s[-1:]]
-        return np.concatenate(parts)
+        return np.concatenate([x[n:], x[-n:], u[1:], u[-1:], s])
 
 
 def osqp_settings(**extra):
@@ -308,12 +312,25 @@ def build(args):
     arm = dataclasses.replace(arm, elements=32, damping=Damping(modal_ratio=(1e-3,)))
     fe = fc.assemble(arm)
     modes = fc.modal_analysis(fe, method="dense")
-    kw = dict(sample_time=1e-3, horizon=args.horizon, weights=spec.weights, torque_max=1.0,
-              torque_rate_max=args.rate, tip_deflection_max=args.tip, modes=modes)
+    weights = {**spec.weights, **({"tip_position": args.tip_weight} if args.tip_weight is not None else {})}
+    blocks = growing_blocks(args.horizon) if args.blocks else None
+    kw = dict(sample_time=1e-3, horizon=args.horizon, weights=weights, torque_max=1.0,
+              torque_rate_max=args.rate, tip_deflection_max=args.tip, modes=modes, slack_weight=args.slack_weight,
+              move_blocks=blocks, tip_stride=args.tip_stride, shortcut=not args.no_shortcut)
     m = mpc_controller(fe, 6, **kw)
-    Q, R = lqr_weights(fe, 6, modes=modes, **spec.weights)
+    Q, R = lqr_weights(fe, 6, modes=modes, **weights)
     m_osqp = mpc_controller(fe, 6, **kw, qp_solver="osqp", settings=args.osqp)
     return fe, modes, m, m_osqp, Q, R, kw
+
+
+def growing_blocks(horizon, ones=10, growth=1.3, longest=200):
+    """Move blocks: ``ones`` single samples, then growing by ``growth`` up to ``longest``, to ``horizon`` (the test's)."""
+    blocks, length = [1] * ones, 1.0
+    while sum(blocks) < horizon:
+        length = min(length * growth, longest)
+        blocks.append(round(length))
+    blocks[-1] -= sum(blocks) - horizon
+    return [b for b in blocks if b > 0]
 
 
 def record_sequence(fe, modes, m, samples, target=0.5):
@@ -391,6 +408,14 @@ def ocp_baseline(m, Q, R, seq, picks, settings):
     return np.array(times), np.array(u0)
 
 
+def tight_condensed_reference(fe, kw, seq):
+    """u_0 of the condensed QP by PIQP at 1e-10, no shortcut (untimed): the yardstick where the sparse form is too big."""
+    m = mpc_controller(fe, 6, **{**kw, "shortcut": False}, settings={"eps_abs": 1e-10, "eps_rel": 1e-10,
+                                                                      "max_iter": 500})
+    return np.array([(lambda z: float(z[0]) if z is not None else np.nan)(m.solve(e0, u_prev)[0])
+                     for e0, u_prev in seq])
+
+
 def tight_reference(s: Sparse, seq):
     """u_0 of a sparse PIQP solve at 1e-11 for every sample (untimed): the accuracy yardstick.
 
@@ -427,6 +452,11 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--rate", type=float, default=50.0, help="torque-rate bound [N m/s]")
     ap.add_argument("--tip", type=float, default=None, help="soft tip-deflection bound [m] (default: none)")
+    ap.add_argument("--tip-weight", type=float, default=None, help="LQR tip_position weight (default: bundled 100)")
+    ap.add_argument("--slack-weight", type=float, default=1e4, help="exact-penalty weight [1/m]")
+    ap.add_argument("--tip-stride", type=int, default=None, help="deflection grid [samples] (default ceil(N/400))")
+    ap.add_argument("--blocks", action="store_true", help="move blocking: 10 single samples, then x1.3 up to 200")
+    ap.add_argument("--no-shortcut", action="store_true", help="solve every QP (no unconstrained shortcut)")
     ap.add_argument("--ocp-samples", type=int, default=5, help="samples solved by python-control (0: skip)")
     ap.add_argument("--alt-osqp", type=json.loads, default=None,
                     help='add the shipped MPC on OSQP with these settings as "flexctrl-osqp-alt", JSON')
@@ -441,9 +471,16 @@ def main(argv=None):
           f"tip bound {args.tip} m; {len(seq)} samples of a 0.5 rad move on 32 elements, 0.1 % damping: "
           f"final hub angle {x_end[0]:.4f} rad, max |u| {np.max(np.abs(torques)):.3f} N m, "
           f"max |du|/dt {np.max(np.abs(np.diff(np.r_[0, torques]))) / 1e-3:.1f} N m/s")
-    c, s = Condensed(m), Sparse(m, Q, R)
-    variants = [FlexctrlStep(m), FlexctrlStep(m_osqp, "flexctrl-osqp"), OSQPSparse(s, osqp_settings()),
-                PIQPDense(c), PIQPSparse(s), ProxDense(c)]
+    c = Condensed(m)
+    sparse_ok = args.horizon <= 200  # states as unknowns: 14 N of them; at N = 2000 a sample takes seconds
+    s = Sparse(m, Q, R) if sparse_ok else None
+    variants = [FlexctrlStep(m), FlexctrlStep(m_osqp, "flexctrl-osqp"), PIQPDense(c)]
+    if sparse_ok:
+        variants += [OSQPSparse(s, osqp_settings()), PIQPSparse(s)]
+    try:
+        variants.append(ProxDense(c))
+    except ImportError:
+        print("proxsuite not installed: proxsuite-dense skipped")
     if args.alt_osqp is not None:  # the shipped MPC with other OSQP settings, paired with the default
         variants.append(FlexctrlStep(mpc_controller(fe, 6, **kw, qp_solver="osqp", settings=args.alt_osqp),
                                      "flexctrl-osqp-alt"))
@@ -452,12 +489,16 @@ def main(argv=None):
     if args.only:
         keep = {"flexctrl", "flexctrl-osqp-alt", *args.only.split(",")}
         variants = [v for v in variants if v.name in keep]
-    u_ref = tight_reference(s, seq)
+    u_ref = tight_reference(s, seq) if sparse_ok else tight_condensed_reference(fe, kw, seq)
+    solved = np.mean([m.solve(e0, u_prev)[1] != "unconstrained" for e0, u_prev in seq]) if m.shortcut else 1.0
+    m.reset()
+    print(f"blocks     {len(m.blocks)} moves over {m.horizon} samples; tip grid {len(m.tip_points)} points; "
+          f"QP solved on {solved:.1%} of the samples (the rest: the unconstrained minimiser meets every bound)")
     wall, cpu, u0 = paired_run(variants, seq, args.rounds)
     print(f"timing     {args.rounds} round(s) x {len(seq)} samples, paired per sample; ratio = median of "
           f"t/t_flexctrl; u0* from sparse PIQP at 1e-11; descheduled = share of samples with wall - cpu > 0.5 ms")
     report(wall, cpu, u0, u_ref)
-    if args.ocp_samples:
+    if args.ocp_samples and not args.blocks:
         picks = np.linspace(0, len(seq) - 1, args.ocp_samples).astype(int)
         t_ocp, u_ocp = ocp_baseline(m, Q, R, seq, picks, {})
         step = FlexctrlStep(m)

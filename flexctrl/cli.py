@@ -777,8 +777,9 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     run = export_design(arm, spec, args.out, label="--out")
     sensors = [n for n in run.design.controller.input_labels if n != "target"]
+    n_states = run.design.plant.nstates if spec.design == "mpc" else run.design.controller.nstates
     summary = {"name": spec.name, "design": spec.design, "sample_time_s": spec.sample_time,
-               "torque_max_nm": spec.torque_max, "n_states": run.design.controller.nstates,
+               "torque_max_nm": spec.torque_max, "n_states": n_states, "not_exported": run.note,
                "sensors": sensors, "samples": int(run.closed_loop.t_sample.size), "files": [str(f) for f in run.files]}
     if args.json:
         print(json_dumps(summary))
@@ -788,6 +789,8 @@ def cmd_export(args: argparse.Namespace) -> int:
           f"{summary['samples']} samples of the closed-loop move")
     for f in run.files:
         print(f"wrote {f}")
+    if run.note:
+        print(f"not exported: {run.note}")
     return 0
 
 

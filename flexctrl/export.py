@@ -47,7 +47,7 @@ from .closed_loop import ClosedLoopResult
 from .control_law import back_calculation, controller_matrices, saturated_step
 from .errors import RequestError
 
-__all__ = ["check_c_name", "export_c", "replay"]
+__all__ = ["MPC_SOLVER_NOTE", "check_c_name", "export_c", "export_mpc_c", "mpc_replay", "replay"]
 
 
 _C_KEYWORDS = frozenset(
@@ -351,6 +351,398 @@ def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, 
         ",".join(format(float(v), ".17g") for v in row) + "\n" for row in table)
     files = {f"{name}.h": _header(name, controller, torque_max, aw), f"{name}.c": _source(name, controller, torque_max, aw),
              "driver.c": _driver(name), "test_vectors.csv": csv}
+    with StagedOutput(out_dir, label=label) as stage:
+        for fname, text in files.items():
+            (stage / fname).write_text(text)
+        stage.publish()
+    return [Path(out_dir) / f for f in files]
+
+
+# --- MPC -------------------------------------------------------------------------------------------------------------
+#: Why the QP solver itself is not in the exported C (the MPC's data and every other part of its step are).
+MPC_SOLVER_NOTE = ("the QP solver is not exported: PIQP (the shipped qp_solver) generates no code; OSQP does, but "
+                   "fails on 21-57 % of the samples with the soft tip bound (docs/export-notes.md). NAME_step takes "
+                   "your solver as a callback (e.g. OSQP's generated code for P, G fixed and q, l, u updated); "
+                   "without one it uses the unconstrained minimiser where it meets every bound and else the "
+                   "clipped LQR, as the Python controller's fallback")
+_KINDS = {"unconstrained": 0, "qp": 1, "fallback": 2}
+_C_INF = 1e30  # "no bound" in the exported arrays (OSQP_INFTY's convention): C99 without INFINITY's libm
+
+
+def _finite_bound(v: np.ndarray) -> np.ndarray:
+    return np.clip(np.asarray(v, dtype=float), -_C_INF, _C_INF)
+
+
+def mpc_replay(m, readings: np.ndarray, target: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Run the MPC alone on recorded readings from rest: torques (n_s,) and what gave each (0 the unconstrained
+    minimiser, 1 the QP solver, 2 the fallback)."""
+    readings = finite_array("readings", readings)
+    n_s = readings.shape[1]
+    targets = np.broadcast_to(finite_array("target", target), (n_s,))
+    m.reset()
+    torque, kind = np.empty(n_s), np.empty(n_s, dtype=int)
+    for s in range(n_s):
+        torque[s] = m.step(readings[:, s], float(targets[s]))
+        kind[s] = _KINDS[m.last_kind]
+    m.reset()
+    return torque, kind
+
+
+def _mpc_header(name: str, m, data: dict, sensors: list[str]) -> str:
+    N = name.upper()
+    nz, nc = data["G"].shape[1], data["G"].shape[0]
+    n = m.plant.nstates
+    lines = [f"/* {name}.h: linear MPC exported by flexctrl {__version__}; C99, no dynamic memory, libm: fabs.",
+             " * The QP's data (QP.md for the layout), the state estimate and the step; the QP solver is yours.",
+             f" * Per sample (every {m.dt!r} s): torque = {name}_step(&s, y, target, solver, ctx) with the readings",
+             " * y taken at the sample; apply it until the next sample. Readings y[], in this order:",
+             *[f" *   y[{k}] = {s}" for k, s in enumerate(sensors)], " */",
+             f"#ifndef {N}_H_INCLUDED", f"#define {N}_H_INCLUDED", "",
+             f"#define {N}_NY {len(sensors)}  /* readings per sample */",
+             f"#define {N}_NX {n}  /* states of the prediction model (and of the estimate) */",
+             f"#define {N}_NZ {nz}  /* QP unknowns: {data['moves']} held torques, {nz - data['moves']} slack */",
+             f"#define {N}_NC {nc}  /* QP constraint rows */",
+             f"#define {N}_NMOVES {data['moves']}",
+             f"#define {N}_RIGID {list(m.plant.state_labels).index('rigid_angle')}  /* state of the hub angle */",
+             f"#define {N}_SAMPLE_TIME {_num(m.dt)}  /* s */", f"#define {N}_TORQUE_MAX {_num(m.torque_max)}  /* N m */",
+             f"#define {N}_INFTY {_num(_C_INF)}  /* a bound this large is no bound */", "",
+             "typedef struct {", f"    double xhat[{N}_NX];  /* estimate of the next sample's state */",
+             "    double u_prev;  /* torque applied last [N m] */", f"}} {name}_state;", "",
+             "/* the QP solver you supply: min 1/2 z'Pz + q'z s.t. l <= G z <= u, P and G the constant arrays of",
+             f" * {name}.c ({name}_P, {name}_G); write z and return 0, or return nonzero when it failed */",
+             f"typedef int (*{name}_solver)(void *ctx, const double q[{N}_NZ], const double l[{N}_NC],",
+             f"                             const double u[{N}_NC], double z[{N}_NZ]);", "",
+             f"extern const double {name}_P[{N}_NZ][{N}_NZ];", f"extern const double {name}_G[{N}_NC][{N}_NZ];", "",
+             f"void {name}_init({name}_state *s);",
+             "/* e0 = x - target e_rigid, x the estimate (or the readings, for state feedback) */",
+             f"void {name}_error(const {name}_state *s, const double y[{N}_NY], double target, double e0[{N}_NX]);",
+             f"void {name}_qp(const double e0[{N}_NX], double u_prev, double q[{N}_NZ], double l[{N}_NC], double u[{N}_NC]);",
+             "/* the unconstrained minimiser; returns 1 when it meets every bound (it is then the QP's solution) */",
+             f"int {name}_unconstrained(const double e0[{N}_NX], const double l[{N}_NC], const double u[{N}_NC], "
+             f"double z[{N}_NZ]);",
+             "/* the LQR clipped to the torque and rate bounds (the torque applied last when e0 is not finite) */",
+             f"double {name}_fallback(const double e0[{N}_NX], double u_prev);",
+             "/* after the sample: the Kalman filter fed the applied torque and the readings; u_prev = torque */",
+             f"void {name}_update({name}_state *s, const double y[{N}_NY], double torque);",
+             "/* one sample: the unconstrained minimiser where it meets every bound, else solver (NULL: none), else",
+             " * the fallback, then clipped to the rate and torque bounds; *kind (may be NULL) = 0, 1, 2 for the",
+             " * three; returns the torque to apply [N m] */",
+             f"double {name}_step({name}_state *s, const double y[{N}_NY], double target, {name}_solver solver, "
+             "void *ctx, int *kind);", "", f"#endif /* {N}_H_INCLUDED */", ""]
+    return "\n".join(lines)
+
+
+def _mpc_source(name: str, m, data: dict) -> str:
+    N = name.upper()
+    obs = m.observer
+    out = [f"/* {name}.c: generated by flexctrl {__version__} (flexctrl.export.export_mpc_c); constants %.17g. */\n",
+           f'#include "{name}.h"\n#include <math.h>\n\n']
+    out += [_array(f"{name}_P", data["P"]).replace("static ", ""), _array(f"{name}_G", data["G"]).replace("static ", "")]
+    for key in ("q_e", "q_0", "l_e", "l_u", "u_e", "u_u", "z_free"):
+        out.append(_array(f"{name}_{key.upper()}", data[key]))
+    out += [_array(f"{name}_L_0", _finite_bound(data["l_0"])), _array(f"{name}_U_0", _finite_bound(data["u_0"])),
+            _array(f"{name}_K", data["K"][0])]
+    if obs is not None:
+        Po = obs.plant
+        for key, M in (("AP", m.plant.A), ("BP", np.asarray(m.plant.B)[:, 0]), ("CO", Po.C),
+                       ("DO", np.asarray(Po.D)[:, 0]), ("LO", obs.L)):
+            out.append(_array(f"{name}_{key}", np.asarray(M, dtype=float)))
+    rate = m.torque_rate_max * m.dt if m.torque_rate_max is not None else _C_INF
+    body = f"""
+void {name}_init({name}_state *s)
+{{
+    int i;
+    for (i = 0; i < {N}_NX; ++i) s->xhat[i] = 0.0;
+    s->u_prev = {_num(m.initial_torque)};
+}}
+
+void {name}_error(const {name}_state *s, const double y[{N}_NY], double target, double e0[{N}_NX])
+{{
+    int i;
+    for (i = 0; i < {N}_NX; ++i) e0[i] = {"s->xhat[i]" if obs is not None else "y[i]"};
+    {"(void)y;" if obs is not None else "(void)s;"}
+    e0[{N}_RIGID] -= target;
+}}
+
+void {name}_qp(const double e0[{N}_NX], double u_prev, double q[{N}_NZ], double l[{N}_NC], double u[{N}_NC])
+{{
+    int i, j;
+    for (i = 0; i < {N}_NZ; ++i) {{
+        double a = 0.0;
+        for (j = 0; j < {N}_NX; ++j) a += {name}_Q_E[i][j] * e0[j];
+        q[i] = a + {name}_Q_0[i];
+    }}
+    for (i = 0; i < {N}_NC; ++i) {{
+        double a = 0.0, b = 0.0;
+        for (j = 0; j < {N}_NX; ++j) {{
+            a += {name}_L_E[i][j] * e0[j];
+            b += {name}_U_E[i][j] * e0[j];
+        }}
+        l[i] = {name}_L_0[i] + a + {name}_L_U[i] * u_prev;
+        u[i] = {name}_U_0[i] + b + {name}_U_U[i] * u_prev;
+    }}
+}}
+
+int {name}_unconstrained(const double e0[{N}_NX], const double l[{N}_NC], const double u[{N}_NC], double z[{N}_NZ])
+{{
+    int i, j;
+    for (i = 0; i < {N}_NZ; ++i) {{
+        double a = 0.0;
+        for (j = 0; j < {N}_NX; ++j) a += {name}_Z_FREE[i][j] * e0[j];
+        z[i] = a;
+    }}
+    for (i = 0; i < {N}_NC; ++i) {{
+        double g = 0.0;
+        for (j = 0; j < {N}_NZ; ++j) g += {name}_G[i][j] * z[j];
+        if (!(g >= l[i] && g <= u[i])) return 0;  /* NaN fails too */
+    }}
+    return 1;
+}}
+
+/* t within the rate bound from u_prev, then within the torque bound */
+static double {name}_clip(double t, double u_prev)
+{{
+    if (t < u_prev - {_num(rate)}) t = u_prev - {_num(rate)};
+    if (t > u_prev + {_num(rate)}) t = u_prev + {_num(rate)};
+    if (t < -{N}_TORQUE_MAX) t = -{N}_TORQUE_MAX;
+    if (t > {N}_TORQUE_MAX) t = {N}_TORQUE_MAX;
+    return t;
+}}
+
+double {name}_fallback(const double e0[{N}_NX], double u_prev)
+{{
+    double a = 0.0, t;
+    int j;
+    for (j = 0; j < {N}_NX; ++j) a += {name}_K[j] * e0[j];
+    t = -a;
+    if (!(fabs(t) <= 1e300)) return u_prev;
+    return {name}_clip(t, u_prev);
+}}
+
+void {name}_update({name}_state *s, const double y[{N}_NY], double torque)
+{{
+{_mpc_update_body(name, obs is not None)}
+    s->u_prev = torque;
+}}
+
+double {name}_step({name}_state *s, const double y[{N}_NY], double target, {name}_solver solver, void *ctx, int *kind)
+{{
+    double e0[{N}_NX], q[{N}_NZ], l[{N}_NC], u[{N}_NC], z[{N}_NZ], torque;
+    int k;
+    {name}_error(s, y, target, e0);
+    {name}_qp(e0, s->u_prev, q, l, u);
+    if ({name}_unconstrained(e0, l, u, z)) {{
+        torque = {name}_clip(z[0], s->u_prev);
+        k = 0;
+    }} else if (solver != 0 && solver(ctx, q, l, u, z) == 0 && fabs(z[0]) <= 1e300) {{
+        torque = {name}_clip(z[0], s->u_prev);  /* a solver meets the bounds to its tolerance */
+        k = 1;
+    }} else {{
+        torque = {name}_fallback(e0, s->u_prev);
+        k = 2;
+    }}
+    if (kind != 0) *kind = k;
+    {name}_update(s, y, torque);
+    return torque;
+}}
+"""
+    return "".join(out) + body
+
+
+def _mpc_update_body(name: str, observer: bool) -> str:
+    N = name.upper()
+    if not observer:
+        return "    (void)y;"
+    return f"""    double xn[{N}_NX];
+    int i, j, r;
+    for (i = 0; i < {N}_NX; ++i) {{
+        double ax = 0.0, li = 0.0;
+        for (j = 0; j < {N}_NX; ++j) ax += {name}_AP[i][j] * s->xhat[j];
+        for (r = 0; r < {N}_NY; ++r) {{
+            double cx = 0.0;
+            for (j = 0; j < {N}_NX; ++j) cx += {name}_CO[r][j] * s->xhat[j];
+            li += {name}_LO[i][r] * (y[r] - cx - {name}_DO[r] * torque);
+        }}
+        xn[i] = ax + {name}_BP[i] * torque + li;
+    }}
+    for (i = 0; i < {N}_NX; ++i) s->xhat[i] = xn[i];"""
+
+
+def _mpc_driver(name: str) -> str:
+    N = name.upper()
+    return f"""/* driver.c: replays test_vectors.csv through {name}_step and prints the largest error.
+ * Build:  cc -std=c99 -O2 {name}.c driver.c -lm -o driver
+ * Run:    ./driver [test_vectors.csv] [--dump | --dump-qp]
+ * The driver has no QP solver: where the Python MPC solved its QP (kind 1) the recorded torque stands in for
+ * the solver's answer, so the replay checks everything else: the estimate, the QP data (their unconstrained
+ * minimiser and the fallback must give the recorded torque where they gave it in Python), and which of the
+ * three gave each torque. Exit status 0 when every torque is within 1e-12 of the largest |torque| and every
+ * kind agrees. --dump: the torque and kind of each sample; --dump-qp: q, l, u of each sample, %.17g. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "{name}.h"
+
+static char line[1 << 16];
+
+static int recorded(void *ctx, const double q[{N}_NZ], const double l[{N}_NC], const double u[{N}_NC],
+                    double z[{N}_NZ])
+{{
+    const double *rec = (const double *)ctx;  /* {{torque, kind}} of the recorded sample */
+    (void)q; (void)l; (void)u;
+    if (rec[1] != 1.0) return 1;
+    z[0] = rec[0];
+    return 0;
+}}
+
+int main(int argc, char **argv)
+{{
+    const char *path = argc > 1 ? argv[1] : "test_vectors.csv";
+    int dump = argc > 2 && strcmp(argv[2], "--dump") == 0, dump_qp = argc > 2 && strcmp(argv[2], "--dump-qp") == 0;
+    double y[{N}_NY], target, rec[2], torque, err, max_err = 0.0, max_torque = 0.0;
+    long n = 0, wrong_kind = 0;
+    int k, kind;
+    {name}_state s;
+    FILE *f = fopen(path, "r");
+    if (!f) {{
+        perror(path);
+        return 2;
+    }}
+    if (!fgets(line, sizeof line, f)) {{
+        fprintf(stderr, "%s: empty\\n", path);
+        return 2;
+    }}
+    {name}_init(&s);
+    while (fgets(line, sizeof line, f)) {{
+        char *p = line, *end;
+        double *cols[{N}_NY + 3];
+        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
+        cols[{N}_NY] = &target;
+        cols[{N}_NY + 1] = &rec[0];
+        cols[{N}_NY + 2] = &rec[1];
+        for (k = 0; k < {N}_NY + 3; ++k) {{
+            *cols[k] = strtod(p, &end);
+            if (end == p) {{
+                fprintf(stderr, "%s: row %ld, column %d: not a number\\n", path, n + 1, k + 1);
+                return 2;
+            }}
+            p = (*end == ',') ? end + 1 : end;
+        }}
+        if (dump_qp) {{
+            double e0[{N}_NX], q[{N}_NZ], l[{N}_NC], u[{N}_NC];
+            {name}_error(&s, y, target, e0);
+            {name}_qp(e0, s.u_prev, q, l, u);
+            for (k = 0; k < {N}_NZ; ++k) printf("%.17g ", q[k]);
+            for (k = 0; k < {N}_NC; ++k) printf("%.17g ", l[k]);
+            for (k = 0; k < {N}_NC; ++k) printf("%.17g%s", u[k], k + 1 < {N}_NC ? " " : "\\n");
+        }}
+        torque = {name}_step(&s, y, target, recorded, rec, &kind);
+        if (dump) printf("%.17g %d\\n", torque, kind);
+        if ((double)kind != rec[1]) ++wrong_kind;
+        err = fabs(torque - rec[0]);
+        if (err > max_err) max_err = err;
+        if (fabs(rec[0]) > max_torque) max_torque = fabs(rec[0]);
+        ++n;
+    }}
+    fclose(f);
+    printf("samples %ld max_abs_error %.3g max_abs_torque %.6g relative %.3g wrong_kind %ld\\n", n, max_err,
+           max_torque, max_torque > 0.0 ? max_err / max_torque : max_err, wrong_kind);
+    return max_err <= 1e-12 * max_torque && wrong_kind == 0 ? 0 : 1;
+}}
+"""
+
+
+def _mpc_readme(name: str, m, data: dict, sensors: list[str]) -> str:
+    M, nz, nc = data["moves"], data["G"].shape[1], data["G"].shape[0]
+    nt = m.tip_points.size if m.tip_deflection_max is not None else 0
+    rows = [f"| 0 … {M - 1} | torque of move j | `-τ_max ≤ v_j ≤ τ_max` |",
+            f"| {M} … {2 * M - 1} | rate at move j's start | `-τ̇_max T ≤ v_j − v_(j−1) ≤ τ̇_max T` (`v_(−1)` = `u_prev`) |"]
+    if nt:
+        rows += [f"| {2 * M} … {2 * M + nt - 1} | tip deflection, upper | `δ_k − s ≤ δ_max` at the grid samples k |",
+                 f"| {2 * M + nt} … {2 * M + 2 * nt - 1} | tip deflection, lower | `δ_k + s ≥ −δ_max` |",
+                 f"| {2 * M + 2 * nt} | slack | `s ≥ 0` |"]
+    return f"""# {name}: the MPC's QP, as exported by flexctrl {__version__}
+
+Each sample (T = {m.dt!r} s) the MPC solves
+
+    min ½ zᵀ P z + qᵀ z   subject to   l ≤ G z ≤ u
+
+with `P` ({nz} × {nz}) and `G` ({nc} × {nz}) constant (`{name}_P`, `{name}_G` in `{name}.c`, row-major) and
+
+    e0 = x̂ − target · e_rigid                  (x̂: {"the Kalman estimate, `s->xhat`" if m.observer is not None else "the readings y, the plant's states"}; e_rigid = state {list(m.plant.state_labels).index("rigid_angle")})
+    q  = Q_E e0 + Q_0
+    l  = L_0 + L_E e0 + L_U u_prev             (u_prev: the torque applied last, `s->u_prev`)
+    u  = U_0 + U_E e0 + U_U u_prev
+
+(`{name}_qp` computes them; a bound of magnitude {_C_INF:g} is no bound, OSQP's `OSQP_INFTY` convention).
+Unknowns `z = [v_0 … v_{M - 1}{", s" if nt else ""}]`: `v_j` the torque held over move block j
+(blocks of {list(m.blocks)} samples, {m.horizon} in all){", s the one slack of the soft tip bound (weight ρ = " + format(m.slack_weight, "g") + " 1/m, an exact L∞ penalty)" if nt else ""}.
+The torque to apply is `z[0]`.  Rows of `G`:
+
+| rows | what | bound |
+|---|---|---|
+{chr(10).join(rows)}
+
+State order of e0 / x̂: {", ".join(m.plant.state_labels)}.  Readings y[]: {", ".join(sensors)}.
+
+**The step** (`{name}_step`): (1) the unconstrained minimiser `z = Z_FREE e0` (slack 0); when `l ≤ G z ≤ u` it is
+the QP's solution (a convex QP) and no solver is needed; (2) else your solver, a `{name}_solver` callback;
+(3) if there is none or it fails, the fallback: the LQR `−K e0` clipped to the rate and torque bounds.  Then
+`{name}_update`: the Kalman filter (predictor form) fed the applied torque and the readings of this sample.
+This is `flexctrl.mpc.MPCController.step`, the same sums; `driver.c` replays `test_vectors.csv` (columns: the
+readings, `target`, `torque`, `kind` — 0 unconstrained, 1 QP solver, 2 fallback) with the recorded torque
+standing in for the solver.
+
+**The solver is not exported**: {MPC_SOLVER_NOTE.replace("NAME", name)}.
+"""
+
+
+def export_mpc_c(m, name: str, out_dir: str | Path, *, test_run: ClosedLoopResult | np.ndarray | None = None,
+                 label: str = "out_dir") -> list[Path]:
+    """Write an MPC's QP data, state estimate and step as C99: ``NAME.h``, ``NAME.c``, ``QP.md``, ``driver.c``,
+    ``test_vectors.csv``.  The QP solver is not written (:data:`MPC_SOLVER_NOTE`): ``NAME_step`` takes one.
+
+    Parameters
+    ----------
+    m : flexctrl.mpc.MPCController
+    name : str
+        C identifier.
+    out_dir : str or Path
+        Written whole or not at all.
+    test_run : ClosedLoopResult or array_like, shape (n_y + 1, n_s), optional
+        The readings of the test vectors (a closed-loop run of ``m``, or rows ``[*readings, target]``); default
+        1000 seeded random readings.  Their ``torque`` and ``kind`` are :func:`mpc_replay`'s.
+    label : str
+        How an error names ``out_dir``.
+
+    Returns
+    -------
+    list of Path
+    """
+    name = check_c_name(name)
+    sensors = [s for s in m.input_labels if s != "target"]
+    if isinstance(test_run, ClosedLoopResult):
+        if list(test_run.input_names) != sensors:
+            raise RequestError(f"test_run read {', '.join(test_run.input_names)}: expected the MPC's readings "
+                               f"{', '.join(sensors)}")
+        readings = np.asarray(test_run.measurements, dtype=float)
+        targets = np.full(readings.shape[1], test_run.target)
+    elif test_run is None:
+        rng = np.random.default_rng(_RANDOM_SEED)
+        readings, targets = 0.1 * rng.standard_normal((len(sensors), _RANDOM_SAMPLES)), rng.uniform(-1, 1, _RANDOM_SAMPLES)
+    else:
+        arr = finite_array("test_run", test_run)
+        if arr.ndim != 2 or arr.shape[0] != len(sensors) + 1:
+            raise RequestError(f"test_run has shape {arr.shape}: expected rows [{', '.join(sensors)}, target] x samples")
+        readings, targets = arr[:-1], arr[-1]
+    torque, kind = mpc_replay(m, readings, targets)
+    data = m.affine_qp()
+    table = np.vstack([readings, targets, torque]).T
+    csv = ",".join([*sensors, "target", "torque", "kind"]) + "\n" + "".join(
+        ",".join(format(float(v), ".17g") for v in row) + f",{k}\n" for row, k in zip(table, kind))
+    files = {f"{name}.h": _mpc_header(name, m, data, sensors), f"{name}.c": _mpc_source(name, m, data),
+             "QP.md": _mpc_readme(name, m, data, sensors), "driver.c": _mpc_driver(name), "test_vectors.csv": csv}
     with StagedOutput(out_dir, label=label) as stage:
         for fname, text in files.items():
             (stage / fname).write_text(text)

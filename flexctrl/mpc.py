@@ -175,6 +175,7 @@ class MPCController:
             self._solver.setup(*self._piqp_data)
         self.solve_times: list[float] = []
         self.fallback_samples = 0
+        self.last_kind = None  # what gave the last torque: "unconstrained", "qp" or "fallback"
 
     def bounds(self, e0: np.ndarray, u_prev: float) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of the constraint rows ``G z`` at error ``e0`` and last torque ``u_prev``."""
@@ -210,7 +211,7 @@ class MPCController:
             return k, np.einsum("j,kjb->kb", d, self._Gam) @ z[:len(self.blocks)] + np.einsum("j,kjl->kl", d, self._Phi) @ e0
         return self.tip_points.copy(), self._Td @ z[:len(self.blocks)] + self._Pd @ e0
 
-    def _shifted(self, z: np.ndarray) -> np.ndarray:
+    def shifted(self, z: np.ndarray) -> np.ndarray:
         """The last solution one sample on: each block's move read one sample later; the slacks as they were."""
         M = len(self.blocks)
         starts = np.concatenate([[0], np.cumsum(self.blocks)[:-1]])
@@ -242,7 +243,7 @@ class MPCController:
         else:
             self._solver.update(q=q, l=lo, u=hi)
             if self._z is not None:
-                self._solver.warm_start(x=self._shifted(self._z))
+                self._solver.warm_start(x=self.shifted(self._z))
             res = self._solver.solve(raise_error=False)  # a failed solve is a status here: step() falls back
             self.solve_times.append(time.perf_counter() - start)
             status, x = res.info.status, res.x
@@ -251,14 +252,18 @@ class MPCController:
         self._z = np.array(x)
         return self._z, status
 
-    def _fallback(self, e0: np.ndarray) -> float:
-        u = float(-(self.K @ e0)[0])
-        if not np.isfinite(u):  # no usable state (a non-finite reading): hold the torque applied last
-            return self.u_prev
+    def _clip(self, u: float) -> float:
+        """``u`` within the rate bound from the torque applied last, then within the torque bound."""
         if self.torque_rate_max is not None:
             dm = self.torque_rate_max * self.plant.dt
             u = min(max(u, self.u_prev - dm), self.u_prev + dm)
         return min(max(u, -self.torque_max), self.torque_max)
+
+    def _fallback(self, e0: np.ndarray) -> float:
+        u = float(-(self.K @ e0)[0])
+        if not np.isfinite(u):  # no usable state (a non-finite reading): hold the torque applied last
+            return self.u_prev
+        return self._clip(u)
 
     def step(self, y: np.ndarray, target: float) -> float:
         """One sample: the readings (sensor outputs, or the plant's states without an observer) → torque [N m]."""
@@ -269,12 +274,13 @@ class MPCController:
         # predictor form: x̂ is the estimate of x_k from the readings up to k − 1; y_k corrects the next one
         x = y if self.observer is None else self.x_hat
         e0 = x - target * e_r
-        z, _ = self.solve(e0, self.u_prev)
+        z, status = self.solve(e0, self.u_prev)
         if z is None:
             self.fallback_samples += 1
             u = self._fallback(e0)
         else:
-            u = float(z[0])
+            u = self._clip(float(z[0]))  # the solver meets the bounds to its tolerance; the drive must exactly
+        self.last_kind = "fallback" if z is None else "unconstrained" if status == "unconstrained" else "qp"
         if self.observer is not None:
             A, B = np.asarray(P.A), np.asarray(P.B)
             Po = self.observer.plant
@@ -282,6 +288,27 @@ class MPCController:
             self.x_hat = A @ x + B[:, 0] * u + self.observer.L @ innovation
         self.u_prev = u
         return u
+
+    def affine_qp(self) -> dict:
+        """The QP of every sample as fixed arrays, affine in the error ``e0`` (n,) and the last torque ``u_prev``.
+
+        ``min ½ zᵀ P z + qᵀ z`` s.t. ``l ≤ G z ≤ u`` with ``q = q_e e0 + q_0``, ``l = l_0 + l_e e0 + l_u u_prev``,
+        ``u = u_0 + u_e e0 + u_u u_prev`` (``±inf``: no bound); ``z_free`` (n_z, n): the unconstrained minimiser
+        ``z = z_free e0`` (slack 0).  :meth:`qp` and :meth:`bounds` are these at one state (tested).
+        """
+        M, n, ns = len(self.blocks), self.plant.nstates, self._n_s
+        lo, hi = self.bounds(np.zeros(n), 0.0)
+        nc = lo.size
+        l_e, u_e, l_u, u_u = np.zeros((nc, n)), np.zeros((nc, n)), np.zeros(nc), np.zeros(nc)
+        l_u[M] = u_u[M] = 1.0  # the first rate row counts from the torque applied last
+        if ns:
+            nt = self.tip_points.size
+            u_e[2 * M:2 * M + nt] = -self._Pd
+            l_e[2 * M + nt:2 * M + 2 * nt] = -self._Pd
+        return {"P": 2 * la.block_diag(self._H, np.zeros((ns, ns))), "G": self._G_dense.copy(),
+                "q_e": np.vstack([2 * self._F, np.zeros((ns, n))]), "q_0": 2 * np.concatenate([np.zeros(M), self._q_slack]),
+                "l_0": lo, "l_e": l_e, "l_u": l_u, "u_0": hi, "u_e": u_e, "u_u": u_u,
+                "z_free": np.vstack([-self._K_free, np.zeros((ns, n))]), "K": self.K.copy(), "moves": M}
 
     @property
     def free_gain(self) -> np.ndarray:

@@ -640,12 +640,15 @@ class ExportRun:
     closed_loop : ClosedLoopResult
         The spec's move on the full model, whose readings are the test vectors.
     files : list of Path
-        ``NAME.h``, ``NAME.c``, ``driver.c``, ``test_vectors.csv``.
+        ``NAME.h``, ``NAME.c``, ``driver.c``, ``test_vectors.csv`` (an MPC: and ``QP.md``).
+    note : str or None
+        What was not exported and why (an MPC: its QP solver).
     """
 
     design: Design
     closed_loop: ClosedLoopResult
     files: list
+    note: str | None = None  # what was not exported, and why (an MPC's QP solver)
 
 
 def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") -> ExportRun:
@@ -669,14 +672,17 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     -------
     ExportRun
     """
-    from .export import check_c_name, export_c  # the C writer only when something is exported
+    from .export import MPC_SOLVER_NOTE, check_c_name, export_c, export_mpc_c  # the C writer only when exporting
 
     if spec.design == "mpc":
-        # a QP solved per sample is not a fixed-size linear recurrence: it needs the solver on the target too
-        raise RequestError(f"[control.{spec.name}] design = 'mpc': not exported: the MPC solves a QP with PIQP "
-                           "each sample, and PIQP generates no code (OSQP does, qp_solver = 'osqp', but fails on "
-                           "21-57 % of the samples with the soft tip bound); export its linear law as an LQG "
-                           "or LQR spec")
+        # the QP's data, the Kalman filter and the step are exported; the QP solver is not (MPC_SOLVER_NOTE)
+        check_c_name(spec.name, what=f"[control.{spec.name}]")
+        fe = verification_model(arm, spec)
+        modes = modal_analysis(fe, method="dense")
+        design = mpc_design(fe, spec, modes)
+        closed, _ = verify_move(fe, design.controller, spec, modes)
+        files = export_mpc_c(design.controller, spec.name, out, test_run=closed, label=label)
+        return ExportRun(design, closed, files, note=MPC_SOLVER_NOTE.replace("NAME", spec.name))
     check_c_name(spec.name, what=f"[control.{spec.name}]")
     fe = verification_model(arm, spec)
     modes = modal_analysis(fe, method="dense")

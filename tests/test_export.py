@@ -247,3 +247,102 @@ def test_output_written_whole_or_not_at_all(arm, fe_modes, tmp_path, monkeypatch
     assert "driver.c" in calls
     assert not (tmp_path / "out").exists()
     assert [p.name for p in tmp_path.iterdir()] == []  # no staging folder left either
+
+
+# --- MPC: the QP data, the Kalman filter and the step in C (the QP solver is not exported) -------------------------
+
+
+@pytest.fixture(scope="module")
+def mpc_parts(arm):
+    # the 16-element arm (a fast closed-loop run); the MPC with the encoder's Kalman filter, blocking, every bound
+    from flexctrl.mpc import mpc_design
+
+    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=16,
+                               t_end=1.5, torque_rate_max=200.0, tip_deflection_max=0.03, slack_weight=1e5,
+                               horizon=300, move_blocks=(1, 1, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89))
+    fe = verification_model(arm, spec)
+    modes = fc.modal_analysis(fe, method="dense")
+    return spec, fe, modes, mpc_design(fe, spec, modes).controller
+
+
+def _c_mpc(folder: Path, name: str, flag: str) -> tuple[list[str], subprocess.CompletedProcess]:
+    flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-O2"]
+    subprocess.run([CC, *flags, f"{name}.c", "driver.c", "-lm", "-o", "driver"], cwd=folder, check=True,
+                   capture_output=True, text=True)
+    run = subprocess.run(["./driver", "test_vectors.csv", flag], cwd=folder, capture_output=True, text=True)
+    return run.stdout.splitlines(), run
+
+
+@needs_cc
+@pytest.mark.parametrize("max_iter", [None, 1])  # 1: every QP fails, the fallback gives those torques
+def test_c_mpc_replays_a_closed_loop_run_with_the_unconstrained_qp_and_fallback_torques(mpc_parts, tmp_path,
+                                                                                        max_iter):
+    # exact replay: the C estimate, QP data, unconstrained minimiser and fallback give the Python torques to
+    # 1e-12 of the largest, and the same kind (unconstrained / QP / fallback) on every sample; where Python's QP
+    # solver gave the torque, the recorded one stands in for a solver (the C has none: MPC_SOLVER_NOTE)
+    from flexctrl.export import export_mpc_c, mpc_replay
+    from flexctrl.mpc import mpc_controller
+    from flexctrl.workflows import verify_move
+
+    spec, fe, modes, m = mpc_parts
+    if max_iter is not None:
+        m = mpc_controller(fe, m.plant.nstates // 2 - 1, sample_time=m.dt, horizon=m.horizon, weights=spec.weights,
+                           torque_max=m.torque_max, torque_rate_max=m.torque_rate_max,
+                           tip_deflection_max=m.tip_deflection_max, slack_weight=m.slack_weight,
+                           observer=m.observer, sensors=m.observer.sensors, modes=modes, move_blocks=m.blocks,
+                           settings={"max_iter": max_iter})
+    closed, _ = verify_move(fe, m, spec, modes)
+    files = export_mpc_c(m, "mpc", tmp_path / "out", test_run=closed)
+    assert [f.name for f in files] == ["mpc.h", "mpc.c", "QP.md", "driver.c", "test_vectors.csv"]
+    torque, kind = mpc_replay(m, closed.measurements, spec.target)
+    n_sub = round(spec.sample_time / spec.dt)
+    assert_allclose(torque, closed.u[:-1:n_sub], rtol=0, atol=0)  # the replay is the run's controller
+    counts = np.bincount(kind, minlength=3)
+    assert counts[0] >= 100 and counts[1 if max_iter is None else 2] >= 100, counts
+    lines, proc = _c_mpc(tmp_path / "out", "mpc", "--dump")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    c = np.array([[float(v) for v in line.split()] for line in lines[:-1]])
+    assert_allclose(c[:, 0], torque, rtol=1e-12, atol=1e-12 * np.abs(torque).max())
+    assert_allclose(c[:, 1], kind, rtol=0, atol=0)
+    assert lines[-1].endswith("wrong_kind 0")
+
+
+@needs_cc
+def test_c_mpc_qp_data_equal_pythons_on_random_readings(mpc_parts, tmp_path):
+    # the QP of every sample (q, l, u) from the C against MPCController.qp at the same estimate and last torque,
+    # on readings no simulation produced (1e-12 of each vector's scale; no bound: +-1e30 in C, +-inf in Python)
+    from flexctrl.export import export_mpc_c
+
+    spec, fe, modes, m = mpc_parts
+    rng = np.random.default_rng(11)
+    n = 120
+    readings = np.cumsum(0.02 * rng.standard_normal((1, n)), axis=1)
+    targets = np.repeat(rng.uniform(-1, 1, n // 40), 40)
+    export_mpc_c(m, "mpc", tmp_path / "out", test_run=np.vstack([readings, targets]))
+    lines, proc = _c_mpc(tmp_path / "out", "mpc", "--dump-qp")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    c = np.array([[float(v) for v in line.split()] for line in lines[:-1]])
+    e_r = np.eye(m.plant.nstates)[m.plant.state_labels.index("rigid_angle")]
+    m.reset()
+    expected = []
+    for s in range(n):
+        qp = m.qp(m.x_hat - targets[s] * e_r, m.u_prev)
+        expected.append(np.concatenate([qp["q"], np.clip(qp["l"], -1e30, 1e30), np.clip(qp["u"], -1e30, 1e30)]))
+        m.step(readings[:, s], targets[s])
+    expected = np.array(expected)
+    assert c.shape == expected.shape
+    assert_allclose(c, expected, rtol=1e-12, atol=1e-12 * np.abs(np.where(np.abs(expected) < 1e29, expected, 0)).max())
+
+
+@needs_cc
+def test_c_mpc_uses_no_library_beyond_fabs(mpc_parts, tmp_path):
+    from flexctrl.export import export_mpc_c
+
+    export_mpc_c(mpc_parts[3], "ctl", tmp_path, test_run=np.zeros((2, 3)))
+    subprocess.run([CC, "-std=c99", "-pedantic", "-Werror", "-O0", "-c", "ctl.c"], cwd=tmp_path, check=True)
+    nm = shutil.which("nm")
+    if nm is None:
+        pytest.skip("no 'nm' to list the object's undefined symbols")
+    undefined = subprocess.run([nm, "-u", "ctl.o"], cwd=tmp_path, capture_output=True, text=True, check=True)
+    symbols = {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
+    assert symbols <= {"fabs"}, symbols

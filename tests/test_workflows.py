@@ -111,12 +111,15 @@ def test_certify_refuses_a_bad_box_before_it_designs(capsys, tmp_path, robust, m
     assert not (tmp_path / "out").exists()
 
 
-def test_an_mpc_is_not_exported_and_says_why(capsys, tmp_path, write_model):
+def test_an_mpc_exports_its_qp_data_and_says_why_not_its_solver(capsys, tmp_path, write_model):
+    # issue 22: the MPC's QP data, Kalman filter and step are written (tests/test_export.py replays them); the QP
+    # solver is not, and the command says so and why
     model = write_model(replace={'[control.lqr]\ndesign = "lqr"': '[control.lqr]\ndesign = "mpc"'})
     code = main(["export", str(model), "--design", "lqr", "--out", str(tmp_path / "c")])
-    err = capsys.readouterr().err
-    assert code == 2 and "not exported" in err and "PIQP generates no code" in err
-    assert not (tmp_path / "c").exists()
+    out = capsys.readouterr().out
+    assert code == 0 and "not exported: the QP solver is not exported: PIQP" in out and "generates no code" in out
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["QP.md", "driver.c", "lqr.c", "lqr.h",
+                                                                  "test_vectors.csv"]
 
 
 def test_plan_replays_are_judged_on_the_declared_arm(capsys):
