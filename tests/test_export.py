@@ -315,7 +315,7 @@ def test_c_mpc_qp_data_equal_pythons_on_random_readings(mpc_parts, tmp_path):
 
     spec, fe, modes, m = mpc_parts
     rng = np.random.default_rng(11)
-    n = 120
+    n = 400
     readings = np.cumsum(0.02 * rng.standard_normal((1, n)), axis=1)
     targets = np.repeat(rng.uniform(-1, 1, n // 40), 40)
     export_mpc_c(m, "mpc", tmp_path / "out", test_run=np.vstack([readings, targets]))
@@ -332,6 +332,9 @@ def test_c_mpc_qp_data_equal_pythons_on_random_readings(mpc_parts, tmp_path):
     expected = np.array(expected)
     assert c.shape == expected.shape
     assert_allclose(c, expected, rtol=1e-12, atol=1e-12 * np.abs(np.where(np.abs(expected) < 1e29, expected, 0)).max())
+    # and the torques and their kinds replay on these readings too
+    lines, proc = _c_mpc(tmp_path / "out", "mpc", "--dump")
+    assert proc.returncode == 0 and lines[-1].endswith("wrong_kind 0"), proc.stdout
 
 
 @needs_cc
@@ -346,3 +349,32 @@ def test_c_mpc_uses_no_library_beyond_fabs(mpc_parts, tmp_path):
     undefined = subprocess.run([nm, "-u", "ctl.o"], cwd=tmp_path, capture_output=True, text=True, check=True)
     symbols = {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
     assert symbols <= {"fabs"}, symbols
+
+
+@needs_cc
+def test_c_mpc_refuses_the_unconstrained_minimiser_where_only_the_tip_bound_breaks(arm, fe_modes, tmp_path):
+    # state feedback, random states: on some the unconstrained minimiser meets the torque and rate bounds but not
+    # the tip bound, so the QP (not the minimiser) must give the torque, in C as in Python (the kinds must agree)
+    from flexctrl.export import export_mpc_c, mpc_replay
+    from flexctrl.mpc import mpc_controller
+
+    fe, modes = fe_modes
+    m = mpc_controller(fe, 4, sample_time=1e-3, horizon=30, weights=arm.controls["lqr"].weights, torque_max=1.0,
+                       torque_rate_max=200.0, tip_deflection_max=2e-3, slack_weight=1e6, modes=modes,
+                       move_blocks=(1, 1, 2, 4))
+    rng = np.random.default_rng(3)
+    states = np.array([s * rng.standard_normal(m.plant.nstates) for s in np.geomspace(1e-5, 3e-2, 60)]).T
+    rows = np.vstack([states, np.zeros(states.shape[1])])
+    torque, kind = mpc_replay(m, states, 0.0)
+    data = m.affine_qp()
+    only_tip = 0
+    for s in np.flatnonzero(kind == 1):  # the u_prev of sample s is the torque of sample s - 1
+        e0, u_prev = states[:, s], (torque[s - 1] if s else 0.0)
+        Gz = data["G"] @ (data["z_free"] @ e0)
+        lo, hi = data["l_0"] + data["l_e"] @ e0 + data["l_u"] * u_prev, data["u_0"] + data["u_e"] @ e0 + data["u_u"] * u_prev
+        ok = (Gz >= lo) & (Gz <= hi)
+        only_tip += bool(ok[:2 * data["moves"]].all() and not ok.all())
+    assert only_tip >= 3, only_tip
+    export_mpc_c(m, "ctl", tmp_path, test_run=rows)
+    lines, proc = _c_mpc(tmp_path, "ctl", "--dump")
+    assert proc.returncode == 0 and lines[-1].endswith("wrong_kind 0"), proc.stdout

@@ -84,6 +84,10 @@ def test_linear_law_is_the_lqr_and_its_full_order_verdict(setup):
     ({"initial_torque": float("nan")}, r"initial_torque = nan: expected a torque within the hard bound"),
     ({"qp_solver": "cvxopt"}, r"qp_solver = 'cvxopt': expected 'piqp' or 'osqp'"),
     ({"settings": {"polishing": True}}, r"settings: 'polishing' is not a PIQP setting"),
+    ({"move_blocks": (10, 30)}, r"move_blocks = \[10, 30\]: they sum to 40 samples, expected at most horizon = 30"),
+    ({"move_blocks": (2, 0)}, r"move_blocks = 0: expected whole numbers of samples >= 1"),
+    ({"move_blocks": ()}, r"move_blocks = \(\): expected a list of whole numbers of samples >= 1"),
+    ({"tip_deflection_max": 0.01, "tip_stride": 0}, r"tip_stride = 0: expected a whole number >= 1 and <= 30"),
 ])
 def test_refused(setup, kw, match):
     with pytest.raises(RequestError, match=match):
@@ -295,3 +299,24 @@ def test_the_unconstrained_shortcut_gives_the_solvers_solution(setup):
         taken[s1] += 1
         assert_allclose(z1[:-1], z2[:-1], rtol=0, atol=1e-6)
     assert taken["unconstrained"] >= 3 and taken["solved"] >= 3, taken
+
+
+@pytest.mark.parametrize("blocks, match", [
+    ((20, 40), r"\[control.lqg\] move_blocks: they sum to 60 samples: expected at most horizon = 50"),
+    ((1, 0.5), r"\[control.lqg\] move_blocks = 0.5: expected whole numbers of samples >= 1 and <= horizon = 50"),
+    ("1,2", r"\[control.lqg\] move_blocks = '1,2': expected a list of whole numbers of samples >= 1"),
+])
+def test_a_spec_with_bad_move_blocks_is_refused(blocks, match):
+    with pytest.raises(fc.ModelFileError, match=match):
+        fc.ControlSpec(name="lqg", design="mpc", move_blocks=blocks)
+
+
+def test_move_blocks_from_the_command_line(capsys):
+    from flexctrl.cli import main
+
+    code = main(["control", str(fc.bundled_model()), "--design", "mpc", "--move-blocks", "1,x"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--move-blocks" in err and "expected whole numbers of samples >= 1" in err
+    code = main(["control", str(fc.bundled_model()), "--design", "mpc", "--horizon", "10", "--move-blocks", "4,8"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "move_blocks: they sum to 12 samples" in err, err
