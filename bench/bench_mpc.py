@@ -32,7 +32,15 @@ augmented with the last torque so the rate bound is a trajectory
 constraint, the same stage, terminal (DARE) cost and bounds — at a few
 samples of the sequence, paired with ``flexctrl`` at the same samples.
 
+With ``--blocks`` the horizon is move-blocked (10 single samples, then blocks growing by 1.3 up to 200, as
+in tests/test_mpc.py); the sparse forms (14 N states as unknowns) are then left out and the accuracy
+yardstick is the condensed QP by PIQP at 1e-10 without the shortcut.  ``--settle``: the settling table of
+issue 22's move (LQR unclipped / clipped / MPC by horizon and blocking), docs/export-notes.md.
+
 Run:  taskset -c 0 python bench/bench_mpc.py [--samples 3000] [--rounds 2] [--ocp-samples 5] [--tip 0.02]
+      taskset -c 0 python bench/bench_mpc.py --horizon 2000 --blocks --rate 200 --tip 0.045 --tip-weight 1e3 \
+            --slack-weight 1e6 --tip-stride 5 --ocp-samples 0
+      python bench/bench_mpc.py --settle
 """
 
 from __future__ import annotations
@@ -443,6 +451,40 @@ def report(wall, cpu, u0, u_ref, base="flexctrl"):
         print(f"{name:18s} {'%7.3f %7.3f %7.3f' % stats_ms(w):>27s} {'%7.3f %7.3f %7.3f' % stats_ms(c):>26s}"
               f" {ratio:9.2f} {np.percentile(w, 99) / np.percentile(base_w, 99):9.2f} {err:12.2e}"
               f" {int(np.sum(~np.isfinite(u0[name]))):6d} {np.mean(w - c > 5e-4):11.2%}")
+
+
+def settling_table(tip_weights=(100.0, 1e3, 1e4)):
+    """Issue 22's move (32 elements, 0.1 % damping, state measured, 200 N m/s, tip bound 45 mm, rho 1e6 1/m):
+    settling and residual of the LQR unclipped and clipped at 1 N m and of the MPC by horizon and blocking."""
+    from flexctrl.design import design_controller
+    from flexctrl.workflows import verify_move
+
+    arm = fc.load_arm(fc.bundled_model())
+    spec = arm.controls["lqr"]
+    fe = fc.verification_model(arm, spec)
+    modes = fc.modal_analysis(fe, method="dense")
+    judged = fc.assemble(spec.declared_arm(fe.arm))
+    jm = fc.modal_analysis(judged, method="dense")
+    print(f"{'weights tip_position':>20s} {'controller':34s} {'settle [s]':>10s} {'residual rms [m]':>16s} "
+          f"{'peak defl [m]':>13s} {'QP p99 [ms]':>11s} {'run [s]':>7s}")
+    for tw in tip_weights:
+        w = {**spec.weights, "tip_position": tw}
+        for label, tm in (("LQR unclipped", 1e6), ("LQR clipped 1 N m", 1.0)):
+            s_ = dataclasses.replace(spec, weights=w, torque_max=tm)
+            c, met = verify_move(judged, design_controller(fe, s_, modes).controller, s_, jm)
+            print(f"{tw:20g} {label:34s} {met.settling_time_s:10.3f} {met.residual_tip_rms_m:16.2e} "
+                  f"{met.peak_tip_deflection_m:13.4f}")
+        for N, blocks in ((50, None), (500, growing_blocks(500)), (1000, growing_blocks(1000)),
+                          (2000, growing_blocks(2000))):
+            start = time.perf_counter()
+            m = mpc_controller(fe, 6, sample_time=1e-3, horizon=N, weights=w, torque_max=1.0, torque_rate_max=200.0,
+                               tip_deflection_max=0.045, slack_weight=1e6, modes=modes, move_blocks=blocks,
+                               tip_stride=None if blocks is None else 5)
+            c, met = verify_move(judged, m, dataclasses.replace(spec, weights=w, design="mpc"), jm)
+            label = f"MPC N={N}" + (f", {len(m.blocks)} blocks" if blocks else "") + f", fb {m.fallback_samples}"
+            print(f"{tw:20g} {label:34s} {met.settling_time_s:10.3f} {met.residual_tip_rms_m:16.2e} "
+                  f"{met.peak_tip_deflection_m:13.4f} {m.solve_time_summary()['p99']:11.2f} "
+                  f"{time.perf_counter() - start:7.1f}")
 
 
 def main(argv=None):
