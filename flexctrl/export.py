@@ -47,7 +47,7 @@ from .closed_loop import ClosedLoopResult
 from .control_law import back_calculation, controller_matrices, saturated_step
 from .errors import RequestError
 
-__all__ = ["MPC_SOLVER_NOTE", "check_c_name", "export_c", "export_mpc_c", "mpc_replay", "replay"]
+__all__ = ["MPC_OSQP_NOTE", "MPC_SOLVER_NOTE", "check_c_name", "export_c", "export_mpc_c", "mpc_replay", "replay"]
 
 
 _C_KEYWORDS = frozenset(
@@ -365,6 +365,12 @@ MPC_SOLVER_NOTE = ("the QP solver is not exported: PIQP (the shipped qp_solver) 
                    "your solver as a callback (e.g. OSQP's generated code for P, G fixed and q, l, u updated); "
                    "without one it uses the unconstrained minimiser where it meets every bound and else the "
                    "clipped LQR, as the Python controller's fallback")
+#: The same when the QP solver is OSQP: its own generated code is exported, beside ours.
+MPC_OSQP_NOTE = ("the QP solver is OSQP's own generated code (osqp/, parameters 'vectors'), called by "
+                 "NAME_osqp_solve (NAME_osqp.c, driver_osqp.c runs the whole MPC); it does not adapt rho as the "
+                 "Python OSQP does (embedded mode 1 cannot refactor), so its torques agree with Python's to the "
+                 "solver's tolerance (5e-6 N m measured), to round-off with settings adaptive_rho = false; OSQP "
+                 "fails on 21-57 % of the samples with the soft tip bound (docs/export-notes.md)")
 _KINDS = {"unconstrained": 0, "qp": 1, "fallback": 2}
 _C_INF = 1e30  # "no bound" in the exported arrays (OSQP_INFTY's convention): C99 without INFINITY's libm
 
@@ -694,14 +700,16 @@ This is `flexctrl.mpc.MPCController.step`, the same sums; `driver.c` replays `te
 readings, `target`, `torque`, `kind` — 0 unconstrained, 1 QP solver, 2 fallback) with the recorded torque
 standing in for the solver.
 
-**The solver is not exported**: {MPC_SOLVER_NOTE.replace("NAME", name)}.
+**The solver**: {(MPC_OSQP_NOTE if m.qp_solver == "osqp" else MPC_SOLVER_NOTE).replace("NAME", name)}.
 """
 
 
 def export_mpc_c(m, name: str, out_dir: str | Path, *, test_run: ClosedLoopResult | np.ndarray | None = None,
                  label: str = "out_dir") -> list[Path]:
     """Write an MPC's QP data, state estimate and step as C99: ``NAME.h``, ``NAME.c``, ``QP.md``, ``driver.c``,
-    ``test_vectors.csv``.  The QP solver is not written (:data:`MPC_SOLVER_NOTE`): ``NAME_step`` takes one.
+    ``test_vectors.csv``.  ``NAME_step`` takes the QP solver as a callback: with ``qp_solver="osqp"`` OSQP's own
+    generated code is written too (``osqp/``, ``NAME_osqp.c``, ``driver_osqp.c``; :data:`MPC_OSQP_NOTE`); PIQP
+    generates none (:data:`MPC_SOLVER_NOTE`).
 
     Parameters
     ----------
@@ -743,8 +751,118 @@ def export_mpc_c(m, name: str, out_dir: str | Path, *, test_run: ClosedLoopResul
         ",".join(format(float(v), ".17g") for v in row) + f",{k}\n" for row, k in zip(table, kind))
     files = {f"{name}.h": _mpc_header(name, m, data, sensors), f"{name}.c": _mpc_source(name, m, data),
              "QP.md": _mpc_readme(name, m, data, sensors), "driver.c": _mpc_driver(name), "test_vectors.csv": csv}
+    osqp = m.qp_solver == "osqp"
+    if osqp:
+        files |= {f"{name}_osqp.c": _osqp_glue(name, m), "driver_osqp.c": _osqp_driver(name)}
     with StagedOutput(out_dir, label=label) as stage:
         for fname, text in files.items():
             (stage / fname).write_text(text)
+        if osqp:
+            m.osqp_codegen(stage / "osqp", prefix=f"{name}_osqp_")
         stage.publish()
-    return [Path(out_dir) / f for f in files]
+    return [Path(out_dir) / f for f in files] + ([Path(out_dir) / "osqp"] if osqp else [])
+
+
+def _osqp_glue(name: str, m) -> str:
+    N = name.upper()
+    starts = np.concatenate([[0], np.cumsum(m.blocks)[:-1]])
+    return f"""/* {name}_osqp.c: {name}_solver for OSQP's generated code (osqp/), warm-started as the Python MPC is:
+ * the last solution shifted by one sample (each move read one sample later), the slack as it was.
+ * Build: cc -std=c99 -O2 -Iosqp -Iosqp/inc/public -Iosqp/inc/private {name}.c {name}_osqp.c \
+ *        osqp/{name}_osqp_workspace.c \
+ *        osqp/src/[a-z]*.c driver_osqp.c -lm -o driver_osqp */
+#include "{name}.h"
+#include "osqp.h"
+#include "{name}_osqp_workspace.h"
+
+static const int {name}_START[{len(starts)}] = {{{", ".join(str(int(v)) for v in starts)}}};
+static const int {name}_LEN[{len(starts)}] = {{{", ".join(str(int(v)) for v in m.blocks)}}};
+
+/* ctx: a {name}_osqp_memory; returns 0 when OSQP solved (or solved inaccurately), as the Python MPC accepts */
+int {name}_osqp_solve(void *ctx, const double q[{N}_NZ], const double l[{N}_NC], const double u[{N}_NC],
+                      double z[{N}_NZ])
+{{
+    double *last = (double *)ctx;  /* [{N}_NZ] the last solution, then a flag: 1 when there is one */
+    double q_half[{N}_NZ];
+    int j, st;
+    /* OSQP's workspace holds P/2 (the Python solver's setup: the same minimiser, the cost halved), so q/2 */
+    for (j = 0; j < {N}_NZ; ++j) q_half[j] = 0.5 * q[j];
+    osqp_update_data_vec(&{name}_osqp_solver, q_half, l, u);
+    if (last[{N}_NZ] == 1.0) {{
+        double w[{N}_NZ];
+        for (j = 0; j < {N}_NMOVES; ++j) {{
+            /* move j's first sample, one sample on: still in block j unless j's block is one sample long */
+            int k = {name}_START[j] + 1, b = j;
+            while (b + 1 < {N}_NMOVES && k >= {name}_START[b + 1]) ++b;
+            if (k >= {name}_START[{N}_NMOVES - 1] + {name}_LEN[{N}_NMOVES - 1]) b = {N}_NMOVES - 1;
+            w[j] = last[b];
+        }}
+        for (j = {N}_NMOVES; j < {N}_NZ; ++j) w[j] = last[j];
+        osqp_warm_start(&{name}_osqp_solver, w, OSQP_NULL);
+    }}
+    osqp_solve(&{name}_osqp_solver);
+    st = (int){name}_osqp_solver.info->status_val;
+    if (st != OSQP_SOLVED && st != OSQP_SOLVED_INACCURATE) return 1;
+    for (j = 0; j < {N}_NZ; ++j) last[j] = z[j] = {name}_osqp_solver.solution->x[j];
+    last[{N}_NZ] = 1.0;
+    return 0;
+}}
+"""
+
+
+def _osqp_driver(name: str) -> str:
+    N = name.upper()
+    return f"""/* driver_osqp.c: the whole MPC in C, OSQP's generated solver included, on the readings of test_vectors.csv;
+ * prints the largest torque difference to the Python MPC's (the solvers agree to their tolerance, 1e-6). */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include "{name}.h"
+
+int {name}_osqp_solve(void *ctx, const double q[{N}_NZ], const double l[{N}_NC], const double u[{N}_NC],
+                      double z[{N}_NZ]);
+static char line[1 << 16];
+
+int main(int argc, char **argv)
+{{
+    const char *path = argc > 1 ? argv[1] : "test_vectors.csv";
+    double y[{N}_NY], target, rec[2], torque, err, max_err = 0.0, last[{N}_NZ + 1] = {{0.0}};
+    long n = 0, kinds[3] = {{0, 0, 0}};
+    int k, kind;
+    {name}_state s;
+    FILE *f = fopen(path, "r");
+    if (!f || !fgets(line, sizeof line, f)) return 2;
+    {name}_init(&s);
+    while (fgets(line, sizeof line, f)) {{
+        char *p = line, *end;
+        double *cols[{N}_NY + 3];
+        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
+        cols[{N}_NY] = &target;
+        cols[{N}_NY + 1] = &rec[0];
+        cols[{N}_NY + 2] = &rec[1];
+        for (k = 0; k < {N}_NY + 3; ++k) {{
+            *cols[k] = strtod(p, &end);
+            p = (*end == ',') ? end + 1 : end;
+        }}
+        {{  /* the Python MPC warm-starts from the unconstrained minimiser too, where it took it */
+            double e0[{N}_NX], q[{N}_NZ], l[{N}_NC], u[{N}_NC], z[{N}_NZ];
+            {name}_error(&s, y, target, e0);
+            {name}_qp(e0, s.u_prev, q, l, u);
+            if ({name}_unconstrained(e0, l, u, z)) {{
+                for (k = 0; k < {N}_NZ; ++k) last[k] = z[k];
+                last[{N}_NZ] = 1.0;
+            }}
+        }}
+        torque = {name}_step(&s, y, target, {name}_osqp_solve, last, &kind);
+        ++kinds[kind];
+        err = fabs(torque - rec[0]);
+        if (err > max_err) max_err = err;
+        if (argc > 2) printf("%.17g %d\\n", torque, kind);
+        ++n;
+    }}
+    fclose(f);
+    printf("samples %ld max_abs_error %.3g unconstrained %ld qp %ld fallback %ld\\n", n, max_err, kinds[0],
+           kinds[1], kinds[2]);
+    return 0;
+}}
+"""

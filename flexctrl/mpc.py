@@ -310,6 +310,14 @@ class MPCController:
                 "l_0": lo, "l_e": l_e, "l_u": l_u, "u_0": hi, "u_e": u_e, "u_u": u_u,
                 "z_free": np.vstack([-self._K_free, np.zeros((ns, n))]), "K": self.K.copy(), "moves": M}
 
+    def osqp_codegen(self, folder, prefix: str) -> None:
+        """OSQP's own C code generation for this QP (``parameters="vectors"``: ``P`` and ``G`` fixed, ``q``, ``l``,
+        ``u`` updated per sample), from the state :meth:`reset` leaves; OSQP only (PIQP generates no code)."""
+        if self.qp_solver != "osqp":
+            raise RequestError(f"qp_solver = {self.qp_solver!r}: no code generation (only 'osqp' has one)")
+        self.reset()
+        self._solver.codegen(str(folder), parameters="vectors", prefix=prefix, force_rewrite=True)
+
     @property
     def free_gain(self) -> np.ndarray:
         """``K_free`` (1, n): the first move of the unconstrained QP is ``−K_free e0``."""

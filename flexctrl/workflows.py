@@ -672,17 +672,18 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     -------
     ExportRun
     """
-    from .export import MPC_SOLVER_NOTE, check_c_name, export_c, export_mpc_c  # the C writer only when exporting
+    from .export import MPC_OSQP_NOTE, MPC_SOLVER_NOTE, check_c_name, export_c, export_mpc_c  # only when exporting
 
     if spec.design == "mpc":
-        # the QP's data, the Kalman filter and the step are exported; the QP solver is not (MPC_SOLVER_NOTE)
+        # the QP's data, the Kalman filter and the step are exported; the QP solver only where it generates code
         check_c_name(spec.name, what=f"[control.{spec.name}]")
         fe = verification_model(arm, spec)
         modes = modal_analysis(fe, method="dense")
         design = mpc_design(fe, spec, modes)
         closed, _ = verify_move(fe, design.controller, spec, modes)
         files = export_mpc_c(design.controller, spec.name, out, test_run=closed, label=label)
-        return ExportRun(design, closed, files, note=MPC_SOLVER_NOTE.replace("NAME", spec.name))
+        note = MPC_OSQP_NOTE if spec.qp_solver == "osqp" else MPC_SOLVER_NOTE
+        return ExportRun(design, closed, files, note=note.replace("NAME", spec.name))
     check_c_name(spec.name, what=f"[control.{spec.name}]")
     fe = verification_model(arm, spec)
     modes = modal_analysis(fe, method="dense")

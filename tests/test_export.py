@@ -378,3 +378,36 @@ def test_c_mpc_refuses_the_unconstrained_minimiser_where_only_the_tip_bound_brea
     export_mpc_c(m, "ctl", tmp_path, test_run=rows)
     lines, proc = _c_mpc(tmp_path, "ctl", "--dump")
     assert proc.returncode == 0 and lines[-1].endswith("wrong_kind 0"), proc.stdout
+
+
+@needs_cc
+def test_c_mpc_with_osqps_generated_solver_replays_the_python_osqp_mpc(arm, fe_modes, tmp_path):
+    # the bonus of issue 22: qp_solver = "osqp" without the tip bound, OSQP's own code generation behind
+    # mpc_osqp_solve, the whole MPC in C on the readings of a closed-loop run against the Python MPC's torques.
+    # With adaptive_rho off both run the same ADMM iterations (embedded OSQP cannot adapt rho): 1e-12 relative
+    from flexctrl.export import export_mpc_c, mpc_replay
+    from flexctrl.mpc import mpc_controller
+
+    fe, modes = fe_modes
+    m = mpc_controller(fe, 4, sample_time=1e-3, horizon=40, weights=arm.controls["lqr"].weights, torque_max=1.0,
+                       torque_rate_max=200.0, modes=modes, move_blocks=(1, 1, 2, 4, 8), qp_solver="osqp",
+                       settings={"adaptive_rho": False})
+    A, B = np.asarray(m.plant.A), np.asarray(m.plant.B)[:, 0]
+    x, states = np.zeros(m.plant.nstates), []
+    m.reset()
+    for _ in range(1200):  # the state-feedback MPC on its own plant: a 0.5 rad move
+        states.append(x.copy())
+        x = A @ x + B * m.step(x, 0.5)
+    states = np.array(states).T
+    torque, kind = mpc_replay(m, states, 0.5)
+    assert np.sum(kind == 1) >= 50 and np.sum(kind == 0) >= 50, np.bincount(kind)
+    files = export_mpc_c(m, "mpc", tmp_path, test_run=np.vstack([states, np.full(1200, 0.5)]))
+    assert {"mpc_osqp.c", "driver_osqp.c", "osqp"} <= {f.name for f in files}
+    sources = ["mpc.c", "mpc_osqp.c", "osqp/mpc_osqp_workspace.c",
+               *sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "osqp" / "src").glob("[a-z]*.c")), "driver_osqp.c"]
+    subprocess.run([CC, "-std=c99", "-O2", "-Iosqp", "-Iosqp/inc/public", "-Iosqp/inc/private", *sources, "-lm",
+                    "-o", "driver_osqp"], cwd=tmp_path, check=True, capture_output=True, text=True)
+    run = subprocess.run(["./driver_osqp", "test_vectors.csv", "--dump"], cwd=tmp_path, capture_output=True, text=True)
+    c = np.array([[float(v) for v in line.split()] for line in run.stdout.splitlines()[:-1]])
+    assert_allclose(c[:, 0], torque, rtol=1e-12, atol=1e-12)
+    assert_allclose(c[:, 1], kind, rtol=0, atol=0)
