@@ -29,6 +29,12 @@ writes the same arithmetic, the same sums in the same order, as C with
 every matrix printed round-trip exactly (``%.17g``), so the C torque equals
 the Python one to round-off (1e-12 relative is tested), plus a file of test
 vectors from a closed-loop run and a driver that replays them.
+
+An MPC (:class:`flexctrl.mpc.MPCController`) is not one linear system: :func:`export_mpc_c` writes its
+condensed QP as fixed arrays, affine in the estimated state and the last torque, its Kalman filter, the
+unconstrained minimiser with its feasibility test, the clipped-LQR fallback and the step, which takes the QP
+solver as a callback; with ``qp_solver="osqp"`` also OSQP's own generated solver.  PIQP, the default
+solver, generates no code (:data:`MPC_SOLVER_NOTE`).
 """
 
 from __future__ import annotations
