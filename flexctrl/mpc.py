@@ -93,8 +93,9 @@ class MPCController:
         self._Phi, self._Gam = Phi, Gam
         W = np.concatenate([np.broadcast_to(Q, (N - 1, n, n)), reg.S[None]])  # stage weights, terminal S
         # Σ_k R u_k²: a move held over a block of m samples is paid m times
-        H = R[0, 0] * np.diag(np.asarray(self.blocks, dtype=float)) + np.einsum("kia,kij,kjb->ab", Gam, W, Gam)
-        self._F = np.einsum("kia,kij,kjb->ab", Gam, W, Phi)  # (M, n): linear term = F e0
+        H = R[0, 0] * np.diag(np.asarray(self.blocks, dtype=float)) \
+            + np.einsum("kia,kij,kjb->ab", Gam, W, Gam, optimize=True)
+        self._F = np.einsum("kia,kij,kjb->ab", Gam, W, Phi, optimize=True)  # (M, n): linear term = F e0
         self._H = (H + H.T) / 2
         # the unconstrained minimiser z = −H⁻¹ F e0; its first move is the law where no bound is active
         self._K_free = la.cho_solve(la.cho_factor(self._H), self._F)
@@ -193,7 +194,7 @@ class MPCController:
         return np.concatenate(lo), np.concatenate(hi)
 
     def qp(self, e0: np.ndarray, u_prev: float) -> dict:
-        """The QP at one state: ``min ½ zᵀ P z + qᵀ z, l ≤ G z ≤ u`` with ``z = [v_0 … v_{M−1}, s…]`` (dense arrays).
+        """The QP at one state: ``min ½ zᵀ P z + qᵀ z, l ≤ G z ≤ u``, ``z = [v_0 … v_{M−1}, s…]`` (dense arrays).
 
         ``v_j`` is the torque held over block ``j`` (``blocks``; one sample each without blocking), ``s`` the
         slacks of the deflection bound at ``tip_points``.
@@ -208,7 +209,8 @@ class MPCController:
         if not self._n_s:
             d = np.asarray(self.plant.C)[self.plant.output_labels.index("tip_deflection")]
             k = np.arange(1, self.horizon + 1)
-            return k, np.einsum("j,kjb->kb", d, self._Gam) @ z[:len(self.blocks)] + np.einsum("j,kjl->kl", d, self._Phi) @ e0
+            return k, (np.einsum("j,kjb->kb", d, self._Gam) @ z[:len(self.blocks)]
+                       + np.einsum("j,kjl->kl", d, self._Phi) @ e0)
         return self.tip_points.copy(), self._Td @ z[:len(self.blocks)] + self._Pd @ e0
 
     def shifted(self, z: np.ndarray) -> np.ndarray:
@@ -306,7 +308,8 @@ class MPCController:
             u_e[2 * M:2 * M + nt] = -self._Pd
             l_e[2 * M + nt:2 * M + 2 * nt] = -self._Pd
         return {"P": 2 * la.block_diag(self._H, np.zeros((ns, ns))), "G": self._G_dense.copy(),
-                "q_e": np.vstack([2 * self._F, np.zeros((ns, n))]), "q_0": 2 * np.concatenate([np.zeros(M), self._q_slack]),
+                "q_e": np.vstack([2 * self._F, np.zeros((ns, n))]),
+                "q_0": 2 * np.concatenate([np.zeros(M), self._q_slack]),
                 "l_0": lo, "l_e": l_e, "l_u": l_u, "u_0": hi, "u_e": u_e, "u_u": u_u,
                 "z_free": np.vstack([-self._K_free, np.zeros((ns, n))]), "K": self.K.copy(), "moves": M}
 
@@ -351,7 +354,7 @@ class MPCController:
 
 
 def _prediction(A: np.ndarray, B: np.ndarray, blocks: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """``e_k = Φ_k e_0 + Γ_k v`` for ``k = 1 … N`` with the torque ``v_j`` held over block ``j``: Φ (N, n, n), Γ (N, n, M)."""
+    """``e_k = Φ_k e_0 + Γ_k v`` (k = 1 … N), the torque ``v_j`` held over block ``j``: Φ (N, n, n), Γ (N, n, M)."""
     n, N, M = A.shape[0], int(sum(blocks)), len(blocks)
     block_of = np.repeat(np.arange(M), blocks)  # the block that holds u_k
     Phi = np.empty((N, n, n))
@@ -436,7 +439,8 @@ def mpc_controller(fe: FEModel, n_modes: int, *, sample_time: float, horizon: in
         None: one move per sample.
     tip_stride : int, optional
         The deflection bound is imposed every ``tip_stride`` samples of the horizon (and at its end), with one
-        slack for them all (the largest violation).  Default ``ceil(horizon / 400)``: every sample up to a 400-sample horizon.
+        slack for them all (the largest violation).  Default ``ceil(horizon / 400)``: every sample up to a
+        400-sample horizon.
     shortcut : bool
         Try the unconstrained minimiser first (:meth:`MPCController.solve`); exact, it only skips the solver.
 
