@@ -538,7 +538,7 @@ def main(argv=None):
           f"QP solved on {solved:.1%} of the samples (the rest: the unconstrained minimiser meets every bound)")
     wall, cpu, u0 = paired_run(variants, seq, args.rounds)
     print(f"timing     {args.rounds} round(s) x {len(seq)} samples, paired per sample; ratio = median of "
-          f"t/t_flexctrl; u0* from sparse PIQP at 1e-11; descheduled = share of samples with wall - cpu > 0.5 ms")
+          f"t/t_flexctrl; u0* from {'sparse PIQP at 1e-11' if sparse_ok else 'condensed PIQP at 1e-10'}; descheduled = share of samples with wall - cpu > 0.5 ms")
     report(wall, cpu, u0, u_ref)
     if args.ocp_samples and not args.blocks:
         picks = np.linspace(0, len(seq) - 1, args.ocp_samples).astype(int)
