@@ -505,8 +505,12 @@ def main(argv=None):
     ap.add_argument("--proxsuite-sparse", action="store_true", help="add ProxSuite sparse (slow: use --samples 300)")
     ap.add_argument("--only", default=None, help="comma-separated variant names")
     ap.add_argument("--osqp", type=json.loads, default={}, help='OSQP settings of "flexctrl-osqp", JSON')
+    ap.add_argument("--settle", action="store_true", help="only the settling table of issue 22's move")
     args = ap.parse_args(argv)
     print(machine_info())
+    if args.settle:
+        settling_table()
+        return
     fe, modes, m, m_osqp, Q, R, kw = build(args)
     seq, torques, x_end = record_sequence(fe, modes, m, args.samples)
     print(f"problem    rigid + 6 modes, N = {args.horizon}, 1 kHz, |u| <= 1 N m, |du/dt| <= {args.rate} N m/s, "
