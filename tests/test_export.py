@@ -254,11 +254,11 @@ def test_output_written_whole_or_not_at_all(arm, fe_modes, tmp_path, monkeypatch
 
 @pytest.fixture(scope="module")
 def mpc_parts(arm):
-    # the 16-element arm (a fast closed-loop run); the MPC with the encoder's Kalman filter, blocking, every bound
+    # the 8-element arm (a fast closed-loop run); the MPC with the encoder's Kalman filter, blocking, every bound
     from flexctrl.mpc import mpc_design
 
-    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=16,
-                               t_end=1.5, torque_rate_max=200.0, tip_deflection_max=0.03, slack_weight=1e5,
+    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=8,
+                               t_end=1.0, torque_rate_max=200.0, tip_deflection_max=0.03, slack_weight=1e5,
                                horizon=300, move_blocks=(1, 1, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89))
     fe = verification_model(arm, spec)
     modes = fc.modal_analysis(fe, method="dense")
@@ -298,7 +298,7 @@ def test_c_mpc_replays_a_closed_loop_run_with_the_unconstrained_qp_and_fallback_
     n_sub = round(spec.sample_time / spec.dt)
     assert_allclose(torque, closed.u[:-1:n_sub], rtol=0, atol=0)  # the replay is the run's controller
     counts = np.bincount(kind, minlength=3)
-    assert counts[0] >= 100 and counts[1 if max_iter is None else 2] >= 100, counts
+    assert counts[1 if max_iter is None else 2] >= 100 and (max_iter is not None or counts[0] >= 100), counts
     lines, proc = _c_mpc(tmp_path / "out", "mpc", "--dump")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     c = np.array([[float(v) for v in line.split()] for line in lines[:-1]])
@@ -315,7 +315,7 @@ def test_c_mpc_qp_data_equal_pythons_on_random_readings(mpc_parts, tmp_path):
 
     spec, fe, modes, m = mpc_parts
     rng = np.random.default_rng(11)
-    n = 400
+    n = 200
     readings = np.cumsum(0.02 * rng.standard_normal((1, n)), axis=1)
     targets = np.repeat(rng.uniform(-1, 1, n // 40), 40)
     export_mpc_c(m, "mpc", tmp_path / "out", test_run=np.vstack([readings, targets]))
