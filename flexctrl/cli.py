@@ -991,6 +991,15 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
                    help="back-calculation tracking rate [1/s] on the integral action")
 
 
+def _add_mpc_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--horizon", type=_positive_int, help="MPC: prediction horizon [samples] (default 50)")
+    p.add_argument("--torque-rate-max", type=_positive_float, help="MPC: hard torque-rate bound [N m/s]")
+    p.add_argument("--tip-deflection-max", type=_positive_float, help="MPC: soft tip-deflection bound [m]")
+    p.add_argument("--move-blocks", type=_block_list, metavar="M1,M2,...",
+                   help="MPC: move blocking, the torque held over blocks of these many samples (a last block fills "
+                        "the horizon)")
+
+
 def _add_plan_options(p: argparse.ArgumentParser) -> None:
     """The planning options of ``plan`` (also ``sweep --design plan``'s)."""
     group = p.add_mutually_exclusive_group()
@@ -1053,12 +1062,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(p)
     p.add_argument("--design", required=True, choices=["lqr", "lqg", "mpc"])
     _add_control_options(p)
-    p.add_argument("--horizon", type=_positive_int, help="MPC: prediction horizon [samples] (default 50)")
-    p.add_argument("--torque-rate-max", type=_positive_float, help="MPC: hard torque-rate bound [N m/s]")
-    p.add_argument("--tip-deflection-max", type=_positive_float, help="MPC: soft tip-deflection bound [m]")
-    p.add_argument("--move-blocks", type=_block_list, metavar="M1,M2,...",
-                   help="MPC: move blocking, the torque held over blocks of these many samples (a last block fills "
-                        "the horizon)")
+    _add_mpc_options(p)
     p.add_argument("--study", action="store_true",
                    help="truncation study: zeta* and residual vibration over mesh x n_modes (table, heat map)")
     p.add_argument("--certify", action="store_true",
