@@ -613,6 +613,23 @@ def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResul
                  else f"--angle {args.angle:g} with --torque-max {args.torque_max:g} (at least the rigid bang-bang)")
 
 
+def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
+    """``plan --model nonlinear``: planned on the nonlinear arm, every move replayed on the referee."""
+    if args.min_time:
+        raise RequestError("--min-time: not offered with --model nonlinear (a fixed-time plan: give --time S)")
+    if args.verify_damping is not None:
+        raise RequestError("--verify-damping: not offered with --model nonlinear (the referee takes Rayleigh "
+                           "damping from the model file, not modal damping)")
+    _check_n_modes(fe, args.n_modes)
+    _check_plan_request(fe, args, modes)
+    from .nl_planner import DEFAULT_MODES
+    from .workflows import plan_nonlinear_and_replay  # CasADi: after the checks
+
+    return plan_nonlinear_and_replay(fe, args.angle, final_time=args.time, torque_max=args.torque_max,
+                                     torque_rate_max=args.torque_rate_max, intervals=args.intervals,
+                                     n_modes=args.n_modes if args.n_modes is not None else DEFAULT_MODES), None
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     if args.time is None and not args.min_time:
         raise RequestError("plan: expected --time S or --min-time")
@@ -622,13 +639,16 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     fe = assemble(arm)
     modes = modal_analysis(fe, method="dense")
-    options = plan_options(fe, args, args.torque_max)
-    _check_plan_request(fe, args, modes)
-    from .workflows import plan_and_replay  # CasADi, python-control: after the checks
+    if args.plan_model == "nonlinear":
+        run, judged = _plan_nonlinear_run(fe, args, modes)
+    else:
+        options = plan_options(fe, args, args.torque_max)
+        _check_plan_request(fe, args, modes)
+        from .workflows import plan_and_replay  # CasADi, python-control: after the checks
 
-    declared = declared_damping(fe.arm, args.verify_damping)  # the arm the replays are judged on
-    judged = None if declared is fe.arm else assemble(declared)
-    run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
+        declared = declared_damping(fe.arm, args.verify_damping)  # the arm the replays are judged on
+        judged = None if declared is fe.arm else assemble(declared)
+        run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
     plan, replay, runs = run.plan, run.replay, run.runs
     files = []
     if args.out and plan.status == "optimal":
@@ -1085,6 +1105,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_plan_options(p)
     _add_shared(p, "elements", "json", "nonlinear",
                 nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
+    p.add_argument("--model", dest="plan_model", choices=["linear", "nonlinear"], default="linear",
+                   help="the model the plan is optimised on: the linear modal plant (default) or the geometrically "
+                        "exact arm (rigid + --n-modes assumed modes, default 4; fixed --time; every move then "
+                        "replayed on the nonlinear referee)")
     _add_out(p, "plan", "plan.csv and plan_comparison.png")
 
     p = _command(sub, "sweep", cmd_sweep,

@@ -273,6 +273,7 @@ def plan_move(
     hold: str = "linear",
     smoothing: float = 0.08,
     solver: str = "auto",
+    model: str = "linear",
 ) -> Plan:
     """Plan a rest-to-rest move of the hub to ``angle``.
 
@@ -318,6 +319,11 @@ def plan_move(
         ``auto``: the QP for a fixed-time minimum-energy plan with torque
         bounds only, IPOPT otherwise (and if the QP fails); ``qp`` insists on
         the QP (``ValueError`` for other problems); ``ipopt`` always IPOPT.
+    model : {"linear", "nonlinear"}
+        ``linear``: the modal plant above.  ``nonlinear``: the geometrically exact arm
+        (:func:`flexctrl.nl_planner.plan_nonlinear`: fixed time, minimum energy, torque and torque-rate
+        bounds; ``n_modes`` are its assumed modes; ``variants``, output bounds, ``hold="zero"`` and a
+        free time are refused).
 
     Returns
     -------
@@ -329,6 +335,11 @@ def plan_move(
     RequestError
         A bad argument (named), bounds, times or objective.
     """
+    if model != "linear":
+        return _nonlinear_plan(fe, angle, model, final_time=final_time, objective=objective, torque_max=torque_max,
+                               torque_rate_max=torque_rate_max, bounds=(tip_deflection_max, root_moment_max),
+                               n_modes=n_modes, intervals=intervals, variants=variants, max_iter=max_iter, hold=hold,
+                               smoothing=smoothing)
     req = _checked_request(fe, angle, final_time, objective, torque_max, torque_rate_max, tip_deflection_max,
                            root_moment_max, n_modes, intervals, variants, max_iter, hold, smoothing, solver)
     nominal = _Variant(fe, req.n_modes, modes)
@@ -342,6 +353,24 @@ def plan_move(
             return plan if plan is not None else _energy_qp_failed(final_time, req.intervals, hold)
     nlp = _build_nlp(req, all_variants, rigid_T)
     return _solve_nlp(nlp, req, nominal)
+
+
+def _nonlinear_plan(fe: FEModel, angle, model, *, final_time, objective, torque_max, torque_rate_max, bounds,
+                    n_modes, intervals, variants, max_iter, hold, smoothing) -> Plan:
+    """``plan_move(..., model="nonlinear")``: what the nonlinear planner does not offer is refused by name."""
+    if model != "nonlinear":
+        raise RequestError(f"model = {model!r:.60}: expected 'linear' or 'nonlinear'")
+    refused = [(final_time is None, "final_time = None (minimum time)"),
+               (objective != "energy", f"objective = {objective!r:.60}"), (any(b is not None for b in bounds),
+               "tip_deflection_max / root_moment_max"), (len(variants) > 0, "variants"), (hold != "linear", f"hold = {hold!r}")]
+    for bad, what in refused:
+        if bad:
+            raise RequestError(f"{what}: not offered with model = 'nonlinear' (a fixed-time minimum-energy plan "
+                               f"with torque and torque-rate bounds)")
+    from .nl_planner import plan_nonlinear  # below planner in the pipeline's reading order: it warm-starts from it
+
+    return plan_nonlinear(fe, angle, final_time=final_time, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                          n_modes=n_modes, intervals=intervals, smoothing=smoothing, max_iter=max_iter)
 
 
 def rate_limited_move_time(angle: float, inertia: float, torque_max: float, torque_rate_max: float) -> float:

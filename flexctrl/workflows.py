@@ -51,6 +51,7 @@ __all__ = [
     "default_spec",
     "payload_error",
     "plan_and_replay",
+    "plan_nonlinear_and_replay",
     "replay_moves",
     "replay_runs",
     "verification_model",
@@ -628,6 +629,54 @@ def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResu
     replay = replay_moves(fe, plan, angle, runs=runs, perturbed=payload_error(fe), n_modes=n_modes, modes=modes,
                           dt=dt, nonlinear=nonlinear)
     return PlanRun(plan, replay, runs)
+
+
+def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float, t_end: float | None = None,
+                              dt: float = NONLINEAR_REPLAY_DT, **options) -> PlanRun:
+    """Plan a move on the nonlinear arm (``plan_move(..., model="nonlinear")``), then replay it on the referee.
+
+    Every move is replayed on the geometrically nonlinear arm on ``fe``'s full mesh: the nonlinear plan, the
+    linear plan of the same move (its warm start), and the rigid bang-bang of the same time with its ZV and
+    ZVD shaped versions (:func:`replay_runs`; those end later, by half and one first-mode period).
+
+    Parameters
+    ----------
+    fe : FEModel
+        The arm and the referee's mesh.
+    angle : float
+        Target hub angle [rad].
+    final_time : float
+        Move time [s].
+    t_end : float, optional
+        Replay length [s] (default: the longest move + 2 s).
+    dt : float
+        The referee's step [s].
+    **options
+        The other keyword arguments of :func:`flexctrl.plan_move` (``torque_max``, ``n_modes``, ...).
+
+    Returns
+    -------
+    PlanRun
+        ``replay``: ``{"plan", "linear_plan", "bangbang", "zv", "zvd"}`` of :class:`ReplayMetrics`, each with
+        its ``linearity`` verdict (``None`` when the plan is not ``"optimal"``); ``runs`` the histories;
+        ``plan.reduction_error`` the planning model against the referee on the planned torque
+        (:func:`flexctrl.nl_planner.reduction_error`).
+    """
+    plan = plan_move(fe, angle, final_time=final_time, model="nonlinear", **options)
+    if plan.status != "optimal":
+        return PlanRun(plan, None, None)
+    modes = modal_analysis(fe, method="dense")
+    runs = dict(replay_runs(fe, plan, angle, t_end=t_end, dt=dt, modes=modes, nonlinear=True))
+    t_end = float(runs["plan"][0].t[-1])
+    runs["linear_plan"] = (_replay(fe, plan.linear_plan.profile(), t_end, dt, modes, True), plan.linear_plan.final_time_s)
+    goal = fe.arm.length * angle
+    replay = {name: ReplayMetrics(**residual_after(r.t, r.y, goal, end), move_time_s=end, linearity=_linearity(r))
+              for name, (r, end) in runs.items()}
+    order = ("plan", "linear_plan", "bangbang", "zv", "zvd")
+    from .nl_planner import reduction_error  # the planner's own module, loaded by plan_move above
+
+    plan = dataclasses.replace(plan, reduction_error=reduction_error(plan, runs["plan"][0]))
+    return PlanRun(plan, {name: replay[name] for name in order}, {name: runs[name] for name in order})
 
 
 @dataclass(frozen=True, eq=False)

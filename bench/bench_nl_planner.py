@@ -1,0 +1,93 @@
+"""Benchmark: a fast slew planned on the nonlinear arm, against the linear plan, verified on the referee.
+
+The problem (issue 20)
+    The paper's arm (bundled model, no hub inertia), the referee on 32
+    elements, 3 rad rest-to-rest in 1.2 s with |tau| <= 20 N m, minimum
+    energy (the linear planner's objective, smoothing 0.08).
+
+Rows (same run, BLAS pinned to one thread, paired medians)
+    linear plan      ``plan_move(fe, ...)`` on rigid + 8 modes of the 32-element
+                     linear model: what flexctrl offered before (the QP).
+    nonlinear plan   ``plan_move(fe, ..., model="nonlinear")`` cold: the
+                     planning model (8-element mesh, rigid + 4 assumed modes,
+                     exact kinematics) built, the linear warm start, IPOPT on
+                     Hermite–Simpson collocation with N intervals.
+    Then every move replayed on the 32-element referee at dt = 1e-4
+    (``plan_nonlinear_and_replay``): nonlinear plan, linear plan, bang-bang,
+    ZV, ZVD; their residual tip vibration over the 2 s after each move; the
+    planning model's error against the referee on the planned torque; and
+    the planning model's own residual under an exact replay (the
+    transcription's share of the residual).
+
+Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _benchutil import machine_info, paired  # noqa: E402
+
+import flexctrl as fc  # noqa: E402
+from flexctrl.metrics import residual_after  # noqa: E402
+from flexctrl.nl_planner import replay_planning_model  # noqa: E402
+from flexctrl.planner import plan_move  # noqa: E402
+from flexctrl.workflows import plan_nonlinear_and_replay  # noqa: E402
+
+ANGLE, TIME, TORQUE = 3.0, 1.2, 20.0
+
+
+def planning_residual(plan) -> float:
+    """RMS tip residual over 1 s after the move of the planning model itself under an exact replay."""
+    pm = plan.model
+    tail = TIME + np.linspace(0.0, 1.0, 101)[1:]
+    free = fc.Plan(t=np.concatenate([plan.t, tail]), torque=np.concatenate([plan.torque, np.zeros(tail.size)]),
+                   states=plan.states, outputs={}, status="optimal", solver_status="", iterations=0,
+                   solve_time_s=0.0, final_time_s=TIME, objective=0.0, hold="linear")
+    out = pm.outputs(replay_planning_model(pm, free, rtol=1e-9))
+    return residual_after(free.t, out, pm.nl.length * ANGLE, TIME)["residual_tip_rms_m"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=2, help="paired rounds of the plan timings (default 2)")
+    ap.add_argument("--intervals", type=int, nargs="+", default=[120], help="collocation intervals (default 120)")
+    args = ap.parse_args()
+    print(machine_info())
+    fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
+    for N in args.intervals:
+        print(f"\n== 3 rad in 1.2 s, |tau| <= 20 N m, N = {N} intervals ==")
+        timed = paired({"linear plan": lambda: plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=8,
+                                                         intervals=N),
+                        "nonlinear plan (cold)": lambda: plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE,
+                                                                   n_modes=4, intervals=N, model="nonlinear")},
+                       rounds=args.rounds, budget_s=60.0)
+        plan = timed["nonlinear plan (cold)"]["result"]
+        for name, row in timed.items():
+            print(f"  {name:<24} median {row['median']:.3g} s over {row['pairs']} rounds "
+                  f"(x{row['ratio']:.3g} the linear plan)")
+        print(f"  nonlinear plan: {plan.status}, {plan.iterations} IPOPT iterations, IPOPT {plan.solve_time_s:.3g} s, "
+              f"peak torque {np.abs(plan.torque).max():.4g} N m")
+        start = time.perf_counter()
+        run = plan_nonlinear_and_replay(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=4, intervals=N)
+        print(f"  plan + 5 referee replays (32 elements, dt 1e-4): {time.perf_counter() - start:.3g} s")
+        base = run.replay["plan"]["residual_tip_rms_m"]
+        for name, m in run.replay.items():
+            print(f"  {name:<12} residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e} m,"
+                  f" final hub {m['final_hub_angle_rad']:.5f} rad, move {m['move_time_s']:.3f} s,"
+                  f" x{m['residual_tip_rms_m'] / base:.3g} the nonlinear plan's")
+        err = run.plan.reduction_error
+        print(f"  reduction error on the planned torque: tip {err['tip_position_max_m']:.3e} m, hub "
+              f"{err['hub_angle_max_rad']:.3e} rad (elastic tip motion peaks at {err['elastic_tip_peak_m']:.3g} m)")
+        print(f"  planning model's own residual under an exact replay (the transcription's share): "
+              f"{planning_residual(run.plan):.3e} m rms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,489 @@
+"""Rest-to-rest plans optimised on the geometrically exact arm (issue 20, item 1).
+
+Why
+---
+The linear planner (:mod:`flexctrl.planner`) leaves the *linear* modal model
+at rest.  At a fast slew that model is no longer the arm: on the paper's arm a
+3 rad move in 1.2 s under 20 N m deflects the tip by ~0.4 m (elastic slopes of
+0.26 rad), the arm's inertia about the hub falls as it bends (the foreshortening
+pulls the mass inwards), the spin stiffens it and the Coriolis force couples the
+deflection rate to the hub.  The linear plan replayed on the nonlinear referee
+then rings on after the move (measured: 11.9 mm RMS at the tip).  Here the plan
+is made on the nonlinear arm itself.
+
+The planning model: rigid + k assumed modes of a coarser mesh, exact kinematics
+------------------------------------------------------------------------------
+The arm is meshed again with fewer elements (``elements``, default 8), and its
+elastic coordinates are restricted to the span of that mesh's first ``k``
+flexible mode shapes at rest, ``e = Ψ η`` (Ψ: their elastic parts, n_e × k,
+each column scaled to a unit largest entry), while the frame angle ``φ`` stays
+free.  Nothing else is approximated: the kinetic and strain energies are those
+of :mod:`flexctrl.nl_model` (the whole ``T = ½ ∫ ρA |ṙ + φ̇ ẑ × r|²`` with the
+exact foreshortening ``u = ∫ (√(1 − v'²) − 1)``, and ``V = ½ ∫ EI κ²`` with
+``κ = v'' / √(1 − v'²)``), evaluated at that mesh's Gauss points.  The
+equations of motion are Lagrange's, by automatic differentiation of those
+energies in CasADi:
+
+    M(ξ) ξ̈ = Q(ξ) τ − C_r ξ̇ + ∂T/∂ξ − ∂V/∂ξ − (∂p/∂ξ) ξ̇,      p = ∂T/∂ξ̇,  M = ∂p/∂ξ̇,
+
+with ``ξ = [φ, η]``, ``Q = ∂ψ/∂ξ`` (the torque works on the shaft angle
+``ψ = φ + asin v'(0)``) and ``C_r = Pᵀ C P``.  Because ``q = P ξ`` with a
+constant ``P = diag(1, Ψ)``, these are exactly ``Pᵀ`` times that mesh's
+equations (:func:`flexctrl.nl_model.equations_of_motion`) on the subspace (a
+test compares the two: hand-derived numpy against differentiated energies).
+Linearised about rest they have the mesh's k lowest frequencies.  A
+reduction, not a different arm: it leaves out the response of the truncated
+modes (which a smooth torque drives nearly quasi-statically) and the coarse
+mesh's frequency error (8 elements against 32: 3.9e-5 on the first mode,
+4.0e-4 on the second, 1.7e-3 on the third); its error is measured against the
+full referee on the planned torque (:func:`reduction_error`).  Why coarser:
+the cost of an evaluation is the Gauss points' (20 729 operations for k = 4
+at 8 elements, 83 810 at 32), and IPOPT's Hessian multiplies it.
+
+Transcription
+-------------
+Hermite–Simpson collocation (separated form: the midpoint states are
+variables, so each evaluation of the equations has its own small Hessian
+block).  The torque is piecewise linear between ``N + 1`` nodes and zero at
+both ends, as the linear planner's default (``hold="linear"``), with ``|τ| ≤
+τ_max`` at the nodes (so everywhere) and ``|Δτ| ≤ τ̇_max h``.  Rest-to-rest:
+rest at ``t = 0`` and at ``t = T`` with ``φ = angle`` (hence the shaft and tip
+at the goal, the arm straight).  Objective: the linear planner's energy term,
+``∫ τ² dt + (s T)² ∫ τ̇² dt`` over ``τ_max²``.  IPOPT (exact Hessian) is
+warm-started from the linear plan of the same move: its torque, and the
+planning model's motion under it.  The planned states are checked against an
+exact replay of the planned torque on the same model
+(:func:`replay_planning_model`, an adaptive 8th-order integrator): the tests
+do that at every node.
+
+Measured on the paper's arm, 3 rad in 1.2 s under 20 N m, referee on 32
+elements (``bench/bench_nl_planner.py``): the linear plan leaves 11.7 mm RMS
+of tip vibration over the 2 s after the move, the nonlinear plan 0.20 mm at
+N = 200 (0.34 mm at N = 120); the planning model's own exact replay leaves
+0.33 mm at N = 120, so the transcription, not the reduction, sets the rest.
+Tried and not kept: multiple shooting with RK4 substeps (0.13 mm, but 51 s a
+plan: the Hessian through 16 nested evaluations per interval), Lawson's
+exponential RK4 (the nonlinear remainder is not smooth enough: 1.8 mm at 4
+substeps), 3-point Gauss–Legendre collocation (did not converge in 200
+iterations from this warm start), IPOPT's limited-memory Hessian (44
+iterations instead of 7, slower), and IPOPT's JIT compilation of the whole
+problem (did not finish compiling in 10 minutes).
+
+Not here (issue 20): minimum time, tracking (TV-LQR/LQG), and output bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.integrate as si
+
+from ._validate import expect_type, positive_number, whole_number
+from .errors import RequestError
+from .fe import FEModel
+from .limits import check_move_time
+from .modal import modal_analysis
+from .nl_model import NonlinearModel, nonlinear_model, nonlinear_outputs
+from .planner import Plan, plan_move, rate_limited_move_time
+
+__all__ = ["NonlinearPlan", "PlanningModel", "plan_nonlinear", "planning_model", "reduction_error",
+           "replay_planning_model"]
+
+#: Default flexible modes of the planning model.
+DEFAULT_MODES = 4
+#: Default elements of the planning mesh.
+DEFAULT_ELEMENTS = 8
+
+
+@dataclass(frozen=True, eq=False)
+class PlanningModel:
+    """The arm's exact kinematics on ``e = Ψ η``: rigid + k assumed modes (see the module docstring).
+
+    Attributes
+    ----------
+    nl : NonlinearModel
+        The full mesh's model (its Gauss points carry the energies).
+    basis : ndarray, shape (n_e, k)
+        Ψ: the elastic parts of the first k flexible modes, each scaled to a unit largest entry.
+    omega : ndarray, shape (k,)
+        Their linear frequencies at rest [rad/s].
+    dynamics : casadi.Function
+        ``(x, τ) -> ẋ`` with ``x = [φ, η, φ̇, η̇]`` (2 (k + 1)).
+    terms : casadi.Function
+        ``(ξ, ξ̇, τ) -> (M, f)``: the mass matrix and the right-hand side ``M ξ̈ = f``.
+    """
+
+    nl: NonlinearModel
+    basis: np.ndarray
+    omega: np.ndarray
+    dynamics: ca.Function
+    terms: ca.Function
+
+    @property
+    def n_modes(self) -> int:
+        return self.basis.shape[1]
+
+    @property
+    def n_states(self) -> int:
+        return 2 * (self.n_modes + 1)
+
+    def outputs(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """Exact outputs (:func:`flexctrl.nl_model.nonlinear_outputs`) of states ``x`` (n_states, n_t)."""
+        k = self.n_modes
+        return nonlinear_outputs(self.nl, x[0], self.basis @ x[1:k + 1])
+
+
+def planning_model(fe: FEModel, n_modes: int = DEFAULT_MODES, elements: int | None = DEFAULT_ELEMENTS) -> PlanningModel:
+    """The rigid + ``n_modes`` assumed-mode model of the arm with exact kinematics, on a mesh of ``elements``.
+
+    Parameters
+    ----------
+    fe : FEModel
+        The arm (any frame: the kinematics are the chord frame's, as the referee's).
+    n_modes : int
+        Flexible modes kept, 1 to the planning mesh's elastic coordinates.
+    elements : int, optional
+        Hermite elements of the planning mesh (its Gauss points carry the energies, its modes are the
+        basis); ``None``: ``fe``'s own mesh.  Fewer elements make each evaluation cheaper (measured on
+        the paper's arm: 20 729 operations at 8 elements, 83 810 at 32, k = 4) at the price of their
+        frequencies' error (8 elements: 3.9e-5 on the first mode, 4.0e-4 on the second, 1.7e-3 on
+        the third against 32 elements).
+
+    Returns
+    -------
+    PlanningModel
+    """
+    expect_type("planning_model(fe)", fe, FEModel)
+    arm = fe.arm
+    if elements is not None:
+        elements = whole_number("elements", elements, len(arm.segments),
+                                what=f"a whole number of planning elements >= {len(arm.segments)} (one per segment)")
+        arm = dataclasses.replace(arm, elements=int(elements))
+    nl = nonlinear_model(arm if elements is not None else fe)
+    n_e = nl.n_dof - 1
+    k = whole_number("n_modes", n_modes, 1, n_e, what=f"a whole number of modes in [1, {n_e}] (planning mesh)")
+    if nl.fe.C is None:
+        raise RequestError("nonlinear plan: modal damping ([damping] modal_ratio) is defined on the linear modes; "
+                           "expected rayleigh damping or none")
+    modes = modal_analysis(nl.fe, k)
+    basis = np.array(modes.shapes[1:, 1:k + 1], dtype=float)
+    basis /= np.abs(basis).max(axis=0)  # η then reads roughly as the largest nodal deflection or slope
+    terms = _terms_function(nl, basis)
+    xi, xid, tau = ca.SX.sym("xi", k + 1), ca.SX.sym("xid", k + 1), ca.SX.sym("tau")
+    M, f = terms(xi, xid, tau)
+    dynamics = ca.Function("nl_plan_dynamics", [ca.vertcat(xi, xid), tau], [ca.vertcat(xid, ca.solve(M, f))])
+    return PlanningModel(nl=nl, basis=basis, omega=np.asarray(modes.omega[1:k + 1], dtype=float),
+                         dynamics=dynamics, terms=terms)
+
+
+def _foreshortening(nl: NonlinearModel, f):
+    """``∫₀ˢ f ds`` at every Gauss point (element by element: the earlier ones whole, its own up to the point)
+    and to the tip, for an SX column ``f`` of the points' values."""
+    n_q = nl.weights.size
+    partial, weights = ca.DM(nl.partial), ca.DM(nl.weights)
+    before, inside = 0, []
+    for j, le in enumerate(nl.element_length):
+        f_j = f[j * n_q:(j + 1) * n_q]
+        inside.append(before + le * ca.mtimes(partial, f_j))
+        before = before + le * ca.dot(weights, f_j)
+    return ca.vertcat(*inside), before
+
+
+def _energies(nl: NonlinearModel, basis: np.ndarray, xi, xid):
+    """Kinetic and strain energy and the shaft angle of the state ``ξ = [φ, η]``, ``ξ̇`` (SX)."""
+    arm = nl.fe.arm
+    N, Nd, Ndd = (ca.DM(rows @ basis) for rows in nl.dense_rows)
+    eta, etad, w = xi[1:], xid[1:], xid[0]
+    v, vp, vpp, vd = ca.mtimes(N, eta), ca.mtimes(Nd, eta), ca.mtimes(Ndd, eta), ca.mtimes(N, etad)
+    c = ca.sqrt(1 - vp * vp)
+    u, uL = _foreshortening(nl, c - 1)
+    ud, udL = ca.jtimes(u, eta, etad), ca.jtimes(uL, eta, etad)
+    X = ca.DM(nl.s) + u
+    mass = ca.DM(nl.mass)
+    Vx, Vy = ud - w * v, vd + w * X
+    XL = nl.length + uL
+    t0, td0 = ca.dot(ca.DM(basis[nl.root]), eta), ca.dot(ca.DM(basis[nl.root]), etad)
+    tL, tdL = ca.dot(ca.DM(basis[nl.tip]), eta), ca.dot(ca.DM(basis[nl.tip]), etad)
+    kinetic = (0.5 * ca.dot(mass, Vx * Vx + Vy * Vy) + 0.5 * arm.tip_mass * (udL * udL + w * w * XL * XL)
+               + 0.5 * arm.hub_inertia * (w + td0 / ca.sqrt(1 - t0 * t0)) ** 2
+               + 0.5 * arm.tip_inertia * (w + tdL / ca.sqrt(1 - tL * tL)) ** 2)
+    kappa = vpp / c
+    strain = 0.5 * ca.dot(ca.DM(nl.bending), kappa * kappa)
+    return kinetic, strain, xi[0] + ca.asin(t0)
+
+
+def _terms_function(nl: NonlinearModel, basis: np.ndarray) -> ca.Function:
+    """``(ξ, ξ̇, τ) -> (M, f)`` of Lagrange's equations, differentiated from :func:`_energies`."""
+    k = basis.shape[1]
+    xi, xid, tau = ca.SX.sym("xi", k + 1), ca.SX.sym("xid", k + 1), ca.SX.sym("tau")
+    kinetic, strain, shaft = _energies(nl, basis, xi, xid)
+    p = ca.gradient(kinetic, xid)
+    M = ca.jacobian(p, xid)
+    P = np.zeros((nl.n_dof, k + 1))
+    P[0, 0], P[1:, 1:] = 1.0, basis
+    C = ca.DM(P.T @ nl.fe.C.toarray() @ P)
+    f = (ca.gradient(shaft, xi) * tau - ca.mtimes(C, xid) + ca.gradient(kinetic, xi) - ca.gradient(strain, xi)
+         - ca.jtimes(p, xi, xid))
+    return ca.Function("nl_plan_terms", [xi, xid, tau], [ca.densify(M), ca.densify(f)])
+
+
+@dataclass(frozen=True, eq=False)
+class NonlinearPlan(Plan):
+    """A :class:`flexctrl.Plan` made on the nonlinear arm (``hold="linear"``).
+
+    ``states`` are the planning model's ``[φ, η_1…η_k, φ̇, η̇_1…η̇_k]`` at the nodes and ``outputs`` its
+    exact ``hub_angle``, ``tip_position``, ``tip_deflection`` there.
+
+    Attributes
+    ----------
+    planning : mapping
+        The planning model: ``elements``, ``n_modes``, ``intervals``, ``frequencies_rad_s`` (at rest).
+    linear_plan : Plan or None
+        The linear plan of the same move it was warm-started from.
+    model : PlanningModel or None
+    reduction_error : mapping or None
+        :func:`reduction_error` once the plan has been replayed on the referee.
+    """
+
+    planning: Mapping = field(default_factory=dict)
+    linear_plan: Plan | None = None
+    model: PlanningModel | None = None
+    reduction_error: Mapping | None = None
+
+    def summary(self) -> dict:
+        """:meth:`Plan.summary` plus ``model`` (``"nonlinear"``), ``planning`` and ``reduction_error``."""
+        return {**super().summary(), "model": "nonlinear", "planning": dict(self.planning),
+                "reduction_error": None if self.reduction_error is None else dict(self.reduction_error)}
+
+
+def plan_nonlinear(
+    fe: FEModel,
+    angle: float,
+    *,
+    final_time: float,
+    torque_max: float = 0.5,
+    torque_rate_max: float | None = None,
+    n_modes: int = DEFAULT_MODES,
+    elements: int | None = None,
+    intervals: int = 120,
+    smoothing: float = 0.08,
+    max_iter: int = 200,
+    linear_plan: Plan | None = None,
+    planning: PlanningModel | None = None,
+) -> NonlinearPlan:
+    """A fixed-time rest-to-rest move of the hub to ``angle``, optimised on the nonlinear arm.
+
+    Parameters
+    ----------
+    fe : FEModel
+        The arm (and the mesh of the linear warm start; the replays' referee is usually this mesh).
+    angle : float
+        Target hub angle [rad].
+    final_time : float
+        Move duration [s].
+    torque_max : float
+        ``|τ| <= torque_max`` [N m].
+    torque_rate_max : float, optional
+        ``|τ̇| <= torque_rate_max`` [N m/s] (the torque is piecewise linear: between the nodes, and from and
+        to rest).
+    n_modes, elements : int
+        The planning model (:func:`planning_model`); ``elements`` defaults to ``fe``'s mesh or
+        :data:`DEFAULT_ELEMENTS`, the coarser.
+    intervals : int
+        Collocation intervals ``N`` (the torque's nodes are their ends), >= 4.
+    smoothing : float
+        Torque-rate penalty time scale as a fraction of the move time (as :func:`flexctrl.plan_move`'s).
+    max_iter : int
+        IPOPT iteration limit.
+    linear_plan : Plan, optional
+        The warm start (default: :func:`flexctrl.plan_move` of the same move on ``fe``, rigid + 8 modes).
+    planning : PlanningModel, optional
+        A planning model to reuse (then ``n_modes`` and ``elements`` are read from it).
+
+    Returns
+    -------
+    NonlinearPlan
+        ``status`` ``"optimal"`` when IPOPT converged and the constraints hold.
+
+    Raises
+    ------
+    RequestError
+        A bad argument (named), or a move the rigid arm cannot make within the limits (the rigid bound
+        quoted, before any solve).
+    """
+    expect_type("plan_nonlinear(fe)", fe, FEModel)
+    angle = float(angle)
+    if not math.isfinite(angle):
+        raise RequestError(f"angle = {angle!r}: expected a finite target angle [rad]")
+    final_time = positive_number("final_time", final_time, "a duration > 0 [s]")
+    torque_max = positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
+    if torque_rate_max is not None:
+        torque_rate_max = positive_number("torque_rate_max", torque_rate_max, "a bound > 0 [N m/s]")
+    N = whole_number("intervals", intervals, 4, what="a whole number of intervals >= 4")
+    smoothing = positive_number("smoothing", smoothing, "a fraction of the move time >= 0", allow_zero=True)
+    max_iter = whole_number("max_iter", max_iter, 1, what="an IPOPT iteration limit >= 1")
+    _check_rigid_bound(fe, angle, final_time, torque_max, torque_rate_max)
+    if elements is None:
+        elements = min(DEFAULT_ELEMENTS, fe.arm.elements)
+    pm = planning if planning is not None else planning_model(fe, n_modes, elements)
+    if linear_plan is None:
+        linear_plan = plan_move(fe, angle, final_time=final_time, torque_max=torque_max,
+                                torque_rate_max=torque_rate_max, n_modes=min(8, fe.n_dof - 1), intervals=N)
+    t = np.linspace(0.0, final_time, N + 1)
+    warm_torque = np.interp(t, linear_plan.t, linear_plan.profile()(linear_plan.t)) \
+        if linear_plan.status == "optimal" else np.zeros(N + 1)
+    warm_torque = np.clip(warm_torque, -torque_max, torque_max)
+    warm_torque[[0, -1]] = 0.0
+    warm_states = _replay(pm, t, warm_torque, 1e-7)
+    start = time.perf_counter()
+    solved = _solve(pm, angle, final_time, torque_max, torque_rate_max, smoothing, max_iter,
+                    warm_torque, warm_states)
+    solve_time = time.perf_counter() - start
+    u, X, ipopt_status, iterations, objective, message = solved
+    status = _status(ipopt_status)
+    if status == "optimal" and (np.abs(u).max() > torque_max * (1 + 1e-6) or abs(X[0, -1] - angle) > 1e-6 * max(1.0, abs(angle))):
+        status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
+    if status == "optimal":  # IPOPT relaxes bounds by ~1e-8: hand back a torque that honours them exactly
+        u = np.clip(u, -torque_max, torque_max)
+    out = pm.outputs(X)
+    return NonlinearPlan(
+        t=t, torque=u, states=X,
+        outputs={name: out[name] for name in ("hub_angle", "tip_position", "tip_deflection")},
+        status=status, solver_status=ipopt_status, iterations=iterations, solve_time_s=solve_time,
+        final_time_s=final_time, objective=objective, message=message, hold="linear",
+        planning={"elements": pm.nl.fe.arm.elements, "n_modes": pm.n_modes, "intervals": N, "frequencies_rad_s": [float(w) for w in pm.omega]},
+        linear_plan=linear_plan, model=pm)
+
+
+def _status(ipopt_status: str) -> str:
+    if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+        return "optimal"
+    if ipopt_status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
+        return "infeasible"
+    return ipopt_status
+
+
+def _check_rigid_bound(fe: FEModel, angle: float, final_time: float, torque_max: float,
+                       torque_rate_max: float | None) -> None:
+    """Refuse, before any solve, a move the rigid arm cannot make within the limits (its angular momentum
+    about the hub is ``∫ τ dt`` whatever the arm bends, so the rigid bound holds for the nonlinear arm too)."""
+    if torque_rate_max is None:
+        check_move_time(angle, torque_max, fe.hub_axis_inertia, final_time, target_name="angle",
+                        t_end_name="final_time")
+        return
+    bound = rate_limited_move_time(angle, fe.hub_axis_inertia, torque_max, torque_rate_max)
+    if bound > final_time:
+        raise RequestError(
+            f"angle {angle:g} rad with torque_max {torque_max:g} N m and torque_rate_max {torque_rate_max:g} N m/s "
+            f"needs {bound:.4g} s even for a rigid arm (rate-limited bang-bang, I_O = {fe.hub_axis_inertia:.4g} "
+            f"kg m^2), longer than final_time = {final_time:g} s: infeasible")
+
+
+def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_rate_max: float | None,
+           smoothing: float, max_iter: int, warm_torque: np.ndarray, warm_states: tuple[np.ndarray, np.ndarray]):
+    """The Hermite–Simpson NLP (separated form; states scaled by the warm start's extent), solved by IPOPT.
+
+    Returns ``(torque, states at the nodes, IPOPT status, iterations, objective, message)``.
+    """
+    N, n = warm_torque.size - 1, pm.n_states
+    h = T / N
+    warm_nodes, warm_mid = warm_states
+    scale = np.maximum(np.abs(warm_nodes).max(axis=1), 1e-3 * max(abs(angle), 1e-3))
+    S, S_inv = ca.DM(np.diag(scale)), ca.DM(np.diag(1 / scale))
+    opti = ca.Opti()
+    Xn, Mn = opti.variable(n, N + 1), opti.variable(n, N)
+    X, Xm = S @ Xn, S @ Mn
+    U_inner = opti.variable(1, N - 1)
+    U = ca.horzcat(0, U_inner, 0)
+    rates = pm.dynamics.map(2 * N + 1)(ca.horzcat(X, Xm), ca.horzcat(U, (U[:-1] + U[1:]) / 2))
+    F, Fm = rates[:, :N + 1], rates[:, N + 1:]
+    # Hermite–Simpson: the cubic through the ends' states and rates, at the midpoint; Simpson's rule over it
+    opti.subject_to(ca.vec(Mn - S_inv @ ((X[:, :-1] + X[:, 1:]) / 2 + (h / 8) * (F[:, :-1] - F[:, 1:]))) == 0)
+    opti.subject_to(ca.vec(Xn[:, 1:] - Xn[:, :-1] - S_inv @ ((h / 6) * (F[:, :-1] + 4 * Fm + F[:, 1:]))) == 0)
+    opti.subject_to(Xn[:, 0] == 0)
+    goal = np.zeros(n)
+    goal[0] = angle
+    opti.subject_to(Xn[:, N] == goal / scale)
+    opti.subject_to(opti.bounded(-1, U_inner / torque_max, 1))
+    if torque_rate_max is not None:
+        opti.subject_to(opti.bounded(-1, (U[1:] - U[:-1]) / (torque_rate_max * h), 1))
+    u0, u1 = U[:-1] / torque_max, U[1:] / torque_max
+    cost = ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3  # ∫ τ² dt of the piecewise-linear torque, over τ_max²
+    if smoothing:
+        cost += (smoothing * T) ** 2 * ca.sumsqr(U[1:] - U[:-1]) / (torque_max**2 * h)
+    opti.minimize(cost)
+    opti.set_initial(Xn, warm_nodes / scale[:, None])
+    opti.set_initial(Mn, warm_mid / scale[:, None])
+    opti.set_initial(U_inner, warm_torque[1:-1])
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "max_iter": max_iter, "tol": 1e-9})
+    try:
+        sol = opti.solve_limited()
+    except RuntimeError:  # IPOPT gave up: keep its status, never its numbers as a plan
+        sol = opti.debug
+    stats = opti.stats()
+    u = np.asarray(sol.value(U), dtype=float).ravel()
+    states = np.asarray(sol.value(X), dtype=float)
+    return (u, states, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)),
+            float(sol.value(cost)), "")
+
+
+def replay_planning_model(pm: PlanningModel, plan: Plan, rtol: float = 1e-10) -> np.ndarray:
+    """The states at the plan's nodes when its torque drives the planning model from rest, integrated
+    independently of the transcription (``scipy.integrate.solve_ivp``, DOP853, interval by interval so the
+    torque's kinks are steps' ends).
+
+    Returns
+    -------
+    ndarray, shape (n_states, N + 1)
+    """
+    return _replay(pm, plan.t, plan.torque, rtol)[0]
+
+
+def _replay(pm: PlanningModel, t: np.ndarray, torque: np.ndarray, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    """States at the nodes ``t`` and at the intervals' midpoints from rest under the piecewise-linear torque."""
+    f = pm.dynamics
+    X, Xm = np.zeros((pm.n_states, t.size)), np.zeros((pm.n_states, t.size - 1))
+    for j in range(t.size - 1):
+        ta, tb, ua, ub = t[j], t[j + 1], torque[j], torque[j + 1]
+
+        def rhs(s, x, ta=ta, tb=tb, ua=ua, ub=ub):
+            return np.asarray(f(x, ua + (ub - ua) * (s - ta) / (tb - ta))).ravel()
+
+        run = si.solve_ivp(rhs, (ta, tb), X[:, j], method="DOP853", rtol=rtol, atol=rtol * 1e-3, dense_output=True)
+        X[:, j + 1], Xm[:, j] = run.y[:, -1], run.sol((ta + tb) / 2)
+    return X, Xm
+
+
+def reduction_error(plan: NonlinearPlan, referee) -> dict[str, float]:
+    """How far the planning model is from the full referee on the planned torque, over the move.
+
+    Parameters
+    ----------
+    plan : NonlinearPlan
+    referee : SimulationResult
+        The referee's run of ``plan.profile()`` (``tip_position`` and ``hub_angle``).
+
+    Returns
+    -------
+    dict
+        ``tip_position_max_m`` and ``hub_angle_max_rad``: the largest differences at the plan's nodes between
+        an exact replay of the torque on the planning model (:func:`replay_planning_model`) and the referee;
+        ``elastic_tip_peak_m``: the referee's largest ``|tip_position − L hub_angle|`` over the move (the
+        elastic motion's size, the scale of the first).
+    """
+    expect_type("reduction_error(plan)", plan, NonlinearPlan)
+    out = plan.model.outputs(replay_planning_model(plan.model, plan, rtol=1e-9))
+    L = plan.model.nl.length
+    during = referee.t <= plan.final_time_s + 1e-12
+    ref = {name: np.interp(plan.t, referee.t, referee.y[name]) for name in ("tip_position", "hub_angle")}
+    return {
+        "tip_position_max_m": float(np.abs(out["tip_position"] - ref["tip_position"]).max()),
+        "hub_angle_max_rad": float(np.abs(out["hub_angle"] - ref["hub_angle"]).max()),
+        "elastic_tip_peak_m": float(np.abs(referee.y["tip_position"] - L * referee.y["hub_angle"])[during].max()),
+    }

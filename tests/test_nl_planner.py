@@ -1,0 +1,141 @@
+"""Plans optimised on the nonlinear arm (issue 20, items 1 and 3): the planning model's equations, the
+transcription against an exact replay, and the headline slew on the 32-element referee."""
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import flexctrl as fc
+from flexctrl.cli import main
+from flexctrl.errors import RequestError
+from flexctrl.metrics import residual_after
+from flexctrl.nl_model import equations_of_motion
+from flexctrl.nl_planner import NonlinearPlan, planning_model, reduction_error, replay_planning_model
+from flexctrl.nonlinear import simulate_nonlinear
+from flexctrl.planner import plan_move
+from conftest import MODELS
+
+PAPER = str(MODELS / "bazezew_pinpin.toml")
+#: The headline move: 3 rad in 1.2 s under |τ| <= 20 N m (issue 20's), no hub inertia.
+ANGLE, TIME, TORQUE = 3.0, 1.2, 20.0
+
+
+def _subspace(pm):
+    P = np.zeros((pm.nl.n_dof, pm.n_modes + 1))
+    P[0, 0], P[1:, 1:] = 1.0, pm.basis
+    return P
+
+
+def test_planning_equations_are_the_full_meshs_on_the_subspace():
+    # independent formulations: nl_model's hand-derived M(q), f (numpy, tested against the referee's
+    # residual) projected by P = diag(1, Ψ) (Lagrange on q = P ξ) against Lagrange by automatic
+    # differentiation of the energies; at a fast, strongly bent state (slopes ~0.3 rad, 4 rad/s)
+    arm = fc.load_arm(PAPER, elements=8)
+    pm = planning_model(fc.assemble(arm), n_modes=4, elements=8)
+    rng = np.random.default_rng(20)
+    xi = np.r_[0.7, 0.08 * rng.standard_normal(4)]
+    xid = np.r_[4.0, rng.standard_normal(4)]
+    M, f = (np.asarray(a, dtype=float) for a in pm.terms(xi, xid, 7.0))
+    P = _subspace(pm)
+    M_full, f_full = equations_of_motion(pm.nl, P @ xi, P @ xid, 7.0)
+    assert np.abs(pm.basis @ xi[1:]).max() > 0.05  # really bent
+    assert_allclose(M, P.T @ M_full @ P, rtol=1e-12, atol=1e-13 * np.abs(M_full).max())
+    assert_allclose(f.ravel(), P.T @ f_full, rtol=1e-11, atol=1e-12 * np.abs(P.T @ f_full).max())
+
+
+def test_planning_model_at_rest_has_the_linear_frequencies():
+    # linearised about rest the exact kinematics are the linear FE model, and the modes span an invariant
+    # subspace: the k frequencies are the linear model's (modal_analysis) to round-off
+    pm = planning_model(fc.assemble(fc.load_arm(PAPER, elements=8)), n_modes=3, elements=8)
+    x = np.zeros(pm.n_states)
+    eps = 1e-7
+    n = pm.n_modes + 1
+    A = np.column_stack([(np.asarray(pm.dynamics(x + eps * e, 0.0)) - np.asarray(pm.dynamics(x - eps * e, 0.0))).ravel()
+                         / (2 * eps) for e in np.eye(pm.n_states)])
+    lam = np.sort(np.abs(np.linalg.eigvals(A[n:, :n])))
+    assert_allclose(np.sqrt(lam[1:]), pm.omega, rtol=1e-6)  # central differences: ~1e-9 of ω²
+    assert lam[0] < 1e-6 * lam[1]  # and the rigid mode
+
+
+@pytest.fixture(scope="module")
+def headline():
+    fe = fc.assemble(fc.load_arm(PAPER, elements=32))
+    plan = plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=4, intervals=120, model="nonlinear")
+    # the referee at dt = 2e-4 (its default is 1e-4): on the linear plan's replay the residual differs by
+    # 2e-7 m between the two (measured), 1e-5 of the numbers compared here
+    runs = {name: simulate_nonlinear(fe, p.profile(), TIME + 1.0, 2e-4, outputs=["tip_position", "hub_angle"],
+                                     linearity=False)
+            for name, p in (("plan", plan), ("linear_plan", plan.linear_plan))}
+    residual = {name: residual_after(r.t, r.y, fe.arm.length * ANGLE, TIME) for name, r in runs.items()}
+    return fe, plan, runs, residual
+
+
+def test_nonlinear_plan_is_rest_to_rest_on_the_referee_where_the_linear_plan_is_not(headline):
+    fe, plan, runs, residual = headline
+    assert isinstance(plan, NonlinearPlan) and plan.status == "optimal"
+    assert np.abs(plan.torque).max() <= TORQUE
+    assert np.abs(plan.torque).max() > 0.4 * TORQUE  # a fast move: the limits matter
+    lin, nl = residual["linear_plan"]["residual_tip_rms_m"], residual["plan"]["residual_tip_rms_m"]
+    # measured: linear plan 13.4 mm RMS over the second after the move, nonlinear plan 0.34 mm (39x)
+    assert lin > 5e-3  # the linear plan is measurably not rest-to-rest on the referee
+    assert nl <= 1e-3  # the issue's 1 mm
+    assert nl <= lin / 20
+    assert_allclose(residual["plan"]["final_hub_angle_rad"], ANGLE, atol=2e-3)
+
+
+def test_planned_motion_is_an_exact_replay_of_its_torque(headline):
+    # the transcription's check: the planned states at the nodes against the planning model driven by the
+    # planned torque and integrated by an adaptive 8th-order method (rtol 1e-9), independently of the
+    # Hermite–Simpson constraints.  Hermite–Simpson's error at h = 10 ms (measured): 1.4e-4 of the slew in
+    # φ, 4e-4 of its extent in the first mode; its top modes (ω h = 2.3, 4) are off by more and are not
+    # compared (their share of the tip motion is the next check's)
+    fe, plan, runs, _ = headline
+    replay = replay_planning_model(plan.model, plan, rtol=1e-9)
+    scale = np.abs(replay).max(axis=1)
+    assert_allclose(plan.states[0], replay[0], atol=5e-4 * scale[0])
+    assert_allclose(plan.states[1], replay[1], atol=2e-3 * scale[1])
+    L = fe.arm.length
+    out = plan.model.outputs(replay)
+    flex = np.abs(out["tip_position"] - L * out["hub_angle"]).max()
+    assert_allclose(plan.outputs["tip_position"], out["tip_position"], atol=5e-3 * flex)
+    # and the planning model against the 32-element referee on the same torque (the reduction's error)
+    error = reduction_error(plan, runs["plan"])
+    assert error["tip_position_max_m"] <= 0.01 * error["elastic_tip_peak_m"]
+
+
+def test_nonlinear_model_refuses_what_it_does_not_offer():
+    fe = fc.assemble(fc.load_arm(PAPER))
+    with pytest.raises(RequestError, match="model = 'quadratic'"):
+        plan_move(fe, 1.0, final_time=1.0, model="quadratic")
+    with pytest.raises(RequestError, match="minimum time"):
+        plan_move(fe, 1.0, final_time=None, objective="time", model="nonlinear")
+    with pytest.raises(RequestError, match="variants"):
+        plan_move(fe, 1.0, final_time=1.0, variants=[fe], model="nonlinear")
+    # the rigid bound, before any solve (3 rad at 20 N m needs 0.735 s: 2 sqrt(θ I_O / τ), I_O = 0.9 kg m²)
+    with pytest.raises(RequestError, match="needs 0.7348 s even for a rigid arm"):
+        plan_move(fe, 3.0, final_time=0.7, torque_max=20.0, model="nonlinear")
+
+
+def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
+    code = main(["plan", PAPER, "--angle", "0.5", "--time", "1.0", "--torque-max", "2", "--intervals", "40",
+                 "--n-modes", "2", "--model", "nonlinear", "--json"])
+    out, _ = capsys.readouterr()
+    assert code == 0
+    data = json.loads(out)
+    assert data["model"] == "nonlinear" and data["status"] == "optimal"
+    assert list(data["replay"]) == ["plan", "linear_plan", "bangbang", "zv", "zvd"]
+    for name, m in data["replay"].items():
+        for key in ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad", "move_time_s"):
+            assert key in m, (name, key)
+        assert m["linearity"]["referee_valid"]
+    assert data["replay"]["plan"]["move_time_s"] == data["replay"]["bangbang"]["move_time_s"] == 1.0
+    assert data["reduction_error"]["tip_position_max_m"] < 0.05 * data["reduction_error"]["elastic_tip_peak_m"]
+
+
+def test_cli_plan_model_refusals(capsys):
+    assert main(["plan", PAPER, "--angle", "0.5", "--min-time", "--model", "nonlinear"]) == 2
+    assert "--min-time: not offered with --model nonlinear" in capsys.readouterr().err
+    assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--model", "quadratic"]) == 2
+    assert "invalid choice: 'quadratic'" in capsys.readouterr().err
