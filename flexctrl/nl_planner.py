@@ -117,6 +117,8 @@ class PlanningModel:
         ``(x, τ) -> ẋ`` with ``x = [φ, η, φ̇, η̇]`` (2 (k + 1)).
     terms : casadi.Function
         ``(ξ, ξ̇, τ) -> (M, f)``: the mass matrix and the right-hand side ``M ξ̈ = f``.
+    inverse : casadi.Function
+        ``(x, ξ̈, τ) -> M ξ̈ − f`` (what the collocation constrains).
     """
 
     nl: NonlinearModel
@@ -124,6 +126,7 @@ class PlanningModel:
     omega: np.ndarray
     dynamics: ca.Function
     terms: ca.Function
+    inverse: ca.Function
 
     @property
     def n_modes(self) -> int:
@@ -179,7 +182,7 @@ def planning_model(fe: FEModel, n_modes: int = DEFAULT_MODES, elements: int | No
     M, f = terms(xi, xid, tau)
     dynamics = ca.Function("nl_plan_dynamics", [ca.vertcat(xi, xid), tau], [ca.vertcat(xid, ca.solve(M, f))])
     return PlanningModel(nl=nl, basis=basis, omega=np.asarray(modes.omega[1:k + 1], dtype=float),
-                         dynamics=dynamics, terms=terms)
+                         dynamics=dynamics, terms=terms, inverse=_inverse_function(nl, basis))
 
 
 def _foreshortening(nl: NonlinearModel, f):
@@ -231,6 +234,20 @@ def _terms_function(nl: NonlinearModel, basis: np.ndarray) -> ca.Function:
     f = (ca.gradient(shaft, xi) * tau - ca.mtimes(C, xid) + ca.gradient(kinetic, xi) - ca.gradient(strain, xi)
          - ca.jtimes(p, xi, xid))
     return ca.Function("nl_plan_terms", [xi, xid, tau], [ca.densify(M), ca.densify(f)])
+
+
+def _inverse_function(nl: NonlinearModel, basis: np.ndarray) -> ca.Function:
+    """``(x, ξ̈, τ) -> M ξ̈ − f``: Lagrange's equations as a residual (no ``M⁻¹``: cheap to differentiate)."""
+    k = basis.shape[1]
+    xi, xid, a, tau = ca.SX.sym("xi", k + 1), ca.SX.sym("xid", k + 1), ca.SX.sym("a", k + 1), ca.SX.sym("tau")
+    kinetic, strain, shaft = _energies(nl, basis, xi, xid)
+    p = ca.gradient(kinetic, xid)
+    P = np.zeros((nl.n_dof, k + 1))
+    P[0, 0], P[1:, 1:] = 1.0, basis
+    C = ca.DM(P.T @ nl.fe.C.toarray() @ P)
+    residual = (ca.jtimes(p, xid, a) + ca.jtimes(p, xi, xid) - ca.gradient(kinetic, xi) + ca.gradient(strain, xi)
+                + ca.mtimes(C, xid) - ca.gradient(shaft, xi) * tau)
+    return ca.Function("nl_plan_inverse", [ca.vertcat(xi, xid), a, tau], [ca.densify(residual)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,48 +404,66 @@ def _check_rigid_bound(fe: FEModel, angle: float, final_time: float, torque_max:
 
 def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_rate_max: float | None,
            smoothing: float, max_iter: int, warm_torque: np.ndarray, warm_states: tuple[np.ndarray, np.ndarray]):
-    """The Hermite–Simpson NLP (separated form; states scaled by the warm start's extent), solved by IPOPT.
+    """The Hermite–Simpson NLP, solved by IPOPT.
+
+    Unknowns at the ``2N + 1`` collocation points (the nodes, then the midpoints): the state, the
+    acceleration and the torque, each scaled by the warm start's extent.  The equations of motion are
+    :attr:`PlanningModel.inverse` at each point, a function of that point's unknowns alone (so its
+    derivatives are one small block a point, mapped); Hermite–Simpson's conditions and the torque's
+    piecewise-linear shape are linear in the unknowns.
 
     Returns ``(torque, states at the nodes, IPOPT status, iterations, objective, message)``.
     """
     N, n = warm_torque.size - 1, pm.n_states
+    m, P = n // 2, 2 * N + 1
     h = T / N
-    warm_nodes, warm_mid = warm_states
-    scale = np.maximum(np.abs(warm_nodes).max(axis=1), 1e-3 * max(abs(angle), 1e-3))
-    S, S_inv = ca.DM(np.diag(scale)), ca.DM(np.diag(1 / scale))
+    warm_x = np.hstack(warm_states)
+    warm_u = np.concatenate([warm_torque, (warm_torque[:-1] + warm_torque[1:]) / 2])
+    warm_a = np.asarray(pm.dynamics.map(P)(warm_x, warm_u))[m:]
+    x_scale = np.maximum(np.abs(warm_x).max(axis=1), 1e-3 * max(abs(angle), 1e-3))
+    a_scale = np.maximum(np.abs(warm_a).max(axis=1), 1e-6)
+    r_scale = np.maximum(np.abs(np.asarray(pm.inverse.map(P)(warm_x, 0 * warm_a, warm_u))).max(axis=1), 1e-9)
+    xs, as_, us = ca.SX.sym("x", n), ca.SX.sym("a", m), ca.SX.sym("u")
+    scaled = ca.Function("nl_plan_scaled", [xs, as_, us],
+                         [pm.inverse(xs * x_scale, as_ * a_scale, us * torque_max) / r_scale])
     opti = ca.Opti()
-    Xn, Mn = opti.variable(n, N + 1), opti.variable(n, N)
-    X, Xm = S @ Xn, S @ Mn
-    U_inner = opti.variable(1, N - 1)
-    U = ca.horzcat(0, U_inner, 0)
-    rates = pm.dynamics.map(2 * N + 1)(ca.horzcat(X, Xm), ca.horzcat(U, (U[:-1] + U[1:]) / 2))
-    F, Fm = rates[:, :N + 1], rates[:, N + 1:]
+    Xn, An, Un = opti.variable(n, P), opti.variable(m, P), opti.variable(1, P)
+    opti.subject_to(ca.vec(scaled.map(P)(Xn, An, Un)) == 0)
+    X, A, U = ca.diag(x_scale) @ Xn, ca.diag(a_scale) @ An, Un * torque_max
+    F = ca.vertcat(X[m:, :], A)
+    node, mid = slice(0, N + 1), slice(N + 1, P)
+    Xk, Fk = X[:, node], F[:, node]
     # Hermite–Simpson: the cubic through the ends' states and rates, at the midpoint; Simpson's rule over it
-    opti.subject_to(ca.vec(Mn - S_inv @ ((X[:, :-1] + X[:, 1:]) / 2 + (h / 8) * (F[:, :-1] - F[:, 1:]))) == 0)
-    opti.subject_to(ca.vec(Xn[:, 1:] - Xn[:, :-1] - S_inv @ ((h / 6) * (F[:, :-1] + 4 * Fm + F[:, 1:]))) == 0)
+    inv = ca.diag(1 / x_scale)
+    opti.subject_to(ca.vec(inv @ (X[:, mid] - (Xk[:, :-1] + Xk[:, 1:]) / 2 - (h / 8) * (Fk[:, :-1] - Fk[:, 1:]))) == 0)
+    opti.subject_to(ca.vec(inv @ (Xk[:, 1:] - Xk[:, :-1] - (h / 6) * (Fk[:, :-1] + 4 * F[:, mid] + Fk[:, 1:]))) == 0)
+    Uk = Un[node]
+    opti.subject_to(Un[mid] == (Uk[:-1] + Uk[1:]) / 2)  # the torque is linear over each interval
+    opti.subject_to(Uk[0] == 0)
+    opti.subject_to(Uk[N] == 0)
     opti.subject_to(Xn[:, 0] == 0)
     goal = np.zeros(n)
     goal[0] = angle
-    opti.subject_to(Xn[:, N] == goal / scale)
-    opti.subject_to(opti.bounded(-1, U_inner / torque_max, 1))
+    opti.subject_to(Xn[:, N] == goal / x_scale)
+    opti.subject_to(opti.bounded(-1, Uk, 1))
     if torque_rate_max is not None:
-        opti.subject_to(opti.bounded(-1, (U[1:] - U[:-1]) / (torque_rate_max * h), 1))
-    u0, u1 = U[:-1] / torque_max, U[1:] / torque_max
+        opti.subject_to(opti.bounded(-1, (Uk[1:] - Uk[:-1]) * (torque_max / (torque_rate_max * h)), 1))
+    u0, u1 = Uk[:-1], Uk[1:]
     cost = ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3  # ∫ τ² dt of the piecewise-linear torque, over τ_max²
     if smoothing:
-        cost += (smoothing * T) ** 2 * ca.sumsqr(U[1:] - U[:-1]) / (torque_max**2 * h)
+        cost += (smoothing * T) ** 2 * ca.sumsqr(Uk[1:] - Uk[:-1]) / h
     opti.minimize(cost)
-    opti.set_initial(Xn, warm_nodes / scale[:, None])
-    opti.set_initial(Mn, warm_mid / scale[:, None])
-    opti.set_initial(U_inner, warm_torque[1:-1])
+    opti.set_initial(Xn, warm_x / x_scale[:, None])
+    opti.set_initial(An, warm_a / a_scale[:, None])
+    opti.set_initial(Un, warm_u / torque_max)
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "max_iter": max_iter, "tol": 1e-9})
     try:
         sol = opti.solve_limited()
     except RuntimeError:  # IPOPT gave up: keep its status, never its numbers as a plan
         sol = opti.debug
     stats = opti.stats()
-    u = np.asarray(sol.value(U), dtype=float).ravel()
-    states = np.asarray(sol.value(X), dtype=float)
+    u = np.asarray(sol.value(U), dtype=float).ravel()[:N + 1]
+    states = np.asarray(sol.value(X), dtype=float)[:, :N + 1]
     return (u, states, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)),
             float(sol.value(cost)), "")
 
@@ -478,7 +513,7 @@ def reduction_error(plan: NonlinearPlan, referee) -> dict[str, float]:
         elastic motion's size, the scale of the first).
     """
     expect_type("reduction_error(plan)", plan, NonlinearPlan)
-    out = plan.model.outputs(replay_planning_model(plan.model, plan, rtol=1e-9))
+    out = plan.model.outputs(replay_planning_model(plan.model, plan, rtol=1e-8))
     L = plan.model.nl.length
     during = referee.t <= plan.final_time_s + 1e-12
     ref = {name: np.interp(plan.t, referee.t, referee.y[name]) for name in ("tip_position", "hub_angle")}

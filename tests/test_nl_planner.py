@@ -92,7 +92,7 @@ def test_planned_motion_is_an_exact_replay_of_its_torque(headline):
     # φ, 4e-4 of its extent in the first mode; its top modes (ω h = 2.3, 4) are off by more and are not
     # compared (their share of the tip motion is the next check's)
     fe, plan, runs, _ = headline
-    replay = replay_planning_model(plan.model, plan, rtol=1e-9)
+    replay = replay_planning_model(plan.model, plan, rtol=1e-8)
     scale = np.abs(replay).max(axis=1)
     assert_allclose(plan.states[0], replay[0], atol=5e-4 * scale[0])
     assert_allclose(plan.states[1], replay[1], atol=2e-3 * scale[1])
