@@ -669,6 +669,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
               f"{summary['torque_peak_nm']:.4g} N m")
         if plan.message:
             print(f"  {plan.message}")
+        if summary.get("reduction_error"):
+            err, p = summary["reduction_error"], summary["planning"]
+            print(f"  planned on rigid + {p['n_modes']} assumed modes of {p['elements']} elements (exact kinematics): "
+                  f"{err['tip_position_max_m']:.3g} m from the referee's tip on this torque (elastic tip motion "
+                  f"{err['elastic_tip_peak_m']:.3g} m)")
         for name, m in (replay or {}).items():
             if m.get("stability") == "unstable":
                 worst = m["unstable_modes"][0] if m["unstable_modes"] else None
