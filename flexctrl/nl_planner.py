@@ -349,6 +349,7 @@ def plan_nonlinear(
     if elements is None:
         elements = min(DEFAULT_ELEMENTS, fe.arm.elements)
     pm = planning if planning is not None else planning_model(fe, n_modes, elements)
+    _check_resolution(pm, final_time, N)
     if linear_plan is None:
         linear_plan = plan_move(fe, angle, final_time=final_time, torque_max=torque_max,
                                 torque_rate_max=torque_rate_max, n_modes=min(8, fe.n_dof - 1), intervals=N)
@@ -376,6 +377,23 @@ def plan_nonlinear(
         final_time_s=final_time, objective=objective, message=message, hold="linear",
         planning={"elements": pm.nl.fe.arm.elements, "n_modes": pm.n_modes, "intervals": N, "frequencies_rad_s": [float(w) for w in pm.omega]},
         linear_plan=linear_plan, model=pm)
+
+
+#: Largest first-mode phase an interval may span [rad]: Hermite–Simpson's error grows fast with it (measured
+#: on the paper's arm: the planning model's own residual after the move is 1e-3 of the elastic tip motion at
+#: ω₁ h = 0.34, 1e-2 at 1.1).
+MAX_PHASE = 1.0
+
+
+def _check_resolution(pm: PlanningModel, final_time: float, N: int) -> None:
+    """Refuse intervals too long for the collocation to follow the first flexible mode."""
+    phase = pm.omega[0] * final_time / N
+    if phase > MAX_PHASE:
+        needed = math.ceil(pm.omega[0] * final_time / MAX_PHASE)
+        raise RequestError(f"intervals = {N}: each spans {phase:.3g} rad of the first mode ({pm.omega[0]:.4g} rad/s) "
+                           f"over final_time = {final_time:g} s; the collocation needs at most {MAX_PHASE:g}: use "
+                           f"intervals >= {needed} (about {math.ceil(pm.omega[0] * final_time / 0.34)} for ~1e-3 of the "
+                           f"elastic motion)")
 
 
 def _status(ipopt_status: str) -> str:

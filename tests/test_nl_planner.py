@@ -116,10 +116,13 @@ def test_nonlinear_model_refuses_what_it_does_not_offer():
     # the rigid bound, before any solve (3 rad at 20 N m needs 0.735 s: 2 sqrt(θ I_O / τ), I_O = 0.9 kg m²)
     with pytest.raises(RequestError, match="needs 0.7348 s even for a rigid arm"):
         plan_move(fe, 3.0, final_time=0.7, torque_max=20.0, model="nonlinear")
+    # intervals too long for the first mode (34.3 rad/s: 40 intervals of 2 s span 1.7 rad each)
+    with pytest.raises(RequestError, match=r"intervals = 40: each spans 1.7\d* rad .* intervals >= 69"):
+        plan_move(fe, 1.0, final_time=2.0, torque_max=2.0, intervals=40, model="nonlinear")
 
 
 def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
-    code = main(["plan", PAPER, "--angle", "0.5", "--time", "1.0", "--torque-max", "2", "--intervals", "40",
+    code = main(["plan", PAPER, "--angle", "0.5", "--time", "1.0", "--torque-max", "2", "--intervals", "100",
                  "--n-modes", "2", "--model", "nonlinear", "--json"])
     out, _ = capsys.readouterr()
     assert code == 0
@@ -131,6 +134,11 @@ def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
             assert key in m, (name, key)
         assert m["linearity"]["referee_valid"]
     assert data["replay"]["plan"]["move_time_s"] == data["replay"]["bangbang"]["move_time_s"] == 1.0
+    rms = {name: m["residual_tip_rms_m"] for name, m in data["replay"].items()}
+    # each entry is its own run: the plans far calmer than the rigid bang-bang of the same time (measured
+    # 0.17 mm and ~0.2 mm against 15 mm), and the two plans different torques
+    assert max(rms["plan"], rms["linear_plan"]) < rms["bangbang"] / 10
+    assert rms["plan"] != rms["linear_plan"]
     assert data["reduction_error"]["tip_position_max_m"] < 0.05 * data["reduction_error"]["elastic_tip_peak_m"]
 
 
