@@ -615,8 +615,6 @@ def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResul
 
 def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
     """``plan --model nonlinear``: planned on the nonlinear arm, every move replayed on the referee."""
-    if args.min_time:
-        raise RequestError("--min-time: not offered with --model nonlinear (a fixed-time plan: give --time S)")
     if args.verify_damping is not None:
         raise RequestError("--verify-damping: not offered with --model nonlinear (the referee takes Rayleigh "
                            "damping from the model file, not modal damping)")
@@ -1112,8 +1110,8 @@ def build_parser() -> argparse.ArgumentParser:
                 nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
     p.add_argument("--model", dest="plan_model", choices=["linear", "nonlinear"], default="linear",
                    help="the model the plan is optimised on: the linear modal plant (default) or the geometrically "
-                        "exact arm (rigid + --n-modes assumed modes, default 4; fixed --time; every move then "
-                        "replayed on the nonlinear referee)")
+                        "exact arm (rigid + --n-modes assumed modes, default 4; every move then replayed on the "
+                        "nonlinear referee)")
     _add_out(p, "plan", "plan.csv and plan_comparison.png")
 
     p = _command(sub, "sweep", cmd_sweep,

@@ -69,7 +69,16 @@ iterations from this warm start), IPOPT's limited-memory Hessian (44
 iterations instead of 7, slower), and IPOPT's JIT compilation of the whole
 problem (did not finish compiling in 10 minutes).
 
-Not here (issue 20): minimum time, tracking (TV-LQR/LQG), and output bounds.
+Minimum time (``final_time=None``): ``T`` is an unknown (``h = T/N`` in the
+collocation and the rate bound), at least the rigid bound, with the objective
+``T + 1e-3 ∫ (τ/τ_max)² dt`` (the linear planner's weights), warm-started from
+the linear minimum-time plan.  Measured, 3 rad under 20 N m and 200 N m/s on
+the paper's arm: 0.8563 s against the linear plan's 0.8580 s and the rigid
+S-curve's 0.842 s; on the 32-element referee 1.3 mm RMS after the move
+against the linear plan's 62 mm (60 IPOPT iterations).
+
+Not here (issue 20): tracking (TV-LQR/LQG), output bounds, and a minimum time
+under a residual limit on the referee.
 """
 
 from __future__ import annotations
@@ -87,7 +96,7 @@ import scipy.integrate as si
 from ._validate import expect_type, positive_number, whole_number
 from .errors import RequestError
 from .fe import FEModel
-from .limits import check_move_time
+from .limits import check_move_time, rigid_move_time
 from .modal import modal_analysis
 from .nl_model import NonlinearModel, nonlinear_model, nonlinear_outputs
 from .planner import Plan, plan_move, rate_limited_move_time
@@ -283,7 +292,7 @@ def plan_nonlinear(
     fe: FEModel,
     angle: float,
     *,
-    final_time: float,
+    final_time: float | None,
     torque_max: float = 0.5,
     torque_rate_max: float | None = None,
     n_modes: int = DEFAULT_MODES,
@@ -294,7 +303,7 @@ def plan_nonlinear(
     linear_plan: Plan | None = None,
     planning: PlanningModel | None = None,
 ) -> NonlinearPlan:
-    """A fixed-time rest-to-rest move of the hub to ``angle``, optimised on the nonlinear arm.
+    """A rest-to-rest move of the hub to ``angle``, optimised on the nonlinear arm (fixed or minimum time).
 
     Parameters
     ----------
@@ -302,8 +311,9 @@ def plan_nonlinear(
         The arm (and the mesh of the linear warm start; the replays' referee is usually this mesh).
     angle : float
         Target hub angle [rad].
-    final_time : float
-        Move duration [s].
+    final_time : float or None
+        Move duration [s]; ``None``: the shortest (objective ``T + 1e-3 ∫ (τ/τ_max)² dt`` plus the smoothing
+        term, ``T`` at least the rigid bound), warm-started from the linear minimum-time plan (rigid + 4 modes).
     torque_max : float
         ``|τ| <= torque_max`` [N m].
     torque_rate_max : float, optional
@@ -338,32 +348,35 @@ def plan_nonlinear(
     angle = float(angle)
     if not math.isfinite(angle):
         raise RequestError(f"angle = {angle!r}: expected a finite target angle [rad]")
-    final_time = positive_number("final_time", final_time, "a duration > 0 [s]")
+    if final_time is not None:
+        final_time = positive_number("final_time", final_time, "a duration > 0 [s]")
     torque_max = positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
     if torque_rate_max is not None:
         torque_rate_max = positive_number("torque_rate_max", torque_rate_max, "a bound > 0 [N m/s]")
     N = whole_number("intervals", intervals, 4, what="a whole number of intervals >= 4")
     smoothing = positive_number("smoothing", smoothing, "a fraction of the move time >= 0", allow_zero=True)
     max_iter = whole_number("max_iter", max_iter, 1, what="an IPOPT iteration limit >= 1")
-    _check_rigid_bound(fe, angle, final_time, torque_max, torque_rate_max)
+    rigid_T = _check_rigid_bound(fe, angle, final_time, torque_max, torque_rate_max)
     if elements is None:
         elements = min(DEFAULT_ELEMENTS, fe.arm.elements)
     pm = planning if planning is not None else planning_model(fe, n_modes, elements)
-    _check_resolution(pm, final_time, N)
+    _check_resolution(pm, final_time or rigid_T, N)
     if linear_plan is None:
-        linear_plan = plan_move(fe, angle, final_time=final_time, torque_max=torque_max,
-                                torque_rate_max=torque_rate_max, n_modes=min(8, fe.n_dof - 1), intervals=N)
-    t = np.linspace(0.0, final_time, N + 1)
+        linear_plan = _linear_plan(fe, angle, final_time, torque_max, torque_rate_max, N, rigid_T)
+    T_guess = final_time if final_time is not None else linear_plan.final_time_s
+    _check_resolution(pm, T_guess, N)
+    t = np.linspace(0.0, T_guess, N + 1)
     warm_torque = np.interp(t, linear_plan.t, linear_plan.profile()(linear_plan.t)) \
         if linear_plan.status == "optimal" else np.zeros(N + 1)
     warm_torque = np.clip(warm_torque, -torque_max, torque_max)
     warm_torque[[0, -1]] = 0.0
     warm_states = _replay(pm, t, warm_torque, 1e-7)
     start = time.perf_counter()
-    solved = _solve(pm, angle, final_time, torque_max, torque_rate_max, smoothing, max_iter,
+    solved = _solve(pm, angle, (final_time, T_guess, rigid_T), torque_max, torque_rate_max, smoothing, max_iter,
                     warm_torque, warm_states)
     solve_time = time.perf_counter() - start
-    u, X, ipopt_status, iterations, objective, message = solved
+    u, X, T, ipopt_status, iterations, objective, message = solved
+    t = np.linspace(0.0, T, N + 1)
     status = _status(ipopt_status)
     if status == "optimal" and (np.abs(u).max() > torque_max * (1 + 1e-6) or abs(X[0, -1] - angle) > 1e-6 * max(1.0, abs(angle))):
         status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
@@ -374,7 +387,7 @@ def plan_nonlinear(
         t=t, torque=u, states=X,
         outputs={name: out[name] for name in ("hub_angle", "tip_position", "tip_deflection")},
         status=status, solver_status=ipopt_status, iterations=iterations, solve_time_s=solve_time,
-        final_time_s=final_time, objective=objective, message=message, hold="linear",
+        final_time_s=T, objective=objective, message=message, hold="linear",
         planning={"elements": pm.nl.fe.arm.elements, "n_modes": pm.n_modes, "intervals": N, "frequencies_rad_s": [float(w) for w in pm.omega]},
         linear_plan=linear_plan, model=pm)
 
@@ -404,23 +417,42 @@ def _status(ipopt_status: str) -> str:
     return ipopt_status
 
 
-def _check_rigid_bound(fe: FEModel, angle: float, final_time: float, torque_max: float,
-                       torque_rate_max: float | None) -> None:
-    """Refuse, before any solve, a move the rigid arm cannot make within the limits (its angular momentum
-    about the hub is ``∫ τ dt`` whatever the arm bends, so the rigid bound holds for the nonlinear arm too)."""
+def _check_rigid_bound(fe: FEModel, angle: float, final_time: float | None, torque_max: float,
+                       torque_rate_max: float | None) -> float:
+    """The rigid arm's shortest time within the limits [s]; a fixed time below it is refused before any solve
+    (the angular momentum about the hub is ``∫ τ dt`` whatever the arm bends, so the rigid bound holds for the
+    nonlinear arm too)."""
+    inertia = fe.hub_axis_inertia
     if torque_rate_max is None:
-        check_move_time(angle, torque_max, fe.hub_axis_inertia, final_time, target_name="angle",
-                        t_end_name="final_time")
-        return
-    bound = rate_limited_move_time(angle, fe.hub_axis_inertia, torque_max, torque_rate_max)
-    if bound > final_time:
+        if final_time is None:
+            return rigid_move_time(angle, inertia, torque_max)
+        return check_move_time(angle, torque_max, inertia, final_time, target_name="angle", t_end_name="final_time")
+    bound = rate_limited_move_time(angle, inertia, torque_max, torque_rate_max)
+    if final_time is not None and bound > final_time:
         raise RequestError(
             f"angle {angle:g} rad with torque_max {torque_max:g} N m and torque_rate_max {torque_rate_max:g} N m/s "
-            f"needs {bound:.4g} s even for a rigid arm (rate-limited bang-bang, I_O = {fe.hub_axis_inertia:.4g} "
+            f"needs {bound:.4g} s even for a rigid arm (rate-limited bang-bang, I_O = {inertia:.4g} "
             f"kg m^2), longer than final_time = {final_time:g} s: infeasible")
+    return bound
 
 
-def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_rate_max: float | None,
+def _linear_plan(fe: FEModel, angle: float, final_time: float | None, torque_max: float,
+                 torque_rate_max: float | None, N: int, rigid_T: float) -> Plan:
+    """The warm start: the linear plan of the same move (rigid + 8 modes fixed-time; rigid + 4 minimum-time,
+    and if that fails, the fixed-time plan at 1.3 times the rigid bound)."""
+    n = fe.n_dof - 1
+    if final_time is not None:
+        return plan_move(fe, angle, final_time=final_time, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                         n_modes=min(8, n), intervals=N)
+    plan = plan_move(fe, angle, final_time=None, objective={"time": 1.0, "energy": 1e-3}, torque_max=torque_max,
+                     torque_rate_max=torque_rate_max, n_modes=min(4, n), intervals=N)
+    if plan.status == "optimal":
+        return plan
+    return plan_move(fe, angle, final_time=1.3 * rigid_T, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                     n_modes=min(8, n), intervals=N)
+
+
+def _solve(pm: PlanningModel, angle: float, times: tuple, torque_max: float, torque_rate_max: float | None,
            smoothing: float, max_iter: int, warm_torque: np.ndarray, warm_states: tuple[np.ndarray, np.ndarray]):
     """The Hermite–Simpson NLP, solved by IPOPT.
 
@@ -430,11 +462,12 @@ def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_
     derivatives are one small block a point, mapped); Hermite–Simpson's conditions and the torque's
     piecewise-linear shape are linear in the unknowns.
 
-    Returns ``(torque, states at the nodes, IPOPT status, iterations, objective, message)``.
+    ``times``: the fixed time (None: minimum time), the warm start's and the rigid bound [s].
+    Returns ``(torque, states at the nodes, T, IPOPT status, iterations, objective, message)``.
     """
     N, n = warm_torque.size - 1, pm.n_states
     m, P = n // 2, 2 * N + 1
-    h = T / N
+    final_time, T_guess, rigid_T = times
     warm_x = np.hstack(warm_states)
     warm_u = np.concatenate([warm_torque, (warm_torque[:-1] + warm_torque[1:]) / 2])
     warm_a = np.asarray(pm.dynamics.map(P)(warm_x, warm_u))[m:]
@@ -446,6 +479,14 @@ def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_
                          [pm.inverse(xs * x_scale, as_ * a_scale, us * torque_max) / r_scale])
     opti = ca.Opti()
     Xn, An, Un = opti.variable(n, P), opti.variable(m, P), opti.variable(1, P)
+    if final_time is None:
+        Tn = opti.variable()
+        T = T_guess * Tn
+        opti.subject_to(T >= 0.999 * rigid_T)
+        opti.set_initial(Tn, 1.0)
+    else:
+        T = final_time
+    h = T / N
     opti.subject_to(ca.vec(scaled.map(P)(Xn, An, Un)) == 0)
     X, A, U = ca.diag(x_scale) @ Xn, ca.diag(a_scale) @ An, Un * torque_max
     F = ca.vertcat(X[m:, :], A)
@@ -465,12 +506,14 @@ def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_
     opti.subject_to(Xn[:, N] == goal / x_scale)
     opti.subject_to(opti.bounded(-1, Uk, 1))
     if torque_rate_max is not None:
-        opti.subject_to(opti.bounded(-1, (Uk[1:] - Uk[:-1]) * (torque_max / (torque_rate_max * h)), 1))
+        step = (Uk[1:] - Uk[:-1]) * (torque_max / torque_rate_max)
+        opti.subject_to(step <= h)
+        opti.subject_to(-step <= h)
     u0, u1 = Uk[:-1], Uk[1:]
     cost = ca.sum2(u0**2 + u0 * u1 + u1**2) * h / 3  # ∫ τ² dt of the piecewise-linear torque, over τ_max²
     if smoothing:
         cost += (smoothing * T) ** 2 * ca.sumsqr(Uk[1:] - Uk[:-1]) / h
-    opti.minimize(cost)
+    opti.minimize(cost if final_time is not None else T + 1e-3 * cost)
     opti.set_initial(Xn, warm_x / x_scale[:, None])
     opti.set_initial(An, warm_a / a_scale[:, None])
     opti.set_initial(Un, warm_u / torque_max)
@@ -482,7 +525,8 @@ def _solve(pm: PlanningModel, angle: float, T: float, torque_max: float, torque_
     stats = opti.stats()
     u = np.asarray(sol.value(U), dtype=float).ravel()[:N + 1]
     states = np.asarray(sol.value(X), dtype=float)[:, :N + 1]
-    return (u, states, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)),
+    T_value = float(final_time) if final_time is not None else float(sol.value(T))
+    return (u, states, T_value, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1)),
             float(sol.value(cost)), "")
 
 

@@ -321,9 +321,9 @@ def plan_move(
         the QP (``ValueError`` for other problems); ``ipopt`` always IPOPT.
     model : {"linear", "nonlinear"}
         ``linear``: the modal plant above.  ``nonlinear``: the geometrically exact arm
-        (:func:`flexctrl.nl_planner.plan_nonlinear`: fixed time, minimum energy, torque and torque-rate
-        bounds; ``n_modes`` are its assumed modes; ``variants``, output bounds, ``hold="zero"`` and a
-        free time are refused).
+        (:func:`flexctrl.nl_planner.plan_nonlinear`: fixed time and minimum energy, or minimum time
+        (``final_time=None`` with a ``time`` objective, whose weights it sets itself), torque and torque-rate
+        bounds; ``n_modes`` are its assumed modes; ``variants``, output bounds and ``hold="zero"`` are refused).
 
     Returns
     -------
@@ -360,13 +360,15 @@ def _nonlinear_plan(fe: FEModel, angle, model, *, final_time, objective, torque_
     """``plan_move(..., model="nonlinear")``: what the nonlinear planner does not offer is refused by name."""
     if model != "nonlinear":
         raise RequestError(f"model = {model!r:.60}: expected 'linear' or 'nonlinear'")
-    refused = [(final_time is None, "final_time = None (minimum time)"),
-               (objective != "energy", f"objective = {objective!r:.60}"), (any(b is not None for b in bounds),
+    free = final_time is None and (objective == "time" or (isinstance(objective, Mapping) and "time" in objective))
+    refused = [(final_time is None and not free, "final_time = None without a 'time' objective"),
+               (final_time is not None and objective != "energy", f"objective = {objective!r:.60}"),
+               (any(b is not None for b in bounds),
                "tip_deflection_max / root_moment_max"), (len(variants) > 0, "variants"), (hold != "linear", f"hold = {hold!r}")]
     for bad, what in refused:
         if bad:
-            raise RequestError(f"{what}: not offered with model = 'nonlinear' (a fixed-time minimum-energy plan "
-                               f"with torque and torque-rate bounds)")
+            raise RequestError(f"{what}: not offered with model = 'nonlinear' (a fixed-time minimum-energy or a "
+                               f"minimum-time plan with torque and torque-rate bounds)")
     from .nl_planner import plan_nonlinear  # below planner in the pipeline's reading order: it warm-starts from it
 
     return plan_nonlinear(fe, angle, final_time=final_time, torque_max=torque_max, torque_rate_max=torque_rate_max,

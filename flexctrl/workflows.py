@@ -631,7 +631,7 @@ def plan_and_replay(fe: FEModel, angle: float, *, n_modes: int, modes: ModalResu
     return PlanRun(plan, replay, runs)
 
 
-def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float, t_end: float | None = None,
+def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float | None, t_end: float | None = None,
                               dt: float = NONLINEAR_REPLAY_DT, **options) -> PlanRun:
     """Plan a move on the nonlinear arm (``plan_move(..., model="nonlinear")``), then replay it on the referee.
 
@@ -645,8 +645,8 @@ def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float, t
         The arm and the referee's mesh.
     angle : float
         Target hub angle [rad].
-    final_time : float
-        Move time [s].
+    final_time : float or None
+        Move time [s]; ``None``: the shortest (a minimum-time plan).
     t_end : float, optional
         Replay length [s] (default: the longest move + 2 s).
     dt : float
@@ -662,6 +662,8 @@ def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float, t
         ``plan.reduction_error`` the planning model against the referee on the planned torque
         (:func:`flexctrl.nl_planner.reduction_error`).
     """
+    if final_time is None:
+        options.setdefault("objective", "time")
     plan = plan_move(fe, angle, final_time=final_time, model="nonlinear", **options)
     if plan.status != "optimal":
         return PlanRun(plan, None, None)

@@ -109,8 +109,8 @@ def test_nonlinear_model_refuses_what_it_does_not_offer():
     fe = fc.assemble(fc.load_arm(PAPER))
     with pytest.raises(RequestError, match="model = 'quadratic'"):
         plan_move(fe, 1.0, final_time=1.0, model="quadratic")
-    with pytest.raises(RequestError, match="minimum time"):
-        plan_move(fe, 1.0, final_time=None, objective="time", model="nonlinear")
+    with pytest.raises(RequestError, match="final_time = None without a 'time' objective"):
+        plan_move(fe, 1.0, final_time=None, model="nonlinear")
     with pytest.raises(RequestError, match="variants"):
         plan_move(fe, 1.0, final_time=1.0, variants=[fe], model="nonlinear")
     # the rigid bound, before any solve (3 rad at 20 N m needs 0.735 s: 2 sqrt(θ I_O / τ), I_O = 0.9 kg m²)
@@ -122,7 +122,7 @@ def test_nonlinear_model_refuses_what_it_does_not_offer():
 
 
 def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
-    code = main(["plan", PAPER, "--angle", "0.5", "--time", "1.0", "--torque-max", "2", "--intervals", "100",
+    code = main(["plan", PAPER, "--angle", "0.3", "--time", "0.6", "--torque-max", "5", "--intervals", "60",
                  "--n-modes", "2", "--model", "nonlinear", "--json"])
     out, _ = capsys.readouterr()
     assert code == 0
@@ -133,7 +133,7 @@ def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
         for key in ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad", "move_time_s"):
             assert key in m, (name, key)
         assert m["linearity"]["referee_valid"]
-    assert data["replay"]["plan"]["move_time_s"] == data["replay"]["bangbang"]["move_time_s"] == 1.0
+    assert data["replay"]["plan"]["move_time_s"] == data["replay"]["bangbang"]["move_time_s"] == 0.6
     rms = {name: m["residual_tip_rms_m"] for name, m in data["replay"].items()}
     # each entry is its own run: the plans far calmer than the rigid bang-bang of the same time (measured
     # 0.17 mm and ~0.2 mm against 15 mm), and the two plans different torques
@@ -143,7 +143,22 @@ def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
 
 
 def test_cli_plan_model_refusals(capsys):
-    assert main(["plan", PAPER, "--angle", "0.5", "--min-time", "--model", "nonlinear"]) == 2
-    assert "--min-time: not offered with --model nonlinear" in capsys.readouterr().err
+    assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--verify-damping", "1e-3", "--model", "nonlinear"]) == 2
+    assert "--verify-damping: not offered with --model nonlinear" in capsys.readouterr().err
     assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--model", "quadratic"]) == 2
     assert "invalid choice: 'quadratic'" in capsys.readouterr().err
+
+
+def test_minimum_time_is_above_the_rigid_bound_and_not_above_the_linear_plans():
+    # a rigid arm's shortest rest-to-rest time within |τ| <= 2 N m and |τ̇| <= 20 N m/s is the S-curve's
+    # T = a + sqrt(a² + 4 θ I_O / τ_max), a = τ_max / τ̇_max (closed form; I_O = ρ A L³ / 3 = 0.9 kg m²):
+    # no arm, however it bends, beats it (its angular momentum is ∫ τ dt)
+    fe = fc.assemble(fc.load_arm(PAPER))
+    a = 2.0 / 20.0
+    rigid = a + np.sqrt(a * a + 4 * 0.5 * 0.9 / 2.0)
+    plan = plan_move(fe, 0.5, final_time=None, objective="time", torque_max=2.0, torque_rate_max=20.0,
+                     intervals=50, n_modes=1, model="nonlinear")
+    assert plan.status == "optimal"
+    assert rigid * 0.999 <= plan.final_time_s <= plan.linear_plan.final_time_s * (1 + 1e-6)
+    assert plan.final_time_s < 1.1 * rigid  # and near it (measured: 1.0600 s against 1.0539 s; linear 1.0606 s)
+    assert np.abs(np.diff(plan.torque)).max() <= 20.0 * plan.final_time_s / 50 * (1 + 1e-6)
