@@ -19,7 +19,9 @@ Rows (same run, BLAS pinned to one thread, paired medians)
     the planning model's own residual under an exact replay (the
     transcription's share of the residual).
 
-Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 200]
+Then the minimum-time slew under a torque-rate bound (``--rate``), nonlinear against linear.
+
+Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 200] [--rate 200]
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=2, help="paired rounds of the plan timings (default 2)")
     ap.add_argument("--intervals", type=int, nargs="+", default=[120], help="collocation intervals (default 120)")
+    ap.add_argument("--rate", type=float, default=200.0, help="torque-rate bound of the minimum-time row [N m/s]")
     args = ap.parse_args()
     print(machine_info())
     fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
@@ -87,6 +90,27 @@ def main() -> None:
               f"{err['hub_angle_max_rad']:.3e} rad (elastic tip motion peaks at {err['elastic_tip_peak_m']:.3g} m)")
         print(f"  planning model's own residual under an exact replay (the transcription's share): "
               f"{planning_residual(run.plan):.3e} m rms")
+    if args.rate is not None:
+        minimum_time(fe, args.rate, args.intervals[0])
+
+
+def minimum_time(fe, rate: float, N: int) -> None:
+    """The minimum-time slew under |tau| <= 20 N m and |dtau/dt| <= rate, nonlinear against linear."""
+    from flexctrl.planner import rate_limited_move_time
+
+    print(f"\n== minimum time, 3 rad, |tau| <= 20 N m, |dtau/dt| <= {rate:g} N m/s, N = {N} ==")
+    start = time.perf_counter()
+    run = plan_nonlinear_and_replay(fe, ANGLE, final_time=None, torque_max=TORQUE, torque_rate_max=rate,
+                                    n_modes=4, intervals=N)
+    plan = run.plan
+    print(f"  plan + 5 referee replays: {time.perf_counter() - start:.3g} s (IPOPT {plan.solve_time_s:.3g} s, "
+          f"{plan.iterations} iterations, {plan.status})")
+    print(f"  T: nonlinear {plan.final_time_s:.5f} s, linear {plan.linear_plan.final_time_s:.5f} s, rigid S-curve "
+          f"{rate_limited_move_time(ANGLE, fe.hub_axis_inertia, TORQUE, rate):.5f} s")
+    for name in ("plan", "linear_plan"):
+        m = run.replay[name]
+        print(f"  {name:<12} residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e} m, "
+              f"move {m['move_time_s']:.4f} s")
 
 
 if __name__ == "__main__":
