@@ -9,9 +9,10 @@ Rows (same run, BLAS pinned to one thread, paired medians)
     linear plan      ``plan_move(fe, ...)`` on rigid + 8 modes of the 32-element
                      linear model: what flexctrl offered before (the QP).
     nonlinear plan   ``plan_move(fe, ..., model="nonlinear")`` cold: the
-                     planning model (8-element mesh, rigid + 4 assumed modes,
+                     planning model (8-element mesh, rigid + k assumed modes,
                      exact kinematics) built, the linear warm start, IPOPT on
-                     Hermite–Simpson collocation with N intervals.
+                     Hermite–Simpson collocation with N intervals (rows: N = 120
+                     with 4 modes, the test's; N = 300 with 6, the default modes).
     Then every move replayed on the 32-element referee at dt = 1e-4
     (``plan_nonlinear_and_replay``): nonlinear plan, linear plan, bang-bang,
     ZV, ZVD; their residual tip vibration over the 2 s after each move; the
@@ -21,7 +22,7 @@ Rows (same run, BLAS pinned to one thread, paired medians)
 
 Then the minimum-time slew under a torque-rate bound (``--rate``), nonlinear against linear.
 
-Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 200] [--rate 200]
+Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 300 --modes 4 6] [--rate 200]
 """
 
 from __future__ import annotations
@@ -59,17 +60,18 @@ def planning_residual(plan) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=2, help="paired rounds of the plan timings (default 2)")
-    ap.add_argument("--intervals", type=int, nargs="+", default=[120], help="collocation intervals (default 120)")
+    ap.add_argument("--intervals", type=int, nargs="+", default=[120, 300], help="collocation intervals (default 120 300)")
+    ap.add_argument("--modes", type=int, nargs="+", default=[4, 6], help="assumed modes, one per --intervals (default 4 6)")
     ap.add_argument("--rate", type=float, default=200.0, help="torque-rate bound of the minimum-time row [N m/s]")
     args = ap.parse_args()
     print(machine_info())
     fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
-    for N in args.intervals:
-        print(f"\n== 3 rad in 1.2 s, |tau| <= 20 N m, N = {N} intervals ==")
+    for N, k in zip(args.intervals, args.modes):
+        print(f"\n== 3 rad in 1.2 s, |tau| <= 20 N m, N = {N} intervals, rigid + {k} modes ==")
         timed = paired({"linear plan": lambda: plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=8,
                                                          intervals=N),
                         "nonlinear plan (cold)": lambda: plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE,
-                                                                   n_modes=4, intervals=N, model="nonlinear")},
+                                                                   n_modes=k, intervals=N, model="nonlinear")},
                        rounds=args.rounds, budget_s=60.0)
         plan = timed["nonlinear plan (cold)"]["result"]
         for name, row in timed.items():
@@ -78,7 +80,7 @@ def main() -> None:
         print(f"  nonlinear plan: {plan.status}, {plan.iterations} IPOPT iterations, IPOPT {plan.solve_time_s:.3g} s, "
               f"peak torque {np.abs(plan.torque).max():.4g} N m")
         start = time.perf_counter()
-        run = plan_nonlinear_and_replay(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=4, intervals=N)
+        run = plan_nonlinear_and_replay(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=k, intervals=N)
         print(f"  plan + 5 referee replays (32 elements, dt 1e-4): {time.perf_counter() - start:.3g} s")
         base = run.replay["plan"]["residual_tip_rms_m"]
         for name, m in run.replay.items():

@@ -625,7 +625,8 @@ def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResul
 
     return plan_nonlinear_and_replay(fe, args.angle, final_time=args.time, torque_max=args.torque_max,
                                      torque_rate_max=args.torque_rate_max, intervals=args.intervals,
-                                     n_modes=args.n_modes if args.n_modes is not None else DEFAULT_MODES), None
+                                     n_modes=args.n_modes if args.n_modes is not None else min(DEFAULT_MODES, fe.n_dof - 1)
+                                     ), None
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -1110,7 +1111,7 @@ def build_parser() -> argparse.ArgumentParser:
                 nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
     p.add_argument("--model", dest="plan_model", choices=["linear", "nonlinear"], default="linear",
                    help="the model the plan is optimised on: the linear modal plant (default) or the geometrically "
-                        "exact arm (rigid + --n-modes assumed modes, default 4; every move then replayed on the "
+                        "exact arm (rigid + --n-modes assumed modes, default 6; every move then replayed on the "
                         "nonlinear referee)")
     _add_out(p, "plan", "plan.csv and plan_comparison.png")
 

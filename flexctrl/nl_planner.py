@@ -58,9 +58,11 @@ do that at every node.
 
 Measured on the paper's arm, 3 rad in 1.2 s under 20 N m, referee on 32
 elements (``bench/bench_nl_planner.py``): the linear plan leaves 11.7 mm RMS
-of tip vibration over the 2 s after the move, the nonlinear plan 0.20 mm at
-N = 200 (0.34 mm at N = 120); the planning model's own exact replay leaves
-0.33 mm at N = 120, so the transcription, not the reduction, sets the rest.
+of tip vibration over the 2 s after the move; the nonlinear plan with 4
+modes 0.34 mm at N = 120 and 0.20 mm at N = 200, where the planning model's
+own exact replay leaves 0.33 and 0.17 mm (the transcription sets it); at
+N = 300 the collocation's share falls to 0.053 mm and the modes set it:
+0.139 mm with 4 modes, 0.054 mm with 6 (about 10 s a plan).
 Tried and not kept: multiple shooting with RK4 substeps (0.13 mm, but 51 s a
 plan: the Hessian through 16 nested evaluations per interval), Lawson's
 exponential RK4 (the nonlinear remainder is not smooth enough: 1.8 mm at 4
@@ -104,8 +106,10 @@ from .planner import Plan, plan_move, rate_limited_move_time
 __all__ = ["NonlinearPlan", "PlanningModel", "plan_nonlinear", "planning_model", "reduction_error",
            "replay_planning_model"]
 
-#: Default flexible modes of the planning model.
-DEFAULT_MODES = 4
+#: Default flexible modes of the planning model (measured on the 3 rad / 1.2 s / 20 N m slew, 300 intervals,
+#: referee residual: 0.139 mm with 4 modes, 0.075 mm with 5, 0.054 mm with 6, where the collocation's own
+#: residual, 0.053 mm, is reached).
+DEFAULT_MODES = 6
 #: Default elements of the planning mesh.
 DEFAULT_ELEMENTS = 8
 
