@@ -60,8 +60,10 @@ def planning_residual(plan) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=2, help="paired rounds of the plan timings (default 2)")
-    ap.add_argument("--intervals", type=int, nargs="+", default=[120, 300], help="collocation intervals (default 120 300)")
-    ap.add_argument("--modes", type=int, nargs="+", default=[4, 6], help="assumed modes, one per --intervals (default 4 6)")
+    ap.add_argument("--intervals", type=int, nargs="+", default=[120, 300],
+                    help="collocation intervals (default 120 300)")
+    ap.add_argument("--modes", type=int, nargs="+", default=[4, 6],
+                    help="assumed modes, one per --intervals (default 4 6)")
     ap.add_argument("--rate", type=float, default=200.0, help="torque-rate bound of the minimum-time row [N m/s]")
     args = ap.parse_args()
     print(machine_info())
@@ -84,7 +86,8 @@ def main() -> None:
         print(f"  plan + 5 referee replays (32 elements, dt 1e-4): {time.perf_counter() - start:.3g} s")
         base = run.replay["plan"]["residual_tip_rms_m"]
         for name, m in run.replay.items():
-            print(f"  {name:<12} residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e} m,"
+            print(f"  {name:<12} residual tip rms {m['residual_tip_rms_m']:.3e} m, "
+                  f"peak {m['residual_tip_peak_m']:.3e} m,"
                   f" final hub {m['final_hub_angle_rad']:.5f} rad, move {m['move_time_s']:.3f} s,"
                   f" x{m['residual_tip_rms_m'] / base:.3g} the nonlinear plan's")
         err = run.plan.reduction_error

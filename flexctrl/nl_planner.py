@@ -382,7 +382,8 @@ def plan_nonlinear(
     u, X, T, ipopt_status, iterations, objective, message = solved
     t = np.linspace(0.0, T, N + 1)
     status = _status(ipopt_status)
-    if status == "optimal" and (np.abs(u).max() > torque_max * (1 + 1e-6) or abs(X[0, -1] - angle) > 1e-6 * max(1.0, abs(angle))):
+    if status == "optimal" and (np.abs(u).max() > torque_max * (1 + 1e-6)
+                                or abs(X[0, -1] - angle) > 1e-6 * max(1.0, abs(angle))):
         status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
     if status == "optimal":  # IPOPT relaxes bounds by ~1e-8: hand back a torque that honours them exactly
         u = np.clip(u, -torque_max, torque_max)
@@ -392,7 +393,8 @@ def plan_nonlinear(
         outputs={name: out[name] for name in ("hub_angle", "tip_position", "tip_deflection")},
         status=status, solver_status=ipopt_status, iterations=iterations, solve_time_s=solve_time,
         final_time_s=T, objective=objective, message=message, hold="linear",
-        planning={"elements": pm.nl.fe.arm.elements, "n_modes": pm.n_modes, "intervals": N, "frequencies_rad_s": [float(w) for w in pm.omega]},
+        planning={"elements": pm.nl.fe.arm.elements, "n_modes": pm.n_modes, "intervals": N,
+                  "frequencies_rad_s": [float(w) for w in pm.omega]},
         linear_plan=linear_plan, model=pm)
 
 
@@ -407,10 +409,10 @@ def _check_resolution(pm: PlanningModel, final_time: float, N: int) -> None:
     phase = pm.omega[0] * final_time / N
     if phase > MAX_PHASE:
         needed = math.ceil(pm.omega[0] * final_time / MAX_PHASE)
+        fine = math.ceil(pm.omega[0] * final_time / 0.34)
         raise RequestError(f"intervals = {N}: each spans {phase:.3g} rad of the first mode ({pm.omega[0]:.4g} rad/s) "
                            f"over final_time = {final_time:g} s; the collocation needs at most {MAX_PHASE:g}: use "
-                           f"intervals >= {needed} (about {math.ceil(pm.omega[0] * final_time / 0.34)} for ~1e-3 of the "
-                           f"elastic motion)")
+                           f"intervals >= {needed} (about {fine} for ~1e-3 of the elastic motion)")
 
 
 def _status(ipopt_status: str) -> str:

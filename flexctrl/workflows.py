@@ -670,7 +670,8 @@ def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float | 
     modes = modal_analysis(fe, method="dense")
     runs = dict(replay_runs(fe, plan, angle, t_end=t_end, dt=dt, modes=modes, nonlinear=True))
     t_end = float(runs["plan"][0].t[-1])
-    runs["linear_plan"] = (_replay(fe, plan.linear_plan.profile(), t_end, dt, modes, True), plan.linear_plan.final_time_s)
+    linear = plan.linear_plan
+    runs["linear_plan"] = (_replay(fe, linear.profile(), t_end, dt, modes, True), linear.final_time_s)
     goal = fe.arm.length * angle
     replay = {name: ReplayMetrics(**residual_after(r.t, r.y, goal, end), move_time_s=end, linearity=_linearity(r))
               for name, (r, end) in runs.items()}

@@ -143,7 +143,8 @@ def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
 
 
 def test_cli_plan_model_refusals(capsys):
-    assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--verify-damping", "1e-3", "--model", "nonlinear"]) == 2
+    assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--verify-damping", "1e-3",
+                 "--model", "nonlinear"]) == 2
     assert "--verify-damping: not offered with --model nonlinear" in capsys.readouterr().err
     assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--model", "quadratic"]) == 2
     assert "invalid choice: 'quadratic'" in capsys.readouterr().err
