@@ -87,12 +87,12 @@ def test_nonlinear_plan_is_rest_to_rest_on_the_referee_where_the_linear_plan_is_
 
 def test_planned_motion_is_an_exact_replay_of_its_torque(headline):
     # the transcription's check: the planned states at the nodes against the planning model driven by the
-    # planned torque and integrated by an adaptive 8th-order method (rtol 1e-9), independently of the
+    # planned torque and integrated by an adaptive 8th-order method (rtol 1e-7), independently of the
     # Hermite–Simpson constraints.  Hermite–Simpson's error at h = 10 ms (measured): 1.4e-4 of the slew in
     # φ, 4e-4 of its extent in the first mode; its top modes (ω h = 2.3, 4) are off by more and are not
     # compared (their share of the tip motion is the next check's)
     fe, plan, runs, _ = headline
-    replay = replay_planning_model(plan.model, plan, rtol=1e-8)
+    replay = replay_planning_model(plan.model, plan, rtol=1e-7)
     scale = np.abs(replay).max(axis=1)
     assert_allclose(plan.states[0], replay[0], atol=5e-4 * scale[0])
     assert_allclose(plan.states[1], replay[1], atol=2e-3 * scale[1])
