@@ -61,7 +61,8 @@ from .stability import closed_loop_verdict, damping_margin
 from .sweep import SWEEP_KEYS, perturb
 from .torque import TorqueProfile
 
-__all__ = ["ArmCheck", "Certificate", "arm_margins", "certify", "check_ranges", "grid_values", "holds_along", "judged_arm"]
+__all__ = ["ArmCheck", "Certificate", "arm_margins", "certify", "check_arm", "check_ranges", "checked_grid", "grid_values",
+           "holds_along", "judged_arm", "worst_damping_margin"]
 
 
 @dataclass(frozen=True)
@@ -391,6 +392,55 @@ def check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: fl
     return _check_arm(design, arm, values, damping, {}, redesign=redesign, bangbang=bangbang, margins=margins)
 
 
+def checked_grid(box: Mapping[str, tuple[float, float]], grid: Sequence[int] | None,
+                 damping: float | None) -> tuple[tuple[int, ...], float | None]:
+    """A certificate's grid (default 13 along the first key, 5 along the others) and damping, checked.
+
+    Parameters
+    ----------
+    box : mapping of str to (float, float)
+        The checked ranges (:func:`check_ranges`).
+    grid : sequence of int or None
+        Points per key, 1 … 1000.
+    damping : float or None
+        Modal damping ratio of every judged arm, >= 0 (``None``: each arm's own).
+
+    Returns
+    -------
+    grid : tuple of int
+    damping : float or None
+    """
+    if grid is None:
+        grid = (13,) + (5,) * (len(box) - 1)
+    if isinstance(grid, (int, np.integer)) or len(grid) != len(box):
+        raise RequestError(f"grid = {grid!r}: expected one whole number per key ({len(box)})")
+    grid = tuple(whole_number(f"grid[{i}]", n, 1, 1000) for i, n in enumerate(grid))
+    if damping is not None:
+        damping = positive_number("damping", damping, "a modal damping ratio >= 0", allow_zero=True)
+    return grid, damping
+
+
+def worst_damping_margin(nominal: Arm, worst: ArmCheck, design: Design, zeta_rtol: float) -> float:
+    """ζ* of a certificate's worst arm: the undamped idealisation of that arm (the model file's damping dropped),
+    under the design that runs on it.
+
+    Parameters
+    ----------
+    nominal : Arm
+        The nominal arm, on the verification mesh.
+    worst : ArmCheck
+    design : Design
+    zeta_rtol : float
+        Relative precision of ζ*.
+
+    Returns
+    -------
+    float
+    """
+    fe_worst = assemble(dataclasses.replace(perturb(nominal, None, worst.values)[0], damping=Damping()))
+    return damping_margin(fe_worst, design.controller, delay=design.spec.delay, rtol=zeta_rtol)
+
+
 def _key(values: Mapping[str, float]) -> tuple:
     return tuple(sorted((k, float(v)) for k, v in values.items()))
 
@@ -540,13 +590,7 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
     t0 = time.perf_counter()
     design, nominal = _as_design(arm, spec_or_controller, spec)
     box = check_ranges(nominal, ranges)
-    if grid is None:
-        grid = (13,) + (5,) * (len(box) - 1)
-    if isinstance(grid, (int, np.integer)) or len(grid) != len(box):
-        raise RequestError(f"grid = {grid!r}: expected one whole number per key ({len(box)})")
-    grid = tuple(whole_number(f"grid[{i}]", n, 1, 1000) for i, n in enumerate(grid))
-    if damping is not None:
-        damping = positive_number("damping", damping, "a modal damping ratio >= 0", allow_zero=True)
+    grid, damping = checked_grid(box, grid, damping)
     positive_number("reach", reach)
     if not (0 < search_tol <= 1):
         raise RequestError(f"search_tol = {search_tol!r}: expected a fraction of the step in (0, 1]")
@@ -556,8 +600,7 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
                             bangbang=bangbang, margins=margins)
                  for combo in itertools.product(*points.values()))
     worst = max(arms, key=lambda a: a.max_abs_z)
-    fe_worst = assemble(dataclasses.replace(perturb(nominal, None, worst.values)[0], damping=Damping()))
-    zeta = damping_margin(fe_worst, design.controller, delay=design.spec.delay, rtol=zeta_rtol)
+    zeta = worst_damping_margin(nominal, worst, design, zeta_rtol)
     holds, steps, tols = _search(design, nominal, box, points, damping, verdicts, reach, search_tol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),

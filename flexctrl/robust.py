@@ -40,7 +40,8 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import Certificate, arm_margins, check_arm, check_ranges, grid_values, judged_arm
+from .certify import (Certificate, arm_margins, check_arm, check_ranges, checked_grid, grid_values, judged_arm,
+                      worst_damping_margin)
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
 from .design import Design, design_controller
@@ -49,7 +50,7 @@ from .fe import FEModel, assemble
 from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
 from .plant import modal_state
-from .stability import Verdict, closed_loop_verdict, damping_margin
+from .stability import Verdict, closed_loop_verdict
 from .sweep import perturb
 
 __all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "certify_schedule",
@@ -365,10 +366,7 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
     box = check_ranges(nominal, ranges)
     if "arm.tip_mass" not in box:
         raise RequestError(f"ranges: {', '.join(box)}: expected arm.tip_mass among the keys (what a schedule knows)")
-    grid = (13,) + (5,) * (len(box) - 1) if grid is None else tuple(
-        whole_number(f"grid[{i}]", n, 1, 1000) for i, n in enumerate(grid))
-    if len(grid) != len(box):
-        raise RequestError(f"grid = {grid!r}: expected one whole number per key ({len(box)})")
+    grid, damping = checked_grid(box, grid, damping)
     points = grid_values(box, grid)
     checks = []
     for combo in itertools.product(*points.values()):
@@ -376,9 +374,7 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
         design = dataclasses.replace(schedule.design_at(values["arm.tip_mass"]), spec=spec)
         checks.append(check_arm(design, nominal, values, damping))
     worst = max(checks, key=lambda a: a.max_abs_z)
-    fe_worst = assemble(perturb(nominal, None, worst.values)[0])
-    zeta = damping_margin(fe_worst, schedule.design_at(worst.values["arm.tip_mass"]).controller, delay=spec.delay,
-                          rtol=zeta_rtol)
+    zeta = worst_damping_margin(nominal, worst, schedule.design_at(worst.values["arm.tip_mass"]), zeta_rtol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, tuple(checks), worst, zeta,
                        MappingProxyType({}), MappingProxyType({}), MappingProxyType({}), 0.0,
                        time.perf_counter() - t0)
@@ -535,7 +531,8 @@ def payload_step(arm: Arm, spec: ControlSpec, schedule: Schedule, payload: float
     u = result.u
     tip = np.abs(result.y["tip_deflection"][k:])
     quarter = max(1, tip.size // 4)
+    first, last = float(tip[:quarter].max()), float(tip[-quarter:].max())
+    decay = last / first if first > 0 else (0.0 if last == 0 else math.inf)  # a grab that excites nothing
     return PayloadStep(result, state, payload, float(t_grab), before, after, verdict,
-                       float(abs(u[k] - u[k - 1])), float(np.max(np.abs(u))),
-                       float(tip[-quarter:].max() / tip[:quarter].max()))
+                       float(abs(u[k] - u[k - 1])), float(np.max(np.abs(u))), decay)
 
