@@ -619,14 +619,18 @@ def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResul
         raise RequestError("--verify-damping: not offered with --model nonlinear (the referee takes Rayleigh "
                            "damping from the model file, not modal damping)")
     _check_n_modes(fe, args.n_modes)
-    _check_plan_request(fe, args, modes)
     from .nl_planner import DEFAULT_MODES
+
+    n_modes = args.n_modes if args.n_modes is not None else min(DEFAULT_MODES, fe.n_dof - 1)
+    # the same work budget and end-condition count as the linear plan's, before anything is solved
+    check_intervals(args.intervals, 2 * (n_modes + 1), free_time=args.min_time, name="--intervals",
+                    n_modes_name="--n-modes")
+    _check_plan_request(fe, args, modes)
     from .workflows import plan_nonlinear_and_replay  # CasADi: after the checks
 
     return plan_nonlinear_and_replay(fe, args.angle, final_time=args.time, torque_max=args.torque_max,
                                      torque_rate_max=args.torque_rate_max, intervals=args.intervals,
-                                     n_modes=args.n_modes if args.n_modes is not None else min(DEFAULT_MODES, fe.n_dof - 1)
-                                     ), None
+                                     n_modes=n_modes), None
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -847,9 +851,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
           f"{result.wall_time_s:.1f} s)")
     for key, p in summary["parameters"].items():
         lo, hi = p["ci95"]
-        route = summary["frequency_route"].get(key)
+        route, boot = summary["frequency_route"].get(key), p["bootstrap_std"]
+        boot = boot if boot is not None and math.isfinite(boot) else None  # none with --bootstrap 0
         print(f"  {key:>24} = {p['value']:.6g} +- {p['std']:.2g} (95 %: {lo:.6g} .. {hi:.6g}; "
-              f"bootstrap std {p['bootstrap_std']:.2g}; frequency route {_num(route)})")
+              f"bootstrap std {_num(boot)}; frequency route {_num(route)})")
     from .identify import modes_table
 
     print(f"  {'mode':>4} {'before [rad/s]':>15} {'after [rad/s]':>15} {'change':>9} {'free decay':>12} "

@@ -148,6 +148,9 @@ def test_cli_plan_model_refusals(capsys):
     assert "--verify-damping: not offered with --model nonlinear" in capsys.readouterr().err
     assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--model", "quadratic"]) == 2
     assert "invalid choice: 'quadratic'" in capsys.readouterr().err
+    # the linear plan's work budget holds here too, before CasADi is asked
+    assert main(["plan", PAPER, "--angle", "0.5", "--time", "1", "--model", "nonlinear", "--intervals", "100000"]) == 2
+    assert capsys.readouterr().err.startswith("flexctrl: error: --intervals 100000: the limit is 5000 intervals")
 
 
 def test_minimum_time_is_above_the_rigid_bound_and_not_above_the_linear_plans():
