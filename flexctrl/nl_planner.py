@@ -103,8 +103,8 @@ from .modal import modal_analysis
 from .nl_model import NonlinearModel, nonlinear_model, nonlinear_outputs
 from .planner import Plan, plan_move, rate_limited_move_time
 
-__all__ = ["NonlinearPlan", "PlanningModel", "plan_nonlinear", "planning_model", "reduction_error",
-           "replay_planning_model"]
+__all__ = ["NonlinearPlan", "PlanningModel", "dynamics_on_basis", "plan_nonlinear", "planning_model",
+           "reduction_error", "replay_planning_model"]
 
 #: Default flexible modes of the planning model (measured on the 3 rad / 1.2 s / 20 N m slew, 300 intervals,
 #: referee residual: 0.139 mm with 4 modes, 0.075 mm with 5, 0.054 mm with 6, where the collocation's own
@@ -196,6 +196,31 @@ def planning_model(fe: FEModel, n_modes: int = DEFAULT_MODES, elements: int | No
     dynamics = ca.Function("nl_plan_dynamics", [ca.vertcat(xi, xid), tau], [ca.vertcat(xid, ca.solve(M, f))])
     return PlanningModel(nl=nl, basis=basis, omega=np.asarray(modes.omega[1:k + 1], dtype=float),
                          dynamics=dynamics, terms=terms, inverse=_inverse_function(nl, basis))
+
+
+def dynamics_on_basis(pm: PlanningModel, tip_mass: float) -> ca.Function:
+    """``(x, τ) -> ẋ`` of the planning model's arm with another tip mass, on the same mesh and basis Ψ.
+
+    What a payload the plan did not know does to the planning model's coordinates (a tracking controller
+    estimates it, :mod:`flexctrl.nl_tracking`); ``planning_model`` of the loaded arm would change Ψ too.
+
+    Parameters
+    ----------
+    pm : PlanningModel
+    tip_mass : float
+        [kg], >= 0.
+
+    Returns
+    -------
+    casadi.Function
+    """
+    if not math.isfinite(tip_mass) or tip_mass < 0:
+        raise RequestError(f"tip_mass = {tip_mass!r}: expected a mass >= 0 [kg]")
+    nl = nonlinear_model(dataclasses.replace(pm.nl.fe.arm, tip_mass=float(tip_mass)))
+    k = pm.n_modes
+    xi, xid, tau = ca.SX.sym("xi", k + 1), ca.SX.sym("xid", k + 1), ca.SX.sym("tau")
+    M, f = _terms_function(nl, pm.basis)(xi, xid, tau)
+    return ca.Function("nl_plan_dynamics_on_basis", [ca.vertcat(xi, xid), tau], [ca.vertcat(xid, ca.solve(M, f))])
 
 
 def _foreshortening(nl: NonlinearModel, f):

@@ -39,12 +39,13 @@ from collections.abc import Mapping
 
 import casadi as ca
 import numpy as np
+import scipy.linalg as la
 
 from ._validate import positive_number, whole_number
 from .design import lqr_weights
 from .errors import RequestError
 from .modal import modal_analysis
-from .nl_planner import NonlinearPlan, PlanningModel
+from .nl_planner import NonlinearPlan, PlanningModel, dynamics_on_basis
 from .plant import plant
 from .tvlqr import TrackingLQG, TrajectoryModel, tracking_lqg
 
@@ -121,8 +122,41 @@ def planning_weights(pm: PlanningModel, weights: Mapping[str, float]) -> tuple[n
     return T.T @ Q_z @ T, R
 
 
+def _rollout(dynamics: ca.Function, n_x: int, sample_time: float, substeps: int) -> ca.Function:
+    """``(x, u) -> x⁺``: classical Runge–Kutta over one period under a held torque (no Jacobians: cheap)."""
+    h = sample_time / substeps
+    x, u = ca.SX.sym("x", n_x), ca.SX.sym("u")
+    z = x
+    for _ in range(substeps):
+        k1 = dynamics(z, u)
+        k2 = dynamics(z + h / 2 * k1, u)
+        k3 = dynamics(z + h / 2 * k2, u)
+        k4 = dynamics(z + h * k3, u)
+        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("nl_track_rollout", [x, u], [z])
+
+
+def _held_jacobians(pm: PlanningModel, x_mid: np.ndarray, u: np.ndarray, sample_time: float):
+    """``A_k, B_k`` of a period: the zero-order hold of ``ẋ = f(x, τ)`` linearised at the period's midpoint.
+
+    ``expm([[J_x, J_u], [0, 0]] h)`` is exact for the linearisation there and second order in ``h`` along
+    the moving state; against :func:`sample_map`'s Jacobians it differs by 1.8e-5 (relative, largest over
+    the 3 rad / 1.2 s slew) for a quarter of the cost (one Jacobian of ``f`` instead of eight).
+    """
+    n_x, n_t = pm.n_states, u.shape[1]
+    x, tau = ca.SX.sym("x", n_x), ca.SX.sym("u")
+    f = pm.dynamics(x, tau)
+    jac = ca.Function("nl_track_jac", [x, tau], [ca.jacobian(f, x), ca.jacobian(f, tau)]).map(n_t)
+    J_x, J_u = (np.asarray(m) for m in jac(x_mid, u))
+    block = np.zeros((n_t, n_x + 1, n_x + 1))
+    block[:, :n_x, :n_x] = J_x.reshape(n_x, n_t, n_x).transpose(1, 0, 2) * sample_time
+    block[:, :n_x, n_x] = J_u.T * sample_time
+    held = la.expm(block)
+    return held[:, :n_x, :n_x], held[:, :n_x, n_x:]
+
+
 def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sample_time: float = 1e-3,
-                     substeps: int = 2) -> TrajectoryModel:
+                     substeps: int = 2, payload: float | None = None) -> TrajectoryModel:
     """The planning model linearised along a plan, per controller period (module docstring).
 
     Parameters
@@ -134,40 +168,54 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
     sample_time : float
         Controller period [s]; the plan's duration is rounded to whole periods.
     substeps : int
-        Runge–Kutta steps per period (:func:`sample_map`).
+        Runge–Kutta steps per period of the planned motion (:func:`sample_map`).
+    payload : float, optional
+        [kg]: append a state, the tip mass the plan did not know, constant; its column of ``A_k`` is the
+        secant ``(F_m(x̄_k, ū_k) − F(x̄_k, ū_k)) / m`` of the period map with ``m`` more at the tip
+        (:func:`flexctrl.nl_planner.dynamics_on_basis`).  At the goal (at rest, no torque) it does nothing.
 
     Returns
     -------
     TrajectoryModel
     """
-    step, shaft = sample_map(pm, sample_time, substeps), shaft_reading(pm)
-    n_t = max(1, round(plan.final_time_s / sample_time))
-    u = plan.profile().cell_means(np.arange(n_t + 1) * sample_time)[None, :]
+    h = positive_number("sample_time", sample_time, "a time > 0 [s]")
+    substeps = whole_number("substeps", substeps, 1, 1000)
+    n_t = max(1, round(plan.final_time_s / h))
+    u = plan.profile().cell_means(np.arange(n_t + 1) * h)[None, :]
     n_x = pm.n_states
+    step = _rollout(pm.dynamics, n_x, h, substeps)
     x = np.zeros((n_x, n_t + 1))
-    A, B = np.empty((n_t, n_x, n_x)), np.empty((n_t, n_x, 1))
-    for k in range(n_t):  # the motion the held torques drive from rest, and its Jacobians
-        nxt, A_k, B_k = step(x[:, k], u[0, k])
-        x[:, k + 1], A[k], B[k] = np.asarray(nxt).ravel(), np.asarray(A_k), np.asarray(B_k)
+    x[:, 1:] = np.asarray(step.mapaccum(n_t)(np.zeros(n_x), u))  # the motion the held torques drive from rest
+    A, B = _held_jacobians(pm, (x[:, :-1] + x[:, 1:]) / 2, u, h)
     c = np.zeros((n_x, n_t))
     goal = np.zeros(n_x)
     goal[0] = angle
     c[:, -1] = x[:, -1] - goal  # the planning model's own motion against the goal: the last sample's defect
+    start = x[:, :-1]
     x[:, -1] = goal
-    _, A_goal, B_goal = step(goal, 0.0)
-    y, C = np.empty((1, n_t + 1)), np.empty((n_t + 1, 1, n_x))
-    for k in range(n_t + 1):
-        psi, C_k = shaft(x[:, k])
-        y[0, k], C[k] = float(psi), np.asarray(C_k)
+    A_goal, B_goal = (m[0] for m in _held_jacobians(pm, goal[:, None], np.zeros((1, 1)), h))
+    shaft = shaft_reading(pm).map(n_t + 1)
+    y, C = (np.asarray(m) for m in shaft(x))
+    C = C.reshape(n_t + 1, 1, n_x)
     # the encoder also sees the root bent at once by the torque through the modes left out (quasi-static)
     D = np.asarray(plant(pm.nl.fe, pm.n_modes, ["hub_angle"], static_correction=True).D, dtype=float)
-    return TrajectoryModel(A=A, B=B, C=C, x=x, u=u, y=y, c=c, A_goal=np.asarray(A_goal), B_goal=np.asarray(B_goal),
-                           u_goal=np.zeros(1), D=D)
+    if payload is not None:
+        m = positive_number("payload", payload, "a mass > 0 [kg]")
+        loaded = _rollout(dynamics_on_basis(pm, pm.nl.fe.arm.tip_mass + m), n_x, h, substeps).map(n_t)
+        nominal = step.map(n_t)
+        E = (np.asarray(loaded(start, u)) - np.asarray(nominal(start, u))) / m
+        A = np.concatenate([np.concatenate([A, E.T[:, :, None]], axis=2), np.zeros((n_t, 1, n_x + 1))], axis=1)
+        A[:, n_x, n_x] = 1.0
+        A_goal = la.block_diag(A_goal, 1.0)
+        B, B_goal = (np.concatenate([b, np.zeros((*b.shape[:-2], 1, 1))], axis=-2) for b in (B, B_goal))
+        C = np.concatenate([C, np.zeros((n_t + 1, 1, 1))], axis=2)
+        x, c = np.vstack([x, np.zeros((1, n_t + 1))]), np.vstack([c, np.zeros((1, n_t))])
+    return TrajectoryModel(A=A, B=B, C=C, x=x, u=u, y=y, c=c, A_goal=A_goal, B_goal=B_goal, u_goal=np.zeros(1), D=D)
 
 
 def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str, float], process_noise: float,
-                     sensor_noise: float, torque_max: float, sample_time: float = 1e-3,
-                     substeps: int = 2) -> tuple[TrackingLQG, TrajectoryModel]:
+                     sensor_noise: float, torque_max: float, sample_time: float = 1e-3, substeps: int = 2,
+                     payload_std: float | None = None) -> tuple[TrackingLQG, TrajectoryModel]:
     """The TV-LQG from the hub encoder that tracks a nonlinear plan, then holds its goal.
 
     Parameters
@@ -188,6 +236,13 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
         [s].
     substeps : int
         Runge–Kutta steps per period.
+    payload_std : float, optional
+        Standard deviation [kg] of a tip mass the plan did not know: the filter estimates it along the move
+        (a constant state, :func:`trajectory_model`'s ``payload``) and the TV-LQR answers it.  A payload
+        acts like a torque proportional to the acceleration; a torque disturbance of the process noise's
+        size cannot stand for it (measured, 0.1 kg on the 3 rad / 1.2 s slew: 197-350 mm left without
+        it), and a process noise large enough to let the filter follow it spills over into the modes the
+        model leaves out.
 
     Returns
     -------
@@ -198,11 +253,15 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
     if not isinstance(plan, NonlinearPlan) or plan.model is None:
         raise RequestError("plan: expected a plan made on the nonlinear arm (plan_move(..., model='nonlinear'))")
     pm = plan.model
-    model = trajectory_model(pm, plan, angle, sample_time, substeps)
+    prior = None if payload_std is None else positive_number("payload_std", payload_std, "a mass > 0 [kg]")
+    model = trajectory_model(pm, plan, angle, sample_time, substeps, payload=prior)
     Q, R = planning_weights(pm, weights)
+    n_x = pm.n_states
     W = positive_number("process_noise", process_noise, "a variance > 0 [(N m)^2]") * model.B_goal @ model.B_goal.T
-    W += 1e-12 * np.abs(W).max() * np.eye(W.shape[0])  # every state a little uncertain: the DAREs well posed
+    W[:n_x, :n_x] += 1e-12 * np.abs(W).max() * np.eye(n_x)  # every state a little uncertain: the DAREs well posed
     V = np.array([[positive_number("sensor_noise", sensor_noise, "a variance > 0 [rad^2]")]])
+    if prior is not None:
+        Q = la.block_diag(Q, 0.0)
     controller = tracking_lqg(model, Q, R, W, V, sample_time=sample_time, input_labels=["hub_angle"],
-                              torque_max=torque_max)
+                              torque_max=torque_max, parameter_covariance=None if prior is None else [[prior ** 2]])
     return controller, model

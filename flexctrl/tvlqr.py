@@ -377,7 +377,7 @@ class TrackingLQG:
 
 
 def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, input_labels: Sequence[str],
-                 torque_max: float | None = None, P0=None) -> TrackingLQG:
+                 torque_max: float | None = None, P0=None, parameter_covariance=None) -> TrackingLQG:
     """The TV-LQG that tracks a plan and hands over to the goal's steady LQG.
 
     The regulator's terminal cost is the DARE of the goal (so the last gains are the goal regulator's),
@@ -399,12 +399,21 @@ def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, inpu
         Saturation [N m].
     P0 : array_like, shape (n_x, n_x), optional
         Covariance of the initial estimate.
+    parameter_covariance : array_like, shape (n_p, n_p), optional
+        The last ``n_p`` states are constant parameters the plan did not know (a payload's mass), estimated
+        by the filter from this prior: they act along the plan (``A[k]``'s last columns) but neither at the
+        goal nor through ``B``, so they are not weighted (``Q``'s block zero), the goal's DAREs are solved
+        on the other states and its gains see no parameter; the parameters' rows of ``W`` make them a
+        random walk (zero: constant).
 
     Returns
     -------
     TrackingLQG
     """
     n_t, n_x = model.u.shape[1], model.x.shape[0]
+    if parameter_covariance is not None:
+        return _tracking_with_parameters(model, Q, R, W, V, parameter_covariance, sample_time=sample_time,
+                                         input_labels=input_labels, torque_max=torque_max, P0=P0)
     Q = _symmetric_psd("Q", Q, n_x, definite=False)
     R = _symmetric_psd("R", R, model.u.shape[0], definite=True)
     W = _symmetric_psd("W", W, n_x, definite=False)
@@ -418,4 +427,33 @@ def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, inpu
         P0 = la.solve_discrete_are(model.A[0].T, model.C[0].T, W, V)
     lqr_seq = finite_horizon_lqr(model.A, model.B, Q, R, S, c=model.c)
     kalman_seq = tv_kalman(model.A, model.C[:n_t], W, V, P0)
+    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max)
+
+
+def _tracking_with_parameters(model: TrajectoryModel, Q, R, W, V, parameter_covariance, *, sample_time: float,
+                              input_labels: Sequence[str], torque_max: float | None, P0) -> TrackingLQG:
+    """:func:`tracking_lqg` with the last ``n_p`` states constant parameters (its ``parameter_covariance``)."""
+    n_t, n_x = model.u.shape[1], model.x.shape[0]
+    n_p = np.atleast_2d(np.asarray(parameter_covariance, dtype=float)).shape[0]
+    if not 0 < n_p < n_x:
+        raise RequestError(f"parameter_covariance: {n_p} parameters of {n_x} states: expected 1 to {n_x - 1}")
+    prior = _symmetric_psd("parameter_covariance", np.atleast_2d(parameter_covariance), n_p, definite=True)
+    Q = _symmetric_psd("Q", Q, n_x, definite=False)
+    n = n_x - n_p
+    goal_acts = np.abs(model.A_goal[:n, n:]).max() + np.abs(model.B_goal[n:]).max() + np.abs(model.B[:, n:]).max()
+    if np.abs(Q[n:]).max() > 0 or goal_acts > 0 or np.abs(model.A_goal[n:, n:] - np.eye(n_p)).max() > 0:
+        raise RequestError("parameter_covariance: the last states must be constant, unweighted and idle at the goal "
+                           "(Q's, B's and A_goal's parameter entries zero, A_goal's parameter block the identity)")
+    base = TrajectoryModel(A=model.A[:, :n, :n], B=model.B[:, :n], C=model.C[:, :, :n], x=model.x[:n], u=model.u,
+                           y=model.y, c=model.c[:n], A_goal=model.A_goal[:n, :n], B_goal=model.B_goal[:n],
+                           u_goal=model.u_goal, D=model.D)
+    W = _symmetric_psd("W", W, n_x, definite=False)
+    goal = tracking_lqg(base, Q[:n, :n], R, W[:n, :n], V, sample_time=sample_time, input_labels=input_labels,
+                        P0=None if P0 is None else np.asarray(P0, dtype=float)[:n, :n])
+    S = la.block_diag(goal.lqr.P[n_t], np.zeros((n_p, n_p)))  # the goal's DARE: the parameters are idle there
+    P0 = la.block_diag(goal.kalman.P[0], prior) if P0 is None else P0
+    lqr_seq = finite_horizon_lqr(model.A, model.B, Q, R, S, c=model.c)
+    kalman_seq = tv_kalman(model.A, model.C[:n_t], W, V, P0)
+    K_goal = np.hstack([goal.K_goal, np.zeros((goal.K_goal.shape[0], n_p))])
+    L_goal = np.vstack([goal.L_goal, np.zeros((n_p, goal.L_goal.shape[1]))])
     return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max)
