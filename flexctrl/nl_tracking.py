@@ -42,7 +42,7 @@ import numpy as np
 import scipy.linalg as la
 
 from ._validate import positive_number, whole_number
-from .design import lqr_weights
+from .design import lqr_weights, roll_off_filter
 from .errors import RequestError
 from .modal import modal_analysis
 from .nl_planner import NonlinearPlan, PlanningModel, dynamics_on_basis
@@ -156,7 +156,8 @@ def _held_jacobians(pm: PlanningModel, x_mid: np.ndarray, u: np.ndarray, sample_
 
 
 def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sample_time: float = 1e-3,
-                     substeps: int = 2, payload: float | None = None) -> TrajectoryModel:
+                     substeps: int = 2, payload: float | None = None,
+                     roll_off: Mapping[str, float] | None = None) -> TrajectoryModel:
     """The planning model linearised along a plan, per controller period (module docstring).
 
     Parameters
@@ -173,6 +174,10 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
         [kg]: append a state, the tip mass the plan did not know, constant; its column of ``A_k`` is the
         secant ``(F_m(x̄_k, ū_k) − F(x̄_k, ū_k)) / m`` of the period map with ``m`` more at the tip
         (:func:`flexctrl.nl_planner.dynamics_on_basis`).  At the goal (at rest, no torque) it does nothing.
+    roll_off : mapping, optional
+        ``{"frequency": rad/s, "order": n}`` (a spec's ``roll_off``): the feedback reaches the arm through
+        :func:`flexctrl.design.roll_off_filter`, whose states follow the arm's (before the payload's); the
+        model's input is then the command, the plan's torque passing the filter by.
 
     Returns
     -------
@@ -199,13 +204,23 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
     C = C.reshape(n_t + 1, 1, n_x)
     # the encoder also sees the root bent at once by the torque through the modes left out (quasi-static)
     D = np.asarray(plant(pm.nl.fe, pm.n_modes, ["hub_angle"], static_correction=True).D, dtype=float)
+    if roll_off is not None:
+        F = roll_off_filter(roll_off["frequency"], roll_off["order"], h)
+        Af, Bf, Cf, Df = (np.asarray(a, dtype=float) for a in (F.A, F.B, F.C, F.D))
+        n_f = Af.shape[0]
+        A = np.block([[A, B @ Cf], [np.zeros((n_t, n_f, n_x)), np.broadcast_to(Af, (n_t, n_f, n_f))]])
+        B = np.concatenate([B @ Df, np.broadcast_to(Bf, (n_t, n_f, 1))], axis=1)
+        A_goal, B_goal = np.block([[A_goal, B_goal @ Cf], [np.zeros((n_f, n_x)), Af]]), np.vstack([B_goal @ Df, Bf])
+        C = np.concatenate([C, np.zeros((n_t + 1, 1, n_f))], axis=2)
+        x, c = np.vstack([x, np.zeros((n_f, n_t + 1))]), np.vstack([c, np.zeros((n_f, n_t))])
     if payload is not None:
         m = positive_number("payload", payload, "a mass > 0 [kg]")
         loaded = _rollout(dynamics_on_basis(pm, pm.nl.fe.arm.tip_mass + m), n_x, h, substeps).map(n_t)
-        nominal = step.map(n_t)
-        E = (np.asarray(loaded(start, u)) - np.asarray(nominal(start, u))) / m
-        A = np.concatenate([np.concatenate([A, E.T[:, :, None]], axis=2), np.zeros((n_t, 1, n_x + 1))], axis=1)
-        A[:, n_x, n_x] = 1.0
+        E = np.zeros((n_t, A.shape[1], 1))
+        E[:, :n_x, 0] = ((np.asarray(loaded(start, u)) - np.asarray(step.map(n_t)(start, u))) / m).T
+        n = A.shape[1]
+        A = np.concatenate([np.concatenate([A, E], axis=2), np.zeros((n_t, 1, n + 1))], axis=1)
+        A[:, n, n] = 1.0
         A_goal = la.block_diag(A_goal, 1.0)
         B, B_goal = (np.concatenate([b, np.zeros((*b.shape[:-2], 1, 1))], axis=-2) for b in (B, B_goal))
         C = np.concatenate([C, np.zeros((n_t + 1, 1, 1))], axis=2)
@@ -215,7 +230,8 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
 
 def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str, float], process_noise: float,
                      sensor_noise: float, torque_max: float, sample_time: float = 1e-3, substeps: int = 2,
-                     payload_std: float | None = None) -> tuple[TrackingLQG, TrajectoryModel]:
+                     payload_std: float | None = None,
+                     roll_off: Mapping[str, float] | None = None) -> tuple[TrackingLQG, TrajectoryModel]:
     """The TV-LQG from the hub encoder that tracks a nonlinear plan, then holds its goal.
 
     Parameters
@@ -243,6 +259,9 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
         size cannot stand for it (measured, 0.1 kg on the 3 rad / 1.2 s slew: 197-350 mm left without
         it), and a process noise large enough to let the filter follow it spills over into the modes the
         model leaves out.
+    roll_off : mapping, optional
+        ``{"frequency": rad/s, "order": n}``: the feedback passes a Butterworth low-pass the model knows
+        (:func:`trajectory_model`), so a faster filter does not drive the modes it leaves out.
 
     Returns
     -------
@@ -254,14 +273,25 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
         raise RequestError("plan: expected a plan made on the nonlinear arm (plan_move(..., model='nonlinear'))")
     pm = plan.model
     prior = None if payload_std is None else positive_number("payload_std", payload_std, "a mass > 0 [kg]")
-    model = trajectory_model(pm, plan, angle, sample_time, substeps, payload=prior)
-    Q, R = planning_weights(pm, weights)
-    n_x = pm.n_states
-    W = positive_number("process_noise", process_noise, "a variance > 0 [(N m)^2]") * model.B_goal @ model.B_goal.T
+    model = trajectory_model(pm, plan, angle, sample_time, substeps, payload=prior, roll_off=roll_off)
+    Q_x, R = planning_weights(pm, weights)
+    n_x, n = pm.n_states, model.x.shape[0]
+    Q = np.zeros((n, n))
+    Q[:n_x, :n_x] = Q_x  # the filter's states and the payload are not weighted
+    goal = np.zeros((n_x, 1))
+    goal[0] = angle
+    b = np.zeros((n, 1))
+    b[:n_x] = _held_jacobians(pm, goal, np.zeros((1, 1)), sample_time)[1][0]  # a torque on the arm itself
+    W = positive_number("process_noise", process_noise, "a variance > 0 [(N m)^2]") * b @ b.T
     W[:n_x, :n_x] += 1e-12 * np.abs(W).max() * np.eye(n_x)  # every state a little uncertain: the DAREs well posed
     V = np.array([[positive_number("sensor_noise", sensor_noise, "a variance > 0 [rad^2]")]])
-    if prior is not None:
-        Q = la.block_diag(Q, 0.0)
+    output = None
+    if roll_off is not None:
+        C_f = np.zeros((1, n))
+        F = roll_off_filter(roll_off["frequency"], roll_off["order"], sample_time)
+        C_f[0, n_x:n_x + F.nstates] = np.asarray(F.C, dtype=float)
+        output = (C_f, np.asarray(F.D, dtype=float))
     controller = tracking_lqg(model, Q, R, W, V, sample_time=sample_time, input_labels=["hub_angle"],
-                              torque_max=torque_max, parameter_covariance=None if prior is None else [[prior ** 2]])
+                              torque_max=torque_max, parameter_covariance=None if prior is None else [[prior ** 2]],
+                              output=output)
     return controller, model

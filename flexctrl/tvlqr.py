@@ -333,11 +333,16 @@ class TrackingLQG:
         Saturation [N m].
     x0 : ndarray, shape (n_x,), optional
         Initial estimate (default the plan's start).
+    output : tuple of ndarray, shapes (n_u, n_x) and (n_u, n_u), optional
+        ``(C_f, D_f)``: the feedback reaches the arm through a filter whose states are among the model's (a
+        roll-off, :func:`flexctrl.design.roll_off_filter`): the torque applied is
+        ``ū + C_f δx̂ + D_f (u − ū)``, ``u`` the command the model's ``B`` takes (default: ``u`` itself).
+        Saturation clips the applied torque; the filter's states see the command.
     """
 
     def __init__(self, model: TrajectoryModel, lqr: LQRSequence, kalman: KalmanSequence, K_goal, L_goal,
                  sample_time: float, input_labels: Sequence[str], torque_max: float | None = None,
-                 x0=None) -> None:
+                 x0=None, output=None) -> None:
         n_t = model.u.shape[1]
         if not lqr.K.shape[0] == kalman.L.shape[0] == n_t:
             raise RequestError(f"TrackingLQG: the LQR ({lqr.K.shape[0]} samples), Kalman ({kalman.L.shape[0]}) and "
@@ -350,6 +355,11 @@ class TrackingLQG:
             raise RequestError(f"input_labels: {len(self.input_labels)} names for {model.C.shape[1]} sensor rows")
         self.torque_max = None if torque_max is None else positive_number("torque_max", torque_max)
         self.x0 = model.x[:, 0].copy() if x0 is None else np.asarray(x0, dtype=float)
+        n_u, n_x = model.u.shape[0], model.x.shape[0]
+        C_f, D_f = (np.zeros((n_u, n_x)), np.eye(n_u)) if output is None else (np.asarray(o, dtype=float) for o in output)
+        if C_f.shape != (n_u, n_x) or D_f.shape != (n_u, n_u):
+            raise RequestError(f"output: shapes {C_f.shape}, {D_f.shape}: expected ({n_u}, {n_x}) and ({n_u}, {n_u})")
+        self.C_f, self.D_f, self.filtered = C_f, D_f, output is not None
         self.reset()
 
     def reset(self) -> None:
@@ -364,20 +374,24 @@ class TrackingLQG:
         m, k = self.model, min(self.sample, self.n_t)
         dx = self.x_hat - m.x[:, k]
         innovation = np.asarray(readings, dtype=float) - m.y[:, k] - m.C[k] @ dx - m.D @ self.u_last
+        u_bar = m.u[:, k] if k < self.n_t else m.u_goal
+        command = u_bar - (self.lqr.K[k] @ dx + self.lqr.k[:, k] if k < self.n_t else self.K_goal @ dx)
+        if self.filtered:
+            u = self._saturate(u_bar + self.C_f @ dx + self.D_f @ (command - u_bar))
+        else:  # the model's input is the applied torque: the filter is fed it saturated
+            command = u = self._saturate(command)
         if k < self.n_t:
-            u = self._saturate(m.u[:, k] - self.lqr.K[k] @ dx - self.lqr.k[:, k])
-            self.x_hat = (m.x[:, k + 1] + m.A[k] @ dx + m.B[k] @ (u - m.u[:, k]) + m.c[:, k]
+            self.x_hat = (m.x[:, k + 1] + m.A[k] @ dx + m.B[k] @ (command - u_bar) + m.c[:, k]
                           + self.kalman.L[k] @ innovation)
         else:
-            u = self._saturate(m.u_goal - self.K_goal @ dx)
-            self.x_hat = m.x[:, k] + m.A_goal @ dx + m.B_goal @ (u - m.u_goal) + self.L_goal @ innovation
+            self.x_hat = m.x[:, k] + m.A_goal @ dx + m.B_goal @ (command - u_bar) + self.L_goal @ innovation
         self.sample += 1
         self.u_last = u
         return float(u[0])
 
 
 def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, input_labels: Sequence[str],
-                 torque_max: float | None = None, P0=None, parameter_covariance=None) -> TrackingLQG:
+                 torque_max: float | None = None, P0=None, parameter_covariance=None, output=None) -> TrackingLQG:
     """The TV-LQG that tracks a plan and hands over to the goal's steady LQG.
 
     The regulator's terminal cost is the DARE of the goal (so the last gains are the goal regulator's),
@@ -405,6 +419,8 @@ def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, inpu
         goal nor through ``B``, so they are not weighted (``Q``'s block zero), the goal's DAREs are solved
         on the other states and its gains see no parameter; the parameters' rows of ``W`` make them a
         random walk (zero: constant).
+    output : tuple of ndarray, optional
+        The feedback's filter (:class:`TrackingLQG`'s ``output``).
 
     Returns
     -------
@@ -413,7 +429,7 @@ def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, inpu
     n_t, n_x = model.u.shape[1], model.x.shape[0]
     if parameter_covariance is not None:
         return _tracking_with_parameters(model, Q, R, W, V, parameter_covariance, sample_time=sample_time,
-                                         input_labels=input_labels, torque_max=torque_max, P0=P0)
+                                         input_labels=input_labels, torque_max=torque_max, P0=P0, output=output)
     Q = _symmetric_psd("Q", Q, n_x, definite=False)
     R = _symmetric_psd("R", R, model.u.shape[0], definite=True)
     W = _symmetric_psd("W", W, n_x, definite=False)
@@ -427,11 +443,12 @@ def tracking_lqg(model: TrajectoryModel, Q, R, W, V, *, sample_time: float, inpu
         P0 = la.solve_discrete_are(model.A[0].T, model.C[0].T, W, V)
     lqr_seq = finite_horizon_lqr(model.A, model.B, Q, R, S, c=model.c)
     kalman_seq = tv_kalman(model.A, model.C[:n_t], W, V, P0)
-    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max)
+    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max,
+                       output=output)
 
 
 def _tracking_with_parameters(model: TrajectoryModel, Q, R, W, V, parameter_covariance, *, sample_time: float,
-                              input_labels: Sequence[str], torque_max: float | None, P0) -> TrackingLQG:
+                              input_labels: Sequence[str], torque_max: float | None, P0, output) -> TrackingLQG:
     """:func:`tracking_lqg` with the last ``n_p`` states constant parameters (its ``parameter_covariance``)."""
     n_t, n_x = model.u.shape[1], model.x.shape[0]
     n_p = np.atleast_2d(np.asarray(parameter_covariance, dtype=float)).shape[0]
@@ -456,4 +473,5 @@ def _tracking_with_parameters(model: TrajectoryModel, Q, R, W, V, parameter_cova
     kalman_seq = tv_kalman(model.A, model.C[:n_t], W, V, P0)
     K_goal = np.hstack([goal.K_goal, np.zeros((goal.K_goal.shape[0], n_p))])
     L_goal = np.vstack([goal.L_goal, np.zeros((n_p, goal.L_goal.shape[1]))])
-    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max)
+    return TrackingLQG(model, lqr_seq, kalman_seq, K_goal, L_goal, sample_time, input_labels, torque_max=torque_max,
+                       output=output)

@@ -23,16 +23,17 @@ from conftest import MODELS
 PAPER = str(MODELS / "bazezew_pinpin.toml")
 #: The headline move (issue 20's): 3 rad in 1.2 s under |τ| <= 20 N m, no hub inertia.
 ANGLE, TIME, TORQUE = 3.0, 1.2, 20.0
-#: The bundled LQG's weights (models/bazezew_pinpin.toml [control.lqg]) with a tighter tip weight.
-WEIGHTS = {"tip_position": 1000.0, "modal_energy": 10.0, "torque": 1.0}
+#: The tracking design (chosen on the headline payload run; the bundled LQG's are 100, 10, 1 and 1e-3).
+WEIGHTS = {"tip_position": 1e5, "modal_energy": 300.0, "torque": 1.0}
+ROLL_OFF = {"frequency": 50.0, "order": 2}
 
 
 @pytest.fixture(scope="module")
 def tracked():
     fe = fc.assemble(fc.load_arm(PAPER, elements=32))
     plan = plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=4, intervals=120, model="nonlinear")
-    controller, model = tvlqg_controller(plan, ANGLE, weights=WEIGHTS, process_noise=1e-3, sensor_noise=1e-6,
-                                         torque_max=TORQUE, payload_std=0.1)
+    controller, model = tvlqg_controller(plan, ANGLE, weights=WEIGHTS, process_noise=1e-2, sensor_noise=1e-6,
+                                         torque_max=TORQUE, payload_std=0.2, roll_off=ROLL_OFF)
     return fe, plan, controller, model
 
 
@@ -40,7 +41,7 @@ def test_period_jacobians_match_finite_differences_of_the_period_map(tracked):
     # the model's A_k, B_k (zero-order hold of the midpoint linearisation) against central differences of
     # sample_map's Runge-Kutta period map at the planned states; the two discretisations differ by
     # O(h² ‖∂J/∂t‖) (measured 1.8e-5 relative at worst over the slew), 1e-4 here
-    _, plan, _, model = tracked
+    _, plan, controller, model = tracked
     pm = plan.model
     step = sample_map(pm, 1e-3)
     n_x, eps = pm.n_states, 1e-6
@@ -52,7 +53,8 @@ def test_period_jacobians_match_finite_differences_of_the_period_map(tracked):
                               / (2 * eps) for e in np.eye(n_x)])
         fd_u = (np.asarray(step(x, u + eps)[0]) - np.asarray(step(x, u - eps)[0])).ravel() / (2 * eps)
         assert_allclose(model.A[k, :n_x, :n_x], fd, rtol=0, atol=1e-4 * np.abs(fd).max())
-        assert_allclose(model.B[k, :n_x, 0], fd_u, rtol=0, atol=1e-4 * np.abs(fd_u).max())
+        B_arm = model.B[k, :n_x, 0] / controller.D_f[0, 0]  # the model's input is the roll-off's command
+        assert_allclose(B_arm, fd_u, rtol=0, atol=1e-4 * np.abs(fd_u).max())
 
 
 def test_shaft_reading_is_the_referees_hub_angle(tracked):
@@ -136,14 +138,35 @@ def test_parameter_state_is_estimated_and_the_gains_hand_over():
                      parameter_covariance=[[1.0]])  # a weighted parameter
 
 
-def test_tvlqg_tracks_the_headline_slew_on_the_referee(tracked):
-    # issue 20's headline on the 32-element referee (dt 1e-4) with the encoder's noise (1e-4 rad): the
-    # tracked slew must keep the plan's own bound (residual <= 1 mm RMS over the second after the move)
-    # and end within the issue's 2 mrad of the goal
+def test_roll_off_states_are_scipys_butterworth(tracked):
+    # the feedback's path through the model's filter states (command -> applied torque) against
+    # scipy.signal.butter's digital design (bilinear, prewarped at the corner) run by lfilter
+    import scipy.signal
+    _, plan, controller, model = tracked
+    n_x, n_f = plan.model.n_states, ROLL_OFF["order"]
+    f = slice(n_x, n_x + n_f)
+    v = np.random.default_rng(5).standard_normal(200)
+    z, applied = np.zeros(n_f), np.empty(200)
+    for k in range(200):
+        applied[k] = controller.C_f[0, f] @ z + controller.D_f[0, 0] * v[k]
+        z = model.A[k, f, f] @ z + model.B[k, f, 0] * v[k]
+    b, a = scipy.signal.butter(n_f, ROLL_OFF["frequency"] / (2 * np.pi), fs=1e3)
+    assert_allclose(applied, scipy.signal.lfilter(b, a, v), rtol=0, atol=1e-10)
+    # the arm sees the filter's output: its coupling is the arm's own input column times C_f
+    B_arm = model.B[:, :n_x, 0] / controller.D_f[0, 0]
+    assert_allclose(model.A[:, :n_x, f], B_arm[:, :, None] * controller.C_f[0, f], rtol=1e-12)
+    assert np.abs(model.A[:, f, :n_x]).max() == 0 and np.abs(model.A[:, f, -1]).max() == 0
+
+
+def test_tvlqg_brings_the_headline_slew_home_with_an_unknown_payload(tracked):
+    # issue 20's target on the 32-element referee (dt 1e-4): a 0.1 kg tip mass the plan and the model did
+    # not know, the encoder's noise 1e-4 rad: within 2 mrad of the goal, <= 2 mm RMS at the tip over the
+    # second after the move (open loop the same slew ends at 2.39 rad, 898 mm)
     fe, _, controller, _ = tracked
-    r = fc.simulate_closed_loop(fe, controller, TIME + 1.0, 1e-4, target=ANGLE, torque_max=TORQUE, sensor_noise=1e-4,
-                                seed=0, nonlinear=True)
+    loaded = fc.assemble(dataclasses.replace(fe.arm, tip_mass=fe.arm.tip_mass + 0.1))
+    r = fc.simulate_closed_loop(loaded, controller, TIME + 1.0, 1e-4, target=ANGLE, torque_max=TORQUE,
+                                sensor_noise=1e-4, seed=0, nonlinear=True)
     res = residual_after(r.t, r.y, fe.arm.length * ANGLE, TIME)
-    assert res["residual_tip_rms_m"] <= 1e-3
+    assert res["residual_tip_rms_m"] <= 2e-3
     assert abs(r.y["hub_angle"][-1] - ANGLE) <= 2e-3
     assert np.abs(r.u).max() <= TORQUE + 1e-12
