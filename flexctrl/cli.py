@@ -684,7 +684,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
                       + (f" (worst mode {worst['omega_rad_s']:.5g} rad/s, |z| = {worst['abs_z']:.6f})" if worst else "")
                       + ": not replayed")
             elif m.get("diverged"):
-                print(f"  {name:>16}: replay DIVERGED (tracking loop {m['stability']} by its eigenvalues)")
+                print(f"  {name:>16}: replay DIVERGED" + (f" (tracking loop {m['stability']} by its eigenvalues)"
+                                                          if "stability" in m else " (the referee could not follow)"))
             else:
                 print(f"  {name:>16}: residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e}"
                       f" m, final hub {m['final_hub_angle_rad']:.6f} rad (move {m['move_time_s']:.3f} s)"

@@ -36,6 +36,7 @@ steady LQG holds it.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import MappingProxyType
 
 import casadi as ca
 import numpy as np
@@ -49,7 +50,22 @@ from .nl_planner import NonlinearPlan, PlanningModel, dynamics_on_basis
 from .plant import plant
 from .tvlqr import TrackingLQG, TrajectoryModel, tracking_lqg
 
-__all__ = ["planning_weights", "sample_map", "shaft_reading", "trajectory_model", "tvlqg_controller"]
+__all__ = ["ENCODER_NOISE_STD", "PAYLOAD_ERROR_KG", "TRACKING_DESIGN", "planning_weights", "sample_map",
+           "shaft_reading", "trajectory_model", "tvlqg_controller"]
+
+#: The tracking design of ``plan --model nonlinear``'s ``plan_tvlqg`` (keyword arguments of
+#: :func:`tvlqg_controller`), chosen on issue 20's headline (the paper's arm, 3 rad in 1.2 s under 20 N m,
+#: an unknown 0.1 kg, encoder noise 1e-4 rad; 32-element referee).  Measured there: -0.30 mrad, 1.67 mm
+#: RMS (4 planning modes), -0.33 mrad, 1.37 mm (6); 0.52 mrad, 0.41 mm without the payload.  What did not:
+#: the bundled LQG's weights (100, 10, 1; 1e-3) without the payload state, 197-350 mm; with it, 11-13 mm
+#: (the goal's observer, 3 s⁻¹, too slow to damp the loaded arm); a faster observer or a tip weight of 1e5
+#: without the roll-off, the referee's Newton failing mid-move (spillover into its undamped modes).
+TRACKING_DESIGN = MappingProxyType({
+    "weights": MappingProxyType({"tip_position": 1e5, "modal_energy": 300.0, "torque": 1.0}),
+    "process_noise": 1e-2, "sensor_noise": 1e-6, "payload_std": 0.2,
+    "roll_off": MappingProxyType({"frequency": 50.0, "order": 2})})
+#: The payload the plan did not know [kg] and the encoder's noise [rad] of the ``plan_tvlqg`` replay (issue 20).
+PAYLOAD_ERROR_KG, ENCODER_NOISE_STD = 0.1, 1e-4
 
 
 def sample_map(pm: PlanningModel, sample_time: float, substeps: int = 2) -> ca.Function:

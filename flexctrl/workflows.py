@@ -658,7 +658,9 @@ def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float | 
     -------
     PlanRun
         ``replay``: ``{"plan", "linear_plan", "bangbang", "zv", "zvd"}`` of :class:`ReplayMetrics`, each with
-        its ``linearity`` verdict (``None`` when the plan is not ``"optimal"``); ``runs`` the histories;
+        its ``linearity`` verdict (``None`` when the plan is not ``"optimal"``), and ``plan_tvlqg``: the plan
+        tracked by the TV-LQG from the encoder on the referee with a payload error and the encoder's noise
+        (:func:`_tvlqg_replay`; ``diverged`` when the referee cannot follow); ``runs`` the histories (of the five);
         ``plan.reduction_error`` the planning model against the referee on the planned torque
         (:func:`flexctrl.nl_planner.reduction_error`).
     """
@@ -679,7 +681,26 @@ def plan_nonlinear_and_replay(fe: FEModel, angle: float, *, final_time: float | 
     from .nl_planner import reduction_error  # the planner's own module, loaded by plan_move above
 
     plan = dataclasses.replace(plan, reduction_error=reduction_error(plan, runs["plan"][0]))
-    return PlanRun(plan, {name: replay[name] for name in order}, {name: runs[name] for name in order})
+    replay = {name: replay[name] for name in order}
+    replay["plan_tvlqg"] = _tvlqg_replay(fe, plan, angle, options.get("torque_max", 0.5), t_end, dt)
+    return PlanRun(plan, replay, {name: runs[name] for name in order})
+
+
+def _tvlqg_replay(fe: FEModel, plan, angle: float, torque_max: float, t_end: float, dt: float) -> ReplayMetrics:
+    """The TV-LQG of :data:`flexctrl.nl_tracking.TRACKING_DESIGN` on the referee with a payload it does not know
+    and the encoder's noise (:data:`~flexctrl.nl_tracking.PAYLOAD_ERROR_KG`, ``ENCODER_NOISE_STD``)."""
+    from .nl_stepper import NewtonError
+    from .nl_tracking import ENCODER_NOISE_STD, PAYLOAD_ERROR_KG, TRACKING_DESIGN, tvlqg_controller
+
+    controller, _ = tvlqg_controller(plan, angle, torque_max=torque_max, **TRACKING_DESIGN)
+    loaded = assemble(dataclasses.replace(fe.arm, tip_mass=fe.arm.tip_mass + PAYLOAD_ERROR_KG))
+    end = plan.final_time_s
+    try:
+        r = simulate_closed_loop(loaded, controller, t_end, dt, target=angle, torque_max=torque_max,
+                                 sensor_noise=ENCODER_NOISE_STD, seed=0, nonlinear=True)
+    except NewtonError:  # the loop drove the referee where it cannot follow: a verdict, not a number
+        return ReplayMetrics(None, None, None, move_time_s=end, diverged=True)
+    return ReplayMetrics(**residual_after(r.t, r.y, fe.arm.length * angle, end), move_time_s=end, diverged=False)
 
 
 @dataclass(frozen=True, eq=False)

@@ -128,11 +128,14 @@ def test_cli_plan_model_nonlinear_replays_every_move_on_the_referee(capsys):
     assert code == 0
     data = json.loads(out)
     assert data["model"] == "nonlinear" and data["status"] == "optimal"
-    assert list(data["replay"]) == ["plan", "linear_plan", "bangbang", "zv", "zvd"]
+    assert list(data["replay"]) == ["plan", "linear_plan", "bangbang", "zv", "zvd", "plan_tvlqg"]
     for name, m in data["replay"].items():
         for key in ("residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad", "move_time_s"):
             assert key in m, (name, key)
-        assert m["linearity"]["referee_valid"]
+        assert name == "plan_tvlqg" or m["linearity"]["referee_valid"]
+    # the TV-LQG's replay is its own run (an unknown 0.1 kg, encoder noise): the referee followed it
+    assert data["replay"]["plan_tvlqg"]["diverged"] is False
+    assert data["replay"]["plan_tvlqg"]["residual_tip_rms_m"] != data["replay"]["plan"]["residual_tip_rms_m"]
     assert data["replay"]["plan"]["move_time_s"] == data["replay"]["bangbang"]["move_time_s"] == 0.6
     rms = {name: m["residual_tip_rms_m"] for name, m in data["replay"].items()}
     # each entry is its own run: the plans far calmer than the rigid bang-bang of the same time (measured
