@@ -10,9 +10,11 @@ sample:
 
 - the sampled dynamics ``x_{k+1} = F(x_k, u_k)`` (the planning model's
   ``ẋ = f(x, τ)`` integrated over one controller period by classical
-  Runge–Kutta substeps under the held torque) and its Jacobians ``A_k``,
-  ``B_k`` along the motion ``x̄`` the planned torque (its mean over each period)
-  drives from rest, by CasADi's automatic differentiation;
+  Runge–Kutta substeps under the held torque) along the motion ``x̄`` the
+  planned torque (its mean over each period) drives from rest, and ``A_k``,
+  ``B_k``: the zero-order hold of ``f``'s Jacobian (CasADi's automatic
+  differentiation) at the period's midpoint, within 1.8e-5 of the period map's
+  own Jacobians at a quarter of their cost;
 - the hub encoder's reading ``ψ = φ + asin v'(0)`` (the shaft angle: not
   linear in the elastic coordinates) and its Jacobian ``C_k``, plus the
   root's quasi-static bend under the torque held over the last period, which
@@ -31,6 +33,26 @@ noise model is the LQG's (a disturbance torque, the encoder's variance).
 :func:`flexctrl.tvlqr.tracking_lqg` then gives the TV-LQR with the goal's DARE
 as terminal cost and the time-varying Kalman filter; after the move the goal's
 steady LQG holds it.
+
+Two additions make it hold against what the plan did not know (measured on the
+paper's arm, 3 rad in 1.2 s under 20 N m, a 0.1 kg payload and the encoder's
+1e-4 rad noise on the 32-element referee, ``bench/bench_nl_tracking.py``):
+
+- the payload as a state (``payload_std``): a tip mass acts like a torque
+  proportional to the acceleration, and strongly (at a bent state spinning at
+  2 rad/s under 5 N m, 0.1 kg at the tip takes the chord angle's acceleration
+  from 104 to 40 rad/s²); the filter estimates it along the move, where the
+  acceleration makes it observable.  Its effect is far from linear in the
+  mass, so the model's column is a secant at the prior's standard deviation
+  and the estimate is an effective one (0.38 kg for the true 0.1 kg with the
+  secant at 0.2 kg; 0.24 kg with it at 0.1 kg);
+- a roll-off on the feedback (``roll_off``), its states in the model, so the
+  faster observer and tighter tip weight the payload needs do not drive the
+  referee's undamped higher modes (without it the referee's Newton fails
+  mid-move).
+
+With :data:`TRACKING_DESIGN` the slew ends 0.3 mrad from the goal with 1.7 mm
+RMS left at the tip (the open-loop plan: 2.39 rad, 898 mm).
 """
 
 from __future__ import annotations
