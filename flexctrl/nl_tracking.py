@@ -193,6 +193,13 @@ def _held_jacobians(pm: PlanningModel, x_mid: np.ndarray, u: np.ndarray, sample_
     return held[:, :n_x, :n_x], held[:, :n_x, n_x:]
 
 
+def _roll_off(roll_off: Mapping[str, float], sample_time: float):
+    """:func:`flexctrl.design.roll_off_filter` of a spec-like ``{"frequency": rad/s, "order": n}`` (order 2 by default)."""
+    if not isinstance(roll_off, Mapping) or "frequency" not in roll_off or set(roll_off) - {"frequency", "order"}:
+        raise RequestError(f"roll_off = {roll_off!r}: expected a mapping with frequency [rad/s] and optionally order")
+    return roll_off_filter(roll_off["frequency"], roll_off.get("order", 2), sample_time)
+
+
 def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sample_time: float = 1e-3,
                      substeps: int = 2, payload: float | None = None,
                      roll_off: Mapping[str, float] | None = None) -> TrajectoryModel:
@@ -223,6 +230,7 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
     """
     h = positive_number("sample_time", sample_time, "a time > 0 [s]")
     substeps = whole_number("substeps", substeps, 1, 1000)
+    F = None if roll_off is None else _roll_off(roll_off, h)  # refused before the work
     n_t = max(1, round(plan.final_time_s / h))
     u = plan.profile().cell_means(np.arange(n_t + 1) * h)[None, :]
     n_x = pm.n_states
@@ -242,8 +250,7 @@ def trajectory_model(pm: PlanningModel, plan: NonlinearPlan, angle: float, sampl
     C = C.reshape(n_t + 1, 1, n_x)
     # the encoder also sees the root bent at once by the torque through the modes left out (quasi-static)
     D = np.asarray(plant(pm.nl.fe, pm.n_modes, ["hub_angle"], static_correction=True).D, dtype=float)
-    if roll_off is not None:
-        F = roll_off_filter(roll_off["frequency"], roll_off["order"], h)
+    if F is not None:
         Af, Bf, Cf, Df = (np.asarray(a, dtype=float) for a in (F.A, F.B, F.C, F.D))
         n_f = Af.shape[0]
         A = np.block([[A, B @ Cf], [np.zeros((n_t, n_f, n_x)), np.broadcast_to(Af, (n_t, n_f, n_f))]])
@@ -326,7 +333,7 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
     output = None
     if roll_off is not None:
         C_f = np.zeros((1, n))
-        F = roll_off_filter(roll_off["frequency"], roll_off["order"], sample_time)
+        F = _roll_off(roll_off, sample_time)
         C_f[0, n_x:n_x + F.nstates] = np.asarray(F.C, dtype=float)
         output = (C_f, np.asarray(F.D, dtype=float))
     controller = tracking_lqg(model, Q, R, W, V, sample_time=sample_time, input_labels=["hub_angle"],

@@ -156,6 +156,9 @@ def test_roll_off_states_are_scipys_butterworth(tracked):
     B_arm = model.B[:, :n_x, 0] / controller.D_f[0, 0]
     assert_allclose(model.A[:, :n_x, f], B_arm[:, :, None] * controller.C_f[0, f], rtol=1e-12)
     assert np.abs(model.A[:, f, :n_x]).max() == 0 and np.abs(model.A[:, f, -1]).max() == 0
+    with pytest.raises(RequestError, match="roll_off"):
+        tvlqg_controller(plan, ANGLE, weights=WEIGHTS, process_noise=1e-2, sensor_noise=1e-6, torque_max=TORQUE,
+                         roll_off={"corner": 50.0})
 
 
 def test_tvlqg_brings_the_headline_slew_home_with_an_unknown_payload(tracked):
