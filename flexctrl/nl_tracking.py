@@ -335,7 +335,11 @@ def tvlqg_controller(plan: NonlinearPlan, angle: float, *, weights: Mapping[str,
         C_f = np.zeros((1, n))
         F = _roll_off(roll_off, sample_time)
         C_f[0, n_x:n_x + F.nstates] = np.asarray(F.C, dtype=float)
-        output = (C_f, np.asarray(F.D, dtype=float))
+        D_f = np.asarray(F.D, dtype=float)
+        B_tau = np.zeros((model.u.shape[1] + 1, n, 1))  # a torque on the arm itself: B = B_arm D_f on its rows
+        B_tau[:-1, :n_x] = model.B[:, :n_x] / D_f[0, 0]
+        B_tau[-1, :n_x] = model.B_goal[:n_x] / D_f[0, 0]
+        output = (C_f, D_f, B_tau)
     controller = tracking_lqg(model, Q, R, W, V, sample_time=sample_time, input_labels=["hub_angle"],
                               torque_max=torque_max, parameter_covariance=None if prior is None else [[prior ** 2]],
                               output=output)

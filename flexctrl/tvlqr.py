@@ -333,11 +333,12 @@ class TrackingLQG:
         Saturation [N m].
     x0 : ndarray, shape (n_x,), optional
         Initial estimate (default the plan's start).
-    output : tuple of ndarray, shapes (n_u, n_x) and (n_u, n_u), optional
-        ``(C_f, D_f)``: the feedback reaches the arm through a filter whose states are among the model's (a
-        roll-off, :func:`flexctrl.design.roll_off_filter`): the torque applied is
+    output : tuple of ndarray, shapes (n_u, n_x), (n_u, n_u), (n_t + 1, n_x, n_u), optional
+        ``(C_f, D_f, B_τ)``: the feedback reaches the arm through a filter whose states are among the model's
+        (a roll-off, :func:`flexctrl.design.roll_off_filter`): the torque applied is
         ``ū + C_f δx̂ + D_f (u − ū)``, ``u`` the command the model's ``B`` takes (default: ``u`` itself).
-        Saturation clips the applied torque; the filter's states see the command.
+        Saturation clips the applied torque, and the estimate takes what was clipped off through ``B_τ[k]``
+        (a torque's own column: the arm's rows, not the filter's, whose states see the command).
     """
 
     def __init__(self, model: TrajectoryModel, lqr: LQRSequence, kalman: KalmanSequence, K_goal, L_goal,
@@ -356,10 +357,12 @@ class TrackingLQG:
         self.torque_max = None if torque_max is None else positive_number("torque_max", torque_max)
         self.x0 = model.x[:, 0].copy() if x0 is None else np.asarray(x0, dtype=float)
         n_u, n_x = model.u.shape[0], model.x.shape[0]
-        C_f, D_f = (np.zeros((n_u, n_x)), np.eye(n_u)) if output is None else (np.asarray(o, dtype=float) for o in output)
-        if C_f.shape != (n_u, n_x) or D_f.shape != (n_u, n_u):
-            raise RequestError(f"output: shapes {C_f.shape}, {D_f.shape}: expected ({n_u}, {n_x}) and ({n_u}, {n_u})")
-        self.C_f, self.D_f, self.filtered = C_f, D_f, output is not None
+        zero = (np.zeros((n_u, n_x)), np.eye(n_u), np.zeros((n_t + 1, n_x, n_u)))
+        C_f, D_f, B_tau = zero if output is None else (np.asarray(o, dtype=float) for o in output)
+        if C_f.shape != (n_u, n_x) or D_f.shape != (n_u, n_u) or B_tau.shape != (n_t + 1, n_x, n_u):
+            raise RequestError(f"output: shapes {C_f.shape}, {D_f.shape}, {B_tau.shape}: expected ({n_u}, {n_x}), "
+                               f"({n_u}, {n_u}) and ({n_t + 1}, {n_x}, {n_u})")
+        self.C_f, self.D_f, self.B_tau, self.filtered = C_f, D_f, B_tau, output is not None
         self.reset()
 
     def reset(self) -> None:
@@ -376,15 +379,19 @@ class TrackingLQG:
         innovation = np.asarray(readings, dtype=float) - m.y[:, k] - m.C[k] @ dx - m.D @ self.u_last
         u_bar = m.u[:, k] if k < self.n_t else m.u_goal
         command = u_bar - (self.lqr.K[k] @ dx + self.lqr.k[:, k] if k < self.n_t else self.K_goal @ dx)
+        clipped = np.zeros(self.model.x.shape[0])
         if self.filtered:
-            u = self._saturate(u_bar + self.C_f @ dx + self.D_f @ (command - u_bar))
+            wanted = u_bar + self.C_f @ dx + self.D_f @ (command - u_bar)
+            u = self._saturate(wanted)
+            clipped = self.B_tau[k] @ (u - wanted)
         else:  # the model's input is the applied torque: the filter is fed it saturated
             command = u = self._saturate(command)
         if k < self.n_t:
             self.x_hat = (m.x[:, k + 1] + m.A[k] @ dx + m.B[k] @ (command - u_bar) + m.c[:, k]
-                          + self.kalman.L[k] @ innovation)
+                          + self.kalman.L[k] @ innovation + clipped)
         else:
-            self.x_hat = m.x[:, k] + m.A_goal @ dx + m.B_goal @ (command - u_bar) + self.L_goal @ innovation
+            self.x_hat = (m.x[:, k] + m.A_goal @ dx + m.B_goal @ (command - u_bar) + self.L_goal @ innovation
+                          + clipped)
         self.sample += 1
         self.u_last = u
         return float(u[0])

@@ -173,3 +173,38 @@ def test_tvlqg_brings_the_headline_slew_home_with_an_unknown_payload(tracked):
     assert res["residual_tip_rms_m"] <= 2e-3
     assert abs(r.y["hub_angle"][-1] - ANGLE) <= 2e-3
     assert np.abs(r.u).max() <= TORQUE + 1e-12
+
+
+def test_rolled_off_estimate_stays_exact_through_saturation():
+    # an exact linear case: a rigid body (J = 1 kg m², 1 ms) driven through a first-order roll-off on the
+    # feedback, the planned torque above the limit for a third of the move; from the true state and with
+    # noise-free readings the prediction must be the body's own motion under the torque applied (clipped),
+    # sample for sample (the innovation stays zero): the recursion of z⁺ = A z + B τ, to round-off
+    from flexctrl.design import roll_off_filter
+    h, n_t, limit = 1e-3, 300, 1.0
+    A1, B1 = np.array([[1.0, h], [0.0, 1.0]]), np.array([[h * h / 2], [h]])
+    F = roll_off_filter(50.0, 1, h)
+    Af, Bf, Cf, Df = (np.asarray(a, dtype=float) for a in (F.A, F.B, F.C, F.D))
+    A_aug = np.block([[A1, B1 @ Cf], [np.zeros((1, 2)), Af]])
+    B_aug = np.vstack([B1 @ Df, Bf])
+    u = 1.5 * np.sin(np.linspace(0, 2 * np.pi, n_t))[None, :]
+    x = np.zeros((3, n_t + 1))
+    for k in range(n_t):
+        x[:2, k + 1] = A1 @ x[:2, k] + B1[:, 0] * u[0, k]
+    C = np.broadcast_to(np.array([[1.0, 0.0, 0.0]]), (n_t + 1, 1, 3)).copy()
+    model = TrajectoryModel(A=np.broadcast_to(A_aug, (n_t, 3, 3)).copy(), B=np.broadcast_to(B_aug, (n_t, 3, 1)).copy(),
+                            C=C, x=x, u=u, y=x[:1], c=np.zeros((3, n_t)), A_goal=A_aug, B_goal=B_aug,
+                            u_goal=np.zeros(1))
+    B_tau = np.zeros((n_t + 1, 3, 1))
+    B_tau[:, :2] = B1
+    C_f = np.hstack([np.zeros((1, 2)), Cf])
+    ctl = tracking_lqg(model, np.diag([100.0, 1.0, 0.0]), np.eye(1), 1e-6 * B_aug @ B_aug.T + 1e-12 * np.eye(3),
+                       np.array([[1e-8]]), sample_time=h, input_labels=["hub_angle"], torque_max=limit,
+                       output=(C_f, Df, B_tau))
+    z, clipped = np.zeros(2), 0
+    for k in range(n_t + 20):
+        tau = ctl.step(np.array([z[0]]))
+        clipped += abs(tau) >= limit
+        z = A1 @ z + B1[:, 0] * tau
+        assert_allclose(ctl.x_hat[:2], z, rtol=0, atol=1e-12 * max(1.0, np.abs(z).max()))
+    assert clipped > 50  # the limit was really held
