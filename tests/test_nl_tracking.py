@@ -208,3 +208,38 @@ def test_rolled_off_estimate_stays_exact_through_saturation():
         z = A1 @ z + B1[:, 0] * tau
         assert_allclose(ctl.x_hat[:2], z, rtol=0, atol=1e-12 * max(1.0, np.abs(z).max()))
     assert clipped > 50  # the limit was really held
+
+
+def test_along_a_slow_move_the_tv_lqr_gain_is_the_linear_designs():
+    # issue 20: a slow, small move (0.1 rad in 3 s, peak rate ~0.05 rad/s: the centrifugal stiffening is
+    # ~omega^2 / omega_1^2 ~ 2e-6 of the first mode's) linearised along its nonlinear plan, with the bundled
+    # LQG's weights: mid-move the TV-LQR gain is the steady LQR of the linear modal plant of the same mesh
+    # (flexctrl.plant + lqr_weights + dlqr: another formulation), carried to the planning coordinates by
+    # z = T xi (the same subspace at rest). Tolerance 1e-3 of the gain's size: the rigid-rate and bending
+    # terms of the slow move and the midpoint discretisation, measured 6.7e-6
+    import control
+
+    from flexctrl.nl_tracking import planning_weights, trajectory_model
+    from flexctrl.tvlqr import finite_horizon_lqr
+
+    fe = fc.assemble(fc.load_arm(PAPER, elements=8))
+    plan = plan_move(fe, 0.1, final_time=3.0, torque_max=0.5, n_modes=3, intervals=120, model="nonlinear")
+    pm = plan.model
+    weights = {"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0}
+    model = trajectory_model(pm, plan, 0.1)
+    Q, R = planning_weights(pm, weights)
+    Q = (Q + Q.T) / 2  # Tᵀ Q_z T is symmetric to round-off; python-control wants it exactly
+    S = control.dlqr(model.A_goal, model.B_goal, Q, R)[1]
+    K_mid = finite_horizon_lqr(model.A, model.B, Q, R, S, c=model.c).K[model.u.shape[1] // 2]
+    # the linear design: the modal plant of the planning mesh, sampled by the same period
+    k = pm.n_modes
+    modes = fc.modal_analysis(pm.nl.fe, method="dense")
+    P = fc.plant(pm.nl.fe, k, ["hub_angle"], modes=modes, dt=1e-3)
+    Q_z, R_z = fc.lqr_weights(pm.nl.fe, k, modes=modes, **weights)
+    K_z = control.dlqr(P.A, P.B, Q_z, R_z)[0]
+    Phi = np.array(modes.shapes[:, :k + 1])
+    Phi[:, 0] *= np.sqrt(pm.nl.fe.hub_axis_inertia)
+    basis = np.zeros((pm.nl.fe.n_dof, k + 1))
+    basis[0, 0], basis[1:, 1:] = 1.0, pm.basis
+    T = np.kron(np.eye(2), np.linalg.lstsq(Phi, basis, rcond=None)[0])
+    assert_allclose(K_mid, K_z @ T, rtol=0, atol=1e-3 * np.abs(K_z @ T).max())
