@@ -205,6 +205,41 @@ def _source(name: str, controller: control.StateSpace, torque_max: float | None,
     return "".join(parts) + "\n" + "\n".join(body)
 
 
+def _c_open_record(name: str) -> str:
+    """C, in a driver's ``main``: open the record (``path``) and skip its header, or exit 2 saying why; then
+    ``NAME_init(&s)``."""
+    return f"""    FILE *f = fopen(path, "r");
+    if (!f) {{
+        perror(path);
+        return 2;
+    }}
+    if (!fgets(line, sizeof line, f)) {{
+        fprintf(stderr, "%s: empty\\n", path);
+        return 2;
+    }}
+    {name}_init(&s);
+"""
+
+
+def _c_parse_row(N: str, targets: list[str]) -> str:
+    """C, in a driver's row loop: the readings into ``y[N_NY]``, then the columns after them into ``targets``
+    (C addresses), each checked to be a number, or exit 2 naming the row and column."""
+    assigns = "".join(f"        cols[{N}_NY{f' + {i}' if i else ''}] = {t};\n" for i, t in enumerate(targets))
+    n = len(targets)
+    return f"""        char *p = line, *end;
+        double *cols[{N}_NY + {n}];
+        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
+{assigns}        for (k = 0; k < {N}_NY + {n}; ++k) {{
+            *cols[k] = strtod(p, &end);
+            if (end == p) {{
+                fprintf(stderr, "%s: row %ld, column %d: not a number\\n", path, n + 1, k + 1);
+                return 2;
+            }}
+            p = (*end == ',') ? end + 1 : end;
+        }}
+"""
+
+
 def _driver(name: str) -> str:
     N = name.upper()
     return f"""/* driver.c: replays test_vectors.csv through {name}_step and prints the largest error.
@@ -227,31 +262,8 @@ int main(int argc, char **argv)
     long n = 0;
     int k;
     {name}_state s;
-    FILE *f = fopen(path, "r");
-    if (!f) {{
-        perror(path);
-        return 2;
-    }}
-    if (!fgets(line, sizeof line, f)) {{
-        fprintf(stderr, "%s: empty\\n", path);
-        return 2;
-    }}
-    {name}_init(&s);
-    while (fgets(line, sizeof line, f)) {{
-        char *p = line, *end;
-        double *cols[{N}_NY + 2];
-        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
-        cols[{N}_NY] = &target;
-        cols[{N}_NY + 1] = &expected;
-        for (k = 0; k < {N}_NY + 2; ++k) {{
-            *cols[k] = strtod(p, &end);
-            if (end == p) {{
-                fprintf(stderr, "%s: row %ld, column %d: not a number\\n", path, n + 1, k + 1);
-                return 2;
-            }}
-            p = (*end == ',') ? end + 1 : end;
-        }}
-        torque = {name}_step(&s, y, target);
+{_c_open_record(name)}    while (fgets(line, sizeof line, f)) {{
+{_c_parse_row(N, ["&target", "&expected"])}        torque = {name}_step(&s, y, target);
         if (dump) printf("%.17g\\n", torque);
         err = fabs(torque - expected);
         if (err > max_err) max_err = err;
@@ -616,32 +628,8 @@ int main(int argc, char **argv)
     long n = 0, wrong_kind = 0;
     int k, kind;
     {name}_state s;
-    FILE *f = fopen(path, "r");
-    if (!f) {{
-        perror(path);
-        return 2;
-    }}
-    if (!fgets(line, sizeof line, f)) {{
-        fprintf(stderr, "%s: empty\\n", path);
-        return 2;
-    }}
-    {name}_init(&s);
-    while (fgets(line, sizeof line, f)) {{
-        char *p = line, *end;
-        double *cols[{N}_NY + 3];
-        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
-        cols[{N}_NY] = &target;
-        cols[{N}_NY + 1] = &rec[0];
-        cols[{N}_NY + 2] = &rec[1];
-        for (k = 0; k < {N}_NY + 3; ++k) {{
-            *cols[k] = strtod(p, &end);
-            if (end == p) {{
-                fprintf(stderr, "%s: row %ld, column %d: not a number\\n", path, n + 1, k + 1);
-                return 2;
-            }}
-            p = (*end == ',') ? end + 1 : end;
-        }}
-        if (dump_qp) {{
+{_c_open_record(name)}    while (fgets(line, sizeof line, f)) {{
+{_c_parse_row(N, ["&target", "&rec[0]", "&rec[1]"])}        if (dump_qp) {{
             double e0[{N}_NX], q[{N}_NZ], l[{N}_NC], u[{N}_NC];
             {name}_error(&s, y, target, e0);
             {name}_qp(e0, s.u_prev, q, l, u);
@@ -836,21 +824,8 @@ int main(int argc, char **argv)
     long n = 0, kinds[3] = {{0, 0, 0}};
     int k, kind;
     {name}_state s;
-    FILE *f = fopen(path, "r");
-    if (!f || !fgets(line, sizeof line, f)) return 2;
-    {name}_init(&s);
-    while (fgets(line, sizeof line, f)) {{
-        char *p = line, *end;
-        double *cols[{N}_NY + 3];
-        for (k = 0; k < {N}_NY; ++k) cols[k] = &y[k];
-        cols[{N}_NY] = &target;
-        cols[{N}_NY + 1] = &rec[0];
-        cols[{N}_NY + 2] = &rec[1];
-        for (k = 0; k < {N}_NY + 3; ++k) {{
-            *cols[k] = strtod(p, &end);
-            p = (*end == ',') ? end + 1 : end;
-        }}
-        {{  /* the Python MPC warm-starts from the unconstrained minimiser too, where it took it */
+{_c_open_record(name)}    while (fgets(line, sizeof line, f)) {{
+{_c_parse_row(N, ["&target", "&rec[0]", "&rec[1]"])}        {{  /* the Python MPC warm-starts from the unconstrained minimiser too, where it took it */
             double e0[{N}_NX], q[{N}_NZ], l[{N}_NC], u[{N}_NC], z[{N}_NZ];
             {name}_error(&s, y, target, e0);
             {name}_qp(e0, s.u_prev, q, l, u);
