@@ -101,7 +101,7 @@ from .fe import FEModel
 from .limits import check_move_time, rigid_move_time
 from .modal import modal_analysis
 from .nl_model import NonlinearModel, nonlinear_model, nonlinear_outputs
-from .planner import Plan, plan_move, rate_limited_move_time
+from .planner import Plan, plan_move, rate_limited_move_time, status_word
 
 __all__ = ["NonlinearPlan", "PlanningModel", "dynamics_on_basis", "plan_nonlinear", "planning_model",
            "reduction_error", "replay_planning_model"]
@@ -406,7 +406,7 @@ def plan_nonlinear(
     solve_time = time.perf_counter() - start
     u, X, T, ipopt_status, iterations, objective, message = solved
     t = np.linspace(0.0, T, N + 1)
-    status = _status(ipopt_status)
+    status = status_word(ipopt_status)
     if status == "optimal" and (np.abs(u).max() > torque_max * (1 + 1e-6)
                                 or abs(X[0, -1] - angle) > 1e-6 * max(1.0, abs(angle))):
         status, message = "infeasible", "IPOPT converged to a point that violates the constraints"
@@ -438,14 +438,6 @@ def _check_resolution(pm: PlanningModel, final_time: float, N: int) -> None:
         raise RequestError(f"intervals = {N}: each spans {phase:.3g} rad of the first mode ({pm.omega[0]:.4g} rad/s) "
                            f"over final_time = {final_time:g} s; the collocation needs at most {MAX_PHASE:g}: use "
                            f"intervals >= {needed} (about {fine} for ~1e-3 of the elastic motion)")
-
-
-def _status(ipopt_status: str) -> str:
-    if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-        return "optimal"
-    if ipopt_status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
-        return "infeasible"
-    return ipopt_status
 
 
 def _check_rigid_bound(fe: FEModel, angle: float, final_time: float | None, torque_max: float,

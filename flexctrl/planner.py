@@ -45,7 +45,7 @@ from .plant import output_row
 from .torque import TorqueProfile
 from .errors import RequestError
 
-__all__ = ["Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses"]
+__all__ = ["Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses", "status_word"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,7 +168,8 @@ class _Variant:
         self.rows = {name: output_row(fe, name)[0] @ Phi for name in ("hub_angle", "tip_position", "tip_deflection", "root_moment")}
 
 
-def _status_word(ipopt_status: str) -> str:
+def status_word(ipopt_status: str) -> str:
+    """A plan's status from IPOPT's: ``"optimal"``, ``"infeasible"``, or IPOPT's own word for anything else."""
     if ipopt_status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
         return "optimal"
     if ipopt_status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Local_Infeasibility"):
@@ -599,7 +600,7 @@ def _solve_nlp(nlp: _NLP, req: _Request, nominal: _Variant) -> Plan:
     solve_time = time.perf_counter() - start
     stats = opti.stats()
     ipopt_status = str(stats.get("return_status", "unknown"))
-    status = _status_word(ipopt_status)
+    status = status_word(ipopt_status)
     value = sol.value
     u = np.atleast_1d(np.asarray(value(nlp.U), dtype=float)).ravel()
     T_val = float(value(nlp.T)) if final_time is None else float(final_time)
