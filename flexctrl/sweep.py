@@ -231,7 +231,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     # (its verify_damping where the model file has none), the perturbed arms varying that one
     designed_on = verification_model(arm, spec)
     declared = spec.declared_arm(arm)
-    design_arm = None if declared is designed_on.arm else designed_on.arm
+    design_arm = None if declared == designed_on.arm else designed_on.arm  # equal, not the same object
     arm = declared
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
     controller = anti_windup = None
