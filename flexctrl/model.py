@@ -45,6 +45,7 @@ File format (``[arm]`` and ``[mesh]`` are required)::
 
 from __future__ import annotations
 
+import bisect
 import csv
 import importlib.resources
 import math
@@ -52,7 +53,7 @@ import os
 import re
 import sys
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +79,7 @@ __all__ = [
     "Segment",
     "bundled_model",
     "load_arm",
+    "schedule_index",
 ]
 
 FRAMES = ("chord", "tangent")
@@ -289,6 +291,30 @@ def _robust_ranges(where: str, ranges: Any) -> Mapping[str, tuple[float, float]]
     return MappingProxyType(out)
 
 
+def _schedule(where: str, payloads: Any, design: str) -> tuple[float, ...]:
+    """``schedule = [0.0, 0.1, ...]``: tip masses [kg], finite, >= 0, strictly ascending; LQR/LQG only."""
+    if isinstance(payloads, (str, bytes)) or not isinstance(payloads, (list, tuple)) or not payloads:
+        raise ModelFileError(f"{where}schedule = {_show(payloads)}: expected a list of tip masses [kg], e.g. "
+                             "[0.0, 0.1, 0.3]")
+    grid = tuple(_finite(where, "schedule", p, "a tip mass >= 0 [kg]") for p in payloads)
+    for i, p in enumerate(grid):
+        if p < 0:
+            raise ModelFileError(f"{where}schedule[{i}] = {p!r}: expected a tip mass >= 0 [kg]")
+        if i and p <= grid[i - 1]:
+            raise ModelFileError(f"{where}schedule[{i}] = {p!r}: expected tip masses in ascending order, each once "
+                                 f"(after {grid[i - 1]!r})")
+    if design == "mpc":
+        raise ModelFileError(f"{where}schedule: only for design = 'lqr' or 'lqg' (an MPC is not scheduled)")
+    return grid
+
+
+def schedule_index(payloads: Sequence[float], payload: float) -> int:
+    """Which grid point's design a schedule runs with ``payload`` [kg] at the tip: the nearest of the ascending
+    ``payloads``, the heavier one at a midpoint (where a robot's schedule switches)."""
+    midpoints = [0.5 * (a + b) for a, b in zip(payloads[:-1], payloads[1:])]
+    return bisect.bisect_right(midpoints, payload)
+
+
 def declared_damping(arm: "Arm", zeta: float | None) -> "Arm":
     """The arm with the modal damping ratio ``zeta`` a user declares for verification, where the model file
     gives it none (``arm`` itself when it has its own damping or ``zeta`` is None)."""
@@ -403,6 +429,7 @@ class ControlSpec:
     slack_weight: float = 1e4
     qp_solver: str = "piqp"
     move_blocks: tuple[int, ...] | None = None
+    schedule: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         _name(f"[control.{_show(self.name, 40)}] ", "name", self.name)
@@ -477,6 +504,8 @@ class ControlSpec:
                 raise ModelFileError(f"{where}verify_damping = {zeta!r}: expected a damping ratio >= 0 and < 1")
             object.__setattr__(self, "verify_damping", zeta)
         object.__setattr__(self, "robust", _robust_ranges(where, self.robust))
+        if self.schedule is not None:
+            object.__setattr__(self, "schedule", _schedule(where, self.schedule, self.design))
         if self.anti_windup is not None:
             rate = _number(where, "anti_windup", self.anti_windup)
             if self.integral is None:
@@ -513,6 +542,14 @@ class ControlSpec:
         if self.verify_elements is None or self.verify_elements == arm.elements:
             return arm
         return dataclasses.replace(arm, elements=self.verify_elements)
+
+    def scheduled_arm(self, arm: "Arm") -> "Arm":
+        """The arm a design of this spec is made on: with a ``schedule``, ``arm`` with the tip mass of the
+        schedule's payload that runs at ``arm.tip_mass`` (:func:`schedule_index`); else ``arm`` itself."""
+        if self.schedule is None:
+            return arm
+        payload = self.schedule[schedule_index(self.schedule, arm.tip_mass)]
+        return arm if payload == arm.tip_mass else dataclasses.replace(arm, tip_mass=payload)
 
     def declared_arm(self, arm: "Arm") -> "Arm":
         """The arm the verdict is judged on: :meth:`verification_arm` with ``verify_damping`` where it has none."""
@@ -711,6 +748,7 @@ _CONTROL_KEYS = {
     "integral", "process_noise", "sensor_noise", "noise_std", "delay", "seed",
     "roll_off", "truncation_noise", "residual_modes", "verify_elements", "verify_damping", "anti_windup", "robust",
     "horizon", "torque_rate_max", "tip_deflection_max", "slack_weight", "qp_solver", "move_blocks",
+    "schedule",
 }
 
 

@@ -373,3 +373,41 @@ def test_numpy_scalars_are_numbers_and_bools_are_not():
                             ({"tip_mass": np.bool_(True)}, r"\[arm\] tip_mass = (np\.)?True_?: expected a finite number >= 0")]:
         with pytest.raises(fc.ModelFileError, match=message):
             fc.Arm.uniform(length=1.0, youngs_modulus=7e10, second_moment=1e-10, density=2700, area=1e-4, **kwargs)
+
+
+@pytest.mark.parametrize("schedule, message", [
+    ("0.1", r"\[control\.c\] schedule = '0\.1': expected a list of tip masses \[kg\], e\.g\. \[0\.0, 0\.1, 0\.3\]"),
+    ((), r"\[control\.c\] schedule = \(\): expected a list of tip masses"),
+    ((0.0, "x"), r"\[control\.c\] schedule = 'x': expected a tip mass >= 0 \[kg\]"),
+    ((0.0, math.nan), r"\[control\.c\] schedule = nan: expected a tip mass >= 0 \[kg\]"),
+    ((-0.1, 0.2), r"\[control\.c\] schedule\[0\] = -0\.1: expected a tip mass >= 0 \[kg\]"),
+    ((0.0, 0.3, 0.3), r"schedule\[2\] = 0\.3: expected tip masses in ascending order, each once \(after 0\.3\)"),
+    ((0.5, 0.1), r"schedule\[1\] = 0\.1: expected tip masses in ascending order"),
+])
+def test_a_bad_schedule_is_refused_naming_the_entry(schedule, message):
+    with pytest.raises(fc.ModelFileError, match=message):
+        fc.ControlSpec(name="c", schedule=schedule)
+
+
+def test_an_mpc_is_not_scheduled():
+    with pytest.raises(fc.ModelFileError, match=r"\[control\.c\] schedule: only for design = 'lqr' or 'lqg'"):
+        fc.ControlSpec(name="c", design="mpc", schedule=(0.0, 0.1))
+
+
+@pytest.mark.parametrize("tip_mass, designed_on", [
+    (0.0, 0.0), (0.04, 0.0), (0.05, 0.1), (0.06, 0.1), (0.1, 0.1), (0.5, 0.3), (2.0, 0.3)])
+def test_a_schedule_designs_on_its_nearest_payload(tip_mass, designed_on):
+    # the switching rule a robot's schedule follows: the nearest grid payload, the heavier one at a midpoint
+    # (0.05 is half-way between 0 and 0.1); past the last point, the last
+    arm = dataclasses.replace(fc.load_arm(MODELS / "bazezew_pinpin.toml"), tip_mass=tip_mass)
+    spec = fc.ControlSpec(name="c", schedule=[0.0, 0.1, 0.3])
+    assert spec.schedule == (0.0, 0.1, 0.3)
+    scheduled = spec.scheduled_arm(arm)
+    assert scheduled.tip_mass == designed_on
+    assert dataclasses.replace(scheduled, tip_mass=tip_mass) == arm  # nothing else changed
+    assert dataclasses.replace(spec, schedule=None).scheduled_arm(arm) is arm
+
+
+def test_the_bundled_lqg_is_scheduled_on_its_robust_payload_range():
+    spec = fc.load_arm(MODELS / "bazezew_pinpin.toml").controls["lqg"]
+    assert spec.schedule[0] == spec.robust["arm.tip_mass"][0] and spec.schedule[-1] == spec.robust["arm.tip_mass"][1]
