@@ -95,28 +95,35 @@ def hinf_controller(arm, spec, w1=0.3):
 
 
 def monte_carlo(arm, spec, box, n, *, seed=0, damping=ZETA):
-    """The full-order verdict of one fixed design on ``n`` arms drawn uniformly from ``box``.
+    """The full-order verdict of one design (or a spec's schedule) on ``n`` arms drawn uniformly from ``box``.
 
     Drawn as ``flexctrl sweep --samples n --seed seed --vary KEY=uniform:LO:HI`` draws them
     (:func:`flexctrl.sweep.monte_carlo_samples`); each arm on ``spec.verify_elements`` elements with modal
     damping ``damping`` on every mode (:func:`flexctrl.certify.judged_arm`), judged by
-    :func:`flexctrl.closed_loop_verdict` of the design made once on the nominal arm.
+    :func:`flexctrl.closed_loop_verdict` of the design made once on the nominal arm, or with a
+    ``schedule`` in the spec, of the schedule's design at the arm's payload.
 
     Returns
     -------
     samples : list of dict
     verdicts : list of Verdict
     design : Design
+        The nominal arm's.
     wall_time_s : float
-        Verdicts only (the design excluded).
+        Verdicts only (the designs excluded).
     """
+    from flexctrl.robust import Schedule, scheduled_controller
+
     nominal = dataclasses.replace(arm, elements=spec.verify_elements)
     fe = fc.assemble(nominal)
     design = fc.design_controller(fe, spec, fc.modal_analysis(fe, method="dense"))
+    schedule = (scheduled_controller(arm, spec) if spec.schedule is not None
+                else Schedule((nominal.tip_mass,), (design,)))
     varies = [parse_vary(f"{k}=uniform:{lo!r}:{hi!r}") for k, (lo, hi) in box.items()]
     samples = monte_carlo_samples(varies, n, seed)
     t = time.perf_counter()
-    verdicts = [closed_loop_verdict(fc.assemble(judged_arm(nominal, values, damping)), design.controller,
+    verdicts = [closed_loop_verdict(fc.assemble(judged_arm(nominal, values, damping)),
+                                    schedule.design_at(values.get("arm.tip_mass", nominal.tip_mass)).controller,
                                     delay=spec.delay) for values in samples]
     return samples, verdicts, design, time.perf_counter() - t
 
@@ -309,7 +316,7 @@ def _print_schedule_certificate(label, cert, t_design):
 
 def main_schedule() -> None:
     """The schedule on the certificate's metrics, half-way between its points, and the mid-move grab."""
-    from flexctrl.robust import Schedule, certify_schedule, payload_step
+    from flexctrl.robust import Schedule, certify_schedule
 
     print(f"cpu count {os.cpu_count()}, load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")

@@ -436,12 +436,12 @@ def cmd_control(args: argparse.Namespace) -> int:
     summary = comparison.summary(margins)
     certificate = None
     if ranges is not None:
-        from .certify import certify
+        from .robust import certify_design
 
         # judged on the arm the spec declares, as the verdict above; each arm its own damping where it has one
         damping = spec.verify_damping if arm.damping.is_undamped else None
-        certificate = certify(arm, comparison.design, ranges, damping=damping, spec=spec)
-        summary["certificate"] = certificate.summary()
+        certificate = certify_design(arm, comparison.design, ranges, damping=damping)
+        summary["certificate"] = {**certificate.summary(), "schedule": spec.schedule}
     files = _control_files(args.out, comparison, margins, certificate) if args.out else []
     summary["files"] = [str(f) for f in files]
     if args.json:
@@ -525,6 +525,8 @@ def certificate_lines(c: dict) -> str:
     worst = ", ".join(f"{k} = {v:.4g}" for k, v in w["values"].items())
     holds = "; ".join(f"{k}: " + " / ".join("holds as far as searched" if v is None else f"lost at {v:.4g}"
                                             for v in sides) for k, sides in c["holds_to"].items())
+    if c.get("schedule") is not None:  # each arm ran its own payload's design: no one design to search beyond
+        holds = f"not searched (scheduled on {len(c['schedule'])} payloads, {c['schedule'][0]:g}..{c['schedule'][-1]:g} kg)"
     damping = "each arm's own damping" if c["damping"] is None else f"{100 * c['damping']:.3g} % modal damping"
     return (f"certificate over {box} ({c['n_arms']} arms, {c['elements']} elements, {damping}): "
             f"{100 * c['stable_fraction']:.1f} % stable; worst arm {worst}: {w['stability']}, max |z| = "

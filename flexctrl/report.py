@@ -179,9 +179,10 @@ def _sweep(arm, stage: Path, log: Callable[[str], None]) -> dict:
     robust = [c for c in arm.controls.values() if c.design == "lqg" and c.robust]
     spec = robust[0] if robust else default_spec(arm, "lqg")
     arm = declared_damping(arm, SWEEP_DAMPING)
-    log(f"      robustness: {spec.design.upper()} designed once, checked on 5 payloads x 3 stiffnesses (Dask)")
+    how = "designed once" if spec.schedule is None else f"scheduled on {len(spec.schedule)} payloads"
+    log(f"      robustness: {spec.design.upper()} {how}, checked on 5 payloads x 3 stiffnesses (Dask)")
     return {**payload_stiffness_sweep(arm, spec, stage).summary(), "modal_ratio": list(arm.damping.modal_ratio),
-            "spec": spec.name}
+            "spec": spec.name, "schedule": spec.schedule}
 
 
 def certified_spec(arm: Arm) -> tuple[Arm, ControlSpec]:
@@ -211,15 +212,15 @@ def render_certificate(arm: Arm, spec: ControlSpec, stage: Path, grid: Sequence[
     dict
         :meth:`flexctrl.certify.Certificate.summary` and the spec's name (``spec``), for the report section.
     """
-    from .certify import certify
     from .plots import plot_certificate
+    from .robust import certify_design
 
     damping = spec.verify_damping if arm.damping.is_undamped else None
-    cert = certify(arm, spec, spec.robust, grid=grid, damping=damping)
+    cert = certify_design(arm, spec, spec.robust, grid=grid, damping=damping)
     rows = cert.rows()
     write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]})
     plot_certificate(cert, stage / "certificate.png")
-    return {**cert.summary(), "spec": spec.name}
+    return {**cert.summary(), "spec": spec.name, "schedule": spec.schedule}
 
 
 def certificate_html(summary: dict, stage: Path) -> str:
@@ -303,7 +304,10 @@ def _sweep_html(summary: dict, stage: Path) -> str:
     worst_text = "" if worst is None else (
         "; worst: " + ", ".join(f"{k} = {v:.4g}" for k, v in worst["values"].items())
         + f" ({_fmt(worst['metrics']['stability'])}, max |z| {_fmt(worst['metrics']['max_abs_z'])})")
-    return (f"<h2>Robustness: one design, many arms</h2><p>The LQG <code>[control.{html.escape(s.get('spec', 'lqg'))}]</code> designed once on the nominal model, verified on "
+    how = ("designed once on the nominal model" if s.get("schedule") is None else
+           f"scheduled on the payload ({len(s['schedule'])} designs on the nominal arm with tip masses "
+           f"{_fmt(s['schedule'][0])}–{_fmt(s['schedule'][-1])} kg, each arm running its own payload's)")
+    return (f"<h2>Robustness: one design, many arms</h2><p>The LQG <code>[control.{html.escape(s.get('spec', 'lqg'))}]</code> {how}, verified on "
             f"the full FE model of {s['n_samples']} perturbed arms (tip payload 0 to the beam's mass × Young's modulus "
             f"±10 %, modal damping ratio {', '.join(_fmt(z) for z in s.get('modal_ratio') or [0])}), on an in-process Dask worker in {s['wall_time_s']:.1f} s: {html.escape(fraction + worst_text)}."
             f" Rows in <code>sweep.csv</code>.</p>{_img(stage, 'sweep.png', 'Residual tip RMS over payload and stiffness; red: the stability boundary')}")

@@ -40,7 +40,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import (Certificate, arm_margins, check_arm, check_ranges, checked_grid, grid_values, judged_arm,
+from .certify import (Certificate, arm_margins, certify, check_arm, check_ranges, checked_grid, grid_values, judged_arm,
                       worst_damping_margin)
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
@@ -48,12 +48,12 @@ from .design import Design, design_controller
 from .errors import RequestError
 from .fe import FEModel, assemble
 from .modal import ModalResult, modal_analysis
-from .model import Arm, ControlSpec
+from .model import Arm, ControlSpec, schedule_index
 from .plant import modal_state
 from .stability import Verdict, closed_loop_verdict
 from .sweep import perturb
 
-__all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "certify_schedule",
+__all__ = ["DEFAULT_OPTIONS", "Candidate", "PayloadStep", "RobustSearch", "Schedule", "certify_design", "certify_schedule",
            "observer_handover",
            "payload_step", "robust_lqg", "scheduled_controller", "training_arms"]
 
@@ -294,14 +294,14 @@ class Schedule:
     def index(self, payload: float) -> int:
         """The grid point whose design runs at ``payload``: the nearest (the heavier one at a midpoint)."""
         positive_number("payload", payload, "a tip mass >= 0 [kg]", allow_zero=True)
-        return int(np.searchsorted(np.asarray(self.switch_points), payload, side="right"))
+        return schedule_index(self.payloads, payload)
 
     def design_at(self, payload: float) -> Design:
         """The design that runs with ``payload`` [kg] at the tip."""
         return self.designs[self.index(payload)]
 
 
-def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float]) -> Schedule:
+def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float] | None = None) -> Schedule:
     """Gain scheduling on a known payload: the spec designed on each arm of a payload grid.
 
     Parameters
@@ -309,14 +309,19 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float])
     arm : Arm
         Nominal arm (designs on ``spec.verify_elements`` elements).
     spec : ControlSpec
-    payloads : sequence of float
-        Tip masses of the grid [kg], >= 0; sorted and deduplicated.
+    payloads : sequence of float, optional
+        Tip masses of the grid [kg], >= 0; sorted and deduplicated.  Default: the spec's ``schedule``.
 
     Returns
     -------
     Schedule
     """
     nominal = verification_model(arm, spec).arm
+    if payloads is None:
+        if spec.schedule is None:
+            raise RequestError(f"scheduled_controller: [control.{spec.name}] has no schedule: expected payloads or a "
+                               "spec with schedule = [tip masses]")
+        payloads = spec.schedule
     try:
         grid = sorted({positive_number(f"payloads[{i}]", p, "a tip mass >= 0 [kg]", allow_zero=True)
                        for i, p in enumerate(payloads)})
@@ -333,6 +338,7 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float])
 
 def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Mapping[str, Sequence[float]], *,
                      grid: Sequence[int] | None = None, damping: float | None = 1e-3,
+                     redesign: bool = True, bangbang: bool = True, margins: bool = True,
                      zeta_rtol: float = 0.01) -> Certificate:
     """A schedule on a certificate's grid: at every arm the design the schedule runs at that arm's payload.
 
@@ -349,11 +355,13 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
         The spec the schedule was designed with (the move, the mesh, the redesign's spec).
     schedule : Schedule
     ranges : mapping of str to (float, float)
-        The box; must include ``arm.tip_mass``.
+        The box (without ``arm.tip_mass``, every arm carries the nominal payload).
     grid : sequence of int, optional
         Points per key (default 13 for the first, 5 for the others).
     damping : float or None
         Modal damping ratio of every judged arm (``None``: each arm's own).
+    redesign, bangbang, margins : bool
+        Per arm: the per-arm redesign's move, the rigid bang-bang's, the margins.
     zeta_rtol : float
         Relative precision of the worst arm's undamped ζ*.
 
@@ -364,20 +372,50 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
     t0 = time.perf_counter()
     nominal = verification_model(arm, spec).arm
     box = check_ranges(nominal, ranges)
-    if "arm.tip_mass" not in box:
-        raise RequestError(f"ranges: {', '.join(box)}: expected arm.tip_mass among the keys (what a schedule knows)")
     grid, damping = checked_grid(box, grid, damping)
     points = grid_values(box, grid)
     checks = []
     for combo in itertools.product(*points.values()):
         values = dict(zip(box, combo))
-        design = dataclasses.replace(schedule.design_at(values["arm.tip_mass"]), spec=spec)
-        checks.append(check_arm(design, nominal, values, damping))
+        design = dataclasses.replace(schedule.design_at(values.get("arm.tip_mass", nominal.tip_mass)), spec=spec)
+        checks.append(check_arm(design, nominal, values, damping, redesign=redesign, bangbang=bangbang,
+                                margins=margins))
     worst = max(checks, key=lambda a: a.max_abs_z)
-    zeta = worst_damping_margin(nominal, worst, schedule.design_at(worst.values["arm.tip_mass"]), zeta_rtol)
+    zeta = worst_damping_margin(nominal, worst,
+                                schedule.design_at(worst.values.get("arm.tip_mass", nominal.tip_mass)), zeta_rtol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, tuple(checks), worst, zeta,
                        MappingProxyType({}), MappingProxyType({}), MappingProxyType({}), 0.0,
                        time.perf_counter() - t0)
+
+
+def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, Sequence[float]], *,
+                   damping: float | None = 1e-3, grid: Sequence[int] | None = None) -> Certificate:
+    """The certificate ``control --certify`` and the demo give a design: its spec's schedule's, if it has one.
+
+    With a ``schedule`` in the spec, every arm runs the design of its own payload
+    (:func:`certify_schedule`, no outward search); otherwise the one fixed design
+    (:func:`flexctrl.certify.certify`, with the outward search).
+
+    Parameters
+    ----------
+    arm : Arm
+        Nominal arm.
+    design : Design or ControlSpec
+        The design made on the nominal arm, or its spec (then designed as ``flexctrl control`` does).
+    ranges : mapping of str to (float, float)
+    damping : float or None
+        Modal damping ratio of every judged arm (``None``: each arm's own).
+    grid : sequence of int, optional
+        Points per key (default 13 for the first, 5 for the others).
+
+    Returns
+    -------
+    Certificate
+    """
+    spec = design if isinstance(design, ControlSpec) else design.spec
+    if spec.schedule is None:
+        return certify(arm, design, ranges, grid=grid, damping=damping, spec=spec)
+    return certify_schedule(arm, spec, scheduled_controller(arm, spec), ranges, grid=grid, damping=damping)
 
 
 # -- a payload grabbed mid-run ---------------------------------------------------------

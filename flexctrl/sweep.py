@@ -53,7 +53,7 @@ from .errors import RequestError
 from .fe import FEModel, assemble
 from .limits import check_steps
 from .modal import ModalResult, modal_analysis
-from .model import Arm, ControlSpec
+from .model import Arm, ControlSpec, schedule_index
 from .nonlinear import simulate_nonlinear
 from .planner import plan_move
 from .simulation import simulate
@@ -139,6 +139,10 @@ class SweepSetup:
     anti_windup : tuple of float or None
         Its back-calculation vector, when the spec asks for anti-windup on integral action
         (:func:`flexctrl.workflows.anti_windup_vector`), as ``flexctrl control`` runs it.
+    scheduled : tuple of (_Controller, tuple of float or None)
+        With the spec's ``schedule``: the design and anti-windup vector of each schedule payload, each made on
+        the nominal arm with that tip mass; a sample runs the one of its own payload (a robot knows what it
+        grabbed, not its arm's modulus).  Empty without a schedule or with ``redesign``.
     angle : float
         Plan: target hub angle [rad].
     plan_options : mapping
@@ -162,6 +166,7 @@ class SweepSetup:
     controller: _Controller | None = None
     design_arm: Arm | None = None
     anti_windup: tuple[float, ...] | None = None
+    scheduled: tuple[tuple[_Controller, tuple[float, ...] | None], ...] = ()
     angle: float = 0.0
     plan_options: Mapping = dataclasses.field(default_factory=dict)
     torque: TorqueProfile | None = None
@@ -235,13 +240,23 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
     arm = declared
     spec = dataclasses.replace(spec, design=design, verify_elements=None)
     controller = anti_windup = None
-    if not redesign:
-        nominal = design_controller(designed_on, spec, modal_analysis(designed_on, method="dense"))
-        controller = _Controller.of(nominal.controller)
-        vector = anti_windup_vector(nominal)
-        anti_windup = None if vector is None else tuple(vector.tolist())
+    scheduled: tuple = ()
+    if not redesign and spec.schedule is None:
+        controller, anti_windup = _shipped(design_controller(designed_on, spec,
+                                                             modal_analysis(designed_on, method="dense")))
+    elif not redesign:
+        scheduled = tuple(_shipped(design_controller(fe_p, spec, modal_analysis(fe_p, method="dense")))
+                          for fe_p in (assemble(dataclasses.replace(designed_on.arm, tip_mass=p))
+                                       for p in spec.schedule))
+        controller, anti_windup = scheduled[schedule_index(spec.schedule, designed_on.arm.tip_mass)]
     return SweepSetup(design, arm, spec=spec, controller=controller, design_arm=design_arm if redesign else None,
-                      anti_windup=anti_windup, redesign=redesign, nonlinear=nonlinear)
+                      anti_windup=anti_windup, scheduled=scheduled, redesign=redesign, nonlinear=nonlinear)
+
+
+def _shipped(design) -> tuple[_Controller, tuple[float, ...] | None]:
+    """A design as a sweep ships it to its workers: the controller's matrices and its anti-windup vector."""
+    vector = anti_windup_vector(design)
+    return _Controller.of(design.controller), None if vector is None else tuple(vector.tolist())
 
 
 def _row_metrics(metrics: Mapping[str, float], target: float) -> dict:
@@ -286,8 +301,10 @@ def _evaluate(setup: SweepSetup, values: Mapping[str, float], row: dict) -> None
             design = design_controller(design_fe, spec, modal_analysis(design_fe, method="dense"))
         controller, anti_windup = design.controller, anti_windup_vector(design)
     else:
-        controller = setup.controller.build(spec.sample_time)
-        anti_windup = None if setup.anti_windup is None else np.array(setup.anti_windup)
+        shipped, vector = (setup.scheduled[schedule_index(spec.schedule, arm.tip_mass)] if setup.scheduled
+                           else (setup.controller, setup.anti_windup))
+        controller = shipped.build(spec.sample_time)
+        anti_windup = None if vector is None else np.array(vector)
     verdict = closed_loop_verdict(fe, controller, modes=modes, delay=spec.delay)
     row["stability"], row["max_abs_z"] = verdict.stability, verdict.max_abs_z
     closed, metrics = verify_move(fe, controller, spec, modes, nonlinear=setup.nonlinear, anti_windup=anti_windup)

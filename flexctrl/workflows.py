@@ -49,6 +49,7 @@ __all__ = [
     "compare_move",
     "export_design",
     "default_spec",
+    "design_model",
     "payload_error",
     "plan_and_replay",
     "plan_nonlinear_and_replay",
@@ -304,7 +305,7 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
         fe, modes = verification_model(fe.arm, spec), None
     if modes is None or not modes.complete:
         modes = modal_analysis(fe, method="dense")
-    design = mpc_design(fe, spec, modes) if spec.design == "mpc" else design_controller(fe, spec, modes)
+    design = mpc_design(fe, spec, modes) if spec.design == "mpc" else design_controller(*design_model(fe, spec, modes))
     # judged on the arm the user declares; the damping margin stays the model file's arm's
     judged, judged_modes = _declared_model(fe, modes, spec)
     anti_windup = anti_windup_vector(design)
@@ -321,6 +322,30 @@ def compare_move(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = Non
                           verdict=verdict if judged is fe else None)
     return MoveComparison(design, closed, open_, T, metrics, _estimates(design, closed), verdict, zeta,
                           fe.n_elements, linearity, judged.arm.damping.modal_ratio[0] if judged is not fe else None)
+
+
+def design_model(fe: FEModel, spec: ControlSpec, modes: ModalResult) -> tuple[FEModel, ControlSpec, ModalResult]:
+    """What ``spec`` is designed on for the arm of ``fe``: ``(fe, spec, modes)``, or with a ``schedule`` the
+    model of the schedule's payload that runs at this arm's (:meth:`ControlSpec.scheduled_arm`) and its modes.
+
+    Parameters
+    ----------
+    fe : FEModel
+        Full model of the arm the design will run on.
+    spec : ControlSpec
+    modes : ModalResult
+        Complete modal basis of ``fe``.
+
+    Returns
+    -------
+    tuple of (FEModel, ControlSpec, ModalResult)
+        The arguments of :func:`flexctrl.design_controller`.
+    """
+    arm = spec.scheduled_arm(fe.arm)
+    if arm is fe.arm:
+        return fe, spec, modes
+    scheduled = assemble(arm)
+    return scheduled, spec, modal_analysis(scheduled, method="dense")
 
 
 def _declared_model(fe: FEModel, modes: ModalResult, spec: ControlSpec) -> tuple[FEModel, ModalResult]:
@@ -760,7 +785,7 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
     check_c_name(spec.name, what=f"[control.{spec.name}]")
     fe = verification_model(arm, spec)
     modes = modal_analysis(fe, method="dense")
-    design = design_controller(fe, spec, modes)
+    design = design_controller(*design_model(fe, spec, modes))
     anti_windup = anti_windup_vector(design)
     closed, _ = verify_move(fe, design.controller, spec, modes, anti_windup=anti_windup)
     files = export_c(design.controller, spec.name, out, torque_max=spec.torque_max,

@@ -569,3 +569,23 @@ def test_a_sweeps_nominal_row_is_the_move_control_runs(redesign, verify_damping)
     for key in ("residual_tip_rms_m", "peak_torque_nm", "peak_tip_deflection_m", "energy_j"):
         assert_allclose(row[key], reference[key], rtol=1e-9, err_msg=key)
     assert_allclose(row["final_hub_angle_error_rad"] + 0.5, reference["final_hub_angle_rad"], rtol=1e-9)
+
+
+@pytest.mark.parametrize("tip_mass, designed_on", [(0.0, 0.0), (0.07, 0.1), (0.2, 0.3), (0.6, 0.3)])
+def test_a_scheduled_sweep_runs_each_samples_own_payloads_design(tip_mass, designed_on):
+    # issue 19: a robot knows what it grabbed, not its link's modulus.  Each sample runs the schedule's design
+    # of its payload (the nearest grid point), made on the nominal arm with that tip mass: checked against
+    # the full-order eigenvalues of that loop built by hand on the judged arm (the declared 0.1 % damping);
+    # 8 elements for speed
+    from flexctrl.model import Damping
+
+    arm = dataclasses.replace(load_arm(MODELS / "bazezew_pinpin.toml"), elements=8)
+    spec = dataclasses.replace(arm.controls["lqg"], schedule=(0.0, 0.1, 0.3), verify_elements=None, t_end=0.05,
+                               n_modes=4)
+    row = sw.evaluate_sample(sw.make_setup(arm, "lqg", spec=spec), 0,
+                             {"arm.tip_mass": tip_mass, "arm.youngs_modulus": 2.1e11})
+    assert row["status"] == "ok", row["reason"]
+    K = design_controller(assemble(dataclasses.replace(arm, tip_mass=designed_on)), spec).controller
+    stiffer = tuple(dataclasses.replace(seg, youngs_modulus=2.1e11) for seg in arm.segments)
+    judged = dataclasses.replace(arm, tip_mass=tip_mass, segments=stiffer, damping=Damping(modal_ratio=(1e-3,)))
+    assert_allclose(row["max_abs_z"], np.abs(full_order_poles(assemble(judged), K)).max(), rtol=1e-12)

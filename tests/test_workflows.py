@@ -79,7 +79,7 @@ def test_mpc_in_closed_loop_on_the_full_model_keeps_its_bounds_and_is_judged_by_
     # |tau| <= 1 N m, |dtau/dt| <= 200 N m/s, the rate counted from rest), and the verdict and zeta* are those
     # of its unconstrained law, computed here again from MPCController.linear_law() (an independent call)
     arm = fc.load_arm(fc.bundled_model())
-    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=16,
+    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, schedule=None, verify_elements=16,
                                t_end=3.5, torque_rate_max=200.0, tip_deflection_max=0.05)
     fe = fc.verification_model(arm, spec)
     move = fc.compare_move(fe, spec)
@@ -148,3 +148,39 @@ def test_every_bundled_lqg_holds_on_its_declared_arm(capsys, model):
     code = main(["control", str(fc.bundled_model().parent / model), "--design", "lqg", "--t-end", "2", "--json"])
     data = json.loads(capsys.readouterr().out)
     assert code == 0 and data["stability"] != "unstable" and data["damping_margin"] is not None
+
+
+def test_control_designs_a_scheduled_spec_on_the_payload_the_schedule_runs():
+    # a 0.06 kg payload on an arm scheduled on (0, 0.1, 0.3) kg runs the 0.1 kg design (the nearest grid
+    # point): compare_move's controller is design_controller's on that arm built by hand, matrix for matrix;
+    # judged on the 0.06 kg arm, its zeta* that arm's; 8 elements for speed
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=8, tip_mass=0.06)
+    spec = dataclasses.replace(arm.controls["lqg"], schedule=(0.0, 0.1, 0.3), verify_elements=None, n_modes=4,
+                               t_end=2.0)
+    fe = fc.assemble(arm)
+    move = fc.compare_move(fe, spec)
+    loaded = fc.assemble(dataclasses.replace(arm, tip_mass=0.1))
+    K = fc.design_controller(loaded, spec, fc.modal_analysis(loaded, method="dense")).controller
+    for name in "ABCD":
+        np.testing.assert_array_equal(getattr(move.design.controller, name), getattr(K, name), err_msg=name)
+    damped = fc.assemble(dataclasses.replace(arm, damping=fc.Damping(modal_ratio=(spec.verify_damping,))))
+    assert_allclose(move.verdict.max_abs_z, fc.closed_loop_verdict(damped, K, method="dense").max_abs_z, rtol=1e-12)
+    assert_allclose(move.damping_margin, fc.damping_margin(fe, K), rtol=1e-12)
+    unscheduled = fc.compare_move(fe, dataclasses.replace(spec, schedule=None)).design.controller
+    assert not np.array_equal(unscheduled.A, K.A)  # the 0.06 kg arm's own design is another controller
+
+
+def test_control_certify_of_a_scheduled_spec_runs_each_arms_payload_design(capsys, write_model):
+    # the CLI's certificate of a scheduled spec is the schedule's (each arm its own payload's design), said so
+    # in the JSON and the text; at the two grid payloads that design is the per-arm redesign, so the ratio
+    # is exactly 1 there (8 elements, a 2-point schedule and box, a 0.05 rad move in 1 s, for speed)
+    schedule = "[0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2]"
+    path = write_model(replace={f"schedule = {schedule}": "schedule = [0.0, 0.2]",
+                                "verify_elements = 32         # full": "verify_elements = 8  # full",
+                                "target = 0.5                 # rad": "target = 0.05", "t_end = 5.0                  # s": "t_end = 1.0"})
+    assert main(["control", str(path), "--design", "lqg", "--certify", "--robust", "arm.tip_mass=0:0.2", "--json"]) == 0
+    c = json.loads(capsys.readouterr().out)["certificate"]
+    assert c["schedule"] == [0.0, 0.2] and c["holds_to"] == {} and c["n_arms"] == 13 and c["stable_fraction"] == 1.0
+    from flexctrl.cli import certificate_lines
+
+    assert "outside the box: not searched (scheduled on 2 payloads, 0..0.2 kg)" in certificate_lines(c)
