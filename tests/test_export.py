@@ -257,7 +257,7 @@ def mpc_parts(arm):
     # the 8-element arm (a fast closed-loop run); the MPC with the encoder's Kalman filter, blocking, every bound
     from flexctrl.mpc import mpc_design
 
-    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, verify_elements=8,
+    spec = dataclasses.replace(arm.controls["lqg"], name="mpc", design="mpc", roll_off=None, schedule=None, process_noise=1e-3, verify_elements=8,
                                t_end=1.0, torque_rate_max=200.0, tip_deflection_max=0.03, slack_weight=1e5,
                                horizon=300, move_blocks=(1, 1, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89))
     fe = verification_model(arm, spec)

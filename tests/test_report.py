@@ -87,8 +87,8 @@ def test_demo_sweep_rows_and_worst_sample(demo):
     assert s["n_samples"] == len(rows) == 15 and s["n_failed"] == 0
     assert s["n_stable"] == sum(r["stability"] != "unstable" for r in rows)
     arm = fc.load_arm(PAPER)
-    spec = next(c for c in arm.controls.values() if c.design == "lqg" and c.robust)  # the demo's: [control.lqg_robust]
-    assert s["spec"] == spec.name == "lqg_robust"
+    spec = next(c for c in arm.controls.values() if c.design == "lqg" and c.robust)  # the demo's: [control.lqg]
+    assert s["spec"] == spec.name == "lqg" and s["schedule"] == list(spec.schedule)
     assert s["n_stable"] == 15  # it holds on every payload x stiffness arm of the demo's sweep (issue 19)
     # its verification mesh, with the light structural damping the demo's sweep gives the undamped paper arm
     arm = dataclasses.replace(arm, elements=spec.verify_elements or arm.elements,
@@ -97,7 +97,9 @@ def test_demo_sweep_rows_and_worst_sample(demo):
     values = s["worst"]["values"]
     segments = tuple(dataclasses.replace(g, youngs_modulus=values["arm.youngs_modulus"]) for g in arm.segments)
     truth = fc.assemble(dataclasses.replace(arm, tip_mass=values["arm.tip_mass"], segments=segments))
-    controller = fc.design_controller(fc.assemble(arm), spec).controller
+    # the schedule's design of that payload: the nearest grid point's (the heavier at a midpoint), nominal E
+    grabbed = min(spec.schedule, key=lambda p: (abs(p - values["arm.tip_mass"]), -p))
+    controller = fc.design_controller(fc.assemble(dataclasses.replace(arm, tip_mass=grabbed)), spec).controller
     # an eigen-solve of the same loop by another route: equal to round-off
     assert_allclose(s["worst"]["metrics"]["max_abs_z"], np.abs(fc.full_order_poles(truth, controller)).max(),
                     rtol=1e-9)

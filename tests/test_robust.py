@@ -29,10 +29,10 @@ def arm():
     return dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=ELEMENTS)
 
 
-#: The bundled [control.lqg]: a quiet Kalman filter and a 100 rad/s roll-off, which loses stability with a
-#: payload (docs/robust-notes.md): the fragile design these tests search and schedule.
+#: The wave-2 bundled [control.lqg], unscheduled: a quiet Kalman filter and a 100 rad/s roll-off, which loses
+#: stability with a payload (docs/robust-notes.md): the fragile design these tests search and schedule.
 QUIET_LQG = {"process_noise": 1e-3, "roll_off": {"frequency": 100.0, "order": 2},
-             "weights": {"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0}}
+             "weights": {"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0}, "schedule": None}
 
 
 @pytest.fixture(scope="module")
@@ -236,21 +236,34 @@ def _bench():
 PAPER_BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
 
 
-@pytest.mark.parametrize("name, all_stable", [("lqg_robust", True), ("lqg", False)])
-def test_monte_carlo_arms_equal_direct_verdicts_on_16_elements(name, all_stable):
+@pytest.mark.parametrize("name, changes, all_stable", [("lqg_robust", {}, True), ("lqg", {}, True),
+                                                      ("lqg", QUIET_LQG, False)])
+def test_monte_carlo_arms_equal_direct_verdicts_on_16_elements(name, changes, all_stable):
     # 40 uniform arms over the box, the bench's Monte Carlo (sweep's draws, judged_arm, auto verdict) against the
-    # dense full-order verdict on arms built by hand: the same verdicts and |z|; the bundled lqg_robust holds on
-    # all of them with 0.1 % damping, the quiet lqg (the negative control) does not
+    # dense full-order verdict on arms built by hand: the same verdicts and |z|.  With 0.1 % damping the bundled
+    # lqg_robust holds on all of them, and so does the bundled lqg, each arm running its schedule's design of
+    # the nearest grid payload (designed here by hand on the nominal arm with that tip mass); the wave-2 quiet
+    # lqg, unscheduled (the negative control), does not
     base = fc.load_arm(fc.bundled_model())
-    spec = dataclasses.replace(base.controls[name], verify_elements=16)
+    spec = dataclasses.replace(base.controls[name], verify_elements=16, **changes)
     samples, verdicts, design, _ = _bench().monte_carlo(base, spec, PAPER_BOX, 40, seed=0, damping=ZETA)
     assert len(samples) == 40 and len({tuple(s.values()) for s in samples}) == 40
     for key, (lo, hi) in PAPER_BOX.items():
         assert all(lo <= s[key] <= hi for s in samples)
     arm16 = dataclasses.replace(base, elements=16)
+    designs = {}
+
+    def controller(m):
+        if spec.schedule is None:
+            return design.controller
+        grabbed = min(spec.schedule, key=lambda p: (abs(p - m), -p))  # the nearest, the heavier at a midpoint
+        if grabbed not in designs:
+            designs[grabbed] = fc.design_controller(fc.assemble(dataclasses.replace(arm16, tip_mass=grabbed)), spec)
+        return designs[grabbed].controller
+
     direct = [fc.closed_loop_verdict(fc.assemble(by_hand(arm16, tip_mass=s["arm.tip_mass"],
                                                          youngs_modulus=s["arm.youngs_modulus"])),
-                                     design.controller, method="dense") for s in samples]
+                                     controller(s["arm.tip_mass"]), method="dense") for s in samples]
     assert [v.stability for v in verdicts] == [v.stability for v in direct]
     # the same loop eigenvalues (auto may take the structured path): |z| to round-off
     assert_allclose([v.max_abs_z for v in verdicts], [v.max_abs_z for v in direct], rtol=0, atol=1e-10)
@@ -299,7 +312,7 @@ def test_gpk_control_exits_0(args, capsys):
 # -- a payload grabbed mid-run ------------------------------------------------------------
 
 from flexctrl.closed_loop import PlantSwitch, simulate_closed_loop, simulate_switched_loop  # noqa: E402
-from flexctrl.robust import Schedule, observer_handover, payload_step  # noqa: E402
+from flexctrl.robust import observer_handover, payload_step  # noqa: E402
 
 #: The schedule's grid of the notes (refined on light arms; holds half-way, test above).
 GRID = (0.0, 0.1, 0.3, 0.6, 1.2)
@@ -419,8 +432,7 @@ def la_solve(A, B):
 
 @pytest.fixture(scope="module")
 def bundled():
-    """The bundled quiet [control.lqg] (32 elements, declared 0.1 % damping; unstable from 0.4 kg unscheduled),
-    its schedule, and the same spec without roll-off (the gains then switch on the torque directly)."""
+    """The bundled [control.lqg] (32 elements, declared 0.1 % damping), scheduled on GRID, and the same spec without roll-off (the gains then switch on the torque directly)."""
     base = fc.load_arm(fc.bundled_model())
     spec = base.controls["lqg"]
     bare = dataclasses.replace(spec, roll_off=None)
@@ -432,7 +444,8 @@ def test_a_move_that_grabs_its_payload_mid_run_stays_stable_and_bumpless(bundled
     # the issue's check: the move starts empty, grabs the payload at rest 1 s in (moving at speed, the torque
     # near its limit), the schedule told; the loaded arm's verdict, the response dying out, the target reached,
     # |tau| <= tau_max and no command jump above tau_max at the grab.  The negative control: the same run with
-    # the empty arm's design kept (no schedule) is unstable on the loaded arm and its vibration grows
+    # the empty arm's design of the wave-2 quiet knobs kept (no schedule; the issue measured it unstable from
+    # 0.4 kg) is unstable on the loaded arm and its vibration grows
     base, spec, schedule, _, _ = bundled
     step = payload_step(base, spec, schedule, payload, 1.0)
     c, k = step.result.u_command, step.switch.sample * round(spec.sample_time / spec.dt)
@@ -441,7 +454,8 @@ def test_a_move_that_grabs_its_payload_mid_run_stays_stable_and_bumpless(bundled
     assert abs(step.result.y["hub_angle"][-1] - spec.target) < 0.01 * spec.target
     assert step.torque_peak <= spec.torque_max
     assert abs(c[k] - c[k - 1]) < spec.torque_max and step.torque_jump < spec.torque_max
-    fixed = payload_step(base, spec, Schedule((0.0,), (schedule.designs[0],)), payload, 1.0)
+    quiet = dataclasses.replace(spec, process_noise=1e-3, roll_off={"frequency": 100.0, "order": 2}, schedule=None)
+    fixed = payload_step(base, quiet, scheduled_controller(base, quiet, (0.0,)), payload, 1.0)
     assert fixed.verdict.stability == "unstable" and fixed.decay > 1.0
 
 
@@ -529,8 +543,13 @@ def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
         assert a.stability == direct.stability
         assert_allclose(a.max_abs_z, direct.max_abs_z, rtol=0, atol=1e-10)
     assert cert.summary()["holds_to"] == {}
-    with pytest.raises(RequestError, match=r"expected arm.tip_mass among the keys"):
-        certify_schedule(arm, spec, s, {"arm.youngs_modulus": (1.9e11, 2.1e11)}, grid=(3,))
+    # without the payload among the keys every arm carries the nominal (empty) arm's payload, and its design
+    stiff = certify_schedule(arm, spec, s, {"arm.youngs_modulus": (1.9e11, 2.1e11)}, grid=(2,), redesign=False,
+                             bangbang=False, margins=False)
+    for a in stiff.arms:
+        direct = fc.closed_loop_verdict(fc.assemble(by_hand(arm, youngs_modulus=a.values["arm.youngs_modulus"])),
+                                        s.designs[0].controller, method="dense")
+        assert_allclose(a.max_abs_z, direct.max_abs_z, rtol=0, atol=1e-10)
 
 
 def test_a_certificate_runs_the_specs_anti_windup_as_control_does():
@@ -550,3 +569,35 @@ def test_a_certificate_runs_the_specs_anti_windup_as_control_does():
     assert_allclose(check.peak_torque_nm, reference["peak_torque_nm"], rtol=1e-9)
     # the per-arm redesign on the same arm is the same design, run the same way
     assert_allclose(check.redesign_residual_tip_rms_m, reference["residual_tip_rms_m"], rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def bundled_schedule():
+    """The bundled [control.lqg] as it runs (32 elements, its schedule) and its designs."""
+    base = fc.load_arm(fc.bundled_model())
+    spec = base.controls["lqg"]
+    return base, spec, scheduled_controller(base, spec)
+
+
+def test_the_bundled_scheduled_lqg_meets_the_issues_targets_on_the_box(bundled_schedule):
+    # issue 19's targets for the practical controller, on the full 32-element arm with the declared 0.1 %
+    # damping, E unknown to the schedule: stable, residual vibration within 2x of the same spec designed for
+    # exactly that arm (an independent design), GM >= 2 and PM >= 30 deg at the plant input, |tau| <= tau_max.
+    # A subset of the 13 x 5 grid (the bench runs all 65 arms: docs/robust-notes.md) at both E edges, where
+    # the modulus mismatch is largest
+    from flexctrl.robust import certify_schedule
+
+    base, spec, schedule = bundled_schedule
+    cert = certify_schedule(base, spec, schedule, {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)},
+                            grid=(4, 2), damping=ZETA)
+    assert cert.stable_fraction == 1.0
+    assert cert.vibration_vs_redesign_max <= 2.0
+    assert cert.gain_margin_min >= 2.0 and cert.phase_margin_min >= 30.0
+    assert cert.peak_torque_max <= spec.torque_max
+    # half-way between schedule points, with the design of either neighbour: stable (the dense verdict)
+    for lo, hi in ((0.0, 0.025), (0.1, 0.15), (1.1, 1.2)):
+        for E in (1.8e11, 2.2e11):
+            fe = fc.assemble(by_hand(spec.verification_arm(base), tip_mass=(lo + hi) / 2, youngs_modulus=E))
+            for p in (lo, hi):
+                K = schedule.designs[schedule.payloads.index(p)].controller
+                assert fc.closed_loop_verdict(fe, K, method="dense").stable, (lo, hi, E, p)

@@ -207,7 +207,7 @@ def test_tracking_lqg_follows_a_plan_on_the_full_model_with_a_payload_error():
     # a linear plan (0.5 rad in 2.5 s, |tau| <= 0.5 N m) on the 32-element arm with the declared 0.1 % damping,
     # carrying 0.1 kg that neither the plan nor the filter knows. Open loop, the same torque turns the heavier
     # arm by 0.5 I / (I + m L^2) (the rigid impulse balance); tracked from the hub encoder (1e-4 rad noise)
-    # with the bundled LQG's weights and noise model, the hub ends within 2 mrad of the goal (issue 20's
+    # with the bundled LQG's weights and a quiet noise model, the hub ends within 2 mrad of the goal (issue 20's
     # TV-LQG bound) and the tip rings less than open loop
     import dataclasses
 
@@ -225,7 +225,8 @@ def test_tracking_lqg_follows_a_plan_on_the_full_model_with_a_payload_error():
     assert_allclose(model.y[0, -1], 0.5, rtol=1e-6)  # the rigid impulse balance (1.2e-8 measured: the planner)
     Q, R = fc.lqr_weights(fe, n_modes, **spec.weights)
     B = np.asarray(P.B)
-    W = spec.process_noise * B @ B.T + 1e-14 * np.eye(B.shape[0])  # a disturbance torque, as the bundled LQG
+    # a quiet disturbance torque (the unscheduled bundled LQG's of wave 2: this filter has no roll-off after it)
+    W = 1e-3 * B @ B.T + 1e-14 * np.eye(B.shape[0])
     V = np.diag(np.atleast_1d(np.asarray(spec.sensor_noise, dtype=float)))
     controller = tracking_lqg(model, Q, R, W, V, sample_time=dt, input_labels=["hub_angle"],
                               torque_max=spec.torque_max)
