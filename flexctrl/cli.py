@@ -487,11 +487,9 @@ def _control_files(out: str, comparison, margins, certificate) -> list[Path]:
                  plot_move_comparison(comparison, stage / "comparison.png"),
                  plot_sensitivity(margins, stage / "sensitivity.png", title=comparison.design.spec.design.upper())]
         if certificate is not None:
-            from .plots import plot_certificate
+            from .report import write_certificate
 
-            rows = certificate.rows()
-            files.append(write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]}))
-            files.append(plot_certificate(certificate, stage / "certificate.png"))
+            files += write_certificate(certificate, stage)
         stage.publish()
     return [stage.final(f) for f in files]
 

@@ -316,7 +316,9 @@ def plot_plan_replays(fe: FEModel, plan, angle: float, path: str | Path, runs) -
     ax_y.set_xlabel("t [s]")
     ax_y.set_ylim(-5, 5)
     ax_u.legend(fontsize=8)
-    ax_u.set_title(f"rest-to-rest {angle:g} rad in {T:.3g} s, replayed on the full FE model")
+    referee = any(r.method == "nonlinear" for r, _ in runs.values())
+    ax_u.set_title(f"rest-to-rest {angle:g} rad in {T:.3g} s, replayed on the "
+                   + ("nonlinear referee" if referee else "full FE model"))
     for ax in (ax_u, ax_y):
         ax.grid(alpha=0.3)
     fig.tight_layout()

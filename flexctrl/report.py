@@ -43,7 +43,7 @@ from .analysis import pole_zero_pairs
 from .theory import arm_frequencies
 from .truncation import truncation_study
 
-__all__ = ["certificate_html", "certified_spec", "render_certificate", "run_demo"]
+__all__ = ["certificate_html", "certified_spec", "render_certificate", "run_demo", "write_certificate"]
 
 
 def run_demo(model: str | Path, out: str | Path, log: Callable[[str], None] | None = None,
@@ -212,15 +212,21 @@ def render_certificate(arm: Arm, spec: ControlSpec, stage: Path, grid: Sequence[
     dict
         :meth:`flexctrl.certify.Certificate.summary` and the spec's name (``spec``), for the report section.
     """
-    from .plots import plot_certificate
     from .robust import certify_design
 
     damping = spec.verify_damping if arm.damping.is_undamped else None
     cert = certify_design(arm, spec, spec.robust, grid=grid, damping=damping)
-    rows = cert.rows()
-    write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]})
-    plot_certificate(cert, stage / "certificate.png")
+    write_certificate(cert, stage)
     return {**cert.summary(), "spec": spec.name, "schedule": spec.schedule}
+
+
+def write_certificate(certificate, stage: Path) -> list[Path]:
+    """``certificate.csv`` (a row per arm) and ``certificate.png`` (the heat map) in ``stage``; their paths."""
+    from .plots import plot_certificate
+
+    rows = certificate.rows()
+    return [write_csv(stage / "certificate.csv", {k: [r[k] for r in rows] for k in rows[0]}),
+            plot_certificate(certificate, stage / "certificate.png")]
 
 
 def certificate_html(summary: dict, stage: Path) -> str:
