@@ -79,6 +79,22 @@ def _block_list(text: str) -> tuple[int, ...]:
                                          "(e.g. 1,1,2,4)") from None
 
 
+def _schedule_list(text: str) -> tuple[float, ...]:
+    """``--schedule 0,0.1,0.3``: tip masses [kg] >= 0, ascending, comma-separated; ``none``: unscheduled (empty)."""
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        grid = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        grid = ()
+    if not grid or not all(math.isfinite(p) and p >= 0 for p in grid):
+        raise argparse.ArgumentTypeError(f"{text!r:.80}: expected tip masses >= 0 [kg], comma-separated (e.g. "
+                                         "0,0.1,0.3), or none")
+    if any(b <= a for a, b in zip(grid, grid[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r:.80}: expected tip masses in ascending order, each once")
+    return grid
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -380,6 +396,12 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
     if args.design in ("lqr", "mpc") and spec.design == "lqg":
         # an LQG table's filter options mean nothing to state feedback or to the MPC's prediction model
         changes |= {"roll_off": None, "truncation_noise": None, "residual_modes": 0}
+    if args.design == "mpc":
+        changes["schedule"] = None  # one prediction model: an LQG table's payload schedule is not the MPC's
+    if getattr(args, "schedule", None) is not None:
+        if args.design == "mpc" and args.schedule:
+            raise RequestError("--schedule: only for --design lqr or lqg (an MPC is not scheduled)")
+        changes["schedule"] = args.schedule or None
     # the spillover and MPC options exist on `control` only (other commands reuse this function)
     for key in ("process_noise", "truncation_noise", "residual_modes", "verify_damping", "anti_windup", "horizon",
                 "torque_rate_max", "tip_deflection_max", "move_blocks"):
@@ -1019,6 +1041,9 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
                         "(real links: 1e-3 to 1e-2); the damping margin stays the undamped arm's")
     p.add_argument("--anti-windup", type=_positive_float, metavar="RATE",
                    help="back-calculation tracking rate [1/s] on the integral action")
+    p.add_argument("--schedule", type=_schedule_list, metavar="KG,KG,...|none",
+                   help="gain scheduling on the known payload: design on these tip masses, run the nearest one's "
+                        "(none: one design on the arm as given); overrides the spec's schedule")
 
 
 def _add_mpc_options(p: argparse.ArgumentParser) -> None:

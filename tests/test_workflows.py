@@ -184,3 +184,29 @@ def test_control_certify_of_a_scheduled_spec_runs_each_arms_payload_design(capsy
     from flexctrl.cli import certificate_lines
 
     assert "outside the box: not searched (scheduled on 2 payloads, 0..0.2 kg)" in certificate_lines(c)
+
+
+@pytest.mark.parametrize("argv, schedule", [
+    (["--design", "lqg"], "bundled"), (["--design", "lqg", "--schedule", "none"], None),
+    (["--design", "lqg", "--schedule", "0,0.5"], (0.0, 0.5)), (["--design", "mpc"], None),
+    (["--design", "lqr", "--spec", "lqg", "--schedule", "0.1"], (0.1,))])
+def test_the_command_line_sets_or_drops_the_schedule(argv, schedule):
+    # --schedule overrides the spec's, "none" drops it; an MPC made from the scheduled LQG table is one
+    # prediction model (the regression: control --design mpc of the paper model was refused for the schedule)
+    from flexctrl.cli import build_parser, control_spec
+
+    arm = fc.load_arm(fc.bundled_model())
+    spec = control_spec(arm, build_parser().parse_args(["control", str(fc.bundled_model()), *argv]))
+    assert spec.schedule == (arm.controls["lqg"].schedule if schedule == "bundled" else schedule)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--design", "lqg", "--schedule", "0,x"], r"--schedule: '0,x': expected tip masses >= 0 \[kg\], comma-separated"),
+    (["--design", "lqg", "--schedule", "-0.1"], r"--schedule: '-0\.1': expected tip masses >= 0"),
+    (["--design", "lqg", "--schedule", "0.2,0.1"], r"--schedule: '0\.2,0\.1': expected tip masses in ascending order"),
+    (["--design", "mpc", "--schedule", "0,1"], r"--schedule: only for --design lqr or lqg"),
+])
+def test_a_bad_schedule_option_is_refused_in_one_line(capsys, argv, message):
+    code = main(["control", str(fc.bundled_model()), *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and re.search(message, err), err
