@@ -65,7 +65,7 @@ _C_KEYWORDS = frozenset(
 _RANDOM_SAMPLES, _RANDOM_SEED = 1000, 20261222
 
 
-def _sensors(controller: control.StateSpace) -> list[str]:
+def _sensors(controller) -> list[str]:
     return [n for n in controller.input_labels if n != "target"]
 
 
@@ -298,8 +298,9 @@ def check_c_name(name: str, what: str = "name") -> str:
     return name
 
 
-def _test_readings(controller: control.StateSpace, test_run) -> tuple[np.ndarray, np.ndarray]:
-    """Readings (n_y, n_s) and targets (n_s,) for the test vectors."""
+def _test_readings(controller, test_run) -> tuple[np.ndarray, np.ndarray]:
+    """Readings (n_y, n_s) and targets (n_s,) for the test vectors of a controller (a StateSpace or an MPC: its
+    ``input_labels`` are the readings and ``target``)."""
     sensors = _sensors(controller)
     if test_run is None:  # seeded readings no simulation produced, so the file exists for any controller
         rng = np.random.default_rng(_RANDOM_SEED)
@@ -723,21 +724,8 @@ def export_mpc_c(m, name: str, out_dir: str | Path, *, test_run: ClosedLoopResul
     list of Path
     """
     name = check_c_name(name)
-    sensors = [s for s in m.input_labels if s != "target"]
-    if isinstance(test_run, ClosedLoopResult):
-        if list(test_run.input_names) != sensors:
-            raise RequestError(f"test_run read {', '.join(test_run.input_names)}: expected the MPC's readings "
-                               f"{', '.join(sensors)}")
-        readings = np.asarray(test_run.measurements, dtype=float)
-        targets = np.full(readings.shape[1], test_run.target)
-    elif test_run is None:
-        rng = np.random.default_rng(_RANDOM_SEED)
-        readings, targets = 0.1 * rng.standard_normal((len(sensors), _RANDOM_SAMPLES)), rng.uniform(-1, 1, _RANDOM_SAMPLES)
-    else:
-        arr = finite_array("test_run", test_run)
-        if arr.ndim != 2 or arr.shape[0] != len(sensors) + 1:
-            raise RequestError(f"test_run has shape {arr.shape}: expected rows [{', '.join(sensors)}, target] x samples")
-        readings, targets = arr[:-1], arr[-1]
+    sensors = _sensors(m)
+    readings, targets = _test_readings(m, test_run)
     torque, kind = mpc_replay(m, readings, targets)
     data = m.affine_qp()
     table = np.vstack([readings, targets, torque]).T
