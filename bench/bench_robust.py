@@ -15,13 +15,14 @@ certificate over the robust box of ``[control.lqg_robust]`` (payload 0.15–0.35
 
 ``--schedule``: the gain schedule on the same 13 × 5 certificate as the fixed designs
 (:func:`flexctrl.robust.certify_schedule`: at each arm the design the schedule runs at its payload), for the
-paper model's ``[control.lqg]`` and ``[control.lqg_robust]`` on the notes' 5-point payload grid and on the
+paper model's ``[control.lqg]`` on its own 18-point schedule, the wave-2 quiet knobs and ``[control.lqg_robust]``
+on the notes' 5-point payload grid and on the
 certificate's own 13 payloads, the quiet knobs with other observer speeds and roll-offs, the 1e-2 schedule
 half-way between its points (both neighbours, 5 moduli), and the payload grab (:func:`flexctrl.robust.payload_step`).
 
 ``--monte-carlo [N] [--spec NAME]``: only the Monte Carlo check, N (default 1000) uniform arms over the paper
-arm's box, the full-order verdict of the paper model's ``[control.NAME]`` (default ``lqg_robust``) on 32
-elements with 0.1 % damping (seed 0).
+arm's box, the full-order verdict of the paper model's ``[control.NAME]`` (default ``lqg_robust``; a scheduled
+spec runs each arm's payload's design) on 32 elements with 0.1 % damping (seed 0).
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ from flexctrl.sweep import monte_carlo_samples, parse_vary, perturb  # noqa: E40
 BOX = {"arm.tip_mass": (0.0, 1.2), "arm.youngs_modulus": (1.8e11, 2.2e11)}
 ZETA = 1e-3
 SCHEDULE = (0.0, 0.1, 0.3, 0.6, 1.2)
+#: The wave-2 bundled [control.lqg] of the paper model (before it was scheduled): the quiet knobs these
+#: measurements start from.
+WAVE2_LQG = {"process_noise": 1e-3, "schedule": None}
 
 
 def candidates(spec, search):
@@ -229,7 +233,7 @@ def main(quick: bool = False) -> None:
     print(f"cpu count {os.cpu_count()}, load avg {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
     arm = fc.load_arm(fc.bundled_model())
-    spec = arm.controls["lqg"]
+    spec = dataclasses.replace(arm.controls["lqg"], **WAVE2_LQG)
     nominal = dataclasses.replace(arm, elements=spec.verify_elements)
     t = time.perf_counter()
     search = robust_lqg(arm, spec, BOX, damping=ZETA)
@@ -322,8 +326,10 @@ def main_schedule() -> None:
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
     arm = fc.load_arm(fc.bundled_model())
     R = dataclasses.replace
-    quiet = arm.controls["lqg"]
-    cases = [("lqg", quiet, SCHEDULE), ("lqg", quiet, GRID13),
+    bundled = arm.controls["lqg"]
+    quiet = R(bundled, **WAVE2_LQG)
+    cases = [("lqg (bundled, its own schedule)", bundled, bundled.schedule),
+             ("lqg", quiet, SCHEDULE), ("lqg", quiet, GRID13),
              ("lqg_robust", arm.controls["lqg_robust"], SCHEDULE), ("lqg_robust", arm.controls["lqg_robust"], GRID13)]
     cases += [(f"lqg, process noise {p:g}", R(quiet, process_noise=p), GRID13) for p in (3e-3, 1e-2, 3e-2, 0.1)]
     cases += [("lqg, roll-off 150/2", R(quiet, roll_off={"frequency": 150.0, "order": 2}), GRID13),
