@@ -857,10 +857,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
     fit = tuple(args.fit) if args.fit else ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
     if args.out:  # the folder and the model's tables checked before the fit, the files published after it
-        tables = _torque_files(arm)
+        model_text = _model_text(arm)  # read once: the tables it names and the updated copy come from one text
+        tables = _torque_files(model_text)
         with StagedOutput(args.out, label="--out") as stage:
             result = identify(arm, data, fit=fit, bootstrap=args.bootstrap)
-            files = _identify_files(stage, args, arm, result, tables)
+            files = _identify_files(stage, args, arm, model_text, result, tables)
             stage.publish()
         files = [stage.final(f) for f in files]
     else:
@@ -899,15 +900,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _identify_files(stage: StagedOutput, args: argparse.Namespace, arm: Arm, result, tables: list[str]
-                    ) -> list[Path]:
+def _identify_files(stage: StagedOutput, args: argparse.Namespace, arm: Arm, model_text: str, result,
+                    tables: list[str]) -> list[Path]:
     """``identify --out``: the updated model.toml, the residual plot, the modes table and the torque tables."""
     from ._io import atomic_write, read_confined_file, write_text
     from .identify import modes_table, updated_model_text
     from .limits import MAX_DATA_BYTES
     from .plots import plot_identification
 
-    text = updated_model_text(_model_text(arm), arm, result, source=str(args.data))
+    text = updated_model_text(model_text, arm, result, source=str(args.data))
     files = [write_text(stage / "model.toml", text),
              plot_identification(result, stage / "residuals.png"),
              write_csv(stage / "modes.csv", modes_table(result))]
@@ -925,11 +926,11 @@ def _model_text(arm: Arm) -> str:
     return raw.decode("utf-8").replace("\r\n", "\n").replace("\r", "\n")
 
 
-def _torque_files(arm: Arm) -> list[str]:
+def _torque_files(model_text: str) -> list[str]:
     """The ``torque.file`` names of the model's scenarios (each a name inside the model's folder)."""
     import tomllib
 
-    scenarios = tomllib.loads(_model_text(arm)).get("scenario", {}).values()
+    scenarios = tomllib.loads(model_text).get("scenario", {}).values()
     names = {s.get("torque", {}).get("file") for s in scenarios}
     names.discard(None)
     for name in names:
