@@ -22,7 +22,16 @@ Rows (same run, BLAS pinned to one thread, paired medians)
 
 Then the minimum-time slew under a torque-rate bound (``--rate``), nonlinear against linear.
 
+``--residual-limit M`` instead: issue 20's minimum-time comparison at equal residual
+(``flexctrl.workflows.residual_limited_times``): 3 rad under 20 N m and ``--rate``,
+the nonlinear minimum-time plan (``--modes``/``--intervals``, first of each) and
+the shortest linear plan (rigid + 8 modes) both within M m RMS of tip error over
+the second after the move on the 32-element referee (dt ``--dt``), found by a
+scan of step ``--step`` from the rigid S-curve bound and bisection to
+``--tolerance``; every time tried is printed with its residual.
+
 Run:  python bench/bench_nl_planner.py [--rounds 2] [--intervals 120 300 --modes 4 6] [--rate 200]
+      python bench/bench_nl_planner.py --residual-limit 1e-3 --modes 6 --intervals 120 [--step 0.1 --tolerance 0.01]
 """
 
 from __future__ import annotations
@@ -65,9 +74,17 @@ def main() -> None:
     ap.add_argument("--modes", type=int, nargs="+", default=[4, 6],
                     help="assumed modes, one per --intervals (default 4 6)")
     ap.add_argument("--rate", type=float, default=200.0, help="torque-rate bound of the minimum-time row [N m/s]")
+    ap.add_argument("--residual-limit", type=float, default=None,
+                    help="the minimum-time comparison at this referee residual limit [m] (only that)")
+    ap.add_argument("--step", type=float, default=0.1, help="its scan step [s] (default 0.1)")
+    ap.add_argument("--tolerance", type=float, default=0.01, help="its bisection tolerance [s] (default 0.01)")
+    ap.add_argument("--dt", type=float, default=1e-4, help="its referee step [s] (default 1e-4)")
     args = ap.parse_args()
     print(machine_info())
     fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
+    if args.residual_limit is not None:
+        equal_residual(fe, args)
+        return
     for N, k in zip(args.intervals, args.modes):
         print(f"\n== 3 rad in 1.2 s, |tau| <= 20 N m, N = {N} intervals, rigid + {k} modes ==")
         timed = paired({"linear plan": lambda: plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=8,
@@ -116,6 +133,36 @@ def minimum_time(fe, rate: float, N: int) -> None:
         m = run.replay[name]
         print(f"  {name:<12} residual tip rms {m['residual_tip_rms_m']:.3e} m, peak {m['residual_tip_peak_m']:.3e} m, "
               f"move {m['move_time_s']:.4f} s")
+
+
+def equal_residual(fe, args) -> None:
+    """Issue 20's minimum-time comparison: the shortest nonlinear and linear plans within the same referee limit."""
+    from threadpoolctl import threadpool_limits
+
+    from flexctrl.workflows import residual_limited_times
+
+    N, k = args.intervals[0], args.modes[0]
+    print(f"\n== shortest 3 rad slews within {args.residual_limit:g} m RMS over 1 s after the move (referee 32 el, "
+          f"dt {args.dt:g} s), |tau| <= 20 N m, |dtau/dt| <= {args.rate:g} N m/s; nonlinear: {k} modes, N = {N} ==")
+    start = time.perf_counter()
+    with threadpool_limits(1):
+        found = residual_limited_times(fe, ANGLE, torque_max=TORQUE, torque_rate_max=args.rate,
+                                       residual_limit=args.residual_limit, n_modes=k, intervals=N, step=args.step,
+                                       tolerance=args.tolerance, dt=args.dt)
+    wall = time.perf_counter() - start
+    plan = found.nonlinear_plan
+    print(f"  whole search {wall:.3g} s; nonlinear minimum-time plan: IPOPT {found.nonlinear_plan.solve_time_s:.3g} s, "
+          f"{plan.iterations} iterations ({plan.status})")
+    for T, r, status in found.nonlinear_scan:
+        print(f"  nonlinear T {T:.5f} s  residual {r:.3e} m  {status}")
+    for T, r, status in found.linear_scan:
+        print(f"  linear    T {T:.5f} s  residual {r:.3e} m  {status}")
+    print(f"  rigid bang-bang {found.rigid_bangbang_s:.5f} s, rigid S-curve {found.rigid_scurve_s:.5f} s")
+    low, high = found.linear_bracket_s
+    T_nl, T_lin = found.nonlinear_time_s, found.linear_time_s
+    print(f"  T_nl {T_nl:.5f} s ({found.nonlinear_residual_m:.3e} m); T_lin {T_lin:.5f} s"
+          f" ({found.linear_residual_m:.3e} m), bracket ({low:.5f}, {high:.5f}] s (step {found.step_s:g} s, tolerance "
+          f"{found.tolerance_s:g} s); T_lin / T_nl = {T_lin / T_nl:.3g}")
 
 
 if __name__ == "__main__":

@@ -24,20 +24,21 @@ from types import MappingProxyType
 import control
 import numpy as np
 
-from ._validate import expect_type
+from ._validate import expect_type, positive_number
 from .closed_loop import ClosedLoopResult, simulate_closed_loop
 from .control_law import back_calculation
 from .design import Design, design_controller, lqr, lqr_weights, state_feedback
 from .errors import RequestError
 from .fe import OUTPUTS, FEModel, assemble
-from .limits import check_move_time, check_steps
+from .limits import check_move_time, check_steps, rigid_move_time
 from .metrics import RESIDUAL_KEYS, ReplayMetrics, bounded, json_number, move_metrics, residual_after
 from .modal import ModalResult, modal_analysis
 from .model import Arm, ControlSpec
 from .mpc import mpc_design
+from .nl_model import nonlinear_model
 from .nonlinear import linearity_verdict, simulate_nonlinear
 from .plant import plant
-from .planner import Plan, bangbang_plan, input_shaped_plan, plan_move
+from .planner import Plan, bangbang_plan, input_shaped_plan, plan_move, rate_limited_move_time
 from .simulation import SimulationResult, simulate
 from .stability import ROBUST_DAMPING, Verdict, closed_loop_verdict, damping_margin
 from .torque import TorqueProfile
@@ -45,6 +46,7 @@ from .torque import TorqueProfile
 __all__ = [
     "MoveComparison",
     "PlanRun",
+    "ResidualLimitedTimes",
     "ExportRun",
     "compare_move",
     "export_design",
@@ -55,6 +57,7 @@ __all__ = [
     "plan_nonlinear_and_replay",
     "replay_moves",
     "replay_runs",
+    "residual_limited_times",
     "verification_model",
     "anti_windup_vector",
     "verify_move",
@@ -726,6 +729,216 @@ def _tvlqg_replay(fe: FEModel, plan, angle: float, torque_max: float, t_end: flo
     except NewtonError:  # the loop drove the referee where it cannot follow: a verdict, not a number
         return ReplayMetrics(None, None, None, move_time_s=end, diverged=True)
     return ReplayMetrics(**residual_after(r.t, r.y, fe.arm.length * angle, end), move_time_s=end, diverged=False)
+
+
+# -- issue 20: the minimum-time comparison at equal residual on the referee ----------------------------------
+
+@dataclass(frozen=True, eq=False)
+class ResidualLimitedTimes:
+    """The shortest rest-to-rest moves that leave the referee within a residual limit (:func:`residual_limited_times`).
+
+    Attributes
+    ----------
+    residual_limit_m, window_s : float
+        The limit on the tip's RMS error [m] over ``window_s`` [s] after the move, on the referee.
+    nonlinear_time_s : float
+        ``T_nl``: the nonlinear minimum-time plan's duration, or (when that plan's referee residual is over the
+        limit) the shortest nonlinear fixed-time plan found within it [s]; ``inf``: none.
+    nonlinear_residual_m : float
+        Its referee residual [m].
+    nonlinear_plan : NonlinearPlan or None
+        The plan of ``T_nl`` (the minimum-time plan when it met the limit; ``None``: none did).
+    nonlinear_scan : tuple of (T [s], residual [m], status)
+        Every nonlinear plan replayed, in order (the minimum-time plan first).
+    linear_time_s : float
+        ``T_lin``: the shortest move time found whose linear plan meets the limit [s] (the bracket's upper
+        end); ``inf``: none up to ``t_max``.
+    linear_residual_m : float
+        Its referee residual [m].
+    linear_plan : Plan or None
+        The linear plan of ``T_lin``.
+    linear_bracket_s : (float, float)
+        The last bracket: the linear plan at its lower end is over the limit (or not a plan; or the lower end is
+        the rigid bound, no plan's), at its upper end (``T_lin``) within it; the bisection's ``tolerance`` bounds
+        its width.
+    linear_scan : tuple of (T [s], residual [m], status)
+        Every linear plan replayed, in order (the grid, then the bisection).
+    rigid_bangbang_s, rigid_scurve_s : float
+        The rigid arm's shortest time ``2 √(θ I_O / τ_max)`` and with the rate bound (the S-curve) [s].
+    step_s, tolerance_s : float
+        The scan's grid step and the bisection's final bracket width [s].
+    """
+
+    residual_limit_m: float
+    window_s: float
+    nonlinear_time_s: float
+    nonlinear_residual_m: float
+    nonlinear_plan: Plan | None
+    nonlinear_scan: tuple
+    linear_time_s: float
+    linear_residual_m: float
+    linear_plan: Plan | None
+    linear_bracket_s: tuple[float, float]
+    linear_scan: tuple
+    rigid_bangbang_s: float
+    rigid_scurve_s: float
+    step_s: float
+    tolerance_s: float
+
+
+def residual_limited_times(fe: FEModel, angle: float, *, torque_max: float, torque_rate_max: float | None = None,
+                           residual_limit: float = 1e-3, window: float = 1.0, n_modes: int | None = None,
+                           intervals: int = 120, linear_modes: int = 8, step: float = 0.1, tolerance: float = 0.01,
+                           t_max: float | None = None, dt: float = NONLINEAR_REPLAY_DT) -> ResidualLimitedTimes:
+    """Issue 20's minimum-time comparison: the shortest nonlinear and linear plans the referee finds at rest.
+
+    Both plans are replayed on the geometrically nonlinear referee on ``fe``'s full mesh and judged by the
+    same limit: the RMS of the tip's error over ``window`` after the move (:func:`flexctrl.metrics.residual_after`).
+
+    - Nonlinear: the minimum-time plan (``plan_move(..., final_time=None, model="nonlinear")``); if its referee
+      residual is over the limit, fixed-time nonlinear plans searched upward from its time as the linear ones.
+    - Linear: the linear plan (``plan_move``, rigid + ``linear_modes`` modes, minimum energy, the same limits)
+      at move times ``T_k = T_rigid + k step`` (``T_rigid`` the rigid S-curve bound) until the first that
+      meets the limit, then bisection between it and the grid point before down to ``tolerance``.  The
+      residual is not monotone in ``T`` (measured on 3 rad under 20 N m: 2.75 mm at 1.7 s, 3.5 mm at 1.8 s):
+      a dip below the limit narrower than ``step`` before the first passing grid point can be missed, and the
+      bisection finds a crossing within the bracket, not necessarily the first.  A linear plan that is not
+      ``"optimal"`` counts as over the limit (its status is in ``linear_scan``).  Its intervals are at least
+      ``intervals`` and enough for ``ω_top h <= π`` on its top mode: at ``ω h = 2π m`` the piecewise-linear
+      torque cannot move that mode (its hat function's spectrum vanishes there), and the plan goes wild
+      (measured: 3 rad in 2.5 s at 120 intervals, the 5th mode at 2.004 cycles an interval: 18.7 N m peak
+      instead of 2.4, 52 mm on the referee).
+
+    Parameters
+    ----------
+    fe : FEModel
+        The arm and the referee's mesh.
+    angle : float
+        Target hub angle [rad].
+    torque_max : float
+        ``|τ| <= torque_max`` [N m].
+    torque_rate_max : float, optional
+        ``|τ̇| <= torque_rate_max`` [N m/s].
+    residual_limit : float
+        The limit on the referee's tip RMS error after the move [m] (the issue's: 1e-3).
+    window : float
+        The window after the move it is measured over [s] (the issue's: 1).
+    n_modes, intervals : int
+        The nonlinear plan's assumed modes (default :data:`flexctrl.nl_planner.DEFAULT_MODES`) and collocation
+        intervals.
+    linear_modes : int
+        Flexible modes of the linear plans.
+    step, tolerance : float
+        The grid step of the search and the bracket width the bisection stops at [s], ``0 < tolerance <= step``.
+    t_max : float, optional
+        The longest move time tried [s] (default: 4 times the rigid bound).
+    dt : float
+        The referee's step [s].
+
+    Returns
+    -------
+    ResidualLimitedTimes
+    """
+    from .nl_planner import DEFAULT_MODES, plan_nonlinear  # kept out of the CLI's start-up, as plan_move does
+
+    angle = float(angle)
+    torque_max = positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
+    if torque_rate_max is not None:
+        torque_rate_max = positive_number("torque_rate_max", torque_rate_max, "a bound > 0 [N m/s]")
+    residual_limit = positive_number("residual_limit", residual_limit, "a tip RMS limit > 0 [m]")
+    window = positive_number("window", window, "a window > 0 [s]")
+    step = positive_number("step", step, "a grid step > 0 [s]")
+    tolerance = positive_number("tolerance", tolerance, "a bracket width > 0 [s]")
+    if tolerance > step:
+        raise RequestError(f"tolerance = {tolerance:g}: expected a bracket width <= step = {step:g} [s]")
+    inertia = fe.hub_axis_inertia
+    bangbang = rigid_move_time(angle, inertia, torque_max)
+    rigid = bangbang if torque_rate_max is None else rate_limited_move_time(angle, inertia, torque_max,
+                                                                            torque_rate_max)
+    t_max = 4 * rigid if t_max is None else positive_number("t_max", t_max, "a move time [s]")
+    if t_max <= rigid + step:
+        raise RequestError(f"t_max = {t_max:g}: expected more than the rigid bound {rigid:.4g} s + step {step:g} s")
+    limits = {"torque_max": torque_max, "torque_rate_max": torque_rate_max}
+    referee = _ResidualReferee(nonlinear_model(fe), fe.arm.length * angle, window, dt, residual_limit)
+    n_modes = DEFAULT_MODES if n_modes is None else n_modes
+    nl_plan = plan_nonlinear(fe, angle, final_time=None, n_modes=n_modes, intervals=intervals, **limits)
+    nl_scan = [referee.judge(nl_plan)]
+    nl_time, nl_residual = nl_plan.final_time_s, nl_scan[0][1]
+    if not (nl_plan.status == "optimal" and nl_residual <= residual_limit):
+        pm = nl_plan.model
+
+        def nonlinear_at(T):
+            return plan_nonlinear(fe, angle, final_time=T, intervals=intervals, planning=pm, **limits)
+
+        start = nl_time if nl_plan.status == "optimal" else rigid
+        (_, nl_time), nl_scan_more, nl_plan = _first_time_within(referee, nonlinear_at, start, step, tolerance, t_max)
+        nl_scan += nl_scan_more
+        nl_residual = next((r for T, r, _ in nl_scan if T == nl_time), math.inf)
+    modes = modal_analysis(fe, linear_modes + 1)
+    omega_top = float(modes.omega[linear_modes])
+
+    def linear_at(T):
+        N = max(intervals, math.ceil(omega_top * T / math.pi))
+        return plan_move(fe, angle, final_time=T, n_modes=linear_modes, intervals=N, modes=modes, **limits)
+
+    bracket, lin_scan, lin_plan = _first_time_within(referee, linear_at, rigid, step, tolerance, t_max)
+    lin_residual = next((r for T, r, _ in lin_scan if T == bracket[1]), math.inf)
+    return ResidualLimitedTimes(
+        residual_limit_m=residual_limit, window_s=window, nonlinear_time_s=nl_time, nonlinear_residual_m=nl_residual,
+        nonlinear_plan=nl_plan, nonlinear_scan=tuple(nl_scan), linear_time_s=bracket[1],
+        linear_residual_m=lin_residual, linear_plan=lin_plan, linear_bracket_s=bracket, linear_scan=tuple(lin_scan),
+        rigid_bangbang_s=bangbang, rigid_scurve_s=rigid, step_s=step, tolerance_s=tolerance)
+
+
+@dataclass(frozen=True)
+class _ResidualReferee:
+    """One plan replayed on the referee and judged: ``(T, RMS tip error over the window after T, status)``."""
+
+    nl: object
+    goal_tip: float
+    window: float
+    dt: float
+    limit: float
+
+    def judge(self, plan: Plan) -> tuple[float, float, str]:
+        from .nl_stepper import NewtonError
+
+        T = float(plan.final_time_s)
+        if plan.status != "optimal":
+            return T, math.inf, plan.status
+        try:
+            r = simulate_nonlinear(self.nl, plan.profile(), T + self.window, self.dt,
+                                   outputs=["tip_position", "hub_angle"], linearity=False)
+        except NewtonError:  # the referee could not follow it: not at rest, whatever the number
+            return T, math.inf, "diverged"
+        return T, residual_after(r.t, r.y, self.goal_tip, T)["residual_tip_rms_m"], plan.status
+
+
+def _first_time_within(referee: _ResidualReferee, plan_at, start: float, step: float, tolerance: float,
+                       t_max: float):
+    """Scan ``T = start + k step`` (k >= 1) up to ``t_max`` for the first plan within the limit, then bisect the
+    bracket down to ``tolerance``.  Returns ``((T_over, T_within), scan, plan at T_within)``; ``T_within`` is
+    ``inf`` (and the plan ``None``) when no grid point up to ``t_max`` is within the limit."""
+    scan, low, k = [], start, 1
+    while True:
+        T = start + k * step
+        if T > t_max * (1 + 1e-12):
+            return (low, math.inf), scan, None
+        plan = plan_at(T)
+        scan.append(referee.judge(plan))
+        if scan[-1][1] <= referee.limit:
+            break
+        low, k = T, k + 1
+    high, best = T, plan
+    while high - low > tolerance * (1 + 1e-9):
+        mid = (low + high) / 2
+        plan = plan_at(mid)
+        scan.append(referee.judge(plan))
+        if scan[-1][1] <= referee.limit:
+            high, best = mid, plan
+        else:
+            low = mid
+    return (low, high), scan, best
 
 
 @dataclass(frozen=True, eq=False)

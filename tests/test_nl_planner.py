@@ -15,6 +15,7 @@ from flexctrl.nl_model import equations_of_motion
 from flexctrl.nl_planner import NonlinearPlan, planning_model, reduction_error, replay_planning_model
 from flexctrl.nonlinear import simulate_nonlinear
 from flexctrl.planner import plan_move
+from flexctrl.workflows import residual_limited_times
 from conftest import MODELS
 
 PAPER = str(MODELS / "bazezew_pinpin.toml")
@@ -60,8 +61,13 @@ def test_planning_model_at_rest_has_the_linear_frequencies():
 
 
 @pytest.fixture(scope="module")
-def headline():
-    fe = fc.assemble(fc.load_arm(PAPER, elements=32))
+def referee_arm():
+    return fc.assemble(fc.load_arm(PAPER, elements=32))
+
+
+@pytest.fixture(scope="module")
+def headline(referee_arm):
+    fe = referee_arm
     plan = plan_move(fe, ANGLE, final_time=TIME, torque_max=TORQUE, n_modes=4, intervals=120, model="nonlinear")
     # the referee at dt = 2e-4 (its default is 1e-4): on the linear plan's replay the residual differs by
     # 2e-7 m between the two (measured), 1e-5 of the numbers compared here
@@ -169,3 +175,40 @@ def test_minimum_time_is_above_the_rigid_bound_and_not_above_the_linear_plans():
     assert rigid * 0.999 <= plan.final_time_s <= plan.linear_plan.final_time_s * (1 + 1e-6)
     assert plan.final_time_s < 1.1 * rigid  # and near it (measured: 1.0600 s against 1.0539 s; linear 1.0606 s)
     assert np.abs(np.diff(plan.torque)).max() <= 20.0 * plan.final_time_s / 50 * (1 + 1e-6)
+
+
+def test_minimum_time_at_the_same_residual_limit_nonlinear_no_longer_than_linear_above_rigid(referee_arm):
+    # issue 20's minimum-time check: both plans replayed on the 32-element referee and held to the issue's limit
+    # (1 mm RMS of the tip over the second after the move).  The move is half the headline's angle and torques
+    # (1.5 rad, 10 N m, 100 N m/s: the same rigid times) with a small planning model (2 modes, 60 intervals), so
+    # that the nonlinear minimum-time plan is ~20 s and the whole check ~35 s; the 3 rad one is in
+    # bench/bench_nl_planner.py --residual-limit.  The bounds are closed forms (I_O = ρ A L³ / 3 = 0.9 kg m²):
+    # bang-bang 2 sqrt(θ I_O / τ_max) and the S-curve a + sqrt(a² + 4 θ I_O / τ_max), a = τ_max / τ̇_max.
+    angle, torque, rate, limit = 1.5, 10.0, 100.0, 1e-3
+    found = residual_limited_times(referee_arm, angle, torque_max=torque, torque_rate_max=rate, residual_limit=limit,
+                                   n_modes=2, intervals=60, step=0.25, tolerance=0.05, dt=2e-4)
+    a = torque / rate
+    assert_allclose(found.rigid_bangbang_s, 2 * np.sqrt(angle * 0.9 / torque), rtol=1e-12)
+    assert_allclose(found.rigid_scurve_s, a + np.sqrt(a * a + 4 * angle * 0.9 / torque), rtol=1e-12)
+    T_nl, T_lin = found.nonlinear_time_s, found.linear_time_s
+    # measured: T_nl 0.8584 s (0.76 mm), T_lin in (1.310, 1.342] s (0.96 mm at 1.342 s; 1.2 mm at 1.310 s)
+    assert found.nonlinear_plan.status == "optimal" and len(found.nonlinear_scan) == 1  # the minimum-time plan
+    # the rigid bound holds for any arm (its angular momentum is ∫ τ dt); IPOPT may sit 1e-3 under it
+    assert found.rigid_bangbang_s < found.rigid_scurve_s * 0.999 <= T_nl
+    assert T_nl <= T_lin
+    # the search's own account: every linear time tried below the bracket is over the limit, the bracket
+    # is the bisection's tolerance wide, and both residuals are under the limit
+    low, high = found.linear_bracket_s
+    assert high == T_lin and 0 < high - low <= 0.05 * (1 + 1e-9)
+    assert all(r > limit for T, r, _ in found.linear_scan if T <= low * (1 + 1e-12))
+    assert found.nonlinear_residual_m <= limit and found.linear_residual_m <= limit
+    # and the two judged plans replayed again at the referee's default step (1e-4 s against the search's
+    # 2e-4 s): the residuals agree to 5 % (the step's share, measured 2e-7 m on the 1.2 s plan) and stay under
+    for plan, judged in ((found.nonlinear_plan, found.nonlinear_residual_m),
+                         (found.linear_plan, found.linear_residual_m)):
+        T = plan.final_time_s
+        run = simulate_nonlinear(referee_arm, plan.profile(), T + 1.0, 1e-4, outputs=["tip_position", "hub_angle"],
+                                 linearity=False)
+        rms = residual_after(run.t, run.y, referee_arm.arm.length * angle, T)["residual_tip_rms_m"]
+        assert_allclose(rms, judged, rtol=0.05)
+        assert rms <= limit
