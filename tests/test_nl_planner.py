@@ -202,6 +202,9 @@ def test_minimum_time_at_the_same_residual_limit_nonlinear_no_longer_than_linear
     assert high == T_lin and 0 < high - low <= 0.05 * (1 + 1e-9)
     assert all(r > limit for T, r, _ in found.linear_scan if T <= low * (1 + 1e-12))
     assert found.nonlinear_residual_m <= limit and found.linear_residual_m <= limit
+    for plan in (found.nonlinear_plan, found.linear_plan):  # the same limits (piecewise-linear torques)
+        assert np.abs(plan.torque).max() <= torque
+        assert np.abs(np.diff(plan.torque) / np.diff(plan.t)).max() <= rate * (1 + 1e-6)
     # and the two judged plans replayed again at the referee's default step (1e-4 s against the search's
     # 2e-4 s): the residuals agree to 5 % (the step's share, measured 2e-7 m on the 1.2 s plan) and stay under
     for plan, judged in ((found.nonlinear_plan, found.nonlinear_residual_m),
