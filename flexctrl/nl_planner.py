@@ -79,8 +79,13 @@ the paper's arm: 0.8563 s against the linear plan's 0.8580 s and the rigid
 S-curve's 0.842 s; on the 32-element referee 1.3 mm RMS after the move
 against the linear plan's 62 mm (60 IPOPT iterations).
 
-Not here (issue 20): tracking (TV-LQR/LQG), output bounds, and a minimum time
-under a residual limit on the referee.
+At the same residual limit (:func:`flexctrl.workflows.residual_limited_times`: the shortest plans the
+32-element referee leaves within 1 mm RMS over the second after the move, same torque and rate limits), the
+nonlinear minimum-time plan with 6 modes, N = 120, is 0.8562 s (0.72 mm; with 4 modes it leaves 1.33 mm,
+over the limit: the modes set it), the linear plan (rigid + 8 modes) needs 2.398 s (0.98 mm; bisected in
+(2.392, 2.398] s, its residual not monotone in T), the rigid S-curve 0.8416 s and bang-bang 0.7348 s.
+
+Not here (issue 20): tracking (TV-LQR/LQG, :mod:`flexctrl.nl_tracking`) and output bounds.
 """
 
 from __future__ import annotations

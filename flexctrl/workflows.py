@@ -8,9 +8,11 @@ and damping margin, and compares with the rigid bang-bang;
 :func:`verify_move` is its verification half for a controller checked on a
 model it was not made for; :func:`plan_and_replay` plans a rest-to-rest move
 and replays it with the practitioner's baselines (:func:`replay_runs`,
-:func:`replay_moves`).  :func:`default_spec` and :func:`verification_model`
-are the two choices every caller makes the same way: which spec a design
-starts from, and which mesh it is verified on.
+:func:`replay_moves`); :func:`residual_limited_times` finds the shortest
+nonlinear and linear plans the referee leaves within one residual limit.
+:func:`default_spec` and :func:`verification_model` are the two choices
+every caller makes the same way: which spec a design starts from, and which
+mesh it is verified on.
 """
 
 from __future__ import annotations
