@@ -844,6 +844,8 @@ def residual_limited_times(fe: FEModel, angle: float, *, torque_max: float, torq
     from .nl_planner import DEFAULT_MODES, plan_nonlinear  # kept out of the CLI's start-up, as plan_move does
 
     angle = float(angle)
+    if not math.isfinite(angle) or angle == 0:
+        raise RequestError(f"angle = {angle!r}: expected a finite, nonzero target angle [rad]")
     torque_max = positive_number("torque_max", torque_max, "a torque bound > 0 [N m]")
     if torque_rate_max is not None:
         torque_rate_max = positive_number("torque_rate_max", torque_rate_max, "a bound > 0 [N m/s]")

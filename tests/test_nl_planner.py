@@ -181,7 +181,7 @@ def test_minimum_time_at_the_same_residual_limit_nonlinear_no_longer_than_linear
     # issue 20's minimum-time check: both plans replayed on the 32-element referee and held to the issue's limit
     # (1 mm RMS of the tip over the second after the move).  The move is half the headline's angle and torques
     # (1.5 rad, 10 N m, 100 N m/s: the same rigid times) with a small planning model (2 modes, 60 intervals), so
-    # that the nonlinear minimum-time plan is ~20 s and the whole check ~35 s; the 3 rad one is in
+    # that the whole check takes 14 s (20 s with the box busy; the plan is most of it); the 3 rad one is in
     # bench/bench_nl_planner.py --residual-limit.  The bounds are closed forms (I_O = ρ A L³ / 3 = 0.9 kg m²):
     # bang-bang 2 sqrt(θ I_O / τ_max) and the S-curve a + sqrt(a² + 4 θ I_O / τ_max), a = τ_max / τ̇_max.
     angle, torque, rate, limit = 1.5, 10.0, 100.0, 1e-3
@@ -215,3 +215,42 @@ def test_minimum_time_at_the_same_residual_limit_nonlinear_no_longer_than_linear
         rms = residual_after(run.t, run.y, referee_arm.arm.length * angle, T)["residual_tip_rms_m"]
         assert_allclose(rms, judged, rtol=0.05)
         assert rms <= limit
+
+
+def test_minimum_time_plan_over_the_limit_gives_way_to_the_first_fixed_time_plan_within_it(referee_arm):
+    # when the nonlinear minimum-time plan misses the limit (here one assumed mode on 0.5 rad under 2 N m and
+    # 20 N m/s: 0.27 mm after 1.0601 s, measured, against a 0.2 mm limit), the search goes on with fixed-time
+    # nonlinear plans from its time, a grid of `step`: the first judged within the limit is T_nl, and the
+    # linear plans (rigid + 8 modes, on the same grid from the S-curve bound) are held to the same limit.
+    # 5 s (9 s busy).  Measured: T_nl 1.3101 s (0.12 mm), T_lin 1.3039 s (0.047 mm): at this slow a move the
+    # linear plan of more modes is as good, and the two agree to the grid's step.
+    step, limit = 0.25, 2e-4
+    found = residual_limited_times(referee_arm, 0.5, torque_max=2.0, torque_rate_max=20.0, residual_limit=limit,
+                                   n_modes=1, intervals=50, step=step, tolerance=step, dt=2e-4)
+    (T_min, r_min, status), *rest = found.nonlinear_scan
+    assert status == "optimal" and r_min > limit  # the premise: the minimum-time plan misses the limit
+    assert all(r > limit for _, r, _ in rest[:-1]) and rest[-1][1] <= limit
+    assert_allclose(found.nonlinear_time_s, T_min + len(rest) * step, rtol=1e-12)  # tolerance = step: no bisection
+    assert found.nonlinear_plan.final_time_s == found.nonlinear_time_s and found.nonlinear_plan.status == "optimal"
+    assert found.nonlinear_residual_m == rest[-1][1]
+    # the kept plan replayed again at the referee's default step (1e-4 s against 2e-4 s): within 5 %, under the limit
+    plan = found.nonlinear_plan
+    run = simulate_nonlinear(referee_arm, plan.profile(), plan.final_time_s + 1.0, 1e-4,
+                             outputs=["tip_position", "hub_angle"], linearity=False)
+    rms = residual_after(run.t, run.y, referee_arm.arm.length * 0.5, plan.final_time_s)["residual_tip_rms_m"]
+    assert_allclose(rms, found.nonlinear_residual_m, rtol=0.05)
+    assert rms <= limit
+    assert found.rigid_scurve_s < found.nonlinear_time_s <= found.linear_time_s + step
+
+
+def test_residual_limited_times_refuses_a_bad_search_before_any_plan():
+    fe = fc.assemble(fc.load_arm(PAPER))
+    with pytest.raises(RequestError, match="residual_limit"):
+        residual_limited_times(fe, 3.0, torque_max=20.0, residual_limit=0.0)
+    with pytest.raises(RequestError, match="angle = 0.0: expected a finite, nonzero"):
+        residual_limited_times(fe, 0.0, torque_max=20.0)
+    with pytest.raises(RequestError, match=r"tolerance = 0.2: expected a bracket width <= step = 0.1"):
+        residual_limited_times(fe, 3.0, torque_max=20.0, step=0.1, tolerance=0.2)
+    # 3 rad under 20 N m and 200 N m/s: the S-curve needs 0.8416 s, no search below it
+    with pytest.raises(RequestError, match=r"t_max = 0.9: expected more than the rigid bound 0.8416 s \+ step 0.1 s"):
+        residual_limited_times(fe, 3.0, torque_max=20.0, torque_rate_max=200.0, t_max=0.9)
