@@ -151,7 +151,8 @@ def equal_residual(fe, args) -> None:
                                        tolerance=args.tolerance, dt=args.dt)
     wall = time.perf_counter() - start
     plan = found.nonlinear_plan
-    print(f"  whole search {wall:.3g} s; nonlinear minimum-time plan: IPOPT {found.nonlinear_plan.solve_time_s:.3g} s, "
+    kept = "the minimum-time plan" if len(found.nonlinear_scan) == 1 else "a fixed-time plan (the min-time one missed)"
+    print(f"  whole search {wall:.3g} s; the nonlinear plan kept is {kept}: IPOPT {plan.solve_time_s:.3g} s, "
           f"{plan.iterations} iterations ({plan.status})")
     for T, r, status in found.nonlinear_scan:
         print(f"  nonlinear T {T:.5f} s  residual {r:.3e} m  {status}")

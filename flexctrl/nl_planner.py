@@ -81,9 +81,10 @@ against the linear plan's 62 mm (60 IPOPT iterations).
 
 At the same residual limit (:func:`flexctrl.workflows.residual_limited_times`: the shortest plans the
 32-element referee leaves within 1 mm RMS over the second after the move, same torque and rate limits), the
-nonlinear minimum-time plan with 6 modes, N = 120, is 0.8562 s (0.72 mm; with 4 modes it leaves 1.33 mm,
-over the limit: the modes set it), the linear plan (rigid + 8 modes) needs 2.398 s (0.98 mm; bisected in
-(2.392, 2.398] s, its residual not monotone in T), the rigid S-curve 0.8416 s and bang-bang 0.7348 s.
+nonlinear minimum-time plan with 6 modes, N = 120, is 0.8562 s (0.72 mm; 270 s, IPOPT 182 s of it, the box
+busy); with 4 modes it leaves 1.34 mm, over the limit (the modes set it), and the shortest 4-mode fixed-time
+plan found within it is 0.9688 s (0.98 mm; 106 s).  The linear plan (rigid + 8 modes) needs 2.398 s (0.98 mm;
+bisected in (2.392, 2.398] s, its residual not monotone in T), the rigid S-curve 0.8416 s, bang-bang 0.7348 s.
 
 Not here (issue 20): tracking (TV-LQR/LQG, :mod:`flexctrl.nl_tracking`) and output bounds.
 """

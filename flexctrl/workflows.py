@@ -802,7 +802,7 @@ def residual_limited_times(fe: FEModel, angle: float, *, torque_max: float, torq
     - Linear: the linear plan (``plan_move``, rigid + ``linear_modes`` modes, minimum energy, the same limits)
       at move times ``T_k = T_rigid + k step`` (``T_rigid`` the rigid S-curve bound) until the first that
       meets the limit, then bisection between it and the grid point before down to ``tolerance``.  The
-      residual is not monotone in ``T`` (measured on 3 rad under 20 N m: 2.75 mm at 1.7 s, 3.5 mm at 1.8 s):
+      residual is not monotone in ``T`` (measured on 3 rad under 20 N m: 4.06 mm at 1.54 s, 4.46 mm at 1.64 s):
       a dip below the limit narrower than ``step`` before the first passing grid point can be missed, and the
       bisection finds a crossing within the bracket, not necessarily the first.  A linear plan that is not
       ``"optimal"`` counts as over the limit (its status is in ``linear_scan``).  Its intervals are at least
@@ -843,6 +843,7 @@ def residual_limited_times(fe: FEModel, angle: float, *, torque_max: float, torq
     """
     from .nl_planner import DEFAULT_MODES, plan_nonlinear  # kept out of the CLI's start-up, as plan_move does
 
+    expect_type("residual_limited_times(fe)", fe, FEModel)
     angle = float(angle)
     if not math.isfinite(angle) or angle == 0:
         raise RequestError(f"angle = {angle!r}: expected a finite, nonzero target angle [rad]")

@@ -181,7 +181,7 @@ def test_minimum_time_at_the_same_residual_limit_nonlinear_no_longer_than_linear
     # issue 20's minimum-time check: both plans replayed on the 32-element referee and held to the issue's limit
     # (1 mm RMS of the tip over the second after the move).  The move is half the headline's angle and torques
     # (1.5 rad, 10 N m, 100 N m/s: the same rigid times) with a small planning model (2 modes, 60 intervals), so
-    # that the whole check takes 14 s (20 s with the box busy; the plan is most of it); the 3 rad one is in
+    # that the whole check takes 14 s (24 s with the box busy; the plan is most of it); the 3 rad one is in
     # bench/bench_nl_planner.py --residual-limit.  The bounds are closed forms (I_O = ρ A L³ / 3 = 0.9 kg m²):
     # bang-bang 2 sqrt(θ I_O / τ_max) and the S-curve a + sqrt(a² + 4 θ I_O / τ_max), a = τ_max / τ̇_max.
     angle, torque, rate, limit = 1.5, 10.0, 100.0, 1e-3
@@ -222,7 +222,7 @@ def test_minimum_time_plan_over_the_limit_gives_way_to_the_first_fixed_time_plan
     # 20 N m/s: 0.27 mm after 1.0601 s, measured, against a 0.2 mm limit), the search goes on with fixed-time
     # nonlinear plans from its time, a grid of `step`: the first judged within the limit is T_nl, and the
     # linear plans (rigid + 8 modes, on the same grid from the S-curve bound) are held to the same limit.
-    # 5 s (9 s busy).  Measured: T_nl 1.3101 s (0.12 mm), T_lin 1.3039 s (0.047 mm): at this slow a move the
+    # 5 s (11 s busy).  Measured: T_nl 1.3101 s (0.12 mm), T_lin 1.3039 s (0.047 mm): at this slow a move the
     # linear plan of more modes is as good, and the two agree to the grid's step.
     step, limit = 0.25, 2e-4
     found = residual_limited_times(referee_arm, 0.5, torque_max=2.0, torque_rate_max=20.0, residual_limit=limit,
