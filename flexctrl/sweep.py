@@ -67,6 +67,7 @@ from .torque import TorqueProfile
 __all__ = [
     "MAX_SAMPLES",
     "METRICS",
+    "Progress",
     "SWEEP_KEYS",
     "RowLog",
     "SweepKey",
@@ -370,9 +371,13 @@ def _run_batch(payload: bytes, batch: Sequence[tuple[int, Mapping[str, float]]],
 
 
 class _Progress:
-    """Samples done, rate and ETA on stderr: one updating line on a terminal, else every ~10 %."""
+    """Samples done, rate and ETA on stderr: one updating line on a terminal, else every ~10 %.
 
-    def __init__(self, total: int, done: int, enabled: bool) -> None:
+    ``what`` and ``unit`` name the run and its items in the line (``sweep: 3/10 samples …``).
+    """
+
+    def __init__(self, total: int, done: int, enabled: bool, what: str = "sweep", unit: str = "samples") -> None:
+        self.what, self.unit = what, unit
         self.total, self.done, self.start_done = total, done, done
         self.enabled = enabled and total > 0
         self.tty = sys.stderr.isatty()
@@ -397,14 +402,18 @@ class _Progress:
         self.next_line = self.done + max(1, self.total // 10)
         rate = (self.done - self.start_done) / max(now - self.start, 1e-9)
         eta = (self.total - self.done) / rate if rate > 0 else math.inf
-        line = (f"sweep: {self.done}/{self.total} samples ({100 * self.done // self.total} %), "
-                f"{rate:.3g} samples/s, ETA {'?' if not math.isfinite(eta) else f'{eta:.0f} s'}")
+        line = (f"{self.what}: {self.done}/{self.total} {self.unit} ({100 * self.done // self.total} %), "
+                f"{rate:.3g} {self.unit}/s, ETA {'?' if not math.isfinite(eta) else f'{eta:.0f} s'}")
         print(("\r" + line.ljust(78)) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr,
               flush=True)
 
     def close(self) -> None:
         if self.enabled and self.tty:
             print(file=sys.stderr, flush=True)
+
+
+#: The progress line of a run on the cluster, public for the other runs shown as a sweep is (the certificate's arms).
+Progress = _Progress
 
 
 @dataclass(frozen=True, eq=False)

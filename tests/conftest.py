@@ -1,5 +1,6 @@
 """Shared fixtures: the repository's models and a writer for model-file variants."""
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -53,3 +54,18 @@ def strict_loads(text: str):
     def refuse(name):
         raise ValueError(f"non-standard JSON constant {name}")
     return json.loads(text, parse_constant=refuse)
+
+
+@contextlib.contextmanager
+def cluster_from_user_env(workers: int = 2):
+    """``flexctrl.sweep_cluster.local_cluster(workers)`` started from an environment without the suite's BLAS
+    setting, as a user's shell is, so that the workers' one BLAS thread is local_cluster's doing."""
+    from flexctrl.sweep_cluster import local_cluster
+
+    with contextlib.ExitStack() as stack:
+        saved = {v: os.environ.pop(v, None) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+        try:
+            cluster = stack.enter_context(local_cluster(workers))
+        finally:
+            os.environ.update({v: value for v, value in saved.items() if value is not None})
+        yield cluster

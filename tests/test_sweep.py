@@ -5,7 +5,6 @@ the paper's 4-element arm with its own [control.*] tables and short moves, so
 the tests do not depend on the bundled designs.
 """
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -29,7 +28,7 @@ from flexctrl.loop import full_order_poles
 from flexctrl.fe import assemble
 from flexctrl.modal import modal_analysis
 from flexctrl.model import load_arm
-from conftest import MODELS
+from conftest import MODELS, cluster_from_user_env
 
 ARM_TABLES = (MODELS / "bazezew_pinpin.toml").read_text().split("[scenario.paper]")[0]
 # today's bundled LQG of the paper's arm (hub encoder, all 8 modes), on 1.5 s runs (the rigid bang-bang takes 1.34 s)
@@ -73,12 +72,7 @@ def cluster():
     that setting, as a user's shell is, so that their one thread is local_cluster's doing
     (test_workers_run_one_blas_thread).
     """
-    with contextlib.ExitStack() as stack:
-        saved = {v: os.environ.pop(v, None) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-        try:
-            c = stack.enter_context(sw.local_cluster(2))
-        finally:
-            os.environ.update({v: value for v, value in saved.items() if value is not None})
+    with cluster_from_user_env(2) as c:
         yield c
 
 
