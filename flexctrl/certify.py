@@ -29,6 +29,12 @@ A parameter is named as ``flexctrl sweep --vary`` names it (``arm.tip_mass``,
 ``arm.youngs_modulus``, … :data:`flexctrl.SWEEP_KEYS`, the arm's side only),
 and applied by :func:`flexctrl.sweep.perturb`, which refuses what the model
 file would.
+
+The arms are judged in the calling process (``workers=0``, the default) or on
+Dask as ``flexctrl sweep`` runs (``workers=N`` a local cluster of
+single-threaded processes, ``scheduler=ADDR`` an existing one,
+:mod:`flexctrl.sweep_cluster`): the grid in batches, each side of the outward
+search one task.  The certificate is the same wherever it ran.
 """
 
 from __future__ import annotations
@@ -36,8 +42,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
+import pickle
 import time
-from collections.abc import Callable, Mapping, Sequence
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -58,11 +69,13 @@ from .model import Arm, ControlSpec, Damping
 from .plant import plant
 from .simulation import simulate
 from .stability import closed_loop_verdict, damping_margin
-from .sweep import SWEEP_KEYS, perturb
+from .sweep import SWEEP_KEYS, Progress, perturb
+from .sweep_cluster import check_scheduler, check_workers, pin_blas, sweep_client
 from .torque import TorqueProfile
 
-__all__ = ["ArmCheck", "Certificate", "arm_margins", "certify", "check_arm", "check_ranges", "checked_grid", "grid_values",
-           "holds_along", "judged_arm", "worst_damping_margin"]
+__all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "check_arm", "check_arms",
+           "check_engine", "check_ranges", "checked_grid", "engine", "grid_values", "holds_along", "judged_arm",
+           "worst_damping_margin"]
 
 
 @dataclass(frozen=True)
@@ -168,6 +181,8 @@ class Certificate:
     search_reach : float
         How far the search went beyond each edge, in box widths.
     wall_time_s : float
+    workers : int
+        Dask workers the arms were judged on (0: the calling process).
     """
 
     ranges: Mapping[str, tuple[float, float]]
@@ -181,6 +196,7 @@ class Certificate:
     search_tol: Mapping[str, float]
     search_reach: float
     wall_time_s: float
+    workers: int = 0
 
     @property
     def n_arms(self) -> int:
@@ -238,6 +254,7 @@ class Certificate:
             "phase_margin_min_deg": _json(self.phase_margin_min),
             "peak_torque_max_nm": self.peak_torque_max,
             "wall_time_s": self.wall_time_s,
+            "workers": self.workers,
         }
 
     def rows(self) -> list[dict]:
@@ -338,15 +355,14 @@ def arm_margins(design: Design, fe: FEModel, modes=None, damping: float = 1e-3) 
     return la_.gain_margin, la_.phase_margin
 
 
-def _check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: float | None,
-               verdicts: dict, *, redesign: bool, bangbang: bool, margins: bool) -> ArmCheck:
+def _check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: float | None, *,
+               redesign: bool, bangbang: bool, margins: bool) -> ArmCheck:
     spec = design.spec
     judged = judged_arm(arm, values, damping)
     fe = assemble(judged)
     modes = modal_analysis(fe, method="dense")
     K = design.controller
     v = closed_loop_verdict(fe, K, modes=modes, delay=spec.delay)
-    verdicts[_key(values)] = v.stability == "stable"
     with np.errstate(all="ignore"):  # the move as flexctrl control runs it, with the spec's anti-windup
         _, metrics = verify_move(fe, K, spec, modes, anti_windup=anti_windup_vector(design))
     extra: dict = {}
@@ -389,7 +405,7 @@ def check_arm(design: Design, arm: Arm, values: Mapping[str, float], damping: fl
     -------
     ArmCheck
     """
-    return _check_arm(design, arm, values, damping, {}, redesign=redesign, bangbang=bangbang, margins=margins)
+    return _check_arm(design, arm, values, damping, redesign=redesign, bangbang=bangbang, margins=margins)
 
 
 def checked_grid(box: Mapping[str, tuple[float, float]], grid: Sequence[int] | None,
@@ -494,37 +510,279 @@ def holds_along(stable: Callable[[float], bool | None], edge: float, direction: 
     return None
 
 
-def _search(design: Design, arm: Arm, ranges, points, damping, verdicts: dict, reach: float,
-            tol_fraction: float) -> tuple[dict, dict, dict]:
-    spec = design.spec
-    holds, steps, tols = {}, {}, {}
+def _search_plan(ranges, points, reach: float, tol_fraction: float) -> dict[str, tuple[float, int, float]]:
+    """Per key: the outward search's step, its number of steps and its final bracket."""
+    plan = {}
     for key, (lo, hi) in ranges.items():
         n = len(points[key])
         width = hi - lo
         step = width / (n - 1) if n > 1 and width > 0 else max(abs(lo), 1.0) * 0.05
         n_steps = max(1, math.ceil(reach * max(width, step) / step - 1e-9))
-        others = [k for k in ranges if k != key]
+        plan[key] = (step, n_steps, tol_fraction * step)
+    return plan
 
-        def stable(x: float, key=key, others=others) -> bool | None:
-            for combo in itertools.product(*(points[k] for k in others)):
-                values = {key: x, **dict(zip(others, combo))}
-                cached = verdicts.get(_key(values))
-                if cached is None:
-                    try:
-                        fe = assemble(judged_arm(arm, values, damping))
-                    except RequestError:
-                        return None  # not a physical arm: the search ends here
-                    v = closed_loop_verdict(fe, design.controller, delay=spec.delay)
-                    cached = verdicts[_key(values)] = v.stability == "stable"
-                if not cached:
-                    return False
-            return True
 
-        tol = tol_fraction * step
-        holds[key] = (holds_along(stable, lo, -1.0, step, n_steps, tol),
-                      holds_along(stable, hi, +1.0, step, n_steps, tol))
-        steps[key], tols[key] = step, tol
-    return holds, steps, tols
+def _search_side(design: Design, arm: Arm, points, damping, verdicts: dict, key: str, side: int,
+                 edge: float, step: float, n_steps: int, tol: float) -> float | None:
+    """One side of one key's outward search (``side`` -1 or +1); ``verdicts`` caches by :func:`_key` and grows.
+
+    The sides never judge the same arm (one goes below the box, the other above it, the other keys on their
+    grid values), so they can run in any order, or at once, given the grid's verdicts.
+    """
+    others = [k for k in points if k != key]
+
+    def stable(x: float) -> bool | None:
+        for combo in itertools.product(*(points[k] for k in others)):
+            values = {key: x, **dict(zip(others, combo))}
+            cached = verdicts.get(_key(values))
+            if cached is None:
+                try:
+                    fe = assemble(judged_arm(arm, values, damping))
+                except RequestError:
+                    return None  # not a physical arm: the search ends here
+                v = closed_loop_verdict(fe, design.controller, delay=design.spec.delay)
+                cached = verdicts[_key(values)] = v.stability == "stable"
+            if not cached:
+                return False
+        return True
+
+    return holds_along(stable, edge, float(side), step, n_steps, tol)
+
+
+# -- where the arms are judged: this process or a Dask cluster ---------------------------------
+
+def _payload(designs: Sequence[Design], nominal: Arm, damping: float | None, flags: Mapping[str, bool]) -> bytes:
+    """What a task needs, pickled once in the client (cloudpickle: a control.StateSpace holds a local lambda,
+    the parameter dataclasses read-only mappings, which plain pickle refuses)."""
+    import cloudpickle
+
+    return cloudpickle.dumps((tuple(designs), nominal, damping, dict(flags)))
+
+
+def _arms_task(payload: bytes, batch: Sequence[tuple[int, int, Mapping[str, float]]],
+               client_pid: int) -> list[tuple[int, dict]]:
+    """A task: the arms ``(index, design index, values)`` of one batch, as plain dicts (ArmCheck's fields)."""
+    pin_blas(client_pid)
+    designs, nominal, damping, flags = pickle.loads(payload)
+    out = []
+    for i, d, values in batch:
+        check = _check_arm(designs[d], nominal, values, damping, **flags)
+        out.append((i, {**{f.name: getattr(check, f.name) for f in dataclasses.fields(check)},
+                        "values": dict(check.values)}))
+    return out
+
+
+def _search_task(payload: bytes, points, verdicts: dict, key: str, side: int, edge: float, step: float,
+                 n_steps: int, tol: float, client_pid: int) -> float | None:
+    """A task: one side of one key's outward search (``verdicts``: those known, by :func:`_key`)."""
+    pin_blas(client_pid)
+    designs, nominal, damping, _ = pickle.loads(payload)
+    return _search_side(designs[0], nominal, points, damping, dict(verdicts), key, side, edge, step, n_steps, tol)
+
+
+@dataclass
+class _Runner:
+    """Where a certificate's tasks run: this process (``client`` None) or a Dask client of ``workers``."""
+
+    client: object = None
+    workers: int = 0
+
+    def submit(self, fn: Callable, tasks: Sequence[tuple]) -> list:
+        """``fn(*task)`` of every task on the cluster, earlier tasks first (Dask runs them in submission order)."""
+        token = uuid.uuid4().hex[:12]
+        return [self.client.submit(fn, *task, pure=False, key=f"flexctrl-certify-{token}-{i}", retries=2)
+                for i, task in enumerate(tasks)]
+
+    def gather(self, futures: Sequence, bar=None, count: Callable = lambda r: 1) -> list:
+        """The futures' results, in their order, as they finish (``bar`` updated by ``count(result)``)."""
+        from distributed import as_completed
+
+        order = {f.key: i for i, f in enumerate(futures)}
+        results: list = [None] * len(futures)
+        for future in as_completed(futures):
+            i = order[future.key]
+            results[i] = future.result()  # a task's own exception, as it would be raised in this process
+            future.release()
+            if bar is not None:
+                bar.update(count(results[i]))
+        return results
+
+
+#: Local worker processes a certificate uses when not told (0: it runs in the calling process). Measured on the
+#: shared 2-core box (bench/bench_certify.py, 65 arms + search, 32 elements, paired): serial 15.1 s, 1 worker
+#: 17.9 s, 2 workers 22.4 s at load 3; serial 20.9 s, 2 workers 45.3 s at load 6-7 (docs/robust-notes.md).
+DEFAULT_WORKERS = 0
+
+
+_ENGINE: ContextVar[tuple] = ContextVar("flexctrl_certify_engine", default=(None, None, None))
+
+
+@contextmanager
+def engine(workers: int | None = None, scheduler: str | None = None, progress: bool | None = None) -> Iterator[None]:
+    """Where :func:`certify` and :func:`check_arms` judge their arms when their caller does not say, in this block.
+
+    For callers in between that do not pass these on: ``control --certify`` reaches the certificate through
+    :func:`flexctrl.robust.certify_design`, as ``numpy.errstate`` or ``dask.config.set`` reach theirs.
+
+    Parameters
+    ----------
+    workers, scheduler
+        As for :func:`certify` (checked here, on entry).
+    progress : bool, optional
+        As for :func:`certify`.
+    """
+    check_engine(workers, scheduler)
+    token = _ENGINE.set((workers, scheduler, progress))
+    try:
+        yield
+    finally:
+        _ENGINE.reset(token)
+
+
+def _engine(workers, scheduler, progress) -> tuple[int, str | None, bool]:
+    """The call's own settings, else the enclosing :func:`engine` block's, checked."""
+    outer_workers, outer_scheduler, outer_progress = _ENGINE.get()
+    if workers is None and scheduler is None:
+        workers, scheduler = outer_workers, outer_scheduler
+    if progress is None:
+        progress = bool(outer_progress)
+    return (*check_engine(workers, scheduler), progress)
+
+
+def check_engine(workers, scheduler) -> tuple[int, str | None]:
+    """``workers`` and ``scheduler`` of :func:`certify`, checked by sweep's rules before anything starts.
+
+    Parameters
+    ----------
+    workers : int or None
+        0: this process; 1 … :func:`flexctrl.sweep_cluster.max_workers`: a local cluster of that many
+        single-threaded worker processes; ``None``: :data:`DEFAULT_WORKERS`.
+    scheduler : str or None
+        A Dask scheduler's address (:func:`flexctrl.sweep_cluster.check_scheduler`); then no ``workers``.
+
+    Returns
+    -------
+    workers : int
+    scheduler : str or None
+    """
+    if scheduler is not None:
+        if workers is not None:
+            raise RequestError("workers: caps the local cluster only; expected no workers with a scheduler")
+        return 0, check_scheduler(scheduler)
+    if workers is None:
+        return DEFAULT_WORKERS, None
+    if isinstance(workers, (int, np.integer)) and not isinstance(workers, bool) and workers == 0:
+        return 0, None
+    return check_workers(workers, "workers"), None
+
+
+@contextmanager
+def _runner(workers: int, scheduler: str | None, n_tasks: int) -> Iterator[_Runner]:
+    if scheduler is None and workers == 0:
+        yield _Runner()
+        return
+    # no more local workers than tasks: the rest would only start and wait
+    with sweep_client(scheduler, max(1, min(workers, n_tasks))) as (client, n, _):
+        client.run(pin_blas, os.getpid())  # imports flexctrl on every worker before the first task
+        yield _Runner(client, n)
+
+
+def _batches(n: int, workers: int) -> list[range]:
+    # ~4 batches per worker: the progress line moves and the last batch is a short tail (an arm costs ~0.2-0.4 s,
+    # as much as a few sweep samples, so batches are smaller than sweep's ~8 per worker of up to 10 samples)
+    size = max(1, math.ceil(n / (4 * workers)))
+    return [range(i, min(i + size, n)) for i in range(0, n, size)]
+
+
+def _arm_tasks(jobs, workers: int, nominal: Arm, damping, flags) -> list[tuple]:
+    """The batches of :func:`_arms_task`, each with the designs its arms run (once each: a schedule has many)."""
+    tasks = []
+    for batch in _batches(len(jobs), workers):
+        designs: list[Design] = []
+        slot: dict[int, int] = {}
+        rows = []
+        for i in batch:
+            design, values = jobs[i]
+            if id(design) not in slot:
+                slot[id(design)] = len(designs)
+                designs.append(design)
+            rows.append((i, slot[id(design)], dict(values)))
+        tasks.append((_payload(designs, nominal, damping, flags), rows, os.getpid()))
+    return tasks
+
+
+def _judge_arms(runner: _Runner, nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]],
+                damping: float | None, flags: Mapping[str, bool], progress: bool) -> tuple[ArmCheck, ...]:
+    bar = Progress(len(jobs), 0, progress, what="certify", unit="arms")
+    try:
+        if runner.client is None:
+            arms = []
+            for design, values in jobs:
+                arms.append(_check_arm(design, nominal, values, damping, **flags))
+                bar.update(1)
+            return tuple(arms)
+        tasks = _arm_tasks(jobs, runner.workers, nominal, damping, flags)
+        results = runner.gather(runner.submit(_arms_task, tasks), bar, count=len)
+    finally:
+        bar.close()
+    fields = {i: row for batch in results for i, row in batch}
+    return tuple(ArmCheck(**{**fields[i], "values": MappingProxyType(fields[i]["values"])}) for i in range(len(jobs)))
+
+
+def check_arms(nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]], damping: float | None, *,
+               redesign: bool = True, bangbang: bool = True, margins: bool = True, workers: int | None = None,
+               scheduler: str | None = None, progress: bool | None = None) -> tuple[ArmCheck, ...]:
+    """Many arms of a certificate, each with its own design, in this process or on Dask (:func:`check_arm` each).
+
+    Parameters
+    ----------
+    nominal : Arm
+        The nominal arm, on the verification mesh.
+    jobs : sequence of (Design, mapping of str to float)
+        Per arm, the design that runs on it and its parameter values (``arm.*`` keys).
+    damping : float or None
+        Modal damping ratio of every judged arm (``None``: each arm's own).
+    redesign, bangbang, margins : bool
+        As for :func:`certify`.
+    workers, scheduler
+        Where the arms are judged, as for :func:`certify`.
+    progress : bool, optional
+        Arms done, rate and ETA on stderr (default: no, or the enclosing :func:`engine` block's).
+
+    Returns
+    -------
+    tuple of ArmCheck
+        In the order of ``jobs``; the same numbers whichever ``workers`` (to round-off).
+    """
+    workers, scheduler, progress = _engine(workers, scheduler, progress)
+    flags = {"redesign": redesign, "bangbang": bangbang, "margins": margins}
+    with _runner(workers, scheduler, len(jobs)) as runner:
+        return _judge_arms(runner, nominal, jobs, damping, flags, progress)
+
+
+def _start_search(runner: _Runner, design: Design, nominal: Arm, box, points, damping, reach: float,
+                  search_tol: float) -> Callable[[dict], tuple[dict, dict, dict]]:
+    """Start both sides of every key's outward search; the function returned finishes it, given the grid's verdicts.
+
+    In this process the sides run when it is called, one after the other with the grid's verdicts as their cache
+    (the sides share none of their arms). On a cluster they are sent now, ahead of the grid's arms, each side a
+    task that judges its own edge (the same computation the grid makes of those arms, duplicated: 36 verdicts of
+    the 65 x 185 of the default certificate) so that the long searches run beside the grid instead of after it.
+    """
+    plan = _search_plan(box, points, reach, search_tol)
+    sides = [(key, side, box[key][0 if side < 0 else 1]) for key in box for side in (-1, 1)]
+    steps, tols = {k: p[0] for k, p in plan.items()}, {k: p[2] for k, p in plan.items()}
+
+    def holds(found: Sequence) -> tuple[dict, dict, dict]:
+        return {key: (found[2 * k], found[2 * k + 1]) for k, key in enumerate(box)}, steps, tols
+
+    if runner.client is None:
+        return lambda verdicts: holds([_search_side(design, nominal, points, damping, verdicts, key, side, edge,
+                                                    *plan[key]) for key, side, edge in sides])
+    payload = _payload([design], nominal, damping, {})
+    futures = runner.submit(_search_task, [(payload, points, {}, key, side, edge, *plan[key], os.getpid())
+                                           for key, side, edge in sides])
+    return lambda verdicts: holds(runner.gather(futures))
 
 
 # -- the certificate --------------------------------------------------------------
@@ -555,7 +813,8 @@ def _as_design(arm: Arm, spec_or_controller, spec: ControlSpec | None) -> tuple[
 def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]], *,
             grid: Sequence[int] | None = None, damping: float | None = 1e-3, spec: ControlSpec | None = None,
             reach: float = 1.0, search_tol: float = 1 / 16, redesign: bool = True, bangbang: bool = True,
-            margins: bool = True, zeta_rtol: float = 0.01) -> Certificate:
+            margins: bool = True, zeta_rtol: float = 0.01, workers: int | None = None, scheduler: str | None = None,
+            progress: bool | None = None) -> Certificate:
     """Certify one fixed design on the full FE model of every arm of a grid over ``ranges``.
 
     Parameters
@@ -582,12 +841,27 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
         Per arm: the per-arm redesign's move, the rigid bang-bang's, the margins.
     zeta_rtol : float
         Relative precision of the worst arm's ζ*.
+    workers : int, optional
+        Where the arms are judged: 0 in this process, one after the other; N >= 1 on a local Dask cluster
+        of N single-threaded worker processes (at most 4 per core), as ``flexctrl sweep --workers N``.
+        Default :data:`DEFAULT_WORKERS`, 0: on the shared 2-core box the cluster did not pay (the default
+        certificate, 32 elements, paired: 15.1 s serial against 17.9 s on 1 worker and 22.4 s on 2 at load 3,
+        20.9 against 45.3 s on 2 at load 6-7, the cluster's start of 5-9 s included; docs/robust-notes.md).
+        On a cluster the outward search's sides are tasks sent ahead of the grid's arms. Neither ``workers``
+        nor ``scheduler`` given: the enclosing :func:`engine` block's, if any.
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://HOST:PORT``, ``tls://HOST:PORT``,
+        :func:`flexctrl.sweep_cluster.check_scheduler`) to judge the arms on instead (then no ``workers``).
+    progress : bool, optional
+        Arms done, rate and ETA on stderr, as a sweep's (default: no, or the enclosing :func:`engine` block's).
 
     Returns
     -------
     Certificate
+        The same arms in the same order, verdicts and numbers (to round-off) wherever it ran.
     """
     t0 = time.perf_counter()
+    workers, scheduler, progress = _engine(workers, scheduler, progress)
     design, nominal = _as_design(arm, spec_or_controller, spec)
     box = check_ranges(nominal, ranges)
     grid, damping = checked_grid(box, grid, damping)
@@ -595,13 +869,14 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
     if not (0 < search_tol <= 1):
         raise RequestError(f"search_tol = {search_tol!r}: expected a fraction of the step in (0, 1]")
     points = grid_values(box, grid)
-    verdicts: dict = {}
-    arms = tuple(_check_arm(design, nominal, dict(zip(box, combo)), damping, verdicts, redesign=redesign,
-                            bangbang=bangbang, margins=margins)
-                 for combo in itertools.product(*points.values()))
+    jobs = [(design, dict(zip(box, combo))) for combo in itertools.product(*points.values())]
+    flags = {"redesign": redesign, "bangbang": bangbang, "margins": margins}
+    with _runner(workers, scheduler, len(jobs)) as runner:
+        finish_search = _start_search(runner, design, nominal, box, points, damping, reach, search_tol)
+        arms = _judge_arms(runner, nominal, jobs, damping, flags, progress)
+        holds, steps, tols = finish_search({_key(a.values): a.stability == "stable" for a in arms})
     worst = max(arms, key=lambda a: a.max_abs_z)
     zeta = worst_damping_margin(nominal, worst, design, zeta_rtol)
-    holds, steps, tols = _search(design, nominal, box, points, damping, verdicts, reach, search_tol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, runner.workers)

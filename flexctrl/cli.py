@@ -421,6 +421,10 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
 
 
 def cmd_control(args: argparse.Namespace) -> int:
+    if not args.certify and (args.workers is not None or args.scheduler is not None):
+        raise RequestError(f"{'--workers' if args.workers is not None else '--scheduler'}: runs the certificate's "
+                           "arms: expected --certify")
+    _check_cluster_options(args)
     arm = _load(args)
     spec = control_spec(arm, args)
     if args.elements is not None:  # the command line's mesh wins over the spec's verify_elements
@@ -462,7 +466,10 @@ def cmd_control(args: argparse.Namespace) -> int:
 
         # judged on the arm the spec declares, as the verdict above; each arm its own damping where it has one
         damping = spec.verify_damping if arm.damping.is_undamped else None
-        certificate = certify_design(arm, comparison.design, ranges, damping=damping)
+        from .certify import engine
+
+        with engine(workers=args.workers, scheduler=args.scheduler, progress=not args.json):
+            certificate = certify_design(arm, comparison.design, ranges, damping=damping)
         summary["certificate"] = {**certificate.summary(), "schedule": spec.schedule}
     files = _control_files(args.out, comparison, margins, certificate) if args.out else []
     summary["files"] = [str(f) for f in files]
@@ -472,6 +479,18 @@ def cmd_control(args: argparse.Namespace) -> int:
         _print_control(comparison, summary, files)
     failed = summary["stability"] == "unstable" or (certificate is not None and certificate.stable_fraction < 1)
     return 1 if failed else 0
+
+
+def _check_cluster_options(args: argparse.Namespace) -> None:
+    """``--workers`` / ``--scheduler`` (sweep, control --certify), by sweep's rules, before the model is loaded."""
+    if args.scheduler is not None and args.workers is not None:
+        raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
+    from .sweep_cluster import check_scheduler, check_workers
+
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)
+    elif args.workers:  # control --certify --workers 0: in this process
+        check_workers(args.workers)
 
 
 def _robust_ranges(args: argparse.Namespace, spec: ControlSpec) -> dict[str, tuple[float, float]]:
@@ -548,6 +567,7 @@ def certificate_lines(c: dict) -> str:
     if c.get("schedule") is not None:  # each arm ran its own payload's design: no one design to search beyond
         holds = f"not searched (scheduled on {len(c['schedule'])} payloads, {c['schedule'][0]:g}..{c['schedule'][-1]:g} kg)"
     damping = "each arm's own damping" if c["damping"] is None else f"{100 * c['damping']:.3g} % modal damping"
+    on = f" on {c['workers']} Dask workers" if c.get("workers") else ""
     return (f"certificate over {box} ({c['n_arms']} arms, {c['elements']} elements, {damping}): "
             f"{100 * c['stable_fraction']:.1f} % stable; worst arm {worst}: {w['stability']}, max |z| = "
             f"{w['max_abs_z']:.6f}, undamped zeta* {_num(w['damping_margin'])}\n"
@@ -555,7 +575,7 @@ def certificate_lines(c: dict) -> str:
             f"  residual vibration at most {_num(c['vibration_vs_redesign_max'])}x a per-arm redesign's; the rigid "
             f"bang-bang's over it at least {_num(c['bangbang_vs_vibration_min'])}x; gain margin >= "
             f"{_num(c['gain_margin_min'])}, phase margin >= {_num(c['phase_margin_min_deg'])} deg "
-            f"({c['wall_time_s']:.1f} s)")
+            f"({c['wall_time_s']:.1f} s{on})")
 
 
 def _control_study(arm: Arm, spec: ControlSpec, args: argparse.Namespace) -> int:
@@ -741,14 +761,7 @@ def _sweep_samples(args: argparse.Namespace):
         kind = "monte_carlo"
     if args.design == "plan" and args.time is None and not args.min_time:
         raise RequestError("sweep --design plan: expected --time S or --min-time")
-    if args.scheduler is not None and args.workers is not None:
-        raise RequestError("--workers: caps the local cluster only; expected no --workers with --scheduler")
-    from .sweep_cluster import check_scheduler, check_workers  # before the model is loaded and the design made
-
-    if args.scheduler is not None:
-        check_scheduler(args.scheduler)
-    elif args.workers is not None:
-        check_workers(args.workers)
+    _check_cluster_options(args)  # before the model is loaded and the design made
     return varies, kind
 
 
@@ -1071,6 +1084,12 @@ def _add_debug(p: argparse.ArgumentParser, *, top: bool = False) -> None:
                    help="print the traceback of an internal error (also FLEXCTRL_DEBUG=1)")
 
 
+def _add_cluster_options(p: argparse.ArgumentParser, what: str, workers_type, default: str) -> None:
+    """``--scheduler ADDR`` / ``--workers N``: where a sweep's samples (or a certificate's arms) are computed."""
+    p.add_argument("--scheduler", help=f"{what}address of an existing Dask scheduler, tcp://HOST:PORT or tls://HOST:PORT")
+    p.add_argument("--workers", type=workers_type, help=f"{what}local Dask worker processes (default: {default})")
+
+
 def _command(sub, name: str, run, help_text: str) -> argparse.ArgumentParser:
     p = sub.add_parser(name, help=help_text)
     _add_debug(p)
@@ -1126,6 +1145,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "robust table), search outward for where it stops holding; certificate.csv/.png")
     p.add_argument("--robust", action="append", metavar="KEY=LO:HI",
                    help="uncertainty box of --certify, arm.* keys of sweep --vary (e.g. arm.tip_mass=0:1.2); repeatable")
+    _add_cluster_options(p, "--certify's arms: ", _non_negative_int, "0: in this process")
     _add_shared(p, "elements", "json", "nonlinear", elements="override [mesh] elements and the spec's verify_elements",
                 nonlinear="close the loop around the geometrically nonlinear arm (and judge the linear model)")
     _add_out(p, "control", "response.csv and comparison.png")
@@ -1158,8 +1178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, help="Monte Carlo samples")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--redesign", action="store_true", help="design on each perturbed model instead of once")
-    p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT or tls://HOST:PORT")
-    p.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
+    _add_cluster_options(p, "", _positive_int, "one per core")
     p.add_argument("--batch-size", type=_positive_int, help="samples per Dask task (default: automatic)")
     p.add_argument("--resume", action="store_true", help="keep the rows of DIR/sweep.csv, compute the missing ones")
     # lqr/lqg: the move's options; plan: --t-end is the replay's simulated time, --torque-max the plan's bound
