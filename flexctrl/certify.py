@@ -609,8 +609,8 @@ class _Runner:
 
 
 #: Local worker processes a certificate uses when not told (0: it runs in the calling process). Measured on the
-#: shared 2-core box (bench/bench_certify.py, 65 arms + search, 32 elements, paired): serial 15.1 s, 1 worker
-#: 17.9 s, 2 workers 22.4 s at load 3; serial 20.9 s, 2 workers 45.3 s at load 6-7 (docs/robust-notes.md).
+#: shared 2-core box (bench/bench_certify.py, 65 arms + search, 32 elements, paired): serial 16.0 s, 1 worker
+#: 24.9 s, 2 workers 20.7 s at load 2.6; serial 20.9 s, 2 workers 45.3 s at load 6-7 (docs/robust-notes.md).
 DEFAULT_WORKERS = 0
 
 
@@ -845,7 +845,7 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
         Where the arms are judged: 0 in this process, one after the other; N >= 1 on a local Dask cluster
         of N single-threaded worker processes (at most 4 per core), as ``flexctrl sweep --workers N``.
         Default :data:`DEFAULT_WORKERS`, 0: on the shared 2-core box the cluster did not pay (the default
-        certificate, 32 elements, paired: 15.1 s serial against 17.9 s on 1 worker and 22.4 s on 2 at load 3,
+        certificate, 32 elements, paired: 16.0 s serial against 24.9 s on 1 worker and 20.7 s on 2 at load 2.6,
         20.9 against 45.3 s on 2 at load 6-7, the cluster's start of 5-9 s included; docs/robust-notes.md).
         On a cluster the outward search's sides are tasks sent ahead of the grid's arms. Neither ``workers``
         nor ``scheduler`` given: the enclosing :func:`engine` block's, if any.
