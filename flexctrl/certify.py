@@ -48,7 +48,6 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from contextvars import ContextVar
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -74,7 +73,7 @@ from .sweep_cluster import check_scheduler, check_workers, pin_blas, sweep_clien
 from .torque import TorqueProfile
 
 __all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "check_arm", "check_arms",
-           "check_engine", "check_ranges", "checked_grid", "engine", "grid_values", "holds_along", "judged_arm",
+           "check_engine", "check_ranges", "checked_grid", "grid_values", "holds_along", "judged_arm",
            "worst_damping_margin"]
 
 
@@ -614,39 +613,9 @@ class _Runner:
 DEFAULT_WORKERS = 0
 
 
-_ENGINE: ContextVar[tuple] = ContextVar("flexctrl_certify_engine", default=(None, None, None))
-
-
-@contextmanager
-def engine(workers: int | None = None, scheduler: str | None = None, progress: bool | None = None) -> Iterator[None]:
-    """Where :func:`certify` and :func:`check_arms` judge their arms when their caller does not say, in this block.
-
-    For callers in between that do not pass these on: ``control --certify`` reaches the certificate through
-    :func:`flexctrl.robust.certify_design`, as ``numpy.errstate`` or ``dask.config.set`` reach theirs.
-
-    Parameters
-    ----------
-    workers, scheduler
-        As for :func:`certify` (checked here, on entry).
-    progress : bool, optional
-        As for :func:`certify`.
-    """
-    check_engine(workers, scheduler)
-    token = _ENGINE.set((workers, scheduler, progress))
-    try:
-        yield
-    finally:
-        _ENGINE.reset(token)
-
-
 def _engine(workers, scheduler, progress) -> tuple[int, str | None, bool]:
-    """The call's own settings, else the enclosing :func:`engine` block's, checked."""
-    outer_workers, outer_scheduler, outer_progress = _ENGINE.get()
-    if workers is None and scheduler is None:
-        workers, scheduler = outer_workers, outer_scheduler
-    if progress is None:
-        progress = bool(outer_progress)
-    return (*check_engine(workers, scheduler), progress)
+    """Where to judge the arms, checked (:func:`check_engine`), and whether to show progress."""
+    return (*check_engine(workers, scheduler), bool(progress))
 
 
 def check_engine(workers, scheduler) -> tuple[int, str | None]:
@@ -731,7 +700,7 @@ def _judge_arms(runner: _Runner, nominal: Arm, jobs: Sequence[tuple[Design, Mapp
 
 def check_arms(nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]], damping: float | None, *,
                redesign: bool = True, bangbang: bool = True, margins: bool = True, workers: int | None = None,
-               scheduler: str | None = None, progress: bool | None = None) -> tuple[ArmCheck, ...]:
+               scheduler: str | None = None, progress: bool | None = None) -> tuple[tuple[ArmCheck, ...], int]:
     """Many arms of a certificate, each with its own design, in this process or on Dask (:func:`check_arm` each).
 
     Parameters
@@ -747,17 +716,19 @@ def check_arms(nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]],
     workers, scheduler
         Where the arms are judged, as for :func:`certify`.
     progress : bool, optional
-        Arms done, rate and ETA on stderr (default: no, or the enclosing :func:`engine` block's).
+        Arms done, rate and ETA on stderr (default: no).
 
     Returns
     -------
-    tuple of ArmCheck
+    arms : tuple of ArmCheck
         In the order of ``jobs``; the same numbers whichever ``workers`` (to round-off).
+    workers : int
+        Dask workers they were judged on (0: this process), as :attr:`Certificate.workers`.
     """
     workers, scheduler, progress = _engine(workers, scheduler, progress)
     flags = {"redesign": redesign, "bangbang": bangbang, "margins": margins}
     with _runner(workers, scheduler, len(jobs)) as runner:
-        return _judge_arms(runner, nominal, jobs, damping, flags, progress)
+        return _judge_arms(runner, nominal, jobs, damping, flags, progress), runner.workers
 
 
 def _start_search(runner: _Runner, design: Design, nominal: Arm, box, points, damping, reach: float,
@@ -847,13 +818,12 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
         Default :data:`DEFAULT_WORKERS`, 0: on the shared 2-core box the cluster did not pay (the default
         certificate, 32 elements, paired: 16.0 s serial against 24.9 s on 1 worker and 20.7 s on 2 at load 2.6,
         20.9 against 45.3 s on 2 at load 6-7, the cluster's start of 5-9 s included; docs/robust-notes.md).
-        On a cluster the outward search's sides are tasks sent ahead of the grid's arms. Neither ``workers``
-        nor ``scheduler`` given: the enclosing :func:`engine` block's, if any.
+        On a cluster the outward search's sides are tasks sent ahead of the grid's arms.
     scheduler : str, optional
         Address of an existing Dask scheduler (``tcp://HOST:PORT``, ``tls://HOST:PORT``,
         :func:`flexctrl.sweep_cluster.check_scheduler`) to judge the arms on instead (then no ``workers``).
     progress : bool, optional
-        Arms done, rate and ETA on stderr, as a sweep's (default: no, or the enclosing :func:`engine` block's).
+        Arms done, rate and ETA on stderr, as a sweep's (default: no).
 
     Returns
     -------

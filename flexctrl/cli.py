@@ -466,10 +466,8 @@ def cmd_control(args: argparse.Namespace) -> int:
 
         # judged on the arm the spec declares, as the verdict above; each arm its own damping where it has one
         damping = spec.verify_damping if arm.damping.is_undamped else None
-        from .certify import engine
-
-        with engine(workers=args.workers, scheduler=args.scheduler, progress=not args.json):
-            certificate = certify_design(arm, comparison.design, ranges, damping=damping)
+        certificate = certify_design(arm, comparison.design, ranges, damping=damping, workers=args.workers,
+                                     scheduler=args.scheduler, progress=not args.json)
         summary["certificate"] = {**certificate.summary(), "schedule": spec.schedule}
     files = _control_files(args.out, comparison, margins, certificate) if args.out else []
     summary["files"] = [str(f) for f in files]

@@ -40,7 +40,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import (Certificate, arm_margins, certify, check_arm, check_ranges, checked_grid, grid_values, judged_arm,
+from .certify import (Certificate, arm_margins, certify, check_arms, check_engine, check_ranges, checked_grid, grid_values, judged_arm,
                       worst_damping_margin)
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
@@ -339,7 +339,8 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float] 
 def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Mapping[str, Sequence[float]], *,
                      grid: Sequence[int] | None = None, damping: float | None = 1e-3,
                      redesign: bool = True, bangbang: bool = True, margins: bool = True,
-                     zeta_rtol: float = 0.01) -> Certificate:
+                     zeta_rtol: float = 0.01, workers: int | None = None, scheduler: str | None = None,
+                     progress: bool = False) -> Certificate:
     """A schedule on a certificate's grid: at every arm the design the schedule runs at that arm's payload.
 
     The same per-arm checks as :func:`flexctrl.certify.certify` (verdict, the move, the per-arm redesign,
@@ -364,32 +365,37 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
         Per arm: the per-arm redesign's move, the rigid bang-bang's, the margins.
     zeta_rtol : float
         Relative precision of the worst arm's undamped ζ*.
+    workers, scheduler, progress
+        Where the arms are judged and whether to show it, as for :func:`flexctrl.certify.certify`.
 
     Returns
     -------
     Certificate
     """
     t0 = time.perf_counter()
+    check_engine(workers, scheduler)  # before anything is judged
     nominal = verification_model(arm, spec).arm
     box = check_ranges(nominal, ranges)
     grid, damping = checked_grid(box, grid, damping)
     points = grid_values(box, grid)
-    checks = []
+    designs = [dataclasses.replace(d, spec=spec) for d in schedule.designs]  # one object each: shipped once
+    jobs = []
     for combo in itertools.product(*points.values()):
         values = dict(zip(box, combo))
-        design = dataclasses.replace(schedule.design_at(values.get("arm.tip_mass", nominal.tip_mass)), spec=spec)
-        checks.append(check_arm(design, nominal, values, damping, redesign=redesign, bangbang=bangbang,
-                                margins=margins))
+        jobs.append((designs[schedule.index(values.get("arm.tip_mass", nominal.tip_mass))], values))
+    checks, n_workers = check_arms(nominal, jobs, damping, redesign=redesign, bangbang=bangbang, margins=margins,
+                                   workers=workers, scheduler=scheduler, progress=progress)
     worst = max(checks, key=lambda a: a.max_abs_z)
     zeta = worst_damping_margin(nominal, worst,
                                 schedule.design_at(worst.values.get("arm.tip_mass", nominal.tip_mass)), zeta_rtol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, tuple(checks), worst, zeta,
                        MappingProxyType({}), MappingProxyType({}), MappingProxyType({}), 0.0,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, n_workers)
 
 
 def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, Sequence[float]], *,
-                   damping: float | None = 1e-3, grid: Sequence[int] | None = None) -> Certificate:
+                   damping: float | None = 1e-3, grid: Sequence[int] | None = None, workers: int | None = None,
+                   scheduler: str | None = None, progress: bool = False) -> Certificate:
     """The certificate ``control --certify`` and the demo give a design: its spec's schedule's, if it has one.
 
     With a ``schedule`` in the spec, every arm runs the design of its own payload
@@ -407,15 +413,19 @@ def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, 
         Modal damping ratio of every judged arm (``None``: each arm's own).
     grid : sequence of int, optional
         Points per key (default 13 for the first, 5 for the others).
+    workers, scheduler, progress
+        Where the arms are judged and whether to show it, as for :func:`flexctrl.certify.certify`.
 
     Returns
     -------
     Certificate
     """
     spec = design if isinstance(design, ControlSpec) else design.spec
+    engine = {"workers": workers, "scheduler": scheduler, "progress": progress}
     if spec.schedule is None:
-        return certify(arm, design, ranges, grid=grid, damping=damping, spec=spec)
-    return certify_schedule(arm, spec, scheduled_controller(arm, spec), ranges, grid=grid, damping=damping)
+        return certify(arm, design, ranges, grid=grid, damping=damping, spec=spec, **engine)
+    check_engine(workers, scheduler)  # before the schedule's designs are made
+    return certify_schedule(arm, spec, scheduled_controller(arm, spec), ranges, grid=grid, damping=damping, **engine)
 
 
 # -- a payload grabbed mid-run ---------------------------------------------------------

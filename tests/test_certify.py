@@ -18,7 +18,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
-from flexctrl.certify import check_arm, check_arms, check_engine, engine
+from flexctrl.certify import check_arm, check_arms, check_engine
 from flexctrl.cli import main
 from flexctrl.errors import RequestError
 from conftest import cluster_from_user_env
@@ -39,8 +39,8 @@ def arm():
 
 @pytest.fixture(scope="module")
 def spec(arm):
-    # the bundled quiet LQG (tests/test_robust.py's fragile design) on 16 elements, a 2 s move
-    return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0, process_noise=1e-3,
+    # the wave-2 bundled quiet LQG, unscheduled (tests/test_robust.py's fragile design) on 16 elements, a 2 s move
+    return dataclasses.replace(arm.controls["lqg"], verify_elements=ELEMENTS, t_end=2.0, process_noise=1e-3, schedule=None,
                                roll_off={"frequency": 100.0, "order": 2},
                                weights={"tip_position": 100.0, "modal_energy": 10.0, "torque": 1.0})
 
@@ -100,26 +100,27 @@ def test_arms_with_their_own_designs_on_the_cluster_are_check_arm_each(arm, spec
     jobs = [(d, {"arm.tip_mass": m}) for m in (0.0, 0.15, 0.3) for d in (design, heavy)] + \
         [(heavy, {"arm.tip_mass": 0.2}), (design, {"arm.tip_mass": 0.2}), (heavy, {"arm.tip_mass": 0.1})]
     flags = {"redesign": False, "bangbang": False, "margins": True}
-    got = check_arms(nominal, jobs, ZETA, scheduler=cluster.scheduler_address, **flags)
+    got, workers = check_arms(nominal, jobs, ZETA, scheduler=cluster.scheduler_address, **flags)
+    assert workers == 2
     expected = [check_arm(d, nominal, values, ZETA, **flags) for d, values in jobs]
     assert_same_arms(got, expected)
     # the two designs differ on the same arm (else a design mix-up could not show)
     assert not math.isclose(got[0].max_abs_z, got[1].max_abs_z, rel_tol=1e-6)
 
 
-def test_an_engine_block_reaches_calls_that_do_not_say_where(arm, design, spec, cluster):
-    # control --certify reaches certify through robust.certify_design, which passes no workers/scheduler on
-    box, options = {"arm.tip_mass": (0.0, 0.3)}, dict(grid=(2,), damping=ZETA, spec=spec, reach=0.5, redesign=False,
-                                                      bangbang=False, margins=False)
-    with engine(scheduler=cluster.scheduler_address):
-        inside = fc.certify(arm, design, box, **options)
-        own = fc.certify(arm, design, box, workers=0, **options)  # the call's own setting wins
-    after = fc.certify(arm, design, box, **options)
-    assert (inside.workers, own.workers, after.workers) == (2, 0, 0)
-    assert_same_arms(inside.arms, own.arms)
-    with pytest.raises(RequestError, match=r"^workers = -1"):  # checked on entry
-        with engine(workers=-1):
-            pass
+def test_a_scheduled_certificate_runs_on_the_cluster_it_is_given(arm, spec, cluster):
+    # control --certify reaches the certificate through robust.certify_design, with a schedule through
+    # certify_schedule: the cluster's certificate equals the one judged in this process, arm for arm
+    from flexctrl.robust import certify_design
+
+    scheduled = dataclasses.replace(spec, schedule=(0.0, 0.3))
+    box, options = {"arm.tip_mass": (0.0, 0.3)}, dict(grid=(3,), damping=ZETA)
+    there = certify_design(arm, scheduled, box, scheduler=cluster.scheduler_address, **options)
+    here = certify_design(arm, scheduled, box, workers=0, **options)
+    assert (there.workers, here.workers) == (2, 0)
+    assert_same_arms(there.arms, here.arms)
+    with pytest.raises(RequestError, match=r"^workers = -1"):  # checked before the schedule is designed
+        certify_design(arm, scheduled, box, workers=-1, **options)
 
 
 @pytest.mark.parametrize("workers, scheduler, match", [
