@@ -87,6 +87,7 @@ __all__ = [
     "NonlinearModel",
     "dense_terms",
     "equations_of_motion",
+    "newton_terms",
     "nonlinear_model",
     "nonlinear_outputs",
     "spinning_frequencies",
@@ -446,6 +447,113 @@ def dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> d
            + (Nd.T * (m.bending * kappa * vpp * (1 / c**3 + 3 * vp**2 / c**5))) @ Nd)
     return {"M": M, "K_t": K_t, "bending": a.T @ (m.bending * kappa), "inertia_force": inertia_force,
             "root_cos": math.sqrt(1 - e[m.root] ** 2)}
+
+
+@dataclass(frozen=True)
+class _ElementAssembly:
+    """What :func:`newton_terms` reads per element, made once per model (index arrays and constant parts)."""
+
+    shapes: np.ndarray  # (3, n_el, n_q, 4): v, v', v'' from the element's four nodal values
+    dofs: np.ndarray  # (n_el, 4): index in e, n_e where the frame fixes the value (a dummy row and column)
+    blocks: np.ndarray  # (n_el 16,): flat index of each element block entry in the (n_e + 1)² matrix
+    rows: np.ndarray  # (n_el, 4): the element of each entry of dofs
+    lateral: np.ndarray  # (n_e, n_e): ∫ ρA Nᵀ N, the lateral motion's mass (constant)
+    beyond: np.ndarray  # (n_el,): mass outboard of each element, the tip mass included [kg]
+    mass: np.ndarray  # (n_el, n_q): ρA w [kg]
+    bending: np.ndarray  # (n_el, n_q): EI w [N m]
+    s: np.ndarray  # (n_el, n_q): arc length [m]
+
+
+def _element_assembly(m: NonlinearModel) -> _ElementAssembly:
+    n_el, n_q = m.element_length.size, m.weights.size
+    n_e = m.n_dof - 1
+    dofs = np.where(m.element_dofs < 0, n_e, m.element_dofs)
+    N = m.dense_rows[0]
+    mass = m.mass.reshape(n_el, n_q)
+    per_element = mass.sum(axis=1)
+    return _ElementAssembly(
+        shapes=np.ascontiguousarray(m.element_shapes), dofs=dofs,
+        blocks=(dofs[:, :, None] * (n_e + 1) + dofs[:, None, :]).ravel(),
+        rows=np.broadcast_to(np.arange(n_el)[:, None], dofs.shape).copy(),
+        lateral=(N.T * m.mass) @ N,
+        beyond=per_element.sum() - np.cumsum(per_element) + m.fe.arm.tip_mass,
+        mass=mass, bending=m.bending.reshape(n_el, n_q), s=m.s.reshape(n_el, n_q))
+
+
+_ASSEMBLIES: dict[int, tuple[NonlinearModel, _ElementAssembly]] = {}
+
+
+def newton_terms(m: NonlinearModel, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``M(q)`` and the elastic tangent stiffness ``K_t(e)`` of :func:`dense_terms`, assembled element by element.
+
+    The same quantities (tested equal to :func:`dense_terms`' dense products to round-off), for Newton's
+    matrix: each element's blocks are 4×4 products over its own points, scattered by index sums, and the
+    foreshortening's coupling of every point to the slopes inboard of it, ``Gᵀ ρA G`` with ``G = ∂u/∂e``,
+    is semiseparable: below an element, ``∂u/∂e`` of its nodal values is their whole-element integral
+    ``g``, so two elements ``k < l`` couple by ``g_k (A_l + μ_l g_l)`` (``A_l = ∫_l ρA G``, ``μ_l`` the
+    mass outboard of ``l``, the tip mass's included): one product of an exclusive running sum, not of the
+    dense ``G``.
+
+    Parameters
+    ----------
+    m : NonlinearModel
+    e : ndarray, shape (n_e,)
+        Elastic coordinates.
+
+    Returns
+    -------
+    M : ndarray, shape (n_dof, n_dof)
+        Mass matrix ``∂²T/∂q̇²`` [kg m², kg m, kg].
+    K_t : ndarray, shape (n_e, n_e)
+        ``∂²V/∂e²``.
+    """
+    cached = _ASSEMBLIES.get(id(m))
+    if cached is None or cached[0] is not m:
+        cached = _ASSEMBLIES[id(m)] = (m, _element_assembly(m))
+    a = cached[1]
+    arm, n_e = m.fe.arm, m.n_dof - 1
+    le, mass, dofs = m.element_length, a.mass, a.dofs
+    v, vp, vpp = (a.shapes @ np.append(e, 0.0)[dofs][None, :, :, None])[..., 0]
+    c = np.sqrt(1 - vp * vp)
+    whole = le * ((c - 1) @ m.weights)
+    X = a.s + (np.cumsum(whole) - whole)[:, None] + le[:, None] * ((c - 1) @ m.partial.T)
+    XL = m.length + whole.sum()
+    Nd, Ndd = a.shapes[1], a.shapes[2]
+    slope_nd = (-vp / c)[:, :, None] * Nd  # ∂√(1 − v'²)/∂e at the points, per nodal value
+    G = le[:, None, None] * (m.partial @ slope_nd)  # ∂u/∂e at the element's own points
+    g = le[:, None] * (m.weights @ slope_nd)  # ... and below it
+    A = (mass[:, None, :] @ G)[:, 0, :]
+    h = A + a.beyond[:, None] * g
+    Gt = G.transpose(0, 2, 1)
+    blocks = (Gt * mass[:, None, :]) @ G + a.beyond[:, None, None] * (g[:, :, None] * g[:, None, :])
+    size = (n_e + 1) ** 2
+    M_ee = np.bincount(a.blocks, blocks.ravel(), size).reshape(n_e + 1, n_e + 1)[:n_e, :n_e]
+    scattered = np.zeros((2, le.size, n_e + 1))
+    scattered[0, a.rows, dofs], scattered[1, a.rows, dofs] = g, h
+    upper = (np.cumsum(scattered[0], axis=0) - scattered[0])[:, :n_e].T @ scattered[1, :, :n_e]
+    M = np.empty((n_e + 1, n_e + 1))
+    M[1:, 1:] = M_ee + upper + upper.T + a.lateral
+    mv = mass * v
+    tail = mv.sum(axis=1)
+    tail = tail.sum() - np.cumsum(tail)
+    row = (mass * X)[:, None, :] @ a.shapes[0] - mv[:, None, :] @ G
+    M[0, 1:] = np.bincount(dofs.ravel(), (row[:, 0, :] - tail[:, None] * g).ravel(), n_e + 1)[:n_e]
+    M[1:, 0] = M[0, 1:]
+    M[0, 0] = float(np.sum(mass * (v * v + X * X))) + arm.tip_mass * XL * XL + arm.hub_inertia + arm.tip_inertia
+    for inertia, i in ((arm.hub_inertia, m.root), (arm.tip_inertia, m.tip)):
+        if inertia:
+            ci = math.sqrt(1 - e[i] ** 2)
+            M[0, 1 + i] += inertia / ci
+            M[1 + i, 0] += inertia / ci
+            M[1 + i, 1 + i] += inertia / ci**2
+    kappa, bend = vpp / c, a.bending
+    curvature = Ndd / c[:, :, None] + (vpp * vp / c**3)[:, :, None] * Nd  # ∂κ/∂e
+    Ndt = Nd.transpose(0, 2, 1)
+    cross = (Ndd.transpose(0, 2, 1) * (bend * kappa * vp / c**3)[:, None, :]) @ Nd
+    K = ((curvature.transpose(0, 2, 1) * bend[:, None, :]) @ curvature + cross + cross.transpose(0, 2, 1)
+         + (Ndt * (bend * kappa * vpp * (1 / c**3 + 3 * vp**2 / c**5))[:, None, :]) @ Nd)
+    K_t = np.bincount(a.blocks, K.ravel(), size).reshape(n_e + 1, n_e + 1)[:n_e, :n_e]
+    return M, K_t
 
 
 def nonlinear_outputs(model: NonlinearModel, phi: np.ndarray, e: np.ndarray,

@@ -42,7 +42,7 @@ import scipy.linalg as la
 import scipy.sparse.linalg as spla
 
 from .errors import RequestError
-from .nl_model import SLOPE2_REFUSED, SLOPE_REFUSED, Kinematics, NonlinearModel, dense_terms
+from .nl_model import SLOPE2_REFUSED, SLOPE_REFUSED, Kinematics, NonlinearModel, newton_terms
 from .nl_residual import residual_data, residual_function
 from .simulation import initial_conditions
 
@@ -188,9 +188,9 @@ class NonlinearStepper:
     def _factor(self, e: np.ndarray, ed: np.ndarray, w: float) -> None:
         """Newton's matrix on the elastic rows, φ condensed (its row is solved exactly)."""
         h = self.h
-        d = dense_terms(self.model, e, ed, w)
-        J = (2 / h) * d["M"] + self.C
-        J[1:, 1:] += (h / 2) * (d["K_t"] - w * w * self._spin_stiffness)
+        M, K_t = newton_terms(self.model, e)
+        J = (2 / h) * M + self.C
+        J[1:, 1:] += (h / 2) * (K_t - w * w * self._spin_stiffness)
         S = J[1:, 1:] - np.outer(J[1:, 0], J[0, 1:]) / J[0, 0]
         self._lu = la.lu_factor(S, check_finite=False)
         self._getrs = la.get_lapack_funcs("getrs", (self._lu[0],))
