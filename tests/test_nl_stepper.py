@@ -16,6 +16,7 @@ from numpy.testing import assert_allclose
 
 import flexctrl.nl_stepper as nl_stepper
 from flexctrl import TorqueProfile, bundled_model, load_arm, sample_torque
+from flexctrl.nl_model import dense_terms, newton_terms
 from flexctrl.nonlinear import NonlinearStepper, nonlinear_model
 from flexctrl.simulation import time_grid
 
@@ -62,3 +63,29 @@ def test_large_motion_refactors_on_a_minority_of_steps(bang_bang):
     stepper, _, _ = _run(nl, u, nl_stepper._REFACTOR, 1e-8)
     assert stepper.factorisations <= 0.4 * u.size
     assert stepper.iterations / u.size <= 8.0  # Newton still converges in a handful of iterations
+
+
+def _arms():
+    from flexctrl import Arm, Segment
+    segments = (Segment(0.8, 7e10, 2e-10, 2700.0, 1.5e-4), Segment(0.7, 2e11, 1e-10, 8000.0, 1e-4))
+    stepped = Arm("stepped", segments, hub_inertia=0.02, tip_mass=0.1, tip_inertia=1e-4, elements=6, frame="chord")
+    paper = load_arm(bundled_model(), elements=32)
+    return [stepped, dataclasses.replace(stepped, frame="tangent"), paper, dataclasses.replace(paper, elements=1),
+            dataclasses.replace(paper, elements=3, mass_quadrature=9)]
+
+
+@pytest.mark.parametrize("arm", _arms(), ids=["stepped", "stepped-tangent", "paper32", "one-element", "9-point"])
+def test_newton_matrix_by_elements_is_the_dense_formulation(arm):
+    """``newton_terms`` (per-element blocks, the foreshortening's coupling as a semiseparable running sum)
+    against ``dense_terms`` (the dense ``G = ∂u/∂e`` at every point and full products ``Jᵀ ρA J``, written
+    independently from the same energies), at a large-motion state (elastic slopes 0.8, hub and tip
+    inertia, tip mass): equal to round-off (1e-13 of the largest entry)."""
+    nl = nonlinear_model(arm)
+    rng = np.random.default_rng(1)
+    e = rng.uniform(-1, 1, nl.n_dof - 1)
+    e *= 0.8 / np.abs(nl.dense_rows[1] @ e).max()
+    dense = dense_terms(nl, e, rng.standard_normal(e.size), 2.0)
+    M, K_t = newton_terms(nl, e)
+    assert_allclose(M, dense["M"], rtol=0, atol=1e-13 * np.abs(dense["M"]).max())
+    assert_allclose(K_t, dense["K_t"], rtol=0, atol=1e-13 * np.abs(dense["K_t"]).max())
+    assert np.abs(dense["M"][1:, 1:] - nonlinear_model(arm).fe.M[1:, 1:].toarray()).max() > 1e-3 * np.abs(M).max()
