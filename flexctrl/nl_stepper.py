@@ -179,6 +179,7 @@ class NonlinearStepper:
         self.C = fe.C.toarray()
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
         self._lu, self._age = None, 0
+        self._getrf, self._getrs = la.get_lapack_funcs(("getrf", "getrs"), (self.C,))
 
     def _fail(self, what: str, residual: float, advice: str = "") -> NewtonError:
         advice = f"; {advice}" if advice else ""
@@ -189,11 +190,15 @@ class NonlinearStepper:
         """Newton's matrix on the elastic rows, φ condensed (its row is solved exactly)."""
         h = self.h
         M, K_t = newton_terms(self.model, e)
-        J = (2 / h) * M + self.C
-        J[1:, 1:] += (h / 2) * (K_t - w * w * self._spin_stiffness)
-        S = J[1:, 1:] - np.outer(J[1:, 0], J[0, 1:]) / J[0, 0]
-        self._lu = la.lu_factor(S, check_finite=False)
-        self._getrs = la.get_lapack_funcs("getrs", (self._lu[0],))
+        M *= 2 / h
+        M += self.C
+        S = M[1:, 1:]
+        K_t -= (w * w) * self._spin_stiffness
+        K_t *= h / 2
+        S += K_t
+        S -= np.outer(M[1:, 0], M[0, 1:] / M[0, 0])
+        # Sᵀ is Fortran-ordered: factored in place, and solved transposed (no copies)
+        self._lu = self._getrf(S.T, overwrite_a=True)[:2]
         self._age = 0
         self.factorisations += 1
 
@@ -233,16 +238,17 @@ class NonlinearStepper:
         if not np.all(np.isfinite(tau)):
             k = int(np.argmax(~np.isfinite(tau)))
             raise RequestError(f"torque at t = {self.t + k * self.h:.6g} s is {float(tau[k])}: expected a finite torque [N m]")
-        step, z, q = (self._step_linear if self.linear else self._step), self.z, self.q
-        for k in range(n):
-            step(float(tau[k]))
-            if not math.isfinite(q.sum()):
+        linear, z, q, info = self.linear, self.z, self.q, self._info
+        step = self._step_linear if linear else self._step
+        for k, torque in enumerate(tau.tolist()):
+            step(torque)
+            if linear and not math.isfinite(q.sum()):  # a nonlinear step checks its state before taking it
                 raise self._fail("the state is not finite", math.inf)
             self.t += self.h
             if record:
                 states[k] = z[:2 * n_dof + 1]
-                if not self.linear:
-                    recorded[k] = self.recorded
+                if not linear:
+                    recorded[k] = info[2:]
         if not record:
             return None
         return (states[:, 0], states[:, n_dof], states[:, 1:n_dof], states[:, n_dof + 1:2 * n_dof],
@@ -264,30 +270,32 @@ class NonlinearStepper:
 
     def _step(self, tau: float) -> None:
         self._tau[0] = tau
-        x, info, z1 = self._x, self._info, self._z1
+        x, info, z1, R = self._x, self._info, self._z1, self._R
         e_linear = self.q[1:] + self._linear_step(tau)[1:]
         np.add(e_linear, self._departure, out=x)
         previous = math.inf
         self._age += 1
         if self._age > _REFACTOR_AGE:
             self._lu = None
-        n = self.q.size
+        n, evaluate, getrs, tolerance, refactor = self.q.size, self._evaluate, self._getrs, self.rtol, _REFACTOR
+        isfinite = math.isfinite
         for it in range(self.max_iterations):
-            self._evaluate()
-            size = info[0]
+            evaluate()
+            size, scale, slope2 = info[:3].tolist()
             # CasADi's max skips NaN (a NaN iterate would show slope 0 and, compiled, max |R| = −inf)
-            if not (info[2] < SLOPE2_REFUSED and math.isfinite(size)):
+            if not (slope2 < SLOPE2_REFUSED and isfinite(size)):
                 raise self._out_of_range()
-            if size <= self.rtol * info[1] or size == 0.0:
+            if size <= tolerance * scale or size == 0.0:
                 break
-            if self._lu is None or size > _REFACTOR * previous:
+            if self._lu is None or size > refactor * previous:
                 self._factor(x, z1[n + 1:2 * n], z1[n])
             previous = size
-            x -= self._getrs(*self._lu, self._R)[0]  # lu_solve without its per-call checks
+            lu, piv = self._lu
+            x -= getrs(lu, piv, R, trans=1, overwrite_b=True)[0]  # lu_solve without its per-call checks
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous,
                              self._smaller_step(tau) if self._advise else "")
-        if not math.isfinite(z1.sum()):  # a partly NaN iterate: its NaN rows are skipped by the max above
+        if not isfinite(z1.sum()):  # a partly NaN iterate: its NaN rows are skipped by the max above
             raise self._out_of_range()
         self.iterations += it + 1
         np.subtract(x, e_linear, out=self._departure)
