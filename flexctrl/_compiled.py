@@ -61,8 +61,10 @@ import casadi as ca
 __all__ = ["cache_dir", "compile_function", "find_compiler"]
 
 #: Optimisation flags: measured on the nonlinear residual (32 elements), -O1 runs 3.4x faster than -O0
-#: (10.6 against 36 µs per call) and builds in 0.3 s; -O2 and -O3 gain under 15 % for up to twice the time.
-FLAGS = ("-O1", "-fPIC", "-shared")
+#: (10.6 against 36 µs per call) and builds in 0.3 s; -O2 without errno for the square roots (CasADi's code
+#: never reads errno; the results are bit-identical) runs 8 % faster than -O1 (paired, 60 rounds), building in
+#: 1.1x its time (-O3: 9 %, 1.5x); the Newton iterations of the referee are over half of its run.
+FLAGS = ("-O2", "-fno-math-errno", "-fPIC", "-shared")
 #: A build that takes longer is abandoned and its process group killed (they take 0.3 s) [s].
 TIMEOUT_S = 60.0
 #: A compiler that failed is not tried again for this long by any process using the cache (a library it built
