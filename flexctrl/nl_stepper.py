@@ -178,8 +178,8 @@ class NonlinearStepper:
         self._departure = np.zeros(n - 1)
         self.C = fe.C.toarray()
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
-        self._lu, self._age = None, 0
-        self._getrf, self._getrs = la.get_lapack_funcs(("getrf", "getrs"), (self.C,))
+        self._inverse, self._age, self._dx = None, 0, np.empty(n - 1)
+        self._getrf, self._getri = la.get_lapack_funcs(("getrf", "getri"), (self.C,))
 
     def _fail(self, what: str, residual: float, advice: str = "") -> NewtonError:
         advice = f"; {advice}" if advice else ""
@@ -197,8 +197,13 @@ class NonlinearStepper:
         K_t *= h / 2
         S += K_t
         S -= np.outer(M[1:, 0], M[0, 1:] / M[0, 0])
-        # Sᵀ is Fortran-ordered: factored in place, and solved transposed (no copies)
-        self._lu = self._getrf(S.T, overwrite_a=True)[:2]
+        # the inverse, explicit: it serves ~90 iterations, and a product with it (BLAS gemv) costs a third of
+        # getrs's call; LAPACK inverts Sᵀ, Fortran-ordered, so its transpose is S⁻¹ in C order
+        lu, piv, info = self._getrf(S.T)
+        inverse, info_inverse = self._getri(lu, piv, overwrite_lu=True)
+        if info or info_inverse:  # singular: a NaN step, which the next iterate refuses as out of range
+            inverse.fill(math.nan)
+        self._inverse = inverse.T
         self._age = 0
         self.factorisations += 1
 
@@ -276,9 +281,9 @@ class NonlinearStepper:
         previous = math.inf
         self._age += 1
         if self._age > _REFACTOR_AGE:
-            self._lu = None
-        n, evaluate, getrs, tolerance, refactor = self.q.size, self._evaluate, self._getrs, self.rtol, _REFACTOR
-        isfinite = math.isfinite
+            self._inverse = None
+        n, evaluate, tolerance, refactor, dx = self.q.size, self._evaluate, self.rtol, _REFACTOR, self._dx
+        isfinite, dot = math.isfinite, np.dot
         for it in range(self.max_iterations):
             evaluate()
             size, scale, slope2 = info[:3].tolist()
@@ -287,11 +292,10 @@ class NonlinearStepper:
                 raise self._out_of_range()
             if size <= tolerance * scale or size == 0.0:
                 break
-            if self._lu is None or size > refactor * previous:
+            if self._inverse is None or size > refactor * previous:
                 self._factor(x, z1[n + 1:2 * n], z1[n])
             previous = size
-            lu, piv = self._lu
-            x -= getrs(lu, piv, R, trans=1, overwrite_b=True)[0]  # lu_solve without its per-call checks
+            x -= dot(self._inverse, R, out=dx)
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous,
                              self._smaller_step(tau) if self._advise else "")
