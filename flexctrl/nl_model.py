@@ -453,10 +453,11 @@ def dense_terms(m: NonlinearModel, e: np.ndarray, ed: np.ndarray, w: float) -> d
 class _ElementAssembly:
     """What :func:`newton_terms` reads per element, made once per model (index arrays and constant parts)."""
 
-    shapes: np.ndarray  # (3, n_el, n_q, 4): v, v', v'' from the element's four nodal values
+    shapes: np.ndarray  # (n_el, 3 n_q, 4): v, v', v'' at the element's points from its four nodal values
     dofs: np.ndarray  # (n_el, 4): index in e, n_e where the frame fixes the value (a dummy row and column)
     blocks: np.ndarray  # (n_el 16,): flat index of each element block entry in the (n_e + 1)² matrix
-    rows: np.ndarray  # (n_el, 4): the element of each entry of dofs
+    rows: np.ndarray  # (n_el 4,): flat index of each element's nodal values in an (n_el, n_e + 1) array
+    inboard: np.ndarray  # (n_el, n_el): 1 where the column's element is inboard of the row's
     lateral: np.ndarray  # (n_e, n_e): ∫ ρA Nᵀ N, the lateral motion's mass (constant)
     beyond: np.ndarray  # (n_el,): mass outboard of each element, the tip mass included [kg]
     mass: np.ndarray  # (n_el, n_q): ρA w [kg]
@@ -472,11 +473,10 @@ def _element_assembly(m: NonlinearModel) -> _ElementAssembly:
     mass = m.mass.reshape(n_el, n_q)
     per_element = mass.sum(axis=1)
     return _ElementAssembly(
-        shapes=np.ascontiguousarray(m.element_shapes), dofs=dofs,
+        shapes=np.ascontiguousarray(m.element_shapes.transpose(1, 0, 2, 3).reshape(n_el, 3 * n_q, 4)), dofs=dofs,
         blocks=(dofs[:, :, None] * (n_e + 1) + dofs[:, None, :]).ravel(),
-        rows=np.broadcast_to(np.arange(n_el)[:, None], dofs.shape).copy(),
-        lateral=(N.T * m.mass) @ N,
-        beyond=per_element.sum() - np.cumsum(per_element) + m.fe.arm.tip_mass,
+        rows=(np.arange(n_el)[:, None] * (n_e + 1) + dofs).ravel(), inboard=np.tril(np.ones((n_el, n_el)), -1),
+        lateral=(N.T * m.mass) @ N, beyond=per_element.sum() - np.cumsum(per_element) + m.fe.arm.tip_mass,
         mass=mass, bending=m.bending.reshape(n_el, n_q), s=m.s.reshape(n_el, n_q))
 
 
@@ -491,8 +491,7 @@ def newton_terms(m: NonlinearModel, e: np.ndarray) -> tuple[np.ndarray, np.ndarr
     foreshortening's coupling of every point to the slopes inboard of it, ``Gᵀ ρA G`` with ``G = ∂u/∂e``,
     is semiseparable: below an element, ``∂u/∂e`` of its nodal values is their whole-element integral
     ``g``, so two elements ``k < l`` couple by ``g_k (A_l + μ_l g_l)`` (``A_l = ∫_l ρA G``, ``μ_l`` the
-    mass outboard of ``l``, the tip mass's included): one product of an exclusive running sum, not of the
-    dense ``G``.
+    mass outboard of ``l``, the tip mass's included): one product of a running sum, not of the dense ``G``.
 
     Parameters
     ----------
@@ -511,47 +510,54 @@ def newton_terms(m: NonlinearModel, e: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if cached is None or cached[0] is not m:
         cached = _ASSEMBLIES[id(m)] = (m, _element_assembly(m))
     a = cached[1]
-    arm, n_e = m.fe.arm, m.n_dof - 1
-    le, mass, dofs = m.element_length, a.mass, a.dofs
-    v, vp, vpp = (a.shapes @ np.append(e, 0.0)[dofs][None, :, :, None])[..., 0]
+    arm, n_e, n_q = m.fe.arm, m.n_dof - 1, m.weights.size
+    le, mass, dofs, n_el = m.element_length, a.mass, a.dofs, a.mass.shape[0]
+    values = (a.shapes @ np.append(e, 0.0)[dofs][:, :, None])[:, :, 0]
+    v, vp, vpp = values[:, :n_q], values[:, n_q:2 * n_q], values[:, 2 * n_q:]
+    N, Nd, Ndd = a.shapes[:, :n_q], a.shapes[:, n_q:2 * n_q], a.shapes[:, 2 * n_q:]
     c = np.sqrt(1 - vp * vp)
-    whole = le * ((c - 1) @ m.weights)
-    X = a.s + (np.cumsum(whole) - whole)[:, None] + le[:, None] * ((c - 1) @ m.partial.T)
+    f = c - 1
+    whole = le * (f @ m.weights)
+    X = a.s + (np.cumsum(whole) - whole)[:, None] + le[:, None] * (f @ m.partial.T)
     XL = m.length + whole.sum()
-    Nd, Ndd = a.shapes[1], a.shapes[2]
     slope_nd = (-vp / c)[:, :, None] * Nd  # ∂√(1 − v'²)/∂e at the points, per nodal value
     G = le[:, None, None] * (m.partial @ slope_nd)  # ∂u/∂e at the element's own points
     g = le[:, None] * (m.weights @ slope_nd)  # ... and below it
-    A = (mass[:, None, :] @ G)[:, 0, :]
-    h = A + a.beyond[:, None] * g
-    Gt = G.transpose(0, 2, 1)
-    blocks = (Gt * mass[:, None, :]) @ G + a.beyond[:, None, None] * (g[:, :, None] * g[:, None, :])
-    size = (n_e + 1) ** 2
-    M_ee = np.bincount(a.blocks, blocks.ravel(), size).reshape(n_e + 1, n_e + 1)[:n_e, :n_e]
-    scattered = np.zeros((2, le.size, n_e + 1))
-    scattered[0, a.rows, dofs], scattered[1, a.rows, dofs] = g, h
-    upper = (np.cumsum(scattered[0], axis=0) - scattered[0])[:, :n_e].T @ scattered[1, :, :n_e]
-    M = np.empty((n_e + 1, n_e + 1))
-    M[1:, 1:] = M_ee + upper + upper.T + a.lateral
     mv = mass * v
     tail = mv.sum(axis=1)
-    tail = tail.sum() - np.cumsum(tail)
-    row = (mass * X)[:, None, :] @ a.shapes[0] - mv[:, None, :] @ G
-    M[0, 1:] = np.bincount(dofs.ravel(), (row[:, 0, :] - tail[:, None] * g).ravel(), n_e + 1)[:n_e]
+    # the φ row: ∫ ρA (X N − v G) per element, and what lies outboard (−Σ ρA v) times g
+    row = (np.concatenate([mass * X, -mv], axis=1)[:, None, :] @ np.concatenate([N, G], axis=1))[:, 0, :]
+    row -= (tail.sum() - np.cumsum(tail))[:, None] * g
+    h = (mass[:, None, :] @ G)[:, 0, :] + a.beyond[:, None] * g
+    left = np.concatenate([G * mass[:, :, None], g[:, None, :] * a.beyond[:, None, None]], axis=1)
+    blocks = left.transpose(0, 2, 1) @ np.concatenate([G, g[:, None, :]], axis=1)
+    coupled = np.zeros((2, n_el * (n_e + 1)))
+    coupled[0, a.rows], coupled[1, a.rows] = g.ravel(), h.ravel()
+    coupled = coupled.reshape(2, n_el, n_e + 1)
+    upper = ((a.inboard @ coupled[0]).T @ coupled[1])[:n_e, :n_e]  # Σ_{k<l} g_k h_lᵀ
+    size = (n_e + 1) ** 2
+    M = np.empty((n_e + 1, n_e + 1))
+    M[1:, 1:] = np.bincount(a.blocks, blocks.ravel(), size).reshape(n_e + 1, n_e + 1)[:n_e, :n_e]
+    M[1:, 1:] += upper
+    M[1:, 1:] += upper.T
+    M[1:, 1:] += a.lateral
+    M[0, 1:] = np.bincount(dofs.ravel(), row.ravel(), n_e + 1)[:n_e]
     M[1:, 0] = M[0, 1:]
-    M[0, 0] = float(np.sum(mass * (v * v + X * X))) + arm.tip_mass * XL * XL + arm.hub_inertia + arm.tip_inertia
+    M[0, 0] = float(np.vdot(mass, v * v + X * X)) + arm.tip_mass * XL * XL + arm.hub_inertia + arm.tip_inertia
     for inertia, i in ((arm.hub_inertia, m.root), (arm.tip_inertia, m.tip)):
         if inertia:
             ci = math.sqrt(1 - e[i] ** 2)
             M[0, 1 + i] += inertia / ci
             M[1 + i, 0] += inertia / ci
             M[1 + i, 1 + i] += inertia / ci**2
-    kappa, bend = vpp / c, a.bending
-    curvature = Ndd / c[:, :, None] + (vpp * vp / c**3)[:, :, None] * Nd  # ∂κ/∂e
-    Ndt = Nd.transpose(0, 2, 1)
-    cross = (Ndd.transpose(0, 2, 1) * (bend * kappa * vp / c**3)[:, None, :]) @ Nd
-    K = ((curvature.transpose(0, 2, 1) * bend[:, None, :]) @ curvature + cross + cross.transpose(0, 2, 1)
-         + (Ndt * (bend * kappa * vpp * (1 / c**3 + 3 * vp**2 / c**5))[:, None, :]) @ Nd)
+    inv_c = 1 / c
+    bend_kappa = a.bending * vpp * inv_c
+    curvature = Ndd * inv_c[:, :, None] + (vpp * vp * inv_c**3)[:, :, None] * Nd  # ∂κ/∂e
+    cross = (bend_kappa * vp * inv_c**3)[:, :, None]
+    spin = (bend_kappa * vpp * (inv_c**3 + 3 * vp**2 * inv_c**5))[:, :, None]
+    # EI (κ_e κ_eᵀ + κ κ_ee): the second derivative of κ as four point-wise products
+    left = np.concatenate([curvature * a.bending[:, :, None], Ndd * cross, Nd * cross, Nd * spin], axis=1)
+    K = left.transpose(0, 2, 1) @ np.concatenate([curvature, Nd, Ndd, Nd], axis=1)
     K_t = np.bincount(a.blocks, K.ravel(), size).reshape(n_e + 1, n_e + 1)[:n_e, :n_e]
     return M, K_t
 
