@@ -18,7 +18,10 @@ less than a factor 0.3, and every 100 steps; see ``_REFACTOR`` for why not more 
 step plus the nonlinear run's last departure from it (the top modes a torque
 step rings are near-linear; the departure changes little in a step, but not
 smoothly: extrapolating it linearly or quadratically was measured worse, 3.38
-and 3.53 iterations per step against 3.26).  Each iterate is one call of the
+and 3.53 iterations per step against 3.26).  The matrix is assembled element by element
+(:func:`flexctrl.nl_model.newton_terms`: the foreshortening's dense coupling is semiseparable) and
+kept as its explicit inverse (each refactoring serves ~90 iterations, and a BLAS product is a third
+of a ``getrs`` call).  Each iterate is one call of the
 step's residual, a CasADi function built from the same formulas as
 :class:`flexctrl.nl_model.Kinematics` (:mod:`flexctrl.nl_residual`), compiled to machine code
 where a C compiler is found (:mod:`flexctrl._compiled`; 0.3 s once per mesh).
@@ -26,7 +29,15 @@ Measured on the paper's arm, 32 elements, dt = 1e-4, 5 N m: 3.3 iterations
 per step (199 refactorings in 20 000 steps), 60–80 µs per step compiled, 0.22 ms on CasADi's
 virtual machine (0.45 ms as numpy array operations: their per-call overhead, not arithmetic, was the
 cost).  Under a ±20 N m bang-bang (coordinates to 0.82, 11 rad/s) 8.4 iterations and 1 762
-refactorings (``_REFACTOR`` says why not more).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
+refactorings (``_REFACTOR`` says why not more): the stepping 0.78x that of 7cda012 (before the
+per-element matrix, its explicit inverse and -O2; CPU time, the two in lock step on a loaded 2-core box,
+rounds 0.775–0.791; the states the same to 1.2e-12 rad and 6.6e-12), ``simulate_nonlinear`` 2.66–2.80 s
+and Exudyn's ANCF cable 1.6–2.0x slower on the same run (``bench/bench_nonlinear.py --run bangbang20``).
+Where the 8.4 iterations come from (measured at t = 0.7 s): Newton's matrix moves ~5 % a step (the
+top modes chatter at slopes near 0.8), so even the exact Jacobian, one step old, contracts by only
+0.12 an iteration (fresh: 4e-4, 3.0 iterations a step if refactored at every step); this matrix also
+leaves out the velocity terms ``∂(M q̇)/∂q`` and the gyroscopic ``∂F/∂q̇``, mostly a rank-two skew
+part along the foreshortening (fresh: 0.1 an iteration).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
 full: the foreshortening couples every point to all the slopes inboard of it;
 on 256 elements its refactoring is most of the 3 ms a step takes).
 """
@@ -49,12 +60,14 @@ from .simulation import initial_conditions
 __all__ = ["ModelRangeError", "NewtonError", "NonlinearStepper"]
 
 #: Newton refactors its matrix when an iteration shrinks the residual by less than this factor.  Measured on
-#: the paper's arm (32 elements, dt = 1e-4) under a ±20 N m bang-bang: a refactoring (``dense_terms`` in
-#: numpy, 0.42 ms) costs ~30 iterations (12 µs each, compiled), and even a fresh matrix, or the residual's
+#: the paper's arm (32 elements, dt = 1e-4) under a ±20 N m bang-bang: a refactoring (then ``dense_terms`` in
+#: numpy, 0.42 ms) cost ~30 iterations (12 µs each, compiled), and even a fresh matrix, or the residual's
 #: exact Jacobian by differences, contracts only by ~0.03–0.1 an iteration a step later (the coordinates reach
 #: 0.8 there and the matrix moves with them), so a threshold of 0.1 refactored on 13 512 of 20 000 steps
 #: (9.5 s, 6.1 iterations a step); 0.3 refactors 1 762 times for 8.4 iterations a step (2.7x faster; 0.2:
-#: 4 090 and 7.2, 0.45: 736 and 10.2, both slower).  The 5 N m spin-up is the same at either (199).
+#: 4 090 and 7.2, 0.45: 736 and 10.2, both slower).  The 5 N m spin-up is the same at either (199).  With
+#: the refactoring assembled per element (``newton_terms``) and the inverse explicit, 0.3 is still the best
+#: (CPU time, lock-step paired: 0.25 (2 599, 7.8) +0.5 to +4 %, 0.2 +13 %, 0.35 (1 279, 8.9) −1 to +2 %).
 _REFACTOR = 0.3
 #: ... and at the start of a step once its matrix is this many steps old.
 _REFACTOR_AGE = 100

@@ -55,8 +55,8 @@ def test_fast_newton_gives_the_fully_converged_states_at_large_motion(bang_bang)
 
 
 def test_large_motion_refactors_on_a_minority_of_steps(bang_bang):
-    """A refactoring (``dense_terms``, dense LU) costs tens of iterations, and a fresh matrix contracts little
-    better than a stale one at large motion (measured: 0.03-0.1 a step later), so refactoring on most
+    """A refactoring (``newton_terms``, dense LU and inverse) costs 10-20 iterations, and a fresh matrix
+    contracts little better than a stale one at large motion (measured: 0.03-0.1 a step later), so refactoring on most
     steps is waste.  Measured here: 1008 refactorings in 4000 steps and 6.2 iterations a step with the
     0.3 rule; the old 0.1 rule refactored 2716 times (68 % of steps) for 4.9 iterations."""
     nl, u = bang_bang
