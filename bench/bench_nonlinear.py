@@ -17,14 +17,27 @@ Timings are paired (flexctrl and Exudyn alternate; the ratio is the median of
 the per-round ratios), BLAS pinned to one thread with threadpoolctl.  Install the peer with ``pip install ".[bench]"``.
 
 With ``--run bangbang20`` the run is issue 20's ±20 N m bang-bang (+20 N m for 0.5 s, −20 N m for 0.5 s,
-2 s): a 5.6 rad slew at up to 11 rad/s with a 1.1 m tip deflection, where Newton works hardest.
+2 s): a 5.6 rad slew at up to 11 rad/s with a 1.1 m tip deflection, where Newton works hardest.  Exudyn's
+solver fails on it at spectral radius 1 (at t = 0.937 s its adaptive step reaches 1e-8 s; 1.13.6 and 1.11.0
+alike) and runs at 0.98 (``--spectral-radius 0.98``: a little numerical damping of its top modes).
+``--baseline TREE`` also times another checkout's ``NonlinearStepper.run`` (its own residual library and
+flags) paired with this tree's on the same torque samples, and prints the largest state difference.
 
-Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32] [--run bangbang20]``
+Measured (``--run bangbang20 --repeats 3 --spectral-radius 0.98 --baseline /work/main``, two runs on a 2-core
+box shared with other work, load 2.4–3.6): ``simulate_nonlinear`` median 2.66–2.80 s (8.42 Newton iterations
+a step, 1 762 refactorings), Exudyn 4.00–5.70 s: 1.61–2.04x (paired); the stepping against main at 7cda012
+(before the per-element Newton matrix, its explicit inverse and -O2): 0.67–0.83 paired on wall time, 0.779
+in lock step (rounds 0.778–0.791), the states equal to 1.2e-12 rad and 6.6e-12; the virtual machine
+10.2–12.1 s.  The answers: chord angle 0.019 rad apart, peak tip deflection 1.125 m against 1.136 m.
+
+Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32] [--run bangbang20]
+[--spectral-radius 0.98] [--baseline /work/main]``
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -49,9 +62,10 @@ RUNS = {
 }
 
 
-def exudyn_run(arm, elements: int, torque, t_end: float, dt: float) -> tuple[float, dict]:
-    """The same run in Exudyn (``torque(t)`` [N m] on the hub); returns (solver wall time [s], histories on the
-    same grid)."""
+def exudyn_run(arm, elements: int, torque, t_end: float, dt: float, spectral_radius: float = 1.0
+               ) -> tuple[float, dict]:
+    """The same run in Exudyn (``torque(t)`` [N m] on the hub, generalised-α with this spectral radius); returns
+    (solver wall time [s], histories on the same grid)."""
     import exudyn as exu
     from exudyn.beams import GenerateStraightLineANCFCable2D
     from exudyn.itemInterface import (Cable2D, GenericJoint, LoadTorqueVector, MarkerBodyRigid, MarkerNodeRigid,
@@ -84,7 +98,7 @@ def exudyn_run(arm, elements: int, torque, t_end: float, dt: float) -> tuple[flo
     s.timeIntegration.verboseMode = 0
     s.timeIntegration.newton.useModifiedNewton = True
     s.timeIntegration.newton.relativeTolerance = 1e-8
-    s.timeIntegration.generalizedAlpha.spectralRadius = 1.0
+    s.timeIntegration.generalizedAlpha.spectralRadius = spectral_radius
     s.solutionSettings.writeSolutionToFile = False
     s.solutionSettings.sensorsWritePeriod = dt
     s.linearSolverType = exu.LinearSolverType.EigenSparse
@@ -98,6 +112,28 @@ def exudyn_run(arm, elements: int, torque, t_end: float, dt: float) -> tuple[flo
                   "tip_deflection": -np.sin(psi) * x + np.cos(psi) * y}
 
 
+def baseline_stepper(tree: str):
+    """Another checkout's ``NonlinearStepper`` and ``nonlinear_model`` (e.g. main's, for a paired comparison of
+    the stepping), loaded beside this tree's: its ``_compiled``, ``nl_model``, ``nl_residual`` and ``nl_stepper``
+    under other names, the rest of flexctrl shared."""
+    import types
+
+    renames = [(f"from .{name} import", f"from .{name}_baseline import")
+               for name in ("_compiled", "nl_model", "nl_residual")]
+    loaded = {}
+    for name in ("_compiled", "nl_model", "nl_residual", "nl_stepper"):
+        path = Path(tree) / "flexctrl" / f"{name}.py"
+        source = path.read_text()
+        for old, new in renames:
+            source = source.replace(old, new)
+        module = types.ModuleType(f"flexctrl.{name}_baseline")
+        module.__package__, module.__file__ = "flexctrl", str(path)
+        sys.modules[module.__name__] = module
+        exec(compile(source, str(path), "exec"), module.__dict__)
+        loaded[name] = module
+    return loaded["nl_stepper"].NonlinearStepper, loaded["nl_model"].nonlinear_model
+
+
 def main() -> None:
     import warnings
 
@@ -107,6 +143,12 @@ def main() -> None:
     parser.add_argument("--elements", type=int, default=ELEMENTS, help=f"mesh (default {ELEMENTS}, the issue's)")
     parser.add_argument("--run", choices=sorted(RUNS), default="spinup5",
                         help="spinup5: 5 N m for 1 s (issue 11); bangbang20: ±20 N m for 0.5 s each (issue 20)")
+    parser.add_argument("--spectral-radius", type=float, default=1.0,
+                        help="Exudyn's generalised-α spectral radius (default 1: no numerical damping; its solver "
+                             "fails on bangbang20 at 1, runs at 0.98)")
+    parser.add_argument("--baseline", metavar="TREE",
+                        help="also time another checkout's stepper (e.g. /work/main) paired with this tree's, on "
+                             "the same torque samples")
     args = parser.parse_args()
     import os
     import tempfile
@@ -116,7 +158,7 @@ def main() -> None:
     from flexctrl import _compiled
 
     print(machine_info())  # pins BLAS to one thread
-    print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1)")
+    print(f"exudyn     {exudyn.__version__} (numberOfThreads = 1, spectral radius {args.spectral_radius:g})")
     print(f"compiler   {_compiled.find_compiler()} {' '.join(_compiled.FLAGS)}")
     elements = args.elements
     arm = load_arm(bundled_model(), elements=elements)
@@ -131,18 +173,30 @@ def main() -> None:
         else:
             os.environ["FLEXCTRL_CACHE_DIR"] = cached
     simulate_nonlinear(nonlinear_model(arm), torque, 1e-3, DT, linearity=False)  # built into the user's cache
+    calls = {
+        "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
+        "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
+                                                  backend="vm"),
+        "exudyn": lambda: exudyn_run(arm, elements, torque_of_t, T_END, DT, args.spectral_radius),
+    }
+    if args.baseline:
+        from flexctrl import sample_torque
+        from flexctrl.nonlinear import NonlinearStepper
+        from flexctrl.simulation import time_grid
+
+        Baseline, baseline_model = baseline_stepper(args.baseline)
+        samples = sample_torque(torque, time_grid(T_END, DT), rule="interval")[:-1]
+        Baseline(baseline_model(arm), DT).run(samples[:10])  # its residual built (its flags) before the rounds
+        calls["stepping"] = lambda: _stepped(NonlinearStepper(nonlinear_model(arm), DT), samples)
+        calls["stepping-baseline"] = lambda: _stepped(Baseline(baseline_model(arm), DT), samples)
     try:
-        timed = paired({
-            "flexctrl": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False),
-            "flexctrl-vm": lambda: simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False,
-                                                      backend="vm"),
-            "exudyn": lambda: exudyn_run(arm, elements, torque_of_t, T_END, DT),
-        }, rounds=args.repeats, budget_s=180.0)
+        timed = paired(calls, rounds=args.repeats, budget_s=240.0)
     except exudyn.SolverError as err:  # measured: 128 elements at dt = 1e-4, modified or full Newton
         alone = simulate_nonlinear(nonlinear_model(arm), torque, T_END, DT, linearity=False)
-        print(f"\nexudyn's SolveDynamic failed on {elements} elements at dt = {DT:g} ({err}): no comparison on "
-              f"this mesh; flexctrl alone {alone.wall_time_s:.3f} s ({alone.newton_iterations / alone.steps:.2f} "
-              f"Newton iterations per step, residual {alone.backend})")
+        print(f"\nexudyn's SolveDynamic failed on {elements} elements at dt = {DT:g}, spectral radius "
+              f"{args.spectral_radius:g} ({err}; --spectral-radius 0.98 runs bangbang20): no comparison; "
+              f"flexctrl alone {alone.wall_time_s:.3f} s ({alone.newton_iterations / alone.steps:.2f} Newton "
+              f"iterations per step, residual {alone.backend})")
         return
     ours_run, (solver_wall, exu_y) = timed["flexctrl"]["result"], timed["exudyn"]["result"]
     vm_run = timed["flexctrl-vm"]["result"]
@@ -162,6 +216,20 @@ def main() -> None:
           f"{solver_wall:.3f} s in the last call)")
     print(f"ratio exudyn / flexctrl:     {timed['exudyn']['ratio']:.2f}x (median of the paired ratios; "
           f"against the virtual machine {timed['exudyn']['ratio'] / timed['flexctrl-vm']['ratio']:.2f}x)")
+    if args.baseline:
+        ours, theirs = timed["stepping"]["result"], timed["stepping-baseline"]["result"]
+        ratio = statistics.median(a / b for a, b in zip(timed["stepping"]["times"], timed["stepping-baseline"]["times"]))
+        print(f"stepping alone (NonlinearStepper.run), this tree: median {timed['stepping']['median']:.3f} s, "
+              f"{ours[0]:.2f} iterations per step, {ours[1]} refactorings")
+        print(f"  {args.baseline}: median {timed['stepping-baseline']['median']:.3f} s, {theirs[0]:.2f} iterations "
+              f"per step, {theirs[1]} refactorings; ratio this tree / baseline {ratio:.3f} (median of the paired "
+              f"ratios); largest "
+              f"state difference: angle {np.abs(ours[2] - theirs[2]).max():.1e} rad, elastic coordinates "
+              f"{np.abs(ours[3] - theirs[3]).max():.1e}")
+        ratios = lock_step({"baseline": lambda: Baseline(baseline_model(arm), DT),
+                            "this tree": lambda: NonlinearStepper(nonlinear_model(arm), DT)}, samples, args.repeats)
+        print(f"  in lock step (CPU time, 500-step chunks alternating): this tree / baseline "
+              f"{statistics.median(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})")
     y, lin = ours_run.y, judged.linear
     print("\ndifference to Exudyn (max over the run):")
     for name, label in (("tip_deflection", "tip deflection"), ("hub_angle", "hub angle")):
@@ -176,6 +244,28 @@ def main() -> None:
     print(f"  peak tip deflection: flexctrl {np.abs(y['tip_deflection']).max():.4f} m, "
           f"exudyn {np.abs(exu_y['tip_deflection']).max():.4f} m")
     print(f"  flexctrl's own verdict: {dict(judged.linearity)}")
+
+
+def lock_step(make: dict, samples: np.ndarray, rounds: int, chunk: int = 500) -> list[float]:
+    """CPU time ratios (second over first of ``make``'s steppers) with the two run in lock step: 500-step chunks
+    alternating (which goes first alternating too), so load that comes and goes within a run hits both."""
+    ratios = []
+    for r in range(rounds):
+        steppers = {name: new() for name, new in make.items()}
+        spent = dict.fromkeys(make, 0.0)
+        for k in range(0, samples.size, chunk):
+            for name in (list(make) if (k // chunk + r) % 2 == 0 else list(make)[::-1]):
+                start = time.process_time()
+                steppers[name].run(samples[k:k + chunk], record=False)
+                spent[name] += time.process_time() - start
+        first, second = spent.values()
+        ratios.append(second / first)
+    return ratios
+
+
+def _stepped(stepper, samples: np.ndarray) -> tuple:
+    phi, _, e, _, _, _ = stepper.run(samples)
+    return stepper.iterations / samples.size, stepper.factorisations, phi, e
 
 
 if __name__ == "__main__":
