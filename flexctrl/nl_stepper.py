@@ -20,8 +20,8 @@ step rings are near-linear; the departure changes little in a step, but not
 smoothly: extrapolating it linearly or quadratically was measured worse, 3.38
 and 3.53 iterations per step against 3.26).  The matrix is assembled element by element
 (:func:`flexctrl.nl_model.newton_terms`: the foreshortening's dense coupling is semiseparable) and
-kept as its explicit inverse (each refactoring serves ~90 iterations, and a BLAS product is a third
-of a ``getrs`` call).  Each iterate is one call of the
+kept as its explicit inverse up to 128 coordinates (each refactoring serves ~90 iterations, and a BLAS
+product is a third of a ``getrs`` call; ``_EXPLICIT_INVERSE_DOF`` says why not beyond).  Each iterate is one call of the
 step's residual, a CasADi function built from the same formulas as
 :class:`flexctrl.nl_model.Kinematics` (:mod:`flexctrl.nl_residual`), compiled to machine code
 where a C compiler is found (:mod:`flexctrl._compiled`; 0.3 s once per mesh).
@@ -71,6 +71,11 @@ __all__ = ["ModelRangeError", "NewtonError", "NonlinearStepper"]
 _REFACTOR = 0.3
 #: ... and at the start of a step once its matrix is this many steps old.
 _REFACTOR_AGE = 100
+#: Up to this many elastic coordinates Newton keeps its matrix's inverse (a product with it costs 0.7 µs on
+#: 64 coordinates, getrs 1.9 µs, and getri 26 µs once per refactoring: paid back in ~20 iterations, and a
+#: refactoring serves ~90 at large motion); beyond, getri outgrows what it saves (on 512: 15.9 ms against
+#: 14 µs an iteration, ~1 100 iterations to pay back, where a spin-up's refactoring serves ~330).
+_EXPLICIT_INVERSE_DOF = 128
 #: Up to this many coordinates the linear step is dense (LAPACK getrs beats SuperLU's per-call cost).
 _DENSE_LINEAR_DOF = 400
 
@@ -191,8 +196,8 @@ class NonlinearStepper:
         self._departure = np.zeros(n - 1)
         self.C = fe.C.toarray()
         self._spin_stiffness = model.spin_stiffness.toarray()  # densified once, not at every refactoring
-        self._inverse, self._age, self._dx = None, 0, np.empty(n - 1)
-        self._getrf, self._getri = la.get_lapack_funcs(("getrf", "getri"), (self.C,))
+        self._matrix, self._age, self._dx = None, 0, np.empty(n - 1)
+        self._getrf, self._getri, self._getrs = la.get_lapack_funcs(("getrf", "getri", "getrs"), (self.C,))
 
     def _fail(self, what: str, residual: float, advice: str = "") -> NewtonError:
         advice = f"; {advice}" if advice else ""
@@ -210,13 +215,17 @@ class NonlinearStepper:
         K_t *= h / 2
         S += K_t
         S -= np.outer(M[1:, 0], M[0, 1:] / M[0, 0])
-        # the inverse, explicit: it serves ~90 iterations, and a product with it (BLAS gemv) costs a third of
-        # getrs's call; LAPACK inverts Sᵀ, Fortran-ordered, so its transpose is S⁻¹ in C order
+        # LAPACK factors Sᵀ (Fortran order): then solved transposed, or inverted, the inverse's transpose being
+        # S⁻¹ in C order (_EXPLICIT_INVERSE_DOF says which); a singular matrix gives a non-finite step, which
+        # the next iterate refuses as out of range
         lu, piv, info = self._getrf(S.T)
-        inverse, info_inverse = self._getri(lu, piv, overwrite_lu=True)
-        if info or info_inverse:  # singular: a NaN step, which the next iterate refuses as out of range
-            inverse.fill(math.nan)
-        self._inverse = inverse.T
+        if S.shape[0] <= _EXPLICIT_INVERSE_DOF:
+            inverse, info_inverse = self._getri(lu, piv, overwrite_lu=True)
+            if info or info_inverse:
+                inverse.fill(math.nan)
+            self._matrix = inverse.T
+        else:
+            self._matrix = lu, piv
         self._age = 0
         self.factorisations += 1
 
@@ -294,8 +303,9 @@ class NonlinearStepper:
         previous = math.inf
         self._age += 1
         if self._age > _REFACTOR_AGE:
-            self._inverse = None
+            self._matrix = None
         n, evaluate, tolerance, refactor, dx = self.q.size, self._evaluate, self.rtol, _REFACTOR, self._dx
+        explicit, getrs = n - 1 <= _EXPLICIT_INVERSE_DOF, self._getrs
         isfinite, dot = math.isfinite, np.dot
         for it in range(self.max_iterations):
             evaluate()
@@ -305,10 +315,14 @@ class NonlinearStepper:
                 raise self._out_of_range()
             if size <= tolerance * scale or size == 0.0:
                 break
-            if self._inverse is None or size > refactor * previous:
+            if self._matrix is None or size > refactor * previous:
                 self._factor(x, z1[n + 1:2 * n], z1[n])
             previous = size
-            x -= dot(self._inverse, R, out=dx)
+            if explicit:
+                x -= dot(self._matrix, R, out=dx)
+            else:
+                lu, piv = self._matrix
+                x -= getrs(lu, piv, R, trans=1)[0]
         else:
             raise self._fail(f"{self.max_iterations} iterations", previous,
                              self._smaller_step(tau) if self._advise else "")

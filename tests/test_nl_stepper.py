@@ -43,10 +43,15 @@ def _run(nl, u, refactor, rtol):
     return stepper, np.column_stack([phi, e]), np.column_stack([omega, ed])
 
 
-def test_fast_newton_gives_the_fully_converged_states_at_large_motion(bang_bang):
+@pytest.mark.parametrize("inverse", [True, False], ids=["explicit-inverse", "lu-solve"])
+def test_fast_newton_gives_the_fully_converged_states_at_large_motion(bang_bang, inverse, monkeypatch):
+    """Both ways of applying Newton's matrix (its explicit inverse on small meshes, getrs on its LU beyond
+    ``_EXPLICIT_INVERSE_DOF``) against the reference solved to round-off."""
     nl, u = bang_bang
-    fast, q, qd = _run(nl, u, nl_stepper._REFACTOR, 1e-8)
     reference, q_ref, qd_ref = _run(nl, u, 0.0, 1e-12)
+    monkeypatch.setattr(nl_stepper, "_EXPLICIT_INVERSE_DOF", nl.n_dof if inverse else 0)
+    fast, q, qd = _run(nl, u, nl_stepper._REFACTOR, 1e-8)
+    assert isinstance(fast._matrix, tuple) is not inverse  # the path asked for was taken
     assert reference.factorisations >= u.size  # the reference really refactored at every step
     assert np.abs(q_ref[:, 1:]).max() > 0.5  # large motion: slopes far from the linear range
     bound = u.size * 1e-8  # n steps times Newton's relative tolerance (module docstring)
@@ -54,12 +59,14 @@ def test_fast_newton_gives_the_fully_converged_states_at_large_motion(bang_bang)
     assert_allclose(qd, qd_ref, rtol=0, atol=bound * np.abs(qd_ref).max())
 
 
-def test_large_motion_refactors_on_a_minority_of_steps(bang_bang):
+@pytest.mark.parametrize("inverse", [True, False], ids=["explicit-inverse", "lu-solve"])
+def test_large_motion_refactors_on_a_minority_of_steps(bang_bang, inverse, monkeypatch):
     """A refactoring (``newton_terms``, dense LU and inverse) costs 10-20 iterations, and a fresh matrix
     contracts little better than a stale one at large motion (measured: 0.03-0.1 a step later), so refactoring on most
     steps is waste.  Measured here: 1008 refactorings in 4000 steps and 6.2 iterations a step with the
     0.3 rule; the old 0.1 rule refactored 2716 times (68 % of steps) for 4.9 iterations."""
     nl, u = bang_bang
+    monkeypatch.setattr(nl_stepper, "_EXPLICIT_INVERSE_DOF", nl.n_dof if inverse else 0)
     stepper, _, _ = _run(nl, u, nl_stepper._REFACTOR, 1e-8)
     assert stepper.factorisations <= 0.4 * u.size
     assert stepper.iterations / u.size <= 8.0  # Newton still converges in a handful of iterations
