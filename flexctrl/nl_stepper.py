@@ -37,9 +37,11 @@ Where the 8.4 iterations come from (measured at t = 0.7 s): Newton's matrix move
 top modes chatter at slopes near 0.8), so even the exact Jacobian, one step old, contracts by only
 0.12 an iteration (fresh: 4e-4, 3.0 iterations a step if refactored at every step); this matrix also
 leaves out the velocity terms ``∂(M q̇)/∂q`` and the gyroscopic ``∂F/∂q̇``, mostly a rank-two skew
-part along the foreshortening (fresh: 0.1 an iteration).  On fine meshes the dense Newton matrix dominates instead (``M(q)`` is
-full: the foreshortening couples every point to all the slopes inboard of it;
-on 256 elements its refactoring is most of the 3 ms a step takes).
+part along the foreshortening (fresh: 0.1 an iteration).  On fine meshes the Newton matrix weighs more
+(``M(q)`` is full: the foreshortening couples every point to all the slopes inboard of it): on 256
+elements it was most of the 3 ms a step took as dense products (87 ms a refactoring); per element it is
+5 ms, and the first 0.2 s of the 5 N m spin-up steps in 0.44x the time (0.94 ms a step, CPU time in lock
+step with 7cda012, 20 refactorings in 2 000 steps).
 """
 
 from __future__ import annotations
