@@ -54,7 +54,10 @@ and the inertial tip position ``tip_x, tip_y`` (rest ``(L, 0)``).
 
 Here: the model sampled at its Gauss points (:class:`NonlinearModel`), its
 kinematics and energies at one state (:class:`Kinematics`, the numpy reference
-of the stepper's CasADi residual in :mod:`flexctrl.nl_residual`), the
+of the stepper's CasADi residual in :mod:`flexctrl.nl_residual`), the mass
+matrix and tangent stiffness dense (:func:`dense_terms`) and element by element
+for Newton's matrix (:func:`newton_terms`: 5 ms against 87 ms on 256 elements,
+~0.2 ms against 0.46 ms on 32, equal to round-off), the
 continuous equations (:func:`equations_of_motion`), the outputs, and the
 linearisation about a steady spin (:func:`spinning_frequencies`).  Time
 stepping is :mod:`flexctrl.nl_stepper`; the runs, :mod:`flexctrl.nonlinear`.
