@@ -192,6 +192,10 @@ class NonlinearModel:
         """Arm length [m]."""
         return self.fe.arm.length
 
+    @functools.cached_property  # every refactoring of Newton's matrix (newton_terms); made once, with the model
+    def _assembly(self) -> _ElementAssembly:
+        return _element_assembly(self)
+
 
 def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     """The nonlinear model of an arm (or of its assembled linear FE model).
@@ -483,9 +487,6 @@ def _element_assembly(m: NonlinearModel) -> _ElementAssembly:
         mass=mass, bending=m.bending.reshape(n_el, n_q), s=m.s.reshape(n_el, n_q))
 
 
-_ASSEMBLIES: dict[int, tuple[NonlinearModel, _ElementAssembly]] = {}
-
-
 def newton_terms(m: NonlinearModel, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``M(q)`` and the elastic tangent stiffness ``K_t(e)`` of :func:`dense_terms`, assembled element by element.
 
@@ -509,10 +510,7 @@ def newton_terms(m: NonlinearModel, e: np.ndarray) -> tuple[np.ndarray, np.ndarr
     K_t : ndarray, shape (n_e, n_e)
         ``∂²V/∂e²``.
     """
-    cached = _ASSEMBLIES.get(id(m))
-    if cached is None or cached[0] is not m:
-        cached = _ASSEMBLIES[id(m)] = (m, _element_assembly(m))
-    a = cached[1]
+    a = m._assembly
     arm, n_e, n_q = m.fe.arm, m.n_dof - 1, m.weights.size
     le, mass, dofs, n_el = m.element_length, a.mass, a.dofs, a.mass.shape[0]
     values = (a.shapes @ np.append(e, 0.0)[dofs][:, :, None])[:, :, 0]
