@@ -23,12 +23,14 @@ alike) and runs at 0.98 (``--spectral-radius 0.98``: a little numerical damping 
 ``--baseline TREE`` also times another checkout's ``NonlinearStepper.run`` (its own residual library and
 flags) paired with this tree's on the same torque samples, and prints the largest state difference.
 
-Measured (``--run bangbang20 --repeats 3 --spectral-radius 0.98 --baseline /work/main``, two runs on a 2-core
-box shared with other work, load 2.4–3.6): ``simulate_nonlinear`` median 2.66–2.80 s (8.42 Newton iterations
-a step, 1 762 refactorings), Exudyn 4.00–5.70 s: 1.61–2.04x (paired); the stepping against main at 7cda012
-(before the per-element Newton matrix, its explicit inverse and -O2): 0.67–0.83 paired on wall time, 0.779
-in lock step (rounds 0.778–0.791), the states equal to 1.2e-12 rad and 6.6e-12; the virtual machine
-10.2–12.1 s.  The answers: chord angle 0.019 rad apart, peak tip deflection 1.125 m against 1.136 m.
+Measured (``--run bangbang20 --repeats 3 --spectral-radius 0.98 --baseline /work/main``, three runs on a
+2-core box shared with other work, load 2–3.6): ``simulate_nonlinear`` median 2.66–2.99 s (8.42 Newton
+iterations a step, 1 762 refactorings), Exudyn 4.00–5.70 s: 1.61–2.04x (paired); the stepping against
+main at 7cda012 (before the per-element Newton matrix, its explicit inverse and -O2): 0.67–0.93 paired on
+wall time (whole runs alternating: the box's swings dominate), 0.779–0.780 in lock step (rounds
+0.772–0.820; 0.78–0.81 over five more rounds), the same iterations and refactorings, the states equal to
+1.2e-12 rad and 6.6e-12; the virtual machine 10.2–13.4 s.  The answers: chord angle 0.019 rad apart,
+peak tip deflection 1.125 m against 1.136 m.
 
 Run: ``PYTHONPATH=. python bench/bench_nonlinear.py [--repeats 3] [--elements 32] [--run bangbang20]
 [--spectral-radius 0.98] [--baseline /work/main]``

@@ -31,7 +31,7 @@ virtual machine (0.45 ms as numpy array operations: their per-call overhead, not
 cost).  Under a ±20 N m bang-bang (coordinates to 0.82, 11 rad/s) 8.4 iterations and 1 762
 refactorings (``_REFACTOR`` says why not more): the stepping 0.78x that of 7cda012 (before the
 per-element matrix, its explicit inverse and -O2; CPU time, the two in lock step on a loaded 2-core box,
-rounds 0.775–0.791; the states the same to 1.2e-12 rad and 6.6e-12), ``simulate_nonlinear`` 2.66–2.80 s
+rounds 0.77–0.82; the states the same to 1.2e-12 rad and 6.6e-12), ``simulate_nonlinear`` 2.66–2.99 s
 and Exudyn's ANCF cable 1.6–2.0x slower on the same run (``bench/bench_nonlinear.py --run bangbang20``).
 Where the 8.4 iterations come from (measured at t = 0.7 s): Newton's matrix moves ~5 % a step (the
 top modes chatter at slopes near 0.8), so even the exact Jacobian, one step old, contracts by only
