@@ -64,7 +64,7 @@ from .limits import rigid_move_time
 from .metrics import move_metrics
 from .fe import FEModel, assemble
 from .modal import modal_analysis
-from .model import Arm, ControlSpec, Damping
+from .model import Arm, ControlSpec, Damping, schedule_index
 from .plant import plant
 from .simulation import simulate
 from .stability import closed_loop_verdict, damping_margin
@@ -72,7 +72,7 @@ from .sweep import SWEEP_KEYS, Progress, perturb
 from .sweep_cluster import check_scheduler, check_workers, pin_blas, sweep_client
 from .torque import TorqueProfile
 
-__all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "check_arm", "check_arms",
+__all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "certify_scheduled", "check_arm", "check_arms",
            "check_engine", "check_ranges", "checked_grid", "grid_values", "holds_along", "judged_arm",
            "worst_damping_margin"]
 
@@ -521,8 +521,17 @@ def _search_plan(ranges, points, reach: float, tol_fraction: float) -> dict[str,
     return plan
 
 
-def _search_side(design: Design, arm: Arm, points, damping, verdicts: dict, key: str, side: int,
-                 edge: float, step: float, n_steps: int, tol: float) -> float | None:
+def _design_of(designs: Sequence[Design], payloads: Sequence[float] | None, arm: Arm,
+               values: Mapping[str, float]) -> Design:
+    """The design that runs on the arm of ``values``: the one design, or a schedule's of the arm's payload."""
+    if payloads is None:
+        return designs[0]
+    return designs[schedule_index(payloads, values.get("arm.tip_mass", arm.tip_mass))]
+
+
+def _search_side(designs: Sequence[Design], payloads: Sequence[float] | None, arm: Arm, points, damping,
+                 verdicts: dict, key: str, side: int, edge: float, step: float, n_steps: int,
+                 tol: float) -> float | None:
     """One side of one key's outward search (``side`` -1 or +1); ``verdicts`` caches by :func:`_key` and grows.
 
     The sides never judge the same arm (one goes below the box, the other above it, the other keys on their
@@ -539,6 +548,7 @@ def _search_side(design: Design, arm: Arm, points, damping, verdicts: dict, key:
                     fe = assemble(judged_arm(arm, values, damping))
                 except RequestError:
                     return None  # not a physical arm: the search ends here
+                design = _design_of(designs, payloads, arm, values)
                 v = closed_loop_verdict(fe, design.controller, delay=design.spec.delay)
                 cached = verdicts[_key(values)] = v.stability == "stable"
             if not cached:
@@ -571,12 +581,13 @@ def _arms_task(payload: bytes, batch: Sequence[tuple[int, int, Mapping[str, floa
     return out
 
 
-def _search_task(payload: bytes, points, verdicts: dict, key: str, side: int, edge: float, step: float,
+def _search_task(payload: bytes, payloads, points, verdicts: dict, key: str, side: int, edge: float, step: float,
                  n_steps: int, tol: float, client_pid: int) -> float | None:
     """A task: one side of one key's outward search (``verdicts``: those known, by :func:`_key`)."""
     pin_blas(client_pid)
     designs, nominal, damping, _ = pickle.loads(payload)
-    return _search_side(designs[0], nominal, points, damping, dict(verdicts), key, side, edge, step, n_steps, tol)
+    return _search_side(designs, payloads, nominal, points, damping, dict(verdicts), key, side, edge, step, n_steps,
+                        tol)
 
 
 @dataclass
@@ -731,8 +742,8 @@ def check_arms(nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]],
         return _judge_arms(runner, nominal, jobs, damping, flags, progress), runner.workers
 
 
-def _start_search(runner: _Runner, design: Design, nominal: Arm, box, points, damping, reach: float,
-                  search_tol: float) -> Callable[[dict], tuple[dict, dict, dict]]:
+def _start_search(runner: _Runner, designs: Sequence[Design], payloads: Sequence[float] | None, nominal: Arm, box,
+                  points, damping, reach: float, search_tol: float) -> Callable[[dict], tuple[dict, dict, dict]]:
     """Start both sides of every key's outward search; the function returned finishes it, given the grid's verdicts.
 
     In this process the sides run when it is called, one after the other with the grid's verdicts as their cache
@@ -748,10 +759,10 @@ def _start_search(runner: _Runner, design: Design, nominal: Arm, box, points, da
         return {key: (found[2 * k], found[2 * k + 1]) for k, key in enumerate(box)}, steps, tols
 
     if runner.client is None:
-        return lambda verdicts: holds([_search_side(design, nominal, points, damping, verdicts, key, side, edge,
-                                                    *plan[key]) for key, side, edge in sides])
-    payload = _payload([design], nominal, damping, {})
-    futures = runner.submit(_search_task, [(payload, points, {}, key, side, edge, *plan[key], os.getpid())
+        return lambda verdicts: holds([_search_side(designs, payloads, nominal, points, damping, verdicts, key, side,
+                                                    edge, *plan[key]) for key, side, edge in sides])
+    payload = _payload(list(designs), nominal, damping, {})
+    futures = runner.submit(_search_task, [(payload, payloads, points, {}, key, side, edge, *plan[key], os.getpid())
                                            for key, side, edge in sides])
     return lambda verdicts: holds(runner.gather(futures))
 
@@ -833,20 +844,71 @@ def certify(arm: Arm, spec_or_controller, ranges: Mapping[str, Sequence[float]],
     t0 = time.perf_counter()
     workers, scheduler, progress = _engine(workers, scheduler, progress)
     design, nominal = _as_design(arm, spec_or_controller, spec)
+    return _certificate((design,), None, nominal, ranges, grid, damping, reach, search_tol, zeta_rtol,
+                        {"redesign": redesign, "bangbang": bangbang, "margins": margins},
+                        (workers, scheduler, progress), t0)
+
+
+def certify_scheduled(arm: Arm, spec: ControlSpec, payloads: Sequence[float], designs: Sequence[Design],
+                      ranges: Mapping[str, Sequence[float]], *, grid: Sequence[int] | None = None,
+                      damping: float | None = 1e-3, reach: float = 1.0, search_tol: float = 1 / 16,
+                      redesign: bool = True, bangbang: bool = True, margins: bool = True, zeta_rtol: float = 0.01,
+                      workers: int | None = None, scheduler: str | None = None,
+                      progress: bool | None = None) -> Certificate:
+    """:func:`certify` of a gain schedule: every arm, of the grid and of the outward search, runs the design of
+    the schedule point nearest its payload (:func:`flexctrl.model.schedule_index`; the nominal payload where
+    ``ranges`` leaves the tip mass out).  Beyond the schedule's last payload its last design runs, so
+    ``holds_to["arm.tip_mass"]`` says how far that one holds.
+
+    Parameters
+    ----------
+    arm : Arm
+    spec : ControlSpec
+        The move, the mesh and the per-arm redesign's spec.
+    payloads : sequence of float
+        The schedule's tip masses [kg], ascending.
+    designs : sequence of Design
+        One per payload.
+    ranges, grid, damping, reach, search_tol, redesign, bangbang, margins, zeta_rtol, workers, scheduler, progress
+        As for :func:`certify`.
+
+    Returns
+    -------
+    Certificate
+    """
+    t0 = time.perf_counter()
+    workers, scheduler, progress = _engine(workers, scheduler, progress)
+    if len(payloads) != len(designs) or not designs:
+        raise RequestError(f"certify_scheduled: {len(payloads)} payloads and {len(designs)} designs: expected one "
+                           "design per payload")
+    nominal = verification_model(arm, spec).arm
+    designs = tuple(dataclasses.replace(d, spec=spec) for d in designs)  # one object each: shipped once
+    return _certificate(designs, tuple(payloads), nominal, ranges, grid, damping, reach, search_tol, zeta_rtol,
+                        {"redesign": redesign, "bangbang": bangbang, "margins": margins},
+                        (workers, scheduler, progress), t0)
+
+
+def _certificate(designs: tuple[Design, ...], payloads: tuple[float, ...] | None, nominal: Arm, ranges, grid,
+                 damping, reach: float, search_tol: float, zeta_rtol: float, flags: Mapping[str, bool],
+                 engine: tuple, t0: float) -> Certificate:
+    """The grid's arms and the outward search of a design (or a schedule's designs), where ``engine`` says."""
     box = check_ranges(nominal, ranges)
     grid, damping = checked_grid(box, grid, damping)
     positive_number("reach", reach)
     if not (0 < search_tol <= 1):
         raise RequestError(f"search_tol = {search_tol!r}: expected a fraction of the step in (0, 1]")
     points = grid_values(box, grid)
-    jobs = [(design, dict(zip(box, combo))) for combo in itertools.product(*points.values())]
-    flags = {"redesign": redesign, "bangbang": bangbang, "margins": margins}
+    jobs = []
+    for combo in itertools.product(*points.values()):
+        values = dict(zip(box, combo))
+        jobs.append((_design_of(designs, payloads, nominal, values), values))
+    workers, scheduler, progress = engine
     with _runner(workers, scheduler, len(jobs)) as runner:
-        finish_search = _start_search(runner, design, nominal, box, points, damping, reach, search_tol)
+        finish_search = _start_search(runner, designs, payloads, nominal, box, points, damping, reach, search_tol)
         arms = _judge_arms(runner, nominal, jobs, damping, flags, progress)
         holds, steps, tols = finish_search({_key(a.values): a.stability == "stable" for a in arms})
     worst = max(arms, key=lambda a: a.max_abs_z)
-    zeta = worst_damping_margin(nominal, worst, design, zeta_rtol)
+    zeta = worst_damping_margin(nominal, worst, _design_of(designs, payloads, nominal, worst.values), zeta_rtol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
                        time.perf_counter() - t0, runner.workers)

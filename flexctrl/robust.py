@@ -40,8 +40,8 @@ from types import MappingProxyType
 import numpy as np
 
 from ._validate import positive_number, whole_number
-from .certify import (Certificate, arm_margins, certify, check_arms, check_engine, check_ranges, checked_grid, grid_values, judged_arm,
-                      worst_damping_margin)
+from .certify import (Certificate, arm_margins, certify, certify_scheduled, check_engine, check_ranges, grid_values,
+                      judged_arm)
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
 from .workflows import verification_model
 from .design import Design, design_controller
@@ -337,17 +337,17 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float] 
 
 
 def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Mapping[str, Sequence[float]], *,
-                     grid: Sequence[int] | None = None, damping: float | None = 1e-3,
-                     redesign: bool = True, bangbang: bool = True, margins: bool = True,
+                     grid: Sequence[int] | None = None, damping: float | None = 1e-3, reach: float = 1.0,
+                     search_tol: float = 1 / 16, redesign: bool = True, bangbang: bool = True, margins: bool = True,
                      zeta_rtol: float = 0.01, workers: int | None = None, scheduler: str | None = None,
                      progress: bool = False) -> Certificate:
-    """A schedule on a certificate's grid: at every arm the design the schedule runs at that arm's payload.
+    """A schedule's certificate: at every arm the design the schedule runs at that arm's payload.
 
-    The same per-arm checks as :func:`flexctrl.certify.certify` (verdict, the move, the per-arm redesign,
-    the rigid bang-bang, margins), so a schedule and a fixed design compare on the same numbers.  The
-    schedule knows the payload, not the other keys (a modulus is not measured): its designs are the
-    nominal arm's in everything but the payload.  No outward search (``holds_to`` is empty): along the
-    payload a schedule reaches as far as its grid.
+    The same per-arm checks and outward search as :func:`flexctrl.certify.certify` (verdict, the move, the
+    per-arm redesign, the rigid bang-bang, margins; :func:`flexctrl.certify.certify_scheduled`), so a
+    schedule and a fixed design compare on the same numbers.  The schedule knows the payload, not the other
+    keys (a modulus is not measured): its designs are the nominal arm's in everything but the payload.
+    Beyond its heaviest payload the heaviest design runs: ``holds_to["arm.tip_mass"]`` says how far it holds.
 
     Parameters
     ----------
@@ -357,40 +357,17 @@ def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Ma
     schedule : Schedule
     ranges : mapping of str to (float, float)
         The box (without ``arm.tip_mass``, every arm carries the nominal payload).
-    grid : sequence of int, optional
-        Points per key (default 13 for the first, 5 for the others).
-    damping : float or None
-        Modal damping ratio of every judged arm (``None``: each arm's own).
-    redesign, bangbang, margins : bool
-        Per arm: the per-arm redesign's move, the rigid bang-bang's, the margins.
-    zeta_rtol : float
-        Relative precision of the worst arm's undamped ζ*.
-    workers, scheduler, progress
-        Where the arms are judged and whether to show it, as for :func:`flexctrl.certify.certify`.
+    grid, damping, reach, search_tol, redesign, bangbang, margins, zeta_rtol, workers, scheduler, progress
+        As for :func:`flexctrl.certify.certify`.
 
     Returns
     -------
     Certificate
     """
-    t0 = time.perf_counter()
-    check_engine(workers, scheduler)  # before anything is judged
-    nominal = verification_model(arm, spec).arm
-    box = check_ranges(nominal, ranges)
-    grid, damping = checked_grid(box, grid, damping)
-    points = grid_values(box, grid)
-    designs = [dataclasses.replace(d, spec=spec) for d in schedule.designs]  # one object each: shipped once
-    jobs = []
-    for combo in itertools.product(*points.values()):
-        values = dict(zip(box, combo))
-        jobs.append((designs[schedule.index(values.get("arm.tip_mass", nominal.tip_mass))], values))
-    checks, n_workers = check_arms(nominal, jobs, damping, redesign=redesign, bangbang=bangbang, margins=margins,
-                                   workers=workers, scheduler=scheduler, progress=progress)
-    worst = max(checks, key=lambda a: a.max_abs_z)
-    zeta = worst_damping_margin(nominal, worst,
-                                schedule.design_at(worst.values.get("arm.tip_mass", nominal.tip_mass)), zeta_rtol)
-    return Certificate(MappingProxyType(box), damping, nominal.elements, tuple(checks), worst, zeta,
-                       MappingProxyType({}), MappingProxyType({}), MappingProxyType({}), 0.0,
-                       time.perf_counter() - t0, n_workers)
+    return certify_scheduled(arm, spec, schedule.payloads, schedule.designs, ranges, grid=grid, damping=damping,
+                             reach=reach, search_tol=search_tol, redesign=redesign, bangbang=bangbang,
+                             margins=margins, zeta_rtol=zeta_rtol, workers=workers, scheduler=scheduler,
+                             progress=progress)
 
 
 def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, Sequence[float]], *,

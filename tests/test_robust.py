@@ -542,7 +542,6 @@ def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
                                         design.controller, method="dense")
         assert a.stability == direct.stability
         assert_allclose(a.max_abs_z, direct.max_abs_z, rtol=0, atol=1e-10)
-    assert cert.summary()["holds_to"] == {}
     # without the payload among the keys every arm carries the nominal (empty) arm's payload, and its design
     stiff = certify_schedule(arm, spec, s, {"arm.youngs_modulus": (1.9e11, 2.1e11)}, grid=(2,), redesign=False,
                              bangbang=False, margins=False)
@@ -550,6 +549,36 @@ def test_a_schedule_on_the_certificate_runs_each_arms_design(arm, spec):
         direct = fc.closed_loop_verdict(fc.assemble(by_hand(arm, youngs_modulus=a.values["arm.youngs_modulus"])),
                                         s.designs[0].controller, method="dense")
         assert_allclose(a.max_abs_z, direct.max_abs_z, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("payloads", [(0.0,), (0.0, 0.1)])
+def test_a_schedules_outward_search_agrees_with_direct_bisection_on_its_heaviest_design(arm, spec, payloads):
+    # beyond its heaviest payload a schedule runs its heaviest design: where that one is lost, by a direct scan
+    # (the search's own 0.05 kg steps) and bisection to 1e-5 kg on the dense full-order verdict (the 0 kg
+    # design is lost between 0.2 and 0.3 kg; the 0.1 kg one holds as far as the search goes, 0.5 kg)
+    from flexctrl.robust import certify_schedule
+
+    s = scheduled_controller(arm, spec, payloads)
+    cert = certify_schedule(arm, spec, s, {"arm.tip_mass": (0.0, 0.1)}, grid=(3,), reach=4.0, redesign=False,
+                            bangbang=False, margins=False)
+    K = s.designs[-1].controller
+    step = cert.search_step["arm.tip_mass"]
+    assert_allclose(step, 0.05, rtol=1e-12)
+    good, bad = 0.1, None
+    for k in range(1, 9):  # reach 4 box widths = 8 steps
+        if not direct_stable(arm, K, tip_mass=0.1 + k * step):
+            bad = 0.1 + k * step
+            break
+        good = 0.1 + k * step
+    lo_side, hi_side = cert.holds_to["arm.tip_mass"]
+    assert lo_side is None  # below 0 kg is no arm
+    if bad is None:
+        assert hi_side is None
+        return
+    while bad - good > 1e-5:
+        mid = 0.5 * (good + bad)
+        good, bad = (mid, bad) if direct_stable(arm, K, tip_mass=mid) else (good, mid)
+    assert abs(hi_side - bad) <= cert.search_tol["arm.tip_mass"] + 1e-5
 
 
 def test_a_certificate_runs_the_specs_anti_windup_as_control_does():

@@ -180,10 +180,11 @@ def test_control_certify_of_a_scheduled_spec_runs_each_arms_payload_design(capsy
                                 "target = 0.5                 # rad": "target = 0.05", "t_end = 5.0                  # s": "t_end = 1.0"})
     assert main(["control", str(path), "--design", "lqg", "--certify", "--robust", "arm.tip_mass=0:0.2", "--json"]) == 0
     c = json.loads(capsys.readouterr().out)["certificate"]
-    assert c["schedule"] == [0.0, 0.2] and c["holds_to"] == {} and c["n_arms"] == 13 and c["stable_fraction"] == 1.0
+    assert c["schedule"] == [0.0, 0.2] and list(c["holds_to"]) == ["arm.tip_mass"] and c["n_arms"] == 13
+    assert c["stable_fraction"] == 1.0
     from flexctrl.cli import certificate_lines
 
-    assert "outside the box: not searched (scheduled on 2 payloads, 0..0.2 kg)" in certificate_lines(c)
+    assert "(scheduled on 2 payloads, 0..0.2 kg)" in certificate_lines(c)
 
 
 @pytest.mark.parametrize("argv, schedule", [
