@@ -376,7 +376,7 @@ def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, 
     """The certificate ``control --certify`` and the demo give a design: its spec's schedule's, if it has one.
 
     With a ``schedule`` in the spec, every arm runs the design of its own payload
-    (:func:`certify_schedule`, no outward search); otherwise the one fixed design
+    (:func:`certify_schedule`); otherwise the one fixed design
     (:func:`flexctrl.certify.certify`, with the outward search).
 
     Parameters
