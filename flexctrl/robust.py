@@ -43,7 +43,7 @@ from ._validate import positive_number, whole_number
 from .certify import (Certificate, arm_margins, certify, certify_scheduled, check_engine, check_ranges, grid_values,
                       judged_arm)
 from .closed_loop import ClosedLoopResult, PlantSwitch, SwitchState, simulate_switched_loop
-from .workflows import verification_model
+from .workflows import scheduled_designs, verification_model
 from .design import Design, design_controller
 from .errors import RequestError
 from .fe import FEModel, assemble
@@ -329,11 +329,7 @@ def scheduled_controller(arm: Arm, spec: ControlSpec, payloads: Sequence[float] 
         raise RequestError(f"payloads = {payloads!r:.60}: expected a sequence of tip masses [kg]") from None
     if not grid:
         raise RequestError("payloads = []: expected at least one tip mass [kg]")
-    designs = []
-    for p in grid:
-        fe = assemble(perturb(nominal, None, {"arm.tip_mass": p})[0])
-        designs.append(design_controller(fe, spec, modal_analysis(fe, method="dense")))
-    return Schedule(tuple(grid), tuple(designs))
+    return Schedule(tuple(grid), scheduled_designs(nominal, spec, grid))
 
 
 def certify_schedule(arm: Arm, spec: ControlSpec, schedule: Schedule, ranges: Mapping[str, Sequence[float]], *,
@@ -408,8 +404,8 @@ def certify_design(arm: Arm, design: Design | ControlSpec, ranges: Mapping[str, 
 # -- a payload grabbed mid-run ---------------------------------------------------------
 
 def _design_arm(nominal: Arm, payload: float) -> tuple[FEModel, ModalResult]:
-    """The arm a schedule's design at ``payload`` was made on (as :func:`scheduled_controller` builds it)."""
-    fe = assemble(perturb(nominal, None, {"arm.tip_mass": payload})[0])
+    """The arm a schedule's design at ``payload`` was made on (as :func:`flexctrl.workflows.scheduled_designs`)."""
+    fe = assemble(dataclasses.replace(nominal, tip_mass=payload))
     return fe, modal_analysis(fe, method="dense")
 
 

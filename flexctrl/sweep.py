@@ -47,7 +47,7 @@ import numpy as np
 
 from ._validate import whole_number
 from .metrics import move_metrics
-from .workflows import anti_windup_vector, verification_model, verify_move
+from .workflows import anti_windup_vector, scheduled_designs, verification_model, verify_move
 from .design import design_controller
 from .errors import RequestError
 from .fe import FEModel, assemble
@@ -246,9 +246,7 @@ def make_setup(arm: Arm, design: str, *, spec: ControlSpec | None = None, angle:
         controller, anti_windup = _shipped(design_controller(designed_on, spec,
                                                              modal_analysis(designed_on, method="dense")))
     elif not redesign:
-        scheduled = tuple(_shipped(design_controller(fe_p, spec, modal_analysis(fe_p, method="dense")))
-                          for fe_p in (assemble(dataclasses.replace(designed_on.arm, tip_mass=p))
-                                       for p in spec.schedule))
+        scheduled = tuple(_shipped(d) for d in scheduled_designs(designed_on.arm, spec))
         controller, anti_windup = scheduled[schedule_index(spec.schedule, designed_on.arm.tip_mass)]
     return SweepSetup(design, arm, spec=spec, controller=controller, design_arm=design_arm if redesign else None,
                       anti_windup=anti_windup, scheduled=scheduled, redesign=redesign, nonlinear=nonlinear)

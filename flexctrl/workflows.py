@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -59,6 +59,7 @@ __all__ = [
     "plan_nonlinear_and_replay",
     "replay_moves",
     "replay_runs",
+    "scheduled_designs",
     "residual_limited_times",
     "verification_model",
     "anti_windup_vector",
@@ -351,6 +352,29 @@ def design_model(fe: FEModel, spec: ControlSpec, modes: ModalResult) -> tuple[FE
         return fe, spec, modes
     scheduled = assemble(arm)
     return scheduled, spec, modal_analysis(scheduled, method="dense")
+
+
+def scheduled_designs(arm: Arm, spec: ControlSpec, payloads: Sequence[float] | None = None) -> tuple[Design, ...]:
+    """The spec designed on ``arm`` with each tip mass of its ``schedule`` (or ``payloads``) [kg].
+
+    Parameters
+    ----------
+    arm : Arm
+        The arm as designed on (its mesh, its other values: a schedule knows the payload only).
+    spec : ControlSpec
+    payloads : sequence of float, optional
+        Tip masses [kg]; default ``spec.schedule``.
+
+    Returns
+    -------
+    tuple of Design
+        One per payload, in their order.
+    """
+    designs = []
+    for payload in spec.schedule if payloads is None else payloads:
+        fe = assemble(dataclasses.replace(arm, tip_mass=payload))
+        designs.append(design_controller(fe, spec, modal_analysis(fe, method="dense")))
+    return tuple(designs)
 
 
 def _declared_model(fe: FEModel, modes: ModalResult, spec: ControlSpec) -> tuple[FEModel, ModalResult]:
