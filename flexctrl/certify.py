@@ -72,7 +72,7 @@ from .sweep import SWEEP_KEYS, Progress, perturb
 from .sweep_cluster import check_scheduler, check_workers, pin_blas, sweep_client
 from .torque import TorqueProfile
 
-__all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "certify_scheduled", "check_arm", "check_arms",
+__all__ = ["DEFAULT_WORKERS", "ArmCheck", "Certificate", "arm_margins", "certify", "certify_scheduled", "check_arm",
            "check_engine", "check_ranges", "checked_grid", "grid_values", "holds_along", "judged_arm",
            "worst_damping_margin"]
 
@@ -707,39 +707,6 @@ def _judge_arms(runner: _Runner, nominal: Arm, jobs: Sequence[tuple[Design, Mapp
         bar.close()
     fields = {i: row for batch in results for i, row in batch}
     return tuple(ArmCheck(**{**fields[i], "values": MappingProxyType(fields[i]["values"])}) for i in range(len(jobs)))
-
-
-def check_arms(nominal: Arm, jobs: Sequence[tuple[Design, Mapping[str, float]]], damping: float | None, *,
-               redesign: bool = True, bangbang: bool = True, margins: bool = True, workers: int | None = None,
-               scheduler: str | None = None, progress: bool | None = None) -> tuple[tuple[ArmCheck, ...], int]:
-    """Many arms of a certificate, each with its own design, in this process or on Dask (:func:`check_arm` each).
-
-    Parameters
-    ----------
-    nominal : Arm
-        The nominal arm, on the verification mesh.
-    jobs : sequence of (Design, mapping of str to float)
-        Per arm, the design that runs on it and its parameter values (``arm.*`` keys).
-    damping : float or None
-        Modal damping ratio of every judged arm (``None``: each arm's own).
-    redesign, bangbang, margins : bool
-        As for :func:`certify`.
-    workers, scheduler
-        Where the arms are judged, as for :func:`certify`.
-    progress : bool, optional
-        Arms done, rate and ETA on stderr (default: no).
-
-    Returns
-    -------
-    arms : tuple of ArmCheck
-        In the order of ``jobs``; the same numbers whichever ``workers`` (to round-off).
-    workers : int
-        Dask workers they were judged on (0: this process), as :attr:`Certificate.workers`.
-    """
-    workers, scheduler, progress = _engine(workers, scheduler, progress)
-    flags = {"redesign": redesign, "bangbang": bangbang, "margins": margins}
-    with _runner(workers, scheduler, len(jobs)) as runner:
-        return _judge_arms(runner, nominal, jobs, damping, flags, progress), runner.workers
 
 
 def _start_search(runner: _Runner, designs: Sequence[Design], payloads: Sequence[float] | None, nominal: Arm, box,

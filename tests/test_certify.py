@@ -18,7 +18,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
-from flexctrl.certify import check_arm, check_arms, check_engine
+from flexctrl.certify import certify_scheduled, check_arm, check_engine
 from flexctrl.cli import main
 from flexctrl.errors import RequestError
 from conftest import cluster_from_user_env
@@ -92,20 +92,22 @@ def test_the_certificate_on_two_workers_is_the_serial_one(arm, design, spec, ser
 
 
 def test_arms_with_their_own_designs_on_the_cluster_are_check_arm_each(arm, spec, design, cluster):
-    # a schedule's case (robust.certify_schedule): a different design per arm, each arm's own check
+    # a schedule's case (certify_scheduled): a different design per arm, each arm's own check; 17 arms in
+    # batches of 3 on 2 workers, the switch at the midpoint 0.15 kg (the 9th arm, the heavier design there), so
+    # the batch of arms 7-9 ships both designs
     fe = fc.assemble(dataclasses.replace(arm, tip_mass=0.3))
     heavy = fc.design_controller(fe, spec, fc.modal_analysis(fe, method="dense"))
-    nominal = dataclasses.replace(arm, elements=ELEMENTS)
-    # 9 arms: batches of 2 on 2 workers, each batch with both designs
-    jobs = [(d, {"arm.tip_mass": m}) for m in (0.0, 0.15, 0.3) for d in (design, heavy)] + \
-        [(heavy, {"arm.tip_mass": 0.2}), (design, {"arm.tip_mass": 0.2}), (heavy, {"arm.tip_mass": 0.1})]
     flags = {"redesign": False, "bangbang": False, "margins": True}
-    got, workers = check_arms(nominal, jobs, ZETA, scheduler=cluster.scheduler_address, **flags)
-    assert workers == 2
-    expected = [check_arm(d, nominal, values, ZETA, **flags) for d, values in jobs]
-    assert_same_arms(got, expected)
+    cert = certify_scheduled(arm, spec, (0.0, 0.3), (design, heavy), {"arm.tip_mass": (0.0, 0.3)}, grid=(17,),
+                             damping=ZETA, reach=0.5, scheduler=cluster.scheduler_address, **flags)
+    assert cert.workers == 2
+    nominal = dataclasses.replace(arm, elements=ELEMENTS)
+    expected = [check_arm(design if a.values["arm.tip_mass"] < 0.15 else heavy, nominal, a.values, ZETA, **flags)
+                for a in cert.arms]
+    assert_same_arms(cert.arms, expected)
     # the two designs differ on the same arm (else a design mix-up could not show)
-    assert not math.isclose(got[0].max_abs_z, got[1].max_abs_z, rel_tol=1e-6)
+    both = [check_arm(d, nominal, {"arm.tip_mass": 0.15}, ZETA, **flags).max_abs_z for d in (design, heavy)]
+    assert not math.isclose(*both, rel_tol=1e-6)
 
 
 def test_a_scheduled_certificate_runs_on_the_cluster_it_is_given(arm, spec, cluster):
@@ -144,8 +146,7 @@ def test_bad_workers_and_schedulers_are_refused_before_anything_runs(arm, spec, 
 
 def _control(capsys, *extra):
     # one key (13 arms: the command line's default grid), 8 elements: the command's wiring, kept cheap
-    # the unscheduled robust LQG: a scheduled spec's certificate is robust.certify_schedule's, which runs in this
-    # process (it does not call check_arms)
+    # the unscheduled robust LQG (a scheduled spec's certificate: test_a_scheduled_certificate_runs_on_the_cluster_it_is_given)
     code = main(["control", str(fc.bundled_model()), "--design", "lqg", "--spec", "lqg_robust", "--elements", "8",
                  "--t-end", "2", "--certify", "--robust", "arm.tip_mass=0:0.3", "--json", *extra])
     out, err = capsys.readouterr()
