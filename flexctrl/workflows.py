@@ -982,13 +982,13 @@ class ExportRun:
     files : list of Path
         ``NAME.h``, ``NAME.c``, ``driver.c``, ``test_vectors.csv`` (an MPC: and ``QP.md``).
     note : str or None
-        What was not exported and why (an MPC: its QP solver).
+        What was not exported and why (an MPC: its QP solver; a schedule: its other payloads' designs).
     """
 
     design: Design
     closed_loop: ClosedLoopResult
     files: list
-    note: str | None = None  # what was not exported, and why (an MPC's QP solver)
+    note: str | None = None  # what was not exported, and why (an MPC's QP solver, a schedule's other designs)
 
 
 def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") -> ExportRun:
@@ -1034,4 +1034,10 @@ def export_design(arm: Arm, spec: ControlSpec, out: str, *, label: str = "out") 
                      anti_windup_gain=spec.anti_windup,
                      integral_gain=-design.regulator.K[0, -1] if design.regulator.integral else None,
                      test_run=closed, label=label)
-    return ExportRun(design, closed, files)
+    note = None
+    if spec.schedule is not None:  # one controller is one payload's: say which, and how to get the others
+        payload = spec.scheduled_arm(fe.arm).tip_mass
+        note = (f"[control.{spec.name}] is scheduled on {len(spec.schedule)} payloads: this is the design of "
+                f"{payload:g} kg (the model's tip_mass {fe.arm.tip_mass:g} kg); export each other payload's with "
+                "the model's tip_mass set to it, and switch between them at the midpoints")
+    return ExportRun(design, closed, files, note=note)

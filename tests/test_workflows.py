@@ -211,3 +211,17 @@ def test_a_bad_schedule_option_is_refused_in_one_line(capsys, argv, message):
     code = main(["control", str(fc.bundled_model()), *argv])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and re.search(message, err), err
+
+
+def test_a_scheduled_export_is_the_design_of_the_models_payload_and_says_so(tmp_path):
+    # one C controller is one payload's: with 0.06 kg on an arm scheduled on (0, 0.1) kg, the 0.1 kg design
+    # (design_controller on that arm built by hand), and the note says which and how to get the others
+    from flexctrl.workflows import export_design
+
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=8, tip_mass=0.06)
+    spec = dataclasses.replace(arm.controls["lqg"], schedule=(0.0, 0.1), verify_elements=None, n_modes=4, t_end=2.0)
+    run = export_design(arm, spec, str(tmp_path / "c"))
+    loaded = fc.assemble(dataclasses.replace(arm, tip_mass=0.1))
+    K = fc.design_controller(loaded, spec, fc.modal_analysis(loaded, method="dense")).controller
+    np.testing.assert_array_equal(run.design.controller.A, K.A)
+    assert "scheduled on 2 payloads: this is the design of 0.1 kg (the model's tip_mass 0.06 kg)" in run.note
