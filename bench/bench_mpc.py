@@ -59,7 +59,7 @@ import scipy.sparse as sp
 import flexctrl as fc
 from flexctrl.design import lqr_weights
 from flexctrl.model import Damping
-from flexctrl.mpc import mpc_controller
+from flexctrl.mpc import growing_move_blocks, mpc_controller
 from flexctrl.plant import plant
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -321,7 +321,7 @@ def build(args):
     fe = fc.assemble(arm)
     modes = fc.modal_analysis(fe, method="dense")
     weights = {**spec.weights, **({"tip_position": args.tip_weight} if args.tip_weight is not None else {})}
-    blocks = growing_blocks(args.horizon) if args.blocks else None
+    blocks = growing_move_blocks(args.horizon) if args.blocks else None
     kw = dict(sample_time=1e-3, horizon=args.horizon, weights=weights, torque_max=1.0,
               torque_rate_max=args.rate, tip_deflection_max=args.tip, modes=modes, slack_weight=args.slack_weight,
               move_blocks=blocks, tip_stride=args.tip_stride, shortcut=not args.no_shortcut)
@@ -329,16 +329,6 @@ def build(args):
     Q, R = lqr_weights(fe, 6, modes=modes, **weights)
     m_osqp = mpc_controller(fe, 6, **kw, qp_solver="osqp", settings=args.osqp)
     return fe, modes, m, m_osqp, Q, R, kw
-
-
-def growing_blocks(horizon, ones=10, growth=1.3, longest=200):
-    """Move blocks: ``ones`` single samples, then growing by ``growth`` up to ``longest``, to ``horizon`` (the test's)."""
-    blocks, length = [1] * ones, 1.0
-    while sum(blocks) < horizon:
-        length = min(length * growth, longest)
-        blocks.append(round(length))
-    blocks[-1] -= sum(blocks) - horizon
-    return [b for b in blocks if b > 0]
 
 
 def record_sequence(fe, modes, m, samples, target=0.5):
@@ -474,8 +464,8 @@ def settling_table(tip_weights=(100.0, 1e3, 1e4)):
             c, met = verify_move(judged, design_controller(fe, s_, modes).controller, s_, jm)
             print(f"{tw:20g} {label:34s} {met.settling_time_s:10.3f} {met.residual_tip_rms_m:16.2e} "
                   f"{met.peak_tip_deflection_m:13.4f}")
-        for N, blocks in ((50, None), (500, growing_blocks(500)), (1000, growing_blocks(1000)),
-                          (2000, growing_blocks(2000))):
+        for N, blocks in ((50, None), (500, growing_move_blocks(500)), (1000, growing_move_blocks(1000)),
+                          (2000, growing_move_blocks(2000))):
             start = time.perf_counter()
             m = mpc_controller(fe, 6, sample_time=1e-3, horizon=N, weights=w, torque_max=1.0, torque_rate_max=200.0,
                                tip_deflection_max=0.045, slack_weight=1e6, modes=modes, move_blocks=blocks,

@@ -63,7 +63,7 @@ from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
 from .plant import plant
 
-__all__ = ["MPCController", "block_lengths", "mpc_controller"]
+__all__ = ["MPCController", "block_lengths", "growing_move_blocks", "mpc_controller"]
 
 #: The longest horizon accepted [samples]: the condensed Hessian is dense, N² entries.
 MAX_HORIZON = 2000
@@ -367,6 +367,34 @@ def _prediction(A: np.ndarray, B: np.ndarray, blocks: Sequence[int]) -> tuple[np
         Ak = A @ Ak
         Phi[k] = Ak
     return Phi, Gam
+
+
+def growing_move_blocks(horizon: int, ones: int = 10, growth: float = 1.3, longest: int = 200) -> tuple[int, ...]:
+    """A move-blocking vector for a long horizon: ``ones`` single samples, then blocks growing by ``growth`` up
+    to ``longest`` samples, the last cut to end at ``horizon`` (fine moves now, coarse ones far ahead).
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction horizon [samples].
+    ones : int
+        Leading blocks of one sample.
+    growth : float
+        Ratio of a block to the one before, > 1.
+    longest : int
+        Longest block [samples].
+
+    Returns
+    -------
+    tuple of int
+        Block lengths [samples] summing to ``horizon`` (the ``move_blocks`` of :func:`mpc_controller`).
+    """
+    blocks, length = [1] * ones, 1.0
+    while sum(blocks) < horizon:
+        length = min(length * growth, longest)
+        blocks.append(round(length))
+    blocks[-1] -= sum(blocks) - horizon
+    return tuple(b for b in blocks if b > 0)
 
 
 def block_lengths(horizon: int, blocks: Sequence[int] | None) -> tuple[int, ...] | None:

@@ -12,7 +12,7 @@ from numpy.testing import assert_allclose
 import flexctrl as fc
 from flexctrl.workflows import verification_model
 from flexctrl.errors import RequestError
-from flexctrl.mpc import mpc_controller
+from flexctrl.mpc import growing_move_blocks, mpc_controller
 from flexctrl.stability import closed_loop_verdict
 
 N = 30
@@ -221,16 +221,6 @@ def test_a_non_finite_reading_holds_the_last_torque_and_is_counted(setup, qp_sol
     assert m.fallback_samples == 1
 
 
-def _growing_blocks(horizon, ones=10, growth=1.3, longest=200):
-    """Move blocks: ``ones`` single samples, then blocks growing by ``growth`` up to ``longest``, to ``horizon``."""
-    blocks, length = [1] * ones, 1.0
-    while sum(blocks) < horizon:
-        length = min(length * growth, longest)
-        blocks.append(round(length))
-    blocks[-1] -= sum(blocks) - horizon
-    return [b for b in blocks if b > 0]
-
-
 def test_mpc_settles_20_percent_faster_than_the_clipped_lqr_with_the_same_weights(setup):
     # Issue 22's headline: the 0.5 rad move on the bundled arm (32 elements, the declared 0.1 % damping), the
     # drive's |tau| <= 1 N m and |dtau/dt| <= 200 N m/s at every sample, the soft tip bound active; the MPC must
@@ -252,7 +242,7 @@ def test_mpc_settles_20_percent_faster_than_the_clipped_lqr_with_the_same_weight
     rate, dmax, horizon = 200.0, 0.045, 2000
     m = mpc_controller(fe, 6, sample_time=spec.sample_time, horizon=horizon, weights=weights, torque_max=1.0,
                        torque_rate_max=rate, tip_deflection_max=dmax, slack_weight=1e6, modes=modes,
-                       move_blocks=_growing_blocks(horizon), tip_stride=5)
+                       move_blocks=growing_move_blocks(horizon), tip_stride=5)
     lqr = design_controller(fe, lqr_spec, modes).controller
     clipped, lqr_move = verify_move(judged, lqr, lqr_spec, judged_modes)
     run, mpc_move = verify_move(judged, m, lqr_spec, judged_modes)
@@ -268,7 +258,7 @@ def test_mpc_settles_20_percent_faster_than_the_clipped_lqr_with_the_same_weight
     z, _ = m.solve(e0, 0.0)
     assert np.abs(m.predicted_tip_deflection(e0, z)[1]).max() >= dmax - 1e-6
     free = mpc_controller(fe, 6, sample_time=spec.sample_time, horizon=horizon, weights=weights, torque_max=1.0,
-                          torque_rate_max=rate, modes=modes, move_blocks=_growing_blocks(horizon))
+                          torque_rate_max=rate, modes=modes, move_blocks=growing_move_blocks(horizon))
     zf, _ = free.solve(e0, 0.0)
     assert np.abs(free.predicted_tip_deflection(e0, zf)[1]).max() > 1.1 * dmax
     assert mpc_move.peak_tip_deflection_m < lqr_move.peak_tip_deflection_m
