@@ -137,17 +137,22 @@ def test_c_matches_python_on_random_readings(arm, fe_modes, tmp_path, name, inte
     assert_allclose(c_default, _vectors(tmp_path / "default")[1][:, -1], rtol=1e-12, atol=1e-12)
 
 
+def _undefined_symbols(folder) -> set[str]:
+    """The symbols ``ctl.c`` in ``folder``, compiled strictly, leaves to be linked (skips without ``nm``)."""
+    subprocess.run([CC, "-std=c99", "-pedantic", "-Werror", "-O0", "-c", "ctl.c"], cwd=folder, check=True)
+    nm = shutil.which("nm")
+    if nm is None:
+        pytest.skip("no 'nm' to list the object's undefined symbols")
+    undefined = subprocess.run([nm, "-u", "ctl.o"], cwd=folder, capture_output=True, text=True, check=True)
+    return {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
+
+
 @needs_cc
 def test_c_uses_no_library_beyond_fmin_fmax_fabs(arm, fe_modes, tmp_path):
     spec, design = _design(arm, fe_modes, "lqg", 1e3)
     export_c(design.controller, "ctl", tmp_path, torque_max=1.0, anti_windup_gain=50.0,
              integral_gain=-design.regulator.K[0, -1])
-    subprocess.run([CC, "-std=c99", "-pedantic", "-Werror", "-O0", "-c", "ctl.c"], cwd=tmp_path, check=True)
-    nm = shutil.which("nm")
-    if nm is None:
-        pytest.skip("no 'nm' to list the object's undefined symbols")
-    undefined = subprocess.run([nm, "-u", "ctl.o"], cwd=tmp_path, capture_output=True, text=True, check=True)
-    symbols = {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
+    symbols = _undefined_symbols(tmp_path)
     assert symbols <= {"fmin", "fmax", "fabs"}, symbols  # no malloc, no other libm
     assert "malloc" not in (tmp_path / "ctl.c").read_text()
 
@@ -342,12 +347,7 @@ def test_c_mpc_uses_no_library_beyond_fabs(mpc_parts, tmp_path):
     from flexctrl.export import export_mpc_c
 
     export_mpc_c(mpc_parts[3], "ctl", tmp_path, test_run=np.zeros((2, 3)))
-    subprocess.run([CC, "-std=c99", "-pedantic", "-Werror", "-O0", "-c", "ctl.c"], cwd=tmp_path, check=True)
-    nm = shutil.which("nm")
-    if nm is None:
-        pytest.skip("no 'nm' to list the object's undefined symbols")
-    undefined = subprocess.run([nm, "-u", "ctl.o"], cwd=tmp_path, capture_output=True, text=True, check=True)
-    symbols = {line.split()[-1] for line in undefined.stdout.splitlines() if line.strip()}
+    symbols = _undefined_symbols(tmp_path)
     assert symbols <= {"fabs"}, symbols
 
 
