@@ -182,6 +182,9 @@ class Certificate:
     wall_time_s : float
     workers : int
         Dask workers the arms were judged on (0: the calling process).
+    schedule : tuple of float or None
+        A gain schedule's payloads [kg], each arm having run the design of its own payload's
+        (:func:`certify_scheduled`); None: one fixed design.
     """
 
     ranges: Mapping[str, tuple[float, float]]
@@ -196,6 +199,7 @@ class Certificate:
     search_reach: float
     wall_time_s: float
     workers: int = 0
+    schedule: tuple[float, ...] | None = None
 
     @property
     def n_arms(self) -> int:
@@ -254,6 +258,7 @@ class Certificate:
             "peak_torque_max_nm": self.peak_torque_max,
             "wall_time_s": self.wall_time_s,
             "workers": self.workers,
+            "schedule": None if self.schedule is None else list(self.schedule),
         }
 
     def rows(self) -> list[dict]:
@@ -878,4 +883,4 @@ def _certificate(designs: tuple[Design, ...], payloads: tuple[float, ...] | None
     zeta = worst_damping_margin(nominal, worst, _design_of(designs, payloads, nominal, worst.values), zeta_rtol)
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
-                       time.perf_counter() - t0, runner.workers)
+                       time.perf_counter() - t0, runner.workers, payloads)

@@ -468,7 +468,7 @@ def cmd_control(args: argparse.Namespace) -> int:
         damping = spec.verify_damping if arm.damping.is_undamped else None
         certificate = certify_design(arm, comparison.design, ranges, damping=damping, workers=args.workers,
                                      scheduler=args.scheduler, progress=not args.json)
-        summary["certificate"] = {**certificate.summary(), "schedule": spec.schedule}
+        summary["certificate"] = certificate.summary()
     files = _control_files(args.out, comparison, margins, certificate) if args.out else []
     summary["files"] = [str(f) for f in files]
     if args.json:

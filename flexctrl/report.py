@@ -217,7 +217,7 @@ def render_certificate(arm: Arm, spec: ControlSpec, stage: Path, grid: Sequence[
     damping = spec.verify_damping if arm.damping.is_undamped else None
     cert = certify_design(arm, spec, spec.robust, grid=grid, damping=damping)
     write_certificate(cert, stage)
-    return {**cert.summary(), "spec": spec.name, "schedule": spec.schedule}
+    return {**cert.summary(), "spec": spec.name}
 
 
 def write_certificate(certificate, stage: Path) -> list[Path]:

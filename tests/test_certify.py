@@ -160,7 +160,7 @@ def test_control_certify_on_a_scheduler_gives_the_serial_certificate(capsys, clu
     arm = fc.load_arm(fc.bundled_model(), elements=8)
     spec = dataclasses.replace(arm.controls["lqg_robust"], t_end=2.0, verify_elements=None)
     serial = fc.certify(arm, spec, {"arm.tip_mass": (0.0, 0.3)}, damping=spec.verify_damping, workers=0).summary()
-    assert got["workers"] == 2 and serial["workers"] == 0 and got["n_arms"] == 13 and got.pop("schedule") is None
+    assert got["workers"] == 2 and serial["workers"] == 0 and got["n_arms"] == 13 and got["schedule"] is serial["schedule"] is None
     assert code == (0 if serial["stable_fraction"] == 1 else 1)
     for c in (got, serial):
         del c["wall_time_s"], c["workers"]
