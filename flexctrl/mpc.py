@@ -142,7 +142,11 @@ class MPCController:
                 if not hasattr(self._solver.settings, key):
                     raise RequestError(f"settings: {key!r} is not a PIQP setting (qp_solver = 'piqp')")
                 setattr(self._solver.settings, key, value)
-            self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G_dense, lo, hi)
+            # rows with no bound on either side (the rate rows without a rate limit) are left out: PIQP would zero
+            # them itself, printing a note to stderr at every setup
+            self._piqp_rows = np.isfinite(lo) | np.isfinite(hi)
+            rows = self._piqp_rows
+            self._solved, self._piqp_data = piqp.PIQP_SOLVED, (Hz, q, None, None, self._G_dense[rows], lo[rows], hi[rows])
 
     @property
     def dt(self) -> float:
@@ -237,7 +241,7 @@ class MPCController:
                 return z, "unconstrained"
         q = np.concatenate([self._F @ e0, self._q_slack])
         if self.qp_solver == "piqp":  # interior point: nothing to warm-start
-            self._solver.update(c=q, h_l=lo, h_u=hi)
+            self._solver.update(c=q, h_l=lo[self._piqp_rows], h_u=hi[self._piqp_rows])
             status = self._solver.solve()
             self.solve_times.append(time.perf_counter() - start)
             x = self._solver.result.x

@@ -183,6 +183,23 @@ def test_qp_solution_equals_an_independent_sparse_formulation_with_every_bound_a
     assert_allclose(z[len(lengths):], [s], rtol=0, atol=1e-6)  # m
 
 
+def test_piqp_without_a_rate_limit_is_quiet_and_agrees_with_osqp(setup, capfd):
+    # without a rate limit the rate rows have no bound on either side; PIQP, given them, zeroed them and printed
+    # a note to stderr at every setup (2530 lines in one `control --design mpc`).  Oracle: OSQP's ADMM on the same
+    # QP (a strictly convex QP has one minimiser), with the torque bound active so that the solvers do run
+    e0 = np.zeros(_mpc(setup).plant.nstates)
+    solutions = {}
+    for solver in ("piqp", "osqp"):
+        m = _mpc(setup, qp_solver=solver, shortcut=False)
+        e0[m.plant.state_labels.index("rigid_angle")] = -0.5  # rad from the target: the torque bound binds
+        solutions[solver], status = m.solve(e0, 0.0)
+        assert status == "solved"
+        m.reset()
+    assert np.abs(solutions["piqp"]).max() == pytest.approx(1.0, abs=1e-6)  # N m: at the bound
+    assert_allclose(solutions["piqp"], solutions["osqp"], rtol=0, atol=1e-6)  # N m
+    assert capfd.readouterr().err == ""
+
+
 def test_initial_torque_is_where_the_rate_bound_starts(setup):
     # the first move may leave the torque applied before it by at most τ̇_max T (the definition of the rate bound)
     m = _mpc(setup, torque_rate_max=40.0, initial_torque=-0.3)
