@@ -193,14 +193,14 @@ def test_requests_that_cannot_be_met_are_refused_before_they_run(capsys, tmp_pat
     import re
     import time
 
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time, not wall: a busy box (load >= 7) must not fail a refusal
     code, out, err = run(capsys, *argv)
     assert code == 2 and out == ""
     lines = err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("flexctrl: error: "), err
     assert re.search(message, lines[0][len("flexctrl: error: "):]), lines[0]
     assert "flexctrl-stage" not in err
-    assert time.perf_counter() - start < 2.0  # refused from the request, before the heavy work
+    assert time.process_time() - start < 2.0  # s of CPU: refused from the request, before the heavy work
 
 
 def test_control_checks_n_modes_on_the_mesh_it_designs_on_and_assembles_it_once(capsys, monkeypatch):

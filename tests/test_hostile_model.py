@@ -88,7 +88,7 @@ def no_hang():
 
 def outcome(path, *names):
     """Load ``path``; return the arm, or check the refusal names the file and one of ``names`` in one line."""
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: a busy box must not fail a refusal
     try:
         arm = fc.load_arm(path)
     except fc.RequestError as exc:
@@ -98,7 +98,7 @@ def outcome(path, *names):
         assert message.startswith(f"{path}: "), message
         assert not names or any(n in message for n in names), (names, message)
         arm = None
-    assert time.perf_counter() - start < 2.0
+    assert time.process_time() - start < 2.0  # s of CPU
     return arm
 
 

@@ -105,11 +105,11 @@ def test_huge_grid_refused_from_its_counts_fast(model, ns):
             "control.torque_max", "control.noise_std", "damping.modal_ratio", "arm.length", "arm.second_moment"]
     varies = [sw.Vary(key, "linear", 0.1, 0.2, n) for key, n in zip(keys, ns)]
     total = re.escape(f"{math.prod(ns):.3g}")
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: a busy box must not fail a refusal
     with pytest.raises(RequestError, match=rf"^sweep: grid {' x '.join(map(str, ns))} = {total} samples: "
                                            r"expected at most 1000000") as exc:
         sw.check_varies(arm, arm.controls["lqr"], varies)
-    assert time.perf_counter() - start < 0.1
+    assert time.process_time() - start < 0.1  # s of CPU
     one_line(exc)
 
 

@@ -35,12 +35,12 @@ def test_memory_limit_applies_below_the_step_limit():
 
 
 def test_simulate_refuses_a_huge_grid_at_once(fe):
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: a busy box must not fail a refusal
     with pytest.raises(ValueError, match=r"^dt 1e-09 with t_end 2 s is 2e\+09 steps .* the limit is 1e\+07 steps"):
         fc.simulate(fe, fe.arm.scenarios["paper"].torque, 2.0, 1e-9)
     with pytest.raises(ValueError, match=r"dt 0\.0001 with t_end 1e\+06 s is 1e\+10 steps"):
         fc.simulate(fe, np.zeros(3), 1e6, 1e-4)
-    assert time.perf_counter() - start < 0.5  # refused from the request alone, nothing allocated
+    assert time.process_time() - start < 0.5  # s of CPU: refused from the request alone, nothing allocated
 
 
 def test_states_count_in_the_memory_budget():

@@ -350,10 +350,10 @@ def test_a_bad_csv_row_is_named_never_shown(write_model, tmp_path, csv_bytes, me
 ])
 def test_names_are_bounded_in_python_too(make, message):
     # a 10 MB arm name hung figure writing (issue 24); names become titles and labels
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: a busy box must not fail a refusal
     with pytest.raises(fc.ModelFileError, match=message) as info:
         make()
-    assert len(str(info.value)) < 300 and time.perf_counter() - start < 1.0
+    assert len(str(info.value)) < 300 and time.process_time() - start < 1.0
 
 
 def test_a_name_of_200_characters_loads(write_model):
