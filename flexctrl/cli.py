@@ -570,8 +570,9 @@ def certificate_lines(c: dict) -> str:
             f"{100 * c['stable_fraction']:.1f} % stable; worst arm {worst}: {w['stability']}, max |z| = "
             f"{w['max_abs_z']:.6f}, undamped zeta* {_num(w['damping_margin'])}\n"
             f"  outside the box: {holds}\n"
-            f"  residual vibration at most {_num(c['vibration_vs_redesign_max'])}x a per-arm redesign's; the rigid "
-            f"bang-bang's over it at least {_num(c['bangbang_vs_vibration_min'])}x; gain margin >= "
+            f"  residual vibration at most {_num(c['vibration_vs_redesign_max'])}x a per-arm redesign's, and below "
+            f"the rigid bang-bang's by a factor of at least {_num(c['bangbang_vs_vibration_min'])}"
+            f"{' (under 1: above it on some arm)' if (c['bangbang_vs_vibration_min'] or 1) < 1 else ''}; gain margin >= "
             f"{_num(c['gain_margin_min'])}, phase margin >= {_num(c['phase_margin_min_deg'])} deg "
             f"({c['wall_time_s']:.1f} s{on})")
 

@@ -246,13 +246,17 @@ def certificate_html(summary: dict, stage: Path) -> str:
             ("worst arm", f"{where}: {worst['stability']}, max |z| {worst['max_abs_z']:.6f}"),
             ("worst arm's ζ* (undamped)", _fmt(worst["damping_margin"])),
             ("residual vibration over a per-arm redesign's, max", f"{_fmt(c['vibration_vs_redesign_max'])}×"),
-            ("rigid bang-bang's over it, min", f"{_fmt(c['bangbang_vs_vibration_min'])}×"),
+            ("factor below the rigid bang-bang's, min (under 1: above it)", f"{_fmt(c['bangbang_vs_vibration_min'])}×"),
             ("gain margin, min / phase margin, min",
              f"{_fmt(c['gain_margin_min'])} / {_fmt(c['phase_margin_min_deg'])} deg"),
             ("peak |τ|, max", f"{_fmt(c['peak_torque_max_nm'])} N m"))
     table = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in rows)
-    return (f"<h2>Certificate: the robust LQG on every arm of its box</h2><p><code>[control."
-            f"{html.escape(c.get('spec', 'lqg'))}]</code> designed once, its full-order verdict on the full FE model "
+    schedule = c.get("schedule")
+    designed = ("designed once" if schedule is None else
+                f"designed on each of its {len(schedule)} schedule payloads ({_fmt(schedule[0])}..{_fmt(schedule[-1])} "
+                f"kg; each arm runs the design of the payload nearest its own)")
+    return (f"<h2>Certificate: the LQG on every arm of its box</h2><p><code>[control."
+            f"{html.escape(c.get('spec', 'lqg'))}]</code> {html.escape(designed)}, its full-order verdict on the full FE model "
             f"({c['elements']} elements, {html.escape(damping)}) of every arm of a grid over {box}, then an outward "
             f"search for where it stops holding; {c['wall_time_s']:.1f} s. Rows in <code>certificate.csv</code>; "
             f"<code>flexctrl control MODEL --design lqg --spec {html.escape(c.get('spec', 'lqg'))} --certify</code> prints the "

@@ -513,6 +513,10 @@ def test_the_report_section_shows_the_certificate_it_ships(arm, spec, tmp_path):
     assert f"ζ* (undamped)</td><td>{summary['worst']['damping_margin']:.4g}" in page
     assert "holds as far as searched" in page or "lost at" in page
     assert page.count("data:image/png;base64,") == 1
+    assert "designed once" in page
+    # a schedule's certificate ran a design per payload: the section must not say "designed once"
+    scheduled = certificate_html({"certificate": {**summary, "schedule": [0.0, 0.3, 0.6]}}, tmp_path)
+    assert "designed once" not in scheduled and "designed on each of its 3 schedule payloads (0..0.6 kg" in scheduled
     assert certificate_html({}, tmp_path) == ""
 
 
