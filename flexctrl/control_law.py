@@ -19,18 +19,29 @@ integrator's torque units ``v = k_i ξ`` the update is
 (:func:`back_calculation`).  The closed-loop engine
 (:func:`flexctrl.simulate_closed_loop`) and the exported C code
 (:mod:`flexctrl.export`) run this same sample.
+
+The same law has many realizations ``(T⁻¹AT, T⁻¹B, CT, D)``, equal in
+exact arithmetic but not in floating point: a controller that carries
+lightly damped estimates of the arm's modes and a high-order roll-off
+filter, in the design's coordinates, turns the last-bit differences of two
+summation orders into torque differences of 1e-10 (a 4th-order roll-off).
+The **balanced** realization (Moore 1981: the controllability and
+observability Gramians equal and diagonal) is among the least sensitive to
+round-off (Mullis & Roberts 1976 give the optimum; balanced is within a
+small factor of it): :func:`balanced_realization`.
 """
 
 from __future__ import annotations
 
 import control
 import numpy as np
+import scipy.linalg as la
 
 from ._validate import expect_type, finite_array, positive_number
 from .design import estimate_name
 from .errors import RequestError
 
-__all__ = ["INTEGRAL_STATE", "back_calculation", "controller_matrices", "saturated_step"]
+__all__ = ["INTEGRAL_STATE", "back_calculation", "balanced_realization", "controller_matrices", "saturated_step"]
 
 #: The integral-action state of :func:`flexctrl.lqr` / :func:`flexctrl.lqg` that anti-windup acts on.
 INTEGRAL_STATE = "hub_angle_integral"
@@ -140,3 +151,45 @@ def back_calculation(controller: control.StateSpace, anti_windup_gain: float, *,
     a = np.zeros(C.shape[1])
     a[i] = gain * h / k_i
     return a
+
+
+def balanced_realization(controller: control.StateSpace) -> control.StateSpace | None:
+    """The controller in balanced coordinates, or None where it has none (not strictly stable, or not minimal).
+
+    Square-root balancing (Laub, Heath, Paige & Ward 1987): the discrete Gramians ``W_c = A W_c Aᵀ + B Bᵀ``,
+    ``W_o = Aᵀ W_o A + Cᵀ C``, their Cholesky factors ``L_c``, ``L_o``, the SVD ``L_oᵀ L_c = U Σ Vᵀ``, and
+    ``T = L_c V Σ^{-1/2}``: both Gramians of ``(T⁻¹AT, T⁻¹B, CT, D)`` are ``Σ``, the Hankel singular values.
+
+    Parameters
+    ----------
+    controller : control.StateSpace
+        Discrete, at least one state.
+
+    Returns
+    -------
+    control.StateSpace or None
+        The same inputs, outputs and ``dt``; states ``balanced_1 …``.  None when the spectral radius of ``A``
+        is not below 1 (an integrator: no Gramians) or a Gramian is not positive definite (a state the law
+        cannot reach or see).
+    """
+    A, B, C, D = controller_matrices(controller)
+    if A.shape[0] == 0 or np.max(np.abs(np.linalg.eigvals(A))) >= 1 - 1e-9:
+        return None
+    try:
+        factors = [la.cholesky(_symmetric(la.solve_discrete_lyapunov(M, N @ N.T)), lower=True)
+                   for M, N in ((A, B), (A.T, C.T))]
+    except la.LinAlgError:
+        return None
+    Lc, Lo = factors
+    U, hsv, Vt = la.svd(Lo.T @ Lc)
+    if hsv.min() <= 1e-12 * hsv.max():
+        return None
+    T = Lc @ Vt.T / np.sqrt(hsv)
+    T_inv = (U / np.sqrt(hsv)).T @ Lo.T
+    return control.ss(T_inv @ A @ T, T_inv @ B, C @ T, D, controller.dt, inputs=list(controller.input_labels),
+                      outputs=list(controller.output_labels), states=[f"balanced_{i}" for i in range(1, A.shape[0] + 1)],
+                      name=controller.name)
+
+
+def _symmetric(W: np.ndarray) -> np.ndarray:
+    return (W + W.T) / 2

@@ -50,10 +50,11 @@ from . import __version__
 from ._io import StagedOutput
 from ._validate import finite_array, positive_number
 from .closed_loop import ClosedLoopResult
-from .control_law import back_calculation, controller_matrices, saturated_step
+from .control_law import back_calculation, balanced_realization, controller_matrices, saturated_step
 from .errors import RequestError
 
-__all__ = ["MPC_OSQP_NOTE", "MPC_SOLVER_NOTE", "check_c_name", "export_c", "export_mpc_c", "mpc_replay", "replay"]
+__all__ = ["MPC_OSQP_NOTE", "MPC_SOLVER_NOTE", "check_c_name", "export_c", "export_mpc_c", "exported_realization",
+           "mpc_replay", "replay"]
 
 
 _C_KEYWORDS = frozenset(
@@ -137,6 +138,11 @@ def _header(name: str, controller: control.StateSpace, torque_max: float | None,
         " *",
         f" * Readings y[0 .. {N}_NY - 1], in this order:",
         *[f" *   y[{k}] = {s}" for k, s in enumerate(sensors)],
+    ]
+    if n_x and all(s.startswith("balanced_") for s in controller.state_labels):
+        lines += [" *", " * The state x is the design's law in balanced coordinates (its Gramians equal and diagonal: the",
+                  " * realization least sensitive to round-off), not the design's state estimates."]
+    lines += [
         " */",
     ]
     guard = f"{N}_H_INCLUDED"
@@ -318,6 +324,29 @@ def _test_readings(controller, test_run) -> tuple[np.ndarray, np.ndarray]:
     return arr[:-1], arr[-1]
 
 
+def exported_realization(controller: control.StateSpace, aw: np.ndarray | None = None) -> control.StateSpace:
+    """The realization :func:`export_c` writes: the balanced one, unless there is none or anti-windup is on.
+
+    The same law in the coordinates least sensitive to round-off (:func:`flexctrl.control_law.balanced_realization`):
+    a 4th-order 50 rad/s roll-off behind the paper arm's LQG, written in the design's coordinates, made the C torque
+    differ from Python's by 4.3e-10 of the largest, balanced 8.8e-14.  Anti-windup acts on the design's integral
+    state, and a controller with an integrator or a state it cannot reach or see has no balanced form: those are
+    written as they are.
+
+    Parameters
+    ----------
+    controller : control.StateSpace
+    aw : ndarray, shape (n_x,), optional
+        The anti-windup vector (:func:`back_calculation`).
+
+    Returns
+    -------
+    control.StateSpace
+    """
+    balanced = balanced_realization(controller) if aw is None and controller.nstates else None
+    return controller if balanced is None else balanced
+
+
 def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, torque_max: float | None = None,
              anti_windup_gain: float | None = None, integral_gain: float | None = None,
              test_run: ClosedLoopResult | np.ndarray | None = None, label: str = "out_dir") -> list[Path]:
@@ -345,7 +374,8 @@ def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, 
         The readings for ``test_vectors.csv``: a closed-loop run's ``measurements`` and ``target``
         (run without ``reference`` and ``feedforward``), or rows ``[*sensors, target]``; default
         1000 seeded random readings.  Its ``torque`` column is :func:`replay` of them (with the
-        saturation and anti-windup): what the C driver must reproduce.
+        saturation and anti-windup) by the realization written (:func:`exported_realization`): what the C
+        driver must reproduce.
     label : str
         How an error names ``out_dir`` (``--out`` from the command line).
 
@@ -364,11 +394,12 @@ def export_c(controller: control.StateSpace, name: str, out_dir: str | Path, *, 
             raise RequestError("anti_windup_gain: expected a torque_max (anti-windup acts on the saturation)")
         aw = back_calculation(controller, anti_windup_gain, integral_gain=integral_gain)
     readings, targets = _test_readings(controller, test_run)
-    torque, _ = replay(controller, readings, targets, torque_max=torque_max, aw=aw)
+    written = exported_realization(controller, aw)
+    torque, _ = replay(written, readings, targets, torque_max=torque_max, aw=aw)
     table = np.vstack([readings, targets, torque]).T
     csv = ",".join([*_sensors(controller), "target", "torque"]) + "\n" + "".join(
         ",".join(format(float(v), ".17g") for v in row) + "\n" for row in table)
-    files = {f"{name}.h": _header(name, controller, torque_max, aw), f"{name}.c": _source(name, controller, torque_max, aw),
+    files = {f"{name}.h": _header(name, written, torque_max, aw), f"{name}.c": _source(name, written, torque_max, aw),
              "driver.c": _driver(name), "test_vectors.csv": csv}
     with StagedOutput(out_dir, label=label) as stage:
         for fname, text in files.items():

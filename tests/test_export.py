@@ -22,7 +22,7 @@ from flexctrl.closed_loop import simulate_closed_loop
 from flexctrl.workflows import verification_model
 from flexctrl.errors import RequestError
 from flexctrl.control_law import back_calculation, controller_matrices, saturated_step
-from flexctrl.export import export_c, replay
+from flexctrl.export import export_c, exported_realization, replay
 
 CC = shutil.which("cc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no system C compiler 'cc' on PATH")
@@ -90,9 +90,11 @@ def test_c_matches_python_over_a_closed_loop_run(arm, fe_modes, tmp_path, name, 
     assert header == [*sensors, "target", "torque"]
     assert table.shape == (run.t_sample.size, len(sensors) + 2)
     assert_allclose(table[:, :-2].T, run.measurements, rtol=0, atol=0)  # %.17g reads back exactly
-    # the torque column is the Python controller on the run's readings
+    # the torque column is the Python controller, in the realization written, on the run's readings
     aw_vec = None if aw is None else back_calculation(K, aw, integral_gain=k_i)
-    torque, command = replay(K, run.measurements, TARGET, torque_max=TORQUE_MAX, aw=aw_vec)
+    written = exported_realization(K, aw_vec)
+    assert (written is K) == (aw is not None or name == "lqr")  # balanced unless anti-windup or no state
+    torque, command = replay(written, run.measurements, TARGET, torque_max=TORQUE_MAX, aw=aw_vec)
     assert_allclose(table[:, -1], torque, rtol=0, atol=0)
     assert np.sum(np.abs(command) > TORQUE_MAX) >= 50, "the run must saturate"
     c_torque, proc = _compile_and_dump(tmp_path / "out", name)
@@ -101,8 +103,10 @@ def test_c_matches_python_over_a_closed_loop_run(arm, fe_modes, tmp_path, name, 
     assert_allclose(c_torque, torque, rtol=1e-12, atol=1e-12 * np.abs(torque).max())
     assert proc.stdout.splitlines()[-1].startswith(f"samples {run.t_sample.size} ")
     if aw is None:
-        # without anti-windup the Python controller is the engine's: its commands and applied torques
+        # without anti-windup the Python controller is the engine's: its commands and applied torques, in the
+        # design's own realization (the engine's)
         n_sub = round(spec.sample_time / spec.dt)
+        torque, command = replay(K, run.measurements, TARGET, torque_max=TORQUE_MAX)
         assert_allclose(command, run.u_command[:-1:n_sub], rtol=1e-12, atol=1e-12 * np.abs(command).max())
         assert_allclose(torque, run.u[:-1:n_sub], rtol=1e-12, atol=1e-12)
     else:
@@ -111,10 +115,18 @@ def test_c_matches_python_over_a_closed_loop_run(arm, fe_modes, tmp_path, name, 
         assert np.abs(plain - torque).max() > 1e-3
 
 
+#: A 4th-order roll-off at 50 rad/s: written in the design's coordinates its C torque differed from Python's by
+#: 4.3e-10 of the largest on these readings (the self-check's bound is 1e-12); balanced, 8.8e-14.
+STEEP_ROLL_OFF = {"frequency": 50.0, "order": 4}
+
+
 @needs_cc
-@pytest.mark.parametrize("name, integral, aw", [CASES[0], CASES[3]])
-def test_c_matches_python_on_random_readings(arm, fe_modes, tmp_path, name, integral, aw):
+@pytest.mark.parametrize("name, integral, aw, roll_off", [(*CASES[0], None), (*CASES[3], None),
+                                                          (*CASES[0], STEEP_ROLL_OFF)])
+def test_c_matches_python_on_random_readings(arm, fe_modes, tmp_path, name, integral, aw, roll_off):
     spec, design = _design(arm, fe_modes, name, integral)
+    if roll_off is not None:
+        design = fc.design_controller(fe_modes[0], dataclasses.replace(spec, roll_off=roll_off), modes=fe_modes[1])
     K = design.controller
     k_i = None if integral is None else -design.regulator.K[0, -1]
     rng = np.random.default_rng(7)
@@ -125,7 +137,7 @@ def test_c_matches_python_on_random_readings(arm, fe_modes, tmp_path, name, inte
     export_c(K, name, tmp_path / "rand", torque_max=TORQUE_MAX, anti_windup_gain=aw, integral_gain=k_i,
              test_run=np.vstack([readings, targets]))
     aw_vec = None if aw is None else back_calculation(K, aw, integral_gain=k_i)
-    torque, command = replay(K, readings, targets, torque_max=TORQUE_MAX, aw=aw_vec)
+    torque, command = replay(exported_realization(K, aw_vec), readings, targets, torque_max=TORQUE_MAX, aw=aw_vec)
     assert np.sum(np.abs(command) > TORQUE_MAX) > 100
     c_torque, proc = _compile_and_dump(tmp_path / "rand", name)
     assert proc.returncode == 0, proc.stdout
@@ -135,6 +147,41 @@ def test_c_matches_python_on_random_readings(arm, fe_modes, tmp_path, name, inte
     c_default, proc = _compile_and_dump(tmp_path / "default", name)
     assert proc.returncode == 0, proc.stdout
     assert_allclose(c_default, _vectors(tmp_path / "default")[1][:, -1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("roll_off", [None, STEEP_ROLL_OFF])
+def test_the_written_realization_is_the_same_law_balanced(arm, fe_modes, roll_off):
+    # a similarity transform leaves the transfer function alone: the frequency responses agree to the round-off of
+    # evaluating (zI - A)^-1 B in the design's coordinates (eigenvector condition up to 4e8: 1e-16 x 4e8 ~ 4e-8
+    # worst case), relative to the largest where the roll-off takes the gain down to round-off (1e-13 at Nyquist);
+    # balanced: both Gramians, solved here by scipy from the written matrices, are one diagonal matrix (Moore 1981),
+    # as nearly as the design's Gramians it was computed from allow (1e-16 x eigenvector condition 4e8, times the
+    # Lyapunov operator's 1 / (1 - rho^2) ~ 500 for poles at |z| = 0.999: 2e-5 of the largest entry)
+    import scipy.linalg as la
+
+    spec, _ = _design(arm, fe_modes, "lqg")
+    K = fc.design_controller(fe_modes[0], dataclasses.replace(spec, roll_off=roll_off), modes=fe_modes[1]).controller
+    written = exported_realization(K)
+    assert written is not K and list(written.input_labels) == list(K.input_labels)
+    omega = np.logspace(-2, np.log10(0.99 * np.pi / K.dt), 60)
+    H, H_written = (control.frequency_response(S, omega).complex[0] for S in (K, written))
+    assert_allclose(H_written, H, rtol=5e-8, atol=1e-12 * np.abs(H).max())
+    A, B, C = (np.asarray(getattr(written, k)) for k in "ABC")
+    Wc, Wo = la.solve_discrete_lyapunov(A, B @ B.T), la.solve_discrete_lyapunov(A.T, C.T @ C)
+    scale = np.abs(Wc).max()
+    assert_allclose(Wc, Wo, rtol=0, atol=2e-5 * scale)
+    assert_allclose(Wc, np.diag(np.diag(Wc)), rtol=0, atol=2e-5 * scale)
+    assert np.all(np.diff(np.diag(Wc)) <= 0)  # the Hankel singular values, largest first
+
+
+def test_an_integrator_or_anti_windup_is_written_as_designed(arm, fe_modes):
+    # no Gramians for an integrator (a pole at z = 1), and anti-windup acts on the design's integral state
+    spec, design = _design(arm, fe_modes, "lqg", 1e3)
+    K = design.controller
+    assert np.max(np.abs(np.linalg.eigvals(np.asarray(K.A)))) >= 1 - 1e-9
+    assert exported_realization(K) is K
+    _, plain = _design(arm, fe_modes, "lqg")
+    assert exported_realization(plain.controller, np.zeros(plain.controller.nstates)) is plain.controller
 
 
 def _undefined_symbols(folder) -> set[str]:
