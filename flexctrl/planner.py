@@ -15,6 +15,10 @@ it is solved as one (:func:`_energy_qp`, a primal–dual active-set method on
 the closed-form KKT system, banded Hessian) instead of by IPOPT, with IPOPT
 as the fallback; every other problem goes to IPOPT.
 
+A fixed-time request whose intervals alias a kept mode (bound to end at rest) to under one cycle over the
+move is refused before any solve: on that grid the node torques barely reach the mode, and the exact rest
+condition costs many times the torque of a smooth move (see :func:`_check_aliasing`).
+
 Objectives: ``"energy"`` (∫τ² dt), ``"vibration"`` (final flexible energy of
 every plant variant, with the nominal rest-to-rest as a hard constraint),
 ``"time"`` (free final time), or a weighted mix ``{"time": a, "energy": b,
@@ -334,7 +338,9 @@ def plan_move(
     Raises
     ------
     RequestError
-        A bad argument (named), bounds, times or objective.
+        A bad argument (named), bounds, times or objective; a fixed time and ``intervals`` on which a kept
+        mode, bound to end at rest, aliases to under one cycle over the move (``ω T / 2π`` within 1 of a
+        nonzero multiple of ``intervals``), with interval counts that do not.
     """
     if model != "linear":
         return _nonlinear_plan(fe, angle, model, final_time=final_time, objective=objective, torque_max=torque_max,
@@ -346,6 +352,7 @@ def plan_move(
     nominal = _Variant(fe, req.n_modes, modes)
     rigid_T = 2 * math.sqrt(abs(angle) * fe.hub_axis_inertia / torque_max)
     _check_reachable(req, nominal, fe.hub_axis_inertia)
+    _check_aliasing(req, nominal)
     all_variants = [nominal] + [_Variant(v, req.n_modes, None) for v in variants]
     if req.is_qp and solver != "ipopt" and rigid_T <= final_time:
         plan = _energy_qp(all_variants, angle, final_time, torque_max, req.intervals, hold, req.weights["energy"],
@@ -428,6 +435,64 @@ def _check_reachable(req: _Request, nominal: _Variant, inertia: float) -> None:
             f"{rigid_T:.4g} s (rigid bang-bang), so intervals = {N} are at least {rigid_T / N:.3g} s long, more "
             f"than half the first flexible period ({period:.3g} s): the plan cannot resolve that mode; use "
             f"{advice}a smaller angle, a larger torque_max or n_modes = 0")
+
+
+#: Fewest cycles over a fixed-time move that a kept mode's alias on the intervals may make (see
+#: :func:`_check_aliasing`).
+ALIAS_CYCLES_MIN = 1.0
+#: The alias cycles an interval count the refusal suggests must reach (measured: 1.46 and above cost at most
+#: 1.18 times the energy of the plan without aliasing).
+ALIAS_CYCLES_SUGGESTED = 1.5
+
+
+def _alias_cycles(omega: np.ndarray, final_time: float, intervals: int) -> np.ndarray:
+    """Cycles over the move of each mode's alias on the node grid, ``|ω T / 2π − j N|`` with ``j`` the nearest
+    whole number of cycles per interval; ``inf`` for a mode under half a cycle per interval (``j = 0``: no alias)."""
+    m = np.asarray(omega, dtype=float) * final_time / (2 * math.pi)
+    j = np.round(m / intervals)
+    return np.where(j >= 1, np.abs(m - j * intervals), np.inf)
+
+
+def _check_aliasing(req: _Request, nominal: _Variant) -> None:
+    """Refuse a fixed-time plan whose intervals alias a kept mode onto a near-standstill.
+
+    A kept mode at ``ω h = 2π (j + f)`` (``j >= 1``) is seen by the torque nodes only through its alias, a mode
+    of ``|f| N`` cycles over the move, scaled by the hold's spectrum (``sinc²(ω h / 2)``, ``sinc`` for a held
+    torque), which vanishes at ``ω h = 2π j``.  The hard rest condition divides that scale out, so the plan
+    must bring to rest a mode that, on the grid, makes under a cycle during the move, together with the rigid
+    move itself.  Measured on the paper's arm (32 elements, 3 rad in 2.5 s, 20 N m, rigid + 6 modes; the
+    same for the QP and IPOPT, either hold, 1.5-4 s): alias cycles 0.46 / 0.54 / 0.92 -> 275 / 98 / 8.4 times
+    the energy of the plan on a grid without aliasing (18.4 N m peak instead of 2.4; 650 mm tip deflection in
+    the move; 51 mm left on the nonlinear referee instead of 0.71 mm, while the linear FE model ends at rest,
+    0.014 mm); 1.08 -> 3.7 times; 1.46 and above -> at most 1.18 times, the referee as without aliasing.
+    Plans with a vibration term in the objective (no hard rest of the flexible modes) are not affected.
+    """
+    if req.final_time is None or req.weights.get("vibration", 0) or nominal.omega.size < 2:
+        return
+    T, N = req.final_time, req.intervals
+    omega = np.sqrt(np.maximum(nominal.omega[1:] ** 2 - nominal.c[1:] ** 2 / 4, 0.0))  # damped: the flow's
+    cycles = _alias_cycles(omega, T, N)
+    bad = np.flatnonzero(cycles < ALIAS_CYCLES_MIN)
+    if bad.size == 0:
+        return
+    k = int(bad[np.argmin(cycles[bad])])
+    fewest = 2 * (req.n_modes + 1) + (1 if req.linear else 0)  # check_intervals' fixed-time minimum
+
+    def clean(n: int) -> bool:
+        return fewest <= n <= MAX_INTERVALS and bool(np.all(_alias_cycles(omega, T, n) >= ALIAS_CYCLES_SUGGESTED))
+
+    nearby = [n for n in (next((n for n in range(N - 1, fewest - 1, -1) if clean(n)), None),
+                          next((n for n in range(N + 1, min(4 * N, MAX_INTERVALS) + 1) if clean(n)), None))
+              if n is not None]
+    resolving = math.ceil(omega[-1] * T / math.pi)
+    options = ([f"intervals = {' or '.join(map(str, nearby))}"] if nearby else []) + (
+        [f"intervals >= {resolving} (every kept mode under half a cycle per interval)"]
+        if resolving <= MAX_INTERVALS else []) + [f"n_modes <= {int(bad[0])}"]
+    raise RequestError(
+        f"intervals = {N}: flexible mode {k + 1} ({omega[k]:.4g} rad/s) makes {omega[k] * T / N / (2 * math.pi):.4f} "
+        f"cycles per interval of {T / N:.4g} s, so on these intervals it looks like a mode of {cycles[k]:.2f} "
+        f"cycles over the {T:g} s move, fewer than {ALIAS_CYCLES_MIN:g}: leaving it at rest takes many times the "
+        f"torque a smooth move needs; use {', '.join(options)}")
 
 
 @dataclass(frozen=True, eq=False)

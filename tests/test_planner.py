@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import re
 
 import casadi
 import numpy as np
@@ -10,7 +11,9 @@ import pytest
 from numpy.testing import assert_allclose
 
 import flexctrl as fc
+import flexctrl.planner as planner_module
 from flexctrl.cli import main
+from flexctrl.metrics import residual_after
 from flexctrl.workflows import replay_moves
 
 
@@ -411,3 +414,74 @@ def test_torque_bound_holds_on_a_torque_that_reproduces_the_plan(paper, case):
 def test_bad_baseline_input_is_named(paper, call, message):
     with pytest.raises(fc.RequestError, match=message):
         call(paper[1])
+
+
+# -- intervals that alias a kept mode (3 rad in 2.5 s at 120 intervals: "optimal", 18.7 N m, 52 mm on the referee) --
+
+ALIAS_MOVE = dict(final_time=2.5, torque_max=20.0, n_modes=6)
+
+
+@pytest.fixture(scope="module")
+def arm32():
+    fe = fc.assemble(fc.load_arm(fc.bundled_model(), elements=32))
+    return fe, fc.modal_analysis(fe)
+
+
+@pytest.mark.parametrize("rate", [None, 200.0], ids=["qp", "ipopt_rate_limited"])
+def test_intervals_that_alias_a_kept_mode_to_under_a_cycle_are_refused(arm32, rate):
+    fe, modes = arm32
+    # counted here from the modes alone: mode 5 makes omega T / 2 pi cycles over the move, 2.0045 per interval
+    # at N = 120, i.e. the node grid sees it as a mode of |m - 240| = 0.54 cycles over the move
+    m5 = modes.omega[5] * 2.5 / (2 * math.pi)
+    assert round(m5 / 120) == 2 and abs(m5 - 240) < 1
+    with pytest.raises(fc.RequestError, match=rf"^intervals = 120: flexible mode 5 \(604\.5 rad/s\) makes "
+                                              rf"{m5 / 120:.4f} cycles per interval .* {abs(m5 - 240):.2f} cycles "
+                                              rf"over the 2\.5 s move.*; use intervals = \d+ or \d+, "
+                                              rf"intervals >= {math.ceil(modes.omega[6] * 2.5 / math.pi)} .*"
+                                              rf"n_modes <= 4$"):
+        fc.plan_move(fe, 3.0, intervals=120, torque_rate_max=rate, modes=modes, **ALIAS_MOVE)
+
+
+def test_the_intervals_the_refusal_names_plan_the_move_a_resolving_grid_plans(arm32, monkeypatch):
+    fe, modes = arm32
+    with pytest.raises(fc.RequestError) as refused:
+        fc.plan_move(fe, 3.0, intervals=120, modes=modes, **ALIAS_MOVE)
+    below, above = (int(n) for n in re.search(r"use intervals = (\d+) or (\d+)", str(refused.value)).groups())
+    # the oracle: the plan on a grid where every kept mode is under half a cycle per interval (no alias at all)
+    resolving = math.ceil(modes.omega[6] * 2.5 / math.pi)
+    reference = fc.plan_move(fe, 3.0, intervals=resolving, modes=modes, **ALIAS_MOVE)
+
+    def replayed_residual(plan):  # on the full FE model, over the second after the move
+        r = fc.simulate(fe, plan.profile(), 3.5, 1e-4, modes=modes, outputs=["tip_position", "hub_angle"])
+        return residual_after(r.t, r.y, fe.arm.length * 3.0, 2.5)["residual_tip_rms_m"]
+
+    for n in (below, above):
+        plan = fc.plan_move(fe, 3.0, intervals=n, modes=modes, **ALIAS_MOVE)
+        assert plan.status == "optimal"
+        # measured: the peak within 13 % and the energy within 18 % of the reference at >= 1.46 alias cycles
+        assert_allclose(np.abs(plan.torque).max(), np.abs(reference.torque).max(), rtol=0.2)
+        assert_allclose(plan.objective, reference.objective, rtol=0.25)
+        assert replayed_residual(plan) < 2 * replayed_residual(reference)
+    # and what the refusal stops: without it, an "optimal" plan at 7x the reference's peak torque
+    monkeypatch.setattr(planner_module, "_check_aliasing", lambda req, nominal: None)
+    aliased = fc.plan_move(fe, 3.0, intervals=120, modes=modes, **ALIAS_MOVE)
+    assert aliased.status == "optimal" and np.abs(aliased.torque).max() > 5 * np.abs(reference.torque).max()
+
+
+@pytest.mark.parametrize("cycles", [0.37, 1.0, 1.5, 2.0, 2.73])
+def test_a_node_s_hat_torque_leaves_an_undamped_mode_as_its_spectrum_says(cycles):
+    # closed form: the hat torque (1 at a node, linear to 0 at its neighbours h away) is h sinc²(omega h / 2)
+    # at omega, so the mode's state after it, x(2h) = ∫ hat(s) (sin, omega cos)(omega (2h - s)) / omega ds, is
+    # h sinc²(omega h / 2) (sin(omega h) / omega, cos(omega h)): zero whenever omega h = 2 pi j (j >= 1)
+    h = 0.01
+    w = 2 * math.pi * cycles / h
+    omega, c = np.array([w]), np.array([0.0])
+    E11, E12, E21, E22, G1, G2 = (np.asarray(x, dtype=float) for x in planner_module._zoh_blocks(omega, c, h, np))
+    R1, R2 = (np.asarray(x, dtype=float) for x in planner_module._ramp_blocks(omega, c, h, G1, G2))
+    d1, v1 = R1, R2  # interval 0: from 0 up to 1
+    d2 = E11 * d1 + E12 * v1 + (G1 - R1)  # interval 1: from 1 down to 0
+    v2 = E21 * d1 + E22 * v1 + (G2 - R2)
+    sinc2 = (math.sin(w * h / 2) / (w * h / 2)) ** 2
+    scale = h / w  # the size of d for a unit torque over h
+    assert_allclose([d2[0] / scale, v2[0] / h], [sinc2 * math.sin(w * h), sinc2 * math.cos(w * h)],
+                    rtol=0, atol=1e-12)
