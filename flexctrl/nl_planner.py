@@ -107,7 +107,7 @@ from .fe import FEModel
 from .limits import check_move_time, rigid_move_time
 from .modal import modal_analysis
 from .nl_model import NonlinearModel, nonlinear_model, nonlinear_outputs
-from .planner import Plan, plan_move, rate_limited_move_time, status_word
+from .planner import AliasedIntervals, Plan, plan_move, rate_limited_move_time, status_word
 
 __all__ = ["NonlinearPlan", "PlanningModel", "dynamics_on_basis", "plan_nonlinear", "planning_model",
            "reduction_error", "replay_planning_model"]
@@ -471,14 +471,27 @@ def _linear_plan(fe: FEModel, angle: float, final_time: float | None, torque_max
     and if that fails, the fixed-time plan at 1.3 times the rigid bound)."""
     n = fe.n_dof - 1
     if final_time is not None:
-        return plan_move(fe, angle, final_time=final_time, torque_max=torque_max, torque_rate_max=torque_rate_max,
-                         n_modes=min(8, n), intervals=N)
+        return _fixed_time_linear_plan(fe, angle, final_time, torque_max, torque_rate_max, min(8, n), N)
     plan = plan_move(fe, angle, final_time=None, objective={"time": 1.0, "energy": 1e-3}, torque_max=torque_max,
                      torque_rate_max=torque_rate_max, n_modes=min(4, n), intervals=N)
     if plan.status == "optimal":
         return plan
-    return plan_move(fe, angle, final_time=1.3 * rigid_T, torque_max=torque_max, torque_rate_max=torque_rate_max,
-                     n_modes=min(8, n), intervals=N)
+    return _fixed_time_linear_plan(fe, angle, 1.3 * rigid_T, torque_max, torque_rate_max, min(8, n), N)
+
+
+def _fixed_time_linear_plan(fe: FEModel, angle: float, T: float, torque_max: float, torque_rate_max: float | None,
+                            n_modes: int, N: int) -> Plan:
+    """The fixed-time linear warm start; on ``N`` intervals that alias a kept mode (which :func:`plan_move`
+    refuses), on the nearest that do not (the warm start is interpolated onto the plan's grid anyway)."""
+    try:
+        return plan_move(fe, angle, final_time=T, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                         n_modes=n_modes, intervals=N)
+    except AliasedIntervals as refused:
+        if refused.intervals:
+            return plan_move(fe, angle, final_time=T, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                             n_modes=n_modes, intervals=min(refused.intervals, key=lambda m: abs(m - N)))
+        return plan_move(fe, angle, final_time=T, torque_max=torque_max, torque_rate_max=torque_rate_max,
+                         n_modes=refused.n_modes, intervals=N)
 
 
 def _solve(pm: PlanningModel, angle: float, times: tuple, torque_max: float, torque_rate_max: float | None,

@@ -49,7 +49,7 @@ from .plant import output_row
 from .torque import TorqueProfile
 from .errors import RequestError
 
-__all__ = ["Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses", "status_word"]
+__all__ = ["AliasedIntervals", "Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses", "status_word"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -445,6 +445,23 @@ ALIAS_CYCLES_MIN = 1.0
 ALIAS_CYCLES_SUGGESTED = 1.5
 
 
+class AliasedIntervals(RequestError):
+    """A fixed-time plan refused because its intervals alias a kept mode (:func:`plan_move`).
+
+    Attributes
+    ----------
+    intervals : tuple of int
+        The nearest interval counts below and above the refused one that alias no kept mode (may be empty).
+    n_modes : int
+        The most flexible modes the refused intervals alias none of.
+    """
+
+    def __init__(self, message: str, *, intervals: tuple[int, ...], n_modes: int) -> None:
+        super().__init__(message)
+        self.intervals = intervals
+        self.n_modes = n_modes
+
+
 def _alias_cycles(omega: np.ndarray, final_time: float, intervals: int) -> np.ndarray:
     """Cycles over the move of each mode's alias on the node grid, ``|ω T / 2π − j N|`` with ``j`` the nearest
     whole number of cycles per interval; ``inf`` for a mode under half a cycle per interval (``j = 0``: no alias)."""
@@ -488,11 +505,11 @@ def _check_aliasing(req: _Request, nominal: _Variant) -> None:
     options = ([f"intervals = {' or '.join(map(str, nearby))}"] if nearby else []) + (
         [f"intervals >= {resolving} (every kept mode under half a cycle per interval)"]
         if resolving <= MAX_INTERVALS else []) + [f"n_modes <= {int(bad[0])}"]
-    raise RequestError(
+    raise AliasedIntervals(
         f"intervals = {N}: flexible mode {k + 1} ({omega[k]:.4g} rad/s) makes {omega[k] * T / N / (2 * math.pi):.4f} "
         f"cycles per interval of {T / N:.4g} s, so on these intervals it looks like a mode of {cycles[k]:.2f} "
         f"cycles over the {T:g} s move, fewer than {ALIAS_CYCLES_MIN:g}: leaving it at rest takes many times the "
-        f"torque a smooth move needs; use {', '.join(options)}")
+        f"torque a smooth move needs; use {', '.join(options)}", intervals=tuple(nearby), n_modes=int(bad[0]))
 
 
 @dataclass(frozen=True, eq=False)

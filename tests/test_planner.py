@@ -485,3 +485,17 @@ def test_a_node_s_hat_torque_leaves_an_undamped_mode_as_its_spectrum_says(cycles
     scale = h / w  # the size of d for a unit torque over h
     assert_allclose([d2[0] / scale, v2[0] / h], [sinc2 * math.sin(w * h), sinc2 * math.cos(w * h)],
                     rtol=0, atol=1e-12)
+
+
+def test_the_nonlinear_planner_s_warm_start_steps_around_aliased_intervals(arm32):
+    # plan_nonlinear's linear warm start (rigid + 8 modes on the nonlinear plan's 120 intervals) was refused
+    # at 3 rad in 2.5 s; it takes the nearest intervals the refusal names instead (interpolated onto the grid)
+    from flexctrl import nl_planner
+
+    fe, _ = arm32
+    with pytest.raises(planner_module.AliasedIntervals) as refused:
+        fc.plan_move(fe, 3.0, final_time=2.5, torque_max=20.0, n_modes=8, intervals=120)
+    assert refused.value.n_modes == 4 and refused.value.intervals
+    plan = nl_planner._fixed_time_linear_plan(fe, 3.0, 2.5, 20.0, None, 8, 120)
+    assert plan.status == "optimal" and plan.t.size - 1 == min(refused.value.intervals, key=lambda m: abs(m - 120))
+    assert_allclose(plan.t[-1], 2.5, rtol=1e-12)
