@@ -49,7 +49,8 @@ from .plant import output_row
 from .torque import TorqueProfile
 from .errors import RequestError
 
-__all__ = ["AliasedIntervals", "Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses", "status_word"]
+__all__ = ["AliasedIntervals", "Plan", "bangbang_plan", "input_shaped_plan", "plan_move", "shaper_impulses",
+           "status_word"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -451,7 +452,8 @@ class AliasedIntervals(RequestError):
     Attributes
     ----------
     intervals : tuple of int
-        The nearest interval counts below and above the refused one that alias no kept mode (may be empty).
+        The nearest interval counts below and above the refused one on which every kept mode's alias makes
+        at least :data:`ALIAS_CYCLES_SUGGESTED` cycles over the move (either may be missing).
     n_modes : int
         The most flexible modes the refused intervals alias none of.
     """
