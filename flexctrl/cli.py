@@ -692,7 +692,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
         declared = declared_damping(fe.arm, args.verify_damping)  # the arm the replays are judged on
         judged = None if declared is fe.arm else assemble(declared)
-        run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
+        from .planner import AliasedIntervals
+
+        try:
+            run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
+        except AliasedIntervals as exc:  # named as the command line names them
+            raise RequestError(str(exc).replace("intervals = ", "--intervals ").replace("intervals >= ", "--intervals >= ")
+                               .replace("n_modes <= ", "--n-modes <= ")) from None
     plan, replay, runs = run.plan, run.replay, run.runs
     files = []
     if args.out and plan.status == "optimal":

@@ -187,6 +187,10 @@ def test_help_and_refusals_start_without_scipy(argv):
                                                                           r"modes has 10 end conditions, so it needs at "
                                                                           r"least 10 intervals"),
     (["plan", PAPER, "--angle", "0.5", "--time", "2.5", "--n-modes", "10000"], r"^--n-modes 10000: expected at most 8"),
+    # flexctrl.planner's aliasing refusal, named as the command line names it
+    (["plan", PAPER, "--elements", "32", "--angle", "3", "--time", "2.5", "--intervals", "120", "--torque-max", "20",
+      "--n-modes", "6"], r"^--intervals 120: flexible mode 5 \(604\.5 rad/s\) .* use --intervals 119 or 122, "
+                         r"--intervals >= 682 .*, --n-modes <= 4$"),
     (["modes", PAPER, "--out", "/proc/x"], r"^--out /proc/x: cannot write there"),
 ])
 def test_requests_that_cannot_be_met_are_refused_before_they_run(capsys, tmp_path, argv, message):
