@@ -830,10 +830,11 @@ def residual_limited_times(fe: FEModel, angle: float, *, torque_max: float, torq
       a dip below the limit narrower than ``step`` before the first passing grid point can be missed, and the
       bisection finds a crossing within the bracket, not necessarily the first.  A linear plan that is not
       ``"optimal"`` counts as over the limit (its status is in ``linear_scan``).  Its intervals are at least
-      ``intervals`` and enough for ``ω_top h <= π`` on its top mode: at ``ω h = 2π m`` the piecewise-linear
-      torque cannot move that mode (its hat function's spectrum vanishes there), and the plan goes wild
-      (measured: 3 rad in 2.5 s at 120 intervals, the 5th mode at 2.004 cycles an interval: 18.7 N m peak
-      instead of 2.4, 52 mm on the referee).
+      ``intervals`` and enough for ``ω_top h <= π`` on its top mode, so no kept mode aliases: near
+      ``ω h = 2π m`` the nodes see a mode only through a slow alias, scaled by the hat function's spectrum,
+      and holding it at rest costs many times the torque (3 rad in 2.5 s at 120 intervals, the 5th mode at
+      2.004 cycles an interval, 0.54 alias cycles over the move: 18.7 N m peak instead of 2.4, 52 mm on the
+      referee; :func:`flexctrl.plan_move` refuses under one alias cycle, this search avoids aliasing altogether).
 
     Parameters
     ----------
