@@ -127,7 +127,11 @@ class MPCController:
         lo, hi = self.bounds(np.zeros(self.plant.nstates), 0.0)
         q = np.concatenate([np.zeros(len(self.blocks)), self._q_slack])
         if self.qp_solver == "osqp":
-            import osqp
+            try:
+                import osqp
+            except ModuleNotFoundError:
+                raise RequestError('qp_solver = "osqp": OSQP is not installed; expected pip install "flexctrl[mpc]" '
+                                   '(or qp_solver = "piqp", the default)') from None
 
             # check_termination 10 (OSQP's default 25): most samples converge in < 25 iterations (bench/bench_mpc.py)
             options = {"verbose": False, "warm_starting": True, "polishing": False, "max_iter": 4000,

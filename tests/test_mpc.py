@@ -200,6 +200,15 @@ def test_piqp_without_a_rate_limit_is_quiet_and_agrees_with_osqp(setup, capfd):
     assert capfd.readouterr().err == ""
 
 
+def test_osqp_not_installed_is_one_line_naming_the_extra(setup, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "osqp", None)  # as on an install without the extra
+    with pytest.raises(RequestError, match=r'^qp_solver = "osqp": OSQP is not installed; expected pip install '
+                                           r'"flexctrl\[mpc\]"'):
+        _mpc(setup, qp_solver="osqp")
+
+
 def test_initial_torque_is_where_the_rate_bound_starts(setup):
     # the first move may leave the torque applied before it by at most τ̇_max T (the definition of the rate bound)
     m = _mpc(setup, torque_rate_max=40.0, initial_torque=-0.3)
