@@ -140,10 +140,29 @@ def modal_table(modes: ModalResult, n_show: int) -> str:
 
 def _load(args: argparse.Namespace) -> Arm:
     path = args.model if args.model is not None else bundled_model()
+    stand_in = _bundled_stand_in(path)
+    if stand_in is not None:
+        print(f"flexctrl: no {path} here: the bundled {stand_in.name} ({stand_in})", file=sys.stderr)
+        path = stand_in
     elements = getattr(args, "elements", None)
     if elements is not None:
         check_elements(elements, name="--elements", warn=False)
     return load_arm(path, elements=elements)
+
+
+def _bundled_stand_in(path: str | Path) -> Path | None:
+    """The bundled model a missing ``NAME``, ``NAME.toml`` or ``models/NAME.toml`` names, else None.
+
+    The README's commands name the repository's ``models/NAME.toml``; after ``pip install`` they are run
+    from anywhere, and the bundled files live in the installed package.
+    """
+    given = Path(path)
+    if given.exists() or given.parent not in (Path("."), Path("models")) or given.suffix not in ("", ".toml"):
+        return None
+    try:
+        return bundled_model(given.stem)
+    except ModelFileError:
+        return None
 
 
 def _num(x: float | None) -> str:

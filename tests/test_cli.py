@@ -22,6 +22,19 @@ def run(capsys, *argv):
     return code, out, err
 
 
+@pytest.mark.parametrize("name", ["models/bazezew_pinpin.toml", "bazezew_pinpin", "bazezew_pinpin.toml"])
+def test_a_bundled_model_named_where_there_is_no_such_file(capsys, tmp_path, monkeypatch, name):
+    # after pip install the README's `flexctrl modes models/bazezew_pinpin.toml` runs from a folder without models/:
+    # the bundled file stands in, and says so; the same numbers as the file named by its path
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run(capsys, "modes", name, "--json", "--elements", "8")
+    assert code == 0 and err.startswith(f"flexctrl: no {name} here: the bundled bazezew_pinpin.toml (")
+    _, direct, _ = run(capsys, "modes", PAPER, "--json", "--elements", "8")
+    assert json.loads(out)["frequencies_rad_s"] == json.loads(direct)["frequencies_rad_s"]
+    code, _, err = run(capsys, "modes", "models/no_such_model.toml")
+    assert code == 2 and "cannot read model file" in err and "bundled" not in err
+
+
 def test_modes_json(capsys):
     code, out, _ = run(capsys, "modes", PAPER, "--json", "--elements", "16", "--n-modes", "4")
     assert code == 0
