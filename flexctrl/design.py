@@ -34,7 +34,7 @@ from ._validate import expect_type
 from .fe import FEModel
 from .modal import ModalResult, modal_analysis
 from .model import ControlSpec
-from .plant import PLANT_OUTPUTS, plant
+from .plant import PLANT_OUTPUTS, PLANT_UNITS, plant
 from .errors import RequestError
 
 __all__ = [
@@ -733,6 +733,34 @@ class Design:
         return controller_states[[labels.index(estimate_name(s)) for s in self.plant.state_labels]]
 
 
+def check_one_value_per_unit(spec: ControlSpec, sensors: Sequence[str], key: str, values: Sequence[float],
+                             what: str) -> None:
+    """Refuse one ``key`` value for sensors in different units (a rad² variance is not an (N m)² one).
+
+    Parameters
+    ----------
+    spec : ControlSpec
+    sensors : sequence of str
+        The measured outputs, in order.
+    key : str
+        The spec key the values came from (``sensor_noise``, ``noise_std``).
+    values : sequence of float
+        One value for all, or one per sensor.
+    what : str
+        What one value per sensor is, for the message.
+
+    Raises
+    ------
+    RequestError
+        One value and sensors of more than one unit.
+    """
+    units = [PLANT_UNITS.get(s, "?") for s in sensors]
+    if len(values) == 1 and len(set(units)) > 1:
+        listed = ", ".join(f"{s} [{u}]" for s, u in zip(sensors, units))
+        raise RequestError(f"[control.{spec.name}] {key} = {values[0]:g}: one value for sensors of different units "
+                           f"({listed}): expected a list, one {what}")
+
+
 def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None = None) -> Design:
     """Design the discrete LQR or LQG a :class:`flexctrl.ControlSpec` asks for.
 
@@ -774,6 +802,7 @@ def design_controller(fe: FEModel, spec: ControlSpec, modes: ModalResult | None 
         Po = Po_unfiltered = plant(fe, n_observed, outputs, modes=modes, dt=spec.sample_time)
         Po = with_input_filter(Po, F) if F is not None else Po
         reg = _padded_regulator(reg, Po)
+    check_one_value_per_unit(spec, sensors, "sensor_noise", spec.sensor_noise, "variance per sensor [unit^2]")
     noise = np.broadcast_to(np.asarray(spec.sensor_noise, dtype=float), (len(sensors),))
     if spec.truncation_noise is not None:
         noise = noise + spec.process_noise * truncated_band_variance(

@@ -29,7 +29,7 @@ import numpy as np
 from ._validate import expect_type, positive_number
 from .closed_loop import ClosedLoopResult, simulate_closed_loop
 from .control_law import back_calculation
-from .design import Design, design_controller, lqr, lqr_weights, state_feedback
+from .design import Design, check_one_value_per_unit, design_controller, lqr, lqr_weights, state_feedback
 from .errors import RequestError
 from .fe import OUTPUTS, FEModel, assemble
 from .limits import check_move_time, check_steps, rigid_move_time
@@ -256,6 +256,8 @@ def verify_move(fe: FEModel, controller: control.StateSpace, spec: ControlSpec, 
     """
     noise = np.asarray(spec.noise_std, dtype=float)
     measured = [n for n in controller.input_labels if n != "target"]
+    if spec.design != "lqr":  # an LQR reads modal states, whose noise is a modelling device, not a sensor's
+        check_one_value_per_unit(spec, measured, "noise_std", spec.noise_std, "standard deviation per sensor [unit]")
     if noise.size not in (1, len(measured)):
         raise RequestError(f"[control.{spec.name}] noise_std has {noise.size} values for {len(measured)} sensors "
                          f"({', '.join(measured)}): expected one, or one per sensor")

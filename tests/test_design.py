@@ -390,3 +390,21 @@ def test_residual_mode_filter_leaves_the_residual_modes_exactly_where_they_are()
 def test_bad_spillover_options(kwargs, message):
     with pytest.raises(fc.ModelFileError, match=message):
         fc.ControlSpec(name="x", **kwargs)
+
+
+@pytest.mark.parametrize("key, what", [("sensor_noise", "variance"), ("noise_std", "standard deviation")])
+def test_one_noise_value_for_sensors_of_different_units_is_refused(key, what):
+    # a new user's `sensors = "encoder+strain"` kept the spec's scalar sensor_noise = 1e-6 (rad^2) and the Kalman
+    # filter took 1e-6 (N m)^2 for the root moment too: the loop came out unstable (|z| 1.09) with no word why
+    from flexctrl.workflows import verify_move
+
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), elements=8)
+    fe = fc.assemble(arm)
+    spec = dataclasses.replace(arm.controls["lqg"], sensors=("encoder+strain",), verify_elements=None, t_end=0.5,
+                               sensor_noise=(1e-6, 1e-2), noise_std=(1e-4, 1e-2))
+    spec = dataclasses.replace(spec, **{key: (getattr(spec, key)[0],)})
+    message = (rf"^\[control\.lqg\] {key} = .*: one value for sensors of different units \(hub_angle \[rad\], "
+               rf"root_moment \[N m\]\): expected a list, one {what} per sensor")
+    with pytest.raises(fc.RequestError, match=message):
+        design = fc.design_controller(fe, spec)
+        verify_move(fe, design.controller, spec)
