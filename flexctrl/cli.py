@@ -555,12 +555,14 @@ def _control_files(out: str, comparison, margins, certificate) -> list[Path]:
 def _print_control(comparison, summary: dict, files: list[Path]) -> None:
     spec = comparison.design.spec
     print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
-          f"sensors {', '.join(comparison.design.sensors) if spec.design == 'lqg' else '(modal states)'}, "
+          f"sensors {', '.join(comparison.design.sensors) if spec.design != 'lqr' else '(modal states)'}, "
           f"{1 / spec.sample_time:g} Hz, verified on {comparison.elements} elements; {stability_line(summary)}")
     for key in summary["closed_loop"]:
         print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
     reduction = summary["vibration_reduction"]
-    print(f"residual vibration {'reduced ' + format(reduction, '.3g') + 'x' if reduction is not None else 'none open loop'}"
+    change = ("none open loop" if reduction is None else f"reduced {reduction:.3g}x" if reduction >= 1
+              else f"{1 / reduction:.3g}x the open loop's (increased)")
+    print(f"residual vibration {change}"
           f"; at the plant input: gain margin {_num(summary['gain_margin'])}, phase margin "
           f"{_num(summary['phase_margin_deg'])} deg, max |S| {_num(summary['peak_sensitivity'])}")
     if "linearity" in summary:
@@ -631,19 +633,29 @@ def stability_line(summary: dict) -> str:
     }[summary["stability"]]
     zeta = summary["damping_margin"]
     declared = summary.get("verify_damping")
-    undamped = "undamped it" if declared is not None else "it"
+    from .stability import ZETA_FLOOR
+
     if zeta is None:
-        margin = f"no modal damping up to 0.5 makes {undamped} stable: NOT spillover-robust"
+        margin = "no modal damping up to 0.5 makes the undamped loop stable: NOT spillover-robust"
     else:
         robust = "spillover-robust" if summary["spillover_robust"] else "NOT spillover-robust"
+        # at the floor the bisection stopped: the loop is stable with that much, and needs at most it
+        needs = f"<= {ZETA_FLOOR:.3g}, the least resolved" if zeta <= ZETA_FLOOR else f">= {zeta:.3g}"
         if declared is None:
-            margin = f"damping margin zeta* = {zeta:.3g} ({robust}, threshold 1e-4)"
+            margin = f"damping margin zeta* {'<=' if zeta <= ZETA_FLOOR else '='} {zeta:.3g} ({robust}, threshold 1e-4)"
         elif zeta == 0:
             margin = "undamped it is not unstable either (zeta* = 0)"
         else:
-            margin = f"undamped it needs zeta >= {zeta:.3g} ({robust}, threshold 1e-4)"
+            margin = f"undamped it needs zeta {needs} ({robust}, threshold 1e-4)"
     arm = "" if declared is None else f" with the declared {100 * declared:.3g} % modal damping"
-    return f"full-order closed loop {verdict}{arm}, max |z| = {summary['max_pole_abs']:.6f}; {margin}"
+    return f"full-order closed loop {verdict}{arm}, max |z| = {_pole_radius(summary['max_pole_abs'])}; {margin}"
+
+
+def _pole_radius(r: float) -> str:
+    """``|z|`` with the digits that tell it from 1 (six at least: 1.000000 says nothing of a loop at 1 - 1e-8)."""
+    gap = abs(1.0 - r)
+    digits = 6 if gap == 0 or gap >= 1e-5 else min(15, 1 - math.floor(math.log10(gap)))  # 2 digits of the gap
+    return f"{r:.{digits}f}"
 
 
 def plan_options(fe: FEModel, args: argparse.Namespace, torque_max: float) -> dict:
@@ -734,7 +746,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(json_dumps(summary))
     else:
         print(f"plan: {plan.status} ({plan.solver_status}), T = {plan.final_time_s:.4f} s, "
-              f"{plan.iterations} IPOPT iterations in {plan.solve_time_s:.3f} s, peak torque "
+              f"{plan.iterations} {'QP' if plan.solver_status.startswith('QP') else 'IPOPT'} iterations in "
+              f"{plan.solve_time_s:.3f} s, peak torque "
               f"{summary['torque_peak_nm']:.4g} N m")
         if plan.message:
             print(f"  {plan.message}")

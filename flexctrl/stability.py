@@ -59,7 +59,8 @@ from .modal_loop import PATH_TOL, loop_spectrum, modal_loop  # one tolerance: th
 from ._validate import finite_array, positive_number
 from .errors import RequestError
 
-__all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "Verdict", "closed_loop_verdict", "damping_margin", "with_modal_damping"]
+__all__ = ["AUTO_DENSE_STATES", "METHODS", "STABILITY", "ROBUST_DAMPING", "ZETA_FLOOR", "Verdict", "closed_loop_verdict",
+           "damping_margin", "with_modal_damping"]
 
 #: The three verdicts, from best to worst.
 STABILITY = ("stable", "marginal", "unstable")
@@ -76,7 +77,7 @@ AUTO_DENSE_STATES = 160
 ROBUST_DAMPING = 1e-4
 
 #: Smallest ζ* resolved: a loop stable with this much damping reports it (an upper bound).
-_ZETA_FLOOR = 1e-10
+ZETA_FLOOR = 1e-10
 
 #: Modes listed in ``unstable_modes`` / ``marginal_modes``.
 _N_LISTED = 5
@@ -404,7 +405,7 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
     T = float(controller.dt)
     guesses = [math.log(m["abs_z"]) / (m["omega_rad_s"] * T) for m in undamped.unstable_modes if m["omega_rad_s"] > 0]
     guess = min(max(guesses, default=1e-6), zeta_max)
-    guess = max(guess, _ZETA_FLOOR)
+    guess = max(guess, ZETA_FLOOR)
     lo, hi = guess / 1.5, guess * 1.5
     if unstable(min(hi, zeta_max)):
         lo = hi
@@ -417,10 +418,10 @@ def _bisect(fe: FEModel, controller: control.StateSpace, modes: ModalResult, del
             lo = hi
     else:
         hi = min(hi, zeta_max)
-        while lo > _ZETA_FLOOR and not unstable(lo):
+        while lo > ZETA_FLOOR and not unstable(lo):
             hi, lo = lo, lo / 4
-        if lo <= _ZETA_FLOOR:
-            return _ZETA_FLOOR
+        if lo <= ZETA_FLOOR:
+            return ZETA_FLOOR
     while hi / lo > 1 + rtol:
         mid = math.sqrt(lo * hi)
         if unstable(mid):

@@ -379,3 +379,29 @@ def test_modes_spin_out_writes_its_table(capsys, tmp_path):
     assert_allclose(table[:, 1], data["frequencies_rad_s"], rtol=1e-11)  # written to 12 significant digits
     # at rest, the hub clamped to the shaft: the clamped-free (cantilever) beam, omega_1 = 1.8751^2 sqrt(EI/rhoA)/L^2
     assert_allclose(table[0, 3], 1.875104**2 * np.sqrt(20.0 / 0.8) / 1.5**2, rtol=1e-4)
+
+
+@pytest.mark.parametrize("zeta, declared, expected", [
+    (None, 1e-3, "no modal damping up to 0.5 makes the undamped loop stable: NOT spillover-robust"),
+    (1e-10, 1e-3, "undamped it needs zeta <= 1e-10, the least resolved (spillover-robust"),  # the bisection's floor
+    (2.2e-6, 1e-3, "undamped it needs zeta >= 2.2e-06 (spillover-robust"),
+    (1e-10, None, "damping margin zeta* <= 1e-10 (spillover-robust"),
+])
+def test_the_stability_line_says_what_the_damping_margin_means(zeta, declared, expected):
+    # the review found "undamped it needs zeta >= 1e-10" (1e-10 is where the bisection stops: an upper bound) and
+    # "no modal damping up to 0.5 makes undamped it stable"
+    from flexctrl.cli import stability_line
+
+    summary = {"stability": "stable", "unstable_modes": [], "marginal_modes": 0, "damping_margin": zeta,
+               "verify_damping": declared, "spillover_robust": zeta is not None and zeta <= 1e-4,
+               "max_pole_abs": 0.999396}
+    assert expected in stability_line(summary)
+
+
+@pytest.mark.parametrize("radius, shown", [(0.999396, "0.999396"), (1 - 3e-9, "0.9999999970"), (1.0, "1.000000")])
+def test_a_pole_radius_is_printed_with_the_digits_that_tell_it_from_one(radius, shown):
+    from flexctrl.cli import stability_line
+
+    summary = {"stability": "stable", "unstable_modes": [], "marginal_modes": 0, "damping_margin": 2e-6,
+               "verify_damping": 1e-3, "spillover_robust": True, "max_pole_abs": radius}
+    assert f"max |z| = {shown};" in stability_line(summary)
