@@ -10,7 +10,7 @@ spillover); what a design can do is keep that so small that a vanishing
 structural damping removes it.  The bundled design puts a 2nd-order low-pass
 at 100 rad/s into its design plant (``roll_off``), so the controller rolls off
 above it and the truncated band sees almost no gain: its damping margin ζ* is
-about 2e-6, against ~2.5e-3 for the same LQG without the roll-off on rigid + 4
+about 7e-6, against ~2.5e-3 for the same LQG without the roll-off on rigid + 4
 modes.
 """
 
