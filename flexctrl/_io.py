@@ -300,6 +300,13 @@ class _OutputError(OSError):
     """An output-folder error already phrased for the user (not to be wrapped again)."""
 
 
+def _umask() -> int:
+    """The process's file-mode creation mask (read by setting it, so set back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 class StagedOutput:
     """A folder of results published whole or not at all.
 
@@ -362,6 +369,8 @@ class StagedOutput:
         try:
             (stage / ".pid").unlink()
             if not target.exists():
+                # mkdtemp makes the stage private (0700); the published folder gets what mkdir would give it
+                os.chmod(stage, 0o777 & ~_umask())
                 os.rename(stage, target)
             else:
                 files = sorted(stage.iterdir())

@@ -40,6 +40,20 @@ def test_staged_files_appear_together_with_one_rename(tmp_path):
     assert [p.name for p in out.parent.iterdir()] == ["out"]  # no staging folder, no .pid left
 
 
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o755), (0o077, 0o700), (0o002, 0o775)])
+def test_a_published_folder_has_the_mode_mkdir_would_give_it(tmp_path, umask, mode):
+    # the stage is mkdtemp's (0700); published as it was, every output folder came out private whatever the umask
+    old = os.umask(umask)
+    try:
+        with StagedOutput(tmp_path / "out") as stage:
+            (stage / "a.txt").write_text("a")
+            stage.publish()
+        os.mkdir(tmp_path / "by_mkdir")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out").stat().st_mode & 0o777 == mode == (tmp_path / "by_mkdir").stat().st_mode & 0o777
+
+
 def test_a_failure_leaves_nothing_not_even_the_parents_it_made(tmp_path):
     out = tmp_path / "new" / "out"
     with pytest.raises(RuntimeError, match="boom"):
