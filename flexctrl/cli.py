@@ -1,4 +1,4 @@
-"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``, ``export``.
+"""The ``flexctrl`` command line: ``demo``, ``modes``, ``simulate``, ``bode``, ``pzmap``, ``control``, ``plan``, ``sweep``, ``export``, ``identify``.
 
 Exit status: 0 done; 1 a verdict the command reports as a failure (an
 unstable loop, an infeasible plan); 2 a refused request — a bad model file,
@@ -741,6 +741,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
             stage.publish()
         files = [stage.final(f) for f in files]
     summary = {**plan.summary(), "replay": replay, "verify_damping": None if judged is None else args.verify_damping}
+    if replay and "plan_model_error" in replay and args.plan_model != "nonlinear":
+        from .workflows import PAYLOAD_ERROR_KG
+
+        summary["model_error"] = {"tip_mass_added_kg": PAYLOAD_ERROR_KG}
     summary["files"] = [str(f) for f in files]
     if args.json:
         print(json_dumps(summary))
@@ -756,6 +760,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
             print(f"  planned on rigid + {p['n_modes']} assumed modes of {p['elements']} elements (exact kinematics): "
                   f"{err['tip_position_max_m']:.3g} m from the referee's tip on this torque (elastic tip motion "
                   f"{err['elastic_tip_peak_m']:.3g} m)")
+        if summary.get("model_error"):
+            print(f"  plan_model_error and plan_lqr run on the arm with an unplanned "
+                  f"{summary['model_error']['tip_mass_added_kg']:g} kg at the tip (the model error they test)")
         for name, m in (replay or {}).items():
             if m.get("stability") == "unstable":
                 worst = m["unstable_modes"][0] if m["unstable_modes"] else None
@@ -1136,7 +1143,8 @@ def _command(sub, name: str, run, help_text: str) -> argparse.ArgumentParser:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
-    parser = _Parser(prog="flexctrl", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="flexctrl", description="From a finite-element model of a flexible robot arm to a verified "
+                     "controller. Each command takes a model file (TOML); 'flexctrl COMMAND --help' for its options.")
     parser.add_argument("--version", action="version", version=f"flexctrl {__version__}")
     _add_debug(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -1187,7 +1195,8 @@ def build_parser() -> argparse.ArgumentParser:
                 nonlinear="close the loop around the geometrically nonlinear arm (and judge the linear model)")
     _add_out(p, "control", "response.csv and comparison.png")
 
-    p = _command(sub, "plan", cmd_plan, "CasADi rest-to-rest plan, replayed on the full FE model against baselines")
+    p = _command(sub, "plan", cmd_plan, "rest-to-rest plan, replayed on the full FE model against bang-bang and ZV/ZVD, "
+                 "and tracked by an LQR on the arm with an unplanned 0.05 kg payload")
     _add_model(p)
     p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
     p.add_argument("--verify-damping", type=_damping_ratio, metavar="ZETA",

@@ -418,7 +418,11 @@ def _estimates(design: Design, closed: ClosedLoopResult) -> Mapping[str, np.ndar
     return MappingProxyType(estimates)
 
 
-def payload_error(fe: FEModel, extra_mass: float = 0.05) -> FEModel:
+#: The unplanned tip payload [kg] the plan's model-error and tracking replays of :func:`plan_and_replay` carry.
+PAYLOAD_ERROR_KG = 0.05
+
+
+def payload_error(fe: FEModel, extra_mass: float = PAYLOAD_ERROR_KG) -> FEModel:
     """The model with an unplanned tip payload: the model error a tracking run is tested against.
 
     Parameters

@@ -239,6 +239,8 @@ def test_cli_plan_json(capsys, tmp_path):
     for key in ("final_time_s", "solve_time_s", "iterations", "torque_peak_nm"):
         assert key in data
     assert set(data["replay"]) >= {"plan", "plan_lqr", "bangbang", "zv", "zvd"}
+    # the model error the plan_model_error / plan_lqr rows are run with is said, not hidden (workflows.payload_error)
+    assert data["model_error"] == {"tip_mass_added_kg": 0.05}
     for entry in data["replay"].values():
         assert set(entry) >= {"residual_tip_rms_m", "residual_tip_peak_m", "final_hub_angle_rad"}
     assert (tmp_path / "plan.csv").is_file() and (tmp_path / "plan_comparison.png").is_file()
