@@ -479,6 +479,9 @@ def cmd_control(args: argparse.Namespace) -> int:
     comparison = compare_move(fe, spec, progress=not args.json, nonlinear=args.nonlinear)
     margins = loop_analysis(comparison.design)
     summary = comparison.summary(margins)
+    if spec.schedule is not None:  # which payload's design ran here: the arm's nearest schedule point
+        summary["schedule"] = {"payloads_kg": list(spec.schedule),
+                               "designed_at_kg": spec.scheduled_arm(fe.arm).tip_mass, "arm_tip_mass_kg": fe.arm.tip_mass}
     certificate = None
     if ranges is not None:
         from .robust import certify_design
@@ -557,6 +560,10 @@ def _print_control(comparison, summary: dict, files: list[Path]) -> None:
     print(f"{spec.design.upper()} on rigid + {comparison.design.plant.nstates // 2 - 1} modes, "
           f"sensors {', '.join(comparison.design.sensors) if spec.design != 'lqr' else '(modal states)'}, "
           f"{1 / spec.sample_time:g} Hz, verified on {comparison.elements} elements; {stability_line(summary)}")
+    if "schedule" in summary:
+        s = summary["schedule"]
+        print(f"scheduled on {len(s['payloads_kg'])} payloads ({s['payloads_kg'][0]:g}..{s['payloads_kg'][-1]:g} kg): "
+              f"the arm's tip mass {s['arm_tip_mass_kg']:g} kg runs the design of {s['designed_at_kg']:g} kg")
     for key in summary["closed_loop"]:
         print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
     reduction = summary["vibration_reduction"]

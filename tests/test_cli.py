@@ -405,3 +405,14 @@ def test_a_pole_radius_is_printed_with_the_digits_that_tell_it_from_one(radius, 
     summary = {"stability": "stable", "unstable_modes": [], "marginal_modes": 0, "damping_margin": 2e-6,
                "verify_damping": 1e-3, "spillover_robust": True, "max_pole_abs": radius}
     assert f"max |z| = {shown};" in stability_line(summary)
+
+
+def test_control_says_which_payload_s_design_a_scheduled_spec_ran(capsys, write_model):
+    # a 0.3 kg arm on the schedule [0, 0.5]: 0.5 is nearer (0.2 kg against 0.3 kg), so its design runs; the review
+    # found the control text and JSON silent about it
+    path = write_model(replace={"tip_mass = 0.0          # kg": "tip_mass = 0.3          # kg"})
+    code, out, _ = run(capsys, "control", str(path), "--design", "lqg", "--schedule", "0,0.5", "--t-end", "2", "--json")
+    assert code == 0
+    assert json.loads(out)["schedule"] == {"payloads_kg": [0.0, 0.5], "designed_at_kg": 0.5, "arm_tip_mass_kg": 0.3}
+    code, out, _ = run(capsys, "control", str(path), "--design", "lqg", "--schedule", "0,0.5", "--t-end", "2")
+    assert "scheduled on 2 payloads (0..0.5 kg): the arm's tip mass 0.3 kg runs the design of 0.5 kg" in out
