@@ -1160,8 +1160,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(p, optional=True)
     _add_out(p, "demo", "report.html and its figures and tables")
     p.add_argument("--certify", action="store_true",
-                   help="also certify the robust LQG over its robust box (13 x 5 arms and an outward search; about "
-                        "doubles the run time): certificate.csv/.png and a report section")
+                   help="also certify the model's [control.lqg] (each arm its payload's design if it is scheduled) "
+                        "over its robust box (13 x 5 arms and an outward search; about doubles the run time): "
+                        "certificate.csv/.png and a report section")
 
     p = _command(sub, "modes", cmd_modes, "natural frequencies and mode shapes")
     _add_model(p)

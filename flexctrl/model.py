@@ -96,8 +96,9 @@ class ModelFileError(RequestError):
 
 
 def _show(value: Any, width: int = 80) -> str:
-    """``repr(value)``, cut to ``width`` characters: a message stays one short line whatever the file held."""
-    text = repr(value)
+    """``repr(value)`` (a table as the file writes it), cut to ``width`` characters: one short line whatever it held."""
+    text = ("{ " + ", ".join(f"{k} = {v!r}" for k, v in value.items()) + " }" if isinstance(value, Mapping)
+            else repr(value))
     return text if len(text) <= width else f"{text[:width - 3]}..."
 
 
