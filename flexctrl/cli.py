@@ -165,6 +165,11 @@ def _bundled_stand_in(path: str | Path) -> Path | None:
         return None
 
 
+def _value(x) -> str:
+    """A metric for the text output: 6 significant digits (not the float's 17), ``None`` as "none"."""
+    return "none" if x is None else f"{x:.6g}" if isinstance(x, float) else str(x)
+
+
 def _num(x: float | None) -> str:
     """A number for the text output; ``None`` (no such quantity) as "none"."""
     return "none" if x is None else f"{x:.3g}"
@@ -565,7 +570,7 @@ def _print_control(comparison, summary: dict, files: list[Path]) -> None:
         print(f"scheduled on {len(s['payloads_kg'])} payloads ({s['payloads_kg'][0]:g}..{s['payloads_kg'][-1]:g} kg): "
               f"the arm's tip mass {s['arm_tip_mass_kg']:g} kg runs the design of {s['designed_at_kg']:g} kg")
     for key in summary["closed_loop"]:
-        print(f"{key:>24}: open loop {summary['open_loop'][key]}  closed loop {summary['closed_loop'][key]}")
+        print(f"{key:>24}: open loop {_value(summary['open_loop'][key])}  closed loop {_value(summary['closed_loop'][key])}")
     reduction = summary["vibration_reduction"]
     change = ("none open loop" if reduction is None else f"reduced {reduction:.3g}x" if reduction >= 1
               else f"{1 / reduction:.3g}x the open loop's (increased)")
