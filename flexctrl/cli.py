@@ -1153,6 +1153,27 @@ def _command(sub, name: str, run, help_text: str) -> argparse.ArgumentParser:
     return p
 
 
+def _add_plan_command(sub) -> None:
+    """``flexctrl plan``'s parser."""
+    p = _command(sub, "plan", cmd_plan, "rest-to-rest plan, replayed on the full FE model against bang-bang and ZV/ZVD, "
+                 "and tracked by an LQR on the arm with an unplanned 0.05 kg payload")
+    _add_model(p)
+    p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
+    p.add_argument("--verify-damping", type=_damping_ratio, metavar="ZETA",
+                   help="modal damping ratio of the arm the replays are judged on, where the model has no [damping]")
+    p.add_argument("--torque-max", type=_positive_float, default=PLAN_TORQUE_MAX,
+                   help=f"torque bound [N m] (default {PLAN_TORQUE_MAX:g})")
+    _add_shared(p, "n_modes", n_modes="flexible modes in the plan (default: up to 8, or 4 with --min-time)")
+    _add_plan_options(p)
+    _add_shared(p, "elements", "json", "nonlinear",
+                nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
+    p.add_argument("--model", dest="plan_model", choices=["linear", "nonlinear"], default="linear",
+                   help="the model the plan is optimised on: the linear modal plant (default) or the geometrically "
+                        "exact arm (rigid + --n-modes assumed modes, default 6; every move then replayed on the "
+                        "nonlinear referee)")
+    _add_out(p, "plan", "plan.csv and plan_comparison.png")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``flexctrl`` command."""
     parser = _Parser(prog="flexctrl", description="From a finite-element model of a flexible robot arm to a verified "
@@ -1208,23 +1229,7 @@ def build_parser() -> argparse.ArgumentParser:
                 nonlinear="close the loop around the geometrically nonlinear arm (and judge the linear model)")
     _add_out(p, "control", "response.csv and comparison.png")
 
-    p = _command(sub, "plan", cmd_plan, "rest-to-rest plan, replayed on the full FE model against bang-bang and ZV/ZVD, "
-                 "and tracked by an LQR on the arm with an unplanned 0.05 kg payload")
-    _add_model(p)
-    p.add_argument("--angle", type=float, required=True, help="target hub angle [rad]")
-    p.add_argument("--verify-damping", type=_damping_ratio, metavar="ZETA",
-                   help="modal damping ratio of the arm the replays are judged on, where the model has no [damping]")
-    p.add_argument("--torque-max", type=_positive_float, default=PLAN_TORQUE_MAX,
-                   help=f"torque bound [N m] (default {PLAN_TORQUE_MAX:g})")
-    _add_shared(p, "n_modes", n_modes="flexible modes in the plan (default: up to 8, or 4 with --min-time)")
-    _add_plan_options(p)
-    _add_shared(p, "elements", "json", "nonlinear",
-                nonlinear="replay on the geometrically nonlinear arm (dt 1e-4 s) and judge the linear model")
-    p.add_argument("--model", dest="plan_model", choices=["linear", "nonlinear"], default="linear",
-                   help="the model the plan is optimised on: the linear modal plant (default) or the geometrically "
-                        "exact arm (rigid + --n-modes assumed modes, default 6; every move then replayed on the "
-                        "nonlinear referee)")
-    _add_out(p, "plan", "plan.csv and plan_comparison.png")
+    _add_plan_command(sub)
 
     p = _command(sub, "sweep", cmd_sweep,
                  "robustness sweep: one design checked on many perturbed full FE models (Dask)")
