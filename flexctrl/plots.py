@@ -429,9 +429,11 @@ def plot_sweep(result, path: str | Path) -> Path:
         with np.errstate(divide="ignore", invalid="ignore"):
             mesh = ax.pcolormesh(x, y, np.log10(residual).T, shading="nearest", cmap="viridis")
         fig.colorbar(mesh, ax=ax, label="log10 residual tip RMS [m]")
+        boundary = False
         if judged:
             z = _sweep_column(rows, "max_abs_z").reshape(x.size, y.size)
-            if x.size > 1 and y.size > 1 and np.nanmin(z) < 1 < np.nanmax(z):
+            boundary = x.size > 1 and y.size > 1 and np.nanmin(z) < 1 < np.nanmax(z)
+            if boundary:
                 ax.contour(x, y, z.T, levels=[1.0], colors="C3", linewidths=1.5)
             bad = ~verdicts.reshape(x.size, y.size)
             xx, yy = np.meshgrid(x, y, indexing="ij")
@@ -444,7 +446,9 @@ def plot_sweep(result, path: str | Path) -> Path:
             ax.set_xscale("log")
         if _geometric(y):
             ax.set_yscale("log")
-        ax.set_title(title + ("\nred line: stability boundary, max |z| = 1" if judged else ""), fontsize=9)
+        ax.set_title(title + ("\nred line: stability boundary, max |z| = 1" if boundary else
+                              "\nstable everywhere (max |z| < 1 on every sample)" if judged and not bad.any() else ""),
+                     fontsize=9)
     else:
         panels = metrics + [k for k in keys]
         n_rows = math.ceil(len(panels) / 3)
