@@ -189,7 +189,11 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
         raise RequestError(f"--spin {spin!r}: expected a finite hub rate >= 0 [rad/s]")
     arm = _load(args)
     n = args.n_modes or min(10, 2 * arm.elements)  # the in-plane modes a mesh has
-    omega = spinning_frequencies(arm, spin, n)
+    try:
+        omega = spinning_frequencies(arm, spin, n)
+    except RequestError as exc:  # named as the command line names them
+        raise RequestError(str(exc).replace(f"spin = {float(spin)!r}", f"--spin {spin:g}", 1)
+                           .replace("n_modes = ", "--n-modes ", 1)) from None
     still = spinning_frequencies(arm, 0.0, n)  # the table and the file compare with the arm at rest
     files = []
     if args.out:  # the spinning arm has no mode-shape figure here: its frequencies as a table
@@ -231,6 +235,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
     from .modal import modal_analysis
 
     fe = assemble(arm)
+    _check_n_modes(fe, args.n_modes)
     modes = modal_analysis(fe, args.n_modes)
     files = []
     if args.out:

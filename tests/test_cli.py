@@ -205,6 +205,9 @@ def test_help_and_refusals_start_without_scipy(argv):
       "--n-modes", "6"], r"^--intervals 120: flexible mode 5 \(604\.5 rad/s\) .* use --intervals 119 or 122, "
                          r"--intervals >= 682 .*, --n-modes <= 4$"),
     (["modes", PAPER, "--out", "/proc/x"], r"^--out /proc/x: cannot write there"),
+    # named as the command line names them (they said n_modes = 20, spin = 1000.0)
+    (["modes", PAPER, "--n-modes", "20"], r"^--n-modes 20: expected at most 8 \(the flexible DOFs of this 4-element"),
+    (["modes", PAPER, "--spin", "1000"], r"^--spin 1000: the centrifugal pull stretches the arm"),
 ])
 def test_requests_that_cannot_be_met_are_refused_before_they_run(capsys, tmp_path, argv, message):
     import re
