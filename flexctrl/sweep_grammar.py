@@ -138,7 +138,10 @@ class Vary:
             values = np.geomspace(self.a, self.b, self.n)
         else:
             values = np.linspace(self.a, self.b, self.n)
-        return np.rint(values) if SWEEP_KEYS[self.key].integer else values
+        if SWEEP_KEYS[self.key].integer:
+            return np.rint(values)
+        # to 15 significant digits: 0:1.2:7 is 0.2, 0.4, 0.8, 1.0 as written, not linspace's 0.39999999999999997
+        return np.array([float(f"{v:.15g}") for v in values])
 
 
 def _spec_number(text: str, spec: str, what: str) -> float:

@@ -583,3 +583,9 @@ def test_a_scheduled_sweep_runs_each_samples_own_payloads_design(tip_mass, desig
     stiffer = tuple(dataclasses.replace(seg, youngs_modulus=2.1e11) for seg in arm.segments)
     judged = dataclasses.replace(arm, tip_mass=tip_mass, segments=stiffer, damping=Damping(modal_ratio=(1e-3,)))
     assert_allclose(row["max_abs_z"], np.abs(full_order_poles(assemble(judged), K)).max(), rtol=1e-12)
+
+
+def test_a_linear_grid_has_the_values_as_written():
+    # 0:1.2:7 is 0, 0.2, ..., 1.2 in decimal; np.linspace gave 0.39999999999999997 (the review found it in sweep.csv)
+    points = sw.parse_vary("arm.tip_mass=0:1.2:7").points()
+    assert [repr(float(v)) for v in points] == ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0", "1.2"]
