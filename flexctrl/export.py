@@ -329,9 +329,10 @@ def exported_realization(controller: control.StateSpace, aw: np.ndarray | None =
 
     The same law in the coordinates least sensitive to round-off (:func:`flexctrl.control_law.balanced_realization`):
     a 4th-order 50 rad/s roll-off behind the paper arm's LQG, written in the design's coordinates, made the C torque
-    differ from Python's by 4.3e-10 of the largest, balanced 8.8e-14.  Anti-windup acts on the design's integral
-    state, and a controller with an integrator or a state it cannot reach or see has no balanced form: those are
-    written as they are.
+    differ from Python's by 4.3e-10 of the largest, balanced 8.8e-14.  A controller with an integrator (integral
+    action, the only one with anti-windup) or a state it cannot reach or see has no balanced form: those are
+    written as they are, and so is any controller given an anti-windup vector (its entries name the design's
+    integral state).
 
     Parameters
     ----------
