@@ -34,8 +34,8 @@ Measured (2026-12-24, 65 arms in 14 s):
 * ``step``: >= 100x on 3 of 65 arms, down to 0.009x; the heavy arms are still finishing their move
   (2.6e-2 m at 1.2 kg: at most 1 N m on up to 3.6 kg m^2 of hub inertia).  Without noise the same to 3
   digits: it is the move, not the noise;
-* ``tracked``: the move finishes at the floor where the plan's model is right (1.1e-5 m at nominal E,
-  every payload) but on the arms with E off by 5-10 % the loop regulates the reading to the nominal
+* ``tracked``: the move finishes at the floor where the plan's model is right (1.0e-5 to 1.3e-5 m at
+  nominal E, every payload but 0.2 kg: 4.3e-5 m) but on the arms with E off by 5-10 % the loop regulates the reading to the nominal
   model's hub angle and rings (up to 3.6e-3 m): >= 100x on 19 of 65 arms.  It would also be far more
   than 2x above a per-arm redesign, whose plan is exact.
 """
