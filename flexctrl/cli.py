@@ -421,6 +421,9 @@ def control_spec(arm: Arm, args: argparse.Namespace) -> ControlSpec:
         if value is not None:
             changes[key] = value
     if args.sensors:
+        if args.design == "lqr":
+            raise RequestError(f"--sensors {' '.join(args.sensors)}: only for --design lqg or mpc (an LQR reads the "
+                               "plant's modal states, not sensors)")
         changes["sensors"] = tuple(args.sensors)
     if args.design in ("lqr", "mpc") and spec.design == "lqg":
         # an LQG table's filter options mean nothing to state feedback or to the MPC's prediction model

@@ -206,6 +206,8 @@ def test_help_and_refusals_start_without_scipy(argv):
                          r"--intervals >= 682 .*, --n-modes <= 4$"),
     (["modes", PAPER, "--out", "/proc/x"], r"^--out /proc/x: cannot write there"),
     # named as the command line names them (they said n_modes = 20, spin = 1000.0)
+    (["control", PAPER, "--design", "lqr", "--sensors", "encoder"], r"^--sensors encoder: only for --design lqg "
+                                                                     r"or mpc \(an LQR reads the plant's modal states"),
     (["modes", PAPER, "--n-modes", "20"], r"^--n-modes 20: expected at most 8 \(the flexible DOFs of this 4-element"),
     (["modes", PAPER, "--spin", "1000"], r"^--spin 1000: the centrifugal pull stretches the arm"),
 ])
