@@ -185,6 +185,10 @@ class Certificate:
     schedule : tuple of float or None
         A gain schedule's payloads [kg], each arm having run the design of its own payload's
         (:func:`certify_scheduled`); None: one fixed design.
+    searched_to : mapping of str to (float, float), or None
+        Per key, the farthest value below and above the box the search could judge: ``search_reach`` box
+        widths out, or the last physical arm on the way (the box edge itself when there is none beyond it, as
+        below a tip mass of 0).  What "holds" (``holds_to`` None) holds to.
     """
 
     ranges: Mapping[str, tuple[float, float]]
@@ -200,6 +204,7 @@ class Certificate:
     wall_time_s: float
     workers: int = 0
     schedule: tuple[float, ...] | None = None
+    searched_to: Mapping[str, tuple[float, float]] | None = None
 
     @property
     def n_arms(self) -> int:
@@ -250,6 +255,7 @@ class Certificate:
             "worst": {"values": dict(worst.values), "stability": worst.stability, "max_abs_z": worst.max_abs_z,
                       "damping_margin": _json(self.worst_damping_margin)},
             "holds_to": {k: list(v) for k, v in self.holds_to.items()},
+            "searched_to": None if self.searched_to is None else {k: list(v) for k, v in self.searched_to.items()},
             "search_step": dict(self.search_step),
             "vibration_vs_redesign_max": _json(self.vibration_vs_redesign_max),
             "bangbang_vs_vibration_min": _json(self.bangbang_vs_vibration_min),
@@ -881,6 +887,24 @@ def _certificate(designs: tuple[Design, ...], payloads: tuple[float, ...] | None
         holds, steps, tols = finish_search({_key(a.values): a.stability == "stable" for a in arms})
     worst = max(arms, key=lambda a: a.max_abs_z)
     zeta = worst_damping_margin(nominal, worst, _design_of(designs, payloads, nominal, worst.values), zeta_rtol)
+    plan = _search_plan(box, points, reach, search_tol)
+    searched = {key: tuple(_searched_to(nominal, key, edge, side, step, n_steps)
+                           for side, edge in ((-1, lo), (1, hi)))
+                for (key, (lo, hi)), (step, n_steps, _) in zip(box.items(), (plan[k] for k in box))}
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
-                       time.perf_counter() - t0, runner.workers, payloads)
+                       time.perf_counter() - t0, runner.workers, payloads, MappingProxyType(searched))
+
+
+def _searched_to(arm: Arm, key: str, edge: float, side: int, step: float, n_steps: int) -> float:
+    """The farthest of the outward search's steps from ``edge`` that is a physical arm (its search stops at the
+    first that is not, :func:`holds_along`); ``edge`` if the first step is not."""
+    last = edge
+    for k in range(1, n_steps + 1):
+        x = edge + side * k * step
+        try:
+            perturb(arm, None, {key: x})
+        except RequestError:
+            break
+        last = x
+    return float(last)

@@ -601,8 +601,10 @@ def certificate_lines(c: dict) -> str:
     box = ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in c["ranges"].items())
     w = c["worst"]
     worst = ", ".join(f"{k} = {v:.4g}" for k, v in w["values"].items())
-    holds = "; ".join(f"{k}: " + " / ".join("holds as far as searched" if v is None else f"lost at {v:.4g}"
-                                            for v in sides) for k, sides in c["holds_to"].items())
+    from .report import held_text
+
+    holds = "; ".join(f"{k}: " + " / ".join(held_text(v, c, k, i) for i, v in enumerate(sides))
+                      for k, sides in c["holds_to"].items())
     if c.get("schedule") is not None:  # each arm ran its own payload's design, the heaviest beyond the schedule
         holds += f" (scheduled on {len(c['schedule'])} payloads, {c['schedule'][0]:g}..{c['schedule'][-1]:g} kg)"
     damping = "each arm's own damping" if c["damping"] is None else f"{100 * c['damping']:.3g} % modal damping"

@@ -229,6 +229,17 @@ def write_certificate(certificate, stage: Path) -> list[Path]:
             plot_certificate(certificate, stage / "certificate.png")]
 
 
+def held_text(lost: float | None, certificate: dict, key: str, side: int) -> str:
+    """One side of a certificate's outward search in words: where stability is lost, or how far it holds."""
+    if lost is not None:
+        return f"lost at {lost:.4g}"
+    searched = (certificate.get("searched_to") or {}).get(key)
+    if searched is None:
+        return "holds as far as searched"
+    to, edge = searched[side], certificate["ranges"][key][side]
+    return f"holds to {to:.4g}, as far as searched" if to != edge else f"no physical arm beyond {edge:.4g}"
+
+
 def certificate_html(summary: dict, stage: Path) -> str:
     """The report's certificate section (``summary["certificate"]``, from :func:`render_certificate`), or ""."""
     c = summary.get("certificate")
@@ -239,7 +250,7 @@ def certificate_html(summary: dict, stage: Path) -> str:
     where = ", ".join(f"{html.escape(k)} = {v:.4g}" for k, v in worst["values"].items())
     holds = "".join(
         f"<tr><td>{html.escape(k)}</td>" + "".join(
-            f"<td>{'holds as far as searched' if v is None else f'lost at {v:.4g}'}</td>" for v in sides) + "</tr>"
+            f"<td>{html.escape(held_text(v, c, k, i))}</td>" for i, v in enumerate(sides)) + "</tr>"
         for k, sides in c["holds_to"].items())
     damping = "each arm's own damping" if c["damping"] is None else f"{_fmt(100 * c['damping'])} % modal damping"
     rows = (("stable fraction", f"{100 * c['stable_fraction']:.1f} % of {c['n_arms']} arms"),

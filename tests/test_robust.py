@@ -89,6 +89,12 @@ def test_outward_search_agrees_with_direct_bisection(arm, spec):
     step = cert.search_step["arm.tip_mass"]
     assert_allclose(step, 0.05, rtol=1e-12)
     assert lo_side is None                       # below 0 kg is no arm: the search ends there
+    # how far "holds" went: nowhere below 0 kg; above, reach = 4 box widths of 0.1 kg past the edge
+    assert_allclose(cert.searched_to["arm.tip_mass"], (0.0, 0.1 + 4 * 0.1), rtol=0, atol=1e-12)
+    from flexctrl.report import held_text
+
+    assert held_text(None, cert.summary(), "arm.tip_mass", 0) == "no physical arm beyond 0"
+    assert held_text(None, cert.summary(), "arm.tip_mass", 1) == "holds to 0.5, as far as searched"
     assert abs(hi_side - bad) <= step            # the brief's requirement: within the search step
     assert abs(hi_side - bad) <= cert.search_tol["arm.tip_mass"] + 1e-5  # and in fact within its bracket
 
@@ -511,7 +517,8 @@ def test_the_report_section_shows_the_certificate_it_ships(arm, spec, tmp_path):
     assert f"{100 * fraction:.1f} % of 2 arms" in page and f"{ratio:.4g}×" in page
     assert f"arm.tip_mass = {float(worst['arm.tip_mass']):.4g}" in page
     assert f"ζ* (undamped)</td><td>{summary['worst']['damping_margin']:.4g}" in page
-    assert "holds as far as searched" in page or "lost at" in page
+    # the box starts at 0 kg: nothing below it; above, lost or held to a stated value
+    assert "no physical arm beyond 0" in page and ("lost at" in page or "as far as searched" in page)
     assert page.count("data:image/png;base64,") == 1
     assert "designed once" in page
     # a schedule's certificate ran a design per payload: the section must not say "designed once"
