@@ -308,6 +308,15 @@ def _write_simulation(fe: FEModel, result: SimulationResult, out: str) -> list[P
     return [stage.final(f) for f in files]
 
 
+def _simulation_unit(key: str) -> str:
+    """The unit of a :func:`simulation_summary` entry, for the text output."""
+    if key in ("t_end", "dt") or key.endswith("_s"):
+        return " s"
+    if key.startswith("tip_"):
+        return " m"
+    return " rad" if "angle" in key else ""
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     arm = _load(args)
     fe, result, name = _scenario_run(arm, args, progress=not args.json)
@@ -319,7 +328,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     else:
         linearity = summary.pop("linearity", None)
         for key, value in summary.items():
-            print(f"{key:>20}: {value}")
+            print(f"{key:>22}: {_value(value)}{_simulation_unit(key)}")
         if linearity is not None:
             from .nonlinear import linearity_line
 
