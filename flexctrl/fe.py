@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
+import scipy.linalg as la
 import scipy.sparse as sp
 
 from .elements import element_mass, element_stiffness, hermite_shape, hermite_shape_dd
@@ -35,7 +36,8 @@ from .model import Arm
 from .errors import RequestError
 from .signals import OUTPUT_UNITS, OUTPUTS
 
-__all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "scatter_elements"]
+__all__ = ["OUTPUTS", "OUTPUT_UNITS", "FEModel", "assemble", "deflection_curve", "modal_damping_matrix",
+           "scatter_elements"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,6 +267,45 @@ def assemble(arm: Arm) -> FEModel:
         x_nodes=x,
         T=T,
     )
+
+
+def modal_damping_matrix(fe: FEModel) -> sp.csr_array:
+    """The constant damping matrix of ``[damping] modal_ratio``: ``C = (M Φ) diag(2 ζ_k ω_k) (M Φ)ᵀ``.
+
+    On the complete M-orthonormal basis of the arm at rest (``Φᵀ M Φ = I``),
+    ``Φᵀ C Φ = diag(2 ζ_k ω_k)``: each mode is damped at its own ratio (the
+    last ratio for all higher modes, as :func:`flexctrl.modal_analysis`) and
+    the rigid rotation (ω = 0) not at all, so ``M q̈ + C q̇ + K q = B τ`` is the
+    modally damped linear model exactly.  The rigid mode is ``e_φ`` exactly
+    (``K``'s φ row and column are zero), so the elastic modes are those of
+    ``K_ee`` on the φ-condensed mass ``S = M_ee − M_eφ M_φe / M_φφ``, ``M Φ_e =
+    [0; S B]`` and ``C``'s φ row and column are exactly zero.  Zero ratios give
+    the empty (undamped) matrix.
+
+    Parameters
+    ----------
+    fe : FEModel
+        Its ``arm.damping.modal_ratio`` is read (other damping: ``fe.C`` is returned).
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (n_dof, n_dof)
+        [N m s/rad, N s/m ...]; dense in the elastic block unless undamped.
+    """
+    ratios = np.asarray(fe.arm.damping.modal_ratio, dtype=float)
+    if ratios.size == 0:
+        return fe.C
+    n = fe.n_dof
+    if not np.any(ratios):
+        return sp.csr_array((n, n))
+    M, K = fe.M.toarray(), fe.K.toarray()
+    S = M[1:, 1:] - np.outer(M[1:, 0], M[0, 1:]) / M[0, 0]
+    lam, B = la.eigh(K[1:, 1:], S)
+    zeta = ratios[np.minimum(np.arange(lam.size), ratios.size - 1)]
+    SB = S @ B
+    C = np.zeros((n, n))
+    C[1:, 1:] = (SB * (2 * zeta * np.sqrt(np.maximum(lam, 0.0)))) @ SB.T
+    return sp.csr_array(C)
 
 
 def deflection_curve(fe: FEModel, q: np.ndarray, points_per_element: int = 8) -> tuple[np.ndarray, np.ndarray]:

@@ -77,7 +77,7 @@ import scipy.sparse as sp
 from .elements import element_geometric_stiffness, hermite_shape, hermite_shape_d, hermite_shape_dd
 from ._validate import whole_number
 from .errors import RequestError
-from .fe import OUTPUTS, FEModel, assemble, assemble_w, mesh_coordinates, scatter_elements
+from .fe import OUTPUTS, FEModel, assemble, assemble_w, mesh_coordinates, modal_damping_matrix, scatter_elements
 from .model import Arm
 
 __all__ = [
@@ -217,6 +217,8 @@ def nonlinear_model(model: FEModel | Arm) -> NonlinearModel:
     arm = model.arm if isinstance(model, FEModel) else model
     fe = model if isinstance(model, FEModel) and model.frame == "chord" else assemble(
         dataclasses.replace(arm, frame="chord"))
+    if fe.C is None:  # modal damping: its constant matrix at rest (modal_damping_matrix says why)
+        fe = dataclasses.replace(fe, C=modal_damping_matrix(fe))
     x, le, rho_a, ei = mesh_coordinates(arm)
     n_el, n_w = le.size, 2 * (le.size + 1)
     n_q = max(5, arm.mass_quadrature)

@@ -190,9 +190,6 @@ def planning_model(fe: FEModel, n_modes: int = DEFAULT_MODES, elements: int | No
     nl = nonlinear_model(arm if elements is not None else fe)
     n_e = nl.n_dof - 1
     k = whole_number("n_modes", n_modes, 1, n_e, what=f"a whole number of modes in [1, {n_e}] (planning mesh)")
-    if nl.fe.C is None:
-        raise RequestError("nonlinear plan: modal damping ([damping] modal_ratio) is defined on the linear modes; "
-                           "expected rayleigh damping or none")
     modes = modal_analysis(nl.fe, k)
     basis = np.array(modes.shapes[1:, 1:k + 1], dtype=float)
     basis /= np.abs(basis).max(axis=0)  # η then reads roughly as the largest nodal deflection or slope

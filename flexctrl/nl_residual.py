@@ -57,6 +57,10 @@ def residual_data(m: NonlinearModel, h: float) -> tuple[np.ndarray, np.ndarray]:
             np.ascontiguousarray(columns).ravel())
 
 
+#: A damping matrix with more nonzeros than this per row is multiplied in a loop, not as straight-line code
+#: (Rayleigh's has ~9 on the paper's mesh, modal damping's all n).
+_STRAIGHT_LINE_NNZ_PER_ROW = 16
+
 _RESIDUALS: dict = {}  # one function per structure, for the process
 
 
@@ -156,11 +160,16 @@ def _build_residual(name: str, element_dofs: np.ndarray, n_q: int, C: sp.csc_arr
     def unit(i):
         return ca.DM(sp.csc_matrix(([1.0], ([i], [0])), shape=(n_e, 1)))
 
-    # C q̇ as straight-line code on C's pattern (nonzeros an argument)
-    nonzeros, rate, rates = SX.sym("c", C.nnz), SX.sym("w"), SX.sym("ed", n_e)
-    C_sx = SX(ca.Sparsity(n, n, C.indptr.tolist(), C.indices.tolist()), nonzeros)
+    # C q̇ on C's pattern (nonzeros an argument): straight-line code where C is sparse (Rayleigh: banded but for
+    # M's φ border), a loop over the pattern where it is dense (modal damping: as straight-line code its n² products
+    # took 12.6 s to compile on 48 elements and 38 s on 64)
+    dense = C.nnz > _STRAIGHT_LINE_NNZ_PER_ROW * n
+    S = MX if dense else SX
+    nonzeros, rate, rates = S.sym("c", C.nnz), S.sym("w"), S.sym("ed", n_e)
+    C_s = S(ca.Sparsity(n, n, C.indptr.tolist(), C.indices.tolist()), nonzeros)
     damping = ca.Function("damping", [nonzeros, rate, rates],
-                          [ca.densify(C_sx[0, 0]), ca.densify(ca.mtimes(C_sx, ca.vertcat(rate, rates)))])
+                          [ca.densify(C_s[0, 0]), ca.densify(ca.mtimes(C_s, ca.vertcat(rate, rates)))])
+    frame_column = ca.Function("damping_phi", [nonzeros], [ca.densify(C_s[:, 0])])
     x, z0, tau = MX.sym("x", n_e), MX.sym("z0", 4 * n), MX.sym("tau")
     arm = MX.sym("arm", 5 + C.nnz)
     columns = MX.sym("elements", outward.size1_in(3), n_el)
@@ -180,7 +189,10 @@ def _build_residual(name: str, element_dofs: np.ndarray, n_q: int, C: sp.csc_arr
     offset = offset + hub_inertia * td0 / c0 + tip_inertia * tdL / cL
     C00, Ced = damping(arm[5:], 0, ed)
     w = (known[0] + h * tau - offset - hh * Ced[0]) / (inertia + hh * C00)  # the φ row, exactly
-    _, Cqd = damping(arm[5:], w, ed)
+    if dense:  # C q̇ is linear in q̇: the product once, the frame rate's column added (a loop over C costs)
+        Cqd = Ced + w * frame_column(arm[5:])
+    else:
+        _, Cqd = damping(arm[5:], w, ed)
     back = list(range(n_el - 1, -1, -1))
     _, nodal = inward.mapaccum("inward_pass", n_el)(
         ca.vertcat(tip_mass * udL, tip_mass * w * w * XL), local[:, back], columns[:, back], ca.repmat(w, 1, n_el))

@@ -1,5 +1,19 @@
 """Time stepping of the nonlinear arm: the trapezoidal rule on its momentum form, solved by Newton.
 
+Damping
+-------
+``C`` is the arm's one constant damping matrix on ``q̇ = [φ̇, ė]`` (the FE
+coordinates of the moving frame): Rayleigh's ``α M + β K``, or for modal
+damping the matrix of the arm at rest that damps each linear mode at its
+ratio, φ row and column zero (:func:`flexctrl.fe.modal_damping_matrix`; why,
+and what it means at large motion: :mod:`flexctrl.nonlinear`).  It enters the
+momentum form's forces ``F`` and Newton's matrix as a constant.  Modal
+damping's is dense in the elastic block, so the compiled residual multiplies
+by it in a loop rather than as straight-line code (0.5 s to compile on 32
+elements, 0.9 s on 64, against 12.6 s and 38 s unrolled): measured on the
+paper's arm, 32 elements, a 0.3 s 5 N m spin-up at dt = 1e-4, 0.249 s against
+0.215 s undamped (CPU medians of 7 paired rounds, 10 169 and 10 939 iterations).
+
 Integrator
 ----------
 The trapezoidal rule (Newmark average acceleration, β = 1/4, γ = 1/2) on the
@@ -138,9 +152,6 @@ class NonlinearStepper:
                  q0: np.ndarray | None = None, qd0: np.ndarray | None = None, max_iterations: int = 25,
                  rtol: float = 1e-8, backend: str = "auto", note: Callable[[str], None] | None = None) -> None:
         fe = model.fe
-        if fe.C is None:
-            raise RequestError("nonlinear model: modal damping ([damping] modal_ratio) is defined on the linear "
-                             "modes; expected rayleigh damping or none")
         if not (math.isfinite(dt) and dt > 0):
             raise RequestError(f"dt = {dt!r}: expected a finite time > 0 [s]")
         if isinstance(rtol, bool) or not (isinstance(rtol, numbers.Real) and 0 < rtol < 1):

@@ -19,6 +19,30 @@ The pieces, each a module of its own:
 - :mod:`flexctrl.linearity`: the verdict comparing a linear and a nonlinear run;
 - :mod:`flexctrl.nl_closed_loop`: the arm as the plant of a sampled-data loop.
 
+Damping
+-------
+The referee's damping is one constant matrix on the frame's coordinates, the
+force ``−C q̇`` with ``q̇ = [φ̇, ė]``: the rates of the deflection measured in
+the moving frame, never the spin as such.  Rayleigh damping (``[damping]
+rayleigh``) is ``α M + β K`` of the arm at rest.  Modal damping (``[damping]
+modal_ratio``, or a spec's ``verify_damping`` where the file has none) is
+defined on the linear modes; the referee takes the one constant matrix whose
+linearisation about rest damps each of them at its ratio,
+``C = (M Φ) diag(2 ζ_k ω_k) (M Φ)ᵀ`` on the complete M-orthonormal basis
+(:func:`flexctrl.fe.modal_damping_matrix`, rigid mode ω = 0 undamped), so the
+small-motion limit is the linear FE model with the same damping (tested: the
+departure falls as the square of the torque, and a free mode decays at
+``ζ ω``).  Its φ row and column are exactly zero, so a spin is not braked and
+the angular momentum about the hub stays ``∫ τ dt``, as undamped.  At large
+motion it is a model, as all structural damping is: it damps the elastic
+rates relative to the turning frame (internal friction of the deflection,
+not air drag), with the modal shapes of the arm at rest, so where spin
+stiffens the arm or the deflection foreshortens it the modes it damps at
+exactly ``ζ_k`` are the rest modes, not the spinning ones.  Zero ratios are
+no damping (the undamped run to the bit).  The matrix is dense in the
+elastic block; the compiled residual multiplies by it as straight-line code
+(:mod:`flexctrl.nl_residual`), measured in :mod:`flexctrl.nl_stepper`.
+
 Here: an open-loop run under a hub torque (:func:`simulate_nonlinear`, with its
 checks: angular momentum, energy balance, the linearity verdict) and the study
 of where the linear model stops (:func:`linearity_study`).  Every public name
@@ -200,7 +224,7 @@ def simulate_nonlinear(
     NewtonError
         The implicit step did not converge (names the time; use a smaller dt).
     ValueError
-        Bad times, torque, outputs, initial conditions or damping.
+        Bad times, torque, outputs or initial conditions.
     """
     nl = model if isinstance(model, NonlinearModel) else nonlinear_model(model)
     q0, qd0 = _chord_initial_conditions(model, nl, q0, qd0)

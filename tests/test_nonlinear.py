@@ -601,11 +601,19 @@ def test_more_spinning_modes_than_the_mesh_has_are_refused():
             spinning_frequencies(arm, 1.0, n)
 
 
-def test_modal_damping_is_refused():
+def test_modal_damping_leaves_the_spin_undamped_and_dissipates():
+    # modal damping (C = (M Phi) diag(2 zeta omega) (M Phi)^T, the rigid mode omega = 0 undamped): at large
+    # motion the angular momentum about the hub is still the torque's impulse (Euler's law: no external moment
+    # but the torque), and the energy the balance finds missing (work - kinetic - strain) only grows
+    # (C is positive semi-definite); small-motion checks are tests/test_nl_damping.py
     arm = load_arm(bundled_model(), elements=4)
     damped = dataclasses.replace(arm, damping=dataclasses.replace(arm.damping, modal_ratio=(0.01,)))
-    with pytest.raises(ValueError, match="modal damping .*expected rayleigh damping or none"):
-        simulate_nonlinear(damped, SPIN_UP, 0.1, 1e-3)
+    r = simulate_nonlinear(damped, SPIN_UP, 0.5, 1e-3, energy=True, linearity=False)
+    assert r.hub_rate.max() > 10.0  # large motion (measured 15.4 rad/s; the linear model is off from ~2 rad/s)
+    assert_allclose(r.momentum, r.impulse, rtol=0, atol=1e-12 * np.abs(r.impulse).max())
+    dissipated = r.energy["dissipated"]
+    assert dissipated[-1] > 1e-3 * r.energy["work"][-1]
+    assert np.all(np.diff(dissipated) >= -1e-9 * r.energy["work"][-1])  # the balance is O(h^2), not exact
 
 
 def test_bad_output_name_is_refused():
