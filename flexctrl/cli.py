@@ -874,29 +874,38 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         plot_sweep(result, stage / "sweep.png")
         write_text(stage / "summary.json", json_dumps(summary, indent=1))
         stage.publish()
+    n_samples, n_failed = summary["n_samples"], summary["n_failed"]
+    # every row failed: no verdict was reached on any arm (not 1, a failed verdict, nor 0), though the request
+    # passed every check before the work started (not 2): an internal failure, the rows say what it was
+    code = EXIT_INTERNAL if n_samples and n_failed == n_samples else 0
     if args.json:
         print(json_dumps(summary))
-        return 0
+        return code
     how = "designed per sample" if args.redesign else "designed once on the nominal model"
     arms = "perturbed nonlinear arms" if args.nonlinear else "perturbed full models"
-    print(f"{args.design.upper()} {how}, checked on {summary['n_samples']} {arms} "
+    print(f"{args.design.upper()} {how}, checked on {n_samples} {arms} "
           f"({'grid' if kind == 'grid' else 'Monte Carlo'} over {', '.join(result.keys)}), {summary['computed']} "
           f"computed on {summary['workers']} workers ({summary['scheduler']}) in {summary['wall_time_s']:.1f} s")
-    if summary["stable_fraction"] is not None:
-        lo, hi = summary["stable_fraction_ci95"]
-        print(f"not unstable: {summary['n_stable']} of {summary['n_samples'] - summary['n_failed']} "
-              f"({100 * summary['stable_fraction']:.1f} %, 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
-    if summary["n_failed"]:
-        print(f"failed: {summary['n_failed']} samples (reasons in the CSV)")
+    if code:
+        print(f"0 of {n_samples} ran; {n_failed} failed: {summary['first_failure']}")
+    else:
+        if summary["stable_fraction"] is not None:
+            lo, hi = summary["stable_fraction_ci95"]
+            print(f"not unstable: {summary['n_stable']} of {summary['n_judged']} that ran "
+                  f"({100 * summary['stable_fraction']:.1f} %, 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)")
+        if n_failed:
+            print(f"failed: {n_failed} of {n_samples} samples, left out of the fraction unless found unstable "
+                  f"(first: {summary['first_failure']}; all reasons in the CSV)")
     worst = summary["worst"]
     if worst is not None:
         values = ", ".join(f"{k} = {v:.6g}" for k, v in worst["values"].items())
         m = worst["metrics"]
         verdict = f"{m['stability']}, max |z| = {m['max_abs_z']:.6g}, " if m["stability"] else ""
-        print(f"worst: sample {worst['sample']} ({values}): {verdict}residual tip RMS {m['residual_tip_rms_m']:.3e} m")
+        rms = "not measured" if m["residual_tip_rms_m"] is None else f"{m['residual_tip_rms_m']:.3e} m"
+        print(f"worst: sample {worst['sample']} ({values}): {verdict}residual tip RMS {rms}")
     for f in summary["files"]:
         print(f"wrote {f}")
-    return 0
+    return code
 
 
 def export_spec(arm: Arm, name: str) -> ControlSpec:

@@ -5,8 +5,9 @@ verified against the full FE model of every perturbed arm: the truth varies,
 the design does not (``redesign=True`` designs per sample instead, to compare
 with gain scheduling).  Each sample's row holds the full-order loop's
 stability verdict and the measured move (residual tip vibration, settling,
-torque, energy); the summary counts the samples that are not unstable, with
-the Wilson 95 % interval of that fraction, and names the worst sample.
+torque, energy); the summary counts the samples that are not unstable among those that ran
+(a failed row is never counted stable; :func:`summarize`), with the Wilson
+95 % interval of that fraction, the failed rows apart, and names the worst sample.
 
 This module is the workflow: :func:`make_setup` designs on the nominal model,
 :func:`evaluate_sample` checks one perturbed arm, :func:`run_sweep` sends
@@ -688,32 +689,40 @@ def _finite(x):
 
 
 def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict:
-    """Stable fraction (Wilson 95 % interval) and the worst sample.
+    """Stable fraction (Wilson 95 % interval) over the samples that ran, and the worst sample.
 
     A sample counts as stable unless its full-order loop is ``"unstable"``
-    (``"marginal"`` is not unstable); samples without a verdict (failed before
-    it, or plans) are left out of the fraction.  The worst sample is the one
-    with the largest ``max_abs_z`` (plans: the largest residual tip RMS).
+    (``"marginal"`` is not unstable).  The fraction is over the rows that ran
+    (``n_judged``): a failed row is never counted stable, even when its verdict
+    came before the failure (the move it was judged by did not run), but a
+    failed row whose loop was found ``"unstable"`` counts as unstable (the
+    verdict stands, and an unstable loop's move diverging is the usual way it
+    fails: leaving it out would flatter the fraction).  Samples without a
+    verdict (failed before it, or plans) are left out.  The worst sample is the
+    one with the largest ``max_abs_z`` (plans: the largest residual tip RMS).
 
     Returns
     -------
     dict
-        ``n_samples``, ``n_failed``, ``n_stable``, ``stable_fraction``,
-        ``stable_fraction_ci95``, ``worst`` (``{sample, values, metrics}``);
-        ``None`` where not defined.
+        ``n_samples``, ``n_failed``, ``n_judged`` (the fraction's denominator), ``n_stable``,
+        ``stable_fraction``, ``stable_fraction_ci95``, ``first_failure`` (the reason of the failed row of
+        the lowest sample id), ``worst`` (``{sample, values, metrics}``); ``None`` where not defined.
     """
-    judged = [r for r in rows if r.get("stability")]
+    judged = [r for r in rows if r.get("stability") and (r["status"] != "failed" or r["stability"] == "unstable")]
     n_stable = sum(r["stability"] != "unstable" for r in judged)
     ci = wilson_interval(n_stable, len(judged))
     score = "residual_tip_rms_m" if design == "plan" else "max_abs_z"
     candidates = [r for r in rows if r.get(score) is not None and math.isfinite(r[score])]
     worst = max(candidates, key=lambda r: r[score]) if candidates else None
+    failed = sorted((r for r in rows if r["status"] == "failed"), key=lambda r: r["sample"])
     return {
         "n_samples": len(rows),
-        "n_failed": sum(r["status"] == "failed" for r in rows),
+        "n_failed": len(failed),
+        "n_judged": len(judged),
         "n_stable": n_stable if judged else None,
         "stable_fraction": n_stable / len(judged) if judged else None,
         "stable_fraction_ci95": list(ci) if ci is not None else None,
+        "first_failure": failed[0]["reason"] if failed else None,
         "worst": None if worst is None else {
             "sample": worst["sample"],
             "values": {k: worst[k] for k in keys},
