@@ -304,7 +304,8 @@ def modal_damping_matrix(fe: FEModel) -> sp.csr_array:
     zeta = ratios[np.minimum(np.arange(lam.size), ratios.size - 1)]
     SB = S @ B
     C = np.zeros((n, n))
-    C[1:, 1:] = (SB * (2 * zeta * np.sqrt(np.maximum(lam, 0.0)))) @ SB.T
+    C_ee = (SB * (2 * zeta * np.sqrt(np.maximum(lam, 0.0)))) @ SB.T
+    C[1:, 1:] = 0.5 * (C_ee + C_ee.T)  # symmetric to the bit (the product is only to round-off)
     return sp.csr_array(C)
 
 

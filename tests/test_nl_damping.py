@@ -15,6 +15,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 import flexctrl as f
 from flexctrl.cli import main
+from flexctrl.fe import modal_damping_matrix
 from flexctrl.model import Damping, load_arm
 from flexctrl.nl_model import nonlinear_model
 from flexctrl.nonlinear import simulate_nonlinear
@@ -30,6 +31,17 @@ def damped():
     arm = dataclasses.replace(load_arm(PAPER), damping=Damping(modal_ratio=ZETA))
     fe = f.assemble(arm)
     return fe, f.modal_analysis(fe)
+
+
+def test_damping_matrix_is_diagonal_on_the_modes(damped):
+    # on modal_analysis's M-orthonormal modes (its own eigen-solve of the full problem, rigid mode included),
+    # Phi^T C Phi = diag(2 zeta_k omega_k) with the rigid mode's 0: the definition of modal damping
+    fe, modes = damped
+    C = modal_damping_matrix(fe).toarray()
+    assert modes.complete and modes.n_rigid == 1
+    assert_allclose(modes.shapes.T @ C @ modes.shapes, np.diag(modes.modal_damping), rtol=0,
+                    atol=1e-12 * modes.modal_damping.max())  # round-off of the two eigen-solves
+    assert not C[0].any() and not C[:, 0].any()  # the rigid rotation is exactly undamped
 
 
 def _relative_departure(fe, amplitude, dt=1e-3, t_end=1.5):
