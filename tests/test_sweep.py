@@ -222,6 +222,60 @@ def test_marginal_rows_count_as_not_unstable():
     assert s["worst"]["sample"] == 2
 
 
+def test_failed_rows_are_never_counted_stable():
+    # a row whose verdict came before its move failed is not counted stable (the move it is judged by did not
+    # run); one found unstable stays unstable (its verdict stands; leaving it out would flatter the fraction).
+    # Counted by hand: 1 not unstable of the 3 judged (samples 0, 1, 3); 2 failed.
+    rows = [
+        {"sample": 0, "status": "ok", "stability": "stable", "max_abs_z": 0.99},
+        {"sample": 1, "status": "ok", "stability": "unstable", "max_abs_z": 1.01},
+        {"sample": 2, "status": "failed", "stability": "stable", "max_abs_z": 0.98, "reason": "RequestError: first"},
+        {"sample": 3, "status": "failed", "stability": "unstable", "max_abs_z": 1.2, "reason": "FloatingPointError"},
+    ]
+    for r in rows:
+        r.setdefault("reason", "")
+        r.update({"arm.tip_mass": 0.1 * r["sample"]}, **{m: None for m in sw.METRICS if m not in r})
+    s = sw.summarize(rows, ["arm.tip_mass"], "lqr")
+    assert (s["n_samples"], s["n_failed"], s["n_judged"], s["n_stable"]) == (4, 2, 3, 1)
+    assert_allclose(s["stable_fraction"], 1 / 3, rtol=1e-15)
+    assert_allclose(s["stable_fraction_ci95"], sw.wilson_interval(1, 3), rtol=1e-15)
+    assert s["first_failure"] == "RequestError: first" and s["worst"]["sample"] == 3
+
+
+@pytest.mark.parametrize("failing, code, line", [
+    (2, 3, "0 of 2 ran; 2 failed: RequestError: planted: the move did not run"),
+    (1, 0, "not unstable: 1 of 1 that ran (100.0 %, 95 % CI 20.7-100.0 %)"),
+])
+def test_a_sweep_with_failed_rows_says_so(capsys, model, tmp_path, monkeypatch, failing, code, line):
+    # the verdict first, then the move fails (as a nonlinear referee's refusal did): in this process, so the
+    # planted failure reaches the rows (the cluster's workers would import the real module)
+    from flexctrl.errors import RequestError
+
+    evaluate = sw._evaluate
+
+    def planted(setup, values, row):
+        row["stability"], row["max_abs_z"] = "stable", 0.99
+        if failing == 2 or values["arm.tip_mass"] > 0.1:  # both samples, or the 0.2 kg one
+            raise RequestError("planted: the move did not run")
+        evaluate(setup, values, row)
+
+    def in_process(setup, samples, todo, log, *args):
+        log.append([sw.evaluate_sample(setup, i, samples[i]) for i in todo])
+        return sw._Timing(workers=1)
+
+    monkeypatch.setattr(sw, "_evaluate", planted)
+    monkeypatch.setattr(sw, "_compute", in_process)
+    got, out, err = run(capsys, "sweep", model, "--design", "lqr", "--vary", "arm.tip_mass=0:0.2:2", "--out", tmp_path)
+    assert got == code, err
+    assert line in out.splitlines()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n_failed"] == failing and summary["n_judged"] == 2 - failing
+    assert summary["n_stable"] == (None if failing == 2 else 1)
+    assert summary["first_failure"] == "RequestError: planted: the move did not run"
+    if failing == 2:
+        assert summary["stable_fraction"] is None and "residual tip RMS not measured" in out
+
+
 def test_monte_carlo_figure_of_values_equal_but_for_round_off(tmp_path, monkeypatch):
     # a metric that every draw leaves unchanged but for round-off (0.1 + 0.2 against 0.3: one ulp apart):
     # its histogram is one bar holding every sample, not numpy's "too many bins for data range"
@@ -589,57 +643,3 @@ def test_a_linear_grid_has_the_values_as_written():
     # 0:1.2:7 is 0, 0.2, ..., 1.2 in decimal; np.linspace gave 0.39999999999999997 (the review found it in sweep.csv)
     points = sw.parse_vary("arm.tip_mass=0:1.2:7").points()
     assert [repr(float(v)) for v in points] == ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0", "1.2"]
-
-
-def test_failed_rows_are_never_counted_stable():
-    # a row whose verdict came before its move failed is not counted stable (the move it is judged by did not
-    # run); one found unstable stays unstable (its verdict stands; leaving it out would flatter the fraction).
-    # Counted by hand: 1 not unstable of the 3 judged (samples 0, 1, 3); 2 failed.
-    rows = [
-        {"sample": 0, "status": "ok", "stability": "stable", "max_abs_z": 0.99},
-        {"sample": 1, "status": "ok", "stability": "unstable", "max_abs_z": 1.01},
-        {"sample": 2, "status": "failed", "stability": "stable", "max_abs_z": 0.98, "reason": "RequestError: first"},
-        {"sample": 3, "status": "failed", "stability": "unstable", "max_abs_z": 1.2, "reason": "FloatingPointError"},
-    ]
-    for r in rows:
-        r.setdefault("reason", "")
-        r.update({"arm.tip_mass": 0.1 * r["sample"]}, **{m: None for m in sw.METRICS if m not in r})
-    s = sw.summarize(rows, ["arm.tip_mass"], "lqr")
-    assert (s["n_samples"], s["n_failed"], s["n_judged"], s["n_stable"]) == (4, 2, 3, 1)
-    assert_allclose(s["stable_fraction"], 1 / 3, rtol=1e-15)
-    assert_allclose(s["stable_fraction_ci95"], sw.wilson_interval(1, 3), rtol=1e-15)
-    assert s["first_failure"] == "RequestError: first" and s["worst"]["sample"] == 3
-
-
-@pytest.mark.parametrize("failing, code, line", [
-    (2, 3, "0 of 2 ran; 2 failed: RequestError: planted: the move did not run"),
-    (1, 0, "not unstable: 1 of 1 that ran (100.0 %, 95 % CI 20.7-100.0 %)"),
-])
-def test_a_sweep_with_failed_rows_says_so(capsys, model, tmp_path, monkeypatch, failing, code, line):
-    # the verdict first, then the move fails (as a nonlinear referee's refusal did): in this process, so the
-    # planted failure reaches the rows (the cluster's workers would import the real module)
-    from flexctrl.errors import RequestError
-
-    evaluate = sw._evaluate
-
-    def planted(setup, values, row):
-        row["stability"], row["max_abs_z"] = "stable", 0.99
-        if failing == 2 or values["arm.tip_mass"] > 0.1:  # both samples, or the 0.2 kg one
-            raise RequestError("planted: the move did not run")
-        evaluate(setup, values, row)
-
-    def in_process(setup, samples, todo, log, *args):
-        log.append([sw.evaluate_sample(setup, i, samples[i]) for i in todo])
-        return sw._Timing(workers=1)
-
-    monkeypatch.setattr(sw, "_evaluate", planted)
-    monkeypatch.setattr(sw, "_compute", in_process)
-    got, out, err = run(capsys, "sweep", model, "--design", "lqr", "--vary", "arm.tip_mass=0:0.2:2", "--out", tmp_path)
-    assert got == code, err
-    assert line in out.splitlines()
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["n_failed"] == failing and summary["n_judged"] == 2 - failing
-    assert summary["n_stable"] == (None if failing == 2 else 1)
-    assert summary["first_failure"] == "RequestError: planted: the move did not run"
-    if failing == 2:
-        assert summary["stable_fraction"] is None and "residual tip RMS not measured" in out
