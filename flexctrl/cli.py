@@ -5,10 +5,10 @@ unstable loop, an infeasible plan); 2 a refused request — a bad model file,
 option or value (:class:`flexctrl.errors.RequestError`), a file that cannot be
 read or written, not enough memory — one line ``flexctrl: error: …``, no
 traceback; 3 an internal error — anything else (a LAPACK failure, an implicit
-step that does not converge, a bug), or a sweep none of whose rows ran (no
-verdict reached), one line ``flexctrl: internal error: …``
+step that does not converge, a bug), one line ``flexctrl: internal error: …``
 and, with ``--debug`` or ``FLEXCTRL_DEBUG=1``, the traceback; 130 on Ctrl-C
-and 143 on SIGTERM.
+and 143 on SIGTERM.  A sweep none of whose rows ran exits 3 too (no verdict was reached), after its
+summary says why.
 
 The heavy packages (python-control, scipy.signal, CasADi, matplotlib) are
 imported inside the commands that use them, after the arguments and the model
