@@ -882,7 +882,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.json:
         print(json_dumps(summary))
         return code
-    how = "designed per sample" if args.redesign else "designed once on the nominal model"
+    how = ("designed per sample" if args.redesign else
+           f"scheduled on {len(spec.schedule)} payloads (each sample runs its payload's design)"
+           if spec is not None and spec.schedule is not None else "designed once on the nominal model")
     arms = "perturbed nonlinear arms" if args.nonlinear else "perturbed full models"
     print(f"{args.design.upper()} {how}, checked on {n_samples} {arms} "
           f"({'grid' if kind == 'grid' else 'Monte Carlo'} over {', '.join(result.keys)}), {summary['computed']} "
