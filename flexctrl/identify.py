@@ -107,11 +107,12 @@ class Identification:
     values, std : ndarray, shape (p,)
         Fitted values and their standard errors (SI units of each key).
     ci95 : ndarray, shape (p, 2)
-        95 % intervals ``[lo, hi]`` (log-normal for the log-fitted positive parameters).
+        95 % intervals ``[lo, hi]``: log-normal for :data:`LOG_KEYS`; ``value ± 1.96 std`` cut at 0 for the
+        others, one-sided ``[0, 1.645 std]`` for a key at its bound 0 (named in ``at_bound``).
     initial : ndarray, shape (p,)
         Values the fit started from.
     correlation : ndarray, shape (p, p)
-        Correlation matrix of the fitted (log) parameters.
+        Correlation matrix of the fitted coordinates (log for :data:`LOG_KEYS`, else the value).
     offsets : mapping of str to float
         Fitted constant sensor offset of each channel (its unit).
     fit_rms : mapping of str to float
@@ -141,6 +142,8 @@ class Identification:
         Standard errors by the residual bootstrap (NaN if it was not run), to compare with ``std``.
     channels : mapping of str to tuple of ndarray
         Per channel ``(times [s], measured, fitted)``, shape (n,) each; ``fitted`` includes the fitted offset.
+    at_bound : tuple of str
+        Keys fitted at their lower bound 0 (the record asks for a negative value or for none).
     """
 
     keys: tuple[str, ...]
@@ -161,14 +164,16 @@ class Identification:
     wall_time_s: float
     bootstrap_std: np.ndarray | None = None
     mode_fit: "ModeFit | None" = None
+    at_bound: tuple[str, ...] = ()
     channels: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
         default_factory=lambda: MappingProxyType({}))
 
     @property
     def parameters(self) -> dict[str, dict]:
-        """``{key: {"value", "std", "ci95": [lo, hi], "bootstrap_std"}}`` (the ``--json`` block)."""
+        """``{key: {"value", "std", "ci95": [lo, hi], "bootstrap_std", "at_bound"}}`` (the ``--json`` block)."""
         boot = self.bootstrap_std if self.bootstrap_std is not None else np.full(len(self.keys), np.nan)
-        return {k: {"value": float(v), "std": float(s), "ci95": [float(lo), float(hi)], "bootstrap_std": float(b)}
+        return {k: {"value": float(v), "std": float(s), "ci95": [float(lo), float(hi)], "bootstrap_std": float(b),
+                    "at_bound": k in self.at_bound}
                 for k, v, s, (lo, hi), b in zip(self.keys, self.values, self.std, self.ci95, boot)}
 
     def summary(self) -> dict:
@@ -260,20 +265,35 @@ def with_values(arm: Arm, values: Mapping[str, float]) -> Arm:
         raise RequestError(f"fitted arm: {exc}") from None
 
 
-def _mode_maps(omega: np.ndarray, c: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each mode's exact flow over a held step: ``Ad`` (n, 2, 2) and ``Bd`` (n, 2) of ``η̈ + c η̇ + ω² η = u``."""
+def _mode_maps(omega: np.ndarray, c: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each mode's exact flow over a step of ``η̈ + c η̇ + ω² η = u``: ``Ad`` (n, 2, 2), and ``B0``, ``B1``
+    (n, 2) such that ``x[k+1] = Ad x[k] + B0 u[k] + B1 (u[k+1] - u[k]) / h`` for ``u`` linear over the step
+    (``B0`` alone for ``u`` held)."""
     n = omega.size
-    big = np.zeros((n, 3, 3))
+    big = np.zeros((n, 4, 4))
     big[:, 0, 1] = 1.0
     big[:, 1, 0] = -omega**2
     big[:, 1, 1] = -c
     big[:, 1, 2] = 1.0
+    big[:, 2, 3] = 1.0
     flow = scipy.linalg.expm(big * h)
-    return flow[:, :2, :2], flow[:, :2, 2]
+    return flow[:, :2, :2], flow[:, :2, 2], flow[:, :2, 3]
 
 
-def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str]) -> dict[str, np.ndarray]:
-    """Outputs of the full linear FE model from rest under a torque held between samples, exactly.
+#: How :func:`propagate` and :func:`identify` read the torque between its samples.
+TORQUE_HOLDS = ("zoh", "linear")
+
+
+def _hold_samples(hold: str) -> None:
+    if hold not in TORQUE_HOLDS:
+        raise RequestError(f"torque_hold = {hold!r}: expected 'zoh' (each sample held until the next, as an "
+                           "amplifier holds a command) or 'linear' (straight lines between samples, as a sampled "
+                           "continuous torque or flexctrl simulate's Newmark record)")
+
+
+def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str],
+              hold: str = "zoh") -> dict[str, np.ndarray]:
+    """Outputs of the full linear FE model from rest under a sampled torque, exactly.
 
     Parameters
     ----------
@@ -282,18 +302,22 @@ def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str])
     t : ndarray, shape (n_t,)
         Uniform time grid [s].
     u : ndarray, shape (n_t,)
-        Torque [N m]; ``u[k]`` is held on ``[t_k, t_{k+1})``.
+        Torque [N m]; with ``hold="zoh"`` ``u[k]`` is held on ``[t_k, t_{k+1})``; with ``hold="linear"``
+        the torque is the straight line from ``u[k]`` to ``u[k+1]`` there.
     outputs : sequence of str
         Names from :data:`flexctrl.OUTPUTS`, or ``tip_acceleration`` [m/s²] (the tip position's second
         derivative).
+    hold : {"zoh", "linear"}
+        The torque between samples (:data:`TORQUE_HOLDS`).
 
     Returns
     -------
     dict of str to ndarray, shape (n_t,)
     """
+    _hold_samples(hold)
     modes = modal_analysis(fe, method="dense")
     h = float(t[1] - t[0])
-    Ad, Bd = _mode_maps(modes.omega, modes.modal_damping, h)
+    Ad, B0, B1 = _mode_maps(modes.omega, modes.modal_damping, h)
     b = modes.shapes.T @ np.asarray(fe.B).ravel()
     rows = {n: (fe.outputs["tip_position"] if n == "tip_acceleration" else fe.outputs[n]) @ modes.shapes
             for n in outputs}
@@ -301,12 +325,18 @@ def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str])
     eta = np.empty((modes.omega.size, t.size))
     rate = np.empty_like(eta) if need_rate else None
     den = np.stack([np.ones_like(b), -(Ad[:, 0, 0] + Ad[:, 1, 1]), np.linalg.det(Ad)], axis=1)
+    # x[k+1] = Ad x[k] + g0 u[k] + g1 u[k+1] (g1 = 0 held), each input through C adj(zI - Ad) g / det(zI - Ad)
+    inputs = [(B0, u)] if hold == "zoh" else [(B0 - B1 / h, u), (B1 / h, np.append(u[1:], u[-1]))]
+    eta[:] = 0.0
+    if need_rate:
+        rate[:] = 0.0
     for i in range(modes.omega.size):
-        a, bd = Ad[i], Bd[i] * b[i]
-        # x[k+1] = Ad x[k] + Bd u[k]; H(z) = C adj(zI - Ad) Bd / det(zI - Ad)
-        eta[i] = scipy.signal.lfilter([0.0, bd[0], a[0, 1] * bd[1] - a[1, 1] * bd[0]], den[i], u)
-        if need_rate:
-            rate[i] = scipy.signal.lfilter([0.0, bd[1], a[1, 0] * bd[0] - a[0, 0] * bd[1]], den[i], u)
+        a = Ad[i]
+        for g, signal in inputs:
+            bd = g[i] * b[i]
+            eta[i] += scipy.signal.lfilter([0.0, bd[0], a[0, 1] * bd[1] - a[1, 1] * bd[0]], den[i], signal)
+            if need_rate:
+                rate[i] += scipy.signal.lfilter([0.0, bd[1], a[1, 0] * bd[0] - a[0, 0] * bd[1]], den[i], signal)
     out = {}
     for name in outputs:
         if name == "tip_acceleration":
@@ -315,6 +345,58 @@ def propagate(fe: FEModel, t: np.ndarray, u: np.ndarray, outputs: Sequence[str])
         else:
             out[name] = rows[name] @ eta
     return out
+
+
+#: Keys fitted in the logarithm (strictly positive, a step relative); every other key is fitted in its value,
+#: bounded below by 0 (a payload that is not there, an undamped mode: 0 is reachable and reported as a bound).
+LOG_KEYS = ("arm.youngs_modulus", "arm.density")
+#: One-sided 95 % normal quantile (the upper limit of a parameter at its bound 0).
+_Z95_ONE_SIDED = 1.6448536269514722
+
+
+@dataclass(frozen=True, eq=False)
+class _Coordinates:
+    """The fitted coordinate ``θ`` of each key: ``log(value)`` for :data:`LOG_KEYS`, else ``value / scale``
+    (``scale`` the start, or its seed when the start is 0), bounded to ``[0, SEARCH_FACTOR × start]``."""
+
+    keys: tuple[str, ...]
+    log: np.ndarray
+    scale: np.ndarray
+    theta0: np.ndarray
+
+    @classmethod
+    def at(cls, arm: Arm, keys: tuple[str, ...], start: Sequence[float]) -> "_Coordinates":
+        log = np.array([k in LOG_KEYS for k in keys])
+        start = np.asarray(start, float)
+        scale = np.array([1.0 if lg else (v if v > 0 else _seed(arm, k)) for k, lg, v in zip(keys, log, start)])
+        return cls(keys, log, scale, np.where(log, np.log(np.where(log, start, 1.0)), start / scale))
+
+    def values(self, theta: np.ndarray) -> np.ndarray:
+        return np.where(self.log, np.exp(np.where(self.log, theta, 0.0)), theta * self.scale)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        span = math.log(SEARCH_FACTOR)
+        top = SEARCH_FACTOR * np.maximum(self.theta0, 1.0)
+        return (np.where(self.log, self.theta0 - span, 0.0), np.where(self.log, self.theta0 + span, top))
+
+    def std_values(self, theta: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """Standard errors in SI units (a log key's: value × std of its log)."""
+        return np.where(self.log, self.values(theta) * std, self.scale * std)
+
+    def at_bound(self, theta: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """Keys at their lower bound 0 (within a thousandth of their standard error, or exactly)."""
+        return ~self.log & (theta <= np.maximum(1e-3 * std, 1e-12))
+
+    def ci95(self, theta: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """95 % intervals ``(p, 2)``: log-normal for a log key; ``value ± 1.96 std`` cut at 0 for a value key,
+        and one-sided ``[0, 1.645 std]`` for one at its bound 0."""
+        with np.errstate(over="ignore"):  # an unidentified parameter's interval may reach infinity
+            log_ci = np.exp(np.stack([theta - _Z95 * std, theta + _Z95 * std], axis=1))
+        value, sd = self.values(theta), self.scale * std
+        lin = np.stack([np.maximum(value - _Z95 * sd, 0.0), value + _Z95 * sd], axis=1)
+        bound = self.at_bound(theta, std)
+        lin[bound] = np.stack([np.zeros(bound.sum()), value[bound] + _Z95_ONE_SIDED * sd[bound]], axis=1)
+        return np.where(self.log[:, None], log_ci, lin)
 
 
 class _AffineFE:
@@ -337,9 +419,10 @@ class _AffineFE:
         base = self._parts(self.fe0)
         self.base, self.slopes = base, {}
         for k in self.keys:
-            moved = self._parts(assemble(with_values(arm, {**self.start, k: 2 * self.start[k]})))
-            self.slopes[k] = {n: (moved[n] - base[n]) / self.start[k] for n in base}
-        probe = {k: v * (1.3 + 0.1 * i) for i, (k, v) in enumerate(self.start.items())}
+            step = self.start[k] or _seed(arm, k)  # a key started at 0: the slope over its seed
+            moved = self._parts(assemble(with_values(arm, {**self.start, k: self.start[k] + step})))
+            self.slopes[k] = {n: (moved[n] - base[n]) / step for n in base}
+        probe = {k: v * (1.3 + 0.1 * i) + 0.2 * _seed(arm, k) * (v == 0) for i, (k, v) in enumerate(self.start.items())}
         exact = self._parts(assemble(with_values(arm, probe)))
         guess = self._combine(probe)
         self.ok = all(np.abs(guess[n] - exact[n]).max() <= 1e-9 * max(np.abs(exact[n]).max(), 1e-300)
@@ -373,8 +456,8 @@ class _AffineFE:
 class _Model:
     """Residuals of the record against the model at log-parameters θ, cached (one simulation per θ)."""
 
-    def __init__(self, arm: Arm, data: Measurements, keys: tuple[str, ...]) -> None:
-        self.arm, self.keys = arm, keys
+    def __init__(self, arm: Arm, data: Measurements, coords: _Coordinates, hold: str = "zoh") -> None:
+        self.arm, self.keys, self.coords, self.hold = arm, coords.keys, coords, hold
         self.names = tuple(data.channels)
         tt, tv = data.torque
         dt = float(np.median(np.diff(tt)))
@@ -382,9 +465,11 @@ class _Model:
             dt = min(dt, float(np.median(np.diff(t))))
         n = int(math.floor((data.t_end - data.t_start) / dt + 1e-9)) + 1
         self.t = data.t_start + dt * np.arange(n)
-        # the torque each sample commanded, held until the next (zero before the first)
-        idx = np.searchsorted(tt, self.t + 1e-9 * dt, side="right") - 1
-        self.u = np.where(idx >= 0, tv[np.clip(idx, 0, None)], 0.0)
+        if hold == "linear":  # straight lines between the torque's samples
+            self.u = np.interp(self.t, tt, tv, left=0.0)
+        else:  # the torque each sample commanded, held until the next (zero before the first)
+            idx = np.searchsorted(tt, self.t + 1e-9 * dt, side="right") - 1
+            self.u = np.where(idx >= 0, tv[np.clip(idx, 0, None)], 0.0)
         self.data = {k: (t, v) for k, (t, v) in data.channels.items()}
         self.scale = {k: max(float(np.std(v)), 1e-300) for k, (_, v) in self.data.items()}
         self.evaluations = 0
@@ -394,9 +479,9 @@ class _Model:
     def simulate(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         key = theta.tobytes()
         if self._last is None or self._last[0] != key:
-            arm = with_values(self.arm, dict(zip(self.keys, np.exp(theta))))
+            arm = with_values(self.arm, dict(zip(self.keys, self.coords.values(theta))))
             y = propagate(self.affine.fe(arm) if self.affine is not None else assemble(arm), self.t, self.u,
-                          self.names)
+                          self.names, hold=self.hold)
             self.evaluations += 1
             self._last = (key, {n: np.interp(self.data[n][0], self.t, y[n]) for n in self.names})
         return self._last[1]
@@ -410,10 +495,12 @@ class _Model:
         p = len(self.keys)
         r0 = self.residual(x)
         J = np.zeros((r0.size, x.size))
+        lower = self.coords.bounds()[0]
         for j in range(p):
             e = np.zeros_like(x)
             e[j] = step
-            J[:, j] = ((self.residual(x + e) - self.residual(x - e)) / (2 * step) if central
+            # one-sided at the lower bound (a negative mass or damping is not a model)
+            J[:, j] = ((self.residual(x + e) - self.residual(x - e)) / (2 * step) if central and x[j] - step >= lower[j]
                        else (self.residual(x + e) - r0) / step)
         start = 0
         for i, n in enumerate(self.names):
@@ -431,36 +518,38 @@ class _Model:
 SEARCH_FACTOR = 100.0
 
 
-def _solve(model: _Model, x0: np.ndarray, theta0: np.ndarray, max_nfev: int) -> np.ndarray:
+def _solve(model: _Model, x0: np.ndarray, max_nfev: int) -> np.ndarray:
     p = len(model.keys)
     x_scale = np.concatenate([np.ones(p), [model.scale[n] for n in model.names]])
-    span = math.log(SEARCH_FACTOR)
-    lo = np.concatenate([theta0 - span, np.full(x0.size - p, -np.inf)])
-    hi = np.concatenate([theta0 + span, np.full(x0.size - p, np.inf)])
-    sol = scipy.optimize.least_squares(model.residual, np.clip(x0, lo + 1e-12, hi - 1e-12), jac=model.jacobian,
+    lo_p, hi_p = model.coords.bounds()
+    lo = np.concatenate([lo_p, np.full(x0.size - p, -np.inf)])
+    hi = np.concatenate([hi_p, np.full(x0.size - p, np.inf)])
+    sol = scipy.optimize.least_squares(model.residual, np.clip(x0, lo, hi), jac=model.jacobian,
                                        x_scale=x_scale, method="trf", bounds=(lo, hi),
                                        xtol=1e-10, ftol=1e-12, gtol=1e-10, max_nfev=max_nfev)
     return sol.x
 
 
-def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray, max_nfev: int,
-         staged: bool = True) -> tuple[_Model, np.ndarray]:
+def _fit(arm: Arm, data: Measurements, coords: _Coordinates, max_nfev: int, staged: bool = True,
+         hold: str = "zoh") -> tuple[_Model, np.ndarray]:
     """Output-error fit on growing windows (3 periods of the first mode, doubling), then each channel weighted by
     its own residual scatter and refitted: a long record's phase does not trap the fit in a wrong minimum."""
-    omega1 = modal_analysis(assemble(with_values(arm, dict(zip(keys, np.exp(theta0))))), 1).flexible_omega[0]
+    keys, theta0 = coords.keys, coords.theta0
+    start = dict(zip(keys, coords.values(theta0)))
+    omega1 = modal_analysis(assemble(with_values(arm, start)), 1).flexible_omega[0]
     span = data.t_end - data.t_start
     window = 3 * 2 * math.pi / omega1 if staged else span
     x = None
-    affine = _AffineFE(arm, keys, dict(zip(keys, np.exp(theta0))))
+    affine = _AffineFE(arm, keys, start)
     while True:
         part = data.window(data.t_start + window) if window < span else data
-        model = _Model(arm, part, keys)
+        model = _Model(arm, part, coords, hold)
         model.affine = affine
         if x is None:
             x = np.concatenate([theta0, np.zeros(len(model.names))])
             x[len(keys):] = [float(np.mean(model.data[n][1]) - np.mean(model.simulate(theta0)[n]))
                              for n in model.names]
-        x = _solve(model, x, theta0, max_nfev)
+        x = _solve(model, x, max_nfev)
         if window >= span:
             break
         window *= 2
@@ -472,7 +561,7 @@ def _fit(arm: Arm, data: Measurements, keys: tuple[str, ...], theta0: np.ndarray
         model.scale[n] *= max(float(np.sqrt(np.mean(r[start:start + size] ** 2))), 1e-300)
         start += size
     if len(model.names) > 1:  # one channel: a common scale leaves the optimum where it is
-        x = _solve(model, x, theta0, max_nfev)
+        x = _solve(model, x, max_nfev)
     model.evaluations += evaluations
     return model, x
 
@@ -505,24 +594,67 @@ def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
             if abs(corr[i, j]) > CORRELATION_LIMIT:
                 warnings.append(f"not identifiable: {model.keys[i]} and {model.keys[j]} are correlated "
                                 f"{corr[i, j]:+.4f} in this record (only their combination is known)")
+    relative = np.where(model.coords.log, 1.0, np.maximum(x[:p], 1.0))  # a value key: of max(value, its start)
     for i in range(p):
-        if not std[i] <= LOG_STD_LIMIT:
+        if not std[i] <= LOG_STD_LIMIT * relative[i]:
             warnings.append(f"not identifiable: {model.keys[i]}: the record's sensitivity to it is below the "
                             f"noise (standard error {100 * std[i]:.3g} % of its value)")
     return std[:p], corr, warnings, J
 
 
-def _edge_warnings(keys: tuple[str, ...], theta: np.ndarray, theta0: np.ndarray) -> list[str]:
-    span = math.log(SEARCH_FACTOR)
+def _bound_notes(coords: _Coordinates, theta: np.ndarray, std: np.ndarray) -> list[str]:
+    upper = coords.ci95(theta, std)[:, 1]
+    return [f"at its bound: {k} = 0 (the record asks for no more; one-sided 95 % upper limit {hi:.3g})"
+            for k, b, hi in zip(coords.keys, coords.at_bound(theta, std), upper) if b]
+
+
+def _edge_warnings(coords: _Coordinates, theta: np.ndarray) -> list[str]:
+    """A key at an edge of its search range that is not a physical bound (a value key's lower bound 0 is one)."""
+    lo, hi = coords.bounds()
+    edge = (theta >= hi - 1e-3 * np.where(coords.log, 1.0, hi)) | (coords.log & (theta <= lo + 1e-3))
     return [f"not identifiable: {k} ran to the edge of its search range ({SEARCH_FACTOR:g} times from its start)"
-            for k, x, x0 in zip(keys, theta, theta0) if abs(x - x0) > span - 1e-3]
+            for k, e in zip(coords.keys, edge) if e]
+
+
+#: Contiguous time blocks of the batch-means covariance when the residual is model error (:func:`_model_error_std`).
+MODEL_ERROR_BLOCKS = 10
+#: Two-sided 95 % Student t quantile for MODEL_ERROR_BLOCKS - 1 = 9 degrees of freedom.
+_T95_9 = 2.2621571627409915
+
+
+def _model_error_std(model: _Model, x: np.ndarray, J: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, str]:
+    """Standard errors that hold when the residual is the model's (or the record's) own error, not white noise.
+
+    A systematic residual (a record from an integrator with its own period error, an unmodelled effect)
+    is correlated over the whole record, so ``σ² (JᵀJ)⁻¹`` (white noise) claims a precision the fit does
+    not have.  The batch-means ("cluster-robust") sandwich ``A (Σ_b g_b g_bᵀ) A b/(b-1)``, ``A = (JᵀJ)⁻¹``,
+    ``g_b = J_bᵀ r_b`` over :data:`MODEL_ERROR_BLOCKS` contiguous time blocks (every channel's samples
+    in the same time block together), measures how much that structure moves the parameters; it is
+    used where it exceeds the white-noise error, scaled by ``t₉ / 1.96`` (9 degrees of freedom).  On a
+    white-noise record it is 0.8-0.9 of the Jacobian's (measured), so the white-noise error stands there.
+    """
+    p = len(model.keys)
+    r = model.residual(x)
+    times = np.concatenate([model.data[n][0] for n in model.names])
+    t0, t1 = float(times.min()), float(times.max())
+    block = np.minimum(((times - t0) / max(t1 - t0, 1e-300) * MODEL_ERROR_BLOCKS).astype(int), MODEL_ERROR_BLOCKS - 1)
+    scores = np.stack([J[block == b].T @ r[block == b] for b in range(MODEL_ERROR_BLOCKS)])
+    A = np.linalg.pinv(J.T @ J, rcond=1e-15, hermitian=True)
+    cov = A @ (scores.T @ scores) @ A * MODEL_ERROR_BLOCKS / (MODEL_ERROR_BLOCKS - 1)
+    robust = np.sqrt(np.clip(np.diag(cov)[:p], 0, None)) * _T95_9 / _Z95
+    widened = np.maximum(std, robust)
+    factor = float(np.max(widened / np.where(std > 0, std, 1.0)))
+    note = (f"intervals widened to the model-error floor: the residual is structure the model does not explain, "
+            f"not noise; the standard errors are the batch-means ones over {MODEL_ERROR_BLOCKS} time blocks "
+            f"(up to {factor:.3g} times the white-noise ones)")
+    return widened, note
 
 
 #: Bootstrap standard errors differing from the Jacobian's by more than this factor are warned of.
 BOOTSTRAP_FACTOR = 1.5
 
 
-def _bootstrap(model: _Model, x: np.ndarray, J: np.ndarray, theta0: np.ndarray, std: np.ndarray, replicates: int,
+def _bootstrap(model: _Model, x: np.ndarray, J: np.ndarray, std: np.ndarray, replicates: int,
                seed: int, iterations: int = 6) -> np.ndarray:
     """Standard errors of the log-parameters by a moving-block residual bootstrap.
 
@@ -532,8 +664,7 @@ def _bootstrap(model: _Model, x: np.ndarray, J: np.ndarray, theta0: np.ndarray, 
     it converges to the replicate's own nonlinear optimum, which a linear refit would not see).
     """
     p = len(model.keys)
-    span = math.log(SEARCH_FACTOR)
-    lo, hi = theta0 - span, theta0 + span
+    lo, hi = model.coords.bounds()
     step = -np.linalg.pinv(J)
     rng = np.random.default_rng(seed)
     measured = dict(model.data)
@@ -600,7 +731,7 @@ def _noise_floor_warnings(channels: Mapping[str, tuple], rms: Mapping[str, float
 # -- the frequency route ----------------------------------------------------------------------------------------
 
 def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = None, order: int | None = None,
-              t_start: float | None = None, decimate: int = 2, rows: int = 600) -> ModalEstimate:
+              t_start: float | None = None, decimate: int | None = None, rows: int = 600) -> ModalEstimate:
     """Natural frequencies and damping ratios from the record's free decay by eigensystem realisation.
 
     After the torque ends, the sensors see free vibration: a sum of damped modes plus the rigid motion (a
@@ -622,8 +753,11 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
         Realisation order (default ``2 n_modes + 2``).
     t_start : float, optional
         Start of the free decay [s] (default the sample after the last non-zero torque).
-    decimate : int
-        Decimation factor (1: none); the modes sought must lie below the decimated Nyquist frequency.
+    decimate : int, optional
+        Decimation factor (1: none); the modes sought must lie below the decimated Nyquist frequency.  Default:
+        at least 2, and as many as leave ``2 rows`` samples of free decay, so that the Hankel matrix spans
+        half the decay whatever the sample rate (at 1e-4 s a factor 2 spanned 0.12 s, under one period of
+        a 34 rad/s mode, and returned 10.6 / 58 / 112 rad/s for 34 / 112 / 236).
     rows : int
         Rows and columns of the Hankel matrix (at most half the decimated samples).
 
@@ -634,7 +768,9 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     Raises
     ------
     RequestError
-        No free decay of at least 200 samples after the torque ends.
+        No free decay of at least 200 samples after the torque ends; a Hankel matrix spanning less than two
+        periods of the slowest mode found, or a mode found above half the decimated Nyquist frequency (the
+        line names the ``decimate`` / ``rows`` to use).
     """
     import control
 
@@ -652,6 +788,9 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     dt = float(np.median(np.diff(t)))
     grid = t[0] + dt * np.arange(int((t[-1] - t[0]) / dt + 1e-9) + 1)
     yy = np.interp(grid, t, y)
+    if decimate is None:
+        decimate = max(2, yy.size // (2 * rows))
+    decimate = whole_number("decimate", decimate, minimum=1)
     if decimate > 1:
         yy = scipy.signal.decimate(yy, decimate, ftype="fir", zero_phase=True)
         dt *= decimate
@@ -665,8 +804,25 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     zeta = -np.real(s) / omega
     take = np.argsort(omega)
     omega, zeta = omega[take], zeta[take]
+    _check_era_window(data, channel, omega[:n_modes], rows, dt / decimate, decimate)
     return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
                          channel=channel, t_start=t_start, order=order)
+
+
+def _check_era_window(data: Measurements, channel: str, omega: np.ndarray, rows: int, dt: float,
+                      decimate: int) -> None:
+    """Refuse an estimate whose Hankel window (``rows`` decimated samples of the record's step ``dt``) cannot
+    resolve the slowest mode, or whose decimation filter cuts the fastest (both give frequencies that look
+    plausible and are wrong)."""
+    where = f"{data.source or 'measurements'}: frequency route on {channel}"
+    span, nyquist = rows * decimate * dt, math.pi / (decimate * dt)
+    if omega.size and omega[0] * span < 2 * 2 * math.pi:
+        need = math.ceil(2 * 2 * math.pi / (omega[0] * rows * dt))
+        raise RequestError(f"{where}: the Hankel matrix spans {span:.3g} s, under two periods of the slowest mode "
+                           f"found ({omega[0]:.4g} rad/s): expected decimate >= {max(need, decimate + 1)} or more rows")
+    if omega.size and omega[-1] > 0.5 * nyquist:
+        raise RequestError(f"{where}: mode at {omega[-1]:.4g} rad/s above half the decimated Nyquist frequency "
+                           f"{nyquist:.4g} rad/s (decimate = {decimate}): expected a smaller decimate or fewer modes")
 
 
 @dataclass(frozen=True, eq=False)
@@ -698,31 +854,34 @@ class ModeFit:
 MODE_CONDITION_LIMIT = 1e6
 
 
-def _fit_block(arm: Arm, fixed: Mapping[str, float], keys: list[str], x0: np.ndarray, residual,
+def _fit_block(arm: Arm, fixed: Mapping[str, float], keys: list[str], start: Sequence[float], residual,
                what: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Least squares of one block of the mode fit in log-parameters: values and standard errors (from the
-    modes' scatter about the fit), NaN where the block cannot pin a key."""
+    """Least squares of one block of the mode fit in the coordinates of :func:`identify`: values and standard
+    errors (from the modes' scatter about the fit), NaN where the block cannot pin a key."""
     if not keys:
         return np.zeros(0), np.zeros(0), []
-    span = math.log(SEARCH_FACTOR)
+    coords = _Coordinates.at(arm, tuple(keys), start)
+    x0 = coords.theta0
 
     def r(theta):
-        return residual(with_values(arm, {**fixed, **dict(zip(keys, np.exp(theta)))}))
+        return residual(with_values(arm, {**fixed, **dict(zip(keys, coords.values(theta)))}))
 
-    sol = scipy.optimize.least_squares(r, x0, bounds=(x0 - span, x0 + span), x_scale=1.0, xtol=1e-12, ftol=1e-14,
-                                       gtol=1e-14, diff_step=1e-6, max_nfev=200)
+    # an absolute step (diff_step is relative: nothing at a value 0), one-sided (3-point would step below 0)
+    sol = scipy.optimize.least_squares(r, x0, bounds=coords.bounds(), x_scale=1.0, xtol=1e-12, ftol=1e-14,
+                                       gtol=1e-14, jac=lambda th: _forward_jacobian(r, th), max_nfev=200)
     _, sv, Vt = np.linalg.svd(sol.jac, full_matrices=True)
     sv = np.concatenate([sv, np.zeros(len(keys) - sv.size)])  # more parameters than data: blind directions
     blind = Vt[sv <= sv[0] / MODE_CONDITION_LIMIT]
     weak = {keys[i] for v in blind for i in np.flatnonzero(np.abs(v) > 0.1)}
-    weak |= {k for k, x, s in zip(keys, sol.x, x0) if abs(x - s) > span - 1e-3}  # ran to the edge
+    weak |= {k for k in keys if any(k in w for w in _edge_warnings(coords, sol.x))}  # ran to the edge
     dof = sol.fun.size - len(keys)
     std = np.full(len(keys), np.nan)
     if dof > 0 and not weak:  # the scatter of the modes about the fitted arm is the only noise estimate
         cov = float(sol.fun @ sol.fun) / dof * np.linalg.pinv(sol.jac.T @ sol.jac)
         std = np.sqrt(np.clip(np.diag(cov), 0, None))
-        weak |= {k for k, sd in zip(keys, std) if not sd <= LOG_STD_LIMIT}
-    values = np.exp(sol.x)
+        relative = np.where(coords.log, 1.0, np.maximum(sol.x, 1.0))
+        weak |= {k for k, sd, rel in zip(keys, std, relative) if not sd <= LOG_STD_LIMIT * rel}
+    values = coords.values(sol.x)
     warnings = []
     if weak:
         weak = sorted(weak)
@@ -734,7 +893,12 @@ def _fit_block(arm: Arm, fixed: Mapping[str, float], keys: list[str], x0: np.nda
         values[:] = np.nan
         warnings.append(f"frequency route: {sol.fun.size} {what} for {len(keys)} parameters ({', '.join(keys)}) "
                         "leave no redundancy to check them by: not reported (ask for more modes)")
-    return values, values * std, warnings
+    return values, coords.std_values(sol.x, std), warnings
+
+
+def _forward_jacobian(r, theta: np.ndarray, step: float = 1e-6) -> np.ndarray:
+    r0 = np.asarray(r(theta))
+    return np.stack([(np.asarray(r(theta + step * e)) - r0) / step for e in np.eye(theta.size)], axis=1)
 
 
 def fit_modes(arm: Arm, estimate: ModalEstimate, keys: Sequence[str],
@@ -769,10 +933,10 @@ def _fit_modes(arm: Arm, estimate: ModalEstimate, keys: tuple[str, ...], initial
     w_meas, z_meas = estimate.frequencies_rad_s, estimate.damping_ratios
     stiff = [key for key in keys if key.startswith("arm.")]
     damp = [key for key in keys if key.startswith("damping.")]
-    v_stiff, s_stiff, warn = _fit_block(arm, {}, stiff, np.log([start[key] for key in stiff]),
+    v_stiff, s_stiff, warn = _fit_block(arm, {}, stiff, [start[key] for key in stiff],
                                lambda a: np.log(_modes(a, k)[0] / w_meas), "natural frequencies")
     fixed = {key: (v if math.isfinite(v) else start[key]) for key, v in zip(stiff, v_stiff)}
-    v_damp, s_damp, warn_d = _fit_block(arm, fixed, damp, np.log([start[key] for key in damp]),
+    v_damp, s_damp, warn_d = _fit_block(arm, fixed, damp, [start[key] for key in damp],
                                 lambda a: _modes(a, k)[1] / z_meas - 1, "damping ratios")
     values = dict(zip(stiff, v_stiff)) | dict(zip(damp, v_damp))
     std = dict(zip(stiff, s_stiff)) | dict(zip(damp, s_damp))
@@ -821,7 +985,8 @@ def _compare(era: ModalEstimate | None, after: np.ndarray, limit: float = 5e-3) 
 def identify(arm: Arm, data: Measurements,
              fit: Sequence[str] = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio"), *,
              initial: Mapping[str, float] | None = None, n_modes: int = 3, frequency_route: bool = True,
-             max_nfev: int = 50, staged: bool = True, bootstrap: int = 30, seed: int = 0) -> Identification:
+             max_nfev: int = 50, staged: bool = True, bootstrap: int = 30, seed: int = 0,
+             torque_hold: str = "zoh") -> Identification:
     """Fit the arm's physical parameters to a measured record (time-domain output error), with uncertainty.
 
     Parameters
@@ -853,6 +1018,12 @@ def identify(arm: Arm, data: Measurements,
         otherwise); a disagreement by more than :data:`BOOTSTRAP_FACTOR` is warned of.
     seed : int
         The bootstrap's random seed (a run is reproducible).
+    torque_hold : {"zoh", "linear"}
+        The torque between its samples (:data:`TORQUE_HOLDS`): ``zoh`` held until the next sample (an
+        amplifier's command, ``simulate(scheme="exact")``'s record); ``linear`` straight lines between
+        samples (a sampled continuous torque; ``flexctrl simulate``'s Newmark record, whose torque column
+        is the node samples the trapezoidal scheme integrates linearly: read held, a switch is late by half
+        a sample).
 
     Returns
     -------
@@ -865,7 +1036,8 @@ def identify(arm: Arm, data: Measurements,
         would refuse.
     """
     with _one_blas_thread():
-        return _identify(arm, data, fit, initial, n_modes, frequency_route, max_nfev, staged, bootstrap, seed)
+        return _identify(arm, data, fit, initial, n_modes, frequency_route, max_nfev, staged, bootstrap, seed,
+                         torque_hold)
 
 
 def _one_blas_thread():
@@ -882,7 +1054,8 @@ def _one_blas_thread():
 
 
 def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping[str, float] | None, n_modes: int,
-              frequency_route: bool, max_nfev: int, staged: bool, bootstrap: int, seed: int) -> Identification:
+              frequency_route: bool, max_nfev: int, staged: bool, bootstrap: int, seed: int,
+              torque_hold: str) -> Identification:
     start = time.perf_counter()
     keys = _check_keys(arm, fit)
     bootstrap = whole_number("bootstrap", bootstrap, minimum=0)
@@ -892,25 +1065,25 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
     for key in initial:
         if key not in keys:
             raise RequestError(f"initial {key!r}: expected one of the fitted keys {', '.join(keys)}")
+    _hold_samples(torque_hold)
     x0 = []
     for key in keys:
         value = float(initial.get(key, _current(arm, key) or _seed(arm, key)))
-        if not (math.isfinite(value) and value > 0):
+        if key in LOG_KEYS and not (math.isfinite(value) and value > 0):
             raise RequestError(f"initial {key} = {value!r}: expected a positive number")
+        if not (math.isfinite(value) and value >= 0):
+            raise RequestError(f"initial {key} = {value!r}: expected a number >= 0")
         x0.append(value)
-    theta0 = np.log(x0)
-    model, x = _fit(arm, data, keys, theta0, max_nfev, staged)
+    coords = _Coordinates.at(arm, keys, x0)
+    model, x = _fit(arm, data, coords, max_nfev, staged, torque_hold)
     std, corr, warnings, J = _uncertainty(model, x)
     p = len(keys)
-    warnings = _edge_warnings(keys, x[:p], theta0) + warnings
+    x[:p][coords.at_bound(x[:p], std)] = 0.0  # the solver stays a hair inside its bounds: the bound is the value
+    warnings = _edge_warnings(coords, x[:p]) + warnings
     boot = np.full(p, np.nan)
     if bootstrap:
-        boot = _bootstrap(model, x, J, theta0, std, bootstrap, seed)
-        warnings += _bootstrap_warnings(keys, std, boot)
-    values = np.exp(x[:p])
-    with np.errstate(over="ignore"):  # an unidentified parameter's interval may reach infinity
-        ci = np.stack([np.exp(x[:p] - _Z95 * std), np.exp(x[:p] + _Z95 * std)], axis=1)
-    fitted = with_values(arm, dict(zip(keys, values)))
+        boot = _bootstrap(model, x, J, std, bootstrap, seed)
+    values = coords.values(x[:p])
     r = model.residual(x)
     rms, start_row = {}, 0
     for n in model.names:
@@ -919,7 +1092,15 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
         start_row += size
     y = model.simulate(x[:p])
     channels = {n: (model.data[n][0], model.data[n][1], y[n] + o) for n, o in zip(model.names, x[p:])}
-    warnings += _noise_floor_warnings(channels, rms)
+    floor = _noise_floor_warnings(channels, rms)
+    if floor:  # the residual is model error, not noise: the intervals widened to what it moves the fit by
+        std, note = _model_error_std(model, x, J, std)
+        warnings += floor + [note]
+    if bootstrap:  # against the errors reported (widened or not)
+        warnings += _bootstrap_warnings(keys, std, boot)
+    ci = coords.ci95(x[:p], std)
+    warnings = _bound_notes(coords, x[:p], std) + warnings
+    fitted = with_values(arm, dict(zip(keys, values)))
     before, zeta_before = _modes(arm, n_modes)
     after, zeta_after = _modes(fitted, n_modes)
     era, mode_fit, route = None, None, []
@@ -929,11 +1110,13 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
         except RequestError as exc:
             warnings.append(f"frequency route not run: {exc}")
         else:
-            mode_fit = fit_modes(arm, era, keys, initial=dict(zip(keys, np.exp(theta0))))
+            mode_fit = fit_modes(arm, era, keys, initial=dict(zip(keys, x0)))
             warnings += mode_fit.warnings
             route = compare_routes(keys, values, mode_fit)
     return Identification(
-        keys=keys, values=values, std=values * std, bootstrap_std=values * boot, ci95=ci, initial=np.exp(theta0), correlation=corr,
+        keys=keys, values=values, std=coords.std_values(x[:p], std), bootstrap_std=coords.std_values(x[:p], boot),
+        ci95=ci, initial=np.asarray(x0), correlation=corr,
+        at_bound=tuple(k for k, b in zip(keys, coords.at_bound(x[:p], std)) if b),
         offsets=MappingProxyType({n: float(o) for n, o in zip(model.names, x[p:])}),
         fit_rms=MappingProxyType(rms), warnings=tuple(warnings), arm=fitted,
         frequencies_rad_s=MappingProxyType({"before": before, "after": after,
@@ -958,7 +1141,8 @@ def robust_ranges(result: Identification, multiple: float = 1.0) -> dict[str, tu
     ----------
     result : Identification
     multiple : float
-        Widen each interval by this factor in the fitted (log) coordinate (1: the 95 % interval itself).
+        Widen each interval by this factor in the fitted coordinate (the log for :data:`LOG_KEYS`, else the
+        value, still >= 0; 1: the 95 % interval itself).
 
     Returns
     -------
@@ -975,9 +1159,11 @@ def robust_ranges(result: Identification, multiple: float = 1.0) -> dict[str, tu
         if key in ("arm.youngs_modulus", "arm.density") and \
                 len({getattr(s, key[4:]) for s in result.arm.segments}) > 1:
             continue
-        if multiple != 1.0:
+        if multiple != 1.0 and key in LOG_KEYS:
             log_std = math.log(hi / lo) / (2 * _Z95) if lo > 0 else math.inf
             lo, hi = value * math.exp(-multiple * _Z95 * log_std), value * math.exp(multiple * _Z95 * log_std)
+        elif multiple != 1.0:  # a value key: widened about its value, still >= 0
+            lo, hi = max(value - multiple * (value - lo), 0.0), value + multiple * (hi - value)
         if not (math.isfinite(lo) and math.isfinite(hi)):
             continue
         out[key] = (_round_to(lo, math.floor), _round_to(hi, math.ceil))

@@ -228,13 +228,18 @@ def test_the_routes_disagreeing_is_reported(truth, fitted):
     assert compare_routes(fitted.keys, fitted.values, fitted.mode_fit) == []
 
 
-def test_a_tip_inertia_a_hub_record_cannot_see_is_warned(truth):
-    # the truth has no tip inertia; a 1 s record of the hub encoder cannot tell a small one from none
+def test_a_tip_inertia_a_hub_record_cannot_see_is_bounded_or_warned(truth):
+    # the truth has no tip inertia; a 1 s record of the hub encoder cannot tell a small one from none: the fit
+    # either says so or puts it at its bound 0 with a one-sided interval that holds the truth
     fit5 = FIT4[:2] + ("arm.tip_inertia",) + FIT4[2:]
     r = identify(truth["arm"], record(truth, 0, t_end=1.0), fit=fit5, bootstrap=0)
-    assert any(w.startswith("not identifiable") and "arm.tip_inertia" in w for w in r.warnings), r.warnings
+    lo, hi = r.parameters["arm.tip_inertia"]["ci95"]
+    warned = any(w.startswith("not identifiable") and "arm.tip_inertia" in w for w in r.warnings)
+    assert warned or ("arm.tip_inertia" in r.at_bound and lo == 0.0 < hi), r.warnings
+    assert not any("ran to the edge" in w and "arm.tip_inertia" in w for w in r.warnings), r.warnings
     assert any(w.startswith("frequency route") and "arm.tip_inertia" in w for w in r.warnings), r.warnings
-    assert "arm.tip_inertia" not in r.summary()["robust"]
+    if warned:
+        assert "arm.tip_inertia" not in r.summary()["robust"]
 
 
 def test_intervals_cover_the_truth(truth, fitted):
@@ -271,9 +276,11 @@ def test_bootstrap_warns_when_the_residual_is_not_white(truth, fitted):
     data = Measurements("", (t, truth["u"]), {"hub_angle": (t, truth["hub"] + OFFSET + noise)})
     r = identify(truth["arm"], data, fit=FIT4, initial=dict(zip(fitted.keys, fitted.values)), staged=False,
                  frequency_route=False)
-    ratio = r.bootstrap_std / r.std
-    assert np.all(ratio > 1.5) and np.all(ratio < 1.35 * np.sqrt((1 + phi) / (1 - phi))), ratio
-    assert sum(w.startswith("interval not confirmed") for w in r.warnings) == 4, r.warnings
+    # the coloured residual is taken for structure ("fit not at the noise") and the intervals widened by the
+    # batch-means errors; the bootstrap (which keeps the colour) must then find them no longer too narrow
+    assert any(w.startswith("intervals widened to the model-error floor") for w in r.warnings), r.warnings
+    assert not any(w.startswith("interval not confirmed") for w in r.warnings), r.warnings
+    assert np.all(r.bootstrap_std < 1.5 * r.std), r.bootstrap_std / r.std
 
 
 def test_a_fit_that_leaves_the_response_unexplained_is_warned(lab_csv):
@@ -375,7 +382,7 @@ def test_cli_identify_reads_a_record_and_fits_it(cli_run, lab_csv, capsys, tmp_p
     # the issue's --json keys
     assert {"parameters", "frequencies_rad_s", "damping_ratios", "warnings", "fit_rms", "robust"} <= set(out)
     assert set(out["frequencies_rad_s"]) == set(out["damping_ratios"]) == {"before", "after", "measured"}
-    assert set(out["parameters"]["arm.tip_mass"]) == {"value", "std", "ci95", "bootstrap_std"}
+    assert set(out["parameters"]["arm.tip_mass"]) == {"value", "std", "ci95", "bootstrap_std", "at_bound"}
     assert_allclose(out["parameters"]["arm.tip_mass"]["value"], 0.05, rtol=0.01)  # the truth, within 1 %
     lo, hi = out["parameters"]["arm.tip_mass"]["ci95"]
     assert lo < out["parameters"]["arm.tip_mass"]["value"] < hi
@@ -547,3 +554,89 @@ def test_cli_identify_out_copies_the_torque_tables_the_model_names(lab_csv, tmp_
     back = fc.load_arm(out / "model.toml", elements=8)
     assert back.tip_mass == 0.05
     assert "wrote" in capsys.readouterr().out
+
+
+# -- the model's own values from the tool's own records (new-user review) ----------------------------------------
+# The bundled file (4 elements, E 2e11, no tip mass, undamped) simulated at its own values: a fit must give those
+# values back.  Two of the three default keys are 0 there, which a search in the logarithm cannot reach.
+
+DEFAULT_FIT = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
+OWN_OUTPUTS = ["hub_angle", "tip_position", "root_moment"]
+
+
+@pytest.fixture(scope="module")
+def own():
+    arm = fc.load_arm(fc.bundled_model())
+    fe = fc.assemble(arm)
+    torque = arm.scenarios["paper"].torque
+    exact = fc.simulate(fe, torque, 2.0, 1e-4, scheme="exact", outputs=OWN_OUTPUTS)
+    newmark = fc.simulate(fe, torque, 2.0, 1e-4, outputs=OWN_OUTPUTS)  # what `flexctrl simulate` writes
+    return dict(arm=arm, exact=exact, newmark=newmark,
+                omega=fc.modal_analysis(fe, 3).flexible_omega[:3])
+
+
+def own_record(run, step=10, noise=0.0, seed=0):
+    """``run`` sampled every ``step`` samples (1 ms), each channel with white noise of ``noise`` x its peak."""
+    rng = np.random.default_rng(seed)
+    t = run.t[::step]
+    channels = {n: (t, run.y[n][::step] + noise * np.abs(run.y[n]).max() * rng.standard_normal(t.size))
+                for n in OWN_OUTPUTS}
+    return Measurements("", (t, run.u[::step]), channels)
+
+
+def test_a_zero_tip_mass_and_damping_are_fitted_back_to_zero_exactly(own):
+    # scheme="exact" is the fit's own model (propagate agrees with it to 1e-9 of the peak, above), so the noise-free
+    # record must give the file's values back to round-off: the old log search stopped at 1/100 of its seeds
+    # (0.0006 kg, 1e-4) and moved E by 0.19 % to make up for them
+    r = identify(own["arm"], own_record(own["exact"]), fit=DEFAULT_FIT, bootstrap=0, frequency_route=False)
+    value = dict(zip(r.keys, r.values))
+    assert_allclose(value["arm.youngs_modulus"], E_NOMINAL, rtol=1e-8)
+    assert_allclose([value["arm.tip_mass"], value["damping.modal_ratio"]], [0.0, 0.0], atol=1e-8)
+    assert not any("edge of its search range" in w for w in r.warnings), r.warnings
+    lo, hi = r.parameters["arm.youngs_modulus"]["ci95"]
+    assert lo <= E_NOMINAL <= hi
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_zero_tip_mass_and_damping_are_within_the_noise_of_zero(own, seed):
+    # the same record with 1e-3 of each channel's peak as white noise: each zero must lie in its 95 % interval,
+    # the value within 3 of its standard errors of 0, or exactly at the bound 0 with a one-sided interval
+    # [0, 1.645 std] and the bound named; the true E in its interval
+    r = identify(own["arm"], own_record(own["exact"], noise=1e-3, seed=seed), fit=DEFAULT_FIT, bootstrap=0,
+                 frequency_route=False)
+    for key in ("arm.tip_mass", "damping.modal_ratio"):
+        p = r.parameters[key]
+        assert p["ci95"][0] == 0.0 <= p["value"] <= 3 * p["std"], (key, p)
+        if p["at_bound"]:
+            assert p["value"] == 0.0 and key in r.at_bound
+            assert_allclose(p["ci95"][1], 1.6448536 * p["std"], rtol=1e-6)  # one-sided normal 95 %
+            assert any(w.startswith(f"at its bound: {key} = 0") for w in r.warnings), r.warnings
+    assert not any("edge of its search range" in w for w in r.warnings), r.warnings
+    lo, hi = r.parameters["arm.youngs_modulus"]["ci95"]
+    assert lo <= E_NOMINAL <= hi, (lo, hi)
+
+
+@pytest.mark.parametrize("hold", ["zoh", "linear"])
+def test_the_interval_of_e_holds_the_truth_on_flexctrl_simulates_newmark_record(own, hold):
+    # `flexctrl simulate` integrates by Newmark at 1e-4 s: 5.4 % of the hub angle's peak from the exact flow
+    # (measured; O(dt^2): 0.73 % at 2e-5 s, 0.18 % at 1e-5 s, the high modes' period error over 2 s), a
+    # structure the fit's exact model cannot explain.  The white-noise interval of E, +-0.02 %, excluded 2e11
+    # (2.0098e11 [2.00905, 2.01054]e11 before); the reported one must hold it, and say it was widened
+    r = identify(own["arm"], own_record(own["newmark"]), fit=DEFAULT_FIT, bootstrap=0, frequency_route=False,
+                 torque_hold=hold)
+    lo, hi = r.parameters["arm.youngs_modulus"]["ci95"]
+    assert lo <= E_NOMINAL <= hi, (lo, hi)
+    assert r.parameters["arm.tip_mass"]["ci95"][0] == 0.0  # the true 0 in its interval
+    assert any(w.startswith("intervals widened to the model-error floor") for w in r.warnings), r.warnings
+
+
+def test_era_on_a_1e4_s_record_gives_the_fe_models_frequencies(own):
+    # 1e-4 s sampling: the old default (decimate 2, 600 rows = 0.12 s, a fraction of the 0.18 s first period)
+    # gave 10.65 / 58.3 / 112 rad/s for 34.3 / 111.6 / 235.7; the FE model's own (modal_analysis), within the
+    # routes' 0.5 % (issue 21), on the exact record and on the Newmark one (its period error at 236 rad/s and
+    # 1e-4 s is (w dt)^2 / 12 = 5e-5)
+    for run in (own["exact"], own["newmark"]):
+        est = era_modes(own_record(run, step=1))
+        assert_allclose(est.frequencies_rad_s, own["omega"], rtol=5e-3)
+    with pytest.raises(RequestError, match=r"under two periods of the slowest mode.*expected decimate >= \d+"):
+        era_modes(own_record(own["exact"], step=1), decimate=2)
