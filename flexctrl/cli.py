@@ -960,12 +960,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
         model_text = _model_text(arm)  # read once: the tables it names and the updated copy come from one text
         tables = _torque_files(model_text)
         with StagedOutput(args.out, label="--out") as stage:
-            result = identify(arm, data, fit=fit, bootstrap=args.bootstrap)
+            result = identify(arm, data, fit=fit, bootstrap=args.bootstrap, torque_hold=args.torque_hold)
             files = _identify_files(stage, args, arm, model_text, result, tables)
             stage.publish()
         files = [stage.final(f) for f in files]
     else:
-        result, files = identify(arm, data, fit=fit, bootstrap=args.bootstrap), []
+        result, files = identify(arm, data, fit=fit, bootstrap=args.bootstrap, torque_hold=args.torque_hold), []
     summary = {"model": str(arm.source), "data": str(args.data), "elements": arm.elements, **result.summary()}
     summary["files"] = [str(f) for f in files]
     if args.json:
@@ -998,6 +998,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
     for f in files:
         print(f"wrote {f}")
     return 0
+
+
+def _add_identify_options(p: argparse.ArgumentParser) -> None:
+    """``identify``'s own options (beside the shared ones)."""
+    p.add_argument("--bootstrap", type=int, default=30, metavar="N",
+                   help="residual-bootstrap refits that check the standard errors (0: none; default 30)")
+    p.add_argument("--torque-hold", choices=("zoh", "linear"), default="zoh",
+                   help="the torque between its samples: zoh, held (an amplifier's command; default) or linear "
+                        "(a sampled continuous torque, e.g. flexctrl simulate's Newmark record)")
 
 
 def _identify_files(stage: StagedOutput, args: argparse.Namespace, arm: Arm, model_text: str, result,
@@ -1299,8 +1308,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", nargs="+", metavar="KEY",
                    help="parameters to fit (default arm.youngs_modulus arm.tip_mass damping.modal_ratio)")
     _add_shared(p, "elements", "json")
-    p.add_argument("--bootstrap", type=int, default=30, metavar="N",
-                   help="residual-bootstrap refits that check the standard errors (0: none; default 30)")
+    _add_identify_options(p)
     _add_out(p, "identify", "model.toml (the fitted values, their intervals in comments), residuals.png, modes.csv")
 
     p = _command(sub, "simulate", cmd_simulate, "open-loop Newmark simulation of the full FE model")

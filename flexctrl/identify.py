@@ -694,16 +694,20 @@ def _bootstrap(model: _Model, x: np.ndarray, J: np.ndarray, std: np.ndarray, rep
     return draws.std(axis=0, ddof=1)
 
 
-def _bootstrap_warnings(keys: tuple[str, ...], std: np.ndarray, boot: np.ndarray) -> list[str]:
+def _bootstrap_warnings(coords: _Coordinates, theta: np.ndarray, std: np.ndarray, boot: np.ndarray,
+                        widened: bool = False) -> list[str]:
+    """Where the bootstrap's errors and the reported ones differ; after a widening to the model-error floor
+    the bootstrap's short blocks cannot see the record-long structure, so only a bootstrap above is said."""
     out = []
-    for key, s, b in zip(keys, std, boot):
+    std_si, boot_si = coords.std_values(theta, std), coords.std_values(theta, boot)
+    for key, s, b, s_si, b_si in zip(coords.keys, std, boot, std_si, boot_si):
         if b > BOOTSTRAP_FACTOR * s:
-            out.append(f"interval not confirmed: {key}: the bootstrap's standard error {100 * b:.3g} % is "
-                       f"{b / s:.2g} times the Jacobian's {100 * s:.3g} % (more than {BOOTSTRAP_FACTOR:g}): the "
+            out.append(f"interval not confirmed: {key}: the bootstrap's standard error {b_si:.3g} is "
+                       f"{b / s:.2g} times the Jacobian's {s_si:.3g} (more than {BOOTSTRAP_FACTOR:g}): the "
                        "record pins it less than its 95 % interval says")
-        elif s > BOOTSTRAP_FACTOR * b:
-            out.append(f"interval conservative: {key}: the bootstrap's standard error {100 * b:.3g} % is "
-                       f"{s / b:.2g} times below the Jacobian's {100 * s:.3g} %: its 95 % interval is conservative")
+        elif s > BOOTSTRAP_FACTOR * b and not widened:
+            out.append(f"interval conservative: {key}: the bootstrap's standard error {b_si:.3g} is "
+                       f"{s / b:.2g} times below the Jacobian's {s_si:.3g}: its 95 % interval is conservative")
     return out
 
 
@@ -724,7 +728,7 @@ def _noise_floor_warnings(channels: Mapping[str, tuple], rms: Mapping[str, float
         if measured.size > 10 and rms[name] > NOISE_FLOOR_FACTOR * noise:
             out.append(f"fit not at the noise: {name}: the residual rms {rms[name]:.3g} is {rms[name] / noise:.2g} "
                        f"times the record's own noise {noise:.3g} (from its second differences): part of the "
-                       "response is not explained by the fitted parameters; their intervals do not hold")
+                       "response is not explained by the fitted parameters; their white-noise intervals do not hold")
     return out
 
 
@@ -768,8 +772,8 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     Raises
     ------
     RequestError
-        No free decay of at least 200 samples after the torque ends; a Hankel matrix spanning less than two
-        periods of the slowest mode found, or a mode found above half the decimated Nyquist frequency (the
+        No free decay of at least 200 samples after the torque ends, or under two periods of the slowest mode
+        found; a Hankel matrix spanning less than a period of it, or a mode found above half the decimated Nyquist frequency (the
         line names the ``decimate`` / ``rows`` to use).
     """
     import control
@@ -804,21 +808,25 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     zeta = -np.real(s) / omega
     take = np.argsort(omega)
     omega, zeta = omega[take], zeta[take]
-    _check_era_window(data, channel, omega[:n_modes], rows, dt / decimate, decimate)
+    _check_era_window(data, channel, omega[:n_modes], rows, dt / decimate, decimate, float(t[-1] - t[0]))
     return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
                          channel=channel, t_start=t_start, order=order)
 
 
 def _check_era_window(data: Measurements, channel: str, omega: np.ndarray, rows: int, dt: float,
-                      decimate: int) -> None:
+                      decimate: int, decay: float) -> None:
     """Refuse an estimate whose Hankel window (``rows`` decimated samples of the record's step ``dt``) cannot
     resolve the slowest mode, or whose decimation filter cuts the fastest (both give frequencies that look
     plausible and are wrong)."""
     where = f"{data.source or 'measurements'}: frequency route on {channel}"
     span, nyquist = rows * decimate * dt, math.pi / (decimate * dt)
-    if omega.size and omega[0] * span < 2 * 2 * math.pi:
-        need = math.ceil(2 * 2 * math.pi / (omega[0] * rows * dt))
-        raise RequestError(f"{where}: the Hankel matrix spans {span:.3g} s, under two periods of the slowest mode "
+    period = 2 * math.pi / omega[0] if omega.size else 0.0
+    if span < period:
+        if decay < 2 * period:  # no decimation helps: the Hankel matrix spans at most half the decay
+            raise RequestError(f"{where}: {decay:.3g} s of free decay, under two periods of the slowest mode found "
+                               f"({omega[0]:.4g} rad/s): expected a record at least {2 * period:.3g} s past the torque")
+        need = math.ceil(period / (rows * dt))
+        raise RequestError(f"{where}: the Hankel matrix spans {span:.3g} s, under a period of the slowest mode "
                            f"found ({omega[0]:.4g} rad/s): expected decimate >= {max(need, decimate + 1)} or more rows")
     if omega.size and omega[-1] > 0.5 * nyquist:
         raise RequestError(f"{where}: mode at {omega[-1]:.4g} rad/s above half the decimated Nyquist frequency "
@@ -1097,7 +1105,7 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
         std, note = _model_error_std(model, x, J, std)
         warnings += floor + [note]
     if bootstrap:  # against the errors reported (widened or not)
-        warnings += _bootstrap_warnings(keys, std, boot)
+        warnings += _bootstrap_warnings(coords, x[:p], std, boot, widened=bool(floor))
     ci = coords.ci95(x[:p], std)
     warnings = _bound_notes(coords, x[:p], std) + warnings
     fitted = with_values(arm, dict(zip(keys, values)))

@@ -638,5 +638,5 @@ def test_era_on_a_1e4_s_record_gives_the_fe_models_frequencies(own):
     for run in (own["exact"], own["newmark"]):
         est = era_modes(own_record(run, step=1))
         assert_allclose(est.frequencies_rad_s, own["omega"], rtol=5e-3)
-    with pytest.raises(RequestError, match=r"under two periods of the slowest mode.*expected decimate >= \d+"):
+    with pytest.raises(RequestError, match=r"under a period of the slowest mode.*expected decimate >= \d+"):
         era_modes(own_record(own["exact"], step=1), decimate=2)
