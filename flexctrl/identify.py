@@ -761,7 +761,9 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
         Decimation factor (1: none); the modes sought must lie below the decimated Nyquist frequency.  Default:
         at least 2, and as many as leave ``2 rows`` samples of free decay, so that the Hankel matrix spans
         half the decay whatever the sample rate (at 1e-4 s a factor 2 spanned 0.12 s, under one period of
-        a 34 rad/s mode, and returned 10.6 / 58 / 112 rad/s for 34 / 112 / 236).
+        a 34 rad/s mode, and returned 10.6 / 58 / 112 rad/s for 34 / 112 / 236); then, if that estimate's
+        highest mode allows, enough to put the decimated Nyquist frequency near :data:`NYQUIST_PER_MODE` times
+        it, and realised again.
     rows : int
         Rows and columns of the Hankel matrix (at most half the decimated samples).
 
@@ -776,7 +778,6 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
         found; a Hankel matrix spanning less than a period of it, or a mode found above half the decimated Nyquist frequency (the
         line names the ``decimate`` / ``rows`` to use).
     """
-    import control
 
     channel = channel or ("hub_angle" if "hub_angle" in data.channels else next(iter(data.channels)))
     tt, tv = data.torque
@@ -792,13 +793,34 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     dt = float(np.median(np.diff(t)))
     grid = t[0] + dt * np.arange(int((t[-1] - t[0]) / dt + 1e-9) + 1)
     yy = np.interp(grid, t, y)
-    if decimate is None:
-        decimate = max(2, yy.size // (2 * rows))
-    decimate = whole_number("decimate", decimate, minimum=1)
+    order = order or 2 * n_modes + 2
+    auto = decimate is None
+    decimate = max(2, yy.size // (2 * rows)) if auto else whole_number("decimate", decimate, minimum=1)
+    omega, zeta, used = _realise(yy, dt, decimate, order, rows)
+    if auto and omega.size >= n_modes:
+        # modes above the n_modes sought, left in the band, bias a realisation of this order (at 1e-4 s and a
+        # factor 12 the third mode came out 0.2 % off, 1.5e-4 at 16): a band of ~6 times the highest mode found
+        wider = min(int(math.pi / (NYQUIST_PER_MODE * omega[n_modes - 1] * dt)), yy.size // (2 * order + 4))
+        if wider > decimate:
+            decimate = wider
+            omega, zeta, used = _realise(yy, dt, decimate, order, rows)
+    _check_era_window(data, channel, omega[:n_modes], used, dt, decimate, float(t[-1] - t[0]))
+    return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
+                         channel=channel, t_start=t_start, order=order)
+
+
+#: The decimated Nyquist frequency :func:`era_modes` aims at, in multiples of the highest mode sought.
+NYQUIST_PER_MODE = 6.0
+
+
+def _realise(yy: np.ndarray, dt: float, decimate: int, order: int, rows: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """ERA of ``yy`` (step ``dt``) decimated by ``decimate``: the complex pairs' ω and ζ, ascending, and the
+    Hankel rows used."""
+    import control
+
     if decimate > 1:
         yy = scipy.signal.decimate(yy, decimate, ftype="fir", zero_phase=True)
         dt *= decimate
-    order = order or 2 * n_modes + 2
     rows = max(order + 1, min(rows, yy.size // 2 - 1))
     sysd, _ = control.eigensys_realization(yy, order, m=rows, n=rows, dt=dt)
     z = np.linalg.eigvals(sysd.A)
@@ -807,10 +829,7 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     omega = np.abs(s)
     zeta = -np.real(s) / omega
     take = np.argsort(omega)
-    omega, zeta = omega[take], zeta[take]
-    _check_era_window(data, channel, omega[:n_modes], rows, dt / decimate, decimate, float(t[-1] - t[0]))
-    return ModalEstimate(frequencies_rad_s=omega[:n_modes], damping_ratios=zeta[:n_modes],
-                         channel=channel, t_start=t_start, order=order)
+    return omega[take], zeta[take], rows
 
 
 def _check_era_window(data: Measurements, channel: str, omega: np.ndarray, rows: int, dt: float,
@@ -827,7 +846,8 @@ def _check_era_window(data: Measurements, channel: str, omega: np.ndarray, rows:
                                f"({omega[0]:.4g} rad/s): expected a record at least {2 * period:.3g} s past the torque")
         need = math.ceil(period / (rows * dt))
         raise RequestError(f"{where}: the Hankel matrix spans {span:.3g} s, under a period of the slowest mode "
-                           f"found ({omega[0]:.4g} rad/s): expected decimate >= {max(need, decimate + 1)} or more rows")
+                           f"found ({omega[0]:.4g} rad/s): expected decimate >= {max(need, decimate + 1)}, more rows, "
+                           "or the default decimate")
     if omega.size and omega[-1] > 0.5 * nyquist:
         raise RequestError(f"{where}: mode at {omega[-1]:.4g} rad/s above half the decimated Nyquist frequency "
                            f"{nyquist:.4g} rad/s (decimate = {decimate}): expected a smaller decimate or fewer modes")

@@ -632,11 +632,11 @@ def test_the_interval_of_e_holds_the_truth_on_flexctrl_simulates_newmark_record(
 
 def test_era_on_a_1e4_s_record_gives_the_fe_models_frequencies(own):
     # 1e-4 s sampling: the old default (decimate 2, 600 rows = 0.12 s, a fraction of the 0.18 s first period)
-    # gave 10.65 / 58.3 / 112 rad/s for 34.3 / 111.6 / 235.7; the FE model's own (modal_analysis), within the
-    # routes' 0.5 % (issue 21), on the exact record and on the Newmark one (its period error at 236 rad/s and
-    # 1e-4 s is (w dt)^2 / 12 = 5e-5)
+    # gave 10.65 / 58.3 / 112 rad/s for 34.3 / 111.6 / 235.7; the FE model's own (modal_analysis), within 0.1 %
+    # (a fifth of the routes' 0.5 %, issue 21; measured 2e-4 at most), on the exact record and on the Newmark one
+    # (its period error at 236 rad/s and 1e-4 s is (w dt)^2 / 12 = 5e-5)
     for run in (own["exact"], own["newmark"]):
         est = era_modes(own_record(run, step=1))
-        assert_allclose(est.frequencies_rad_s, own["omega"], rtol=5e-3)
+        assert_allclose(est.frequencies_rad_s, own["omega"], rtol=1e-3)
     with pytest.raises(RequestError, match=r"under a period of the slowest mode.*expected decimate >= \d+"):
         era_modes(own_record(own["exact"], step=1), decimate=2)
