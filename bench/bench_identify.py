@@ -11,6 +11,12 @@ geometrically nonlinear referee's (``fc.simulate_nonlinear``, dt 1e-4 by default
 - the errors against the truth; the ERA route's frequencies;
 - coverage of the 95 % intervals over N noise draws (default 100; each fit started from the first fit's
   values, ``staged=False``).
+
+``--own N``: instead, the bundled 4-element file's own values (E 2e11, tip mass 0, undamped) back from
+flexctrl's own records at 1 ms (hub angle, tip position, root moment): ``simulate(scheme="exact")`` with white
+noise of 1e-3 of each channel's peak, N draws, default keys — coverage of the 95 % intervals (two truths at
+the bound 0), how often a key sits at the bound, the z spread; and the noise-free Newmark record ``flexctrl
+simulate`` writes (1e-4 s), read held and linear, against the truth (docs/identify-notes.md, third slice).
 """
 
 from __future__ import annotations
@@ -79,14 +85,57 @@ def baseline_fit(arm, data):
     return np.exp(sol.x[:4]), sol.nfev
 
 
+OWN_OUTPUTS = ("hub_angle", "tip_position", "root_moment")
+DEFAULT_FIT = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
+
+
+def own_records(repeats: int) -> None:
+    """The model's own values from its own records (``--own``)."""
+    arm = fc.load_arm(fc.bundled_model())
+    fe = fc.assemble(arm)
+    torque = arm.scenarios["paper"].torque
+    truth = np.array([2e11, 0.0, 0.0])
+
+    def sampled(run, noise, seed):
+        rng = np.random.default_rng(seed)
+        t = run.t[::10]
+        return Measurements("", (t, run.u[::10]), {n: (t, run.y[n][::10] + noise * np.abs(run.y[n]).max()
+                                                       * rng.standard_normal(t.size)) for n in OWN_OUTPUTS})
+
+    exact = fc.simulate(fe, torque, 2.0, 1e-4, scheme="exact", outputs=list(OWN_OUTPUTS))
+    hits, bound, widened, z = np.zeros(3, int), np.zeros(3, int), 0, []
+    t0 = time.perf_counter()
+    for seed in range(100, 100 + repeats):
+        r = identify(arm, sampled(exact, 1e-3, seed), fit=DEFAULT_FIT, bootstrap=0, frequency_route=False)
+        hits += (r.ci95[:, 0] <= truth) & (truth <= r.ci95[:, 1])
+        bound += np.array([k in r.at_bound for k in r.keys])
+        widened += any(w.startswith("intervals widened") for w in r.warnings)
+        z.append((r.values - truth) / r.std)
+    z = np.array(z)
+    print(f"own exact record, 1e-3 noise: coverage {dict(zip(DEFAULT_FIT, hits.tolist()))} of {repeats}; at the "
+          f"bound {bound.tolist()}; widened {widened}; z mean {_fmt(z.mean(0))} std {_fmt(z.std(0))} "
+          f"({time.perf_counter() - t0:.1f} s)")
+    newmark = fc.simulate(fe, torque, 2.0, 1e-4, outputs=list(OWN_OUTPUTS))
+    for hold in ("zoh", "linear"):
+        r = identify(arm, sampled(newmark, 0.0, 0), fit=DEFAULT_FIT, bootstrap=0, frequency_route=False,
+                     torque_hold=hold)
+        print(f"own Newmark record, {hold:>6}: " + "; ".join(
+            f"{k} {v:.6g} [{lo:.6g}, {hi:.6g}]" for k, v, (lo, hi) in zip(r.keys, r.values, r.ci95)))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument("--own", type=int, default=0, metavar="N",
+                        help="the bundled file's own values from N noisy exact records instead (see above)")
     parser.add_argument("--referee-dt", type=float, default=5e-5,
                         help="the referee's step [s], dividing 1 ms (its trapezoidal error biases E by ~0.8 std at "
                              "1e-4, ~0.2 std at 5e-5)")
     args = parser.parse_args()
     print(machine_info())
+    if args.own:
+        own_records(args.own)
+        return
     arm, true, truth, t, u, hub = referee(args.referee_dt)
     data = noisy(t, u, hub, 0)
     runs = paired({"flexctrl.identify": lambda: identify(arm, data, fit=FIT4),

@@ -971,8 +971,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if args.json:
         print(json_dumps(summary))
         return 0
-    print(f"{arm.name}: {', '.join(fit)} fitted to {args.data} ({arm.elements} elements, "
-          f"{result.wall_time_s:.1f} s)")
+    print(f"{arm.name}: {', '.join(fit)} fitted to {args.data} ({arm.elements} elements, torque read "
+          f"{result.torque_hold}, {result.wall_time_s:.1f} s)")
     for key, p in summary["parameters"].items():
         lo, hi = p["ci95"]
         route, boot = summary["frequency_route"].get(key), p["bootstrap_std"]
@@ -1004,9 +1004,9 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
     """``identify``'s own options (beside the shared ones)."""
     p.add_argument("--bootstrap", type=int, default=30, metavar="N",
                    help="residual-bootstrap refits that check the standard errors (0: none; default 30)")
-    p.add_argument("--torque-hold", choices=("zoh", "linear"), default="zoh",
-                   help="the torque between its samples: zoh, held (an amplifier's command; default) or linear "
-                        "(a sampled continuous torque, e.g. flexctrl simulate's Newmark record)")
+    p.add_argument("--torque-hold", choices=("auto", "zoh", "linear"), default="auto",
+                   help="the torque between its samples: zoh, held (an amplifier's command), linear (a sampled "
+                        "continuous torque) or auto (default: linear for flexctrl simulate's own CSV, else zoh)")
 
 
 def _identify_files(stage: StagedOutput, args: argparse.Namespace, arm: Arm, model_text: str, result,

@@ -4,22 +4,32 @@ No real link matches its datasheet: the clamp is less stiff than the beam
 formula, the payload was never weighed, the damping is whatever the joints
 give.  The measured torque τ(t) and the sensors' histories fix them.  The
 linear FE model ``M(p) q̈ + C(p) q̇ + K(p) q = B τ`` is simulated under the
-measured torque (held between samples, as an amplifier holds a command) and
-its outputs, plus a constant offset per channel (an encoder's zero), are
-fitted to the measured ones by nonlinear least squares in the parameters
-``p`` (output error; :func:`scipy.optimize.least_squares`, positive
-parameters in logarithms so that a step is relative).  Damping is classical,
-so the model propagates exactly, mode by mode, in its complete modal basis:
-each mode's exact flow over a held sample is a second-order recurrence
-(:func:`scipy.signal.lfilter`), no integration error at any sample rate.
+measured torque (held between samples, as an amplifier holds a command, or
+``torque_hold="linear"``: straight lines between them, a sampled continuous
+torque) and its outputs, plus a constant offset per channel (an encoder's
+zero), are fitted to the measured ones by nonlinear least squares in the
+parameters ``p`` (output error; :func:`scipy.optimize.least_squares`).  E and
+the density are fitted in logarithms (a step is relative); the tip mass, the
+inertias and the damping in their value, bounded below by 0, so that a payload
+that is not there or an undamped mode is reached and reported at its bound
+(a search in the logarithm stops 100 times below its start).  Damping is
+classical, so the model propagates exactly, mode by mode, in its complete
+modal basis: each mode's exact flow over a sample is a second-order
+recurrence (:func:`scipy.signal.lfilter`), no integration error at any sample
+rate.
 
 Uncertainty is the linearised one: with ``J`` the Jacobian of the residuals
 (each channel weighted by its own residual scatter) at the optimum and
 ``σ²`` the residual variance, ``cov = σ² (JᵀJ)⁻¹``; intervals are 95 % in the
-fitted (log) coordinate.  A combination the record cannot see (a
-near-singular ``JᵀJ``, a correlation near ±1, a parameter whose interval
-spans more than its own value) is named in :attr:`Identification.warnings`,
-never presented as known.
+fitted coordinate (log-normal for E and density; cut at 0, and one-sided
+``[0, 1.645 σ]`` at the bound, for the others).  Where the residual is not
+the sensors' noise but structure the model does not explain (a Newmark
+record's own integration error, an unmodelled effect), those intervals are
+widened to the batch-means ("cluster-robust") errors over 10 time blocks and
+a warning says so.  A combination the record cannot see (a near-singular
+``JᵀJ``, a correlation near ±1, a parameter whose interval spans more than
+its own value) is named in :attr:`Identification.warnings`, never presented
+as known.
 
 A second, independent route (:func:`era_modes`): the eigensystem realisation
 (python-control's ``eigensys_realization``) of the record's free decay after
@@ -144,6 +154,8 @@ class Identification:
         Per channel ``(times [s], measured, fitted)``, shape (n,) each; ``fitted`` includes the fitted offset.
     at_bound : tuple of str
         Keys fitted at their lower bound 0 (the record asks for a negative value or for none).
+    torque_hold : str
+        How the torque was read between its samples (``zoh`` or ``linear``).
     """
 
     keys: tuple[str, ...]
@@ -165,6 +177,7 @@ class Identification:
     bootstrap_std: np.ndarray | None = None
     mode_fit: "ModeFit | None" = None
     at_bound: tuple[str, ...] = ()
+    torque_hold: str = "zoh"
     channels: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
         default_factory=lambda: MappingProxyType({}))
 
@@ -188,6 +201,7 @@ class Identification:
                 "offsets": dict(self.offsets), "warnings": list(self.warnings),
                 "disagreements": list(self.disagreements), "fit_rms": dict(self.fit_rms),
                 "robust": {k: list(v) for k, v in ranges.items()}, "robust_option": robust_option(ranges),
+                "torque_hold": self.torque_hold,
                 "frequency_route": ({k: float(v) for k, v in zip(self.mode_fit.keys, self.mode_fit.values)}
                                     if self.mode_fit is not None else {})}
 
@@ -553,6 +567,7 @@ def _fit(arm: Arm, data: Measurements, coords: _Coordinates, max_nfev: int, stag
         if window >= span:
             break
         window *= 2
+    x = _from_the_files_zeros(arm, model, x, max_nfev)
     evaluations = model.evaluations
     r = model.residual(x)
     start = 0
@@ -564,6 +579,22 @@ def _fit(arm: Arm, data: Measurements, coords: _Coordinates, max_nfev: int, stag
         x = _solve(model, x, max_nfev)
     model.evaluations += evaluations
     return model, x
+
+
+def _from_the_files_zeros(arm: Arm, model: _Model, x: np.ndarray, max_nfev: int) -> np.ndarray:
+    """The whole-record fit again with the value keys the model file leaves at 0 put back at 0; the lower cost
+    wins.  The staged windows start those keys from a seed (a tip mass 5 % of the arm's, a ratio 0.01); on a
+    short first window that seed can hold the fit in another basin (flexctrl simulate's Newmark record:
+    ratio 0.018, E +0.67 %, cost 2.7e3, where from 0 it stops at 4e-4, cost 0.3e3, measured)."""
+    p = len(model.keys)
+    zero = np.array([not lg and _current(arm, k) == 0 for k, lg in zip(model.keys, model.coords.log)])
+    if not zero.any() or np.all(x[:p][zero] == 0):
+        return x
+    alt = x.copy()
+    alt[:p][zero] = 0.0
+    alt = _solve(model, alt, max_nfev)
+    cost = [float(np.sum(model.residual(v) ** 2)) for v in (x, alt)]
+    return alt if cost[1] < cost[0] else x
 
 
 def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
@@ -1014,7 +1045,7 @@ def identify(arm: Arm, data: Measurements,
              fit: Sequence[str] = ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio"), *,
              initial: Mapping[str, float] | None = None, n_modes: int = 3, frequency_route: bool = True,
              max_nfev: int = 50, staged: bool = True, bootstrap: int = 30, seed: int = 0,
-             torque_hold: str = "zoh") -> Identification:
+             torque_hold: str = "auto") -> Identification:
     """Fit the arm's physical parameters to a measured record (time-domain output error), with uncertainty.
 
     Parameters
@@ -1046,12 +1077,14 @@ def identify(arm: Arm, data: Measurements,
         otherwise); a disagreement by more than :data:`BOOTSTRAP_FACTOR` is warned of.
     seed : int
         The bootstrap's random seed (a run is reproducible).
-    torque_hold : {"zoh", "linear"}
+    torque_hold : {"auto", "zoh", "linear"}
         The torque between its samples (:data:`TORQUE_HOLDS`): ``zoh`` held until the next sample (an
         amplifier's command, ``simulate(scheme="exact")``'s record); ``linear`` straight lines between
         samples (a sampled continuous torque; ``flexctrl simulate``'s Newmark record, whose torque column
         is the node samples the trapezoidal scheme integrates linearly: read held, a switch is late by half
-        a sample).
+        a sample, and on that record E came out 0.47 % high with an interval excluding the truth);
+        ``auto``: ``linear`` for a record carrying ``flexctrl simulate``'s own ``rigid_angle`` column, else
+        ``zoh`` (:attr:`Identification.torque_hold` says which).
 
     Returns
     -------
@@ -1093,6 +1126,10 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
     for key in initial:
         if key not in keys:
             raise RequestError(f"initial {key!r}: expected one of the fitted keys {', '.join(keys)}")
+    if torque_hold not in ("auto", *TORQUE_HOLDS):
+        raise RequestError(f"torque_hold = {torque_hold!r}: expected 'auto', 'zoh' or 'linear'")
+    if torque_hold == "auto":  # flexctrl simulate's CSV (always Newmark: node samples) carries rigid_angle
+        torque_hold = "linear" if "rigid_angle" in data.ignored else "zoh"
     _hold_samples(torque_hold)
     x0 = []
     for key in keys:
@@ -1144,7 +1181,7 @@ def _identify(arm: Arm, data: Measurements, fit: Sequence[str], initial: Mapping
     return Identification(
         keys=keys, values=values, std=coords.std_values(x[:p], std), bootstrap_std=coords.std_values(x[:p], boot),
         ci95=ci, initial=np.asarray(x0), correlation=corr,
-        at_bound=tuple(k for k, b in zip(keys, coords.at_bound(x[:p], std)) if b),
+        at_bound=tuple(k for k, b in zip(keys, coords.at_bound(x[:p], std)) if b), torque_hold=torque_hold,
         offsets=MappingProxyType({n: float(o) for n, o in zip(model.names, x[p:])}),
         fit_rms=MappingProxyType(rms), warnings=tuple(warnings), arm=fitted,
         frequencies_rad_s=MappingProxyType({"before": before, "after": after,

@@ -593,8 +593,10 @@ def test_a_zero_tip_mass_and_damping_are_fitted_back_to_zero_exactly(own):
     assert_allclose(value["arm.youngs_modulus"], E_NOMINAL, rtol=1e-8)
     assert_allclose([value["arm.tip_mass"], value["damping.modal_ratio"]], [0.0, 0.0], atol=1e-8)
     assert not any("edge of its search range" in w for w in r.warnings), r.warnings
+    # the residual here is round-off (1e-11 of the peak), so is the interval: it must hold E up to the forward
+    # model's own accuracy, 1e-9 (propagate against simulate, above)
     lo, hi = r.parameters["arm.youngs_modulus"]["ci95"]
-    assert lo <= E_NOMINAL <= hi
+    assert lo * (1 - 1e-9) <= E_NOMINAL <= hi * (1 + 1e-9), (lo, hi)
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -616,14 +618,14 @@ def test_a_zero_tip_mass_and_damping_are_within_the_noise_of_zero(own, seed):
     assert lo <= E_NOMINAL <= hi, (lo, hi)
 
 
-@pytest.mark.parametrize("hold", ["zoh", "linear"])
-def test_the_interval_of_e_holds_the_truth_on_flexctrl_simulates_newmark_record(own, hold):
+def test_the_interval_of_e_holds_the_truth_on_flexctrl_simulates_newmark_record(own):
     # `flexctrl simulate` integrates by Newmark at 1e-4 s: 5.4 % of the hub angle's peak from the exact flow
     # (measured; O(dt^2): 0.73 % at 2e-5 s, 0.18 % at 1e-5 s, the high modes' period error over 2 s), a
     # structure the fit's exact model cannot explain.  The white-noise interval of E, +-0.02 %, excluded 2e11
-    # (2.0098e11 [2.00905, 2.01054]e11 before); the reported one must hold it, and say it was widened
+    # (2.0098e11 [2.00905, 2.01054]e11 before); the reported one must hold it, and say it was widened.  Its
+    # torque column is the scheme's node samples, read as straight lines (torque_hold="linear")
     r = identify(own["arm"], own_record(own["newmark"]), fit=DEFAULT_FIT, bootstrap=0, frequency_route=False,
-                 torque_hold=hold)
+                 torque_hold="linear")
     lo, hi = r.parameters["arm.youngs_modulus"]["ci95"]
     assert lo <= E_NOMINAL <= hi, (lo, hi)
     assert r.parameters["arm.tip_mass"]["ci95"][0] == 0.0  # the true 0 in its interval
@@ -640,3 +642,41 @@ def test_era_on_a_1e4_s_record_gives_the_fe_models_frequencies(own):
         assert_allclose(est.frequencies_rad_s, own["omega"], rtol=1e-3)
     with pytest.raises(RequestError, match=r"under a period of the slowest mode.*expected decimate >= \d+"):
         era_modes(own_record(own["exact"], step=1), decimate=2)
+
+
+def test_propagate_with_a_linear_torque_matches_a_fine_held_one():
+    # independent formulation: simulate(scheme="exact") on a 100x finer grid, the torque held at the interval
+    # means of the straight lines between the 1 ms samples (midpoints): O(h^2) = 1e-10 relative from the hold
+    # there; the 1 ms held torque is off by O(h) (measured 1e-2 of the peak), the straight lines must be exact
+    arm = dataclasses.replace(fc.load_arm(fc.bundled_model()), damping=fc.Damping(modal_ratio=(0.01,)))
+    fe = fc.assemble(arm)
+    t = 1e-3 * np.arange(501)
+    u = 0.1 * np.sin(20 * t) + 0.05 * (t > 0.2)
+    ours = propagate(fe, t, u, ["hub_angle", "tip_position"], hold="linear")
+    fine = 1e-5 * np.arange(50001)
+    u_fine = np.interp(fine + 0.5e-5, t, u)
+    ref = fc.simulate(fe, u_fine, fine[-1], 1e-5, scheme="exact", outputs=["hub_angle", "tip_position"])
+    for name in ours:
+        assert_allclose(ours[name], ref.y[name][::100], rtol=0, atol=1e-6 * np.abs(ref.y[name]).max())
+    with pytest.raises(RequestError, match="torque_hold = 'foh'"):
+        propagate(fe, t, u, ["hub_angle"], hold="foh")
+
+
+def test_cli_identify_takes_the_torque_hold(own, tmp_path, capsys):
+    import json
+
+    from flexctrl.cli import main
+
+    # the reviewer's record: `flexctrl simulate`'s CSV (Newmark, 1e-4 s) every 10th row, its three sensor columns
+    run = own["newmark"]
+    columns = [run.t, run.u] + [run.y[n] for n in OWN_OUTPUTS] + [run.rigid_angle]
+    rows = "".join(",".join(f"{v:.12g}" for v in row) + "\n" for row in zip(*(c[::10] for c in columns)))
+    (tmp_path / "r.csv").write_text("t,torque," + ",".join(OWN_OUTPUTS) + ",rigid_angle\n" + rows)
+    # the default, auto: flexctrl simulate's own rigid_angle column says the torque is node samples
+    assert main(["identify", str(fc.bundled_model()), "--data", str(tmp_path / "r.csv"), "--bootstrap", "0",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["torque_hold"] == "linear"
+    lo, hi = out["parameters"]["arm.youngs_modulus"]["ci95"]
+    assert lo <= E_NOMINAL <= hi and out["parameters"]["arm.tip_mass"]["ci95"][0] == 0.0
+    assert main(["identify", str(fc.bundled_model()), "--data", str(tmp_path / "r.csv"), "--torque-hold", "x"]) == 2
