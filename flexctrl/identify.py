@@ -926,8 +926,15 @@ def _fit_block(arm: Arm, fixed: Mapping[str, float], keys: list[str], start: Seq
         return residual(with_values(arm, {**fixed, **dict(zip(keys, coords.values(theta)))}))
 
     # an absolute step (diff_step is relative: nothing at a value 0), one-sided (3-point would step below 0)
-    sol = scipy.optimize.least_squares(r, x0, bounds=coords.bounds(), x_scale=1.0, xtol=1e-12, ftol=1e-14,
-                                       gtol=1e-14, jac=lambda th: _forward_jacobian(r, th), max_nfev=200)
+    def solve(start):
+        return scipy.optimize.least_squares(r, start, bounds=coords.bounds(), x_scale=1.0, xtol=1e-12, ftol=1e-14,
+                                            gtol=1e-14, jac=lambda th: _forward_jacobian(r, th), max_nfev=200)
+
+    sol = solve(x0)
+    zero = np.array([not lg and _current(arm, k) == 0 for k, lg in zip(keys, coords.log)])
+    if zero.any():  # also from the file's zeros, as identify (E and a tip mass are nearly one direction here)
+        other = solve(np.where(zero, 0.0, x0))
+        sol = other if other.cost < sol.cost else sol
     _, sv, Vt = np.linalg.svd(sol.jac, full_matrices=True)
     sv = np.concatenate([sv, np.zeros(len(keys) - sv.size)])  # more parameters than data: blind directions
     blind = Vt[sv <= sv[0] / MODE_CONDITION_LIMIT]
@@ -1017,9 +1024,10 @@ def compare_routes(keys: Sequence[str], time_values: np.ndarray, mode_fit: ModeF
     out = []
     for key, a, b in zip(keys, time_values, mode_fit.values):
         tol = ROUTE_TOLERANCE[key.split(".", 1)[0]]
-        if math.isfinite(b) and abs(b / a - 1) > tol:
+        rel = (b - a) / max(abs(a), abs(b), 1e-300)  # of the larger: a value key may be fitted at 0
+        if math.isfinite(b) and abs(rel) > tol:
             out.append(f"{key}: the frequency route gives {b:.6g}, the time-domain fit {a:.6g} "
-                       f"({100 * (b / a - 1):+.2f} %, more than {100 * tol:g} %)")
+                       f"({100 * rel:+.2f} %, more than {100 * tol:g} %)")
     return out
 
 
