@@ -680,3 +680,16 @@ def test_cli_identify_takes_the_torque_hold(own, tmp_path, capsys):
     lo, hi = out["parameters"]["arm.youngs_modulus"]["ci95"]
     assert lo <= E_NOMINAL <= hi and out["parameters"]["arm.tip_mass"]["ci95"][0] == 0.0
     assert main(["identify", str(fc.bundled_model()), "--data", str(tmp_path / "r.csv"), "--torque-hold", "x"]) == 2
+
+
+def test_a_record_rounded_to_12_digits_fits_like_its_floats(own):
+    # a well-posed fit moves by ~1e-12 when the record does (the CSV flexctrl writes keeps 12 digits).  Read held,
+    # the Newmark record has two basins; from the seeds alone the floats stopped at ratio 0.018 and the 12-digit
+    # copy at 7.9e-4 (measured): the fit also from the file's zeros must land both in the same, lower one
+    floats = own_record(own["newmark"])
+    rounded = Measurements("", tuple(np.array([float(f"{v:.12g}") for v in a]) for a in floats.torque),
+                           {n: tuple(np.array([float(f"{v:.12g}") for v in a]) for a in pair)
+                            for n, pair in floats.channels.items()})
+    a, b = (identify(own["arm"], d, fit=DEFAULT_FIT, bootstrap=0, frequency_route=False, torque_hold="zoh")
+            for d in (floats, rounded))
+    assert_allclose(a.values, b.values, rtol=1e-3, atol=1e-6)
