@@ -77,7 +77,8 @@ _MODE_KEY = re.compile(r"^damping\.modal_ratio\[([1-9][0-9]*)\]$")
 _Z95 = 1.959963984540054
 #: Correlation beyond which two fitted parameters are reported as not separable.
 CORRELATION_LIMIT = 0.99
-#: Largest standard deviation of a log-parameter (a factor e^±0.5) still reported as identified.
+#: Largest standard deviation of a log-parameter (a factor e^±0.5) still reported as identified; for a key fitted
+#: in its value, the largest standard deviation relative to the larger of its value and its start.
 LOG_STD_LIMIT = 0.5
 
 
@@ -628,8 +629,9 @@ def _uncertainty(model: _Model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     relative = np.where(model.coords.log, 1.0, np.maximum(x[:p], 1.0))  # a value key: of max(value, its start)
     for i in range(p):
         if not std[i] <= LOG_STD_LIMIT * relative[i]:
+            what = "its value" if model.coords.log[i] else "the larger of its value and its start (or seed)"
             warnings.append(f"not identifiable: {model.keys[i]}: the record's sensitivity to it is below the "
-                            f"noise (standard error {100 * std[i]:.3g} % of its value)")
+                            f"noise (standard error {100 * std[i] / relative[i]:.3g} % of {what})")
     return std[:p], corr, warnings, J
 
 
@@ -806,8 +808,8 @@ def era_modes(data: Measurements, n_modes: int = 3, *, channel: str | None = Non
     ------
     RequestError
         No free decay of at least 200 samples after the torque ends, or under two periods of the slowest mode
-        found; a Hankel matrix spanning less than a period of it, or a mode found above half the decimated Nyquist frequency (the
-        line names the ``decimate`` / ``rows`` to use).
+        found; a Hankel matrix spanning less than a period of it, or a mode found above half the decimated
+        Nyquist frequency (the line names the ``decimate`` / ``rows`` to use).
     """
 
     channel = channel or ("hub_angle" if "hub_angle" in data.channels else next(iter(data.channels)))
