@@ -166,6 +166,15 @@ def _bundled_stand_in(path: str | Path) -> Path | None:
         return None
 
 
+def _as_options(exc: RequestError, names: dict[str, str]) -> RequestError:
+    """A library refusal with its parameters named as the command line names them (``n_modes = 20`` ->
+    ``--n-modes 20``): each ``names`` key replaced by its value."""
+    message = str(exc)
+    for library, option in names.items():
+        message = message.replace(library, option)
+    return RequestError(message)
+
+
 def _value(x) -> str:
     """A metric for the text output: 6 significant digits (not the float's 17), ``None`` as "none"."""
     return "none" if x is None else f"{x:.6g}" if isinstance(x, float) else str(x)
@@ -192,9 +201,8 @@ def cmd_spin_modes(args: argparse.Namespace) -> int:
     n = args.n_modes or min(10, 2 * arm.elements)  # the in-plane modes a mesh has
     try:
         omega = spinning_frequencies(arm, spin, n)
-    except RequestError as exc:  # named as the command line names them
-        raise RequestError(str(exc).replace(f"spin = {float(spin)!r}", f"--spin {spin:g}", 1)
-                           .replace("n_modes = ", "--n-modes ", 1)) from None
+    except RequestError as exc:
+        raise _as_options(exc, {f"spin = {float(spin)!r}": f"--spin {spin:g}", "n_modes = ": "--n-modes "}) from None
     still = spinning_frequencies(arm, 0.0, n)  # the table and the file compare with the arm at rest
     files = []
     if args.out:  # the spinning arm has no mode-shape figure here: its frequencies as a table
@@ -759,9 +767,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
         try:
             run = plan_and_replay(fe, args.angle, modes=modes, nonlinear=args.nonlinear, judged=judged, **options)
-        except AliasedIntervals as exc:  # named as the command line names them
-            raise RequestError(str(exc).replace("intervals = ", "--intervals ").replace("intervals >= ", "--intervals >= ")
-                               .replace("n_modes <= ", "--n-modes <= ")) from None
+        except AliasedIntervals as exc:
+            raise _as_options(exc, {"intervals = ": "--intervals ", "intervals >= ": "--intervals >= ",
+                                    "n_modes <= ": "--n-modes <= "}) from None
     plan, replay, runs = run.plan, run.replay, run.runs
     files = []
     if args.out and plan.status == "optimal":
