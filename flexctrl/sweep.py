@@ -699,7 +699,10 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
     verdict stands, and an unstable loop's move diverging is the usual way it
     fails: leaving it out would flatter the fraction).  Samples without a
     verdict (failed before it, or plans) are left out.  The worst sample is the
-    one with the largest ``max_abs_z`` (plans: the largest residual tip RMS).
+    one with the largest ``max_abs_z`` (plans: the largest residual tip RMS);
+    where ``control.sample_time`` varies, the largest ``ln(max_abs_z) / T``,
+    the slowest decay in time (``|z| = e^{σT}``: at one rate a longer sample
+    has the smaller ``|z|``).
 
     Returns
     -------
@@ -713,7 +716,12 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
     ci = wilson_interval(n_stable, len(judged))
     score = "residual_tip_rms_m" if design == "plan" else "max_abs_z"
     candidates = [r for r in rows if r.get(score) is not None and math.isfinite(r[score])]
-    worst = max(candidates, key=lambda r: r[score]) if candidates else None
+    if score == "max_abs_z" and "control.sample_time" in keys:
+        # ln 0 = -inf: a dead-beat loop is the fastest decay there is
+        worst = max(candidates, key=lambda r: math.log(r[score]) / r["control.sample_time"] if r[score] > 0
+                    else -math.inf, default=None)
+    else:
+        worst = max(candidates, key=lambda r: r[score], default=None)
     failed = sorted((r for r in rows if r["status"] == "failed"), key=lambda r: r["sample"])
     return {
         "n_samples": len(rows),

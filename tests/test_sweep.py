@@ -643,3 +643,20 @@ def test_a_linear_grid_has_the_values_as_written():
     # 0:1.2:7 is 0, 0.2, ..., 1.2 in decimal; np.linspace gave 0.39999999999999997 (the review found it in sweep.csv)
     points = sw.parse_vary("arm.tip_mass=0:1.2:7").points()
     assert [repr(float(v)) for v in points] == ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0", "1.2"]
+
+
+def test_across_sample_times_the_worst_sample_is_the_slowest_decay_in_time():
+    import math
+
+    # |z| = exp(sigma T): the same decay rate sigma = -1.153 1/s gives a smaller |z| at a longer sample time, so
+    # ranking by |z| named the shortest T worst (the review's sample_time sweep); sample 2 decays slowest
+    # (sigma -0.5) though its |z| is the smallest
+    from flexctrl.sweep_log import METRICS
+
+    rates, times = (-1.153, -1.153, -0.5), (1e-3, 2e-3, 3e-2)
+    rows = [{**dict.fromkeys(METRICS, 1e-3), "sample": i, "status": "ok", "stability": "stable",
+             "max_abs_z": math.exp(s * T), "control.sample_time": T} for i, (s, T) in enumerate(zip(rates, times))]
+    assert min(rows, key=lambda r: r["max_abs_z"])["sample"] == 2
+    assert sw.summarize(rows, ["control.sample_time"], "lqr")["worst"]["sample"] == 2
+    fixed = [{**r, "arm.tip_mass": 0.1 * r["sample"], "max_abs_z": math.exp(s * 1e-3)} for r, s in zip(rows, rates)]
+    assert sw.summarize(fixed, ["arm.tip_mass"], "lqr")["worst"]["sample"] == 2  # one T: the largest |z|
