@@ -907,6 +907,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if n_failed:
             print(f"failed: {n_failed} of {n_samples} samples, left out of the fraction unless found unstable "
                   f"(first: {summary['first_failure']}; all reasons in the CSV)")
+        if summary["n_unsettled"]:
+            print(f"not settled: {summary['n_unsettled']} of {n_samples - n_failed} moves still outside their "
+                  "settling band at the end of the run (settling_time_s inf in the CSV)")
     worst = summary["worst"]
     if worst is not None:
         values = ", ".join(f"{k} = {v:.6g}" for k, v in worst["values"].items())

@@ -709,7 +709,8 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
     dict
         ``n_samples``, ``n_failed``, ``n_judged`` (the fraction's denominator), ``n_stable``,
         ``stable_fraction``, ``stable_fraction_ci95``, ``first_failure`` (the reason of the failed row of
-        the lowest sample id), ``worst`` (``{sample, values, metrics}``); ``None`` where not defined.
+        the lowest sample id), ``n_unsettled`` (moves that ran and were still outside their settling band
+        at the end of the run), ``worst`` (``{sample, values, metrics}``); ``None`` where not defined.
     """
     judged = [r for r in rows if r.get("stability") and (r["status"] != "failed" or r["stability"] == "unstable")]
     n_stable = sum(r["stability"] != "unstable" for r in judged)
@@ -731,6 +732,8 @@ def summarize(rows: Sequence[Mapping], keys: Sequence[str], design: str) -> dict
         "stable_fraction": n_stable / len(judged) if judged else None,
         "stable_fraction_ci95": list(ci) if ci is not None else None,
         "first_failure": failed[0]["reason"] if failed else None,
+        # a stable loop need not finish its move: "stable" says nothing of where the arm is at the end
+        "n_unsettled": sum(r["status"] == "ok" and r.get("settling_time_s") == math.inf for r in rows),
         "worst": None if worst is None else {
             "sample": worst["sample"],
             "values": {k: worst[k] for k in keys},

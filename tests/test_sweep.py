@@ -7,6 +7,7 @@ the tests do not depend on the bundled designs.
 
 import dataclasses
 import json
+import math
 import os
 import re
 import signal
@@ -240,6 +241,18 @@ def test_failed_rows_are_never_counted_stable():
     assert_allclose(s["stable_fraction"], 1 / 3, rtol=1e-15)
     assert_allclose(s["stable_fraction_ci95"], sw.wilson_interval(1, 3), rtol=1e-15)
     assert s["first_failure"] == "RequestError: first" and s["worst"]["sample"] == 3
+    assert s["n_unsettled"] == 0
+
+
+def test_stable_moves_that_never_settled_are_counted():
+    # "stable" is the loop's verdict, not the move's: the review's lqg_robust sweep had a stable sample 12 % short
+    # of its target at the end (settling_time inf); counted by hand, 2 of the 3 moves that ran (the failed row's
+    # inf is not a move that ran)
+    settle = (1.2, math.inf, math.inf, math.inf)
+    rows = [{**dict.fromkeys(sw.METRICS), "sample": i, "status": "failed" if i == 3 else "ok", "reason": "",
+             "stability": "stable", "max_abs_z": 0.99, "settling_time_s": t, "arm.tip_mass": 0.1 * i}
+            for i, t in enumerate(settle)]
+    assert sw.summarize(rows, ["arm.tip_mass"], "lqr")["n_unsettled"] == 2
 
 
 @pytest.mark.parametrize("failing, code, line", [
@@ -646,8 +659,6 @@ def test_a_linear_grid_has_the_values_as_written():
 
 
 def test_across_sample_times_the_worst_sample_is_the_slowest_decay_in_time():
-    import math
-
     # |z| = exp(sigma T): the same decay rate sigma = -1.153 1/s gives a smaller |z| at a longer sample time, so
     # ranking by |z| named the shortest T worst (the review's sample_time sweep); sample 2 decays slowest
     # (sigma -0.5) though its |z| is the smallest
