@@ -728,8 +728,8 @@ def _check_plan_request(fe: FEModel, args: argparse.Namespace, modes: ModalResul
 def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResult):
     """``plan --model nonlinear``: planned on the nonlinear arm, every move replayed on the referee."""
     if args.verify_damping is not None:
-        raise RequestError("--verify-damping: not offered with --model nonlinear (the referee takes Rayleigh "
-                           "damping from the model file, not modal damping)")
+        raise RequestError("--verify-damping: not offered with --model nonlinear (its plan and replays run on the "
+                           "model file's arm, with the model file's damping)")
     _check_n_modes(fe, args.n_modes)
     from .nl_planner import DEFAULT_MODES
 
@@ -740,6 +740,9 @@ def _plan_nonlinear_run(fe: FEModel, args: argparse.Namespace, modes: ModalResul
     _check_plan_request(fe, args, modes)
     from .workflows import plan_nonlinear_and_replay  # CasADi: after the checks
 
+    if not args.json:  # one IPOPT solve and six referee replays, with nothing to show between: say so first
+        print(f"plan: optimising on the geometrically exact arm (rigid + {n_modes} assumed modes), then every move "
+              "replayed on the nonlinear referee; this takes a minute or more", file=sys.stderr, flush=True)
     return plan_nonlinear_and_replay(fe, args.angle, final_time=args.time, torque_max=args.torque_max,
                                      torque_rate_max=args.torque_rate_max, intervals=args.intervals,
                                      n_modes=n_modes), None
