@@ -970,15 +970,23 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from .identify import identify  # scipy.optimize, python-control: after the record is read
 
     fit = tuple(args.fit) if args.fit else ("arm.youngs_modulus", "arm.tip_mass", "damping.modal_ratio")
+    def starting() -> None:  # a long record is a long fit, with nothing to show until it ends
+        if not args.json:
+            print(f"identify: fitting {', '.join(fit)} to {args.data} ({data.torque[0].size} torque samples"
+                  f"{', ' + str(args.bootstrap) + ' bootstrap replicates' if args.bootstrap else ''})",
+                  file=sys.stderr, flush=True)
+
     if args.out:  # the folder and the model's tables checked before the fit, the files published after it
         model_text = _model_text(arm)  # read once: the tables it names and the updated copy come from one text
         tables = _torque_files(model_text)
         with StagedOutput(args.out, label="--out") as stage:
+            starting()
             result = identify(arm, data, fit=fit, bootstrap=args.bootstrap, torque_hold=args.torque_hold)
             files = _identify_files(stage, args, arm, model_text, result, tables)
             stage.publish()
         files = [stage.final(f) for f in files]
     else:
+        starting()
         result, files = identify(arm, data, fit=fit, bootstrap=args.bootstrap, torque_hold=args.torque_hold), []
     summary = {"model": str(arm.source), "data": str(args.data), "elements": arm.elements, **result.summary()}
     summary["files"] = [str(f) for f in files]
