@@ -888,9 +888,8 @@ def _certificate(designs: tuple[Design, ...], payloads: tuple[float, ...] | None
     worst = max(arms, key=lambda a: a.max_abs_z)
     zeta = worst_damping_margin(nominal, worst, _design_of(designs, payloads, nominal, worst.values), zeta_rtol)
     plan = _search_plan(box, points, reach, search_tol)
-    searched = {key: tuple(_searched_to(nominal, key, edge, side, step, n_steps)
-                           for side, edge in ((-1, lo), (1, hi)))
-                for (key, (lo, hi)), (step, n_steps, _) in zip(box.items(), (plan[k] for k in box))}
+    searched = {key: tuple(_searched_to(nominal, key, edge, side, *plan[key][:2]) for side, edge in ((-1, lo), (1, hi)))
+                for key, (lo, hi) in box.items()}
     return Certificate(MappingProxyType(box), damping, nominal.elements, arms, worst, zeta,
                        MappingProxyType(holds), MappingProxyType(steps), MappingProxyType(tols), float(reach),
                        time.perf_counter() - t0, runner.workers, payloads, MappingProxyType(searched))

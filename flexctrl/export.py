@@ -344,7 +344,7 @@ def exported_realization(controller: control.StateSpace, aw: np.ndarray | None =
     -------
     control.StateSpace
     """
-    balanced = balanced_realization(controller) if aw is None and controller.nstates else None
+    balanced = balanced_realization(controller) if aw is None else None
     return controller if balanced is None else balanced
 
 
